@@ -1,0 +1,149 @@
+"""The paper's formation planner: consensus + improved APF + segmentation (section 6).
+
+Followers run the selected consensus protocol ((26) by default) on delayed states plus
+the APF force F_i; the leader runs protocol (24): formation feedback + F_0 (attraction
+to its current target, repulsion) + the perturbation (19). With segmentation the leader's
+target is the current sub-goal of section 5.4.
+
+Reading of F_i in (26): "the combined force of the artificial potential field on QUAV
+i", and (17)-(18) define the combined force as attraction + repulsion. Each follower is
+attracted to its own slot at the leader's target (target + o_i), so a formation in place
+feels equal attractions and moves as one; the consensus terms correct the errors. The
+intermediate protocol (25) has only F_rep(i): ``follower_attraction: false`` selects that
+reading, under which position-only consensus must lag a moving leader (at 2.6 m/s per
+axis the steady lag of (26) is about 0.15 m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safeform.geometry import ObstacleSet
+from safeform.scenario import Scenario
+
+from . import apf, consensus
+from .base import Observation
+from .perturbation import perturbation
+from .segmentation import Sphere, merge_overlapping, next_subgoal
+
+
+class PaperPlanner:
+    """Protocol (24) for the leader, protocol (2)/(3)/(4)/(5)/(26) for the followers.
+
+    After a run, ``subgoals`` lists ``(t, point)`` for every target the leader was given.
+    """
+
+    name = "paper"
+
+    def reset(self, scenario: Scenario, rng: np.random.Generator) -> None:
+        """Read the scenario's parameters and compute the first sub-goal."""
+        sc = scenario
+        self.sc = sc
+        self.prm = sc.planner
+        self.rng = rng
+        self.A = sc.adjacency
+        self.offsets = sc.offsets
+        self.leader = sc.leader
+        self.followers = np.array([i for i in range(sc.n) if i != sc.leader], dtype=int)
+        self.goal = np.asarray(sc.goal, dtype=float)
+        self.R_S = sc.limits.R_S
+        self.obstacles = ObstacleSet.from_scenario(sc)
+        self.improved = self.prm.apf == "improved"
+        self.spheres: list[Sphere] = []
+        if self.prm.segmentation and len(self.obstacles):
+            self.spheres = merge_overlapping(
+                self.obstacles.centers, self.obstacles.radii + self.R_S + self.prm.subgoal_clearance
+            )
+        self._target = self.goal
+        self._used: set[int] = set()
+        self.subgoals: list[tuple[float, np.ndarray]] = []
+        self._replan(0.0, sc.p0[sc.leader])
+        # Surface radii for the repulsion table: obstacles grown by R_S, then (if the
+        # QUAVs repel each other) one column per agent with radius 2 R_S, and -inf on the
+        # agent's own column (d_obs = +inf) so that it never repels itself.
+        self._obs_centers = self.obstacles.centers
+        R = np.broadcast_to(self.obstacles.radii + self.R_S, (sc.n, len(self.obstacles)))
+        if self.prm.repel_agents:
+            own = np.where(np.eye(sc.n, dtype=bool), -np.inf, 2 * self.R_S)
+            R = np.concatenate([R, own], axis=1)
+        self._inflated_radii = np.ascontiguousarray(R)
+
+    @property
+    def target(self) -> np.ndarray:
+        """The leader's current target, (3,), m."""
+        return self._target
+
+    def _replan(self, t: float, start: np.ndarray) -> None:
+        if self.spheres:
+            # Each sphere yields at most one sub-goal: from a sub-goal E on a sphere the
+            # segment to G enters that same sphere again, and step (6) taken literally
+            # would creep around it forever.
+            free = [sp for k, sp in enumerate(self.spheres) if k not in self._used]
+            index = [k for k in range(len(self.spheres)) if k not in self._used]
+            target, hit = next_subgoal(start, self.goal, free)
+            if hit is not None:
+                self._used.add(index[hit])
+                self._target = target
+            else:
+                self._target = self.goal
+        else:
+            self._target = self.goal
+        self.subgoals.append((t, self._target.copy()))
+
+    def _consensus(self, obs: Observation) -> np.ndarray:
+        prm, A, O = self.prm, self.A, self.offsets
+        if prm.protocol == 2:
+            return consensus.protocol_2(obs.p_delayed, O, A)
+        if prm.protocol == 3:
+            return consensus.protocol_3(obs.p, O, A, prm.alpha)
+        if prm.protocol == 4:
+            return consensus.protocol_4(obs.p_delayed, O, A, prm.alpha)
+        if prm.protocol == 5:
+            return consensus.protocol_5(obs.p_delayed, O, A, prm.alpha, prm.beta)
+        return consensus.protocol_26(obs.p_delayed, O, A, prm.alpha, prm.gamma)
+
+    def _repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
+
+        The other QUAVs are spheres of radius R_S, so their inflated radius is 2 R_S;
+        both kinds go through one table of surface distances d_obs (n, K + n).
+        """
+        prm = self.prm
+        if prm.repel_agents:
+            C = np.concatenate([self._obs_centers, p])
+        else:
+            C = self._obs_centers
+        diff = p[:, None, :] - C[None, :, :]
+        dist = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff))
+        d_obs = dist - self._inflated_radii
+        if not (d_obs <= prm.d_max).any():
+            return np.zeros_like(p)
+        n1 = diff / np.maximum(dist, 1e-12)[..., None]
+        return apf.repulsion_force(p, goals, d_obs, n1, prm.k_rep, prm.d_max, self.improved)
+
+    def step(self, obs: Observation) -> np.ndarray:
+        """Nominal velocities (n, 3) at this step."""
+        prm = self.prm
+        L = self.leader
+        p_lead = obs.p[L]
+        if self.spheres and self._target is not self.goal:
+            dl = p_lead - self._target
+            if dl @ dl <= prm.subgoal_tolerance**2:
+                self._replan(obs.t, p_lead)
+        u = self._consensus(obs)
+        goals = self._target + self.offsets
+        if self.improved:
+            F_att = apf.attraction_force(obs.p, goals, prm.k_att, prm.d0)
+        else:
+            F_att = apf.traditional_attraction_force(obs.p, goals, prm.k_att)
+        F = self._repulsion(obs.p, goals)
+        F_lead = F_att[L] + F[L]
+        if prm.follower_attraction:
+            F += F_att
+        u += F
+        u0 = consensus.leader_feedback(obs.p_delayed, self.offsets, self.A, L) + F_lead
+        dg = p_lead - self.goal
+        if dg @ dg > self.sc.simulation.goal_tolerance**2:
+            u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
+        u[L] = u0
+        return u

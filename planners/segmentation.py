@@ -1,0 +1,130 @@
+"""Trajectory segmentation, section 5.4 steps (1)-(6), eqs (22)-(23).
+
+From the start S, draw the segment to the goal G. If it meets no (safety-inflated)
+sphere, G is the target. Otherwise take the sphere met first from S, intersect the line
+with it (points A, B, eq (22) in (23)), take the chord's midpoint M, intersect the line
+through the centre C and M with the sphere (E, F) and fly to the one nearer S. On arrival
+there, repeat from that point (step 6).
+
+Decisions (also stated in the scenario files):
+* Spheres whose inflated surfaces overlap are merged into one enclosing sphere first,
+  as section 5.4 suggests for obstacles that are not single spheres. Otherwise a sub-goal
+  E can fall inside the neighbour of the sphere it was built on: the paper's obstacles
+  (11,8,5)/(11,9,5) and (11,11,6)/(12,11,6) are 1 m apart with R = 0.5 m, so they touch.
+* The safe radius r_c is R = R_O + R_S plus an optional ``subgoal_clearance``.
+* Whether the segment meets a sphere is asked of python-fcl (a capsule of zero width
+  along S-G against the sphere); the points A, B, E, F then come from (22)-(23).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import fcl
+import numpy as np
+
+from safeform.geometry import fcl_distance, fcl_segment
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A segmentation obstacle: centre (3,) and safe radius r_c, m."""
+
+    center: np.ndarray
+    radius: float
+
+
+def merge_overlapping(centers: np.ndarray, radii: np.ndarray) -> list[Sphere]:
+    """Group spheres whose surfaces touch or overlap; one enclosing sphere per group.
+
+    The enclosing sphere is centred on the mean of the centres with the radius that
+    contains every member (not the minimal one, but always enclosing).
+    """
+    K = len(radii)
+    parent = list(range(K))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a in range(K):
+        for b in range(a + 1, K):
+            if np.linalg.norm(centers[a] - centers[b]) <= radii[a] + radii[b] + 1e-9:
+                parent[find(a)] = find(b)
+    groups: dict[int, list[int]] = {}
+    for a in range(K):
+        groups.setdefault(find(a), []).append(a)
+    out = []
+    for members in groups.values():
+        if len(members) == 1:
+            m = members[0]
+            out.append(Sphere(centers[m].copy(), float(radii[m])))
+            continue
+        c = centers[members].mean(axis=0)
+        r = max(float(np.linalg.norm(centers[m] - c) + radii[m]) for m in members)
+        out.append(Sphere(c, r))
+    return out
+
+
+def line_sphere_parameters(S: np.ndarray, d: np.ndarray, sphere: Sphere) -> tuple[float, float] | None:
+    """Parameters t_A <= t_B where S + t d meets the sphere ((22) in (23)); None if it misses."""
+    f = S - sphere.center
+    a = float(d @ d)
+    b = 2.0 * float(f @ d)
+    c = float(f @ f) - sphere.radius**2
+    disc = b * b - 4 * a * c
+    if a <= 0 or disc < 0:
+        return None
+    root = np.sqrt(disc)
+    return (-b - root) / (2 * a), (-b + root) / (2 * a)
+
+
+def segment_meets(S: np.ndarray, G: np.ndarray, sphere: Sphere) -> bool:
+    """Does the segment S-G meet the sphere? Asked of python-fcl."""
+    seg = fcl_segment(S, G)
+    ball = fcl.CollisionObject(fcl.Sphere(float(sphere.radius)), fcl.Transform(np.asarray(sphere.center, float)))
+    dist, _, _ = fcl_distance(seg, ball)
+    return dist <= 1e-9
+
+
+def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[np.ndarray, int | None]:
+    """Steps (1)-(5): the next target from S towards G, and which sphere made it (or None).
+
+    Spheres that already contain S are ignored (the leader is passing them; the repulsion
+    and the filter deal with them).
+    """
+    S = np.asarray(S, dtype=float)
+    G = np.asarray(G, dtype=float)
+    d = G - S
+    best: tuple[float, int] | None = None
+    for k, sp in enumerate(spheres):
+        if np.linalg.norm(S - sp.center) <= sp.radius:
+            continue
+        if not segment_meets(S, G, sp):
+            continue
+        ts = line_sphere_parameters(S, d, sp)
+        if ts is None or ts[0] < 0 or ts[0] > 1:
+            continue
+        if best is None or ts[0] < best[0]:
+            best = (ts[0], k)
+    if best is None:
+        return G.copy(), None
+    k = best[1]
+    sp = spheres[k]
+    tA, tB = line_sphere_parameters(S, d, sp)
+    A, B = S + tA * d, S + tB * d
+    M = 0.5 * (A + B)
+    u = M - sp.center
+    if np.linalg.norm(u) < 1e-9:
+        # The line passes through the centre: any perpendicular is as good; take the one
+        # closest to "up" for determinism.
+        w = np.cross(d, [0.0, 0.0, 1.0])
+        if np.linalg.norm(w) < 1e-9:
+            w = np.cross(d, [1.0, 0.0, 0.0])
+        u = np.cross(w, d)
+    u = u / np.linalg.norm(u)
+    E, F = sp.center + sp.radius * u, sp.center - sp.radius * u
+    target = E if np.linalg.norm(E - S) <= np.linalg.norm(F - S) else F
+    return target, k

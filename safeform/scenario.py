@@ -1,0 +1,437 @@
+"""Scenario files: schema, loading and the semantic checks a run relies on.
+
+A scenario is a YAML mapping validated by pydantic models with ``extra="forbid"``
+(an unknown key is an error) and no NaN or infinity anywhere. After the schema,
+:func:`check_semantics` rejects problems that are well-formed but impossible: a
+disconnected topology, a delay past the stability bound of protocol (2), an agent that
+starts inside an obstacle, a formation that does not fit inside the communication range.
+
+Units are SI throughout: metres, seconds, m/s, m/s^2. Positions are ``(x, y, z)``.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .exceptions import ScenarioError
+
+Vec3 = tuple[float, float, float]
+PositiveVec3 = tuple[
+    Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]
+]
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True)
+
+
+class Agent(_Strict):
+    """One QUAV: its role, where it starts and its slot in the formation.
+
+    ``offset`` is the paper's "desired position": the agent's place relative to the leader
+    (Table 1/Table 2). The leader's offset is (0, 0, 0).
+    """
+
+    name: Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_.-]+$")]
+    role: Literal["leader", "follower"]
+    initial_position: Vec3
+    offset: Vec3
+
+
+class Topology(_Strict):
+    """Undirected communication graph: a list of ``[name, name]`` links (a_ij = 1)."""
+
+    edges: list[tuple[str, str]]
+
+
+class SphereObstacle(_Strict):
+    """A sphere of radius R_O (the obstacle's own radius, without R_S)."""
+
+    type: Literal["sphere"]
+    name: str | None = None
+    center: Vec3
+    radius: Positive
+
+
+# Room for boxes, cylinders and meshes: each is one more member of this union,
+# discriminated by ``type``.
+Obstacle = Annotated[Union[SphereObstacle], Field(discriminator="type")]
+
+
+class Limits(_Strict):
+    """Hard limits the plan must keep (and the audit checks).
+
+    ``v_max`` and ``a_max`` are per axis (m/s, m/s^2). ``R_S`` is the QUAV safety radius
+    (pairs keep 2 R_S apart; obstacles are inflated by R_S). ``R_C`` is the communication
+    radius. ``range_pairs`` says which pairs must stay within R_C: ``all`` (the paper: "any
+    two QUAVs") or only the communication ``edges``.
+    """
+
+    v_max: PositiveVec3
+    a_max: PositiveVec3
+    R_S: Positive
+    R_C: Positive
+    range_pairs: Literal["all", "edges"] = "all"
+
+
+class PlannerParams(_Strict):
+    """The nominal planner and its parameters, named as in the paper.
+
+    protocol: which consensus law drives the followers: 2, 3, 4, 5 or 26.
+    apf: ``improved`` (eqs 12-16) or ``traditional`` (Khatib's).
+    segmentation: trajectory segmentation of section 5.4 for the leader.
+    alpha (0 < alpha < 1), gamma, beta: protocol gains; tau: delay (s);
+    k_att, k_rep, d0 (m), d_max (m): APF; v_min (m/s), lambda (m/s): perturbation (19).
+    subgoal_tolerance (m): when the leader counts as having reached a sub-goal.
+    repel_agents: followers treat the other QUAVs as dynamic obstacles (section 5.2).
+    follower_attraction: F_i of (26) includes the attraction to the follower's slot
+    (true: "combined force", (17)-(18)) or only the repulsion (false: as in (25)).
+    """
+
+    kind: Literal["paper"] = "paper"
+    protocol: Literal[2, 3, 4, 5, 26] = 26
+    apf: Literal["improved", "traditional"] = "improved"
+    segmentation: bool = True
+    alpha: Annotated[float, Field(gt=0, lt=1)]
+    gamma: Positive
+    beta: Positive
+    tau: NonNegative
+    k_att: Positive
+    k_rep: NonNegative
+    d0: Positive
+    d_max: Positive
+    v_min: NonNegative
+    lambda_: NonNegative = Field(alias="lambda")
+    subgoal_tolerance: Positive
+    subgoal_clearance: NonNegative = 0.0
+    repel_agents: bool = True
+    follower_attraction: bool = True
+    seed: int = 0
+    check_delay_bound: bool = True
+
+
+class SimulationParams(_Strict):
+    """Time grid and stopping rule. dt is the control period (s)."""
+
+    dt: Positive
+    t_max: Positive
+    goal_tolerance: Positive = 0.1
+    stop_at_arrival: bool = True
+    hold_after_arrival: NonNegative = 0.0
+
+
+class FilterParams(_Strict):
+    """Which safety filter runs between planner and dynamics, and its settings.
+
+    kind: ``qp`` (OSQP safety filter), ``clamp`` (the paper's (20)-(21)) or ``none``.
+    clamp_reading: ``physical`` (rate limit against the applied velocity) or ``literal``
+    (rate limit on the change of the command, as (20) can also be read).
+    kappa: discrete CBF rate, h_{k+1} >= (1 - kappa) h_k. slack_weight: L1 weight rho.
+    max_obstacle_rows: obstacle rows per agent (nearest first).
+    """
+
+    kind: Literal["qp", "clamp", "none"] = "qp"
+    clamp_reading: Literal["physical", "literal"] = "physical"
+    kappa: Annotated[float, Field(gt=0, le=1)] = 0.1
+    slack_weight: Positive = 1.0e3
+    max_obstacle_rows: Annotated[int, Field(ge=1, le=64)] = 6
+    eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-5
+    max_iter: Annotated[int, Field(ge=10)] = 4000
+
+
+class Scenario(_Strict):
+    """A whole scenario file. See ``scenarios/eleven_spheres.yaml`` for a documented one."""
+
+    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    description: str = ""
+    agents: Annotated[list[Agent], Field(min_length=1)]
+    topology: Topology
+    goal: Vec3
+    obstacles: list[Obstacle] = []
+    limits: Limits
+    planner: PlannerParams
+    simulation: SimulationParams
+    filter: FilterParams = FilterParams()
+
+    @field_validator("agents")
+    @classmethod
+    def _unique_names(cls, agents: list[Agent]) -> list[Agent]:
+        seen: set[str] = set()
+        for a in agents:
+            if a.name in seen:
+                raise ValueError(f"agent name {a.name!r} is used twice; names must be unique")
+            seen.add(a.name)
+        return agents
+
+    # ---- derived quantities (arrays the algorithms take) ---------------------------
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return len(self.agents)
+
+    @cached_property
+    def names(self) -> list[str]:
+        return [a.name for a in self.agents]
+
+    @cached_property
+    def leader(self) -> int:
+        """Index of the leader in ``agents``."""
+        return next(i for i, a in enumerate(self.agents) if a.role == "leader")
+
+    @cached_property
+    def p0(self) -> np.ndarray:
+        """Initial positions, shape (n, 3), m."""
+        return np.array([a.initial_position for a in self.agents], dtype=float)
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """Formation offsets relative to the leader, shape (n, 3), m."""
+        return np.array([a.offset for a in self.agents], dtype=float)
+
+    @cached_property
+    def adjacency(self) -> np.ndarray:
+        """Symmetric 0/1 adjacency a_ij over all agents (leader included), shape (n, n)."""
+        index = {name: i for i, name in enumerate(self.names)}
+        A = np.zeros((self.n, self.n))
+        for u, v in self.topology.edges:
+            A[index[u], index[v]] = A[index[v], index[u]] = 1.0
+        return A
+
+    @cached_property
+    def laplacian(self) -> np.ndarray:
+        """Graph Laplacian L = D - A, shape (n, n)."""
+        A = self.adjacency
+        return np.diag(A.sum(axis=1)) - A
+
+    @cached_property
+    def lambda_n(self) -> float:
+        """Largest eigenvalue of the Laplacian (the delay bound of protocol (2) uses it)."""
+        return float(np.linalg.eigvalsh(self.laplacian)[-1])
+
+    @property
+    def tau_bound(self) -> float:
+        """Delay bound pi / (2 lambda_n) of protocol (2), s."""
+        return math.pi / (2.0 * self.lambda_n) if self.lambda_n > 0 else math.inf
+
+    @property
+    def delay_steps(self) -> int:
+        """The delay tau in control periods."""
+        return int(round(self.planner.tau / self.simulation.dt))
+
+    @cached_property
+    def range_pair_mask(self) -> np.ndarray:
+        """Boolean (n, n), True where the pair must stay within R_C."""
+        if self.limits.range_pairs == "all":
+            M = ~np.eye(self.n, dtype=bool)
+        else:
+            M = self.adjacency > 0
+        return M
+
+    def with_overrides(self, **sections: dict[str, Any]) -> "Scenario":
+        """Return a validated copy with some fields of some sections replaced.
+
+        Example: ``sc.with_overrides(filter={"kind": "clamp"}, planner={"seed": 3})``.
+        """
+        data = self.model_dump(by_alias=True)
+        for section, values in sections.items():
+            if section not in data:
+                raise ScenarioError(section, "no such section in a scenario")
+            if isinstance(data[section], dict):
+                data[section].update(values)
+            else:
+                data[section] = values
+        return scenario_from_dict(data)
+
+
+# ---- loading ------------------------------------------------------------------------
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A YAML loader that refuses a key given twice in one mapping."""
+
+
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
+    mapping = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in mapping:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice", key_node.start_mark
+            )
+        mapping[key] = loader.construct_object(value_node, deep=deep)
+    return mapping
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _loc_to_field(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("sphere",):  # discriminator tags pydantic inserts
+            continue
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "<top level>"
+
+
+def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
+    """Validate a mapping (as read from YAML) into a :class:`Scenario`.
+
+    Raises:
+        ScenarioError: naming the first offending field.
+    """
+    if not isinstance(data, dict):
+        raise ScenarioError("", "a scenario must be a YAML mapping of sections (name, agents, ...)", path)
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = _loc_to_field(err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (check its spelling against scenarios/eleven_spheres.yaml)"
+        elif err["type"] == "missing":
+            msg = "required field is missing"
+        elif err["type"] == "union_tag_invalid":
+            msg = f"unsupported obstacle type {err.get('input', {}).get('type')!r}; supported: sphere"
+        elif "input" in err and err["type"] not in ("model_type",):
+            msg = f"{msg} (got {err['input']!r})"
+        raise ScenarioError(field, msg, path) from None
+    try:
+        check_semantics(sc)
+    except ScenarioError as exc:
+        raise exc.with_path(path) if path else exc
+    return sc
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, parse and check a scenario file.
+
+    Raises:
+        ScenarioError: the file is missing, not YAML, fails the schema or a semantic check.
+    """
+    p = Path(path)
+    where = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError("", "file not found", where) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ScenarioError("", f"not valid YAML{line}: {problem}", where) from None
+    return scenario_from_dict(data, where)
+
+
+# ---- semantic checks ----------------------------------------------------------------
+
+
+def _sphere_clearance(points: np.ndarray, sc: Scenario) -> np.ndarray:
+    """Distance from each point to each obstacle surface inflated by R_S, shape (P, K)."""
+    if not sc.obstacles:
+        return np.full((len(points), 0), np.inf)
+    C = np.array([o.center for o in sc.obstacles])
+    R = np.array([o.radius for o in sc.obstacles]) + sc.limits.R_S
+    return np.linalg.norm(points[:, None, :] - C[None], axis=2) - R[None]
+
+
+def check_semantics(sc: Scenario) -> None:
+    """Reject scenarios that are well-formed but cannot be flown as described.
+
+    Raises:
+        ScenarioError: naming the field at fault and what to change.
+    """
+    leaders = [i for i, a in enumerate(sc.agents) if a.role == "leader"]
+    if len(leaders) != 1:
+        raise ScenarioError("agents", f"exactly one agent must have role 'leader' (found {len(leaders)})")
+    li = leaders[0]
+    if any(abs(c) > 0 for c in sc.agents[li].offset):
+        raise ScenarioError(f"agents[{li}].offset", "the leader's offset must be [0, 0, 0]: offsets are relative to the leader")
+
+    names = sc.names
+    seen_edges: set[frozenset[str]] = set()
+    for k, (u, v) in enumerate(sc.topology.edges):
+        for w in (u, v):
+            if w not in names:
+                raise ScenarioError(f"topology.edges[{k}]", f"unknown agent {w!r}; agents are {names}")
+        if u == v:
+            raise ScenarioError(f"topology.edges[{k}]", f"self-loop on {u!r}; a link joins two different agents")
+        e = frozenset((u, v))
+        if e in seen_edges:
+            raise ScenarioError(f"topology.edges[{k}]", f"link {u}-{v} is listed twice")
+        seen_edges.add(e)
+
+    if sc.n > 1:
+        A = sc.adjacency
+        reached = {li}
+        frontier = [li]
+        while frontier:
+            i = frontier.pop()
+            for j in np.flatnonzero(A[i]):
+                if j not in reached:
+                    reached.add(int(j))
+                    frontier.append(int(j))
+        if len(reached) < sc.n:
+            lost = [names[i] for i in range(sc.n) if i not in reached]
+            raise ScenarioError("topology.edges", f"the graph is not connected: {lost} cannot be reached from the leader")
+
+    dt, tau = sc.simulation.dt, sc.planner.tau
+    if sc.simulation.t_max < dt:
+        raise ScenarioError("simulation.t_max", f"t_max ({sc.simulation.t_max}) is shorter than one step dt ({dt})")
+    if abs(tau / dt - round(tau / dt)) > 1e-6:
+        raise ScenarioError("planner.tau", f"the delay tau ({tau} s) must be a whole number of control periods dt ({dt} s)")
+    if sc.planner.check_delay_bound and tau >= sc.tau_bound:
+        raise ScenarioError(
+            "planner.tau",
+            f"delay tau = {tau} s is not below the stability bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s "
+            f"of protocol (2) (lambda_n = {sc.lambda_n:.4g}); lower tau, or set planner.check_delay_bound: false "
+            "to study the unstable regime on purpose",
+        )
+
+    lim = sc.limits
+    if lim.R_C <= 2 * lim.R_S:
+        raise ScenarioError("limits.R_C", f"R_C ({lim.R_C}) must exceed the minimum separation 2 R_S ({2 * lim.R_S})")
+
+    clear = _sphere_clearance(sc.p0, sc)
+    for i in range(sc.n):
+        if clear.shape[1] and clear[i].min() <= 0:
+            k = int(clear[i].argmin())
+            raise ScenarioError(
+                f"agents[{i}].initial_position",
+                f"{names[i]} starts inside obstacles[{k}] inflated by R_S (clearance {clear[i, k]:.3g} m)",
+            )
+    gclear = _sphere_clearance(np.array([sc.goal]), sc)
+    if gclear.shape[1] and gclear.min() <= 0:
+        raise ScenarioError("goal", f"the goal lies inside obstacles[{int(gclear.argmin())}] inflated by R_S")
+
+    P, O, M = sc.p0, sc.offsets, sc.range_pair_mask
+    for i in range(sc.n):
+        for j in range(i + 1, sc.n):
+            d_off = float(np.linalg.norm(O[i] - O[j]))
+            if d_off < 2 * lim.R_S:
+                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
+            if M[i, j] and d_off >= lim.R_C:
+                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart: the formation does not fit inside R_C = {lim.R_C}")
+            d0 = float(np.linalg.norm(P[i] - P[j]))
+            if d0 <= 2 * lim.R_S:
+                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, not more than 2 R_S = {2 * lim.R_S}")
+            if M[i, j] and d0 >= lim.R_C:
+                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, beyond R_C = {lim.R_C}")

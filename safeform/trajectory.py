@@ -1,0 +1,134 @@
+"""The recorded run: a dataclass, and its ``trajectory.npz`` form on disk.
+
+One row per control step from t = 0. Row k holds the state at t_k = k dt and the
+velocity applied during [t_k, t_k + dt], so ``p[k + 1] = p[k] + dt * v[k]``. The agents
+start at rest (the velocity before row 0 is zero). Everything loads with
+``numpy.load(path, allow_pickle=False)``; another tool can judge a run from
+``trajectory.npz`` and ``scenario.yaml`` alone.
+
+Arrays (T rows, n agents):
+    t (T,) s; p, v, v_nom (T, n, 3) m, m/s, m/s; names (n,) fixed-width str;
+    leader () int; offsets (n, 3) m; dt () s; filter () str;
+    filter_status (T,) int8 (0 ok, 1 slack, 2 fallback); slack (T,); active_rows (T,) int32;
+    intervention (T,) m/s = max_i ||v_i - v_nom_i||; solver_iterations (T,) int32;
+    solve_time (T,) s; target (T, 3) m (the leader's target);
+    subgoal_t (S,) s, subgoals (S, 3) m (every target the leader was given, when).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from .exceptions import RunDirError
+
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class Trajectory:
+    """A recorded run (see the module docstring for units and shapes)."""
+
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    v_nom: np.ndarray
+    names: np.ndarray
+    leader: int
+    offsets: np.ndarray
+    dt: float
+    filter: str
+    filter_status: np.ndarray
+    slack: np.ndarray
+    active_rows: np.ndarray
+    intervention: np.ndarray
+    solver_iterations: np.ndarray
+    solve_time: np.ndarray
+    target: np.ndarray
+    subgoal_t: np.ndarray
+    subgoals: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return self.p.shape[1]
+
+    @property
+    def T(self) -> int:
+        """Number of recorded steps."""
+        return len(self.t)
+
+    def v_before(self) -> np.ndarray:
+        """Velocity applied before each row, (T, n, 3): zero before row 0, then v[k-1]."""
+        out = np.empty_like(self.v)
+        out[0] = 0.0
+        out[1:] = self.v[:-1]
+        return out
+
+    def save(self, path: str | Path) -> None:
+        """Write ``trajectory.npz`` atomically (a temporary file, then a rename)."""
+        arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+        arrays["names"] = np.asarray(self.names, dtype="U32")
+        arrays["filter"] = np.asarray(self.filter, dtype="U16")
+        arrays["schema_version"] = np.asarray(SCHEMA_VERSION)
+        atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Trajectory":
+        """Read a ``trajectory.npz``.
+
+        Raises:
+            RunDirError: the file is missing, not an npz, or lacks an array.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise RunDirError(f"{path}: no such file (a run folder holds trajectory.npz; run 'safeform plan' first)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise RunDirError(f"{path}: not a readable trajectory file ({exc})") from None
+        missing = [f.name for f in fields(cls) if f.name not in data]
+        if missing:
+            raise RunDirError(f"{path}: missing arrays {missing}")
+        kw = {f.name: data[f.name] for f in fields(cls)}
+        kw["leader"] = int(kw["leader"])
+        kw["dt"] = float(kw["dt"])
+        kw["filter"] = str(kw["filter"])
+        traj = cls(**kw)
+        T, n = traj.p.shape[:2] if traj.p.ndim == 3 else (None, None)
+        if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or len(traj.t) != T:
+            raise RunDirError(f"{path}: arrays have inconsistent shapes (p {traj.p.shape}, v {traj.v.shape}, t {traj.t.shape})")
+        if not (np.isfinite(traj.p).all() and np.isfinite(traj.v).all()):
+            raise RunDirError(f"{path}: positions or velocities contain NaN or infinity")
+        return traj
+
+
+def atomic_write(path: str | Path, write) -> None:
+    """Write a file atomically: ``write(fh)`` fills a temporary file beside it, then rename.
+
+    A crash or error leaves either the old file or none, never half a file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write a text file (UTF-8) atomically."""
+    atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
