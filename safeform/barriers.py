@@ -1,0 +1,86 @@
+"""Barrier functions of the safety filter: h and its Jacobian, batched.
+
+Each class evaluates many barriers at once and returns ``h`` (m,) and a unit direction
+``n`` (m, 3) with the convention of the rows the filter builds:
+
+* ObstacleBarriers, h = distance(p_i, obstacle k) - R_O - R_S, dh/dp_i = n. The distance
+  to a convex set is convex, so h(p + dp) >= h(p) + n . dp: the linear row is a lower
+  bound and a step that satisfies it cannot enter the obstacle.
+* SeparationBarriers, h = ||p_i - p_j|| - 2 R_S, dh/dp_i = n, dh/dp_j = -n (n from j to i);
+  the norm is convex, so the same lower-bound argument holds.
+* RangeBarriers, h = R_C - ||p_i - p_j||, dh/dp_i = -n, dh/dp_j = n. Here the linearisation
+  is not a bound (||.|| is convex, R_C - ||.|| concave); the filter uses the sufficient row
+  of SPEC.md built on R_C^2 - ||d||^2 instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import ObstacleSet
+
+
+@dataclass(frozen=True)
+class BarrierValues:
+    """h (m,) in metres and unit directions n (m, 3); ``dist`` (m,) is the raw distance."""
+
+    h: np.ndarray
+    n: np.ndarray
+    dist: np.ndarray
+
+
+def _unit(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dist = np.sqrt(np.einsum("mc,mc->m", d, d))
+    n = d / np.maximum(dist, 1e-12)[:, None]
+    n[dist <= 1e-12] = (0.0, 0.0, 1.0)
+    return dist, n
+
+
+class ObstacleBarriers:
+    """Agent-versus-obstacle clearance h = ||p_i - c_k|| - R_O,k - R_S (spheres)."""
+
+    def __init__(self, obstacles: ObstacleSet, R_S: float):
+        self.obstacles = obstacles
+        self.R_S = R_S
+
+    def evaluate(self, p: np.ndarray, agent: np.ndarray, obstacle: np.ndarray) -> BarrierValues:
+        """Barriers for the (agent, obstacle) index pairs; p is (n, 3)."""
+        dist, n = _unit(p[agent] - self.obstacles.centers[obstacle])
+        return BarrierValues(h=dist - self.obstacles.radii[obstacle] - self.R_S, n=n, dist=dist)
+
+
+class SeparationBarriers:
+    """Pair separation h = ||p_i - p_j|| - 2 R_S; n points from j to i."""
+
+    def __init__(self, R_S: float):
+        self.R_S = R_S
+
+    def evaluate(self, p: np.ndarray, i: np.ndarray, j: np.ndarray) -> BarrierValues:
+        """Barriers for the pairs (i, j); p is (n, 3)."""
+        dist, n = _unit(p[i] - p[j])
+        return BarrierValues(h=dist - 2 * self.R_S, n=n, dist=dist)
+
+
+class RangeBarriers:
+    """Communication range h = R_C - ||p_i - p_j||; n points from j to i."""
+
+    def __init__(self, R_C: float):
+        self.R_C = R_C
+
+    def evaluate(self, p: np.ndarray, i: np.ndarray, j: np.ndarray) -> BarrierValues:
+        """Barriers for the pairs (i, j); p is (n, 3)."""
+        dist, n = _unit(p[i] - p[j])
+        return BarrierValues(h=self.R_C - dist, n=n, dist=dist)
+
+
+def braking_speed(h: np.ndarray, a: float, dt: float) -> np.ndarray:
+    """Largest closing speed (m/s) from which braking at ``a`` stops within ``h`` (m).
+
+    With one more step at speed c and then a deceleration of a per step of dt, the
+    distance covered is about c dt + c^2 / (2a) + c dt / 2; solving for c gives
+    c = -1.5 a dt + sqrt((1.5 a dt)^2 + 2 a h). Zero for h <= 0.
+    """
+    k = 1.5 * a * dt
+    return -k + np.sqrt(k * k + 2.0 * a * np.maximum(h, 0.0))

@@ -1,0 +1,566 @@
+"""The OSQP safety filter: one QP per control step for all agents' next velocities.
+
+Problem (SPEC.md, "The safety-filter QP"), decision v (n, 3) and slacks s >= 0::
+
+    minimise   sum_i ||v_i - v_nom_i||^2 + rho * sum(s)
+    subject to |v_i,c| <= v_max,c                          velocity box, per axis
+               |v_i,c - v_i,c(t)| <= a_max,c dt            acceleration box, per axis
+               J_i . v_i + J_j . v_j + s_r >= b_r          safety rows r (below)
+
+Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and n):
+
+* obstacle / pair separation, discrete CBF: h + dt n.(dv) >= (1 - kappa) h, so
+  n . v >= -kappa h / dt; exact lower bound of the next h for convex sets.
+* communication range, the sufficient row of SPEC.md: with d = p_i - p_j, e = dt (v_i - v_j)
+  and ||e|| <= delta = 2 sqrt(3) v_max dt, 2 d.e <= kappa (R_C^2 - ||d||^2) - delta^2.
+* braking awareness for all three: the closing (or, for range, opening) speed stays within
+  what braking at a_min = min_c a_max,c can still stop before the surface,
+  c <= braking_speed(h) ~ sqrt(2 a_min h). Without these rows a hard QP discovers a
+  wall too late and goes infeasible within a few hundred steps.
+
+Formulation choices (improvements on SPEC.md, also in README "Design"):
+
+* Scaling. The decision is the velocity change in units of the acceleration box,
+  z = (v - v(t)) / (a_max dt), so the box is |z| <= 1 and OSQP's tolerances are relative
+  to the box, not to 3 m/s. Safety rows are divided by a_min dt as well. The objective is
+  divided by 1 + Z_CAP, so its gradient is at most about 2 per unit of z, and the slack
+  weight ``slack_weight`` (default 1e3) in that scaled objective exceeds any multiplier
+  the rows can need: the L1 penalty is exact (slack only when no feasible point exists)
+  without a weight so large that it ruins the conditioning.
+* Rows that cannot bind anywhere in the acceleration box are opened (l = -inf), so the
+  only finite row bounds are O(1) in z-units and OSQP's relative tolerance stays meaningful;
+  this is also the exact narrow phase of the broad phase.
+* A margin (``MARGIN_Z``, in z-units) is added to every safety row to absorb OSQP's
+  inexactness; after solving, z is clipped back into the boxes exactly and every row is
+  re-checked with the clipped value: a step is certified only if all rows hold without
+  slack.
+* Fixed sparsity: one slot of rows per (agent, nearest-obstacle rank) and per pair of a
+  pair set; an unused slot is opened to (-inf, +inf). OSQP is set up once and updated
+  (q, l, u, P and A values) every step, warm-started. The pair set is all range pairs plus
+  the pairs a broad phase finds close enough to matter; it is rebuilt (a new OSQP setup)
+  only when a new pair becomes relevant.
+* Nominal cap. The objective uses the requested change clipped per axis to +-Z_CAP
+  boxes. The feasible change is within +-1 box, so a request beyond Z_CAP can only mean
+  "as far as possible this way"; without the cap an APF nominal of 1000 m/s (the
+  repulsion grows without bound near a surface) turns the QP into an ill-conditioned,
+  nearly linear program that OSQP does not finish in 4000 iterations. The cap is per axis,
+  so with no safety row active the QP still returns exactly the paper's clamp.
+* Failure: any solver status other than solved, or a non-finite answer, gives the
+  strongest braking the acceleration box allows, and the step is marked.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .barriers import ObstacleBarriers, RangeBarriers, SeparationBarriers, braking_speed
+from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
+from .geometry import ObstacleSet
+from .scenario import Scenario
+
+#: Row kinds (the ``kind`` array of a layout).
+OBSTACLE, OBSTACLE_BRAKE, SEPARATION, SEPARATION_BRAKE, RANGE, RANGE_BRAKE = range(6)
+ROW_KIND_NAMES = ("obstacle", "obstacle_brake", "separation", "separation_brake", "range", "range_brake")
+
+#: Margin added to every safety row, in units of a_min dt (1e-3 of the acceleration box).
+MARGIN_Z = 1e-3
+#: A row counts as active (binding) when its residual is below this, in z-units.
+ACTIVE_TOL = 1e-4
+#: Requested velocity changes are capped at this many acceleration boxes per axis in the
+#: objective (see "Nominal cap" in the module docstring).
+Z_CAP = 10.0
+#: The objective is divided by this (1 + Z_CAP), so its gradient is O(1) in z-units; a
+#: constant keeps P fixed, and OSQP need not refactor for it.
+COST_SCALE = 1.0 + Z_CAP
+#: Obstacle candidates are searched every this many steps, with the reach an agent can
+#: cover in that time added (temporal coherence of the broad phase).
+CANDIDATE_REFRESH = 20
+#: Rows whose bound is this far below the reachable range (z-units) are opened.
+OPEN_BELOW = 1.0
+
+
+@dataclass(frozen=True)
+class FilterLimits:
+    """What the filter enforces, read from a scenario. Vectors are per axis (3,)."""
+
+    v_max: np.ndarray
+    a_max: np.ndarray
+    R_S: float
+    R_C: float
+    dt: float
+    kappa: float
+    slack_weight: float
+    K_obs: int
+    eps: float
+    max_iter: int
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "FilterLimits":
+        """Limits and filter settings of ``sc``."""
+        f = sc.filter
+        return cls(
+            v_max=np.asarray(sc.limits.v_max, float),
+            a_max=np.asarray(sc.limits.a_max, float),
+            R_S=sc.limits.R_S,
+            R_C=sc.limits.R_C,
+            dt=sc.simulation.dt,
+            kappa=f.kappa,
+            slack_weight=f.slack_weight,
+            K_obs=f.max_obstacle_rows,
+            eps=f.eps,
+            max_iter=f.max_iter,
+        )
+
+    @property
+    def a_min(self) -> float:
+        """Smallest per-axis acceleration: a deceleration available in every direction."""
+        return float(self.a_max.min())
+
+    @property
+    def delta(self) -> float:
+        """Bound on ||dt (v_i - v_j)||: 2 ||v_max|| dt, m."""
+        return float(2.0 * np.linalg.norm(self.v_max) * self.dt)
+
+
+@dataclass(frozen=True)
+class RowLayout:
+    """The fixed sparsity pattern: which agents each safety row involves.
+
+    Rows hang off *slots*. Slots 0 .. n K_obs - 1 are obstacle slots (agent
+    ``s // K_obs``, its nearest-obstacle rank ``s % K_obs``); the next P slots are the
+    pairs of ``pairs``. Each slot has a CBF row and a braking row; each range pair has
+    two more (range CBF, range braking). Per row: ``kind``, agents ``i`` and ``j``
+    (``j = -1`` for obstacle rows), ``slot`` and ``sign`` (the row's Jacobian on agent i
+    is ``sign * n[slot]``; on agent j it is the opposite).
+    """
+
+    n: int
+    K_obs: int
+    pairs: np.ndarray  # (P, 2)
+    range_pair: np.ndarray  # (P,) bool
+    kind: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    slot: np.ndarray
+    sign: np.ndarray
+
+    @property
+    def M(self) -> int:
+        """Number of safety rows."""
+        return len(self.kind)
+
+    @property
+    def n_slots(self) -> int:
+        """Number of slots: n K_obs obstacle slots, then one per pair."""
+        return self.n * self.K_obs + len(self.pairs)
+
+    @classmethod
+    def build(cls, n: int, K_obs: int, pairs: np.ndarray, range_pair: np.ndarray) -> "RowLayout":
+        """Lay out the rows for ``n`` agents, ``K_obs`` obstacle slots and ``pairs``."""
+        pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+        range_pair = np.asarray(range_pair, bool)
+        nO, P = n * K_obs, len(pairs)
+        obs_slots = np.arange(nO)
+        pair_slots = nO + np.arange(P)
+        range_slots = pair_slots[range_pair]
+        agent_of_obs = obs_slots // max(K_obs, 1)
+        parts = [
+            (OBSTACLE, obs_slots, agent_of_obs, -np.ones(nO, int), 1.0),
+            (OBSTACLE_BRAKE, obs_slots, agent_of_obs, -np.ones(nO, int), 1.0),
+            (SEPARATION, pair_slots, pairs[:, 0], pairs[:, 1], 1.0),
+            (SEPARATION_BRAKE, pair_slots, pairs[:, 0], pairs[:, 1], 1.0),
+            (RANGE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
+            (RANGE_BRAKE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
+        ]
+        return cls(
+            n=n,
+            K_obs=K_obs,
+            pairs=pairs,
+            range_pair=range_pair,
+            kind=np.concatenate([np.full(len(sl), kd) for kd, sl, *_ in parts]).astype(np.int8),
+            i=np.concatenate([ii for _, _, ii, _, _ in parts]).astype(int),
+            j=np.concatenate([jj for _, _, _, jj, _ in parts]).astype(int),
+            slot=np.concatenate([sl for _, sl, *_ in parts]).astype(int),
+            sign=np.concatenate([np.full(len(sl), sg) for _, sl, _, _, sg in parts]),
+        )
+
+
+@dataclass(frozen=True)
+class SafetyRows:
+    """Per-step values of every row of a layout: Ji . v_i + Jj . v_j >= b (m/s).
+
+    ``Ji``, ``Jj`` (M, 3) (Jj is zero for obstacle rows); ``b`` (M,); ``active`` (M,)
+    False for unused slots; ``obstacle`` (M,) the obstacle index of obstacle rows, else -1;
+    ``h`` (M,) the barrier value (m) the row was built from; ``lhs_now`` (M,) the row's
+    left side at the velocity of the previous step.
+    """
+
+    layout: RowLayout
+    Ji: np.ndarray
+    Jj: np.ndarray
+    b: np.ndarray
+    active: np.ndarray
+    obstacle: np.ndarray
+    h: np.ndarray
+    lhs_now: np.ndarray
+
+
+def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: ObstacleSet, limits: FilterLimits,
+                        horizon: float) -> np.ndarray:
+    """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
+
+    An obstacle matters when its surface is within braking reach, |v|^2 / (2 a_min), plus
+    what the agent can cover in ``horizon`` at up to ||v_max||, plus 1 m. Returns (n, K)
+    obstacle indices, -1 where a slot stays empty; nearest centres first.
+    """
+    n = len(p)
+    out = np.full((n, K), -1, dtype=int)
+    if not len(obstacles) or K == 0:
+        return out
+    speed = np.sqrt(np.einsum("ic,ic->i", v, v))
+    vnorm = float(np.linalg.norm(limits.v_max))
+    reach = speed**2 / (2 * limits.a_min) + vnorm * horizon + 1.0 + limits.R_S
+    kq = min(K, len(obstacles))
+    _, idx = obstacles.nearest(p, kq, float(reach.max()))
+    idx = np.where(idx < len(obstacles), idx, -1)
+    safe = np.maximum(idx, 0)
+    surf = np.linalg.norm(p[:, None, :] - obstacles.centers[safe], axis=2) - obstacles.radii[safe]
+    out[:, :kq] = np.where((idx >= 0) & (surf <= reach[:, None]), idx, -1)
+    return out
+
+
+def safety_rows(
+    p: np.ndarray,
+    v: np.ndarray,
+    layout: RowLayout,
+    limits: FilterLimits,
+    obstacles: ObstacleSet,
+    candidates: np.ndarray | None = None,
+) -> SafetyRows:
+    """Evaluate every row of ``layout`` at positions p (n, 3) and velocities v (n, 3).
+
+    ``candidates`` (n, K_obs) are the obstacle slots' obstacles (-1: empty); by default
+    they come from :func:`obstacle_candidates` with a horizon of one step.
+    """
+    lay = layout
+    n, K = lay.n, lay.K_obs
+    nO = n * K
+    dt, kappa, a = limits.dt, limits.kappa, limits.a_min
+    if candidates is None:
+        candidates = obstacle_candidates(p, v, K, obstacles, limits, dt)
+    cand = candidates.ravel()
+    has_obs = cand >= 0
+    I, J = lay.pairs[:, 0], lay.pairs[:, 1]
+    # one table of slots: the agent's point, the other point (obstacle centre or agent j),
+    # the radius to subtract (R_O + R_S, or 2 R_S) and the other's velocity.
+    if nO:
+        safe = np.where(has_obs, cand, 0)
+        other = np.concatenate([obstacles.centers[safe], p[J]])
+        radius = np.concatenate([obstacles.radii[safe] + limits.R_S, np.full(len(I), 2 * limits.R_S)])
+        me = np.concatenate([np.repeat(np.arange(n), K), I])
+        v_other = np.concatenate([np.zeros((nO, 3)), v[J]])
+    else:
+        other, radius, me, v_other = p[J], np.full(len(I), 2 * limits.R_S), I, v[J]
+    d = p[me] - other
+    dist = np.sqrt(np.einsum("sc,sc->s", d, d))
+    nrm = d / np.maximum(dist, 1e-12)[:, None]
+    h_slot = dist - radius
+    rate = np.einsum("sc,sc->s", nrm, v[me] - v_other)  # d/dt of dist at the previous velocity
+
+    kind = lay.kind
+    sl = lay.slot
+    hs = h_slot[sl]
+    ds = dist[sl]
+    h_row = np.where(kind >= RANGE, limits.R_C - ds, hs)
+    cbf = -kappa * hs / dt
+    range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - ds**2)) / (2 * dt * np.maximum(ds, 1e-9))
+    brake = -braking_speed(h_row, a, dt)
+    b = np.where(kind == RANGE, range_cbf, np.where((kind == OBSTACLE) | (kind == SEPARATION), cbf, brake))
+    Ji = lay.sign[:, None] * nrm[sl]
+    Jj = np.where((lay.j >= 0)[:, None], -Ji, 0.0)
+    active = np.ones(lay.M, dtype=bool)
+    obstacle = np.full(lay.M, -1)
+    if nO:
+        is_obs = sl < nO
+        active[is_obs] = has_obs[sl[is_obs]]
+        obstacle[is_obs] = cand[sl[is_obs]]
+    return SafetyRows(lay, Ji, Jj, b, active, obstacle, h_row, lay.sign * rate[sl])
+
+
+@dataclass(frozen=True)
+class SafetyQP:
+    """One step's QP in OSQP form: minimise 1/2 x'Px + q'x subject to l <= Ax <= u.
+
+    x = [z (3n), sigma (M)]: z the velocity change in units of ``scale`` = a_max dt
+    (per axis, repeated per agent), sigma the slacks in units of ``s_ref`` = a_min dt.
+    Row blocks of A: the z box (3n), the slack box (M), the safety rows (M).
+
+    Attributes:
+        v0: (3n,) velocity before the step; v = v0 + scale * z.
+        z_lo, z_hi: (3n,) the exact box (velocity and acceleration limits together).
+        rhs: (M,) safety-row bounds in z-units without the margin (-inf when open).
+        Az: (M, 3n) sparse safety-row coefficients on z.
+        cost_scale: the factor the objective was divided by, 1 + max|z_nom|.
+    """
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+    n: int
+    M: int
+    v0: np.ndarray
+    scale: np.ndarray
+    s_ref: float
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+    rhs: np.ndarray
+    Az: sp.csr_matrix
+    cost_scale: float
+    rows: SafetyRows
+
+    def velocities(self, x: np.ndarray) -> np.ndarray:
+        """Velocities (n, 3) from a solution x, after clipping z into the exact box."""
+        z = np.clip(x[: 3 * self.n], self.z_lo, self.z_hi)
+        return (self.v0 + self.scale * z).reshape(self.n, 3)
+
+    def z_of(self, v: np.ndarray) -> np.ndarray:
+        """The z (3n,) of velocities v (n, 3)."""
+        return (np.asarray(v, float).ravel() - self.v0) / self.scale
+
+    def residuals(self, v: np.ndarray) -> np.ndarray:
+        """Safety-row residuals (M,) in m/s at velocities v (n, 3); >= 0 means kept.
+
+        Open rows give +inf.
+        """
+        r = (self.Az @ self.z_of(v) - self.rhs) * self.s_ref
+        return np.where(np.isfinite(self.rhs), r, np.inf)
+
+
+@dataclass(frozen=True)
+class _Vectors:
+    """The per-step numbers of a QP (everything but the sparsity pattern)."""
+
+    q: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    Px: np.ndarray
+    A_values: np.ndarray
+    v0: np.ndarray
+    scale: np.ndarray
+    s_ref: float
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+    rhs: np.ndarray
+    cost_scale: float
+
+
+def _A_pattern(lay: RowLayout) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of A's non-zeros in a fixed (COO) order.
+
+    Blocks: z box (identity, 3n), slack box (identity, M), safety rows (3 coefficients on
+    agent i, 3 on agent j for pair rows, 1 on the row's own slack).
+    """
+    n, M = lay.n, lay.M
+    N = 3 * n
+    r = np.arange(M)
+    has_j = lay.j >= 0
+    rows = [np.arange(N), N + r, np.repeat(N + M + r, 3), np.repeat(N + M + r[has_j], 3), N + M + r]
+    cols = [
+        np.arange(N),
+        N + r,
+        (3 * lay.i[:, None] + np.arange(3)).ravel(),
+        (3 * lay.j[has_j][:, None] + np.arange(3)).ravel(),
+        N + r,
+    ]
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> _Vectors:
+    lay = rows.layout
+    n, M = lay.n, lay.M
+    scale3 = limits.a_max * limits.dt
+    s_ref = limits.a_min * limits.dt
+    V = np.asarray(v, float).reshape(n, 3)
+    v0 = V.ravel()
+    scale = np.tile(scale3, n)
+    vmax = np.tile(limits.v_max, n)
+    z_lo = np.maximum(-1.0, (-vmax - v0) / scale)
+    z_hi = np.minimum(1.0, (vmax - v0) / scale)
+    z_lo = np.minimum(z_lo, z_hi)  # a start outside the velocity box: move towards it
+    z_nom = np.clip((np.asarray(v_nom, float).ravel() - v0) / scale, -Z_CAP, Z_CAP)
+    cost_scale = COST_SCALE
+
+    Ci = rows.Ji * (scale3 / s_ref)
+    Cj = rows.Jj * (scale3 / s_ref)
+    has_j = lay.j >= 0
+    rhs = (rows.b - rows.lhs_now) / s_ref
+    reach = np.abs(Ci).sum(axis=1) + np.abs(Cj).sum(axis=1)
+    rhs = np.where(~rows.active | (rhs < -reach - OPEN_BELOW), -np.inf, rhs)
+
+    w = (scale / s_ref) ** 2 / cost_scale
+    q = np.concatenate([-2.0 * w * z_nom, np.full(M, limits.slack_weight)])
+    l = np.concatenate([z_lo, np.zeros(M), rhs + MARGIN_Z])
+    u = np.concatenate([z_hi, np.full(M, np.inf), np.full(M, np.inf)])
+    A_values = np.concatenate([np.ones(3 * n + M), Ci.ravel(), Cj[has_j].ravel(), np.ones(M)])
+    return _Vectors(q, l, u, 2.0 * w, A_values, v0, scale, s_ref, z_lo, z_hi, rhs, cost_scale)
+
+
+def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> SafetyQP:
+    """Build the (inspectable) QP of one step; solving is a separate call.
+
+    Args:
+        v: (n, 3) velocity applied in the previous step, m/s.
+        v_nom: (n, 3) nominal velocity, m/s.
+        rows: the safety rows evaluated at this step's positions.
+        limits: the filter's limits and settings.
+    """
+    lay = rows.layout
+    n, M = lay.n, lay.M
+    N = 3 * n
+    vec = _vectors(v, v_nom, rows, limits)
+    r, c = _A_pattern(lay)
+    A = sp.csc_matrix((vec.A_values, (r, c)), shape=(N + 2 * M, N + M))
+    P = sp.csc_matrix((vec.Px, (np.arange(N), np.arange(N))), shape=(N + M, N + M))
+    Az = A[N + M :, :N].tocsr()
+    return SafetyQP(P, vec.q, A, vec.l, vec.u, n, M, vec.v0, vec.scale, vec.s_ref, vec.z_lo, vec.z_hi,
+                    vec.rhs, Az, vec.cost_scale, rows)
+
+
+def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
+    """The strongest braking inside the acceleration box: each axis towards zero by a dt."""
+    dv = limits.a_max * limits.dt
+    return np.clip(v - np.clip(v, -dv, dv), -limits.v_max, limits.v_max)
+
+
+class QPFilter:
+    """The per-step OSQP safety filter (``filter: qp``).
+
+    ``build(p, v, v_nom)`` returns the QP a step would solve, for inspection. Set ``inject_failure`` to a step count to make the solver "fail" on that step (tests).
+    """
+
+    name = "qp"
+
+    def reset(self, scenario: Scenario) -> None:
+        """Read limits, lay out the rows and set OSQP up for this scenario."""
+        sc = scenario
+        self.limits = FilterLimits.from_scenario(sc)
+        self.obstacles = ObstacleSet.from_scenario(sc)
+        self.n = sc.n
+        self.range_mask = sc.range_pair_mask
+        self.solver: osqp.OSQP | None = None
+        self.layout: RowLayout | None = None
+        self.setups = 0
+        self.k = 0
+        self._next_refresh = 0
+        self._candidates = None
+        self.inject_failure: int | None = getattr(self, "inject_failure", None)
+        self._pairs_fixed = {(i, j) for i in range(self.n) for j in range(i + 1, self.n) if self.range_mask[i, j]}
+        self._all_pairs = self.n <= 30
+
+    # ---- the pair set and the layout -------------------------------------------------
+
+    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> set[tuple[int, int]]:
+        if self._all_pairs:
+            return {(i, j) for i in range(self.n) for j in range(i + 1, self.n)}
+        lim = self.limits
+        v_dev = float(np.sqrt(np.einsum("ic,ic->i", v - v.mean(0), v - v.mean(0))).max(initial=0.0))
+        rel = 2 * v_dev + 2 * lim.a_min * lim.dt
+        radius = 2 * lim.R_S + rel**2 / (2 * lim.a_min) + 2 * rel * lim.dt + 1.0
+        near = cKDTree(p).query_pairs(radius, output_type="ndarray")
+        return self._pairs_fixed | {(int(a), int(b)) for a, b in near}
+
+    def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
+        wanted = self._wanted_pairs(p, v)
+        if self.layout is not None and wanted <= self._layout_pairs:
+            return False
+        pairs = np.array(sorted(wanted), dtype=int).reshape(-1, 2)
+        rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
+        K = self.limits.K_obs if len(self.obstacles) else 0
+        self.layout = RowLayout.build(self.n, K, pairs, rp)
+        self._has_j = self.layout.j >= 0
+        self._layout_pairs = wanted
+        return True
+
+    # ---- one step ----------------------------------------------------------------------
+
+    def build(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> SafetyQP:
+        """The QP this filter would solve at (p, v, v_nom), without solving it."""
+        self._ensure_layout(p, v)
+        rows = safety_rows(p, v, self.layout, self.limits, self.obstacles)
+        return build_safety_qp(v, v_nom, rows, self.limits)
+
+    def _setup(self, qp: SafetyQP) -> None:
+        lim = self.limits
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            qp.P, qp.q, qp.A, qp.l, qp.u,
+            eps_abs=lim.eps, eps_rel=lim.eps, max_iter=lim.max_iter,
+            polishing=False, warm_starting=True, verbose=False, check_termination=5,
+        )
+        # Where each value of the fixed COO order lands in OSQP's CSC data array.
+        r, c = _A_pattern(self.layout)
+        ids = sp.csc_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)), shape=qp.A.shape)
+        self._perm = ids.data.astype(int) - 1
+        self.setups += 1
+
+    def step(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> FilterStep:
+        """Filter one step: solve, check, clip; brake if the solver fails."""
+        self.k += 1
+        lim = self.limits
+        try:
+            new_layout = self._ensure_layout(p, v)
+            if new_layout or self.k >= self._next_refresh:
+                self._candidates = obstacle_candidates(
+                    p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt
+                )
+                self._next_refresh = self.k + CANDIDATE_REFRESH
+            rows = safety_rows(p, v, self.layout, lim, self.obstacles, self._candidates)
+            t0 = time.perf_counter()
+            vec = _vectors(v, v_nom, rows, lim)
+            if new_layout or self.solver is None:
+                self._setup(build_safety_qp(v, v_nom, rows, lim))
+            else:
+                self.solver.update(q=vec.q, l=vec.l, u=vec.u, Ax=vec.A_values[self._perm])
+            res = self.solver.solve()
+            solve_time = time.perf_counter() - t0
+            iters = int(res.info.iter)
+            solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            if self.inject_failure is not None and self.k == self.inject_failure:
+                solved = False
+            x = res.x
+            if not solved or x is None or not np.all(np.isfinite(x)):
+                return self._fallback(v, iters, solve_time)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            return self._fallback(v, 0, 0.0)
+        self._last = (rows, vec)
+        N = 3 * self.n
+        z = np.clip(x[:N], vec.z_lo, vec.z_hi)
+        v_new = (vec.v0 + vec.scale * z).reshape(self.n, 3)
+        # Re-check every row with the clipped z (m/s); certified only if all hold.
+        lhs = np.einsum("mc,mc->m", rows.Ji, v_new[self.layout.i])
+        hj = self._has_j
+        lhs[hj] += np.einsum("mc,mc->m", rows.Jj[hj], v_new[self.layout.j[hj]])
+        r = np.where(np.isfinite(vec.rhs), lhs - rows.b, np.inf)
+        slack = float(np.maximum(-r, 0.0).sum())
+        active = int(np.sum(r <= (ACTIVE_TOL + MARGIN_Z) * vec.s_ref))
+        status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
+        return FilterStep(v=v_new, status=status, slack=slack, active=active, iterations=iters, solve_time=solve_time)
+
+    def _fallback(self, v: np.ndarray, iters: int, solve_time: float) -> FilterStep:
+        self.solver = None  # set up afresh on the next step
+        return FilterStep(
+            v=braking_fallback(np.asarray(v, float), self.limits),
+            status=STATUS_FALLBACK,
+            slack=0.0,
+            active=0,
+            iterations=iters,
+            solve_time=solve_time,
+        )
