@@ -15,7 +15,10 @@ Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and
   and ||e|| <= delta = 2 sqrt(3) v_max dt, 2 d.e <= kappa (R_C^2 - ||d||^2) - delta^2.
 * braking awareness for all three: the closing (or, for range, opening) speed stays within
   what braking at a_min = min_c a_max,c can still stop before the surface,
-  c <= braking_speed(h) ~ sqrt(2 a_min h). Without these rows a hard QP discovers a
+  c <= braking_speed(h) ~ sqrt(2 a_min h). For range rows the deceleration is reduced
+  by the centripetal opening u_t^2 / dist of a pair that turns about itself (measured on
+  the previous velocity): without it, agents swinging past each other at 2 m/s opened
+  faster than any braking could stop and the QP needed slack. Without these rows a hard QP discovers a
   wall too late and goes infeasible within a few hundred steps.
 
 Formulation choices (improvements on SPEC.md, also in README "Design"):
@@ -280,7 +283,17 @@ def safety_rows(
     h_row = np.where(kind >= RANGE, limits.R_C - ds, hs)
     cbf = -kappa * hs / dt
     range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - ds**2)) / (2 * dt * np.maximum(ds, 1e-9))
-    brake = -braking_speed(h_row, a, dt)
+    # Braking deceleration: a_min, except for range rows, where a pair turning about each
+    # other opens at u_t^2 / dist even at constant velocity (u_t the tangential part of
+    # the relative velocity); what is left to brake the opening is a_min - u_t^2 / dist,
+    # floored at a tenth of a_min.
+    a_row = np.full(lay.M, a)
+    if lay.range_pair.any():
+        rel = v[me] - v_other
+        u_t2 = np.maximum(np.einsum("sc,sc->s", rel, rel) - rate**2, 0.0)
+        a_turn = np.maximum(a - u_t2 / np.maximum(dist, 1e-9), 0.1 * a)
+        a_row = np.where(kind >= RANGE, a_turn[sl], a)
+    brake = -braking_speed(h_row, a_row, dt)
     b = np.where(kind == RANGE, range_cbf, np.where((kind == OBSTACLE) | (kind == SEPARATION), cbf, brake))
     Ji = lay.sign[:, None] * nrm[sl]
     Jj = np.where((lay.j >= 0)[:, None], -Ji, 0.0)

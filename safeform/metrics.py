@@ -1,0 +1,130 @@
+"""Mission metrics measured on a recorded trajectory (never on the filter's claims).
+
+Definitions used throughout safeform (code, tests and reports):
+
+* formation error e_i(t) = ||p_i - p_leader - offset_i||, m;
+* assembly time: the first t from which max_i e_i <= 0.05 m holds for at least 0.5 s;
+* arrival time: the first t at which the leader is within the goal tolerance of the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .geometry import ObstacleSet
+from .scenario import Scenario
+from .trajectory import Trajectory
+
+ASSEMBLY_TOL = 0.05  #: m
+ASSEMBLY_HOLD = 0.5  #: s
+
+
+def formation_errors(traj: Trajectory) -> np.ndarray:
+    """e_i(t), shape (T, n), m (the leader's column is zero)."""
+    return np.linalg.norm(traj.p - traj.p[:, [traj.leader]] - traj.offsets[None], axis=2)
+
+
+def first_sustained(mask: np.ndarray, t: np.ndarray, hold: float) -> float | None:
+    """First t[k] from which ``mask`` stays True for at least ``hold`` seconds.
+
+    A run that ends while the mask is still True counts only if the hold was reached.
+    """
+    if not mask.any():
+        return None
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    starts = np.flatnonzero(np.diff(m) == 1)
+    ends = np.flatnonzero(np.diff(m) == -1) - 1  # last index of each True run
+    for s, e in zip(starts, ends):
+        if t[e] - t[s] >= hold - 1e-9:
+            return float(t[s])
+    return None
+
+
+def assembly_time(traj: Trajectory, tol: float = ASSEMBLY_TOL, hold: float = ASSEMBLY_HOLD) -> float | None:
+    """First t from which max_i e_i <= tol holds for ``hold`` s, or None."""
+    return first_sustained(formation_errors(traj).max(axis=1) <= tol, traj.t, hold)
+
+
+def arrival_time(traj: Trajectory, goal, tol: float) -> float | None:
+    """First t with the leader within ``tol`` of ``goal``, or None."""
+    d = np.linalg.norm(traj.p[:, traj.leader] - np.asarray(goal, float), axis=1)
+    hit = np.flatnonzero(d <= tol)
+    return float(traj.t[hit[0]]) if len(hit) else None
+
+
+def pair_distances(traj: Trajectory) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Distances of every pair, (T, P), and the pair list [(i, j), ...] with i < j."""
+    n = traj.n
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    if not pairs:
+        return np.zeros((traj.T, 0)), pairs
+    I = np.array([a for a, _ in pairs])
+    J = np.array([b for _, b in pairs])
+    return np.linalg.norm(traj.p[:, I] - traj.p[:, J], axis=2), pairs
+
+
+def centre_distances(traj: Trajectory, obstacles: ObstacleSet) -> np.ndarray:
+    """Distance of every QUAV centre to every obstacle centre, (T, n, K), m."""
+    if not len(obstacles):
+        return np.full((traj.T, traj.n, 0), np.inf)
+    out = np.empty((traj.T, traj.n, len(obstacles)))
+    for k, c in enumerate(obstacles.centers):
+        out[:, :, k] = np.linalg.norm(traj.p - c, axis=2)
+    return out
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """The numbers ``safeform plan`` prints after a run (SI units; None = never)."""
+
+    assembly_time: float | None
+    arrival_time: float | None
+    duration: float
+    min_obstacle_centre_distance: float | None
+    min_obstacle_clearance: float | None
+    min_pair_distance: float | None
+    max_pair_distance: float | None
+    peak_axis_speed: float
+    peak_speed: float
+    peak_axis_acceleration: float
+    formation_error_after_assembly_max: float | None
+    formation_error_after_assembly_rms: float | None
+    path_length_leader: float
+    uncertified_steps: int
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON-ready)."""
+        return asdict(self)
+
+
+def summarize(traj: Trajectory, sc: Scenario) -> RunSummary:
+    """Measure a run's mission metrics from its trajectory."""
+    obstacles = ObstacleSet.from_scenario(sc)
+    cd = centre_distances(traj, obstacles)
+    pd, _ = pair_distances(traj)
+    e = formation_errors(traj)
+    t_asm = assembly_time(traj)
+    after = e[traj.t >= t_asm] if t_asm is not None else None
+    acc = np.abs(traj.v - traj.v_before()) / traj.dt
+    steps = np.diff(traj.p[:, traj.leader], axis=0)
+    clearance = None
+    if len(obstacles):
+        clearance = float((cd - obstacles.radii[None, None, :] - sc.limits.R_S).min())
+    return RunSummary(
+        assembly_time=t_asm,
+        arrival_time=arrival_time(traj, sc.goal, sc.simulation.goal_tolerance),
+        duration=float(traj.t[-1]),
+        min_obstacle_centre_distance=float(cd.min()) if cd.size else None,
+        min_obstacle_clearance=clearance,
+        min_pair_distance=float(pd.min()) if pd.size else None,
+        max_pair_distance=float(pd.max()) if pd.size else None,
+        peak_axis_speed=float(np.abs(traj.v).max()),
+        peak_speed=float(np.linalg.norm(traj.v, axis=2).max()),
+        peak_axis_acceleration=float(acc.max()),
+        formation_error_after_assembly_max=float(after.max()) if after is not None else None,
+        formation_error_after_assembly_rms=float(np.sqrt(np.mean(after**2))) if after is not None else None,
+        path_length_leader=float(np.linalg.norm(steps, axis=1).sum()),
+        uncertified_steps=int(np.sum(traj.filter_status != 0)),
+    )

@@ -1,0 +1,94 @@
+"""The safety-filter QP written in cvxpy: the reference the OSQP path is checked against.
+
+It is formulated independently of ``safeform.qp``'s scaling and sparse layout, in
+velocity units, from the same inputs (the rows J . v >= b of :class:`SafetyRows`, the
+limits and the nominal)::
+
+    minimise   sum ||v - v_sat||^2 + w_s * sum(s)
+    subject to max(-v_max, v(t) - a_max dt) <= v <= min(v_max, v(t) + a_max dt)
+               Ji . v_i + Jj . v_j + s >= b + margin,  s >= 0   (active rows)
+
+with v_sat the nominal capped at Z_CAP acceleration boxes per axis and w_s the slack
+weight expressed in these units (rho a_min dt / (1 + Z_CAP)). The minimiser is the same
+as the OSQP problem's: the objectives differ by a positive factor only.
+
+Two forms: :func:`solve_reference` builds and solves a fresh problem (the "cvxpy
+rebuilt each step" baseline of the benchmark) and :class:`ParametricReference` builds
+one DPP problem with parameters and re-solves it (the "cvxpy with parameters" baseline).
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+
+from .qp import COST_SCALE, MARGIN_Z, Z_CAP, FilterLimits, SafetyRows
+
+#: A bound that stands for "no row" in the parametric problem (parameters cannot be -inf).
+_FAR = -1.0e6
+
+
+def _data(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits):
+    n = rows.layout.n
+    dv = limits.a_max * limits.dt
+    s_ref = limits.a_min * limits.dt
+    v = np.asarray(v, float).reshape(n, 3)
+    v_sat = v + np.clip(np.asarray(v_nom, float).reshape(n, 3) - v, -Z_CAP * dv, Z_CAP * dv)
+    lo = np.maximum(-limits.v_max, v - dv)
+    hi = np.minimum(limits.v_max, v + dv)
+    lo = np.minimum(lo, hi)
+    G = np.zeros((rows.layout.M, 3 * n))
+    lay = rows.layout
+    for m in range(lay.M):
+        G[m, 3 * lay.i[m] : 3 * lay.i[m] + 3] += rows.Ji[m]
+        if lay.j[m] >= 0:
+            G[m, 3 * lay.j[m] : 3 * lay.j[m] + 3] += rows.Jj[m]
+    b = rows.b + MARGIN_Z * s_ref
+    w_s = limits.slack_weight * s_ref / COST_SCALE
+    return v_sat, lo, hi, G, b, w_s
+
+
+def solve_reference(v, v_nom, rows: SafetyRows, limits: FilterLimits, solver: str = "CLARABEL") -> np.ndarray:
+    """Solve the step's QP from scratch with cvxpy; returns v (n, 3)."""
+    v_sat, lo, hi, G, b, w_s = _data(v, v_nom, rows, limits)
+    n = rows.layout.n
+    act = np.flatnonzero(rows.active)
+    x = cp.Variable(3 * n)
+    cons = [x >= lo.ravel(), x <= hi.ravel()]
+    cost = cp.sum_squares(x - v_sat.ravel())
+    if len(act):
+        s = cp.Variable(len(act), nonneg=True)
+        cons.append(G[act] @ x + s >= b[act])
+        cost = cost + w_s * cp.sum(s)
+    cp.Problem(cp.Minimize(cost), cons).solve(solver=solver)
+    return np.asarray(x.value).reshape(n, 3)
+
+
+class ParametricReference:
+    """One cvxpy problem with parameters for a fixed layout, re-solved every step."""
+
+    def __init__(self, n: int, M: int, solver: str = "OSQP", **solver_options):
+        self.n, self.M = n, M
+        self.solver = solver
+        self.options = solver_options
+        self.v_sat = cp.Parameter(3 * n)
+        self.lo = cp.Parameter(3 * n)
+        self.hi = cp.Parameter(3 * n)
+        self.G = cp.Parameter((M, 3 * n))
+        self.b = cp.Parameter(M)
+        self.w_s = cp.Parameter(nonneg=True)
+        self.x = cp.Variable(3 * n)
+        self.s = cp.Variable(M, nonneg=True)
+        cost = cp.sum_squares(self.x - self.v_sat) + self.w_s * cp.sum(self.s)
+        cons = [self.x >= self.lo, self.x <= self.hi, self.G @ self.x + self.s >= self.b]
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+
+    def solve(self, v, v_nom, rows: SafetyRows, limits: FilterLimits) -> np.ndarray:
+        """Set the parameters from this step's data, solve, return v (n, 3)."""
+        v_sat, lo, hi, G, b, w_s = _data(v, v_nom, rows, limits)
+        G = np.where(rows.active[:, None], G, 0.0)
+        b = np.where(rows.active, b, _FAR)
+        self.v_sat.value, self.lo.value, self.hi.value = v_sat.ravel(), lo.ravel(), hi.ravel()
+        self.G.value, self.b.value, self.w_s.value = G, b, w_s
+        self.problem.solve(solver=self.solver, warm_start=True, **self.options)
+        return np.asarray(self.x.value).reshape(self.n, 3)
