@@ -1,0 +1,1466 @@
+"""The independent audit: judge a recorded run from its trajectory alone.
+
+The audit reads ``RUN_DIR/trajectory.npz`` and ``RUN_DIR/scenario.yaml`` and checks every
+hard limit of the scenario against the recorded motion, never against the filter's own
+bookkeeping (``filter_status``, ``slack``, ...). Those are only reported, and compared with
+what the trajectory shows (``filter_record["claims_vs_trajectory"]``).
+
+The recorded motion (see :mod:`safeform.trajectory`): row k is the state at t_k; v[k] is
+applied during [t_k, t_k + dt], so p[k+1] = p[k] + dt v[k] and the agents move on straight
+segments between samples. The velocity before row 0 is zero.
+
+Constraint classes (names as in the paper: R_S safety radius, R_C communication radius,
+R_O obstacle radius):
+
+``velocity`` (hard)
+    |v[k, i, c]| <= v_max[c] per axis c, every row. margin = v_max[c] - |v| (m/s).
+``acceleration`` (hard)
+    |v[k] - v_before[k]| / dt <= a_max[c] per axis, every row, the jump from rest at row 0
+    included. margin = a_max[c] - |dv| / dt (m/s^2).
+``obstacle_clearance`` (hard)
+    the QUAV's safety sphere (radius R_S) must not touch an obstacle: margin =
+    distance(QUAV centre, obstacle surface) - R_S (m), by python-fcl (an ``fcl.Sphere(R_S)``
+    against the obstacle's FCL object), at every sample and, between samples, for the
+    capsule of radius R_S swept along p[k] -> p[k+1]. A KD-tree broad phase over the
+    obstacles' bounding spheres picks the few (sample, obstacle) pairs FCL must look at:
+    those whose bounding-sphere lower bound is within reach of a violation or of the worst
+    margin. The bounding spheres are ``ObstacleSet.centers`` / ``radii`` (exact for spheres;
+    another shape must provide an enclosing sphere there, or an ``ObstacleSet.bounding_spheres()``
+    method returning ``(centers (K, 3), radii (K,))``).
+``pair_separation`` (hard)
+    ||p_i - p_j|| >= 2 R_S at every sample for every pair; between samples the minimum
+    distance of the two linear motions over the step (closed form) as well. margin =
+    ||p_i - p_j|| - 2 R_S (m).
+``communication_range`` (hard)
+    ||p_i - p_j|| <= R_C for the pairs of ``Scenario.range_pair_mask``. The distance of two
+    linear motions is convex in time, so its maximum over a step is at a sample: samples
+    suffice. margin = R_C - ||p_i - p_j|| (m).
+``formation_error`` (soft, reported, never fails the audit)
+    e_i = ||p_i - p_leader - offset_i|| (m). Assembly time = the first t_k from which
+    max_i e_i <= 0.05 m holds for at least 0.5 s (observed in the record); the result's
+    ``metrics`` holds ``assembly_time`` (None if never), and the max and RMS error after
+    assembly. limit = 0.05 m; margin = 0.05 - max_i e_i over the rows after assembly (the
+    whole run if the formation never assembled).
+
+Comparisons use a relative tolerance of 1e-9 of the limit (``REL_TOL``): a value exactly
+at its limit (within floating-point noise) is not a violation, and its margin is reported
+as 0. A negative margin always means a violation.
+
+``value`` in ``first_violation`` and ``per_agent`` is the measured quantity: |v| on the axis
+(velocity), |dv| / dt on the axis (acceleration), the distance from the QUAV centre to the
+obstacle surface (obstacle_clearance), the distance between the two agents (pair_separation,
+communication_range), e_i (formation_error).
+
+Times: a worst or first violation at a sample is reported at t_k; one between samples at
+t_k + s dt, s in [0, 1] being the fraction of the step (closest approach for the worst;
+the moment the limit is crossed for the first violation). ``first_violation_time`` is the
+first moment the piecewise-linear recorded motion violates the limit, so for a sample
+inside an obstacle it lies in the step before that sample (``first_violation["sample_time"]``
+gives the first violating sample itself).
+
+The audit also checks that the record is self-consistent (``consistency``): p[k+1] =
+p[k] + dt v[k] within 1e-9 m (+1e-12 relative), and t on the grid t_0 + k dt. An
+inconsistent record fails the audit (its velocities cannot vouch for its positions).
+
+audit.json (``AuditReport.to_json()``), schema_version 1. Non-finite numbers are written
+as null (e.g. the worst obstacle margin of a scenario without obstacles)::
+
+    {
+      "schema_version": 1,
+      "run_dir": str, "scenario": str, "filter": str,
+      "T": int (rows), "dt": float (s), "duration": float (s, t[-1] - t[0]),
+      "passed": bool,                      # no hard violation and a consistent record
+      "hard_violations": [str],            # names of the hard classes that failed
+      "constraints": [                     # one per class, in the order listed above
+        {"name": str, "hard": bool, "ok": bool, "limit": float,
+         "unit": "m/s" | "m/s^2" | "m",
+         "worst_margin": float | null, "worst_time": float | null,
+         "worst_agents": [str], "worst_obstacle": str | null,
+         "violating_samples": int,         # rows with at least one violation at the sample
+         "first_violation_time": float | null,
+         "first_violation": null | {"time", "row", "between_samples": bool, "sample_time",
+                                    "agents": [str], "obstacle": str | null,
+                                    "value", "margin", "axis" (per-axis classes)},
+         "between_samples": {"checked": bool, "method": str, ...; for obstacle_clearance and
+                             pair_separation also "steps_checked", "steps_violating",
+                             "steps_violating_between_clean_samples", "worst_margin",
+                             "worst_time", "worst_agents", "worst_obstacle",
+                             "first_between_clean_samples": null | {...}},
+         "per_agent": {name: {"worst_margin", "worst_time", "worst_with",
+                              "violating_samples", "first_violating_sample_time",
+                              "steps_violating_between_clean_samples"}},
+         "per_obstacle": {name: {...}},    # obstacle_clearance only
+         "metrics": {...},                 # class-specific (formation: assembly_time, ...)
+         "detail": str}
+      ],
+      "filter_record": {"filter", "certifies", "steps", "status_counts",
+                        "steps_with_slack", "fallback_steps", "slack_total", "slack_max",
+                        "first_slack_time", "first_fallback_time",
+                        "intervention_max", "intervention_median", "intervention_p99",
+                        "steps_modified", "intervention_record_mismatch_steps",
+                        "solve_time_median", "solve_time_p99", "solve_time_max",
+                        "solve_time_total", "iterations_median", "iterations_max",
+                        "iterations_mean", "active_rows_max", "active_rows_mean",
+                        "claims_vs_trajectory": {"certified_steps", "false_claims",
+                            "by_constraint": {name: int}, "first_false_claim_time",
+                            "first_false_claim_rows": [int], "uncertified_steps_violating",
+                            "definition"}},
+      "consistency": {"ok", "position_residual_max", "position_residual_tolerance",
+                      "steps_inconsistent", "first_inconsistent_time",
+                      "time_grid_residual_max", "issues": [str], "warnings": [str]}
+    }
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import fcl
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .exceptions import RunDirError, ScenarioError
+from .geometry import POINT_RADIUS, ObstacleSet
+from .scenario import Scenario, load_scenario
+from .trajectory import Trajectory, atomic_write_text
+
+SCHEMA_VERSION = 1
+
+#: Relative tolerance on comparisons with a limit: exactly-at-limit is not a violation.
+REL_TOL = 1e-9
+#: Formation counts as assembled once max_i e_i <= this (m) ...
+ASSEMBLY_TOLERANCE = 0.05
+#: ... for at least this long (s).
+ASSEMBLY_HOLD = 0.5
+#: Slack added to the broad-phase reach around FCL's own accuracy (m).
+_FCL_PAD = 1e-6
+#: Rows x pairs per chunk of the vectorised pair checks.
+_CHUNK = 1_000_000
+
+CONSTRAINT_NAMES = (
+    "velocity",
+    "acceleration",
+    "obstacle_clearance",
+    "pair_separation",
+    "communication_range",
+    "formation_error",
+)
+_UNITS = {
+    "velocity": "m/s",
+    "acceleration": "m/s^2",
+    "obstacle_clearance": "m",
+    "pair_separation": "m",
+    "communication_range": "m",
+    "formation_error": "m",
+}
+_AXES = "xyz"
+_NONE = np.iinfo(np.int64).max
+
+
+# ---- results ---------------------------------------------------------------------------
+
+
+@dataclass
+class ConstraintResult:
+    """The audit of one constraint class.
+
+    Attributes:
+        name: one of ``CONSTRAINT_NAMES``.
+        hard: a hard limit (a violation fails the audit); ``formation_error`` is soft.
+        limit: the limit (per-axis classes: the largest over the axes; ``detail`` and
+            ``metrics["limit_per_axis"]`` give each), in ``unit``.
+        worst_margin: min over samples of the margin to the limit (negative = violated);
+            ``inf`` when there is nothing to check (no obstacles, a single agent).
+        worst_time: when (s), or None.
+        worst_agents: the agent(s) of the worst margin.
+        worst_obstacle: the obstacle of the worst margin (obstacle_clearance), else None.
+        violating_samples: rows with at least one violation at the sample.
+        first_violation_time: first moment the recorded motion violates the limit (s).
+        first_violation: row, agents, obstacle, value and margin there (see the module doc).
+        between_samples: what the swept/continuous check between samples found.
+        detail: the definition checked, in words.
+        per_agent: per-agent worst margin, when, against what, violating samples.
+        per_obstacle: per-obstacle summary (obstacle_clearance only).
+        metrics: class-specific numbers (formation_error: ``assembly_time``, ...).
+    """
+
+    name: str
+    hard: bool
+    limit: float
+    worst_margin: float
+    worst_time: float | None
+    worst_agents: list[str]
+    worst_obstacle: str | None
+    violating_samples: int
+    first_violation_time: float | None
+    first_violation: dict | None
+    between_samples: dict
+    detail: str
+    per_agent: dict = field(default_factory=dict)
+    per_obstacle: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def unit(self) -> str:
+        """Unit of ``limit`` and the margins."""
+        return _UNITS.get(self.name, "")
+
+    @property
+    def ok(self) -> bool:
+        """No violation of this class, at the samples or between them."""
+        return self.violating_samples == 0 and int(self.between_samples.get("steps_violating", 0)) == 0
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (non-finite numbers become None)."""
+        d = {
+            "name": self.name,
+            "hard": self.hard,
+            "ok": self.ok,
+            "limit": self.limit,
+            "unit": self.unit,
+            "worst_margin": self.worst_margin,
+            "worst_time": self.worst_time,
+            "worst_agents": list(self.worst_agents),
+            "worst_obstacle": self.worst_obstacle,
+            "violating_samples": self.violating_samples,
+            "first_violation_time": self.first_violation_time,
+            "first_violation": self.first_violation,
+            "between_samples": self.between_samples,
+            "per_agent": self.per_agent,
+            "per_obstacle": self.per_obstacle,
+            "metrics": self.metrics,
+            "detail": self.detail,
+        }
+        return _jsonable(d)
+
+
+@dataclass
+class AuditReport:
+    """The whole audit of one run (see the module docstring for the JSON form)."""
+
+    run_dir: str
+    scenario: str
+    filter: str
+    T: int
+    dt: float
+    duration: float
+    constraints: list[ConstraintResult]
+    filter_record: dict
+    consistency: dict = field(default_factory=lambda: {"ok": True, "issues": [], "warnings": []})
+
+    @property
+    def passed(self) -> bool:
+        """No hard limit violated (and the record is self-consistent)."""
+        return all(c.ok for c in self.constraints if c.hard) and bool(self.consistency.get("ok", True))
+
+    @property
+    def hard_violations(self) -> list[str]:
+        """Names of the hard classes with a violation."""
+        return [c.name for c in self.constraints if c.hard and not c.ok]
+
+    def constraint(self, name: str) -> ConstraintResult:
+        """The result of the class called ``name``."""
+        for c in self.constraints:
+            if c.name == name:
+                return c
+        raise KeyError(f"no constraint class {name!r}; the audit has {[c.name for c in self.constraints]}")
+
+    def to_json(self) -> dict:
+        """The audit.json content (a dict with ``"schema_version": 1``)."""
+        return _jsonable(
+            {
+                "schema_version": SCHEMA_VERSION,
+                "run_dir": self.run_dir,
+                "scenario": self.scenario,
+                "filter": self.filter,
+                "T": self.T,
+                "dt": self.dt,
+                "duration": self.duration,
+                "passed": self.passed,
+                "hard_violations": self.hard_violations,
+                "constraints": [c.to_json() for c in self.constraints],
+                "filter_record": self.filter_record,
+                "consistency": self.consistency,
+            }
+        )
+
+    def to_markdown(self) -> str:
+        """A readable audit.md: verdict, a summary table, a table per class, the filter record."""
+        return _markdown(self)
+
+
+# ---- entry points ----------------------------------------------------------------------
+
+
+def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") -> AuditReport:
+    """Audit a recorded run against its scenario's limits (no I/O).
+
+    Args:
+        traj: the record; p, v (T, n, 3) in m, m/s, t (T,) s, dt s.
+        scenario: the scenario that ran (limits, obstacles, offsets, leader, pairs).
+        run_dir: only copied into the report.
+
+    Returns:
+        The :class:`AuditReport`; ``report.passed`` is False on any hard violation.
+
+    Raises:
+        RunDirError: the trajectory is empty, does not match the scenario's agents, or has
+            arrays of inconsistent shapes or non-finite positions/velocities.
+    """
+    _check_record(traj, scenario)
+    p = np.asarray(traj.p, dtype=float)
+    v = np.asarray(traj.v, dtype=float)
+    t = np.asarray(traj.t, dtype=float)
+    dt = float(traj.dt)
+    T, n = p.shape[:2]
+    names = list(scenario.names)
+    lim = scenario.limits
+    v_max = np.asarray(lim.v_max, dtype=float)
+    a_max = np.asarray(lim.a_max, dtype=float)
+    obstacles = ObstacleSet.from_scenario(scenario)
+
+    vel, vel_rows = _check_velocity(v, t, names, v_max)
+    v_before = np.zeros_like(v)
+    v_before[1:] = v[:-1]
+    acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max)
+    obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S))
+    sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
+                                                scenario.range_pair_mask, lim.range_pairs)
+    form = _check_formation(p, t, names, scenario.leader, scenario.offsets)
+    constraints = [vel, acc, obs, sep, rng, form]
+
+    step_viol = {
+        "velocity": vel_rows,
+        "acceleration": acc_rows,
+        "obstacle_clearance": obs_rows,
+        "pair_separation": sep_rows,
+        "communication_range": rng_rows,
+    }
+    record = _filter_record(traj, t, step_viol)
+    consistency = _consistency(traj, scenario, p, v, t, dt)
+    return AuditReport(
+        run_dir=str(run_dir),
+        scenario=scenario.name,
+        filter=str(traj.filter),
+        T=int(T),
+        dt=dt,
+        duration=float(t[-1] - t[0]),
+        constraints=constraints,
+        filter_record=record,
+        consistency=consistency,
+    )
+
+
+def audit_run(run_dir: str | Path) -> AuditReport:
+    """Load ``run_dir/trajectory.npz`` and ``run_dir/scenario.yaml`` and audit them.
+
+    Raises:
+        RunDirError: the folder, the trajectory or the scenario is missing or corrupt, or
+            they do not match; the message names the file and what is wrong.
+    """
+    folder = Path(run_dir)
+    if not folder.exists():
+        raise RunDirError(f"{folder}: no such run folder (create one with 'safeform plan SCENARIO --out {folder}')")
+    if not folder.is_dir():
+        raise RunDirError(f"{folder}: not a folder (give the run folder that holds trajectory.npz and scenario.yaml)")
+    tpath = folder / "trajectory.npz"
+    spath = folder / "scenario.yaml"
+    try:
+        traj = Trajectory.load(tpath)
+    except RunDirError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure to decode the file means a corrupt record
+        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__}: {exc})") from None
+    if not spath.is_file():
+        raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
+    try:
+        scenario = load_scenario(spath)
+    except ScenarioError as exc:
+        raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
+    return audit_trajectory(traj, scenario, str(run_dir))
+
+
+def write_audit(report: AuditReport, run_dir: str | Path) -> None:
+    """Write ``run_dir/audit.json`` and ``run_dir/audit.md``, each atomically."""
+    folder = Path(run_dir)
+    text = json.dumps(report.to_json(), indent=2, allow_nan=False) + "\n"
+    atomic_write_text(folder / "audit.json", text)
+    atomic_write_text(folder / "audit.md", report.to_markdown())
+
+
+# ---- input checks ----------------------------------------------------------------------
+
+
+def _check_record(traj: Trajectory, sc: Scenario) -> None:
+    p = np.asarray(traj.p)
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise RunDirError(f"trajectory: positions have shape {p.shape}, expected (T, n, 3)")
+    T, n = p.shape[:2]
+    if T == 0:
+        raise RunDirError("trajectory: the record is empty (no rows)")
+    names = [str(x) for x in np.asarray(traj.names).reshape(-1)]
+    if n != sc.n:
+        raise RunDirError(f"trajectory has {n} agents but scenario {sc.name!r} has {sc.n}: they are not the same run")
+    if names != list(sc.names):
+        raise RunDirError(f"trajectory agents {names} differ from scenario {sc.name!r} agents {sc.names}")
+    for name, shape in (("v", (T, n, 3)), ("v_nom", (T, n, 3)), ("t", (T,)), ("filter_status", (T,)),
+                        ("slack", (T,)), ("active_rows", (T,)), ("intervention", (T,)),
+                        ("solver_iterations", (T,)), ("solve_time", (T,))):
+        got = np.shape(getattr(traj, name))
+        if tuple(got) != shape:
+            raise RunDirError(f"trajectory: array {name} has shape {tuple(got)}, expected {shape}")
+    if not (np.isfinite(p).all() and np.isfinite(np.asarray(traj.v, dtype=float)).all()):
+        raise RunDirError("trajectory: positions or velocities contain NaN or infinity")
+    if not np.isfinite(np.asarray(traj.t, dtype=float)).all():
+        raise RunDirError("trajectory: times contain NaN or infinity")
+    dt = float(traj.dt)
+    if not (math.isfinite(dt) and dt > 0):
+        raise RunDirError(f"trajectory: dt = {dt} is not a positive time step")
+
+
+# ---- running reductions ----------------------------------------------------------------
+
+
+class _Tracker:
+    """Running reduction of a margin table: rows = samples or steps, columns = entities.
+
+    Keeps, per column: the minimum margin (and its row, value and fraction of the step),
+    the number of violating rows and the first one; per row: whether any column violates;
+    per group (agents, obstacles): which rows have a violating column of the group.
+    """
+
+    def __init__(self, n_rows: int, n_cols: int, groups: dict[str, tuple[np.ndarray, int]]):
+        self.n_rows, self.n_cols = n_rows, n_cols
+        self.groups = groups
+        self.min = np.full(n_cols, np.inf)
+        self.min_row = np.full(n_cols, -1, dtype=np.int64)
+        self.min_value = np.full(n_cols, np.nan)
+        self.min_frac = np.zeros(n_cols)
+        self.count = np.zeros(n_cols, dtype=np.int64)
+        self.first_row = np.full(n_cols, _NONE, dtype=np.int64)
+        self.first_margin = np.full(n_cols, np.nan)
+        self.first_value = np.full(n_cols, np.nan)
+        self.row_flag = np.zeros(n_rows, dtype=bool)
+        self.group_rows = {g: np.zeros((n_rows, ng), dtype=bool) for g, (_, ng) in groups.items()}
+
+    def _flag_groups(self, rows: np.ndarray, cols: np.ndarray) -> None:
+        for g, (col_groups, _) in self.groups.items():
+            for j in range(col_groups.shape[1]):
+                gi = col_groups[cols, j]
+                keep = gi >= 0
+                self.group_rows[g][rows[keep], gi[keep]] = True
+
+    def dense(self, r0: int, M: np.ndarray, V: np.ndarray, VAL: np.ndarray, F: np.ndarray | None = None,
+              cols: np.ndarray | None = None) -> None:
+        """Rows r0 .. r0 + len(M) - 1 of the columns ``cols`` (default all): margins M,
+        violations V, values VAL, fractions of the step F, each (rows, len(cols))."""
+        R = len(M)
+        if cols is None:
+            cols = np.arange(self.n_cols)
+        if R == 0 or len(cols) == 0:
+            return
+        loc = np.arange(len(cols))
+        a = np.argmin(M, axis=0)
+        mm = M[a, loc]
+        better = mm < self.min[cols]
+        if better.any():
+            cb = cols[better]
+            self.min[cb] = mm[better]
+            self.min_row[cb] = r0 + a[better]
+            self.min_value[cb] = VAL[a, loc][better]
+            self.min_frac[cb] = F[a, loc][better] if F is not None else 0.0
+        if V.any():
+            self.count[cols] += V.sum(axis=0)
+            fr = np.argmax(V, axis=0)
+            new = V.any(axis=0) & (r0 + fr < self.first_row[cols])
+            cn = cols[new]
+            self.first_row[cn] = r0 + fr[new]
+            self.first_margin[cn] = M[fr, loc][new]
+            self.first_value[cn] = VAL[fr, loc][new]
+            rr, cc = np.nonzero(V)
+            self.row_flag[r0 + rr] = True
+            self._flag_groups(r0 + rr, cols[cc])
+
+    def sparse(self, rows, cols, M, V, VAL, F=None) -> None:
+        """Entries (rows[j], cols[j]) (each at most once): margins, violations, values."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if len(rows) == 0:
+            return
+        cols = np.asarray(cols, dtype=np.int64)
+        M, V, VAL = np.asarray(M, dtype=float), np.asarray(V, dtype=bool), np.asarray(VAL, dtype=float)
+        F = np.zeros(len(rows)) if F is None else np.asarray(F, dtype=float)
+        order = np.lexsort((rows, M, cols))
+        cs = cols[order]
+        starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
+        idx = order[starts]
+        c = cols[idx]
+        better = M[idx] < self.min[c]
+        ib, cb = idx[better], c[better]
+        self.min[cb], self.min_row[cb], self.min_value[cb], self.min_frac[cb] = M[ib], rows[ib], VAL[ib], F[ib]
+        vi = np.flatnonzero(V)
+        if len(vi):
+            np.add.at(self.count, cols[vi], 1)
+            order = vi[np.lexsort((rows[vi], cols[vi]))]
+            cs = cols[order]
+            starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
+            idx = order[starts]
+            c = cols[idx]
+            new = rows[idx] < self.first_row[c]
+            inew, cnew = idx[new], c[new]
+            self.first_row[cnew], self.first_margin[cnew], self.first_value[cnew] = rows[inew], M[inew], VAL[inew]
+            self.row_flag[rows[vi]] = True
+            self._flag_groups(rows[vi], cols[vi])
+
+    def worst(self) -> int | None:
+        """Column of the smallest margin (earliest row on ties), or None if nothing seen."""
+        if self.n_cols == 0 or not np.isfinite(self.min).any():
+            return None
+        return int(np.lexsort((self.min_row, self.min))[0])
+
+    def first(self) -> int | None:
+        """Column of the earliest violation (smallest margin on ties), or None."""
+        if self.n_cols == 0 or not (self.first_row != _NONE).any():
+            return None
+        return int(np.lexsort((self.first_margin, self.first_row))[0])
+
+    @property
+    def violating_rows(self) -> int:
+        return int(self.row_flag.sum())
+
+
+def _group_cols(col_groups: np.ndarray, n_groups: int) -> list[np.ndarray]:
+    """For each group, the columns that belong to it."""
+    out = []
+    for g in range(n_groups):
+        out.append(np.flatnonzero((col_groups == g).any(axis=1)))
+    return out
+
+
+def _snap(margin: np.ndarray, viol: np.ndarray) -> np.ndarray:
+    """Margins within tolerance below zero (not violations) are reported as 0."""
+    return np.where((margin < 0) & ~viol, 0.0, margin)
+
+
+def _f(x) -> float | None:
+    """A float, or None for a missing value."""
+    if x is None:
+        return None
+    return float(x)
+
+
+# ---- velocity and acceleration ---------------------------------------------------------
+
+
+def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, names: list[str],
+                     value_label: str, detail: str) -> tuple[ConstraintResult, np.ndarray]:
+    """|X[k, i, c]| <= lim[c]: the result, and the rows (T,) with a violation."""
+    T, n, _ = X.shape
+    A = np.abs(X)
+    V = A > lim * (1.0 + REL_TOL)
+    M = _snap(lim - A, V)
+    cols = np.arange(3 * n)
+    groups = {"agent": ((cols // 3)[:, None], n)}
+    tr = _Tracker(T, 3 * n, groups)
+    tr.dense(0, M.reshape(T, 3 * n), V.reshape(T, 3 * n), A.reshape(T, 3 * n))
+    w = tr.worst()
+    first = tr.first()
+    fv = None
+    if first is not None:
+        k = int(tr.first_row[first])
+        fv = {"time": float(t[k]), "row": k, "between_samples": False, "sample_time": float(t[k]),
+              "agents": [names[first // 3]], "obstacle": None, "axis": _AXES[first % 3],
+              "value": float(tr.first_value[first]), "margin": float(tr.first_margin[first])}
+    per_agent = {}
+    for i, cl in enumerate(_group_cols(*groups["agent"])):
+        c = cl[np.lexsort((tr.min_row[cl], tr.min[cl]))[0]]
+        fr = tr.first_row[cl].min()
+        per_agent[names[i]] = {
+            "worst_margin": float(tr.min[c]), "worst_time": float(t[tr.min_row[c]]),
+            "worst_with": f"axis {_AXES[c % 3]}", value_label: float(tr.min_value[c]),
+            "violating_samples": int(tr.group_rows["agent"][:, i].sum()),
+            "first_violating_sample_time": float(t[fr]) if fr != _NONE else None,
+        }
+    res = ConstraintResult(
+        name=name, hard=True, limit=float(lim.max()),
+        worst_margin=float(tr.min[w]), worst_time=float(t[tr.min_row[w]]),
+        worst_agents=[names[w // 3]], worst_obstacle=None,
+        violating_samples=tr.violating_rows,
+        first_violation_time=fv["time"] if fv else None, first_violation=fv,
+        between_samples={"checked": False, "method": "not needed", "reason": (
+            "the velocity is constant over each step (zero-order hold), so the samples are exact"
+            if name == "velocity" else
+            "the velocity changes only at the samples; the finite difference over dt is the step's acceleration")},
+        detail=detail, per_agent=per_agent,
+        metrics={"limit_per_axis": [float(x) for x in lim], "worst_axis": _AXES[w % 3],
+                 f"worst_{value_label}": float(tr.min_value[w])},
+    )
+    return res, tr.row_flag.copy()
+
+
+def _check_velocity(v, t, names, v_max):
+    detail = (f"per axis |v[k,i,c]| <= v_max[c] at every row, v_max = {list(map(float, v_max))} m/s; "
+              f"limit = the largest axis limit; margin = v_max[c] - |v| (m/s); relative tolerance {REL_TOL:g}")
+    return _per_axis_result("velocity", v, v_max, t, names, "speed_on_axis", detail)
+
+
+def _check_acceleration(v, v_before, t, dt, names, a_max):
+    detail = (f"per axis |v[k] - v[k-1]| / dt <= a_max[c] at every row (from rest before row 0), "
+              f"a_max = {list(map(float, a_max))} m/s^2, dt = {dt:g} s; limit = the largest axis limit; "
+              f"margin = a_max[c] - |dv|/dt (m/s^2); relative tolerance {REL_TOL:g}")
+    return _per_axis_result("acceleration", (v - v_before) / dt, a_max, t, names, "acceleration_on_axis", detail)
+
+
+# ---- geometry helpers ------------------------------------------------------------------
+
+_DREQ = fcl.DistanceRequest(enable_nearest_points=False, enable_signed_distance=False)
+_CREQ = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+
+
+def _fcl_margin(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> float:
+    """Distance between two FCL objects, negative (minus the penetration depth) on overlap.
+
+    FCL's signed-distance mode is avoided: it is approximate on penetration and hangs on
+    concentric spheres; the unsigned distance plus a contact query is exact for spheres.
+    """
+    d = fcl.distance(o1, o2, _DREQ, fcl.DistanceResult())
+    if d > 0.0:
+        return float(d)
+    res = fcl.CollisionResult()
+    if fcl.collide(o1, o2, _CREQ, res):
+        return -max((float(c.penetration_depth) for c in res.contacts), default=0.0)
+    return max(float(d), 0.0)
+
+
+def _capsules(a: np.ndarray, b: np.ndarray, radius: float) -> list[fcl.CollisionObject]:
+    """FCL capsules of ``radius`` around the segments a[j] -> b[j] (as geometry.fcl_segment,
+    with the rotations computed for all segments at once)."""
+    d = b - a
+    L = np.linalg.norm(d, axis=1)
+    centre = 0.5 * (a + b)
+    safe = np.where(L > 1e-12, L, 1.0)
+    z = d / safe[:, None]
+    # quaternion (w, x, y, z) taking the local z axis onto z: axis e_z x z, half angle
+    q = np.column_stack([1.0 + z[:, 2], -z[:, 1], z[:, 0], np.zeros(len(z))])
+    flip = q[:, 0] < 1e-9
+    q[flip] = (0.0, 1.0, 0.0, 0.0)
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    r = float(max(radius, POINT_RADIUS))
+    out = []
+    for j in range(len(a)):
+        tf = fcl.Transform(q[j], centre[j])
+        if L[j] < 1e-12:
+            out.append(fcl.CollisionObject(fcl.Sphere(r), tf))
+        else:
+            out.append(fcl.CollisionObject(fcl.Capsule(r, float(L[j])), tf))
+    return out
+
+
+def _closest_on_segments(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from c[j] to the segment a[j] -> b[j] and the fraction s in [0, 1] of its foot."""
+    w = b - a
+    ww = np.einsum("jc,jc->j", w, w)
+    s = np.einsum("jc,jc->j", c - a, w) / np.where(ww > 0, ww, 1.0)
+    s = np.where(ww > 0, np.clip(s, 0.0, 1.0), 0.0)
+    q = a + s[:, None] * w
+    return np.linalg.norm(c - q, axis=1), s
+
+
+def _crossing_fraction(D0: np.ndarray, W: np.ndarray, r: float, inside: bool) -> float | None:
+    """First s in [0, 1] at which ||D0 + s W|| reaches r: going below r (``inside``) or above.
+
+    Returns 0 when the motion starts beyond the limit already, None when it never crosses.
+    """
+    D0 = np.asarray(D0, dtype=float)
+    W = np.asarray(W, dtype=float)
+    a = float(W @ W)
+    b = float(D0 @ W)
+    c = float(D0 @ D0) - r * r
+    if (inside and c <= 0) or (not inside and c >= 0):
+        return 0.0
+    if a <= 0:
+        return None
+    disc = b * b - a * c
+    if disc < 0:
+        return None
+    sq = math.sqrt(disc)
+    s = (-b - sq) / a if inside else (-b + sq) / a
+    if s < -1e-12 or s > 1 + 1e-12:
+        return None
+    return min(max(s, 0.0), 1.0)
+
+
+def _bounding_spheres(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
+    get = getattr(obs, "bounding_spheres", None)
+    if callable(get):
+        C, R = get()
+        return np.asarray(C, dtype=float).reshape(-1, 3), np.asarray(R, dtype=float).reshape(-1)
+    return obs.centers, obs.radii
+
+
+def _flatten(lists, n_lists: int) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate query_ball_point lists: (item indices, list indices)."""
+    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=n_lists)
+    if lens.sum() == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    items = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
+    return items, np.repeat(np.arange(n_lists), lens)
+
+
+# ---- obstacle clearance ----------------------------------------------------------------
+
+
+def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[ConstraintResult, np.ndarray]:
+    """Obstacle clearance at the samples and along the swept capsules (see module doc)."""
+    T, n, _ = P.shape
+    K = len(obs)
+    detail = (f"distance(QUAV centre, obstacle surface) - R_S must stay > 0 (R_S = {R_S:g} m): the safety "
+              "sphere must not touch an obstacle; python-fcl sphere(R_S) vs obstacle at every sample, "
+              "capsule(R_S) along every step p[k] -> p[k+1] between samples; KD-tree broad phase on "
+              f"bounding spheres; relative tolerance {REL_TOL:g} of R_S")
+    if K == 0:
+        res = ConstraintResult(
+            name="obstacle_clearance", hard=True, limit=R_S, worst_margin=math.inf, worst_time=None,
+            worst_agents=[], worst_obstacle=None, violating_samples=0, first_violation_time=None,
+            first_violation=None, between_samples={"checked": True, "method": "no obstacles", "steps_violating": 0},
+            detail=detail + " (the scenario has no obstacles)",
+            per_agent={nm: {"worst_margin": math.inf, "violating_samples": 0} for nm in names},
+        )
+        return res, np.zeros(T, dtype=bool)
+
+    C, Rb = _bounding_spheres(obs)
+    objs = obs.fcl_objects()
+    onames = list(obs.names)
+    quav = fcl.CollisionObject(fcl.Sphere(float(R_S)), fcl.Transform())
+    tol = REL_TOL * R_S
+    m = n * K
+    cols = np.arange(m)
+    groups = {"agent": ((cols // K)[:, None], n), "obstacle": ((cols % K)[:, None], K)}
+    samp = _Tracker(T, m, groups)
+    sample_viol_keys: list[np.ndarray] = []  # per agent: row * K + k of violating samples
+    fcl_calls = 0
+
+    def point_margins(pts_rows: np.ndarray, ks: np.ndarray) -> np.ndarray:
+        nonlocal fcl_calls
+        if len(ks) == 0:
+            return np.zeros(0)
+        key = np.column_stack([ks.astype(float), pts_rows])
+        uniq, inv = np.unique(key, axis=0, return_inverse=True)
+        out = np.empty(len(uniq))
+        for j, row in enumerate(uniq):
+            quav.setTranslation(row[1:])
+            out[j] = _fcl_margin(quav, objs[int(row[0])])
+        fcl_calls += len(uniq)
+        return out[np.asarray(inv).reshape(-1)]
+
+    # samples: per agent, the nearest sample to each obstacle gives an exact upper bound
+    # tau on that pair's worst margin; FCL then looks at every sample whose bounding-sphere
+    # lower bound is within max(tau, 0) (all violations and the worst).
+    for i in range(n):
+        pts = P[:, i]
+        tree = cKDTree(pts)
+        _, inn = tree.query(C, k=1)
+        tau = point_margins(pts[inn], np.arange(K))
+        radius = Rb + R_S + np.maximum(tau, 0.0) + _FCL_PAD
+        rows, ks = _flatten(tree.query_ball_point(C, radius), K)
+        M = point_margins(pts[rows], ks)
+        V = M < -tol
+        M = _snap(M, V)
+        samp.sparse(rows, i * K + ks, M, V, M + R_S)
+        sample_viol_keys.append(rows[V] * K + ks[V])
+
+    # swept capsules between samples
+    w_samp = samp.worst()
+    tau_g = float(samp.min[w_samp]) if w_samp is not None else math.inf
+    reach = max(tau_g, 0.0) + _FCL_PAD
+    swept = _Tracker(max(T - 1, 0), m, groups)
+    clean = _Tracker(max(T - 1, 0), m, groups)
+    cap_calls = 0
+    if T >= 2:
+        for i in range(n):
+            a, b = P[:-1, i], P[1:, i]
+            mid = 0.5 * (a + b)
+            h = 0.5 * np.linalg.norm(b - a, axis=1)
+            # long steps (rare) are checked against every obstacle; the rest via a KD-tree
+            h_ref = max(float(np.percentile(h, 99)), 1e-12)
+            long_steps = np.flatnonzero(h > h_ref)
+            short = np.flatnonzero(h <= h_ref)
+            segs_l = np.repeat(long_steps, K)
+            ks_l = np.tile(np.arange(K), len(long_steps))
+            segs_s = np.zeros(0, dtype=np.int64)
+            ks_s = np.zeros(0, dtype=np.int64)
+            if len(short):
+                tree = cKDTree(mid[short])
+                loc, ks_s = _flatten(tree.query_ball_point(C, Rb + R_S + h_ref + reach), K)
+                segs_s = short[loc]
+            segs = np.concatenate([segs_l, segs_s]).astype(np.int64)
+            ks = np.concatenate([ks_l, ks_s]).astype(np.int64)
+            if len(segs) == 0:
+                continue
+            dist, frac = _closest_on_segments(a[segs], b[segs], C[ks])
+            keep = dist - Rb[ks] - R_S <= reach
+            segs, ks, frac = segs[keep], ks[keep], frac[keep]
+            if len(segs) == 0:
+                continue
+            key = np.column_stack([ks.astype(float), a[segs], b[segs]])
+            uniq, inv = np.unique(key, axis=0, return_inverse=True)
+            caps = _capsules(uniq[:, 1:4], uniq[:, 4:7], R_S)
+            um = np.array([_fcl_margin(cap, objs[int(u[0])]) for cap, u in zip(caps, uniq)])
+            cap_calls += len(uniq)
+            M = um[np.asarray(inv).reshape(-1)]
+            V = M < -tol
+            M = _snap(M, V)
+            swept.sparse(segs, i * K + ks, M, V, M + R_S, frac)
+            keys = sample_viol_keys[i]
+            ends_bad = np.isin(segs * K + ks, keys) | np.isin((segs + 1) * K + ks, keys)
+            cl = V & ~ends_bad
+            clean.sparse(segs[cl], i * K + ks[cl], M[cl], V[cl], M[cl] + R_S, frac[cl])
+
+    def who(col: int) -> tuple[list[str], str]:
+        return [names[col // K]], onames[col % K]
+
+    def crossing(col: int, step: int) -> float | None:
+        i, k = col // K, col % K
+        return _crossing_fraction(P[step, i] - C[k], P[step + 1, i] - P[step, i], float(Rb[k] + R_S), inside=True)
+
+    res = _positional_result(
+        "obstacle_clearance", R_S, t, dt, names, samp, swept, clean, who, crossing, detail,
+        method=("python-fcl capsule of radius R_S along p[k] -> p[k+1] vs each obstacle near the step "
+                "(KD-tree broad phase on bounding spheres)"),
+        value_label="distance_to_surface",
+    )
+    # per obstacle
+    per_obs = {}
+    for k, cl in enumerate(_group_cols(*groups["obstacle"])):
+        c = cl[np.lexsort((samp.min_row[cl], samp.min[cl]))[0]]
+        fr = samp.first_row[cl].min()
+        per_obs[onames[k]] = {
+            "worst_margin": float(samp.min[c]), "worst_time": _f(t[samp.min_row[c]]) if samp.min_row[c] >= 0 else None,
+            "worst_with": names[c // K], "violating_samples": int(samp.group_rows["obstacle"][:, k].sum()),
+            "first_violating_sample_time": float(t[fr]) if fr != _NONE else None,
+            "steps_violating_between_clean_samples": int(clean.group_rows["obstacle"][:, k].sum()) if T >= 2 else 0,
+        }
+    res.per_obstacle = per_obs
+    res.metrics.update({"fcl_sphere_queries": int(fcl_calls), "fcl_capsule_queries": int(cap_calls),
+                        "obstacles": K})
+    step_rows = _step_rows(samp.row_flag, swept.row_flag, T)
+    return res, step_rows
+
+
+def _step_rows(sample_flag: np.ndarray, swept_flag: np.ndarray | None, T: int) -> np.ndarray:
+    """Rows k whose motion over [t_k, t_k+1] (both ends included) violates: (T,) bool."""
+    out = sample_flag.copy()
+    if T >= 2:
+        out[:-1] |= sample_flag[1:]
+        if swept_flag is not None and len(swept_flag):
+            out[:-1] |= swept_flag
+    return out
+
+
+def _positional_result(name, limit, t, dt, names, samp: _Tracker, swept: _Tracker | None,
+                       clean: _Tracker | None, who, crossing, detail, method, value_label,
+                       hard=True) -> ConstraintResult:
+    """Assemble a ConstraintResult from sample / swept / between-clean-samples trackers.
+
+    ``who(col) -> (agents, obstacle)``; ``crossing(col, step) -> fraction | None`` gives the
+    moment within ``step`` at which column ``col`` crosses the limit.
+    """
+    T = len(t)
+    w = samp.worst()
+    worst_margin = float(samp.min[w]) if w is not None else math.inf
+    worst_time = float(t[samp.min_row[w]]) if w is not None else None
+    worst_agents, worst_obstacle = who(w) if w is not None else ([], None)
+
+    def event(col: int, row: int, tr: _Tracker, between: bool) -> dict:
+        agents, obstacle = who(col)
+        if between:
+            s = crossing(col, row)
+            s = 0.5 if s is None else s
+            time = float(t[row] + s * dt)
+            sample_time = None
+        else:
+            time = float(t[row])
+            if row > 0:
+                s = crossing(col, row - 1)
+                if s is not None:
+                    time = float(t[row - 1] + s * dt)
+            sample_time = float(t[row])
+        return {"time": time, "row": int(row), "between_samples": between, "sample_time": sample_time,
+                "agents": agents, "obstacle": obstacle, "value": float(tr.first_value[col]),
+                "margin": float(tr.first_margin[col])}
+
+    fs = samp.first()
+    fb = clean.first() if clean is not None else None
+    fv = None
+    if fb is not None and (fs is None or clean.first_row[fb] < samp.first_row[fs]):
+        fv = event(fb, int(clean.first_row[fb]), clean, True)
+        if fs is not None:
+            fv["first_violating_sample_time"] = float(t[samp.first_row[fs]])
+    elif fs is not None:
+        fv = event(fs, int(samp.first_row[fs]), samp, False)
+
+    if swept is not None:
+        ws = swept.worst()
+        fbe = event(fb, int(clean.first_row[fb]), clean, True) if fb is not None else None
+        between = {
+            "checked": True, "method": method, "steps_checked": max(T - 1, 0),
+            "steps_violating": swept.violating_rows,
+            "steps_violating_between_clean_samples": clean.violating_rows,
+            "worst_margin": float(swept.min[ws]) if ws is not None else math.inf,
+            "worst_time": float(t[swept.min_row[ws]] + swept.min_frac[ws] * dt) if ws is not None else None,
+            "worst_agents": who(ws)[0] if ws is not None else [],
+            "worst_obstacle": who(ws)[1] if ws is not None else None,
+            "first_between_clean_samples": fbe,
+        }
+    else:
+        between = {"checked": False, "method": method, "steps_violating": 0}
+
+    per_agent = {}
+    gcols = _group_cols(*samp.groups["agent"])
+    for i, cl in enumerate(gcols):
+        entry: dict[str, Any] = {"worst_margin": math.inf, "worst_time": None, "worst_with": None,
+                                 "violating_samples": 0, "first_violating_sample_time": None}
+        if len(cl):
+            c = cl[np.lexsort((samp.min_row[cl], samp.min[cl]))[0]]
+            if np.isfinite(samp.min[c]):
+                agents, obstacle = who(c)
+                other = obstacle if obstacle is not None else next((a for a in agents if a != names[i]), None)
+                fr = samp.first_row[cl].min()
+                entry.update({"worst_margin": float(samp.min[c]), "worst_time": float(t[samp.min_row[c]]),
+                              "worst_with": other, value_label: float(samp.min_value[c]),
+                              "violating_samples": int(samp.group_rows["agent"][:, i].sum()),
+                              "first_violating_sample_time": float(t[fr]) if fr != _NONE else None})
+        if clean is not None:
+            entry["steps_violating_between_clean_samples"] = int(clean.group_rows["agent"][:, i].sum())
+        per_agent[names[i]] = entry
+
+    return ConstraintResult(
+        name=name, hard=hard, limit=float(limit), worst_margin=worst_margin, worst_time=worst_time,
+        worst_agents=list(worst_agents), worst_obstacle=worst_obstacle,
+        violating_samples=samp.violating_rows,
+        first_violation_time=fv["time"] if fv else None, first_violation=fv,
+        between_samples=between, detail=detail, per_agent=per_agent,
+        metrics={f"worst_{value_label}": float(samp.min_value[w]) if w is not None else None},
+    )
+
+
+# ---- pairs: separation and communication range -----------------------------------------
+
+
+def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
+    """Pair separation (samples + closed-form between samples) and communication range."""
+    T, n, _ = P.shape
+    iu, ju = np.triu_indices(n, 1)
+    m = len(iu)
+    lim = 2.0 * R_S
+    tol_s, tol_r = REL_TOL * lim, REL_TOL * R_C
+    rc = np.flatnonzero(np.asarray(mask)[iu, ju]) if m else np.zeros(0, dtype=np.int64)
+    pair_groups = {"agent": (np.column_stack([iu, ju]), n)}
+    rng_groups = {"agent": (np.column_stack([iu[rc], ju[rc]]), n)}
+    samp = _Tracker(T, m, pair_groups)
+    swept = _Tracker(max(T - 1, 0), m, pair_groups)
+    clean = _Tracker(max(T - 1, 0), m, pair_groups)
+    rsamp = _Tracker(T, len(rc), rng_groups)
+    step_len = np.linalg.norm(np.diff(P, axis=0), axis=2) if T >= 2 else np.zeros((0, n))  # (T-1, n)
+    best_sep = np.full(n, np.inf)  # per agent: worst separation margin so far
+    best_rng = np.full(n, np.inf)  # per agent: worst range margin so far
+    rc_i, rc_j = iu[rc], ju[rc]
+
+    if m:
+        R = int(min(4096, max(64, _CHUNK // m)))
+        for r0 in range(0, T, R):
+            r1 = min(T, r0 + R)
+            re = min(T, r1 + 1)
+            Pc = P[r0:re]
+            # box broad phase over the chunk: a pair is looked at only if it can violate or
+            # improve the worst margin of one of its agents (the straight step between two
+            # samples stays in the box, so the bound covers the motion between samples too)
+            lo, hi = Pc.min(axis=0), Pc.max(axis=0)  # (n, 3)
+            gap = np.maximum(0.0, np.maximum(lo[ju] - hi[iu], lo[iu] - hi[ju]))
+            box_lb = np.sqrt(np.einsum("mc,mc->m", gap, gap))
+            need = np.maximum(np.maximum(best_sep[iu], best_sep[ju]), 0.0) + 1e-9
+            sel = np.flatnonzero(box_lb - lim <= need)
+            if len(rc):
+                span = np.maximum(np.abs(hi[rc_j] - lo[rc_i]), np.abs(hi[rc_i] - lo[rc_j]))
+                box_ub = np.sqrt(np.einsum("mc,mc->m", span, span))
+                rneed = np.maximum(np.maximum(best_rng[rc_i], best_rng[rc_j]), 0.0) + 1e-9
+                rsel = np.flatnonzero(R_C - box_ub <= rneed)
+                if len(rsel):
+                    Dr = Pc[: r1 - r0][:, rc_i[rsel]] - Pc[: r1 - r0][:, rc_j[rsel]]
+                    dr = np.sqrt(np.einsum("rmc,rmc->rm", Dr, Dr))
+                    Vr = dr > R_C + tol_r
+                    rsamp.dense(r0, _snap(R_C - dr, Vr), Vr, dr, cols=rsel)
+                    np.minimum.at(best_rng, rc_i, rsamp.min)
+                    np.minimum.at(best_rng, rc_j, rsamp.min)
+            if len(sel) == 0:
+                continue
+            isel, jsel = iu[sel], ju[sel]
+            D = Pc[:, isel] - Pc[:, jsel]  # (re - r0, len(sel), 3)
+            d = np.sqrt(np.einsum("rmc,rmc->rm", D, D))
+            bad = d < lim - tol_s
+            ds = d[: r1 - r0]
+            Vs = bad[: r1 - r0]
+            samp.dense(r0, _snap(ds - lim, Vs), Vs, ds, cols=sel)
+            np.minimum.at(best_sep, iu, samp.min)
+            np.minimum.at(best_sep, ju, samp.min)
+            ns = min(r1, T - 1) - r0
+            if ns <= 0:
+                continue
+            # steps: the pair gets closer than min(d0, d1) by at most the two step lengths
+            w0 = samp.worst()
+            reach = max(float(samp.min[w0]), 0.0) + 1e-9 if w0 is not None else math.inf
+            sl = step_len[r0:r0 + ns]
+            lb = np.minimum(d[:ns], d[1:ns + 1]) - (sl[:, isel] + sl[:, jsel])
+            rr, cc = np.nonzero(lb - lim <= reach)
+            if len(rr) == 0:
+                continue
+            D0 = D[rr, cc]
+            Wd = D[rr + 1, cc] - D0
+            ww = np.einsum("jc,jc->j", Wd, Wd)
+            s = -np.einsum("jc,jc->j", D0, Wd) / np.where(ww > 0, ww, 1.0)
+            s = np.where(ww > 0, np.clip(s, 0.0, 1.0), 0.0)
+            dmin = np.linalg.norm(D0 + s[:, None] * Wd, axis=1)
+            V = dmin < lim - tol_s
+            M = _snap(dmin - lim, V)
+            swept.sparse(r0 + rr, sel[cc], M, V, dmin, s)
+            cl = V & ~bad[rr, cc] & ~bad[rr + 1, cc]
+            clean.sparse(r0 + rr[cl], sel[cc[cl]], M[cl], V[cl], dmin[cl], s[cl])
+
+    def who(col: int) -> tuple[list[str], None]:
+        return [names[iu[col]], names[ju[col]]], None
+
+    def crossing(col: int, step: int) -> float | None:
+        i, j = iu[col], ju[col]
+        D0 = P[step, i] - P[step, j]
+        return _crossing_fraction(D0, (P[step + 1, i] - P[step + 1, j]) - D0, lim, inside=True)
+
+    sep_detail = (f"||p_i - p_j|| >= 2 R_S = {lim:g} m for every pair at every sample, and the minimum distance "
+                  "of the two linear motions over each step (closed form) between samples; "
+                  f"margin = ||p_i - p_j|| - 2 R_S (m); relative tolerance {REL_TOL:g}")
+    if m == 0:
+        sep_detail += " (a single agent: no pairs)"
+    sep = _positional_result("pair_separation", lim, t, dt, names, samp, swept if T >= 2 else None,
+                             clean if T >= 2 else None, who, crossing, sep_detail,
+                             method="closed-form minimum distance of two linear motions over [t_k, t_k+1]",
+                             value_label="distance")
+    sep.metrics["pairs"] = int(m)
+
+    def rwho(col: int) -> tuple[list[str], None]:
+        return [names[iu[rc[col]]], names[ju[rc[col]]]], None
+
+    def rcrossing(col: int, step: int) -> float | None:
+        i, j = iu[rc[col]], ju[rc[col]]
+        D0 = P[step, i] - P[step, j]
+        return _crossing_fraction(D0, (P[step + 1, i] - P[step + 1, j]) - D0, R_C, inside=False)
+
+    which = "all pairs" if range_pairs == "all" else "the communication edges"
+    rng_detail = (f"||p_i - p_j|| <= R_C = {R_C:g} m for {which} ({len(rc)} pairs) at every sample; between "
+                  "samples the distance of two linear motions is convex in time, so its maximum over a "
+                  "step is at a sample and the samples suffice; margin = R_C - ||p_i - p_j|| (m); "
+                  f"relative tolerance {REL_TOL:g}")
+    rng = _positional_result("communication_range", R_C, t, dt, names, rsamp, None, None, rwho, rcrossing,
+                             rng_detail, method="samples suffice (convexity of the distance over a step)",
+                             value_label="distance")
+    rng.between_samples = {"checked": True, "method": "samples suffice: ||d(s)|| is convex in s over a step, "
+                           "so its maximum is at an endpoint", "steps_violating": 0}
+    rng.metrics["pairs"] = int(len(rc))
+    rng.metrics["range_pairs"] = range_pairs
+    sep_rows = _step_rows(samp.row_flag, swept.row_flag if T >= 2 else None, T)
+    rng_rows = _step_rows(rsamp.row_flag, None, T)
+    return sep, sep_rows, rng, rng_rows
+
+
+# ---- formation error (soft) ------------------------------------------------------------
+
+
+def _assembly_index(t: np.ndarray, ok: np.ndarray) -> int | None:
+    """First row from which ``ok`` holds for at least ASSEMBLY_HOLD seconds, or None."""
+    if not ok.any():
+        return None
+    x = np.r_[False, ok, False].astype(np.int8)
+    edges = np.diff(x)
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1) - 1  # last ok row of each run
+    for s, e in zip(starts, ends):
+        if t[e] - t[s] >= ASSEMBLY_HOLD - 1e-9:
+            return int(s)
+    return None
+
+
+def _check_formation(P, t, names, leader: int, offsets: np.ndarray) -> ConstraintResult:
+    """Formation error e_i = ||p_i - p_leader - offset_i||, soft (see module doc)."""
+    T, n, _ = P.shape
+    E = np.linalg.norm(P - P[:, leader:leader + 1] - np.asarray(offsets)[None], axis=2)  # (T, n)
+    emax = E.max(axis=1)
+    lim = ASSEMBLY_TOLERANCE
+    within = emax <= lim * (1.0 + REL_TOL)
+    k0 = _assembly_index(t, within)
+    window = slice(k0, T) if k0 is not None else slice(0, T)
+    Ew, ew, tw = E[window], emax[window], t[window]
+    start = k0 if k0 is not None else 0
+    kw = int(np.argmax(ew))
+    worst_row = start + kw
+    worst_agent = int(np.argmax(E[worst_row]))
+    followers = [i for i in range(n) if i != leader]
+    Ef = Ew[:, followers] if followers else np.zeros((len(Ew), 0))
+    rms = float(np.sqrt(np.mean(Ef ** 2))) if Ef.size else 0.0
+    viol = ew > lim * (1.0 + REL_TOL)
+    fv = None
+    if viol.any():
+        k = start + int(np.argmax(viol))
+        a = int(np.argmax(E[k]))
+        fv = {"time": float(t[k]), "row": k, "between_samples": False, "sample_time": float(t[k]),
+              "agents": [names[a]], "obstacle": None, "value": float(E[k, a]), "margin": float(lim - E[k, a])}
+    per_agent = {}
+    for i in range(n):
+        ki = int(np.argmax(Ew[:, i]))
+        per_agent[names[i]] = {
+            "worst_margin": float(lim - Ew[ki, i]), "worst_time": float(tw[ki]), "worst_with": None,
+            "max_error": float(Ew[ki, i]), "rms_error": float(np.sqrt(np.mean(Ew[:, i] ** 2))),
+            "final_error": float(E[-1, i]), "violating_samples": int((Ew[:, i] > lim * (1.0 + REL_TOL)).sum()),
+        }
+    metrics = {
+        "assembly_time": float(t[k0]) if k0 is not None else None,
+        "assembly_tolerance": lim, "assembly_hold": ASSEMBLY_HOLD,
+        "window": "after assembly" if k0 is not None else "whole run (never assembled)",
+        "max_error_after_assembly": float(ew.max()) if k0 is not None else None,
+        "rms_error_after_assembly": rms if k0 is not None else None,
+        "max_error_overall": float(emax.max()), "final_max_error": float(emax[-1]),
+    }
+    detail = (f"e_i = ||p_i - p_leader - offset_i|| (m); soft: reported, never fails the audit. Assembly time = "
+              f"first t from which max_i e_i <= {lim:g} m holds for at least {ASSEMBLY_HOLD:g} s "
+              "(metrics.assembly_time, None if never); max and RMS (over followers and rows) after assembly; "
+              f"margin = {lim:g} - max_i e_i over the rows after assembly (the whole run if never assembled)")
+    return ConstraintResult(
+        name="formation_error", hard=False, limit=lim, worst_margin=float(lim - ew[kw]),
+        worst_time=float(t[worst_row]), worst_agents=[names[worst_agent]], worst_obstacle=None,
+        violating_samples=int(viol.sum()), first_violation_time=fv["time"] if fv else None, first_violation=fv,
+        between_samples={"checked": False, "method": "samples only",
+                         "reason": "a soft metric, evaluated at the samples"},
+        detail=detail, per_agent=per_agent, metrics=metrics,
+    )
+
+
+# ---- the filter's own record, and the record's consistency -----------------------------
+
+
+def _filter_record(traj: Trajectory, t: np.ndarray, step_viol: dict[str, np.ndarray]) -> dict:
+    """Summarise the filter's bookkeeping and compare its claims with the trajectory."""
+    st = np.asarray(traj.filter_status).astype(np.int64)
+    slack = np.asarray(traj.slack, dtype=float)
+    T = len(st)
+    interv = np.linalg.norm(np.asarray(traj.v, dtype=float) - np.asarray(traj.v_nom, dtype=float), axis=2).max(axis=1)
+    rec_interv = np.asarray(traj.intervention, dtype=float)
+    mismatch = int(np.sum(~np.isclose(rec_interv, interv, rtol=1e-6, atol=1e-9)))
+    stime = np.asarray(traj.solve_time, dtype=float)
+    iters = np.asarray(traj.solver_iterations, dtype=float)
+    active = np.asarray(traj.active_rows, dtype=float)
+
+    def first_time(mask):
+        idx = np.flatnonzero(mask)
+        return float(t[idx[0]]) if len(idx) else None
+
+    def q(x, pct):
+        x = x[np.isfinite(x)]
+        return float(np.percentile(x, pct)) if len(x) else None
+
+    any_viol = np.zeros(T, dtype=bool)
+    for rows in step_viol.values():
+        any_viol |= rows
+    certified = st == 0
+    false = certified & any_viol
+    fname = str(traj.filter)
+    certifies = fname not in ("none", "clamp")
+    claims = {
+        "certified_steps": int(certified.sum()),
+        "false_claims": int(false.sum()),
+        "by_constraint": {k: int((certified & rows).sum()) for k, rows in step_viol.items()},
+        "first_false_claim_time": first_time(false),
+        "first_false_claim_rows": [int(x) for x in np.flatnonzero(false)[:10]],
+        "uncertified_steps_violating": int((~certified & any_viol).sum()),
+        "definition": ("row k is a false claim when filter_status[k] == 0 (certified) and the trajectory violates "
+                       "a hard limit in v[k], in the jump v[k] - v[k-1], or on the motion over [t_k, t_k+1] "
+                       "(both samples included)"),
+    }
+    if not certifies:
+        claims["note"] = (f"the {fname!r} filter makes no certification claim: status 0 there means "
+                          "'no solver problem', so these counts describe the trajectory, not a false claim")
+    return {
+        "filter": fname,
+        "certifies": certifies,
+        "steps": int(T),
+        "status_counts": {"ok": int((st == 0).sum()), "slack": int((st == 1).sum()),
+                          "fallback": int((st == 2).sum()), "other": int((~np.isin(st, (0, 1, 2))).sum())},
+        "steps_with_slack": int((st == 1).sum()),
+        "steps_with_positive_slack": int((slack > 0).sum()),
+        "fallback_steps": int((st == 2).sum()),
+        "slack_total": float(np.nansum(slack)),
+        "slack_max": float(np.nanmax(slack)) if T else 0.0,
+        "first_slack_time": first_time(st == 1),
+        "first_fallback_time": first_time(st == 2),
+        "intervention_max": q(interv, 100),
+        "intervention_median": q(interv, 50),
+        "intervention_p99": q(interv, 99),
+        "steps_modified": int((interv > 1e-9).sum()),
+        "intervention_record_mismatch_steps": mismatch,
+        "solve_time_median": q(stime, 50),
+        "solve_time_p99": q(stime, 99),
+        "solve_time_max": q(stime, 100),
+        "solve_time_total": float(np.nansum(stime)),
+        "iterations_median": q(iters, 50),
+        "iterations_max": q(iters, 100),
+        "iterations_mean": float(np.nanmean(iters)) if T else None,
+        "active_rows_max": q(active, 100),
+        "active_rows_mean": float(np.nanmean(active)) if T else None,
+        "units": "intervention m/s (max_i ||v_i - v_nom_i||, recomputed from v and v_nom); solve_time s",
+        "claims_vs_trajectory": claims,
+    }
+
+
+def _consistency(traj: Trajectory, sc: Scenario, p, v, t, dt) -> dict:
+    """Is the record self-consistent (p follows v, t on its grid), and does it match the scenario?"""
+    T = len(t)
+    issues: list[str] = []
+    warnings: list[str] = []
+    scale = float(np.abs(p).max()) if p.size else 0.0
+    ptol = 1e-9 + 1e-12 * scale
+    if T >= 2:
+        res = np.linalg.norm(p[1:] - p[:-1] - dt * v[:-1], axis=2).max(axis=1)  # (T-1,)
+        bad = res > ptol
+        rmax = float(res.max())
+    else:
+        bad = np.zeros(0, dtype=bool)
+        rmax = 0.0
+    if bad.any():
+        k = int(np.argmax(bad))
+        issues.append(f"positions do not follow the velocities on {int(bad.sum())} steps: "
+                      f"||p[k+1] - p[k] - dt v[k]|| up to {rmax:.3g} m (first at t = {t[k]:.6g} s)")
+    grid = t[0] + np.arange(T) * dt
+    gres = float(np.abs(t - grid).max())
+    if gres > 1e-9 + 1e-12 * float(np.abs(t).max()):
+        issues.append(f"times are not on the grid t_0 + k dt (dt = {dt:g} s): off by up to {gres:.3g} s")
+    if abs(t[0]) > 1e-12:
+        warnings.append(f"the record starts at t = {t[0]:g} s, not 0")
+    if abs(dt - sc.simulation.dt) > REL_TOL * sc.simulation.dt:
+        warnings.append(f"trajectory dt = {dt:g} s differs from the scenario's simulation.dt = {sc.simulation.dt:g} s; "
+                        "the audit uses the trajectory's")
+    if int(traj.leader) != sc.leader:
+        warnings.append(f"trajectory leader index {int(traj.leader)} differs from the scenario's {sc.leader}; "
+                        "the audit uses the scenario's")
+    offs = np.asarray(traj.offsets, dtype=float)
+    if offs.shape != sc.offsets.shape or not np.allclose(offs, sc.offsets, atol=1e-12):
+        warnings.append("trajectory offsets differ from the scenario's; the audit uses the scenario's")
+    if str(traj.filter) != sc.filter.kind:
+        warnings.append(f"trajectory filter {str(traj.filter)!r} differs from the scenario's filter.kind "
+                        f"{sc.filter.kind!r}")
+    return {
+        "ok": not issues,
+        "position_residual_max": rmax,
+        "position_residual_tolerance": ptol,
+        "steps_inconsistent": int(bad.sum()),
+        "first_inconsistent_time": float(t[int(np.argmax(bad))]) if bad.any() else None,
+        "time_grid_residual_max": gres,
+        "issues": issues,
+        "warnings": warnings,
+    }
+
+
+# ---- JSON and Markdown -----------------------------------------------------------------
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain Python types for json.dumps; non-finite floats become None."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    return x
+
+
+def _num(x: Any, digits: int = 4) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, (bool, np.bool_)):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    if isinstance(x, (float, np.floating)):
+        if math.isnan(x):
+            return "-"
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(_num(c) if not isinstance(c, str) else c for c in r) + " |")
+    return out
+
+
+_MAX_ROWS = 20
+
+
+def _limited(items: list[tuple[str, dict]]) -> tuple[list[tuple[str, dict]], int]:
+    """The rows to show: all, or the worst _MAX_ROWS by margin."""
+    if len(items) <= _MAX_ROWS:
+        return items, 0
+    key = lambda kv: kv[1].get("worst_margin") if kv[1].get("worst_margin") is not None else math.inf  # noqa: E731
+    return sorted(items, key=key)[:_MAX_ROWS], len(items) - _MAX_ROWS
+
+
+def _markdown(r: AuditReport) -> str:
+    L: list[str] = []
+    L.append(f"# Audit of run `{r.run_dir or '-'}`: scenario {r.scenario}, filter {r.filter}")
+    L.append("")
+    if r.passed:
+        L.append("**Verdict: PASSED** - no hard limit is violated by the recorded trajectory"
+                 " (at the samples or between them).")
+    else:
+        parts = []
+        for c in r.constraints:
+            if c.hard and not c.ok:
+                tt = f", first at t = {c.first_violation_time:.6g} s" if c.first_violation_time is not None else ""
+                steps = int(c.between_samples.get("steps_violating", 0))
+                parts.append(f"{c.name} ({c.violating_samples} samples, {steps} steps{tt})")
+        if not r.consistency.get("ok", True):
+            parts.append("inconsistent record")
+        L.append("**Verdict: FAILED** - " + "; ".join(parts) + ".")
+    L.append("")
+    L.append(f"Judged from the trajectory alone: {r.T} rows, dt = {r.dt:g} s, duration {r.duration:.6g} s. "
+             f"Margins: negative = violated; relative tolerance {REL_TOL:g} on comparisons with a limit.")
+    L.append("")
+    L.append("## Summary")
+    L.append("")
+    rows = []
+    for c in r.constraints:
+        bs = c.between_samples
+        between = (str(int(bs.get("steps_violating", 0))) + " (" +
+                   str(int(bs.get("steps_violating_between_clean_samples", 0))) + " between clean samples)"
+                   if "steps_violating_between_clean_samples" in bs else
+                   ("n/a" if not bs.get("checked") else str(int(bs.get("steps_violating", 0)))))
+        status = ("ok" if c.ok else "VIOLATED") if c.hard else ("ok" if c.ok else "outside tolerance (soft)")
+        rows.append([c.name, "hard" if c.hard else "soft", f"{_num(c.limit)} {c.unit}", _num(c.worst_margin),
+                     _num(c.worst_time), ", ".join(c.worst_agents) or "-", c.worst_obstacle or "-",
+                     _num(c.violating_samples), between, _num(c.first_violation_time), status])
+    L += _table(["constraint", "kind", "limit", "worst margin", "at t (s)", "agents", "obstacle",
+                 "violating samples", "violating steps", "first violation (s)", "status"], rows)
+    for c in r.constraints:
+        L.append("")
+        L.append(f"## {c.name} ({'hard' if c.hard else 'soft'}, limit {_num(c.limit)} {c.unit})")
+        L.append("")
+        L.append(c.detail + ".")
+        L.append("")
+        items, hidden = _limited(list(c.per_agent.items()))
+        if c.name == "formation_error":
+            L += _table(["agent", "max error (m)", "at t (s)", "RMS (m)", "final (m)", "samples > tolerance"],
+                        [[a, e.get("max_error"), e.get("worst_time"), e.get("rms_error"), e.get("final_error"),
+                          e.get("violating_samples")] for a, e in items])
+            L.append("")
+            mt = c.metrics
+            L.append(f"Assembly time: {_num(mt.get('assembly_time'))} s (max_i e_i <= {mt.get('assembly_tolerance')} m "
+                     f"for {mt.get('assembly_hold')} s); after assembly: max {_num(mt.get('max_error_after_assembly'))} m, "
+                     f"RMS {_num(mt.get('rms_error_after_assembly'))} m; over the run: max "
+                     f"{_num(mt.get('max_error_overall'))} m.")
+        else:
+            L += _table(["agent", "worst margin", "at t (s)", "against", "violating samples",
+                         "first violating sample (s)", "steps violating between clean samples"],
+                        [[a, e.get("worst_margin"), e.get("worst_time"), e.get("worst_with") or "-",
+                          e.get("violating_samples"), e.get("first_violating_sample_time"),
+                          e.get("steps_violating_between_clean_samples", "n/a")] for a, e in items])
+        if hidden:
+            L.append(f"\n({hidden} more agents in audit.json)")
+        if c.per_obstacle:
+            L.append("")
+            items, hidden = _limited(list(c.per_obstacle.items()))
+            L += _table(["obstacle", "worst margin (m)", "at t (s)", "agent", "violating samples",
+                         "first violating sample (s)", "steps violating between clean samples"],
+                        [[o, e.get("worst_margin"), e.get("worst_time"), e.get("worst_with") or "-",
+                          e.get("violating_samples"), e.get("first_violating_sample_time"),
+                          e.get("steps_violating_between_clean_samples")] for o, e in items])
+            if hidden:
+                L.append(f"\n({hidden} more obstacles in audit.json)")
+        fv = c.first_violation
+        if fv:
+            obs = f" and {fv['obstacle']}" if fv.get("obstacle") else ""
+            axis = f", axis {fv['axis']}" if fv.get("axis") else ""
+            who = f"{', '.join(fv['agents'])}{obs}{axis}"
+            L.append("")
+            if fv.get("between_samples"):
+                L.append(f"First violation: between two clean samples, in the step from row {fv['row']}, "
+                         f"at t = {fv['time']:.6g} s, {who}; closest approach in that step: "
+                         f"value {_num(fv['value'])}, margin {_num(fv['margin'])}.")
+            elif fv.get("sample_time") is not None and abs(fv["sample_time"] - fv["time"]) > 0:
+                L.append(f"First violation: the motion crosses the limit at t = {fv['time']:.6g} s; first violating "
+                         f"sample t = {fv['sample_time']:.6g} s (row {fv['row']}), {who}: value {_num(fv['value'])}, "
+                         f"margin {_num(fv['margin'])}.")
+            else:
+                L.append(f"First violation: t = {fv['time']:.6g} s (row {fv['row']}), {who}: "
+                         f"value {_num(fv['value'])}, margin {_num(fv['margin'])}.")
+        bs = c.between_samples
+        L.append("")
+        if "steps_violating_between_clean_samples" in bs:
+            L.append(f"Between samples ({bs['method']}): {bs['steps_violating']} of {bs['steps_checked']} steps violate, "
+                     f"{bs['steps_violating_between_clean_samples']} of them between two clean samples; "
+                     f"worst swept margin {_num(bs.get('worst_margin'))} at t = {_num(bs.get('worst_time'))} s "
+                     f"({', '.join(bs.get('worst_agents') or []) or '-'}"
+                     f"{', ' + bs['worst_obstacle'] if bs.get('worst_obstacle') else ''}).")
+        else:
+            L.append(f"Between samples: {bs.get('reason') or bs.get('method')}.")
+    fr = r.filter_record
+    L.append("")
+    L.append(f"## Filter record ({fr.get('filter')}; its own bookkeeping, reported, not trusted)")
+    L.append("")
+    cl = fr.get("claims_vs_trajectory", {})
+    L += _table(["item", "value"], [
+        ["steps", fr.get("steps")],
+        ["steps with slack (status 1)", fr.get("steps_with_slack")],
+        ["fallback steps (status 2)", fr.get("fallback_steps")],
+        ["slack total / max", f"{_num(fr.get('slack_total'))} / {_num(fr.get('slack_max'))}"],
+        ["intervention max / median / p99 (m/s)",
+         f"{_num(fr.get('intervention_max'))} / {_num(fr.get('intervention_median'))} / {_num(fr.get('intervention_p99'))}"],
+        ["steps modified by the filter", fr.get("steps_modified")],
+        ["solve time median / p99 / max (s)",
+         f"{_num(fr.get('solve_time_median'))} / {_num(fr.get('solve_time_p99'))} / {_num(fr.get('solve_time_max'))}"],
+        ["iterations median / max", f"{_num(fr.get('iterations_median'))} / {_num(fr.get('iterations_max'))}"],
+        ["certified steps (status 0)", cl.get("certified_steps")],
+        ["certified steps that violate a hard limit (false claims)", cl.get("false_claims")],
+        ["uncertified steps that violate a hard limit", cl.get("uncertified_steps_violating")],
+    ])
+    L.append("")
+    if cl.get("false_claims"):
+        by = ", ".join(f"{k} {v}" for k, v in cl.get("by_constraint", {}).items() if v)
+        L.append(f"**The filter claimed {cl['false_claims']} steps certified that the trajectory shows violating** "
+                 f"({by}); first at t = {_num(cl.get('first_false_claim_time'))} s.")
+        if cl.get("note"):
+            L.append("")
+            L.append(cl["note"] + ".")
+    else:
+        L.append("No certified step violates a hard limit.")
+    cs = r.consistency
+    L.append("")
+    L.append("## Record consistency")
+    L.append("")
+    L.append(f"p[k+1] = p[k] + dt v[k]: max residual {_num(cs.get('position_residual_max'))} m "
+             f"(tolerance {_num(cs.get('position_residual_tolerance'))} m); time grid residual "
+             f"{_num(cs.get('time_grid_residual_max'))} s.")
+    for s in cs.get("issues", []):
+        L.append(f"- ISSUE: {s}")
+    for s in cs.get("warnings", []):
+        L.append(f"- warning: {s}")
+    L.append("")
+    return "\n".join(L)
