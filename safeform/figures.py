@@ -1,0 +1,654 @@
+"""Figures of a recorded run, after the paper's Figs. 8, 9, 11, 12, 13 and 15.
+
+Everything here reads a :class:`~safeform.trajectory.Trajectory` and its
+:class:`~safeform.scenario.Scenario` and draws; nothing here feeds back into planning.
+Matplotlib is used through :class:`matplotlib.figure.Figure` objects on the Agg canvas
+only (no ``pyplot``, so no global figure state), and each PNG is rendered to memory,
+then written atomically.
+
+Violations are judged here, from the trajectory and the scenario alone (see
+:func:`limit_checks`), never from the audit: every sample beyond a hard limit is drawn in
+red, and a red banner names the worst one. Long runs are decimated for plotting with a
+min/max-per-bin rule (:func:`decimate_indices`), so the extreme samples (and with them a
+violation lasting a single step) always survive.
+
+Units: SI (m, s, m/s). Shapes: T rows (time), n agents, K obstacles, P pairs.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import FormatStrFormatter, NullFormatter
+
+from .scenario import Scenario
+from .trajectory import Trajectory, atomic_write
+
+#: Samples beyond a limit by more than this (m or m/s) count as violations.
+TOL = 1e-9
+#: Formation error below which the formation counts as assembled (m).
+ASSEMBLY_THRESHOLD = 0.05
+#: Default cap on plotted points per curve (min/max per bin are kept).
+MAX_POINTS = 2000
+
+RED = "#e00000"
+LIMIT_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
+AGENT_COLORS = ["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22"]
+
+FIGURE_FILES = (
+    "flight_3d.png",
+    "obstacle_distance.png",
+    "pair_distance.png",
+    "positions.png",
+    "formation_error.png",
+    "velocity.png",
+)
+
+
+def agent_color(i: int) -> str:
+    """Colour of agent ``i`` (no agent is ever red: red means violation)."""
+    return AGENT_COLORS[i % len(AGENT_COLORS)]
+
+
+# ---- the limit checks (numpy only; the playback page uses them too) ---------------------
+
+
+@dataclass
+class LimitChecks:
+    """Per-sample limit checks of a trajectory against its scenario's hard limits.
+
+    Attributes:
+        obstacle_dist: (T, n, K) distance of each QUAV centre to each obstacle centre, m.
+        obstacle_R: (K,) R = R_O + R_S per obstacle, m.
+        obstacle_bad: (T, n, K) True where obstacle_dist < R.
+        pairs: (P, 2) agent indices i < j.
+        pair_dist: (T, P) centre distance of each pair, m.
+        pair_close_bad: (T, P) True where pair_dist < 2 R_S.
+        pair_range_bad: (T, P) True where the pair must keep within R_C and does not.
+        range_checked: (P,) True for pairs the R_C limit applies to.
+        v: (T, n, 3) applied velocity, m/s. v_max: (3,) per-axis limit, m/s.
+        v_bad: (T, n, 3) True where |v_c| > v_max_c.
+        speed: (T, n) ||v||, m/s. speed_max: ||v_max||, m/s.
+        speed_bad: (T, n) True where speed > ||v_max||.
+        formation_error: (T, n) ||p_i - p_leader - offset_i||, m.
+        agent_bad: (T, n) True where agent i breaks any of the limits above.
+    """
+
+    obstacle_dist: np.ndarray
+    obstacle_R: np.ndarray
+    obstacle_bad: np.ndarray
+    pairs: np.ndarray
+    pair_dist: np.ndarray
+    pair_close_bad: np.ndarray
+    pair_range_bad: np.ndarray
+    range_checked: np.ndarray
+    v: np.ndarray
+    v_max: np.ndarray
+    v_bad: np.ndarray
+    speed: np.ndarray
+    speed_max: float
+    speed_bad: np.ndarray
+    formation_error: np.ndarray
+    agent_bad: np.ndarray
+
+    @property
+    def pair_bad(self) -> np.ndarray:
+        """(T, P) True where a pair is too close or out of range."""
+        return self.pair_close_bad | self.pair_range_bad
+
+
+def limit_checks(traj: Trajectory, scenario: Scenario, tol: float = TOL) -> LimitChecks:
+    """Check every sample of ``traj`` against the hard limits of ``scenario``.
+
+    Obstacle clearance (centre distance > R_O + R_S), pair separation (> 2 R_S), range
+    (< R_C for the pairs ``limits.range_pairs`` names), per-axis velocity (|v_c| <= v_max_c)
+    and speed (||v|| <= ||v_max||). ``tol`` (m, m/s) is the slack allowed before a sample
+    counts as a violation.
+    """
+    p = np.asarray(traj.p, dtype=float)
+    v = np.asarray(traj.v, dtype=float)
+    T, n = p.shape[:2]
+    lim = scenario.limits
+    if scenario.obstacles:
+        C = np.array([o.center for o in scenario.obstacles], dtype=float)
+        R = np.array([o.radius for o in scenario.obstacles], dtype=float) + lim.R_S
+    else:
+        C = np.zeros((0, 3))
+        R = np.zeros(0)
+    diff = p[:, :, None, :] - C[None, None, :, :]
+    od = np.sqrt(np.einsum("tnkc,tnkc->tnk", diff, diff))
+    obad = od < R[None, None, :] - tol
+
+    iu, ju = np.triu_indices(n, k=1)
+    pairs = np.stack([iu, ju], axis=1).astype(int)
+    dp = p[:, iu, :] - p[:, ju, :]
+    pd = np.sqrt(np.einsum("tpc,tpc->tp", dp, dp))
+    mask = scenario.range_pair_mask if scenario.n == n else ~np.eye(n, dtype=bool)
+    rchk = mask[iu, ju].astype(bool)
+    close_bad = pd < 2 * lim.R_S - tol
+    range_bad = (pd > lim.R_C + tol) & rchk[None, :]
+
+    vmax = np.asarray(lim.v_max, dtype=float)
+    vbad = np.abs(v) > vmax[None, None, :] + tol
+    speed = np.linalg.norm(v, axis=2)
+    smax = float(np.linalg.norm(vmax))
+    sbad = speed > smax + tol
+
+    lead = int(traj.leader)
+    off = np.asarray(traj.offsets, dtype=float).reshape(n, 3)
+    fe = np.linalg.norm(p - p[:, lead : lead + 1, :] - off[None], axis=2)
+
+    agent_bad = obad.any(axis=2) | vbad.any(axis=2) | sbad
+    pbad = close_bad | range_bad
+    if len(pairs):
+        for q, (i, j) in enumerate(pairs):
+            agent_bad[:, i] |= pbad[:, q]
+            agent_bad[:, j] |= pbad[:, q]
+    return LimitChecks(od, R, obad, pairs, pd, close_bad, range_bad, rchk, v, vmax, vbad, speed, smax, sbad, fe, agent_bad)
+
+
+# ---- decimation ---------------------------------------------------------------------------
+
+
+def decimate_indices(y: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Row indices to plot a long series without losing its extremes.
+
+    ``y`` is (T,) or (T, m) (m curves sharing one time axis). The rows are cut into about
+    ``max_points / 2`` bins; each bin keeps the rows of its minimum and its maximum (over
+    every curve), plus the first and last row. The result is sorted and at most about
+    ``max_points * m`` long; for T <= max_points all rows are returned.
+    """
+    y = np.asarray(y, dtype=float)
+    T = y.shape[0]
+    if T <= max_points:
+        return np.arange(T)
+    y2 = y.reshape(T, -1)
+    nb = max(1, max_points // 2)
+    b = int(np.ceil(T / nb))
+    nb = int(np.ceil(T / b))
+    pad = nb * b - T
+    yp = np.concatenate([y2, np.repeat(y2[-1:], pad, axis=0)], axis=0) if pad else y2
+    yp = yp.reshape(nb, b, -1)
+    base = (np.arange(nb) * b)[:, None]
+    amin = base + np.nanargmin(np.where(np.isfinite(yp), yp, np.inf), axis=1)
+    amax = base + np.nanargmax(np.where(np.isfinite(yp), yp, -np.inf), axis=1)
+    idx = np.concatenate([amin.ravel(), amax.ravel(), [0, T - 1]])
+    return np.unique(np.clip(idx, 0, T - 1))
+
+
+# ---- drawing helpers ----------------------------------------------------------------------
+
+
+def _new_figure(figsize: tuple[float, float]) -> Figure:
+    # fixed margins: a layout engine (constrained/tight) would double the drawing time
+    fig = Figure(figsize=figsize, dpi=100)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.08, right=0.97, bottom=0.07, top=0.91, hspace=0.28, wspace=0.22)
+    return fig
+
+
+def _png_bytes(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, pil_kwargs={"compress_level": 2})
+    return buf.getvalue()
+
+
+def _plot_curve(ax, t: np.ndarray, y: np.ndarray, bad: np.ndarray | None, color: str, label: str | None,
+                max_points: int, lw: float = 1.2) -> bool:
+    """Plot one curve decimated, with the samples flagged ``bad`` in red. True if any was."""
+    idx = decimate_indices(y, max_points)
+    if bad is not None and bad.any():
+        # keep every violating row when few, otherwise the decimated ones (extremes kept)
+        bad_rows = np.flatnonzero(bad)
+        if len(bad_rows) <= max_points:
+            idx = np.union1d(idx, bad_rows)
+    ts, ys = t[idx], y[idx]
+    ax.plot(ts, ys, color=color, lw=lw, label=label)
+    if bad is None or not bad.any():
+        return False
+    b = bad[idx]
+    seg = b.copy()  # segments into and out of a violating sample are drawn red as well
+    seg[1:] |= b[:-1]
+    seg[:-1] |= b[1:]
+    ax.plot(ts, np.where(seg, ys, np.nan), color=RED, lw=lw + 1.0)
+    ax.plot(ts[b], ys[b], linestyle="none", marker="o", markersize=3.5, color=RED)
+    return True
+
+
+def _limit_view(ax, t: np.ndarray, Y: np.ndarray, lo: float, hi: float, floor: float | None = None) -> None:
+    """Y limits that keep the limit band [lo, hi] readable even when a few samples are
+    wildly off: the view extends to the data but not past half a band beyond the limits;
+    samples outside the view are marked in red at its edge ("off scale")."""
+    span = hi - lo
+    vlo, vhi = lo - 0.5 * span, hi + 0.5 * span
+    dmin, dmax = float(np.min(Y)), float(np.max(Y))
+    top = min(max(hi, dmax), vhi)
+    bot = max(min(lo, dmin), vlo)
+    if floor is not None:
+        bot = max(bot, floor)
+    m = 0.08 * (top - bot)
+    ax.set_ylim(bot - m, top + m)
+    Y2 = Y.reshape(len(t), -1)
+    for side, mask, edge, marker in (("max", Y2 > top + m, top + m, "^"), ("min", Y2 < bot - m, bot - m, "v")):
+        rows = np.flatnonzero(mask.any(axis=1))
+        if not len(rows):
+            continue
+        if len(rows) > MAX_POINTS:
+            rows = rows[:: int(np.ceil(len(rows) / MAX_POINTS))]
+        ax.plot(t[rows], np.full(len(rows), edge), linestyle="none", marker=marker, color=RED, ms=7, clip_on=False)
+        extreme = dmax if side == "max" else dmin
+        ax.annotate(f"off scale: {side} {extreme:.4g}", xy=(t[rows[0]], edge), color=RED, fontsize=8,
+                    xytext=(4, -10 if side == "max" else 4), textcoords="offset points", annotation_clip=False)
+
+
+def _legend(ax, **kw) -> None:
+    """A legend, if anything on ``ax`` has a label (matplotlib warns otherwise)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
+def _banner(fig: Figure, lines: list[str]) -> None:
+    if lines:
+        fig.suptitle("VIOLATION: " + "; ".join(lines[:3]) + (" ..." if len(lines) > 3 else ""),
+                     color=RED, fontsize=10, fontweight="bold")
+
+
+def _audit_marks(violations: Any, keywords: Sequence[str]) -> list[tuple[str, float]]:
+    """(name, time) of failed audit constraints whose name contains one of ``keywords``."""
+    if violations is None:
+        return []
+    from .report import audit_as_dict
+
+    try:
+        cons = audit_as_dict(violations).get("constraints") or []
+    except Exception:  # noqa: BLE001 - the audit only annotates; never block a figure
+        return []
+    out = []
+    for c in cons:
+        if not isinstance(c, dict) or c.get("ok", True):
+            continue
+        name = str(c.get("name", ""))
+        if not any(k in name.lower() for k in keywords):
+            continue
+        tt = c.get("first_violation_time")
+        if tt is None:
+            tt = c.get("worst_time")
+        try:
+            out.append((name, float(tt)))
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
+def _draw_audit_marks(axes, marks: list[tuple[str, float]]) -> None:
+    for ax in axes:
+        for name, tt in marks:
+            ax.axvline(tt, color=RED, linestyle=":", linewidth=1.0)
+    if marks and len(axes):
+        ax0 = axes[0]
+        for name, tt in marks:
+            ax0.annotate(f"audit: {name}", xy=(tt, 1.0), xycoords=("data", "axes fraction"),
+                         color=RED, fontsize=7, rotation=90, va="top", ha="right")
+
+
+# ---- the figures --------------------------------------------------------------------------
+
+
+def _sphere_mesh(c, r, nu: int = 13, nv: int = 8):
+    u = np.linspace(0, 2 * np.pi, nu)
+    w = np.linspace(0, np.pi, nv)
+    x = c[0] + r * np.outer(np.cos(u), np.sin(w))
+    y = c[1] + r * np.outer(np.sin(u), np.sin(w))
+    z = c[2] + r * np.outer(np.ones_like(u), np.cos(w))
+    return x, y, z
+
+
+def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points: int) -> Figure:
+    """Fig. 8: one 3-D view and the three projections (a sphere projects to a circle)."""
+    from matplotlib.patches import Circle
+
+    p = traj.p
+    T, n = p.shape[:2]
+    names = [str(s) for s in traj.names]
+    fig = _new_figure((12, 10))
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.93, hspace=0.2, wspace=0.15)
+    pts = [p.reshape(-1, 3), np.array([sc.goal])]
+    C = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 3)
+    if len(C):
+        pts += [C - chk.obstacle_R[:, None], C + chk.obstacle_R[:, None]]
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = 0.05 * max(float((hi - lo).max()), 1.0)
+    lo, hi = lo - pad, hi + pad
+    # rows to draw: a uniform stride, plus each bin's closest approach to any obstacle
+    stride = max(1, T // max_points)
+    idx = np.arange(0, T, stride)
+    if chk.obstacle_dist.shape[2]:
+        clear = (chk.obstacle_dist - chk.obstacle_R[None, None, :]).min(axis=2)
+        idx = np.union1d(idx, decimate_indices(clear, max_points))
+    idx = np.union1d(idx, [T - 1])
+    obst_hit = chk.obstacle_bad.any(axis=(0, 1)) if chk.obstacle_bad.size else np.zeros(0, bool)
+    bad_rows = []
+    for i in range(n):
+        bad = np.flatnonzero(chk.agent_bad[:, i])
+        if len(bad) > max_points:
+            bad = bad[:: int(np.ceil(len(bad) / max_points))]
+        bad_rows.append(bad)
+    sg = np.asarray(traj.subgoals, dtype=float).reshape(-1, 3)
+    goal = np.asarray(sc.goal, dtype=float)
+
+    ax = fig.add_subplot(2, 2, 1, projection="3d")
+    for q, o in enumerate(sc.obstacles):
+        x, y, z = _sphere_mesh(o.center, chk.obstacle_R[q])
+        ax.plot_surface(x, y, z, color=RED if obst_hit[q] else "#808080", alpha=0.5 if obst_hit[q] else 0.3,
+                        linewidth=0, shade=False)
+    for i in range(n):
+        c = agent_color(i)
+        ax.plot(p[idx, i, 0], p[idx, i, 1], p[idx, i, 2], color=c, lw=1.2, label=names[i])
+        ax.scatter(*p[0, i], color=c, marker="o", s=25)
+        ax.scatter(*p[-1, i], color=c, marker="s", s=25)
+        b = bad_rows[i]
+        if len(b):
+            ax.scatter(p[b, i, 0], p[b, i, 1], p[b, i, 2], color=RED, s=8, depthshade=False)
+    if len(sg):
+        ax.scatter(sg[:, 0], sg[:, 1], sg[:, 2], color="black", marker="x", s=30, label="sub-goals")
+    ax.scatter(*goal, color="gold", edgecolor="black", marker="*", s=180, label="goal")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(hi - lo), zoom=1.1)  # equal scale on every axis
+    ax.view_init(elev=25, azim=-60)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title("3-D view", fontsize=10)
+    _legend(ax, loc="upper left", fontsize=7)
+
+    for k, (a, b_, title) in enumerate([(0, 1, "top view (x-y)"), (0, 2, "side view (x-z)"), (1, 2, "side view (y-z)")]):
+        ax = fig.add_subplot(2, 2, k + 2)
+        for q in range(len(C)):
+            ax.add_patch(Circle((C[q, a], C[q, b_]), chk.obstacle_R[q], facecolor=RED if obst_hit[q] else "#808080",
+                                alpha=0.5 if obst_hit[q] else 0.3, edgecolor="none"))
+        for i in range(n):
+            c = agent_color(i)
+            ax.plot(p[idx, i, a], p[idx, i, b_], color=c, lw=1.2)
+            ax.plot(p[0, i, a], p[0, i, b_], "o", color=c, ms=5)
+            ax.plot(p[-1, i, a], p[-1, i, b_], "s", color=c, ms=5)
+            b = bad_rows[i]
+            if len(b):
+                ax.plot(p[b, i, a], p[b, i, b_], linestyle="none", marker="o", ms=3, color=RED)
+        if len(sg):
+            ax.plot(sg[:, a], sg[:, b_], linestyle="none", marker="x", color="black", ms=6)
+        ax.plot(goal[a], goal[b_], marker="*", color="gold", mec="black", ms=14)
+        ax.set_xlim(lo[a], hi[a])
+        ax.set_ylim(lo[b_], hi[b_])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel(f"{'xyz'[a]} (m)")
+        ax.set_ylabel(f"{'xyz'[b_]} (m)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    lines = []
+    if any(len(b) for b in bad_rows):
+        lines.append("samples beyond a limit in red")
+    if obst_hit.any():
+        lines.append("obstacle(s) entered: " + ", ".join(_obstacle_names(sc)[q] for q in np.flatnonzero(obst_hit)))
+    if lines:
+        _banner(fig, lines)
+    else:
+        fig.suptitle("Flight (paper Fig. 8): obstacles drawn with radius R_O + R_S; o start, square end, x sub-goals",
+                     fontsize=10)
+    return fig
+
+
+def _obstacle_names(sc: Scenario) -> list[str]:
+    # "$" would start matplotlib mathtext
+    return [(o.name or f"O{k + 1}").replace("$", r"\$") for k, o in enumerate(sc.obstacles)]
+
+
+def _fig_obstacle_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+    t = traj.t
+    n = traj.n
+    names = [str(s) for s in traj.names]
+    K = chk.obstacle_dist.shape[2]
+    fig = _new_figure((10, 7.5))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    lines = []
+    per_curve = max(150, max_points // max(1, K))
+    for i in range(n):
+        for k in range(K):
+            bad = chk.obstacle_bad[:, i, k]
+            _plot_curve(ax1, t, chk.obstacle_dist[:, i, k], bad, agent_color(i), names[i] if k == 0 else None, per_curve, lw=0.8)
+            if bad.any():
+                r = int(np.argmin(chk.obstacle_dist[:, i, k] - chk.obstacle_R[k]))
+                lines.append(f"{names[i]} in {_obstacle_names(sc)[k]} by {chk.obstacle_R[k] - chk.obstacle_dist[r, i, k]:.3g} m at t={t[r]:.3f} s")
+    for R in np.unique(chk.obstacle_R):
+        ax1.axhline(R, **LIMIT_STYLE)
+        ax2.axhline(R, **LIMIT_STYLE)
+    if K:
+        ax1.text(t[0], float(chk.obstacle_R.max()), "  R = R_O + R_S", va="bottom", fontsize=8)
+        # nearest obstacle per agent, zoomed on the limit
+        margin = chk.obstacle_dist - chk.obstacle_R[None, None, :]
+        near = np.argmin(margin, axis=2)
+        for i in range(n):
+            d = np.take_along_axis(chk.obstacle_dist[:, i, :], near[:, i : i + 1], axis=1)[:, 0]
+            bad = chk.obstacle_bad[:, i, :].any(axis=1)
+            _plot_curve(ax2, t, d, bad, agent_color(i), names[i], max_points)
+        top = float(chk.obstacle_R.max()) * 4 + 0.5
+        lowest = float(np.min(chk.obstacle_dist)) if chk.obstacle_dist.size else 0.0
+        ax2.set_ylim(min(0.0, lowest - 0.05), top)
+        ax2.text(t[0], float(chk.obstacle_R.max()), "  R = R_O + R_S", va="bottom", fontsize=8)
+    else:
+        ax1.text(0.5, 0.5, "no obstacles in this scenario", transform=ax1.transAxes, ha="center")
+    ax1.set_ylabel("centre distance (m)")
+    ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)", fontsize=10)
+    ax2.set_ylabel("nearest obstacle (m)")
+    ax2.set_xlabel("t (s)")
+    ax2.set_title("Nearest obstacle, zoomed on the limit", fontsize=10)
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+    _legend(ax1, fontsize=8, loc="upper right")
+    _draw_audit_marks([ax1, ax2], marks)
+    _banner(fig, lines)
+    return fig
+
+
+def _fig_pair_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+    t = traj.t
+    names = [str(s) for s in traj.names]
+    lim = sc.limits
+    fig = _new_figure((10, 6))
+    ax = fig.add_subplot(1, 1, 1)
+    lines = []
+    for q, (i, j) in enumerate(chk.pairs):
+        bad = chk.pair_close_bad[:, q] | chk.pair_range_bad[:, q]
+        color = AGENT_COLORS[q % len(AGENT_COLORS)]
+        style_lbl = f"D {names[i]}-{names[j]}" + ("" if chk.range_checked[q] else " (no R_C limit)")
+        _plot_curve(ax, t, chk.pair_dist[:, q], bad, color, style_lbl, max_points)
+        if chk.pair_close_bad[:, q].any():
+            r = int(np.argmin(chk.pair_dist[:, q]))
+            lines.append(f"{names[i]}-{names[j]} {chk.pair_dist[r, q]:.3g} m < 2 R_S at t={t[r]:.3f} s")
+        if chk.pair_range_bad[:, q].any():
+            r = int(np.argmax(chk.pair_dist[:, q]))
+            lines.append(f"{names[i]}-{names[j]} {chk.pair_dist[r, q]:.3g} m > R_C at t={t[r]:.3f} s")
+    ax.axhline(2 * lim.R_S, **LIMIT_STYLE)
+    ax.axhline(lim.R_C, **LIMIT_STYLE)
+    ax.text(t[0], 2 * lim.R_S, f"  2 R_S = {2 * lim.R_S:g} m", va="bottom", fontsize=8)
+    ax.text(t[0], lim.R_C, f"  R_C = {lim.R_C:g} m", va="bottom", fontsize=8)
+    hi = max(lim.R_C * 1.1, float(chk.pair_dist.max()) * 1.05 if chk.pair_dist.size else 0.0)
+    ax.set_ylim(0, hi)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("pair distance (m)")
+    ax.set_title("Distance between every pair of QUAVs (paper Fig. 11)", fontsize=10)
+    ax.grid(alpha=0.3)
+    _legend(ax, fontsize=8, loc="upper right", ncol=2)
+    _draw_audit_marks([ax], marks)
+    _banner(fig, lines)
+    return fig
+
+
+def _fig_positions(traj, sc, chk, max_points) -> Figure:
+    t, p = traj.t, traj.p
+    names = [str(s) for s in traj.names]
+    fig = _new_figure((10, 9))
+    axes = fig.subplots(3, 1, sharex=True)
+    bad_any = chk.agent_bad
+    for c, ax in enumerate(axes):
+        for i in range(traj.n):
+            _plot_curve(ax, t, p[:, i, c], bad_any[:, i], agent_color(i), names[i], max_points)
+        ax.axhline(sc.goal[c], color="gold", linestyle="--", linewidth=1.0)
+        ax.set_ylabel(f"{'xyz'[c]} (m)")
+        ax.grid(alpha=0.3)
+    _legend(axes[0], fontsize=8, loc="lower right")
+    axes[0].set_title("Positions (paper Fig. 12); dashed: goal; red: samples breaking a limit", fontsize=10)
+    axes[-1].set_xlabel("t (s)")
+    if bad_any.any():
+        _banner(fig, ["red samples break a limit (see the other figures)"])
+    return fig
+
+
+def assembly_time(formation_error: np.ndarray, t: np.ndarray, leader: int, threshold: float = ASSEMBLY_THRESHOLD) -> float | None:
+    """First t at which every follower's formation error is below ``threshold`` (m), or None."""
+    fe = np.delete(np.asarray(formation_error), leader, axis=1)
+    if fe.shape[1] == 0:
+        return float(t[0])
+    ok = np.flatnonzero(fe.max(axis=1) < threshold)
+    return float(t[ok[0]]) if len(ok) else None
+
+
+def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
+    t = traj.t
+    names = [str(s) for s in traj.names]
+    fig = _new_figure((10, 7.5))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    lead = int(traj.leader)
+    for i in range(traj.n):
+        if i == lead:
+            continue
+        e = chk.formation_error[:, i]
+        _plot_curve(ax1, t, e, None, agent_color(i), names[i], max_points)
+        _plot_curve(ax2, t, np.maximum(e, 1e-6), None, agent_color(i), names[i], max_points)
+    for ax in (ax1, ax2):
+        ax.axhline(ASSEMBLY_THRESHOLD, **LIMIT_STYLE)
+        ax.grid(alpha=0.3)
+    ax2.set_yscale("log")
+    # plain tick labels: mathtext labels ("10^-2") cost a parser run each
+    ax2.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax2.yaxis.set_minor_formatter(NullFormatter())
+    ax2.text(t[0], ASSEMBLY_THRESHOLD, f"  {ASSEMBLY_THRESHOLD:g} m (assembled)", va="bottom", fontsize=8)
+    ta = assembly_time(chk.formation_error, t, lead)
+    if ta is not None:
+        for ax in (ax1, ax2):
+            ax.axvline(ta, color="green", linestyle="-.", linewidth=1.0)
+        ax1.text(ta, ax1.get_ylim()[1], f" assembled t={ta:.2f} s", va="top", fontsize=8, color="green")
+    ax1.set_ylabel("e_i (m)")
+    ax2.set_ylabel("e_i (m, log)")
+    ax2.set_xlabel("t (s)")
+    ax1.set_title("Formation error e_i = ||p_i - p_leader - offset_i|| (paper Fig. 13)", fontsize=10)
+    _legend(ax1, fontsize=8, loc="upper right")
+    _draw_audit_marks([ax1, ax2], marks)
+    return fig
+
+
+def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+    t = traj.t
+    names = [str(s) for s in traj.names]
+    fig = _new_figure((12, 8))
+    axes = fig.subplots(2, 2, sharex=True).ravel()
+    lines = []
+    for c in range(3):
+        ax = axes[c]
+        vm = chk.v_max[c]
+        for i in range(traj.n):
+            bad = chk.v_bad[:, i, c]
+            _plot_curve(ax, t, chk.v[:, i, c], bad, agent_color(i), names[i], max_points)
+            if bad.any():
+                r = int(np.argmax(np.abs(chk.v[:, i, c])))
+                lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(chk.v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
+        ax.axhline(vm, **LIMIT_STYLE)
+        ax.axhline(-vm, **LIMIT_STYLE)
+        ax.set_ylabel(f"v{'xyz'[c]} (m/s)")
+        ax.set_title(f"({'abc'[c]}) v{'xyz'[c]}, limit ±{vm:g} m/s", fontsize=10)
+        _limit_view(ax, t, chk.v[:, :, c], -vm, vm)
+    ax = axes[3]
+    for i in range(traj.n):
+        bad = chk.speed_bad[:, i]
+        _plot_curve(ax, t, chk.speed[:, i], bad, agent_color(i), names[i], max_points)
+        if bad.any():
+            r = int(np.argmax(chk.speed[:, i]))
+            lines.append(f"{names[i]} speed {chk.speed[r, i]:.4g} > {chk.speed_max:.4g} m/s at t={t[r]:.3f} s")
+    ax.axhline(chk.speed_max, **LIMIT_STYLE)
+    _limit_view(ax, t, chk.speed, 0.0, chk.speed_max, floor=0.0)
+    ax.set_ylabel("||v|| (m/s)")
+    ax.set_title(f"(d) speed, limit ||v_max|| = {chk.speed_max:.4g} m/s", fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    for ax in axes[2:]:
+        ax.set_xlabel("t (s)")
+    _legend(axes[0], fontsize=8, loc="upper right")
+    _draw_audit_marks(list(axes), marks)
+    if lines:
+        _banner(fig, lines)
+    else:
+        fig.suptitle("Velocities (paper Fig. 15)", fontsize=10)
+    return fig
+
+
+def render_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
+                   max_points: int = MAX_POINTS) -> dict[str, bytes]:
+    """Render every figure to PNG bytes, keyed by file name (see :data:`FIGURE_FILES`).
+
+    ``violations`` (optional) is the audit report, or its ``to_json()`` dict: failed
+    constraints are marked at their first violation with a dotted red line. The red
+    samples do not depend on it.
+    """
+    chk = limit_checks(traj, scenario)
+    builders = {
+        "flight_3d.png": lambda: _fig_flight_3d(traj, scenario, chk, max_points),
+        "obstacle_distance.png": lambda: _fig_obstacle_distance(
+            traj, scenario, chk, max_points, _audit_marks(violations, ("obstacle", "clearance", "collision"))),
+        "pair_distance.png": lambda: _fig_pair_distance(
+            traj, scenario, chk, max_points, _audit_marks(violations, ("pair", "separation", "range", "communication"))),
+        "positions.png": lambda: _fig_positions(traj, scenario, chk, max_points),
+        "formation_error.png": lambda: _fig_formation_error(
+            traj, scenario, chk, max_points, _audit_marks(violations, ("formation",))),
+        "velocity.png": lambda: _fig_velocity(
+            traj, scenario, chk, max_points, _audit_marks(violations, ("velocity", "speed"))),
+    }
+    return {name: _png_bytes(build()) for name, build in builders.items()}
+
+
+def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, violations: Any = None,
+                  max_points: int = MAX_POINTS) -> list[Path]:
+    """Write the run's figures as PNG files into ``out_dir``; return their paths.
+
+    Files (in this order): ``flight_3d.png`` (Fig. 8: the flight in 3-D, four views,
+    obstacles as spheres of radius R_O + R_S, trails, start, end, sub-goals and goal),
+    ``obstacle_distance.png`` (Fig. 9), ``pair_distance.png`` (Fig. 11, with 2 R_S and
+    R_C), ``positions.png`` (Fig. 12), ``formation_error.png`` (Fig. 13, with the
+    0.05 m assembly threshold) and ``velocity.png`` (Fig. 15, with ±v_max and ||v_max||).
+
+    Every sample beyond a hard limit is drawn in red, computed here from ``traj`` and
+    ``scenario``. Curves are decimated to about ``max_points`` points, keeping each bin's
+    minimum and maximum. Each file is rendered in memory, then written atomically.
+
+    Args:
+        traj: the recorded run.
+        scenario: the scenario it flew (limits, obstacles, goal).
+        out_dir: folder to write into (created if missing).
+        violations: optional audit report (object or ``to_json()`` dict), for annotation.
+        max_points: plotted points per curve (before the extremes are added back).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, data in render_figures(traj, scenario, violations, max_points).items():
+        path = out_dir / name
+        atomic_write(path, lambda fh, data=data: fh.write(data))
+        paths.append(path)
+    return paths

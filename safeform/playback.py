@@ -1,0 +1,805 @@
+"""Meshcat playback of a run: a standalone offline page, and a live viewer on loopback.
+
+The scene (paths under ``/meshcat/safeform``):
+
+* ``obstacles/<name>/core``: the obstacle, a sphere of radius R_O; ``.../inflated``: the
+  translucent sphere of radius R_O + R_S that a QUAV centre must stay out of.
+* ``quavs/<name>``: a group moved by the animation, holding ``body`` (a small sphere) and
+  ``safety`` (a translucent sphere of radius R_S).
+* ``paths/<name>``: the whole path, faint; ``trails/<name>/cNNN``: the path flown so far,
+  in pieces that appear as the animation passes them (red where a limit was broken).
+* ``goal`` and ``subgoals/S<k>``: markers; ``ground``: a grid under the scene.
+* ``links/<i>-<j>``: a red segment between two QUAVs, shown only while that pair is too
+  close (< 2 R_S) or out of range (> R_C).
+
+Anything in violation is red at the frames where it happens: a QUAV's safety sphere when
+it is inside an obstacle's R_O + R_S, too close to or out of range of another QUAV, or over
+a velocity limit; an obstacle's inflated sphere while a QUAV is inside it; the pair links.
+A frame stands for every control step up to the next frame, so a violation lasting one
+step still shows. The scene is translated so that its centre sits at meshcat's origin
+(the point the camera orbits); sizes and distances are in metres, unscaled.
+
+**Offline page.** :func:`write_playback_html` needs no server and no network: the scene
+commands are recorded through ``meshcat.Visualizer(window=...)`` with a recording window
+(meshcat lowers and msgpack-encodes each command exactly as it would send it), then
+written into one HTML file together with meshcat's own viewer bundle
+(``meshcat/viewer/dist/main.min.js``, three.js included) inline. The page decodes the
+base64 commands and hands them to ``viewer.handle_command_bytearray`` in order, objects
+first and the animation last. The page holds no ``http(s)`` resource; the only URLs in
+the bundle are the XHTML namespace string and the websocket code the page never calls.
+
+**Live viewer.** :func:`serve_playback` runs meshcat's ``ZMQWebSocketBridge`` in a
+background thread with its web server bound to 127.0.0.1 only (meshcat's own server
+listens on every interface, so the application's ``listen`` is overridden) and its
+command socket on a private ``ipc://`` path (no TCP port), pushes the same scene through
+a ``meshcat.Visualizer`` and returns a :class:`PlaybackServer`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import math
+import shutil
+import tempfile
+import threading
+import webbrowser
+from dataclasses import dataclass, field
+from html import escape
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .exceptions import RunDirError
+from .figures import agent_color, limit_checks
+from .scenario import Scenario, load_scenario
+from .trajectory import Trajectory, atomic_write_text
+
+#: Longest animation, in frames, unless told otherwise (~30 s at 30 fps).
+MAX_FRAMES = 900
+#: The flown trail of each QUAV appears in this many pieces.
+TRAIL_CHUNKS = 60
+#: Root of the scene in meshcat's tree.
+ROOT = "safeform"
+
+_INTERPOLATE_DISCRETE = 2300  # THREE.InterpolateDiscrete
+_RED = 0xE00000
+_LOOPBACK = "127.0.0.1"
+
+
+def _import_meshcat():
+    """Import meshcat, silencing the DeprecationWarning its server module raises on import
+    (it imports ``zmq.eventloop.ioloop``, deprecated since pyzmq 17)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*zmq.eventloop.*")
+        import meshcat
+        import meshcat.servers.zmqserver  # noqa: F401
+    return meshcat
+
+
+def _hex(color: str) -> int:
+    return int(color.lstrip("#"), 16)
+
+
+# ---- recording meshcat commands without a server -----------------------------------------
+
+
+class _RecordingWindow:
+    """Stands in for ``meshcat.visualizer.ViewerWindow``: keeps each command instead of
+    sending it. ``packed`` holds the msgpack bytes meshcat would put on the wire."""
+
+    def __init__(self) -> None:
+        self.commands: list[dict] = []
+        self.packed: list[bytes] = []
+
+    def send(self, command) -> None:
+        import umsgpack
+
+        data = command.lower()
+        self.commands.append(data)
+        self.packed.append(umsgpack.packb(data))
+
+
+class _ZmqWindow:
+    """A ``ViewerWindow`` that talks to a bridge over ``zmq_url`` (no server start, no
+    printing); used for the live viewer."""
+
+    def __init__(self, zmq_url: str, timeout_ms: int = 10000) -> None:
+        import zmq
+
+        self.zmq_url = zmq_url
+        self.web_url: str | None = None  # set by start_viewer
+        self.context = zmq.Context()
+        self.socket = self.context.socket(zmq.REQ)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.setsockopt(zmq.RCVTIMEO, timeout_ms)
+        self.socket.setsockopt(zmq.SNDTIMEO, timeout_ms)
+        self.socket.connect(zmq_url)
+
+    def send(self, command) -> None:
+        import umsgpack
+
+        data = command.lower()
+        self.socket.send_multipart([data["type"].encode("utf-8"), data["path"].encode("utf-8"), umsgpack.packb(data)])
+        self.socket.recv()
+
+    def close(self) -> None:
+        self.socket.close(linger=0)
+        self.context.term()
+
+
+# ---- the scene ----------------------------------------------------------------------------
+
+
+@dataclass
+class SceneInfo:
+    """What :func:`build_scene` put in the scene.
+
+    Attributes:
+        objects: meshcat paths of every object set (e.g. ``/meshcat/safeform/quavs/L/body``).
+        frames: number of animation frames; fps: their rate (frames per simulated second).
+        frame_times: (frames,) simulated time of each frame, s.
+        center: (3,) world point placed at meshcat's origin, m.
+        violations: human-readable list of the violations coloured red.
+    """
+
+    objects: list[str] = field(default_factory=list)
+    frames: int = 0
+    fps: float = 0.0
+    frame_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    violations: list[str] = field(default_factory=list)
+
+
+def _frame_rows(t: np.ndarray, fps: float, max_frames: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rows shown at each frame, the frame times and the clip rate (frames per second)."""
+    T = len(t)
+    duration = float(t[-1] - t[0]) if T > 1 else 0.0
+    if T < 2 or duration <= 0:
+        return np.zeros(1, dtype=int), t[:1].astype(float), float(fps)
+    F = int(min(max(2, max_frames), math.floor(duration * fps) + 1, T))
+    F = max(F, 2)
+    times = np.linspace(t[0], t[-1], F)
+    rows = np.clip(np.searchsorted(t, times, side="left"), 0, T - 1)
+    rows = np.maximum.accumulate(rows)
+    return rows, times, (F - 1) / duration
+
+
+def _window_any(mask: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """For each frame, True if ``mask`` (T, ...) is True on any row from this frame's row
+    up to (not including) the next frame's row."""
+    if mask.size == 0:
+        return np.zeros((len(rows),) + mask.shape[1:], dtype=bool)
+    return np.maximum.reduceat(mask.astype(np.uint8), rows, axis=0).astype(bool)
+
+
+def _switch_keys(flags: np.ndarray) -> list[int]:
+    """Frames at which a boolean series changes (always including frame 0)."""
+    f = np.asarray(flags, dtype=bool)
+    return [0] + [int(k) for k in np.flatnonzero(f[1:] != f[:-1]) + 1]
+
+
+def _rotation_x_to(d: np.ndarray) -> list[float]:
+    """Quaternion (x, y, z, w) turning the x axis onto unit vector ``d``."""
+    x = np.array([1.0, 0.0, 0.0])
+    c = float(np.clip(x @ d, -1.0, 1.0))
+    axis = np.cross(x, d)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return [0.0, 0.0, 0.0, 1.0] if c > 0 else [0.0, 0.0, 1.0, 0.0]
+    axis /= s
+    half = math.atan2(s, c) / 2
+    return [*(axis * math.sin(half)).tolist(), math.cos(half)]
+
+
+def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
+                camera: bool = True) -> SceneInfo:
+    """Draw the run into meshcat visualizer ``vis`` and set its animation.
+
+    ``vis`` is a ``meshcat.Visualizer`` (live, or over a recording window). The animation
+    has at most ``max_frames`` frames, played in real time (``fps`` frames per simulated
+    second unless that would exceed ``max_frames``). See the module docstring for the
+    scene's layout and colours.
+    """
+    _import_meshcat()
+    import meshcat.geometry as g
+    from meshcat.animation import Animation, AnimationClip, AnimationTrack
+
+    class _Track(AnimationTrack):
+        __slots__ = ["interpolation"]
+
+        def __init__(self, name, jstype, frames, values, interpolation=None):
+            super().__init__(name, jstype, list(frames), list(values))
+            self.interpolation = interpolation
+
+        def lower(self):
+            out = super().lower()
+            if self.interpolation is not None:
+                out["interpolation"] = self.interpolation
+            return out
+
+    sc = scenario
+    info = SceneInfo()
+    p = np.asarray(traj.p, dtype=float)
+    t = np.asarray(traj.t, dtype=float)
+    T, n = p.shape[:2]
+    names = [str(s) for s in traj.names]
+    lim = sc.limits
+    chk = limit_checks(traj, sc)
+    rows, ftimes, clip_fps = _frame_rows(t, fps, max_frames)
+    F = len(rows)
+    info.frames, info.fps, info.frame_times = F, clip_fps, ftimes
+
+    obst_names = [o.name or f"O{k + 1}" for k, o in enumerate(sc.obstacles)]  # for people
+    obst_keys = _path_keys(obst_names)  # for meshcat paths
+    C = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 3)
+    RO = np.array([o.radius for o in sc.obstacles], dtype=float)
+    sg = np.asarray(traj.subgoals, dtype=float).reshape(-1, 3)
+    goal = np.asarray(sc.goal, dtype=float)
+    pts = [p.reshape(-1, 3), goal[None]] + ([C - RO[:, None] - lim.R_S, C + RO[:, None] + lim.R_S] if len(C) else [])
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    center = (lo + hi) / 2
+    info.center = center
+    diag = float(np.linalg.norm(hi - lo)) or 1.0
+
+    root = vis[ROOT]
+
+    def put(path: str, obj, material=None):
+        node = root[path]
+        node.set_object(obj, material) if material is not None else node.set_object(obj)
+        info.objects.append(node.path.lower())
+        return node
+
+    root.set_transform(_translation(-center))
+
+    # ground grid under the scene
+    z0 = lo[2]
+    step = _nice_step(max(hi[0] - lo[0], hi[1] - lo[1]) / 10)
+    xs = np.arange(math.floor(lo[0] / step) * step, hi[0] + step, step)
+    ys = np.arange(math.floor(lo[1] / step) * step, hi[1] + step, step)
+    seg = []
+    for x in xs:
+        seg += [[x, ys[0], z0], [x, ys[-1], z0]]
+    for y in ys:
+        seg += [[xs[0], y, z0], [xs[-1], y, z0]]
+    put("ground", g.LineSegments(g.PointsGeometry(np.array(seg, dtype=np.float32).T),
+                                  g.LineBasicMaterial(color=0x9AA0A6, opacity=0.6, transparent=True)))
+
+    # obstacles
+    obst_bad = _window_any(chk.obstacle_bad.any(axis=1), rows) if len(C) else np.zeros((F, 0), bool)
+    for k in range(len(C)):
+        nm, key = obst_names[k], obst_keys[k]
+        core = put(f"obstacles/{key}/core", g.Sphere(float(RO[k])), g.MeshLambertMaterial(color=0x5F6368))
+        core.set_transform(_translation(C[k]))
+        inf = put(f"obstacles/{key}/inflated", g.Sphere(float(RO[k] + lim.R_S)),
+                  g.MeshLambertMaterial(color=0xB0B4B8, opacity=_SAFETY_OPACITY, transparent=True, depthWrite=False))
+        inf.set_transform(_translation(C[k]))
+        if obst_bad[:, k].any():
+            info.violations.append(f"a QUAV inside {nm} (R_O + R_S) at t = {_times(ftimes, obst_bad[:, k])}")
+
+    # goal and sub-goals
+    mark = max(0.1, 0.6 * lim.R_S)
+    put("goal", g.Sphere(mark), g.MeshLambertMaterial(color=0xFFC400)).set_transform(_translation(goal))
+    for k, s in enumerate(sg):
+        put(f"subgoals/S{k + 1}", g.Box([0.7 * mark] * 3), g.MeshLambertMaterial(color=0x202124)).set_transform(_translation(s))
+
+    # QUAVs and their trails
+    agent_bad = _window_any(chk.agent_bad, rows)
+    body_r = max(0.03, 0.35 * lim.R_S)
+    fp = p[rows]  # (F, n, 3) positions shown at each frame
+    edges = np.unique(np.linspace(0, F - 1, min(TRAIL_CHUNKS, max(F - 1, 1)) + 1).round().astype(int))
+    chunks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])] or [(0, 0)]
+    for i in range(n):
+        nm = names[i]
+        col = _hex(agent_color(i))
+        put(f"quavs/{nm}/body", g.Sphere(body_r), g.MeshLambertMaterial(color=col))
+        put(f"quavs/{nm}/safety", g.Sphere(float(lim.R_S)),
+            g.MeshLambertMaterial(color=col, opacity=_SAFETY_OPACITY, transparent=True, depthWrite=False))
+        root[f"quavs/{nm}"].set_transform(_translation(fp[0, i]))
+        # the whole path, faint; then the flown part, in chunks that appear as they are flown
+        # (three.js cannot animate a geometry's draw range through a clip), red where a limit broke
+        put(f"paths/{nm}", g.Line(g.PointsGeometry(fp[:, i, :].astype(np.float32).T),
+                                  g.LineBasicMaterial(color=col, opacity=0.25, transparent=True)))
+        vcol = np.where(agent_bad[:, i, None], np.array(_RED_RGB), np.array(_rgb(agent_color(i)))).astype(np.float32)
+        for c, (a, b) in enumerate(chunks):
+            put(f"trails/{nm}/c{c:03d}", g.Line(g.PointsGeometry(fp[a : b + 1, i, :].astype(np.float32).T, color=vcol[a : b + 1].T),
+                                                g.LineBasicMaterial(vertexColors=True, linewidth=2)))
+            root[f"trails/{nm}/c{c:03d}"].set_property("visible", False)
+        if agent_bad[:, i].any():
+            info.violations.append(f"{nm} breaks a limit at t = {_times(ftimes, agent_bad[:, i])}")
+
+    # pair links, only for pairs that ever break the separation or range limit
+    pair_bad = _window_any(chk.pair_bad, rows) if len(chk.pairs) else np.zeros((F, 0), bool)
+    link_pairs = [q for q in range(len(chk.pairs)) if pair_bad[:, q].any()]
+    for q in link_pairs:
+        i, j = chk.pairs[q]
+        put(f"links/{names[i]}-{names[j]}", g.Line(g.PointsGeometry(np.array([[0, 0, 0], [1, 0, 0]], dtype=np.float32).T),
+                                                   g.LineBasicMaterial(color=_RED, linewidth=3)))
+        what = []
+        if chk.pair_close_bad[:, q].any():
+            what.append("closer than 2 R_S")
+        if chk.pair_range_bad[:, q].any():
+            what.append("beyond R_C")
+        info.violations.append(f"pair {names[i]}-{names[j]} {' and '.join(what)} at t = {_times(ftimes, pair_bad[:, q])}")
+
+    # the animation
+    anim = Animation(default_framerate=clip_fps)
+    frames = list(range(F))
+
+    def clip(path: str) -> AnimationClip:
+        c = AnimationClip(fps=clip_fps)
+        anim.clips[root[path].path] = c
+        return c
+
+    for i in range(n):
+        nm = names[i]
+        col = _rgb(agent_color(i))
+        clip(f"quavs/{nm}").tracks["position"] = _Track("position", "vector3", frames, fp[:, i, :].tolist())
+        for c, (a, b) in enumerate(chunks):
+            clip(f"trails/{nm}/c{c:03d}").tracks["visible"] = _Track(
+                "visible", "boolean", [0, b] if b > 0 else [0], [False, True] if b > 0 else [True], _INTERPOLATE_DISCRETE)
+        if agent_bad[:, i].any():
+            keys = _switch_keys(agent_bad[:, i])
+            c = clip(f"quavs/{nm}/safety/<object>")
+            c.tracks["color"] = _Track(
+                "material.color", "color", keys, [_RED_RGB if agent_bad[k, i] else col for k in keys], _INTERPOLATE_DISCRETE)
+            c.tracks["opacity"] = _Track(
+                "material.opacity", "number", keys, [_BAD_OPACITY if agent_bad[k, i] else _SAFETY_OPACITY for k in keys],
+                _INTERPOLATE_DISCRETE)
+    for k in range(len(C)):
+        if obst_bad[:, k].any():
+            keys = _switch_keys(obst_bad[:, k])
+            c = clip(f"obstacles/{obst_keys[k]}/inflated/<object>")
+            c.tracks["color"] = _Track(
+                "material.color", "color", keys, [_RED_RGB if obst_bad[f, k] else _rgb("#B0B4B8") for f in keys],
+                _INTERPOLATE_DISCRETE)
+            c.tracks["opacity"] = _Track(
+                "material.opacity", "number", keys, [_BAD_OPACITY if obst_bad[f, k] else _SAFETY_OPACITY for f in keys],
+                _INTERPOLATE_DISCRETE)
+    for q in link_pairs:
+        i, j = chk.pairs[q]
+        d = fp[:, j, :] - fp[:, i, :]
+        L = np.linalg.norm(d, axis=1)
+        u = d / np.where(L > 1e-12, L, 1.0)[:, None]
+        c = clip(f"links/{names[i]}-{names[j]}")
+        c.tracks["position"] = _Track("position", "vector3", frames, fp[:, i, :].tolist())
+        c.tracks["quaternion"] = _Track("quaternion", "quaternion", frames, [_rotation_x_to(x) for x in u])
+        c.tracks["scale"] = _Track("scale", "vector3", frames, [[float(max(x, 1e-6)), 1.0, 1.0] for x in L])
+        keys = _switch_keys(pair_bad[:, q])
+        c.tracks["visible"] = _Track("visible", "boolean", keys, [bool(pair_bad[f, q]) for f in keys], _INTERPOLATE_DISCRETE)
+        root[f"links/{names[i]}-{names[j]}"].set_property("visible", False)
+
+    # the view: meshcat's grid and axes sit at its origin, mid-scene here; hide them
+    vis["/Grid"].set_property("visible", False)
+    vis["/Axes"].set_property("visible", False)
+    if camera:
+        cam = g.PerspectiveCamera(fov=50, aspect=1, near=0.05, far=max(200.0, 20.0 * diag))
+        vis["/Cameras/default/rotated"].set_object(cam)
+        w = np.array([1.0, -1.0, 0.7])
+        w = w / np.linalg.norm(w) * 0.8 * diag
+        # the camera's parent frame is y-up: world (X, Y, Z) is (X, Z, -Y) there
+        vis["/Cameras/default/rotated/<object>"].set_property("position", [float(w[0]), float(w[2]), float(-w[1])])
+    vis.set_animation(anim, play=True, repetitions=1)
+    return info
+
+
+_RED_RGB = [0.878, 0.0, 0.0]
+_SAFETY_OPACITY = 0.3  # the translucent R_S and R_O + R_S spheres
+_BAD_OPACITY = 0.8  # ... while in violation
+
+
+def _path_keys(names: list[str]) -> list[str]:
+    """Names made safe as meshcat path components (no '/'), unique."""
+    import re
+
+    out: list[str] = []
+    for k, nm in enumerate(names):
+        key = re.sub(r"[^A-Za-z0-9_.-]", "_", nm) or f"O{k + 1}"
+        if key in out:
+            key = f"{key}_{k + 1}"
+        out.append(key)
+    return out
+
+
+def _rgb(color: str) -> list[float]:
+    h = _hex(color)
+    return [((h >> 16) & 255) / 255.0, ((h >> 8) & 255) / 255.0, (h & 255) / 255.0]
+
+
+def _translation(x) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, 3] = np.asarray(x, dtype=float)
+    return M
+
+
+def _nice_step(x: float) -> float:
+    if x <= 0:
+        return 1.0
+    e = 10 ** math.floor(math.log10(x))
+    for m in (1, 2, 5, 10):
+        if x <= m * e:
+            return float(m * e)
+    return float(10 * e)
+
+
+def _times(ftimes: np.ndarray, flags: np.ndarray, most: int = 3) -> str:
+    """Intervals of frame times where ``flags`` holds, e.g. ``3.97-4.03 s``."""
+    keys = _switch_keys(flags)
+    spans = []
+    for a, b in zip(keys, keys[1:] + [len(flags)]):
+        if flags[a]:
+            spans.append((ftimes[a], ftimes[b - 1]))
+    text = ", ".join(f"{x:.2f} s" if abs(y - x) < 1e-9 else f"{x:.2f}-{y:.2f} s" for x, y in spans[:most])
+    return text + (f" (+{len(spans) - most} more)" if len(spans) > most else "")
+
+
+# ---- the standalone page ------------------------------------------------------------------
+
+
+def _viewer_js() -> str:
+    meshcat = _import_meshcat()
+    path = Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js"
+    js = path.read_text(encoding="utf-8")
+    return js.replace("</script", "<\\/script")
+
+
+def _json_for_script(obj: Any) -> str:
+    return json.dumps(obj).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+
+
+def playback_commands(traj: Trajectory, scenario: Scenario, fps: float = 30,
+                      max_frames: int = MAX_FRAMES) -> tuple[list[bytes], list[dict], SceneInfo]:
+    """Record the scene's meshcat commands without a server.
+
+    Returns ``(packed, commands, info)``: the msgpack bytes of each command in the order the
+    viewer must apply them, the same commands as dicts, and the :class:`SceneInfo`.
+    """
+    meshcat = _import_meshcat()
+    window = _RecordingWindow()
+    vis = meshcat.Visualizer(window=window)
+    info = build_scene(vis, traj, scenario, fps=fps, max_frames=max_frames)
+    return window.packed, window.commands, info
+
+
+_PAGE = """<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>{title}</title>
+<style>
+body {{ margin: 0; background: #202124; }}
+#meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
+#safeform-info {{ position: absolute; left: 8px; top: 8px; max-width: 36em; padding: 6px 10px; border-radius: 4px;
+  background: rgba(255, 255, 255, 0.85); font: 12px/1.35 -apple-system, "Segoe UI", Helvetica, Arial, sans-serif;
+  color: #202124; }}
+#safeform-info h1 {{ font-size: 14px; margin: 0 0 4px 0; }}
+#safeform-info .sw {{ display: inline-block; width: 10px; height: 10px; border-radius: 5px; margin: 0 3px 0 8px; }}
+#safeform-info .bad {{ color: #c00000; font-weight: bold; }}
+#safeform-info ul {{ margin: 2px 0 0 0; padding-left: 18px; }}
+</style>
+</head>
+<body>
+<div id="meshcat-pane"></div>
+<div id="safeform-info">
+<h1>{title}</h1>
+<div>{legend}</div>
+<div>{facts}</div>
+{violations}
+<div id="safeform-status" data-loaded="0">loading the scene&hellip;</div>
+</div>
+<script type="application/json" id="safeform-scene">{scene_json}</script>
+<script type="application/json" id="safeform-commands">{commands_json}</script>
+<script>
+{viewer_js}
+</script>
+<script>
+(function () {{
+  var status = document.getElementById("safeform-status");
+  function bytes(b64) {{
+    var s = atob(b64), a = new Uint8Array(s.length);
+    for (var i = 0; i < s.length; i++) a[i] = s.charCodeAt(i);
+    return a;
+  }}
+  try {{
+    var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+    window.viewer = viewer;
+    var cmds = JSON.parse(document.getElementById("safeform-commands").textContent);
+    for (var i = 0; i < cmds.length; i++) viewer.handle_command_bytearray(bytes(cmds[i]));
+    status.setAttribute("data-loaded", String(cmds.length));
+    status.textContent = cmds.length + " scene commands loaded; open Controls (top right) > Animations to play, pause or scrub.";
+    // "#info=0" in the address hides this panel (for clean screenshots)
+    if (/[#&]info=0/.test(window.location.hash)) document.getElementById("safeform-info").style.display = "none";
+    // "#t=4.2" in the address shows the run paused at t = 4.2 s (simulated time)
+    var m = /[#&]t=(-?[0-9.]+)/.exec(window.location.hash);
+    if (m && viewer.animator) {{
+      var t0 = {t0};
+      viewer.animator.pause();
+      viewer.animator.seek(parseFloat(m[1]) - t0);
+      viewer.animator.display_progress(parseFloat(m[1]) - t0);
+      status.textContent += " Paused at t = " + m[1] + " s.";
+    }}
+  }} catch (e) {{
+    status.setAttribute("data-error", String(e));
+    status.textContent = "error loading the scene: " + e;
+    throw e;
+  }}
+}})();
+</script>
+</body>
+</html>
+"""
+
+
+def render_playback_html(traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
+                         title: str | None = None) -> str:
+    """The standalone playback page as a string (see :func:`write_playback_html`)."""
+    packed, commands, info = playback_commands(traj, scenario, fps=fps, max_frames=max_frames)
+    names = [str(s) for s in traj.names]
+    title = title or f"safeform playback: {scenario.name}"
+    legend = "".join(
+        f'<span class="sw" style="background:{agent_color(i)}"></span>{escape(nm)}' for i, nm in enumerate(names)
+    ) + '<span class="sw" style="background:#e00000"></span>violation'
+    duration = float(traj.t[-1] - traj.t[0]) if traj.T > 1 else 0.0
+    facts = escape(
+        f"{traj.T} steps of {traj.dt:g} s ({duration:.2f} s) shown as {info.frames} frames; "
+        f"translucent spheres: R_S = {scenario.limits.R_S:g} m around each QUAV, R_O + R_S around each obstacle; "
+        f"scene centre ({', '.join(f'{c:.2f}' for c in info.center)}) m is at the viewer origin."
+    )
+    if info.violations:
+        viol = '<div class="bad">Violations (red):</div><ul>' + "".join(
+            f'<li class="bad">{escape(v)}</li>' for v in info.violations) + "</ul>"
+    else:
+        viol = "<div>No sample breaks a hard limit.</div>"
+    scene = {
+        "scenario": scenario.name,
+        "agents": names,
+        "obstacles": [o.name or f"O{k + 1}" for k, o in enumerate(scenario.obstacles)],
+        "objects": info.objects,
+        "frames": info.frames,
+        "fps": info.fps,
+        "center": [float(c) for c in info.center],
+        "violations": info.violations,
+        "commands": [c["type"] + " " + c.get("path", "") for c in commands],
+    }
+    return _PAGE.format(
+        title=escape(title),
+        legend=legend,
+        facts=facts,
+        violations=viol,
+        scene_json=_json_for_script(scene),
+        commands_json=_json_for_script([base64.b64encode(b).decode("ascii") for b in packed]),
+        viewer_js=_viewer_js(),
+        t0=repr(float(traj.t[0])),
+    )
+
+
+def write_playback_html(traj: Trajectory, scenario: Scenario, path: str | Path, fps: float = 30,
+                        max_frames: int = MAX_FRAMES) -> Path:
+    """Write a standalone meshcat playback page of the run; return its path.
+
+    The file opens offline in a browser: meshcat's viewer bundle and the scene commands
+    (obstacles, QUAVs with their R_S spheres, growing trails, sub-goals, goal, and the
+    animation with violations in red) are embedded; no server is started and no URL is
+    fetched. The animation has at most ``max_frames`` frames and runs in real time
+    (``fps`` frames per simulated second, fewer if the cap requires). Opening the page
+    with ``#t=4.2`` appended shows the run paused at t = 4.2 s (``#t=4.2&info=0`` also
+    hides the text panel).
+    """
+    path = Path(path)
+    atomic_write_text(path, render_playback_html(traj, scenario, fps=fps, max_frames=max_frames))
+    return path
+
+
+# ---- the live viewer ----------------------------------------------------------------------
+
+
+class PlaybackServer:
+    """A running meshcat viewer of a run, on 127.0.0.1.
+
+    Attributes:
+        url: the page to open (``http://127.0.0.1:<port>/static/``).
+        zmq_url: the bridge's command socket (``ipc://...``); more commands can be sent
+            through :attr:`visualizer`.
+        visualizer: a ``meshcat.Visualizer`` connected to the bridge.
+        info: the :class:`SceneInfo` of the loaded scene.
+    """
+
+    def __init__(self, bridge, ioloop, thread: threading.Thread, window: _ZmqWindow, tmpdir: str, url: str) -> None:
+        meshcat = _import_meshcat()
+        self._bridge = bridge
+        self._ioloop = ioloop
+        self._thread = thread
+        self._window = window
+        self._tmpdir = tmpdir
+        self.url = url
+        self.zmq_url = window.zmq_url
+        self.visualizer = meshcat.Visualizer(window=window)
+        self.info: SceneInfo | None = None
+        self._closed = False
+
+    @property
+    def port(self) -> int:
+        """The web server's TCP port (on 127.0.0.1)."""
+        return int(self._bridge.fileserver_port)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the viewer: close browser connections, the web server and the sockets."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._window.close()
+        except Exception:  # noqa: BLE001 - best effort on shutdown
+            pass
+        bridge = self._bridge
+
+        def shutdown():
+            for ws in list(bridge.websocket_pool):
+                try:
+                    ws.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            for server in getattr(bridge.app, "safeform_servers", []):
+                server.stop()
+            try:
+                bridge.zmq_stream.close(linger=0)
+            except Exception:  # noqa: BLE001
+                pass
+            self._ioloop.stop()
+
+        self._ioloop.add_callback(shutdown)
+        self._thread.join(timeout)
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def __enter__(self) -> "PlaybackServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<PlaybackServer {self.url}{' (closed)' if self._closed else ''}>"
+
+
+def _make_bridge_class():
+    _import_meshcat()
+    import tornado.httpserver
+    import tornado.netutil
+    import tornado.web
+    from meshcat.servers.tree import walk
+    from meshcat.servers.zmqserver import (VIEWER_HTML, VIEWER_ROOT, StaticFileHandlerNoCache, WebSocketHandler,
+                                           ZMQWebSocketBridge)
+
+    class LoopbackApplication(tornado.web.Application):
+        """``listen`` binds 127.0.0.1 only, whatever address is asked for."""
+
+        def listen(self, port, address=None, **kwargs):  # noqa: ARG002 - address is ignored on purpose
+            sockets = tornado.netutil.bind_sockets(int(port), address=_LOOPBACK)
+            server = tornado.httpserver.HTTPServer(self, **{k: v for k, v in kwargs.items() if k == "ssl_options"})
+            server.add_sockets(sockets)
+            self.safeform_servers = getattr(self, "safeform_servers", []) + [server]
+            self.bound_port = sockets[0].getsockname()[1]
+            return server
+
+    class LoopbackBridge(ZMQWebSocketBridge):
+        """meshcat's bridge, listening on loopback, replaying animations after objects."""
+
+        def make_app(self):
+            return LoopbackApplication([
+                (r"/static/(.*)", StaticFileHandlerNoCache, {"path": VIEWER_ROOT, "default_filename": VIEWER_HTML}),
+                (r"/", WebSocketHandler, {"bridge": self}),
+            ])
+
+        def send_scene(self, websocket):
+            # meshcat walks the tree root first, so an animation (kept at the root) would
+            # arrive before the objects it animates; send the animations last instead
+            animations = []
+            for node in walk(self.tree):
+                if node.object is not None:
+                    websocket.write_message(node.object, binary=True)
+                for prop in node.properties:
+                    websocket.write_message(prop, binary=True)
+                if node.transform is not None:
+                    websocket.write_message(node.transform, binary=True)
+                if node.animation is not None:
+                    animations.append(node.animation)
+            for a in animations:
+                websocket.write_message(a, binary=True)
+
+    return LoopbackBridge
+
+
+def start_viewer(host: str = _LOOPBACK, port: int | None = None) -> PlaybackServer:
+    """Start an empty meshcat viewer on 127.0.0.1 in a background thread.
+
+    ``port`` None lets the system pick a free port. Any ``host`` other than 127.0.0.1
+    (or ``localhost``) is refused.
+
+    Raises:
+        ValueError: ``host`` is not loopback.
+        OSError: the port is taken.
+    """
+    if host not in (_LOOPBACK, "localhost"):
+        raise ValueError(f"the playback viewer binds to 127.0.0.1 only (got host {host!r})")
+    Bridge = _make_bridge_class()
+    tmpdir = tempfile.mkdtemp(prefix="safeform-meshcat-")
+    zmq_url = f"ipc://{tmpdir}/zmq"
+    ready = threading.Event()
+    box: dict[str, Any] = {}
+
+    def run():
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        try:
+            bridge = Bridge(zmq_url=zmq_url, host=_LOOPBACK, port=0 if port is None else int(port))
+            bridge.fileserver_port = bridge.app.bound_port
+            bridge.web_url = f"http://{_LOOPBACK}:{bridge.fileserver_port}/static/"
+            box["bridge"], box["ioloop"] = bridge, bridge.ioloop
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            box["error"] = exc
+            ready.set()
+            loop.close()
+            return
+        ready.set()
+        try:
+            bridge.ioloop.start()
+        finally:
+            try:
+                loop.run_until_complete(loop.shutdown_asyncgens())
+                bridge.ioloop.close(all_fds=False)
+            except Exception:  # noqa: BLE001 - best effort on shutdown
+                pass
+            if not loop.is_closed():
+                loop.close()
+
+    thread = threading.Thread(target=run, name="safeform-meshcat", daemon=True)
+    thread.start()
+    if not ready.wait(15):
+        shutil.rmtree(tmpdir, ignore_errors=True)
+        raise RuntimeError("the meshcat viewer did not start within 15 s")
+    if "error" in box:
+        thread.join(5)
+        shutil.rmtree(tmpdir, ignore_errors=True)
+        raise box["error"]
+    window = _ZmqWindow(zmq_url)
+    bridge = box["bridge"]
+    window.web_url = bridge.web_url
+    return PlaybackServer(bridge, box["ioloop"], thread, window, tmpdir, bridge.web_url)
+
+
+def serve_playback(run_dir: str | Path, host: str = _LOOPBACK, port: int | None = None, open_browser: bool = False,
+                   fps: float = 30, max_frames: int = MAX_FRAMES) -> PlaybackServer:
+    """Replay a run folder in a live meshcat viewer on 127.0.0.1; return the server.
+
+    Reads ``run_dir/trajectory.npz`` and ``run_dir/scenario.yaml``, starts the viewer
+    (see :func:`start_viewer`), loads the scene and the animation, and optionally opens
+    the page in a browser. The caller waits (e.g. for Ctrl-C) and then calls
+    ``server.close()``; the server is also a context manager.
+
+    Raises:
+        RunDirError: the run folder lacks its trajectory or scenario.
+        ScenarioError: the scenario file is invalid.
+        ValueError: ``host`` is not loopback.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir}: no such run folder (run 'safeform plan' first)")
+    traj = Trajectory.load(run_dir / "trajectory.npz")
+    sc_path = run_dir / "scenario.yaml"
+    if not sc_path.is_file():
+        raise RunDirError(f"{sc_path}: no such file (a run folder holds the scenario it flew)")
+    scenario = load_scenario(sc_path)
+    server = start_viewer(host=host, port=port)
+    try:
+        server.info = build_scene(server.visualizer, traj, scenario, fps=fps, max_frames=max_frames)
+    except BaseException:
+        server.close()
+        raise
+    if open_browser:
+        webbrowser.open(server.url, new=2)
+    return server

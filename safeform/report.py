@@ -1,0 +1,354 @@
+"""The run report: one self-contained ``report.html``.
+
+The page holds the run summary, the audit's per-constraint table and the filter's own
+record, then the figures, embedded as base64 PNG ``data:`` URIs. Styling is inline CSS;
+there are no scripts and no external URLs, so the file opens offline and can be mailed
+or archived on its own. Every piece of text is escaped with :func:`html.escape`.
+
+The audit comes from ``safeform.audit`` (an ``AuditReport``); this module reads it loosely,
+from the object or from its ``to_json()`` form, so it renders whatever fields are present.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import json
+import math
+from dataclasses import asdict, is_dataclass
+from html import escape
+from pathlib import Path
+from typing import Any, Iterable
+
+from .trajectory import atomic_write_text
+
+#: Constraint columns shown first, in this order (any other field follows).
+CONSTRAINT_COLUMNS = [
+    ("name", "constraint"),
+    ("hard", "hard"),
+    ("limit", "limit"),
+    ("worst_margin", "worst margin"),
+    ("worst_time", "when (s)"),
+    ("worst_agents", "agents"),
+    ("worst_obstacle", "obstacle"),
+    ("violating_samples", "violating samples"),
+    ("first_violation_time", "first violation (s)"),
+    ("ok", "verdict"),
+]
+
+#: Captions of the figures ``safeform.figures`` writes (by file name).
+FIGURE_CAPTIONS = {
+    "flight_3d.png": "Flight in 3-D: obstacles drawn with radius R_O + R_S, trails, sub-goals and goal (paper Fig. 8)",
+    "obstacle_distance.png": "Distance of each QUAV centre to each obstacle centre, with R = R_O + R_S (paper Fig. 9)",
+    "pair_distance.png": "Distance between every pair of QUAVs, with 2 R_S and R_C (paper Fig. 11)",
+    "positions.png": "Positions x, y, z of every QUAV (paper Fig. 12)",
+    "formation_error.png": "Formation error of every follower, with the 0.05 m assembly threshold (paper Fig. 13)",
+    "velocity.png": "Velocity components and speed, with their limits (paper Fig. 15)",
+}
+
+_CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
+       max-width: 1200px; padding: 0 1em; color: #222; background: #fff; }
+h1 { font-size: 1.6em; margin-bottom: 0.2em; }
+h2 { font-size: 1.25em; border-bottom: 1px solid #ccc; padding-bottom: 0.2em; margin-top: 1.6em; }
+.meta { color: #666; font-size: 0.9em; }
+.verdict { display: inline-block; padding: 0.3em 0.8em; border-radius: 4px; font-weight: bold; color: #fff; }
+.verdict.pass { background: #2e7d32; } .verdict.fail { background: #c62828; } .verdict.unknown { background: #757575; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; vertical-align: top; }
+th { background: #f0f0f0; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+tr.fail td { background: #ffebee; }
+tr.warn td { background: #fff8e1; }
+td.ok { color: #2e7d32; font-weight: bold; } td.bad { color: #c62828; font-weight: bold; }
+td.soft { color: #e65100; font-weight: bold; }
+td table { margin: 0; font-size: 0.95em; }
+details { margin: 0.4em 0; } summary { cursor: pointer; font-weight: bold; }
+figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { color: #444; font-size: 0.9em; margin-top: 0.3em; }
+pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto; font-size: 0.85em; }
+"""
+
+
+def audit_as_dict(audit: Any) -> dict:
+    """The audit as a plain dict, from an ``AuditReport``, its ``to_json()`` (dict or JSON
+    text), a dataclass, or a dict. ``None`` gives ``{}``."""
+    if audit is None:
+        return {}
+    if isinstance(audit, dict):
+        return audit
+    if isinstance(audit, (str, bytes)):
+        out = json.loads(audit)
+        return out if isinstance(out, dict) else {"value": out}
+    to_json = getattr(audit, "to_json", None)
+    if callable(to_json):
+        return audit_as_dict(to_json())
+    if is_dataclass(audit) and not isinstance(audit, type):
+        return asdict(audit)
+    out: dict[str, Any] = {}
+    for key in ("passed", "constraints", "filter_record"):
+        if hasattr(audit, key):
+            val = getattr(audit, key)
+            if key == "constraints":
+                val = [_constraint_as_dict(c) for c in val]
+            out[key] = val
+    return out
+
+
+def _constraint_as_dict(c: Any) -> dict:
+    if isinstance(c, dict):
+        return c
+    to_json = getattr(c, "to_json", None)
+    if callable(to_json):
+        out = to_json()
+        if isinstance(out, dict):
+            return out
+    out = asdict(c) if is_dataclass(c) and not isinstance(c, type) else {}
+    for k, _ in CONSTRAINT_COLUMNS + [("unit", "")]:  # properties (ok, unit) are not dataclass fields
+        if k not in out and hasattr(c, k):
+            out[k] = getattr(c, k)
+    return out
+
+
+def format_value(v: Any) -> str:
+    """A value as short display text (not yet escaped): floats to 4 significant digits,
+    None as an em dash, lists joined by commas (long ones cut), booleans as yes/no."""
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        v = v.tolist()  # numpy scalars and arrays
+    if v is None:
+        return "\u2014"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "NaN"
+        if math.isinf(v):
+            return "\u221e" if v > 0 else "-\u221e"
+        return f"{v:.4g}"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, (list, tuple)):
+        if not v:
+            return "\u2014"
+        if all(_is_num(x) for x in v) and len(v) <= 4:
+            return "(" + ", ".join(format_value(x) for x in v) + ")"
+        text = ", ".join(format_value(x) for x in v[:MAX_LIST])
+        return text + (f", \u2026 ({len(v)} in all)" if len(v) > MAX_LIST else "")
+    if isinstance(v, dict):
+        return json.dumps(v, default=str, sort_keys=True)
+    return str(v)
+
+
+#: Longest list shown in full.
+MAX_LIST = 20
+
+
+def _is_num(v: Any) -> bool:
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        v = v.tolist()
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_scalar(v: Any) -> bool:
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        v = v.tolist()
+    return not isinstance(v, (dict, list, tuple)) or (isinstance(v, (list, tuple)) and all(_is_scalar(x) and not isinstance(x, (list, tuple)) for x in v))
+
+
+def _cell(v: Any, depth: int = 0) -> str:
+    """A table cell (``<td>...</td>``) holding ``v``, nested tables for dicts."""
+    cls = ' class="num"' if _is_num(v) else ""
+    return f"<td{cls}>{_value_html(v, depth)}</td>"
+
+
+def _value_html(v: Any, depth: int = 0) -> str:
+    """``v`` as escaped HTML: text for scalars and short lists, a table for a dict (a
+    matrix for a dict of dicts or a list of dicts), JSON text past three levels."""
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        v = v.tolist()
+    if _is_scalar(v):
+        return escape(format_value(v))
+    if depth >= 3:
+        return escape(json.dumps(v, default=str, sort_keys=True))
+    if isinstance(v, dict):
+        if not v:
+            return "\u2014"
+        if all(isinstance(x, dict) for x in v.values()):
+            return _matrix_table(list(v.items()), depth)
+        return _kv_table(v.items(), depth)
+    if all(isinstance(x, dict) for x in v):
+        return _matrix_table([(str(i), x) for i, x in enumerate(v)], depth)
+    return escape(", ".join(format_value(x) if _is_scalar(x) else json.dumps(x, default=str) for x in v[:MAX_LIST]))
+
+
+def _kv_table(items: Iterable[tuple[Any, Any]], depth: int = 0) -> str:
+    rows = [f"<tr><th>{escape(str(k))}</th>{_cell(v, depth + 1)}</tr>" for k, v in items]
+    if not rows:
+        return '<p class="meta">(none)</p>'
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _matrix_table(rows: list[tuple[str, dict]], depth: int = 0) -> str:
+    cols: list[str] = []
+    for _, r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    head = "<tr><th></th>" + "".join(f"<th>{escape(str(c).replace('_', ' '))}</th>" for c in cols) + "</tr>"
+    body = "".join(
+        f"<tr><th>{escape(str(name))}</th>" + "".join(_cell(r.get(c), depth + 1) for c in cols) + "</tr>" for name, r in rows
+    )
+    return f"<table>{head}{body}</table>"
+
+
+def _verdict_cell(ok: Any, hard: Any) -> str:
+    if ok is None:
+        return "<td>\u2014</td>"
+    if ok:
+        return '<td class="ok">PASS</td>'
+    return '<td class="bad">FAIL</td>' if hard or hard is None else '<td class="soft">WARN</td>'
+
+
+def _with_unit(v: Any, unit: str) -> str:
+    text = format_value(v)
+    if unit and (_is_num(v) or (isinstance(v, (list, tuple)) and v)):
+        return f"{text} {unit}"
+    return text
+
+
+def _constraints_table(constraints: list) -> str:
+    cons = [_constraint_as_dict(c) for c in constraints]
+    if not cons:
+        return '<p class="meta">The audit lists no constraints.</p>'
+    known = {k for k, _ in CONSTRAINT_COLUMNS} | {"unit"}
+    cols = [(k, h) for k, h in CONSTRAINT_COLUMNS if any(k in c for c in cons)]
+    if any(isinstance(c.get("between_samples"), dict) for c in cons):
+        cols.insert(len(cols) - 2 if len(cols) >= 2 else len(cols), ("between_samples", "steps violating between samples"))
+        known.add("between_samples")
+    # further scalar fields get a column; structured ones go to the details below
+    structured = {k for c in cons for k, v in c.items() if not _is_scalar(v)}
+    for c in cons:
+        for k in c:
+            if k not in known | structured and k != "detail" and k not in [x for x, _ in cols]:
+                cols.append((k, k.replace("_", " ")))
+    head = "".join(f"<th>{escape(h)}</th>" for _, h in cols)
+    body = []
+    for c in cons:
+        ok, hard, unit = c.get("ok"), c.get("hard", True), str(c.get("unit") or "")
+        row_cls = "" if ok or ok is None else (' class="fail"' if hard else ' class="warn"')
+        cells = []
+        for k, _ in cols:
+            v = c.get(k)
+            if k == "ok":
+                cells.append(_verdict_cell(ok, hard))
+            elif k in ("limit", "worst_margin"):
+                cls = ' class="num"' if _is_num(v) else ""
+                cells.append(f"<td{cls}>{escape(_with_unit(v, unit))}</td>")
+            elif k == "between_samples":
+                steps = v.get("steps_violating") if isinstance(v, dict) else None
+                cells.append(_cell(steps))
+            else:
+                cells.append(_cell(v))
+        body.append(f"<tr{row_cls}>" + "".join(cells) + "</tr>")
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+def _constraint_details(constraints: list) -> str:
+    """One collapsible section per constraint with its definition and structured fields
+    (open for the failed ones). ``<details>`` needs no script."""
+    out = []
+    for c in (_constraint_as_dict(x) for x in constraints):
+        extra = [(k, v) for k, v in c.items() if not _is_scalar(v) and k not in ("worst_agents", "limit")]
+        detail = c.get("detail")
+        if not extra and not detail:
+            continue
+        ok, hard = c.get("ok"), c.get("hard", True)
+        verdict = "\u2014" if ok is None else "PASS" if ok else "FAIL" if hard else "WARN"
+        parts = [f"<details{' open' if ok is False else ''}><summary>{escape(str(c.get('name', '?')))}: {verdict}</summary>"]
+        if detail:
+            parts.append(f'<p class="meta">{escape(str(detail))}</p>')
+        if extra:
+            parts.append(_kv_table(extra))
+        parts.append("</details>")
+        out.append("".join(parts))
+    return "\n".join(out)
+
+
+def _figure_html(path: Path, run_dir: Path) -> str:
+    p = Path(path)
+    if not p.is_absolute() and not p.exists():
+        p = run_dir / p
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        return f'<p class="meta">Figure {escape(p.name)} could not be read ({escape(exc.__class__.__name__)}).</p>'
+    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return f'<p class="meta">Figure {escape(p.name)} is not a PNG file; not embedded.</p>'
+    uri = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+    caption = FIGURE_CAPTIONS.get(p.name, p.stem.replace("_", " "))
+    return (f'<figure id="fig-{escape(p.stem)}"><img src="{uri}" alt="{escape(caption)}">'
+            f"<figcaption>{escape(p.name)}: {escape(caption)}</figcaption></figure>")
+
+
+def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: str | Path = ".",
+                       title: str | None = None) -> str:
+    """The report page as a string (see :func:`write_report_html`)."""
+    run_dir = Path(run_dir)
+    a = audit_as_dict(audit)
+    passed = a.get("passed")
+    constraints = a.get("constraints") or []
+    constraints = list(constraints) if isinstance(constraints, (list, tuple)) else []
+    verdict = ("pass", "AUDIT PASSED") if passed is True else ("fail", "AUDIT FAILED") if passed is False else ("unknown", "NO AUDIT VERDICT")
+    title = title or f"safeform run report: {run_dir.name or run_dir.resolve().name}"
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{escape(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{escape(title)}</h1>",
+        f'<p class="meta">Run folder: {escape(str(run_dir))} \u00b7 written '
+        f"{escape(_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M:%S %Z'))}</p>",
+        f'<p><span class="verdict {verdict[0]}">{escape(verdict[1])}</span></p>',
+        "<h2>Summary</h2>",
+        _kv_table((summary or {}).items()),
+        "<h2>Audit: constraints</h2>",
+        '<p class="meta">Margin is the distance to the limit (negative = violated); '
+        "a hard constraint with a violating sample fails the run.</p>",
+        _constraints_table(constraints),
+        _constraint_details(constraints),
+        "<h2>Filter record</h2>",
+        '<p class="meta">What the safety filter reported about itself (the audit above judges the trajectory alone).</p>',
+        _kv_table((a.get("filter_record") or {}).items()) if isinstance(a.get("filter_record"), dict)
+        else f"<p>{_value_html(a.get('filter_record'))}</p>",
+    ]
+    other = {k: v for k, v in a.items() if k not in ("passed", "constraints", "filter_record")}
+    if other:
+        parts += ["<h2>Audit: other fields</h2>", _kv_table(other.items())]
+    parts.append("<h2>Figures</h2>")
+    if figures:
+        parts += [_figure_html(Path(f), run_dir) for f in figures]
+    else:
+        parts.append('<p class="meta">No figures.</p>')
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def write_report_html(run_dir: str | Path, summary: dict, audit: Any, figures: list[Path]) -> Path:
+    """Write ``run_dir/report.html`` atomically and return its path.
+
+    Args:
+        run_dir: the run folder (created if missing); relative figure paths resolve in it.
+        summary: label -> value pairs shown first (assembly time, arrival time, bounds, ...);
+            values may be numbers, strings, lists, None.
+        audit: the ``AuditReport`` or its ``to_json()`` dict: ``passed``, ``constraints``
+            (each with name, hard, limit, worst_margin, worst_time, worst_agents,
+            worst_obstacle, violating_samples, first_violation_time, ok) and
+            ``filter_record``; missing fields are shown as a dash, extra ones are listed.
+        figures: PNG files to embed, in order (as base64 ``data:`` URIs).
+
+    The page is self-contained: inline CSS, no scripts, no external URL.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "report.html"
+    atomic_write_text(path, render_report_html(summary, audit, figures, run_dir))
+    return path

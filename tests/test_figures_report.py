@@ -1,0 +1,215 @@
+"""Figures (safeform.figures) and the HTML report (safeform.report)."""
+
+from __future__ import annotations
+
+import base64
+import io
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from safeform.figures import FIGURE_FILES, decimate_indices, limit_checks, write_figures
+from safeform.report import audit_as_dict, write_report_html
+from safeform.scenario import load_scenario
+from safeform.trajectory import Trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml")
+
+
+def make_traj(sc, T: int = 300, dt: float = 0.01, violate: bool = False) -> Trajectory:
+    """A short clean run: the leader climbs from its start towards (4, 4, 1), the followers
+    settle into their slots. ``violate`` puts F1 0.2 m from F2 for three samples (a pair
+    separation violation and a velocity spike)."""
+    n, L = sc.n, sc.leader
+    t = np.arange(T) * dt
+    s = (t / t[-1])[:, None]
+    lead = sc.p0[L] + s * (np.array([4.0, 4.0, 1.0]) - sc.p0[L])
+    w = np.exp(-t / 0.5)[:, None]
+    p = np.stack([w * sc.p0[i] + (1 - w) * (lead + sc.offsets[i]) for i in range(n)], axis=1)
+    if violate:
+        k = T // 2
+        p[k : k + 3, 0] = p[k : k + 3, 1] + np.array([0.2, 0.0, 0.0])
+    v = np.zeros_like(p)
+    v[:-1] = np.diff(p, axis=0) / dt
+    z = np.zeros(T)
+    return Trajectory(
+        t=t, p=p, v=v, v_nom=v.copy(), names=np.array(sc.names), leader=L, offsets=sc.offsets.copy(), dt=dt,
+        filter="qp", filter_status=np.zeros(T, np.int8), slack=z, active_rows=np.zeros(T, np.int32),
+        intervention=z, solver_iterations=np.zeros(T, np.int32), solve_time=z,
+        target=np.repeat(np.array([[4.0, 4.0, 1.0]]), T, 0), subgoal_t=np.array([0.0]),
+        subgoals=np.array([[4.0, 4.0, 1.0]]),
+    )
+
+
+def red_pixels(png: Path) -> int:
+    """Pixels of the figures' violation red (and its anti-aliased shades), below the top
+    8 % of the image (where the red banner naming the violation sits): the plotted samples."""
+    a = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    a = a[int(0.08 * a.shape[0]) :]
+    r, g, b = a[..., 0], a[..., 1], a[..., 2]
+    return int(np.sum((r > 170) & (g < 70) & (b < 70)))
+
+
+@pytest.fixture(scope="module")
+def figures_clean(scenario, tmp_path_factory):
+    out = tmp_path_factory.mktemp("clean")
+    return write_figures(make_traj(scenario), scenario, out)
+
+
+@pytest.fixture(scope="module")
+def figures_bad(scenario, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bad")
+    return write_figures(make_traj(scenario, violate=True), scenario, out)
+
+
+def test_clean_trajectory_has_no_violation(scenario):
+    chk = limit_checks(make_traj(scenario), scenario)
+    assert not chk.agent_bad.any()
+    chk = limit_checks(make_traj(scenario, violate=True), scenario)
+    assert chk.pair_close_bad.any() and chk.v_bad.any()
+
+
+def test_figures_written(figures_clean):
+    assert [p.name for p in figures_clean] == list(FIGURE_FILES)
+    for p in figures_clean:
+        data = p.read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n"), p
+        assert len(data) > 10_000, p
+        w, h = Image.open(io.BytesIO(data)).size
+        assert 600 <= w <= 3000 and 400 <= h <= 3000, (p, w, h)
+    # no temporary files left behind by the atomic writes
+    assert sorted(x.name for x in figures_clean[0].parent.iterdir()) == sorted(FIGURE_FILES)
+
+
+@pytest.mark.parametrize("name", ["pair_distance.png", "velocity.png"])
+def test_violation_drawn_red(figures_clean, figures_bad, name):
+    clean = next(p for p in figures_clean if p.name == name)
+    bad = next(p for p in figures_bad if p.name == name)
+    assert red_pixels(clean) < 20
+    assert red_pixels(bad) > 200
+
+
+def test_decimation_keeps_a_one_sample_spike():
+    y = np.zeros((12000, 2))
+    y[7777, 1] = 5.0
+    y[123, 0] = -3.0
+    idx = decimate_indices(y, 2000)
+    assert len(idx) <= 2100
+    assert 7777 in idx and 123 in idx and idx[0] == 0 and idx[-1] == 11999
+    assert np.all(np.diff(idx) > 0)
+    assert len(decimate_indices(np.zeros(50), 2000)) == 50
+
+
+def test_figures_fast_on_a_long_run(scenario, tmp_path):
+    traj = make_traj(scenario, T=12000, dt=0.001, violate=True)
+    c0, w0 = time.process_time(), time.perf_counter()
+    write_figures(traj, scenario, tmp_path)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    # the target is < 3 s; the bounds leave room for a loaded machine
+    assert cpu < 5.0, cpu
+    assert wall < 15.0, wall
+
+
+# ---- the report -----------------------------------------------------------------------------
+
+AUDIT = {
+    "passed": False,
+    "constraints": [
+        {"name": "pair_separation", "hard": True, "limit": 0.5, "worst_margin": -0.3, "worst_time": 1.5,
+         "worst_agents": ["F1", "F2"], "worst_obstacle": None, "violating_samples": 3,
+         "first_violation_time": 1.5, "ok": False},
+        {"name": "velocity <x> & co", "hard": True, "limit": [3.0, 3.0, 3.0], "worst_margin": 0.25,
+         "worst_time": 0.2, "worst_agents": ["L"], "worst_obstacle": None, "violating_samples": 0,
+         "first_violation_time": None, "ok": True},
+        {"name": "formation_error", "hard": False, "limit": 0.05, "worst_margin": -1.2, "worst_time": 0.0,
+         "worst_agents": ["F1"], "worst_obstacle": None, "violating_samples": 40, "first_violation_time": 0.0,
+         "ok": False, "note": "<script>alert('x')</script>"},
+    ],
+    "filter_record": {"slack_steps": 0, "fallback_steps": 0, "max_intervention": 0.125, "solve_time_p99": 2.1e-4},
+}
+
+
+def _report(tmp_path, figures, audit=AUDIT, summary=None):
+    summary = summary or {"assembly time (s)": 1.62, "arrival time (s)": None, "scenario": "eleven_spheres <&>"}
+    return write_report_html(tmp_path, summary, audit, figures)
+
+
+def test_report_self_contained(tmp_path, figures_bad):
+    path = _report(tmp_path, figures_bad)
+    assert path == tmp_path / "report.html"
+    html = path.read_text(encoding="utf-8")
+    # every resource is inline: no URL in src/href other than data URIs, no scripts
+    refs = re.findall(r"""(?:src|href)\s*=\s*["']?([^"'\s>]+)""", html, flags=re.I)
+    assert refs and all(r.startswith("data:") for r in refs), [r[:40] for r in refs if not r.startswith("data:")]
+    assert "http://" not in html and "https://" not in html
+    assert "<script" not in html.lower() and "<link" not in html.lower()
+    # each figure embedded as a PNG data URI, decoding to the file's bytes
+    uris = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
+    assert len(uris) == len(figures_bad)
+    assert sorted(base64.b64decode(u) for u in uris) == sorted(p.read_bytes() for p in figures_bad)
+
+
+def test_report_escapes_and_shows_the_audit(tmp_path, figures_clean):
+    html = _report(tmp_path, figures_clean[:1]).read_text(encoding="utf-8")
+    assert "<script>alert" not in html
+    assert "&lt;script&gt;alert(&#x27;x&#x27;)&lt;/script&gt;" in html
+    assert "velocity &lt;x&gt; &amp; co" in html
+    assert "eleven_spheres &lt;&amp;&gt;" in html
+    assert "AUDIT FAILED" in html and ">FAIL<" in html and ">PASS<" in html and ">WARN<" in html
+    for text in ("pair_separation", "F1, F2", "-0.3", "first violation", "slack_steps", "0.125", "1.62"):
+        assert text in html, text
+
+
+def test_report_accepts_the_report_object(tmp_path, figures_clean):
+    @dataclass
+    class CR:
+        name: str
+        hard: bool
+        limit: float
+        worst_margin: float
+        worst_time: float
+        worst_agents: list
+        worst_obstacle: str | None
+        violating_samples: int
+        first_violation_time: float | None
+        ok: bool
+
+    class Report:
+        constraints = [CR("obstacle_clearance", True, 0.5, 0.02, 3.1, ["L"], "O3", 0, None, True)]
+        filter_record = {"slack_steps": 0}
+        passed = True
+
+    html = _report(tmp_path, [], audit=Report()).read_text(encoding="utf-8")
+    assert "AUDIT PASSED" in html and "obstacle_clearance" in html and "O3" in html
+
+    class WithJson(Report):
+        def to_json(self):
+            return {"passed": True, "constraints": [], "filter_record": {"fallback_steps": 2}}
+
+    assert audit_as_dict(WithJson())["filter_record"] == {"fallback_steps": 2}
+    assert audit_as_dict('{"passed": false}') == {"passed": False}
+    html = _report(tmp_path, [], audit=WithJson()).read_text(encoding="utf-8")
+    assert "fallback_steps" in html
+
+
+def test_figures_take_the_audit_for_annotation(scenario):
+    from safeform.figures import _audit_marks, _fig_pair_distance, _png_bytes
+
+    # failed constraints are marked at their first violation; passed ones are not
+    assert _audit_marks(AUDIT, ("pair", "separation")) == [("pair_separation", 1.5)]
+    assert _audit_marks(AUDIT, ("velocity",)) == []
+    assert _audit_marks(None, ("pair",)) == [] and _audit_marks({"constraints": "junk"}, ("pair",)) == []
+    traj = make_traj(scenario, violate=True)
+    png = _png_bytes(_fig_pair_distance(traj, scenario, limit_checks(traj, scenario), 2000,
+                                        _audit_marks(AUDIT, ("pair",))))
+    assert png.startswith(b"\x89PNG")
