@@ -35,6 +35,10 @@ class PaperPlanner:
 
     name = "paper"
 
+    def __init__(self) -> None:
+        self._target = np.zeros(3)
+        self.subgoals: list[tuple[float, np.ndarray]] = []
+
     def reset(self, scenario: Scenario, rng: np.random.Generator) -> None:
         """Read the scenario's parameters and compute the first sub-goal."""
         sc = scenario
@@ -70,8 +74,8 @@ class PaperPlanner:
 
     @property
     def target(self) -> np.ndarray:
-        """The leader's current target, (3,), m."""
-        return self._target
+        """The leader's current target, (3,), m (a copy)."""
+        return self._target.copy()
 
     def _replan(self, t: float, start: np.ndarray) -> None:
         if self.spheres:

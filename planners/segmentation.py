@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import fcl
 import numpy as np
 
-from safeform.geometry import fcl_distance, fcl_segment
+from safeform.geometry import fcl_intersects, fcl_segment
 
 
 @dataclass(frozen=True)
@@ -35,12 +35,23 @@ class Sphere:
 
 
 def merge_overlapping(centers: np.ndarray, radii: np.ndarray) -> list[Sphere]:
-    """Group spheres whose surfaces touch or overlap; one enclosing sphere per group.
+    """Merge spheres whose surfaces touch or overlap until no two of the results do.
 
-    The enclosing sphere is centred on the mean of the centres with the radius that
-    contains every member (not the minimal one, but always enclosing).
+    Each merged group is replaced by a sphere centred on the mean of the members' centres
+    with the radius that contains every member (enclosing, not minimal). Because an
+    enclosing sphere can reach a sphere that touched no member, merging repeats until
+    the set is stable.
     """
-    K = len(radii)
+    spheres = [Sphere(np.asarray(c, float).copy(), float(r)) for c, r in zip(centers, radii)]
+    while True:
+        merged = _merge_once(spheres)
+        if len(merged) == len(spheres):
+            return merged
+        spheres = merged
+
+
+def _merge_once(spheres: list[Sphere]) -> list[Sphere]:
+    K = len(spheres)
     parent = list(range(K))
 
     def find(a: int) -> int:
@@ -51,7 +62,7 @@ def merge_overlapping(centers: np.ndarray, radii: np.ndarray) -> list[Sphere]:
 
     for a in range(K):
         for b in range(a + 1, K):
-            if np.linalg.norm(centers[a] - centers[b]) <= radii[a] + radii[b] + 1e-9:
+            if np.linalg.norm(spheres[a].center - spheres[b].center) <= spheres[a].radius + spheres[b].radius + 1e-9:
                 parent[find(a)] = find(b)
     groups: dict[int, list[int]] = {}
     for a in range(K):
@@ -59,11 +70,10 @@ def merge_overlapping(centers: np.ndarray, radii: np.ndarray) -> list[Sphere]:
     out = []
     for members in groups.values():
         if len(members) == 1:
-            m = members[0]
-            out.append(Sphere(centers[m].copy(), float(radii[m])))
+            out.append(spheres[members[0]])
             continue
-        c = centers[members].mean(axis=0)
-        r = max(float(np.linalg.norm(centers[m] - c) + radii[m]) for m in members)
+        c = np.mean([spheres[m].center for m in members], axis=0)
+        r = max(float(np.linalg.norm(spheres[m].center - c) + spheres[m].radius) for m in members)
         out.append(Sphere(c, r))
     return out
 
@@ -85,8 +95,7 @@ def segment_meets(S: np.ndarray, G: np.ndarray, sphere: Sphere) -> bool:
     """Does the segment S-G meet the sphere? Asked of python-fcl."""
     seg = fcl_segment(S, G)
     ball = fcl.CollisionObject(fcl.Sphere(float(sphere.radius)), fcl.Transform(np.asarray(sphere.center, float)))
-    dist, _, _ = fcl_distance(seg, ball)
-    return dist <= 1e-9
+    return fcl_intersects(seg, ball)
 
 
 def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[np.ndarray, int | None]:

@@ -154,8 +154,27 @@ def fcl_segment(a: np.ndarray, b: np.ndarray, radius: float = POINT_RADIUS) -> f
 
 
 def fcl_distance(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> tuple[float, np.ndarray, np.ndarray]:
-    """Distance between two FCL objects and the nearest points on each (negative if they overlap)."""
-    req = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+    """Distance between two FCL objects and the nearest points on each.
+
+    Overlapping objects give the negative penetration depth from ``fcl.collide`` (and
+    the contact position for both points). FCL's signed-distance mode is not used: it
+    hangs on concentric spheres and its depths are approximate.
+    """
+    req = fcl.DistanceRequest(enable_nearest_points=True)
     res = fcl.DistanceResult()
-    d = fcl.distance(o1, o2, req, res)
-    return float(d), np.asarray(res.nearest_points[0]), np.asarray(res.nearest_points[1])
+    d = float(fcl.distance(o1, o2, req, res))
+    if d > 0:
+        return d, np.asarray(res.nearest_points[0]), np.asarray(res.nearest_points[1])
+    creq = fcl.CollisionRequest(enable_contact=True, num_max_contacts=1)
+    cres = fcl.CollisionResult()
+    fcl.collide(o1, o2, creq, cres)
+    if not cres.contacts:
+        return 0.0, np.asarray(res.nearest_points[0]), np.asarray(res.nearest_points[1])
+    c = cres.contacts[0]
+    pos = np.asarray(c.pos, dtype=float)
+    return -float(c.penetration_depth), pos, pos
+
+
+def fcl_intersects(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> bool:
+    """Do two FCL objects touch or overlap?"""
+    return fcl.collide(o1, o2, fcl.CollisionRequest(), fcl.CollisionResult()) > 0

@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .exceptions import ScenarioError
 
@@ -137,15 +137,18 @@ class FilterParams(_Strict):
     (rate limit on the change of the command, as (20) can also be read).
     kappa: discrete CBF rate, h_{k+1} >= (1 - kappa) h_k. slack_weight: L1 weight rho.
     max_obstacle_rows: obstacle rows per agent (nearest first).
+    braking_fraction: share of a_max the braking rows plan with (the rest resolves
+    conflicts between rows).
     """
 
     kind: Literal["qp", "clamp", "none"] = "qp"
     clamp_reading: Literal["physical", "literal"] = "physical"
     kappa: Annotated[float, Field(gt=0, le=1)] = 0.1
-    slack_weight: Positive = 1.0e3
+    slack_weight: Positive = 100.0
     max_obstacle_rows: Annotated[int, Field(ge=1, le=64)] = 6
-    eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-5
+    eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-4
     max_iter: Annotated[int, Field(ge=10)] = 4000
+    braking_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
 
 
 class Scenario(_Strict):
@@ -161,16 +164,6 @@ class Scenario(_Strict):
     planner: PlannerParams
     simulation: SimulationParams
     filter: FilterParams = FilterParams()
-
-    @field_validator("agents")
-    @classmethod
-    def _unique_names(cls, agents: list[Agent]) -> list[Agent]:
-        seen: set[str] = set()
-        for a in agents:
-            if a.name in seen:
-                raise ValueError(f"agent name {a.name!r} is used twice; names must be unique")
-            seen.add(a.name)
-        return agents
 
     # ---- derived quantities (arrays the algorithms take) ---------------------------
 
@@ -287,29 +280,52 @@ def _loc_to_field(loc: tuple[Any, ...]) -> str:
     return out or "<top level>"
 
 
+_PRIORITY = {"extra_forbidden": 0, "union_tag_invalid": 1, "union_tag_not_found": 1}
+
+
+def _first_error(exc: ValidationError, path: str | None) -> ScenarioError:
+    """The most telling of pydantic's errors, as one ScenarioError.
+
+    An unknown key comes first: a misspelt required key also shows as "missing", and
+    the spelling is what the user must fix.
+    """
+    errors = sorted(exc.errors(), key=lambda e: _PRIORITY.get(e["type"], 2))
+    err = errors[0]
+    loc = tuple(err["loc"])
+    kind = err["type"]
+    msg = err["msg"]
+    if kind == "extra_forbidden":
+        msg = "unknown key (check its spelling against scenarios/eleven_spheres.yaml)"
+    elif kind == "missing" and loc and isinstance(loc[-1], int):
+        loc, msg = loc[:-1], "must have exactly 3 components [x, y, z]"
+    elif kind in ("too_long", "too_short") and "tuple" in msg.lower():
+        msg = "must have exactly 3 components [x, y, z]"
+    elif kind == "missing":
+        msg = "required field is missing"
+    elif kind == "union_tag_invalid":
+        tag = err.get("input", {}).get("type") if isinstance(err.get("input"), dict) else None
+        msg = f"unsupported obstacle type {tag!r}; supported: sphere"
+    elif kind == "union_tag_not_found":
+        msg = "an obstacle needs a 'type' (supported: sphere)"
+    elif "input" in err and kind != "model_type":
+        msg = f"{msg.removeprefix('Value error, ')} (got {err['input']!r})"
+    return ScenarioError(_loc_to_field(loc), msg, path)
+
+
 def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
     """Validate a mapping (as read from YAML) into a :class:`Scenario`.
 
     Raises:
         ScenarioError: naming the first offending field.
     """
+    if data is None:
+        raise ScenarioError("", "the file is empty; a scenario is a YAML mapping (see scenarios/eleven_spheres.yaml)", path)
     if not isinstance(data, dict):
-        raise ScenarioError("", "a scenario must be a YAML mapping of sections (name, agents, ...)", path)
+        raise ScenarioError("", f"a scenario must be a YAML mapping of sections (name, agents, ...), not a {type(data).__name__}", path)
     try:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = _loc_to_field(err["loc"])
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key (check its spelling against scenarios/eleven_spheres.yaml)"
-        elif err["type"] == "missing":
-            msg = "required field is missing"
-        elif err["type"] == "union_tag_invalid":
-            msg = f"unsupported obstacle type {err.get('input', {}).get('type')!r}; supported: sphere"
-        elif "input" in err and err["type"] not in ("model_type",):
-            msg = f"{msg} (got {err['input']!r})"
-        raise ScenarioError(field, msg, path) from None
+        raise _first_error(exc, path) from None
     try:
         check_semantics(sc)
     except ScenarioError as exc:
@@ -359,6 +375,11 @@ def check_semantics(sc: Scenario) -> None:
     Raises:
         ScenarioError: naming the field at fault and what to change.
     """
+    seen_names: dict[str, int] = {}
+    for i, a in enumerate(sc.agents):
+        if a.name in seen_names:
+            raise ScenarioError(f"agents[{i}].name", f"{a.name!r} is already the name of agents[{seen_names[a.name]}]; names must be unique")
+        seen_names[a.name] = i
     leaders = [i for i, a in enumerate(sc.agents) if a.role == "leader"]
     if len(leaders) != 1:
         raise ScenarioError("agents", f"exactly one agent must have role 'leader' (found {len(leaders)})")
@@ -422,6 +443,11 @@ def check_semantics(sc: Scenario) -> None:
     if gclear.shape[1] and gclear.min() <= 0:
         raise ScenarioError("goal", f"the goal lies inside obstacles[{int(gclear.argmin())}] inflated by R_S")
 
+    slots = _sphere_clearance(np.asarray(sc.goal, float) + sc.offsets, sc)
+    for i in range(sc.n):
+        if slots.shape[1] and slots[i].min() <= 0:
+            raise ScenarioError(f"agents[{i}].offset", f"{names[i]}'s slot at the goal (goal + offset) lies inside obstacles[{int(slots[i].argmin())}] inflated by R_S")
+
     P, O, M = sc.p0, sc.offsets, sc.range_pair_mask
     for i in range(sc.n):
         for j in range(i + 1, sc.n):
@@ -431,7 +457,7 @@ def check_semantics(sc: Scenario) -> None:
             if M[i, j] and d_off >= lim.R_C:
                 raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart: the formation does not fit inside R_C = {lim.R_C}")
             d0 = float(np.linalg.norm(P[i] - P[j]))
-            if d0 <= 2 * lim.R_S:
-                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, not more than 2 R_S = {2 * lim.R_S}")
-            if M[i, j] and d0 >= lim.R_C:
+            if d0 < 2 * lim.R_S:
+                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
+            if M[i, j] and d0 > lim.R_C:
                 raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, beyond R_C = {lim.R_C}")

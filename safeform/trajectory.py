@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -91,7 +92,7 @@ class Trajectory:
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as exc:
             raise RunDirError(f"{path}: not a readable trajectory file ({exc})") from None
         missing = [f.name for f in fields(cls) if f.name not in data]
         if missing:
