@@ -15,10 +15,11 @@ Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and
   and ||e|| <= delta = 2 sqrt(3) v_max dt, 2 d.e <= kappa (R_C^2 - ||d||^2) - delta^2.
 * braking awareness for all three: the closing (or, for range, opening) speed stays within
   what braking at a_min = min_c a_max,c can still stop before the surface,
-  c <= braking_speed(h) ~ sqrt(2 a_min h). For range rows the deceleration is reduced
-  by the centripetal opening u_t^2 / dist of a pair that turns about itself (measured on
-  the previous velocity): without it, agents swinging past each other at 2 m/s opened
-  faster than any braking could stop and the QP needed slack. Without these rows a hard QP discovers a
+  c <= braking_speed(h) ~ sqrt(2 a_brake h), a_brake = braking_fraction * a_min. For range the opening speed is not enough:
+  a pair turning about itself opens even at constant velocity (its tangential speed
+  turns into opening speed), and a bound on the opening speed needed slack when agents
+  swung past each other at 2 m/s. The range braking row keeps the pair's stopping point
+  d + 1.5 dt w + w |w| / (2 a_brake) inside R_C instead (see ``_range_braking``). Without these rows a hard QP discovers a
   wall too late and goes infeasible within a few hundred steps.
 
 Formulation choices (improvements on SPEC.md, also in README "Design"):
@@ -27,9 +28,13 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   z = (v - v(t)) / (a_max dt), so the box is |z| <= 1 and OSQP's tolerances are relative
   to the box, not to 3 m/s. Safety rows are divided by a_min dt as well. The objective is
   divided by 1 + Z_CAP, so its gradient is at most about 2 per unit of z, and the slack
-  weight ``slack_weight`` (default 1e3) in that scaled objective exceeds any multiplier
-  the rows can need: the L1 penalty is exact (slack only when no feasible point exists)
-  without a weight so large that it ruins the conditioning.
+  weight ``slack_weight`` (default 100) in that scaled objective exceeds the multiplier of
+  any normalised row: the L1 penalty is exact (slack only when no feasible point
+  exists) without a weight so large that it ruins the conditioning.
+* Row normalisation. Every safety row is scaled to a unit coefficient vector in z-space:
+  multipliers are then bounded by the objective's gradient (at most about 2 per unit of
+  z), so one modest slack weight (100) keeps the penalty exact for all rows, and OSQP is
+  not slowed by a weight of 1e3 against a quadratic of 0.2.
 * Rows that cannot bind anywhere in the acceleration box are opened (l = -inf), so the
   only finite row bounds are O(1) in z-units and OSQP's relative tolerance stays meaningful;
   this is also the exact narrow phase of the broad phase.
@@ -81,6 +86,11 @@ Z_CAP = 10.0
 #: The objective is divided by this (1 + Z_CAP), so its gradient is O(1) in z-units; a
 #: constant keeps P fixed, and OSQP need not refactor for it.
 COST_SCALE = 1.0 + Z_CAP
+#: Quadratic weight on the slacks (z-units) beside the L1 weight: it leaves the penalty
+#: exact (the L1 weight alone decides whether slack is used) but makes the problem
+#: strongly convex in the slacks; without it OSQP needed its 4000 iterations on steps
+#: that need slack.
+SLACK_QUAD = 1.0
 #: Obstacle candidates are searched every this many steps, with the reach an agent can
 #: cover in that time added (temporal coherence of the broad phase).
 CANDIDATE_REFRESH = 20
@@ -102,6 +112,7 @@ class FilterLimits:
     K_obs: int
     eps: float
     max_iter: int
+    braking_fraction: float = 0.5
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> "FilterLimits":
@@ -118,12 +129,24 @@ class FilterLimits:
             K_obs=f.max_obstacle_rows,
             eps=f.eps,
             max_iter=f.max_iter,
+            braking_fraction=f.braking_fraction,
         )
 
     @property
     def a_min(self) -> float:
         """Smallest per-axis acceleration: a deceleration available in every direction."""
         return float(self.a_max.min())
+
+    @property
+    def a_brake(self) -> float:
+        """Deceleration the braking rows plan with: a fraction of a_min, m/s^2.
+
+        Braking at the full a_min is feasible for one row alone, but an agent caught
+        between two rows (an obstacle ahead, the range to a neighbour behind) has to
+        brake for both at once; planning with a fraction leaves the rest of the box for
+        resolving such conflicts.
+        """
+        return self.braking_fraction * self.a_min
 
     @property
     def delta(self) -> float:
@@ -218,7 +241,7 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
                         horizon: float) -> np.ndarray:
     """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
 
-    An obstacle matters when its surface is within braking reach, |v|^2 / (2 a_min), plus
+    An obstacle matters when its surface is within braking reach, |v|^2 / (2 a_brake), plus
     what the agent can cover in ``horizon`` at up to ||v_max||, plus 1 m. Returns (n, K)
     obstacle indices, -1 where a slot stays empty; nearest centres first.
     """
@@ -228,7 +251,7 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
         return out
     speed = np.sqrt(np.einsum("ic,ic->i", v, v))
     vnorm = float(np.linalg.norm(limits.v_max))
-    reach = speed**2 / (2 * limits.a_min) + vnorm * horizon + 1.0 + limits.R_S
+    reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
     kq = min(K, len(obstacles))
     _, idx = obstacles.nearest(p, kq, float(reach.max()))
     idx = np.where(idx < len(obstacles), idx, -1)
@@ -238,6 +261,47 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     return out
 
 
+@dataclass(frozen=True)
+class SlotTable:
+    """What stays fixed between broad-phase refreshes: who each slot compares.
+
+    Slot s compares agent ``me[s]`` with either a fixed point ``fixed[s]`` (an obstacle
+    centre) or agent ``other_agent[s]`` (``-1`` for obstacles), at ``radius[s]``
+    (R_O + R_S, or 2 R_S). Per row: ``active`` and ``obstacle`` (index or -1).
+    """
+
+    me: np.ndarray
+    fixed: np.ndarray
+    other_agent: np.ndarray
+    radius: np.ndarray
+    active: np.ndarray
+    obstacle: np.ndarray
+    pair_slots: slice
+
+
+def slot_table(layout: RowLayout, candidates: np.ndarray, obstacles: ObstacleSet, limits: FilterLimits) -> SlotTable:
+    """The slot table of ``layout`` with obstacle slots filled by ``candidates`` (n, K_obs)."""
+    lay = layout
+    n, K = lay.n, lay.K_obs
+    nO = n * K
+    cand = np.asarray(candidates, dtype=int).reshape(-1)[:nO] if nO else np.zeros(0, int)
+    has_obs = cand >= 0
+    safe = np.where(has_obs, cand, 0)
+    I, J = lay.pairs[:, 0], lay.pairs[:, 1]
+    centers = obstacles.centers[safe] if nO else np.zeros((0, 3))
+    radii = obstacles.radii[safe] + limits.R_S if nO else np.zeros(0)
+    fixed = np.concatenate([centers, np.zeros((len(I), 3))])
+    radius = np.concatenate([radii, np.full(len(I), 2 * limits.R_S)])
+    me = np.concatenate([np.repeat(np.arange(n), K), I]).astype(int)
+    other_agent = np.concatenate([np.full(nO, -1), J]).astype(int)
+    active = np.ones(lay.M, dtype=bool)
+    obstacle = np.full(lay.M, -1)
+    is_obs = lay.slot < nO
+    active[is_obs] = has_obs[lay.slot[is_obs]]
+    obstacle[is_obs] = cand[lay.slot[is_obs]]
+    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(I)))
+
+
 def safety_rows(
     p: np.ndarray,
     v: np.ndarray,
@@ -245,65 +309,71 @@ def safety_rows(
     limits: FilterLimits,
     obstacles: ObstacleSet,
     candidates: np.ndarray | None = None,
+    table: SlotTable | None = None,
 ) -> SafetyRows:
     """Evaluate every row of ``layout`` at positions p (n, 3) and velocities v (n, 3).
 
     ``candidates`` (n, K_obs) are the obstacle slots' obstacles (-1: empty); by default
-    they come from :func:`obstacle_candidates` with a horizon of one step.
+    they come from :func:`obstacle_candidates` with a horizon of one step. A precomputed
+    ``table`` (from :func:`slot_table`) replaces both.
     """
     lay = layout
-    n, K = lay.n, lay.K_obs
-    nO = n * K
-    dt, kappa, a = limits.dt, limits.kappa, limits.a_min
-    if candidates is None:
-        candidates = obstacle_candidates(p, v, K, obstacles, limits, dt)
-    cand = candidates.ravel()
-    has_obs = cand >= 0
-    I, J = lay.pairs[:, 0], lay.pairs[:, 1]
-    # one table of slots: the agent's point, the other point (obstacle centre or agent j),
-    # the radius to subtract (R_O + R_S, or 2 R_S) and the other's velocity.
-    if nO:
-        safe = np.where(has_obs, cand, 0)
-        other = np.concatenate([obstacles.centers[safe], p[J]])
-        radius = np.concatenate([obstacles.radii[safe] + limits.R_S, np.full(len(I), 2 * limits.R_S)])
-        me = np.concatenate([np.repeat(np.arange(n), K), I])
-        v_other = np.concatenate([np.zeros((nO, 3)), v[J]])
-    else:
-        other, radius, me, v_other = p[J], np.full(len(I), 2 * limits.R_S), I, v[J]
-    d = p[me] - other
+    dt, kappa = limits.dt, limits.kappa
+    a = limits.a_brake
+    if table is None:
+        if candidates is None:
+            candidates = obstacle_candidates(p, v, lay.K_obs, obstacles, limits, dt)
+        table = slot_table(lay, candidates, obstacles, limits)
+    ps = table.pair_slots
+    J = table.other_agent[ps]
+    other = table.fixed.copy()
+    other[ps] = p[J]
+    rel = v[table.me]
+    rel[ps] -= v[J]
+    d = p[table.me] - other
     dist = np.sqrt(np.einsum("sc,sc->s", d, d))
     nrm = d / np.maximum(dist, 1e-12)[:, None]
-    h_slot = dist - radius
-    rate = np.einsum("sc,sc->s", nrm, v[me] - v_other)  # d/dt of dist at the previous velocity
+    rate = np.einsum("sc,sc->s", nrm, rel)  # d/dt of dist at the previous velocity
 
     kind = lay.kind
     sl = lay.slot
-    hs = h_slot[sl]
     ds = dist[sl]
-    h_row = np.where(kind >= RANGE, limits.R_C - ds, hs)
-    cbf = -kappa * hs / dt
+    is_range = kind >= RANGE
+    h_row = np.where(is_range, limits.R_C - ds, ds - table.radius[sl])
+    cbf = -kappa * h_row / dt
     range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - ds**2)) / (2 * dt * np.maximum(ds, 1e-9))
-    # Braking deceleration: a_min, except for range rows, where a pair turning about each
-    # other opens at u_t^2 / dist even at constant velocity (u_t the tangential part of
-    # the relative velocity); what is left to brake the opening is a_min - u_t^2 / dist,
-    # floored at a tenth of a_min.
-    a_row = np.full(lay.M, a)
-    if lay.range_pair.any():
-        rel = v[me] - v_other
-        u_t2 = np.maximum(np.einsum("sc,sc->s", rel, rel) - rate**2, 0.0)
-        a_turn = np.maximum(a - u_t2 / np.maximum(dist, 1e-9), 0.1 * a)
-        a_row = np.where(kind >= RANGE, a_turn[sl], a)
-    brake = -braking_speed(h_row, a_row, dt)
+    brake = -braking_speed(h_row, a, dt)
     b = np.where(kind == RANGE, range_cbf, np.where((kind == OBSTACLE) | (kind == SEPARATION), cbf, brake))
     Ji = lay.sign[:, None] * nrm[sl]
+    lhs_now = lay.sign * rate[sl]
+    rb = np.flatnonzero(kind == RANGE_BRAKE)
+    if len(rb):
+        G, b_rb, lhs_rb = _range_braking(d[sl[rb]], rel[sl[rb]], a, dt, limits.R_C)
+        Ji[rb], b[rb], lhs_now[rb] = -G, b_rb, lhs_rb
     Jj = np.where((lay.j >= 0)[:, None], -Ji, 0.0)
-    active = np.ones(lay.M, dtype=bool)
-    obstacle = np.full(lay.M, -1)
-    if nO:
-        is_obs = sl < nO
-        active[is_obs] = has_obs[sl[is_obs]]
-        obstacle[is_obs] = cand[sl[is_obs]]
-    return SafetyRows(lay, Ji, Jj, b, active, obstacle, h_row, lay.sign * rate[sl])
+    return SafetyRows(lay, Ji, Jj, b, table.active, table.obstacle, h_row, lhs_now)
+
+
+def _range_braking(d: np.ndarray, w: np.ndarray, a: float, dt: float, R_C: float):
+    """Range braking rows, linearised at the previous relative velocity.
+
+    With relative position d = p_i - p_j and relative velocity w = v_i - v_j, braking the
+    relative motion in a straight line at ``a`` (after one more step) ends at the stopping
+    point s(w) = d + 1.5 dt w + w |w| / (2a). The segment from d to s lies in the ball
+    ||.|| <= R_C if s does, and braking keeps s where it is, so ||s(w)|| <= R_C is the
+    braking condition; unlike a bound on the opening speed it also covers a pair that
+    turns about itself (the tangential speed becomes opening speed). Linearised at
+    w0: g0 + grad . (w - w0) <= R_C, returned as (grad (m, 3), b, grad . w0) for the row
+    -grad . v_i + grad . v_j >= b with b = g0 - grad . w0 - R_C.
+    """
+    speed = np.sqrt(np.einsum("mc,mc->m", w, w))
+    stop = d + (1.5 * dt + speed / (2 * a))[:, None] * w
+    g0 = np.sqrt(np.einsum("mc,mc->m", stop, stop))
+    s_hat = stop / np.maximum(g0, 1e-12)[:, None]
+    w_hat = w / np.maximum(speed, 1e-12)[:, None]
+    grad = (1.5 * dt + speed / (2 * a))[:, None] * s_hat + (np.einsum("mc,mc->m", w, s_hat) / (2 * a))[:, None] * w_hat
+    gw0 = np.einsum("mc,mc->m", grad, w)
+    return grad, g0 - gw0 - R_C, -gw0
 
 
 @dataclass(frozen=True)
@@ -317,7 +387,8 @@ class SafetyQP:
     Attributes:
         v0: (3n,) velocity before the step; v = v0 + scale * z.
         z_lo, z_hi: (3n,) the exact box (velocity and acceleration limits together).
-        rhs: (M,) safety-row bounds in z-units without the margin (-inf when open).
+        rhs: (M,) safety-row bounds in z-units without the margin (-inf when open), each
+            row normalised to a unit coefficient vector in z-space.
         Az: (M, 3n) sparse safety-row coefficients on z.
         cost_scale: the factor the objective was divided by, 1 + max|z_nom|.
     """
@@ -396,34 +467,58 @@ def _A_pattern(lay: RowLayout) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(rows), np.concatenate(cols)
 
 
-def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> _Vectors:
-    lay = rows.layout
-    n, M = lay.n, lay.M
-    scale3 = limits.a_max * limits.dt
-    s_ref = limits.a_min * limits.dt
-    V = np.asarray(v, float).reshape(n, 3)
-    v0 = V.ravel()
-    scale = np.tile(scale3, n)
-    vmax = np.tile(limits.v_max, n)
-    z_lo = np.maximum(-1.0, (-vmax - v0) / scale)
-    z_hi = np.minimum(1.0, (vmax - v0) / scale)
-    z_lo = np.minimum(z_lo, z_hi)  # a start outside the velocity box: move towards it
-    z_nom = np.clip((np.asarray(v_nom, float).ravel() - v0) / scale, -Z_CAP, Z_CAP)
-    cost_scale = COST_SCALE
+class _Workspace:
+    """Arrays of one layout that do not change from step to step, and output buffers."""
 
-    Ci = rows.Ji * (scale3 / s_ref)
-    Cj = rows.Jj * (scale3 / s_ref)
-    has_j = lay.j >= 0
-    rhs = (rows.b - rows.lhs_now) / s_ref
-    reach = np.abs(Ci).sum(axis=1) + np.abs(Cj).sum(axis=1)
+    def __init__(self, lay: RowLayout, limits: FilterLimits):
+        n, M = lay.n, lay.M
+        N = 3 * n
+        self.scale3 = limits.a_max * limits.dt
+        self.s_ref = limits.a_min * limits.dt
+        self.scale = np.tile(self.scale3, n)
+        self.vmax = np.tile(limits.v_max, n)
+        self.w = (self.scale / self.s_ref) ** 2 / COST_SCALE
+        self.Px = np.concatenate([2.0 * self.w, np.full(M, 2.0 * SLACK_QUAD)])
+        self.coef = self.scale3 / self.s_ref
+        self.has_j = lay.j >= 0
+        self.pair_factor = np.where(self.has_j, 2.0, 1.0)  # Jj = -Ji on pair rows
+        self.N, self.M = N, M
+        self.q = np.concatenate([np.zeros(N), np.full(M, limits.slack_weight)])
+        self.l = np.zeros(N + 2 * M)
+        self.u = np.concatenate([np.zeros(N), np.full(2 * M, np.inf)])
+        n_j = int(self.has_j.sum())
+        self.A_values = np.ones(N + M + 3 * M + 3 * n_j + M)
+        self.a0, self.a1, self.a2 = N + M, N + M + 3 * M, N + M + 3 * M + 3 * n_j
+
+
+def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
+             ws: _Workspace | None = None) -> _Vectors:
+    lay = rows.layout
+    ws = ws or _Workspace(lay, limits)
+    N = ws.N
+    v0 = np.asarray(v, float).reshape(-1)
+    z_lo = np.maximum(-1.0, (-ws.vmax - v0) / ws.scale)
+    z_hi = np.minimum(1.0, (ws.vmax - v0) / ws.scale)
+    z_lo = np.minimum(z_lo, z_hi)  # a start outside the velocity box: move towards it
+    z_nom = np.clip((np.asarray(v_nom, float).reshape(-1) - v0) / ws.scale, -Z_CAP, Z_CAP)
+
+    Ci = rows.Ji * ws.coef
+    # Rows are normalised to unit length in z-space, so that every multiplier is bounded
+    # by the objective's gradient and one slack weight fits all rows.
+    norm = np.sqrt(np.einsum("mc,mc->m", Ci, Ci) * ws.pair_factor)
+    norm = np.maximum(norm, 1e-12)
+    Ci = Ci / norm[:, None]
+    rhs = (rows.b - rows.lhs_now) / (ws.s_ref * norm)
+    reach = np.abs(Ci).sum(axis=1) * ws.pair_factor
     rhs = np.where(~rows.active | (rhs < -reach - OPEN_BELOW), -np.inf, rhs)
 
-    w = (scale / s_ref) ** 2 / cost_scale
-    q = np.concatenate([-2.0 * w * z_nom, np.full(M, limits.slack_weight)])
-    l = np.concatenate([z_lo, np.zeros(M), rhs + MARGIN_Z])
-    u = np.concatenate([z_hi, np.full(M, np.inf), np.full(M, np.inf)])
-    A_values = np.concatenate([np.ones(3 * n + M), Ci.ravel(), Cj[has_j].ravel(), np.ones(M)])
-    return _Vectors(q, l, u, 2.0 * w, A_values, v0, scale, s_ref, z_lo, z_hi, rhs, cost_scale)
+    ws.q[:N] = -2.0 * ws.w * z_nom
+    ws.l[:N] = z_lo
+    ws.l[N + ws.M :] = rhs + MARGIN_Z
+    ws.u[:N] = z_hi
+    ws.A_values[ws.a0 : ws.a1] = Ci.reshape(-1)
+    ws.A_values[ws.a1 : ws.a2] = -Ci[ws.has_j].reshape(-1)
+    return _Vectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, COST_SCALE)
 
 
 def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> SafetyQP:
@@ -441,7 +536,7 @@ def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: 
     vec = _vectors(v, v_nom, rows, limits)
     r, c = _A_pattern(lay)
     A = sp.csc_matrix((vec.A_values, (r, c)), shape=(N + 2 * M, N + M))
-    P = sp.csc_matrix((vec.Px, (np.arange(N), np.arange(N))), shape=(N + M, N + M))
+    P = sp.csc_matrix((vec.Px, (np.arange(N + M), np.arange(N + M))), shape=(N + M, N + M))
     Az = A[N + M :, :N].tocsr()
     return SafetyQP(P, vec.q, A, vec.l, vec.u, n, M, vec.v0, vec.scale, vec.s_ref, vec.z_lo, vec.z_hi,
                     vec.rhs, Az, vec.cost_scale, rows)
@@ -473,7 +568,8 @@ class QPFilter:
         self.setups = 0
         self.k = 0
         self._next_refresh = 0
-        self._candidates = None
+        self._table: SlotTable | None = None
+        self._ws: _Workspace | None = None
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
         self._pairs_fixed = {(i, j) for i in range(self.n) for j in range(i + 1, self.n) if self.range_mask[i, j]}
         self._all_pairs = self.n <= 30
@@ -486,11 +582,13 @@ class QPFilter:
         lim = self.limits
         v_dev = float(np.sqrt(np.einsum("ic,ic->i", v - v.mean(0), v - v.mean(0))).max(initial=0.0))
         rel = 2 * v_dev + 2 * lim.a_min * lim.dt
-        radius = 2 * lim.R_S + rel**2 / (2 * lim.a_min) + 2 * rel * lim.dt + 1.0
+        radius = 2 * lim.R_S + rel**2 / (2 * lim.a_brake) + 2 * rel * lim.dt + 1.0
         near = cKDTree(p).query_pairs(radius, output_type="ndarray")
         return self._pairs_fixed | {(int(a), int(b)) for a, b in near}
 
     def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
+        if self._all_pairs and self.layout is not None:
+            return False  # every pair has its slot already
         wanted = self._wanted_pairs(p, v)
         if self.layout is not None and wanted <= self._layout_pairs:
             return False
@@ -516,7 +614,7 @@ class QPFilter:
         self.solver.setup(
             qp.P, qp.q, qp.A, qp.l, qp.u,
             eps_abs=lim.eps, eps_rel=lim.eps, max_iter=lim.max_iter,
-            polishing=False, warm_starting=True, verbose=False, check_termination=5,
+            polishing=True, warm_starting=True, verbose=False, check_termination=5, check_dualgap=False,
         )
         # Where each value of the fixed COO order lands in OSQP's CSC data array.
         r, c = _A_pattern(self.layout)
@@ -531,18 +629,19 @@ class QPFilter:
         try:
             new_layout = self._ensure_layout(p, v)
             if new_layout or self.k >= self._next_refresh:
-                self._candidates = obstacle_candidates(
-                    p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt
-                )
+                cand = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt)
+                self._table = slot_table(self.layout, cand, self.obstacles, lim)
                 self._next_refresh = self.k + CANDIDATE_REFRESH
-            rows = safety_rows(p, v, self.layout, lim, self.obstacles, self._candidates)
+            rows = safety_rows(p, v, self.layout, lim, self.obstacles, table=self._table)
             t0 = time.perf_counter()
-            vec = _vectors(v, v_nom, rows, lim)
+            if new_layout or self._ws is None:
+                self._ws = _Workspace(self.layout, lim)
+            vec = _vectors(v, v_nom, rows, lim, self._ws)
             if new_layout or self.solver is None:
                 self._setup(build_safety_qp(v, v_nom, rows, lim))
             else:
                 self.solver.update(q=vec.q, l=vec.l, u=vec.u, Ax=vec.A_values[self._perm])
-            res = self.solver.solve()
+            res = self.solver.solve(raise_error=False)
             solve_time = time.perf_counter() - t0
             iters = int(res.info.iter)
             solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED

@@ -4,12 +4,13 @@ It is formulated independently of ``safeform.qp``'s scaling and sparse layout, i
 velocity units, from the same inputs (the rows J . v >= b of :class:`SafetyRows`, the
 limits and the nominal)::
 
-    minimise   sum ||v - v_sat||^2 + w_s * sum(s)
+    minimise   sum ||v - v_sat||^2 + w_s * sum(s) + w_q * sum(s^2)
     subject to max(-v_max, v(t) - a_max dt) <= v <= min(v_max, v(t) + a_max dt)
-               Ji . v_i + Jj . v_j + s >= b + margin,  s >= 0   (active rows)
+               (Ji . v_i + Jj . v_j) / |C| + s >= b / |C| + margin,  s >= 0   (active rows)
 
-with v_sat the nominal capped at Z_CAP acceleration boxes per axis and w_s the slack
-weight expressed in these units (rho a_min dt / (1 + Z_CAP)). The minimiser is the same
+with v_sat the nominal capped at Z_CAP acceleration boxes per axis and w_s, w_q the slack
+weights expressed in these units, and |C| each row's length in units of the
+acceleration box (the OSQP path's normalisation, which sets how slack is weighed) (rho a_min dt (1 + Z_CAP) and SLACK_QUAD (1 + Z_CAP)). The minimiser is the same
 as the OSQP problem's: the objectives differ by a positive factor only.
 
 Two forms: :func:`solve_reference` builds and solves a fresh problem (the "cvxpy
@@ -22,7 +23,7 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 
-from .qp import COST_SCALE, MARGIN_Z, Z_CAP, FilterLimits, SafetyRows
+from .qp import COST_SCALE, MARGIN_Z, SLACK_QUAD, Z_CAP, FilterLimits, SafetyRows
 
 #: A bound that stands for "no row" in the parametric problem (parameters cannot be -inf).
 _FAR = -1.0e6
@@ -43,8 +44,12 @@ def _data(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimi
         G[m, 3 * lay.i[m] : 3 * lay.i[m] + 3] += rows.Ji[m]
         if lay.j[m] >= 0:
             G[m, 3 * lay.j[m] : 3 * lay.j[m] + 3] += rows.Jj[m]
-    b = rows.b + MARGIN_Z * s_ref
-    w_s = limits.slack_weight * s_ref / COST_SCALE
+    # the same row normalisation as the OSQP path: unit length in z-space
+    coef = np.tile(dv / s_ref, n)
+    norm = np.maximum(np.sqrt(((G * coef) ** 2).sum(axis=1)), 1e-12)
+    b = (rows.b + MARGIN_Z * s_ref * norm) / norm
+    G = G / norm[:, None]
+    w_s = limits.slack_weight * s_ref * COST_SCALE
     return v_sat, lo, hi, G, b, w_s
 
 
@@ -59,7 +64,7 @@ def solve_reference(v, v_nom, rows: SafetyRows, limits: FilterLimits, solver: st
     if len(act):
         s = cp.Variable(len(act), nonneg=True)
         cons.append(G[act] @ x + s >= b[act])
-        cost = cost + w_s * cp.sum(s)
+        cost = cost + w_s * cp.sum(s) + SLACK_QUAD * COST_SCALE * cp.sum_squares(s)
     cp.Problem(cp.Minimize(cost), cons).solve(solver=solver)
     return np.asarray(x.value).reshape(n, 3)
 
@@ -79,7 +84,8 @@ class ParametricReference:
         self.w_s = cp.Parameter(nonneg=True)
         self.x = cp.Variable(3 * n)
         self.s = cp.Variable(M, nonneg=True)
-        cost = cp.sum_squares(self.x - self.v_sat) + self.w_s * cp.sum(self.s)
+        cost = (cp.sum_squares(self.x - self.v_sat) + self.w_s * cp.sum(self.s)
+                + SLACK_QUAD * COST_SCALE * cp.sum_squares(self.s))
         cons = [self.x >= self.lo, self.x <= self.hi, self.G @ self.x + self.s >= self.b]
         self.problem = cp.Problem(cp.Minimize(cost), cons)
 

@@ -1,0 +1,204 @@
+"""The OSQP safety filter: pass-through, analytic projection, cvxpy reference, boxes, slack, fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from safeform.barriers import braking_speed
+from safeform.filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK
+from safeform.qp import MARGIN_Z, QPFilter, braking_fallback
+from safeform.qp_reference import ParametricReference, solve_reference
+from safeform.scenario import load_scenario, scenario_from_dict
+
+DT = 0.001
+
+
+def one_agent(position, obstacles=(), **filter_kw) -> object:
+    """A one-QUAV scenario (limits of the paper) with sphere obstacles of R_O = 0.25 m."""
+    return scenario_from_dict({
+        "name": "one",
+        "agents": [{"name": "L", "role": "leader", "initial_position": list(position), "offset": [0, 0, 0]}],
+        "topology": {"edges": []},
+        "goal": [50, 0, 0],
+        "obstacles": [{"type": "sphere", "center": list(c), "radius": 0.25} for c in obstacles],
+        "limits": {"v_max": [3, 3, 3], "a_max": [1, 1, 1], "R_S": 0.25, "R_C": 3.5},
+        "planner": {"alpha": 0.5, "gamma": 4, "beta": 4, "tau": 0.0, "k_att": 2, "k_rep": 0.0002,
+                    "d0": 2, "d_max": 1, "v_min": 0.01, "lambda": 0.05, "subgoal_tolerance": 0.5},
+        "simulation": {"dt": DT, "t_max": 1.0},
+        "filter": {"kind": "qp", **filter_kw},
+    })
+
+
+def fresh(sc) -> QPFilter:
+    f = QPFilter()
+    f.reset(sc)
+    return f
+
+
+def test_safe_nominal_passes_unchanged():
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    f = fresh(sc)
+    rng = np.random.default_rng(1)
+    v = rng.uniform(-0.2, 0.2, (sc.n, 3))
+    v_nom = v + rng.uniform(-0.9e-3, 0.9e-3, (sc.n, 3))  # inside the acceleration box
+    out = f.step(sc.p0, v, v_nom)
+    assert out.status == STATUS_OK
+    np.testing.assert_allclose(out.v, v_nom, atol=1e-6)
+
+
+def test_without_binding_rows_the_qp_is_the_paper_clamp():
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    f = fresh(sc)
+    v = np.full((sc.n, 3), 0.5)
+    v_nom = np.array([[3.0, -2.0, 0.5004], [10.0, 0.2, -7.0], [0.5, 0.5, 0.5], [-1.0, 4.0, 0.0]])
+    out = f.step(sc.p0, v, v_nom)
+    clamp = np.clip(v + np.clip(v_nom - v, -1e-3, 1e-3), -3, 3)
+    np.testing.assert_allclose(out.v, clamp, atol=1e-7)
+
+
+def test_single_active_row_gives_the_analytic_projection():
+    # Obstacle at the origin, R = R_O + R_S = 0.5; the QUAV at x = 0.51 (h = 0.01 m)
+    # approaches along -x just faster than braking at a_brake allows: v_x >= -c_max(h) (n = +x). The
+    # nominal asks for a little more approach plus a sideways component; the projection
+    # onto the half-space moves only v_x, to exactly -c_max(h) + margin.
+    sc = one_agent([0.51, 0, 0], obstacles=[(0, 0, 0)])
+    f = fresh(sc)
+    c_max = float(braking_speed(np.array(0.01), f.limits.a_brake, DT))
+    v = np.array([[-c_max - 0.0002, 0.0, 0.0]])
+    v_nom = v + np.array([[-0.0003, 0.0004, -0.0002]])
+    out = f.step(np.array([[0.51, 0, 0]]), v, v_nom)
+    expected = v_nom.copy()
+    expected[0, 0] = -c_max + MARGIN_Z * 1.0 * DT
+    assert out.status == STATUS_OK
+    np.testing.assert_allclose(out.v, expected, atol=1e-7)
+
+
+def random_state(sc, rng, tight: float = 0.5):
+    """A random, recoverable state of the scenario's agents among its obstacles.
+
+    Positions clear of obstacles and of each other (pulled together by ``tight`` so that
+    pair rows matter), a random nominal, and a random velocity scaled down until it keeps
+    every safety row: then z = 0 is a slack-free feasible point and the QP's answer is
+    unique and slack-free, so the two solvers must agree on it.
+    """
+    n = sc.n
+    c = np.array([o.center for o in sc.obstacles])
+    while True:
+        p = rng.uniform([4, 4, 1], [9, 9, 5], (n, 3))
+        p = p[0] + (p - p[0]) * tight
+        clear = (np.linalg.norm(p[:, None] - c[None], axis=2) > 0.52).all()
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)[~np.eye(n, dtype=bool)]
+        if clear and (d > 0.52).all() and (d < 3.4).all():
+            break
+    v_nom = rng.uniform(-6, 6, (n, 3))
+    v_dir = rng.uniform(-3, 3, (n, 3))
+    f = fresh(sc)
+    for scale in (1.0, 0.5, 0.25, 0.1, 0.03, 0.0):
+        v = v_dir * scale
+        rows = f.build(p, v, v_nom).rows
+        if np.all(rows.lhs_now[rows.active] >= rows.b[rows.active] + 1e-5):
+            return p, v, v_nom
+    raise AssertionError("no recoverable velocity found")
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1))
+def test_osqp_matches_cvxpy_reference(seed):
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    rng = np.random.default_rng(seed)
+    p, v, v_nom = random_state(sc, rng)
+    f = fresh(sc)
+    out = f.step(p, v, v_nom)
+    qp = f.build(p, v, v_nom)
+    ref = solve_reference(v, v_nom, qp.rows, f.limits)
+    assert out.status == STATUS_OK
+    np.testing.assert_allclose(out.v, ref, atol=1e-5)
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), spread=st.floats(0.3, 1.0))
+def test_output_always_in_the_boxes_and_finite(seed, spread):
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    rng = np.random.default_rng(seed)
+    p = rng.uniform([4, 4, 1], [9, 9, 5], (sc.n, 3))
+    p = p[0] + (p - p[0]) * spread  # may be unsafe: inside obstacles, too close
+    v = rng.uniform(-3, 3, (sc.n, 3))
+    v_nom = rng.normal(0, 50, (sc.n, 3))
+    out = fresh(sc).step(p, v, v_nom)
+    assert np.all(np.isfinite(out.v))
+    assert np.all(np.abs(out.v) <= 3 + 1e-12)
+    assert np.all(np.abs(out.v - v) <= 1e-3 * (1 + 1e-9))
+
+
+def test_unrecoverable_approach_uses_slack_and_is_marked():
+    # 3 m/s straight at an obstacle 1 cm away: no acceleration can stop in time.
+    sc = one_agent([0.51, 0, 0], obstacles=[(0, 0, 0)])
+    f = fresh(sc)
+    v = np.array([[-3.0, 0.0, 0.0]])
+    out = f.step(np.array([[0.51, 0, 0]]), v, np.array([[-3.0, 0, 0]]))
+    assert out.status == STATUS_SLACK
+    assert out.slack > 0
+    np.testing.assert_allclose(out.v, [[-2.999, 0, 0]], atol=1e-9)  # strongest braking on x
+
+
+def test_injected_solver_failure_brakes_and_is_marked():
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    f = fresh(sc)
+    f.inject_failure = 2
+    v = np.array([[0.1, -0.2, 0.0005], [0.3, 0, 0], [0, 0, 0], [-0.2, 0.2, 0.2]])
+    f.step(sc.p0, v, v)
+    out = f.step(sc.p0, v, v + 1.0)
+    assert out.status == STATUS_FALLBACK
+    np.testing.assert_allclose(out.v, braking_fallback(v, f.limits))
+    np.testing.assert_allclose(out.v[0], [0.099, -0.199, 0.0])
+    after = f.step(sc.p0, out.v, out.v)  # recovers on the next step
+    assert after.status == STATUS_OK
+
+
+def test_nan_nominal_never_leaks_out():
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    f = fresh(sc)
+    v = np.zeros((sc.n, 3))
+    v_nom = np.full((sc.n, 3), np.nan)
+    out = f.step(sc.p0, v, v_nom)
+    assert np.all(np.isfinite(out.v))
+    assert out.status == STATUS_FALLBACK
+
+
+def test_parametric_cvxpy_matches_too():
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    rng = np.random.default_rng(7)
+    p, v, v_nom = random_state(sc, rng)
+    f = fresh(sc)
+    out = f.step(p, v, v_nom)
+    qp = f.build(p, v, v_nom)
+    ref = ParametricReference(sc.n, qp.rows.layout.M, solver="CLARABEL")
+    np.testing.assert_allclose(ref.solve(v, v_nom, qp.rows, f.limits), out.v, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["range", "separation"])
+def test_pair_rows_hold_along_a_closed_loop(kind):
+    # Two QUAVs pushed apart (range) or together (separation) by their nominal at full
+    # speed: the filter must keep the pair inside [2 R_S, R_C] at every step.
+    sc = load_scenario("scenarios/eleven_spheres.yaml").with_overrides(obstacles=[])
+    f = fresh(sc)
+    p = sc.p0.copy()
+    v = np.zeros((sc.n, 3))
+    direction = p[0] - p[2]
+    direction /= np.linalg.norm(direction)
+    push = 3.0 * direction if kind == "range" else -3.0 * direction
+    worst_sep, worst_range = np.inf, -np.inf
+    for _ in range(4000):
+        v_nom = np.zeros((sc.n, 3))
+        v_nom[0], v_nom[2] = push, -push
+        out = f.step(p, v, v_nom)
+        assert out.status == STATUS_OK
+        p = p + DT * out.v
+        v = out.v
+        d = np.linalg.norm(p[0] - p[2])
+        worst_sep, worst_range = min(worst_sep, d), max(worst_range, d)
+    assert worst_sep > 0.5
+    assert worst_range < 3.5
