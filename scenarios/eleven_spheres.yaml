@@ -3,6 +3,28 @@
 # Zhang et al., "Research on multiple quadrotor UAV formation obstacle avoidance based on
 # finite-time consensus", Aeronautical Journal 2024. Values are the paper's unless a
 # comment says otherwise; every value the paper leaves open is marked ASSUMPTION.
+#
+# Readings of the garbled equations (decisions; the code says the same beside it):
+# * (24), the leader: Delta x_i0 is follower i's formation error (x_i - o_i) - x_0 on
+#   delayed states. As the raw relative position it would pull the leader back forever.
+# * (26), the followers: w_ij multiplies each link's term (one weight per link and axis);
+#   F_i is the "combined force" of (17)-(18), attraction to the follower's slot at the
+#   leader's target plus repulsion (planner.follower_attraction: false gives (25)'s
+#   repulsion-only reading, under which the followers lag a moving leader by ~0.15 m).
+# * (14)-(16): d_obs is the distance to the obstacle surface inflated by R_S (the QUAV
+#   is a point after Fig. 2); measured to the centre the repulsion could not keep R.
+# * (20)-(21), the clamp: two readings (filter.clamp_reading). "physical" limits the
+#   change of the applied velocity to a dt per step: a true 1 m/s^2 limit. "literal"
+#   limits the change of the planner's command between samples, so the applied velocity
+#   jumps to the command (thousands of m/s^2). Only the literal reading assembles fast
+#   (well before the paper's 1.6 s); under the physical one the high-gain protocol (26)
+#   (gamma = 4, sig^0.5 with unbounded slope at 0, w up to 2) overshoots: a follower
+#   cannot brake its motion relative to a leader that itself accelerates at a_max, the
+#   errors swing by ~1-2 m and the 0.05 m assembly criterion is never met. This is the
+#   paper's protocol under the paper's own limit, not a tuning issue, and we keep the
+#   paper's gains. `safeform plan` prints the limits' lower bounds beside the times.
+# * Section 5.4: each (merged) sphere yields at most one sub-goal; touching spheres are
+#   merged into an enclosing sphere first (the paper's envelope idea).
 name: eleven_spheres
 description: >
   Table 2: a leader and three followers assemble into an L-shaped formation and fly to
@@ -65,10 +87,12 @@ planner:
   # ASSUMPTION: v_min and lambda of (19) are not given. A small threshold and amplitude:
   v_min: 0.01           # m/s
   lambda: 0.05          # m/s
-  # ASSUMPTION: section 5.4 does not say when the leader "reaches" a sub-goal. 
+  # ASSUMPTION: section 5.4 does not say when the leader "reaches" a sub-goal; the
+  # sub-goal lies on the inflated sphere, where the repulsion is large, so "within 0.5 m".
   subgoal_tolerance: 0.5   # m
   subgoal_clearance: 0.0   # m added to R for the sub-goal sphere (paper: r_c = R)
   repel_agents: true    # section 5.2: QUAVs treat each other as dynamic obstacles
+  follower_attraction: true  # F_i of (26) = attraction + repulsion (see the header)
   seed: 0
 
 simulation:
@@ -79,4 +103,5 @@ simulation:
   stop_at_arrival: true # "the end of the mission is signaled when the leader reaches the target"
 
 filter:
-  kind: qp
+  kind: qp              # the safety filter; --filter clamp gives the paper's own (20)-(21)
+  clamp_reading: physical

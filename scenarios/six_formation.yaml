@@ -1,7 +1,11 @@
 # Six QUAVs assemble a formation without obstacles (the paper's Table 1, Fig. 7).
 #
 # Values are the paper's unless a comment says ASSUMPTION. Section 7 gives the limits and
-# gains once for both simulations; they are repeated here.
+# gains once for both simulations; they are repeated here. The readings of the paper's
+# equations are those of eleven_spheres.yaml: under the literal reading of the clamp
+# (20)-(21) the formation assembles within about 0.7 s; under a true 1 m/s^2 limit
+# (clamp_reading: physical, and the QP filter) protocol (26)'s high gain overshoots and
+# the formation keeps swinging.
 name: six_formation
 description: >
   Table 1: five followers and a leader start on a grid at z = 0 and form the desired
