@@ -53,6 +53,8 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   repulsion grows without bound near a surface) turns the QP into an ill-conditioned,
   nearly linear program that OSQP does not finish in 4000 iterations. The cap is per axis,
   so with no safety row active the QP still returns exactly the paper's clamp.
+* Shortcut. When every row is open the QP is separable and its exact solution is the
+  nominal clipped into the box; the solver is then not called (iterations recorded as 0).
 * Failure: any solver status other than solved, or a non-finite answer, gives the
   strongest braking the acceleration box allows, and the step is marked.
 """
@@ -444,6 +446,7 @@ class _Vectors:
     z_hi: np.ndarray
     rhs: np.ndarray
     cost_scale: float
+    z_nom: np.ndarray
 
 
 def _A_pattern(lay: RowLayout) -> tuple[np.ndarray, np.ndarray]:
@@ -518,7 +521,7 @@ def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterL
     ws.u[:N] = z_hi
     ws.A_values[ws.a0 : ws.a1] = Ci.reshape(-1)
     ws.A_values[ws.a1 : ws.a2] = -Ci[ws.has_j].reshape(-1)
-    return _Vectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, COST_SCALE)
+    return _Vectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, COST_SCALE, z_nom)
 
 
 def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> SafetyQP:
@@ -637,6 +640,12 @@ class QPFilter:
             if new_layout or self._ws is None:
                 self._ws = _Workspace(self.layout, lim)
             vec = _vectors(v, v_nom, rows, lim, self._ws)
+            if self.inject_failure is not None and self.k == self.inject_failure:
+                return self._fallback(v, 0, 0.0)
+            if not np.isfinite(vec.rhs).any() and np.all(np.isfinite(vec.z_nom)):
+                # No row can bind anywhere in the box: the QP is separable and its exact
+                # solution is the nominal clipped into the box. No solver call needed.
+                return self._certify(rows, vec, np.clip(vec.z_nom, vec.z_lo, vec.z_hi), 0, time.perf_counter() - t0)
             if new_layout or self.solver is None:
                 self._setup(build_safety_qp(v, v_nom, rows, lim))
             else:
@@ -645,18 +654,17 @@ class QPFilter:
             solve_time = time.perf_counter() - t0
             iters = int(res.info.iter)
             solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
-            if self.inject_failure is not None and self.k == self.inject_failure:
-                solved = False
             x = res.x
             if not solved or x is None or not np.all(np.isfinite(x)):
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return self._fallback(v, 0, 0.0)
-        self._last = (rows, vec)
-        N = 3 * self.n
-        z = np.clip(x[:N], vec.z_lo, vec.z_hi)
+        z = np.clip(x[: 3 * self.n], vec.z_lo, vec.z_hi)
+        return self._certify(rows, vec, z, iters, solve_time)
+
+    def _certify(self, rows: SafetyRows, vec: _Vectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
+        """Velocities from z (already inside the box), every row re-checked in m/s."""
         v_new = (vec.v0 + vec.scale * z).reshape(self.n, 3)
-        # Re-check every row with the clipped z (m/s); certified only if all hold.
         lhs = np.einsum("mc,mc->m", rows.Ji, v_new[self.layout.i])
         hj = self._has_j
         lhs[hj] += np.einsum("mc,mc->m", rows.Jj[hj], v_new[self.layout.j[hj]])
