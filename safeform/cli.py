@@ -123,7 +123,7 @@ def cmd_plan(args) -> int:
               "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
     with RunFolder(out) as folder:
         write_core(folder.path, result, record, args.scenario)
-        report = _audit_and_artifacts(folder.path, result, summary, bounds, with_artifacts=not args.no_artifacts)
+        report = _audit_and_artifacts(folder.path, str(out), result, summary, bounds, with_artifacts=not args.no_artifacts)
     _print_summary(console, sc, summary, bounds, result)
     verdict = "[green]audit passed[/green]" if report.passed else "[red]audit found violations[/red]"
     console.print(f"{verdict}: {out}/audit.md")
@@ -131,10 +131,14 @@ def cmd_plan(args) -> int:
     return EXIT_OK if report.passed else EXIT_VIOLATION
 
 
-def _audit_and_artifacts(folder: Path, result, summary, bounds, with_artifacts: bool):
+def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_artifacts: bool):
+    """Audit the run and write audit, figures, report and playback into ``folder``.
+
+    ``name`` is the run folder's final path, which the reports show.
+    """
     from . import audit
 
-    report = audit.audit_trajectory(result.trajectory, result.scenario, str(folder))
+    report = audit.audit_trajectory(result.trajectory, result.scenario, name)
     audit.write_audit(report, folder)
     if with_artifacts:
         from .figures import write_figures
@@ -156,7 +160,7 @@ def _audit_and_artifacts(folder: Path, result, summary, bounds, with_artifacts: 
             "peak acceleration per axis (m/s^2)": summary.peak_axis_acceleration,
             "real-time factor": round(result.real_time_factor, 2),
         }
-        write_report_html(folder, table, report.to_json(), figs)
+        write_report_html(folder, table, report.to_json(), figs, title=f"safeform run report: {Path(name).name}")
         write_playback_html(result.trajectory, result.scenario, folder / "playback.html")
     return report
 

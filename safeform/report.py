@@ -333,7 +333,8 @@ def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: 
     return "\n".join(parts)
 
 
-def write_report_html(run_dir: str | Path, summary: dict, audit: Any, figures: list[Path]) -> Path:
+def write_report_html(run_dir: str | Path, summary: dict, audit: Any, figures: list[Path],
+                      title: str | None = None) -> Path:
     """Write ``run_dir/report.html`` atomically and return its path.
 
     Args:
@@ -345,10 +346,11 @@ def write_report_html(run_dir: str | Path, summary: dict, audit: Any, figures: l
             worst_obstacle, violating_samples, first_violation_time, ok) and
             ``filter_record``; missing fields are shown as a dash, extra ones are listed.
         figures: PNG files to embed, in order (as base64 ``data:`` URIs).
+        title: the page title (default: from the folder's name).
 
     The page is self-contained: inline CSS, no scripts, no external URL.
     """
     run_dir = Path(run_dir)
     path = run_dir / "report.html"
-    atomic_write_text(path, render_report_html(summary, audit, figures, run_dir))
+    atomic_write_text(path, render_report_html(summary, audit, figures, run_dir, title=title))
     return path
