@@ -137,3 +137,35 @@ def test_plan_exits_1_when_the_audit_finds_a_violation(tmp_path):
     assert rc == 1
     report = json.loads((out / "audit.json").read_text())
     assert "pair_separation" in report["hard_violations"]
+
+
+def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    out = tmp_path / "run"
+    assert main(["plan", "scenarios/head_on_swap.yaml", "--out", str(out), "--quiet", "--no-artifacts"]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "safeform", "play", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()  # "meshcat viewer at http://127.0.0.1:PORT/static/ (Ctrl-C to stop)"
+        assert "http://127.0.0.1:" in line, line + proc.stderr.read()
+        url = line.split(" at ", 1)[1].split()[0]
+        deadline = time.time() + 20
+        while True:
+            try:
+                with urllib.request.urlopen(url, timeout=5) as r:
+                    assert r.status == 200
+                    break
+            except OSError:
+                if time.time() > deadline:
+                    raise
+                time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=20)
+    assert rc == 0
+    assert "Traceback" not in proc.stderr.read()
