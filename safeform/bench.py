@@ -1,0 +1,890 @@
+"""``safeform bench``: speed of the safety filter and of the whole loop, measured in one run.
+
+``run_benchmarks(out_dir, quick=False)`` writes ``out_dir/bench.md`` and
+``out_dir/bench.json`` (atomically) and returns the path of ``bench.md``. Every number in
+them is measured in that call on this machine; ratios are against baselines measured in
+the same call. Three sections:
+
+a. Filter latency per step on ``eleven_spheres``. A closed-loop run with the qp filter is
+   recorded first; its steps (p, v before the step, v_nom) are then replayed through
+   (1) ``QPFilter.step`` (OSQP direct, one instance, in order, so warm start works),
+   (2) :class:`~safeform.qp_reference.ParametricReference` (cvxpy with parameters, OSQP)
+   and (3) :func:`~safeform.qp_reference.solve_reference` (cvxpy rebuilt each step, OSQP,
+   on a subset of the steps). The cvxpy forms get exactly the filter's safety rows (same
+   layout, same broad-phase refresh), evaluated inside their timed step, so the three
+   "whole step" times differ only in how the QP is posed and solved.
+b. Real-time factor of the closed loop (``simulate``: planner, filter, dynamics, record)
+   on ``eleven_spheres`` with the ``qp`` filter, and with ``clamp`` and ``none`` as
+   baselines.
+c. Filter cost per step as the formation grows: n agents on a grid among 100 random
+   sphere obstacles, generated in code.
+
+The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
+left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
+the garbage collector on, as in a real run; on a shared machine the tails (p99, max) move
+with the load, which the header records.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .filter import STATUS_OK, make_filter
+from .qp import (
+    CANDIDATE_REFRESH,
+    QPFilter,
+    obstacle_candidates,
+    safety_rows,
+    slot_table,
+)
+from .scenario import Scenario, load_scenario, scenario_from_dict
+from .simulation import simulate
+from .trajectory import atomic_write_text
+
+#: The reference scenario of sections a and b.
+SCENARIO_PATH = Path(__file__).resolve().parent.parent / "scenarios" / "eleven_spheres.yaml"
+
+#: Targets, checked against what is measured (never against a fixed number).
+TARGET_OSQP_MEDIAN_US = 50.0
+TARGET_OSQP_P99_US = 500.0
+TARGET_SPEEDUP_PARAMETRIC = 20.0
+TARGET_RTF = 10.0
+TARGET_N100_MEDIAN_US = 1000.0
+
+#: Scaling scenarios: grid spacing (m), obstacles, obstacle radius (m), clearance (m).
+GRID_SPACING = 1.2
+N_OBSTACLES = 100
+OBSTACLE_RADIUS = 0.25
+OBSTACLE_CLEARANCE = 1.0
+SCALING_SEED = 2024
+#: Leader's start-to-goal distance along +x, and the obstacle corridor (m).
+GOAL_DISTANCE = 20.0
+CORRIDOR_AHEAD = 6.0
+CORRIDOR_SIDE = 1.5
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """How much each section runs (quick: a smoke run; full: the record)."""
+
+    mode: str
+    record_seconds: float  # a: length of the recorded window that is replayed
+    record_lead_seconds: float  # a: extra recorded time to look for the window's start in
+    rebuilt_steps: int  # a: steps replayed through solve_reference
+    rtf_t_max: float | None  # b: None = the scenario's own t_max
+    scaling_n: tuple[int, ...]  # c
+    scaling_seconds: float  # c
+
+    @classmethod
+    def make(cls, quick: bool) -> "BenchConfig":
+        if quick:
+            return cls("quick", 0.3, 0.7, 20, 1.0, (4, 10), 0.2)
+        return cls("full", 3.0, 2.0, 200, None, (4, 10, 30, 100), 2.0)
+
+
+# ---- small helpers -------------------------------------------------------------------
+
+
+def _stats_us(seconds) -> dict[str, float | int]:
+    """median, p99, max and mean of per-step times given in seconds, in microseconds."""
+    a = np.asarray(seconds, float) * 1e6
+    if a.size == 0:
+        return {"n": 0, "median_us": math.nan, "p99_us": math.nan, "max_us": math.nan, "mean_us": math.nan}
+    return {
+        "n": int(a.size),
+        "median_us": float(np.median(a)),
+        "p99_us": float(np.percentile(a, 99)),
+        "max_us": float(a.max()),
+        "mean_us": float(a.mean()),
+    }
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num / den) if den and den > 0 and np.isfinite(num) else math.nan
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _git_revision() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        return rev + (" (with uncommitted changes)" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _source_hashes() -> dict[str, str]:
+    """Short content hashes of the modules measured (others may edit them between runs)."""
+    import hashlib
+
+    here = Path(__file__).resolve().parent
+    out = {}
+    for name in ("qp.py", "simulation.py", "qp_reference.py"):
+        try:
+            out[name] = hashlib.sha256((here / name).read_bytes()).hexdigest()[:12]
+        except OSError:
+            out[name] = "unreadable"
+    return out
+
+
+def machine_info(mode: str) -> dict[str, Any]:
+    """What ran the benchmark: machine, versions, date, mode, load."""
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = []
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "mode": mode,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": usable,
+        "load_average_at_start": load,
+        "python": platform.python_version(),
+        "numpy": _version("numpy"),
+        "scipy": _version("scipy"),
+        "osqp": _version("osqp"),
+        "cvxpy": _version("cvxpy"),
+        "safeform_revision": _git_revision(),
+        "source_sha256": _source_hashes(),
+    }
+
+
+class _TimedFilter:
+    """A filter wrapper that records the wall time of every ``step``."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = inner.name
+        self.times: list[float] = []
+
+    def reset(self, scenario: Scenario) -> None:
+        self.inner.reset(scenario)
+        self.times = []
+
+    def step(self, p, v, v_nom):
+        t0 = time.perf_counter()
+        out = self.inner.step(p, v, v_nom)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+
+class _TimedPlanner:
+    """A planner wrapper that records the wall time of every ``step``."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.times: list[float] = []
+
+    def __getattr__(self, name):  # target, subgoals, name, ...
+        return getattr(self.inner, name)
+
+    def reset(self, scenario, rng) -> None:
+        self.inner.reset(scenario, rng)
+        self.times = []
+
+    def step(self, obs):
+        t0 = time.perf_counter()
+        out = self.inner.step(obs)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+
+def _timed_simulate(sc: Scenario) -> tuple[Any, _TimedFilter, _TimedPlanner, float]:
+    from planners import make_planner
+
+    flt = _TimedFilter(make_filter(sc.filter.kind))
+    pl = _TimedPlanner(make_planner(sc))
+    t0 = time.perf_counter()
+    res = simulate(sc, planner=pl, safety_filter=flt)
+    return res, flt, pl, time.perf_counter() - t0
+
+
+# ---- a: filter latency per step -------------------------------------------------------
+
+
+class _RowSource:
+    """The safety rows QPFilter.step evaluates, for a fixed layout.
+
+    Mirrors the filter's broad phase: obstacle candidates with a horizon of
+    CANDIDATE_REFRESH steps, refreshed every CANDIDATE_REFRESH steps.
+    """
+
+    def __init__(self, f: QPFilter, layout):
+        self.f, self.layout = f, layout
+        self.k = 0
+        self.next_refresh = 0
+        self.table = None
+
+    def rows(self, p, v):
+        f, lim = self.f, self.f.limits
+        self.k += 1
+        if self.table is None or self.k >= self.next_refresh:
+            cand = obstacle_candidates(p, v, self.layout.K_obs, f.obstacles, lim, CANDIDATE_REFRESH * lim.dt)
+            self.table = slot_table(self.layout, cand, f.obstacles, lim)
+            self.next_refresh = self.k + CANDIDATE_REFRESH
+        return safety_rows(p, v, self.layout, lim, f.obstacles, table=self.table)
+
+
+def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
+    """Section a: one recorded closed loop replayed through three forms of the filter."""
+    import cvxpy as cp
+
+    from .qp_reference import ParametricReference, solve_reference
+
+    # Record lead + window seconds, then replay the window that starts where the recorded
+    # filter first called OSQP (before that the QP may be solved without it, e.g. while
+    # no safety row can bind), or at t = 0 if it never did.
+    rec_sc = sc.with_overrides(filter={"kind": "qp"},
+                               simulation={"t_max": cfg.record_lead_seconds + cfg.record_seconds})
+    rec = simulate(rec_sc)
+    traj = rec.trajectory
+    called_rec = np.flatnonzero(traj.solver_iterations > 0)
+    width = int(round(cfg.record_seconds / traj.dt))
+    k0 = int(called_rec[0]) if len(called_rec) else 0
+    k0 = max(0, min(k0, len(traj.t) - width))
+    win = slice(k0, k0 + width)
+    P, V, VN = traj.p[win], traj.v_before()[win], traj.v_nom[win]
+    V_rec = traj.v[win]
+    T = len(P)
+
+    # (1) OSQP direct: one filter stepping through the record in order.
+    f = QPFilter()
+    f.reset(rec_sc)
+    osqp_total = np.empty(T)
+    osqp_solve = np.empty(T)
+    osqp_iters = np.empty(T, dtype=int)
+    osqp_v = np.empty_like(V)
+    status = np.empty(T, dtype=int)
+    for k in range(T):
+        t0 = time.perf_counter()
+        out = f.step(P[k], V[k], VN[k])
+        osqp_total[k] = time.perf_counter() - t0
+        osqp_solve[k], osqp_iters[k], status[k] = out.solve_time, out.iterations, out.status
+        osqp_v[k] = out.v
+    replay_matches = float(np.abs(osqp_v - V_rec).max())
+
+    # The layout the cvxpy forms use: the first step's QPFilter.build(...).rows.
+    probe = QPFilter()
+    probe.reset(rec_sc)
+    layout = probe.build(P[0], V[0], VN[0]).rows.layout
+    if f.layout is not None and f.layout.M != layout.M:
+        raise RuntimeError(f"the filter's layout changed during the replay ({layout.M} -> {f.layout.M} rows)")
+    lim = probe.limits
+
+    # (2) cvxpy with parameters (OSQP, the filter's tolerances), every step.
+    par = ParametricReference(rec_sc.n, layout.M, solver="OSQP", eps_abs=lim.eps, eps_rel=lim.eps,
+                              max_iter=lim.max_iter)
+    src = _RowSource(probe, layout)
+    par_total = np.empty(T)
+    par_solver = np.full(T, np.nan)
+    par_dev = np.full(T, np.nan)
+    par_fail = 0
+    for k in range(T):
+        t0 = time.perf_counter()
+        rows = src.rows(P[k], V[k])
+        try:
+            vk = par.solve(V[k], VN[k], rows, lim)
+        except (cp.error.SolverError, ValueError):
+            vk = None
+        par_total[k] = time.perf_counter() - t0
+        st = par.problem.solver_stats
+        if st is not None and st.solve_time is not None:
+            par_solver[k] = st.solve_time
+        if vk is None or not np.all(np.isfinite(vk)):
+            par_fail += 1
+        else:
+            par_dev[k] = np.abs(vk - osqp_v[k]).max()
+
+    # (3) cvxpy rebuilt every step (OSQP, cvxpy's default tolerances), on evenly spaced
+    # steps; the rows still come from the same in-order broad phase.
+    m = min(cfg.rebuilt_steps, T - 1)
+    pick = set(np.unique(np.linspace(1, T - 1, m).round().astype(int)).tolist())
+    src = _RowSource(probe, layout)
+    reb_total, reb_dev, reb_fail = [], [], 0
+    for k in range(T):
+        if k not in pick:
+            src.rows(P[k], V[k])  # keep the broad phase in step
+            continue
+        t0 = time.perf_counter()
+        rows = src.rows(P[k], V[k])
+        try:
+            vk = solve_reference(V[k], VN[k], rows, lim, solver="OSQP")
+        except (cp.error.SolverError, ValueError):
+            vk = None
+        reb_total.append(time.perf_counter() - t0)
+        if vk is None or not np.all(np.isfinite(vk)):
+            reb_fail += 1
+        else:
+            reb_dev.append(float(np.abs(vk - osqp_v[k]).max()))
+
+    o_tot, o_sol = _stats_us(osqp_total[1:]), _stats_us(osqp_solve[1:])
+    called = osqp_iters[1:] > 0  # steps on which OSQP ran (a shortcut may skip it)
+    p_tot, p_sol = _stats_us(par_total[1:]), _stats_us(par_solver[1:][np.isfinite(par_solver[1:])])
+    r_tot = _stats_us(reb_total)
+    speed_par = _ratio(p_tot["median_us"], o_tot["median_us"])
+    speed_reb = _ratio(r_tot["median_us"], o_tot["median_us"])
+    return {
+        "scenario": sc.name,
+        "recorded_seconds": float(T * traj.dt),
+        "window_start_s": float(traj.t[k0]),
+        "window_end_s": float(traj.t[k0 + T - 1] + traj.dt),
+        "record_total_seconds": float(len(traj.t) * traj.dt),
+        "record_first_osqp_call_s": float(traj.t[called_rec[0]]) if len(called_rec) else None,
+        "steps": T,
+        "n_agents": rec_sc.n,
+        "dt": float(traj.dt),
+        "safety_rows": int(layout.M),
+        "record_real_time_factor": float(rec.real_time_factor),
+        "osqp_direct": {
+            "whole_step": o_tot,
+            "solve_time": o_sol,
+            "first_step_us": float(osqp_total[0] * 1e6),
+            "solver_called_steps": int(called.sum()),
+            "whole_step_solver_called": _stats_us(osqp_total[1:][called]),
+            "whole_step_solver_skipped": _stats_us(osqp_total[1:][~called]),
+            "iterations": {"median": float(np.median(osqp_iters[1:][called])) if called.any() else math.nan,
+                           "max": int(osqp_iters.max())},
+            "uncertified_steps": int(np.sum(status != STATUS_OK)),
+            "osqp_setups": int(f.setups),
+            "replay_max_abs_diff_from_record_m_s": replay_matches,
+        },
+        "cvxpy_parametric": {
+            "whole_step": p_tot,
+            "solver_time": p_sol,
+            "first_step_us": float(par_total[0] * 1e6),
+            "failures": par_fail,
+            "max_abs_diff_from_osqp_m_s": float(np.nanmax(par_dev)) if np.isfinite(par_dev).any() else math.nan,
+            "options": {"solver": "OSQP", "eps_abs": lim.eps, "eps_rel": lim.eps, "max_iter": lim.max_iter},
+        },
+        "cvxpy_rebuilt": {
+            "whole_step": r_tot,
+            "failures": reb_fail,
+            "max_abs_diff_from_osqp_m_s": max(reb_dev) if reb_dev else math.nan,
+            "options": {"solver": "OSQP", "tolerances": "cvxpy defaults"},
+        },
+        "speedup_vs_cvxpy_parametric": speed_par,
+        "speedup_vs_cvxpy_rebuilt": speed_reb,
+        "solver_speedup_vs_cvxpy_parametric": _ratio(p_sol["median_us"], o_sol["median_us"]),
+        "targets": {
+            "osqp_median_us": {"target": f"<= {TARGET_OSQP_MEDIAN_US:g} us", "measured": o_tot["median_us"],
+                               "met": bool(o_tot["median_us"] <= TARGET_OSQP_MEDIAN_US)},
+            "osqp_p99_us": {"target": f"<= {TARGET_OSQP_P99_US:g} us", "measured": o_tot["p99_us"],
+                            "met": bool(o_tot["p99_us"] <= TARGET_OSQP_P99_US)},
+            "speedup_vs_cvxpy_parametric": {"target": f">= {TARGET_SPEEDUP_PARAMETRIC:g}x", "measured": speed_par,
+                                            "met": bool(speed_par >= TARGET_SPEEDUP_PARAMETRIC)},
+        },
+    }
+
+
+# ---- b: real-time factor of the loop -------------------------------------------------
+
+
+def bench_real_time(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
+    """Section b: the closed loop with the qp filter and with the clamp / none baselines."""
+    runs = {}
+    for kind in ("qp", "clamp", "none"):
+        over: dict[str, dict] = {"filter": {"kind": kind}}
+        if cfg.rtf_t_max is not None:
+            over["simulation"] = {"t_max": cfg.rtf_t_max}
+        s = sc.with_overrides(**over)
+        res, flt, pl, _ = _timed_simulate(s)
+        T = len(res.trajectory.t)
+        runs[kind] = {
+            "real_time_factor": float(res.real_time_factor),
+            "simulated_seconds": float(res.trajectory.t[-1] + res.trajectory.dt),
+            "wall_seconds": float(res.wall_time),
+            "steps": T,
+            "t_max": float(s.simulation.t_max),
+            "arrival_time_s": res.arrival_time,
+            "uncertified_steps": int(res.uncertified_steps),
+            "filter_step": _stats_us(flt.times),
+            "planner_step": _stats_us(pl.times),
+            "filter_share_of_wall": _ratio(res.filter_time, res.wall_time),
+            "planner_share_of_wall": _ratio(res.planner_time, res.wall_time),
+        }
+    rtf = runs["qp"]["real_time_factor"]
+    for kind in ("clamp", "none"):
+        runs[kind]["qp_rtf_over_this"] = _ratio(rtf, runs[kind]["real_time_factor"])
+    return {
+        "scenario": sc.name,
+        "runs": runs,
+        "targets": {"qp_real_time_factor": {"target": f">= {TARGET_RTF:g}", "measured": rtf,
+                                            "met": bool(rtf >= TARGET_RTF)}},
+    }
+
+
+# ---- c: scaling with the number of agents ------------------------------------------
+
+
+def _grid(n: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Offsets (n, 3) on a horizontal grid behind and beside a leader at the corner, and
+    grid-neighbour links (index pairs)."""
+    cols = int(math.ceil(math.sqrt(n)))
+    rc = [(k // cols, k % cols) for k in range(n)]
+    offsets = np.array([(-GRID_SPACING * r, -GRID_SPACING * c, 0.0) for r, c in rc])
+    index = {cell: k for k, cell in enumerate(rc)}
+    edges = []
+    for k, (r, c) in enumerate(rc):
+        for nb in ((r, c + 1), (r + 1, c)):
+            if nb in index:
+                edges.append((k, index[nb]))
+    return offsets, edges
+
+
+def corridor_box(p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box obstacles are drawn in: the corridor the formation flies into during a short
+    run, from CORRIDOR_SIDE m behind its last row to CORRIDOR_AHEAD m ahead of the leader,
+    CORRIDOR_SIDE m beyond it sideways and vertically. Returns (lo, hi) corners."""
+    lo = p0.min(0) - CORRIDOR_SIDE
+    hi = p0.max(0) + CORRIDOR_SIDE
+    hi[0] = p0[:, 0].max() + CORRIDOR_AHEAD
+    return lo, hi
+
+
+def scaling_scenario(n: int, base: Scenario, t_max: float, seed: int = SCALING_SEED,
+                     n_obstacles: int = N_OBSTACLES, tries: int = 50) -> Scenario:
+    """n agents on a grid (spacing GRID_SPACING, leader at a corner, grid-neighbour links,
+    ``range_pairs: edges``) flying GOAL_DISTANCE m along +x among ``n_obstacles`` random spheres.
+
+    Obstacles are drawn uniformly in the corridor ahead of and around the formation (the
+    part of the flight path a short run reaches, so that the safety rows bind),
+    rejecting any whose surface is within OBSTACLE_CLEARANCE of an initial position or of
+    a goal slot; a layout ``scenario_from_dict`` rejects is drawn again.
+    """
+    rng = np.random.default_rng(seed + n)
+    offsets, edges = _grid(n)
+    start = np.array([0.0, 0.0, 3.0])
+    goal = start + np.array([GOAL_DISTANCE, 0.0, 0.0])
+    p0 = start + offsets + rng.uniform(-0.1, 0.1, size=(n, 3))
+    slots = goal + offsets
+    keep_out = np.concatenate([p0, slots])
+    lo, hi = corridor_box(p0)
+    names = ["L"] + [f"A{k}" for k in range(1, n)]
+    agents = [{"name": names[k], "role": "leader" if k == 0 else "follower",
+               "initial_position": [float(x) for x in p0[k]], "offset": [float(x) for x in offsets[k]]}
+              for k in range(n)]
+    data_base = base.model_dump(by_alias=True)
+    last_err: Exception | None = None
+    for _ in range(tries):
+        centres: list[np.ndarray] = []
+        while len(centres) < n_obstacles:
+            c = rng.uniform(lo, hi, size=(4 * n_obstacles, 3))
+            d = np.linalg.norm(c[:, None, :] - keep_out[None], axis=2).min(axis=1) - OBSTACLE_RADIUS
+            centres.extend(c[d >= OBSTACLE_CLEARANCE])
+        data = {
+            "name": f"grid_{n}",
+            "description": f"bench: {n} agents on a grid among {n_obstacles} random spheres",
+            "agents": agents,
+            "topology": {"edges": [[names[i], names[j]] for i, j in edges]},
+            "goal": [float(x) for x in goal],
+            "obstacles": [{"type": "sphere", "center": [float(x) for x in c], "radius": OBSTACLE_RADIUS}
+                          for c in centres[:n_obstacles]],
+            "limits": {**data_base["limits"], "range_pairs": "edges"},
+            "planner": data_base["planner"],
+            "simulation": {**data_base["simulation"], "t_max": t_max},
+            "filter": {**data_base["filter"], "kind": "qp"},
+        }
+        try:
+            return scenario_from_dict(data)
+        except Exception as exc:  # noqa: BLE001 - resample on any rejected layout
+            last_err = exc
+    raise RuntimeError(f"no valid scaling scenario for n = {n} after {tries} draws: {last_err}")
+
+
+def bench_scaling(base: Scenario, cfg: BenchConfig) -> dict[str, Any]:
+    """Section c: filter, planner and loop cost per step for growing n."""
+    rows = []
+    for n in cfg.scaling_n:
+        s = scaling_scenario(n, base, cfg.scaling_seconds)
+        res, flt, pl, _ = _timed_simulate(s)
+        traj = res.trajectory
+        T = len(traj.t)
+        inner: QPFilter = flt.inner
+        lo, hi = corridor_box(s.p0)
+        rows.append({
+            "n": n,
+            "obstacles": len(s.obstacles),
+            "obstacle_box_m3": float(np.prod(hi - lo)),
+            "links": len(s.topology.edges),
+            "steps": T,
+            "safety_rows": int(inner.layout.M) if inner.layout is not None else 0,
+            "osqp_setups": int(inner.setups),
+            "filter_step": _stats_us(flt.times[1:]),
+            "filter_first_step_us": float(flt.times[0] * 1e6),
+            "filter_mean_us_from_result": float(res.filter_time / T * 1e6),
+            "solve_time": _stats_us(traj.solve_time[1:]),
+            "solver_called_steps": int(np.sum(traj.solver_iterations > 0)),
+            "filter_step_solver_called": _stats_us(np.asarray(flt.times)[1:][traj.solver_iterations[1:] > 0]),
+            "filter_step_solver_skipped": _stats_us(np.asarray(flt.times)[1:][traj.solver_iterations[1:] == 0]),
+            "planner_step": _stats_us(pl.times),
+            "planner_mean_us_from_result": float(res.planner_time / T * 1e6),
+            "real_time_factor": float(res.real_time_factor),
+            "uncertified_steps": int(res.uncertified_steps),
+        })
+    base_row = rows[0]
+    for r in rows:
+        r["filter_median_ratio_to_first"] = _ratio(r["filter_step"]["median_us"], base_row["filter_step"]["median_us"])
+        r["solve_median_ratio_to_first"] = _ratio(r["solve_time"]["median_us"], base_row["solve_time"]["median_us"])
+        r["planner_median_ratio_to_first"] = _ratio(r["planner_step"]["median_us"], base_row["planner_step"]["median_us"])
+        r["filter_osqp_median_ratio_to_first"] = _ratio(r["filter_step_solver_called"]["median_us"],
+                                                        base_row["filter_step_solver_called"]["median_us"])
+    big = next((r for r in rows if r["n"] == 100), None)
+    target = {"target": f"< {TARGET_N100_MEDIAN_US:g} us median filter step at n = 100"}
+    if big is None:
+        target.update(measured=None, met=None, note=f"n = 100 not run in {cfg.mode} mode")
+    else:
+        m = big["filter_step"]["median_us"]
+        mo = big["filter_step_solver_called"]["median_us"]
+        target.update(measured=m, met=bool(m < TARGET_N100_MEDIAN_US), median_us_on_osqp_steps=mo,
+                      met_on_osqp_steps=bool(mo < TARGET_N100_MEDIAN_US) if np.isfinite(mo) else None)
+    return {
+        "grid_spacing_m": GRID_SPACING,
+        "obstacle_radius_m": OBSTACLE_RADIUS,
+        "goal_distance_m": GOAL_DISTANCE,
+        "corridor_ahead_m": CORRIDOR_AHEAD,
+        "corridor_side_m": CORRIDOR_SIDE,
+        "simulated_seconds": cfg.scaling_seconds,
+        "seed": SCALING_SEED,
+        "ratio_baseline_n": base_row["n"],
+        "rows": rows,
+        "targets": {"n100_filter_median_us": target},
+    }
+
+
+# ---- report ----------------------------------------------------------------------------
+
+
+def _f(x, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "n/a"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return f"{x:.{digits}g}" if abs(x) < 10 ** digits else f"{x:.0f}"
+
+
+def _met(m) -> str:
+    return "not measured" if m is None else ("met" if m else "NOT met")
+
+
+def _meaning(a: dict, b: dict, c: dict) -> str:
+    """The 'what the numbers mean' paragraph, worded from the measured numbers."""
+    od = a["osqp_direct"]
+    tot, sol = od["whole_step"]["median_us"], od["solve_time"]["median_us"]
+    outside = 1.0 - _ratio(sol, tot)
+    pr = a["cvxpy_parametric"]
+    runs = b["runs"]
+    qp = runs["qp"]
+    parts = [
+        f"On {a['scenario']} (n = {a['n_agents']}, {a['safety_rows']} safety rows, "
+        f"{3 * a['n_agents'] + a['safety_rows']} QP variables) the median OSQP-direct filter step is "
+        f"{_f(tot)} us. Of that, {_f(100 * outside, 2)} % lies outside the part the filter reports as "
+        f"`solve_time` (layout check, broad phase, evaluating the safety rows before the solve, re-checking "
+        f"every row after it), Python and NumPy work around the solver. `solve_time` ({_f(sol)} us) itself holds building the step's vectors, `OSQP.update` "
+        f"(new constraint-matrix values, so OSQP refactors its KKT matrix) and `OSQP.solve` "
+        f"(a median of {_f(od['iterations']['median'])} iterations when called).",
+    ]
+    if np.isfinite(outside):
+        parts.append(
+            "For this small n the per-step overhead around the solver is the larger share of the step."
+            if outside > 0.5 else
+            "Even at this small n the `solve_time` part is the larger share of the step."
+        )
+    parts.append(
+        f"cvxpy with parameters needs {_f(pr['whole_step']['median_us'])} us per step for the same rows, "
+        f"of which cvxpy reports {_f(pr['solver_time']['median_us'])} us as OSQP's time: the rest is cvxpy "
+        f"mapping parameters into the canonical problem and back, which the direct path avoids. OSQP direct is "
+        f"{_f(a['speedup_vs_cvxpy_parametric'])}x faster per step (median) than cvxpy with parameters and "
+        f"{_f(a['speedup_vs_cvxpy_rebuilt'])}x faster than rebuilding the problem in cvxpy each step."
+    )
+    budget = a["dt"] * 1e6 / TARGET_RTF
+    none_planner = runs["none"]["planner_step"]["median_us"]
+    parts.append(
+        f"In the whole loop with the qp filter the filter takes {_f(100 * qp['filter_share_of_wall'], 2)} % of "
+        f"the wall time and the planner {_f(100 * qp['planner_share_of_wall'], 2)} %; the clamp and none "
+        f"baselines (real-time factor {_f(runs['clamp']['real_time_factor'])} and "
+        f"{_f(runs['none']['real_time_factor'])}, against {_f(qp['real_time_factor'])} with qp) show what the "
+        f"loop costs without the QP. With dt = {_f(a['dt'] * 1e3)} ms a real-time factor of {TARGET_RTF:g} "
+        f"leaves {_f(budget)} us per step for planner, filter and recording together"
+        + (f"; the planner alone takes {_f(none_planner)} us (median, none run), so that target is out of reach "
+           f"whatever the filter costs." if none_planner >= budget else
+           f"; the planner takes {_f(none_planner)} us of it (median, none run).")
+    )
+    rows = c["rows"]
+    if len(rows) > 1:
+        first, last = rows[0], rows[-1]
+        growth = last["n"] / first["n"]
+        text = (f"In the scaling runs the median filter step grows from {_f(first['filter_step']['median_us'])} us "
+                f"at n = {first['n']} to {_f(last['filter_step']['median_us'])} us at n = {last['n']} "
+                f"({_f(last['filter_median_ratio_to_first'])}x for {_f(growth)}x the agents)")
+        fo, lo = first["filter_step_solver_called"]["median_us"], last["filter_step_solver_called"]["median_us"]
+        if np.isfinite(fo) and np.isfinite(lo):
+            text += (f", and on the steps that called OSQP from {_f(fo)} us to {_f(lo)} us "
+                     f"({_f(last['filter_osqp_median_ratio_to_first'])}x)")
+        else:
+            text += "; OSQP was not called on every run, so only the all-steps figure compares"
+        text += (". A ratio well below the growth in n means the fixed per-step overhead still dominates; a ratio "
+                 "near or above it means the work that grows with the problem (rows grow with n K_obs plus the "
+                 "pair set) has taken over.")
+        parts.append(text)
+    unc = [(r["n"], r["uncertified_steps"], r["steps"]) for r in rows if r["uncertified_steps"]]
+    if unc:
+        parts.append(
+            "The uncertified column is a safety finding, not a speed one: in these random fields the filter "
+            "could not certify " + ", ".join(f"{u} of {T} steps at n = {n}" for n, u, T in unc)
+            + " (it used slack or fell back to braking)."
+        )
+    parts.append(
+        "p99 and max are sensitive to other load on the machine (see the load averages in the header) and to "
+        "garbage-collector pauses; the medians are the stable figures."
+    )
+    return " ".join(parts)
+
+
+def render_markdown(data: dict) -> str:
+    """bench.md from the bench.json data."""
+    h, a, b, c = data["machine"], data["a"], data["b"], data["c"]
+    L: list[str] = []
+    L.append("# safeform benchmarks")
+    L.append("")
+    L.append(f"- date: {h['date']}")
+    L.append(f"- mode: **{h['mode']}**" + (" (a smoke run, not for the record)" if h["mode"] == "quick" else ""))
+    L.append(f"- machine: {h['platform']}, {h['machine']}, CPU {h['cpu_model']}, {h['cpu_count']} cores "
+             f"({h['cpus_usable']} usable), load average at start {h['load_average_at_start']}, "
+             f"at end {h.get('load_average_at_end', [])}")
+    L.append("- measured sources (sha256): " + ", ".join(f"{k} {v}" for k, v in h["source_sha256"].items()))
+    L.append(f"- versions: Python {h['python']}, numpy {h['numpy']}, scipy {h['scipy']}, osqp {h['osqp']}, "
+             f"cvxpy {h['cvxpy']}; safeform {h['safeform_revision']}")
+    L.append(f"- bench wall time: {data['bench_wall_seconds']:.1f} s")
+    L.append("")
+    L.append("All numbers below were measured in this run; ratios are against baselines measured in this run.")
+    L.append("")
+
+    # a
+    od, pr, rb = a["osqp_direct"], a["cvxpy_parametric"], a["cvxpy_rebuilt"]
+    L.append(f"## a. Filter latency per step ({a['scenario']})")
+    L.append("")
+    first = a["record_first_osqp_call_s"]
+    L.append(f"A closed-loop run with the qp filter ({a['record_total_seconds']:.3g} s simulated, n = {a['n_agents']}, "
+             f"{a['safety_rows']} safety rows) was recorded; the recorded filter first called OSQP at t = "
+             f"{_f(first)} s. The window of {a['steps']} steps from t = {a['window_start_s']:.3g} s to "
+             f"{a['window_end_s']:.3g} s (p, v before the step, v_nom) was replayed through each form, a fresh "
+             f"instance of each stepping through it in order. The cvxpy forms get the filter's own safety rows, "
+             f"evaluated inside their timed step. The first step (OSQP setup / cvxpy compilation) is "
+             f"excluded from the statistics and shown on its own.")
+    L.append("")
+    L.append("| form | steps | median (us) | p99 (us) | max (us) | first step (us) | median speed-up of OSQP direct |")
+    L.append("|---|---:|---:|---:|---:|---:|---:|")
+    L.append(f"| OSQP direct (`QPFilter.step`), whole step | {od['whole_step']['n']} | {_f(od['whole_step']['median_us'])} "
+             f"| {_f(od['whole_step']['p99_us'])} | {_f(od['whole_step']['max_us'])} | {_f(od['first_step_us'])} | 1 |")
+    L.append(f"| OSQP direct, `solve_time` | {od['solve_time']['n']} | {_f(od['solve_time']['median_us'])} "
+             f"| {_f(od['solve_time']['p99_us'])} | {_f(od['solve_time']['max_us'])} | | |")
+    for key, label in (("whole_step_solver_called", "steps that called OSQP"),
+                       ("whole_step_solver_skipped", "steps that skipped OSQP (no row can bind)")):
+        st = od[key]
+        if st["n"] and st["n"] < od["whole_step"]["n"]:
+            L.append(f"| OSQP direct, whole step, {label} | {st['n']} | {_f(st['median_us'])} | {_f(st['p99_us'])} "
+                     f"| {_f(st['max_us'])} | | |")
+    L.append(f"| cvxpy with parameters (OSQP), whole step | {pr['whole_step']['n']} | {_f(pr['whole_step']['median_us'])} "
+             f"| {_f(pr['whole_step']['p99_us'])} | {_f(pr['whole_step']['max_us'])} | {_f(pr['first_step_us'])} "
+             f"| {_f(a['speedup_vs_cvxpy_parametric'])}x |")
+    L.append(f"| cvxpy with parameters, solver time (cvxpy `solver_stats`) | {pr['solver_time']['n']} "
+             f"| {_f(pr['solver_time']['median_us'])} | {_f(pr['solver_time']['p99_us'])} "
+             f"| {_f(pr['solver_time']['max_us'])} | | {_f(a['solver_speedup_vs_cvxpy_parametric'])}x (solver vs `solve_time`) |")
+    L.append(f"| cvxpy rebuilt each step (OSQP), whole step | {rb['whole_step']['n']} | {_f(rb['whole_step']['median_us'])} "
+             f"| {_f(rb['whole_step']['p99_us'])} | {_f(rb['whole_step']['max_us'])} | | {_f(a['speedup_vs_cvxpy_rebuilt'])}x |")
+    L.append("")
+    L.append(f"OSQP direct: OSQP was called on {od['solver_called_steps']} of {od['whole_step']['n']} steps, "
+             f"median {_f(od['iterations']['median'])} iterations when called (max {od['iterations']['max']}), "
+             f"{od['uncertified_steps']} uncertified steps, {od['osqp_setups']} OSQP setup(s); the replay reproduces "
+             f"the recorded velocities to {_f(od['replay_max_abs_diff_from_record_m_s'])} m/s. Largest difference "
+             f"from OSQP direct: cvxpy with parameters {_f(pr['max_abs_diff_from_osqp_m_s'])} m/s "
+             f"({pr['failures']} failures; tolerances eps = {_f(pr['options']['eps_abs'])} like the filter), "
+             f"cvxpy rebuilt {_f(rb['max_abs_diff_from_osqp_m_s'])} m/s ({rb['failures']} failures; cvxpy's default "
+             f"OSQP tolerances).")
+    L.append("")
+    L.append("| target | measured | result |")
+    L.append("|---|---:|---|")
+    ta = a["targets"]
+    L.append(f"| OSQP direct median {ta['osqp_median_us']['target']} | {_f(ta['osqp_median_us']['measured'])} us "
+             f"| {_met(ta['osqp_median_us']['met'])} |")
+    L.append(f"| OSQP direct p99 {ta['osqp_p99_us']['target']} | {_f(ta['osqp_p99_us']['measured'])} us "
+             f"| {_met(ta['osqp_p99_us']['met'])} |")
+    L.append(f"| speed-up over cvxpy with parameters {ta['speedup_vs_cvxpy_parametric']['target']} "
+             f"| {_f(ta['speedup_vs_cvxpy_parametric']['measured'])}x | {_met(ta['speedup_vs_cvxpy_parametric']['met'])} |")
+    L.append("")
+
+    # b
+    L.append(f"## b. Real-time factor of the whole loop ({b['scenario']})")
+    L.append("")
+    L.append("`simulate` (planner, filter, dynamics, recording; no files written), simulated seconds per wall second.")
+    L.append("")
+    L.append("| filter | real-time factor | simulated (s) | wall (s) | steps | arrival (s) | filter step median / p99 (us) "
+             "| planner step median (us) | filter share | qp RTF / this |")
+    L.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for kind, r in b["runs"].items():
+        L.append(f"| {kind} | {_f(r['real_time_factor'])} | {_f(r['simulated_seconds'])} | {_f(r['wall_seconds'])} "
+                 f"| {r['steps']} | {_f(r['arrival_time_s'])} | {_f(r['filter_step']['median_us'])} / "
+                 f"{_f(r['filter_step']['p99_us'])} | {_f(r['planner_step']['median_us'])} "
+                 f"| {_f(100 * r['filter_share_of_wall'], 2)} % | {_f(r.get('qp_rtf_over_this', 1.0))} |")
+    tb = b["targets"]["qp_real_time_factor"]
+    L.append("")
+    L.append(f"Target: qp real-time factor {tb['target']}: measured {_f(tb['measured'])}, **{_met(tb['met'])}**.")
+    L.append("")
+
+    # c
+    L.append("## c. Filter cost per step against the number of agents")
+    L.append("")
+    L.append(f"n agents on a horizontal grid (spacing {c['grid_spacing_m']} m, leader at the front corner, "
+             f"grid-neighbour links, `range_pairs: edges`) heading for a goal {c['goal_distance_m']:g} m along +x, "
+             f"among {c['rows'][0]['obstacles']} random spheres (radius {c['obstacle_radius_m']} m, seed "
+             f"{c['seed']} + n) drawn in the corridor the formation flies into (from {c['corridor_side_m']:g} m "
+             f"behind it to {c['corridor_ahead_m']:g} m ahead of the leader, {c['corridor_side_m']:g} m beyond it "
+             f"sideways and vertically), none with its surface within 1 m of a start or a goal slot; "
+             f"{c['simulated_seconds']:g} s simulated with the qp filter. The corridor grows with the formation, "
+             f"so the field is densest for small n (see the obstacle density column). Ratios are to "
+             f"n = {c['ratio_baseline_n']}.")
+    L.append("")
+    L.append("Filter step = the whole `QPFilter.step` call; on steps where no safety row can bind the "
+             "filter may answer without calling OSQP, so the OSQP steps are also shown on their own.")
+    L.append("")
+    L.append("| n | obstacles per m^3 | rows | setups | OSQP called (steps) | filter median / p99 (us) | filter mean (us) "
+             "| filter on OSQP steps median / p99 (us) | `solve_time` median / p99 (us) "
+             "| planner median (us) | real-time factor | filter median ratio (all / OSQP steps) | uncertified |")
+    L.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in c["rows"]:
+        fo = r["filter_step_solver_called"]
+        dens = r["obstacles"] / r["obstacle_box_m3"] if r.get("obstacle_box_m3") else math.nan
+        L.append(f"| {r['n']} | {_f(dens, 2)} | {r['safety_rows']} | {r['osqp_setups']} | {r['solver_called_steps']} / {r['steps']} "
+                 f"| {_f(r['filter_step']['median_us'])} / {_f(r['filter_step']['p99_us'])} "
+                 f"| {_f(r['filter_mean_us_from_result'])} | {_f(fo['median_us'])} / {_f(fo['p99_us'])} "
+                 f"| {_f(r['solve_time']['median_us'])} / {_f(r['solve_time']['p99_us'])} "
+                 f"| {_f(r['planner_step']['median_us'])} | {_f(r['real_time_factor'])} "
+                 f"| {_f(r['filter_median_ratio_to_first'])} / {_f(r['filter_osqp_median_ratio_to_first'])} "
+                 f"| {r['uncertified_steps']} |")
+    tc = c["targets"]["n100_filter_median_us"]
+    L.append("")
+    if tc["met"] is None:
+        L.append(f"Target: {tc['target']}: **not measured** ({tc['note']}).")
+    else:
+        L.append(f"Target: {tc['target']}: measured {_f(tc['measured'])} us over all steps, **{_met(tc['met'])}**; "
+                 f"on the steps that called OSQP {_f(tc['median_us_on_osqp_steps'])} us, "
+                 f"{_met(tc['met_on_osqp_steps'])}.")
+    L.append("")
+
+    # summary
+    L.append("## Targets")
+    L.append("")
+    L.append("| target | measured | result |")
+    L.append("|---|---:|---|")
+    for name, t in data["targets"].items():
+        L.append(f"| {name}: {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
+    L.append("")
+    L.append("## What the numbers mean")
+    L.append("")
+    L.append(_meaning(a, b, c))
+    L.append("")
+    return "\n".join(L)
+
+
+def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None) -> Path:
+    """Run sections a, b and c; write ``out_dir/bench.md`` and ``out_dir/bench.json``.
+
+    Args:
+        out_dir: folder for the two files (created if missing).
+        quick: fewer steps and only n = 4, 10 in section c (a smoke run).
+        scenario_path: the reference scenario (default ``scenarios/eleven_spheres.yaml``).
+
+    Returns:
+        The path of ``bench.md``.
+    """
+    out_dir = Path(out_dir)
+    cfg = BenchConfig.make(quick)
+    start = time.perf_counter()
+    info = machine_info(cfg.mode)
+    sc = load_scenario(scenario_path or SCENARIO_PATH)
+    a = bench_filter_latency(sc, cfg)
+    b = bench_real_time(sc, cfg)
+    c = bench_scaling(sc, cfg)
+    targets = {}
+    for sec, d in (("a", a), ("b", b), ("c", c)):
+        for k, t in d["targets"].items():
+            targets[f"{sec}.{k}"] = t
+    data = {
+        "machine": info,
+        "config": {"record_seconds": cfg.record_seconds, "record_lead_seconds": cfg.record_lead_seconds, "rebuilt_steps": cfg.rebuilt_steps,
+                   "rtf_t_max": cfg.rtf_t_max, "scaling_n": list(cfg.scaling_n),
+                   "scaling_seconds": cfg.scaling_seconds},
+        "a": a,
+        "b": b,
+        "c": c,
+        "targets": targets,
+        "bench_wall_seconds": time.perf_counter() - start,
+    }
+    try:
+        data["machine"]["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        data["machine"]["load_average_at_end"] = []
+    md = render_markdown(data)
+    json_path, md_path = out_dir / "bench.json", out_dir / "bench.md"
+    atomic_write_text(json_path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
+    atomic_write_text(md_path, md)
+    return md_path
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if np.isfinite(x) else None
+    return x
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(run_benchmarks(Path(sys.argv[1] if len(sys.argv) > 1 else "reports"), quick="--quick" in sys.argv))

@@ -1,0 +1,54 @@
+"""``safeform bench --quick``: both files are written, with sections a, b, c and targets.
+
+No assertion on wall times: the machine may be loaded; only the shape of the record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from safeform.bench import run_benchmarks
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def test_quick_bench_writes_both_files(tmp_path):
+    md_path = run_benchmarks(tmp_path, quick=True)
+    assert md_path == tmp_path / "bench.md"
+    json_path = tmp_path / "bench.json"
+    assert md_path.is_file() and json_path.is_file()
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+    data = json.loads(json_path.read_text(encoding="utf-8"))
+    assert data["machine"]["mode"] == "quick"
+    for key in ("platform", "cpu_model", "cpu_count", "python", "numpy", "osqp", "cvxpy", "date"):
+        assert data["machine"][key] not in (None, "")
+
+    a, b, c = data["a"], data["b"], data["c"]
+    for form in ("osqp_direct", "cvxpy_parametric", "cvxpy_rebuilt"):
+        assert _positive(a[form]["whole_step"]["median_us"]), form
+        assert a[form]["whole_step"]["n"] > 0
+    assert _positive(a["osqp_direct"]["solve_time"]["median_us"])
+    assert _positive(a["speedup_vs_cvxpy_parametric"]) and _positive(a["speedup_vs_cvxpy_rebuilt"])
+    assert set(b["runs"]) == {"qp", "clamp", "none"}
+    for run in b["runs"].values():
+        assert _positive(run["real_time_factor"])
+        assert _positive(run["filter_step"]["median_us"]) and _positive(run["planner_step"]["median_us"])
+    assert [r["n"] for r in c["rows"]] == [4, 10]
+    for r in c["rows"]:
+        assert _positive(r["filter_step"]["median_us"]) and _positive(r["planner_step"]["median_us"])
+        assert _positive(r["real_time_factor"])
+        assert r["uncertified_steps"] >= 0
+    for t in data["targets"].values():
+        assert t["met"] in (True, False, None)
+
+    md = md_path.read_text(encoding="utf-8")
+    assert "quick" in md
+    for section in ("## a.", "## b.", "## c.", "## What the numbers mean"):
+        assert section in md
+    for target in ("<= 50 us", "<= 500 us", ">= 20x", ">= 10", "< 1000 us median filter step at n = 100"):
+        assert target in md, target
+    assert "NOT met" in md or "| met |" in md
