@@ -595,6 +595,10 @@ class QPFilter:
         wanted = self._wanted_pairs(p, v)
         if self.layout is not None and wanted <= self._layout_pairs:
             return False
+        if self.layout is not None:
+            # Keep the pairs already laid out (their rows just open when not needed):
+            # dropping them made pairs leave and come back, each time a new OSQP setup.
+            wanted = wanted | self._layout_pairs
         pairs = np.array(sorted(wanted), dtype=int).reshape(-1, 2)
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         K = self.limits.K_obs if len(self.obstacles) else 0
