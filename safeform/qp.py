@@ -96,6 +96,9 @@ SLACK_QUAD = 1.0
 #: Obstacle candidates are searched every this many steps, with the reach an agent can
 #: cover in that time added (temporal coherence of the broad phase).
 CANDIDATE_REFRESH = 20
+#: The broad phase scores this many times K_obs nearest obstacles and keeps the K_obs
+#: most urgent ones.
+CANDIDATE_POOL = 4
 #: Rows whose bound is this far below the reachable range (z-units) are opened.
 OPEN_BELOW = 1.0
 
@@ -244,13 +247,36 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
 
     An obstacle matters when its surface is within braking reach, |v|^2 / (2 a_brake), plus
-    what the agent can cover in ``horizon`` at up to ||v_max||, plus 1 m. Returns (n, K)
-    obstacle indices, -1 where a slot stays empty; nearest centres first.
+    what the agent can cover in ``horizon`` at up to ||v_max||, plus 1 m. Of the
+    ``CANDIDATE_POOL * K`` nearest centres, the K most urgent are kept: the smallest
+    margin left after braking, h - c^2 / (2 a_brake) - ||v_max|| horizon, with c the
+    closing speed. (Nearest-centre order alone let an obstacle straight ahead enter the
+    rows too late in clutter, while closer ones beside the path held the slots.)
+    Returns (n, K) obstacle indices, -1 where a slot stays empty.
     """
     n = len(p)
     out = np.full((n, K), -1, dtype=int)
     if not len(obstacles) or K == 0:
         return out
+    speed = np.sqrt(np.einsum("ic,ic->i", v, v))
+    vnorm = float(np.linalg.norm(limits.v_max))
+    reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
+    kq = min(CANDIDATE_POOL * K, len(obstacles))
+    _, idx = obstacles.nearest(p, kq, float(reach.max()))
+    valid = idx < len(obstacles)
+    safe = np.where(valid, idx, 0)
+    d = p[:, None, :] - obstacles.centers[safe]
+    dist = np.sqrt(np.einsum("ikc,ikc->ik", d, d))
+    h = dist - obstacles.radii[safe] - limits.R_S
+    closing = np.maximum(-np.einsum("ikc,ic->ik", d, v) / np.maximum(dist, 1e-12), 0.0)
+    urgency = h - closing**2 / (2 * limits.a_brake) - vnorm * horizon
+    ok = valid & (h + limits.R_S <= reach[:, None])
+    urgency = np.where(ok, urgency, np.inf)
+    order = np.argsort(urgency, axis=1)[:, :K]
+    chosen = np.take_along_axis(idx, order, axis=1)
+    keep = np.isfinite(np.take_along_axis(urgency, order, axis=1))
+    out[:, : chosen.shape[1]] = np.where(keep, chosen, -1)
+    return out
     speed = np.sqrt(np.einsum("ic,ic->i", v, v))
     vnorm = float(np.linalg.norm(limits.v_max))
     reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
