@@ -55,8 +55,9 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   so with no safety row active the QP still returns exactly the paper's clamp.
 * Shortcut. When every row is open the QP is separable and its exact solution is the
   nominal clipped into the box; the solver is then not called (iterations recorded as 0).
-* Failure: any solver status other than solved, or a non-finite answer, gives the
-  strongest braking the acceleration box allows, and the step is marked.
+* Failure: a solve stopped early (max_iter, inaccurate) is used only if the exact
+  re-check of every row certifies it; any other status, or a non-finite answer, gives
+  the strongest braking the acceleration box allows, and the step is marked.
 """
 
 from __future__ import annotations
@@ -78,6 +79,13 @@ from .scenario import Scenario
 OBSTACLE, OBSTACLE_BRAKE, SEPARATION, SEPARATION_BRAKE, RANGE, RANGE_BRAKE = range(6)
 ROW_KIND_NAMES = ("obstacle", "obstacle_brake", "separation", "separation_brake", "range", "range_brake")
 
+#: Solver outcomes whose iterate is worth checking: solved, or stopped early (the rows
+#: then decide, after clipping, whether the step is certified).
+_USABLE = {
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+}
 #: Margin added to every safety row, in units of a_min dt (1e-3 of the acceleration box).
 MARGIN_Z = 1e-3
 #: A row counts as active (binding) when its residual is below this, in z-units.
@@ -683,14 +691,18 @@ class QPFilter:
             res = self.solver.solve(raise_error=False)
             solve_time = time.perf_counter() - t0
             iters = int(res.info.iter)
-            solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            status = res.info.status_val
             x = res.x
-            if not solved or x is None or not np.all(np.isfinite(x)):
+            if x is None or not np.all(np.isfinite(x)) or status not in _USABLE:
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return self._fallback(v, 0, 0.0)
         z = np.clip(x[: 3 * self.n], vec.z_lo, vec.z_hi)
-        return self._certify(rows, vec, z, iters, solve_time)
+        out = self._certify(rows, vec, z, iters, solve_time)
+        if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
+            # An unfinished solve is used only if the rows themselves certify it.
+            return self._fallback(v, iters, solve_time)
+        return out
 
     def _certify(self, rows: SafetyRows, vec: _Vectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
