@@ -299,14 +299,15 @@ def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: 
     constraints = a.get("constraints") or []
     constraints = list(constraints) if isinstance(constraints, (list, tuple)) else []
     verdict = ("pass", "AUDIT PASSED") if passed is True else ("fail", "AUDIT FAILED") if passed is False else ("unknown", "NO AUDIT VERDICT")
-    title = title or f"safeform run report: {run_dir.name or run_dir.resolve().name}"
+    shown = Path(a.get("run_dir") or run_dir)  # the audit names the final run folder
+    title = title or f"safeform run report: {shown.name or shown.resolve().name}"
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{escape(title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{escape(title)}</h1>",
-        f'<p class="meta">Run folder: {escape(str(run_dir))} \u00b7 written '
+        f'<p class="meta">Run folder: {escape(str(shown))} \u00b7 written '
         f"{escape(_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M:%S %Z'))}</p>",
         f'<p><span class="verdict {verdict[0]}">{escape(verdict[1])}</span></p>',
         "<h2>Summary</h2>",
