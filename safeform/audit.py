@@ -125,6 +125,7 @@ from scipy.spatial import cKDTree
 
 from .exceptions import RunDirError, ScenarioError
 from .geometry import POINT_RADIUS, ObstacleSet
+from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
 from .scenario import Scenario, load_scenario
 from .trajectory import Trajectory, atomic_write_text
 
@@ -132,10 +133,8 @@ SCHEMA_VERSION = 1
 
 #: Relative tolerance on comparisons with a limit: exactly-at-limit is not a violation.
 REL_TOL = 1e-9
-#: Formation counts as assembled once max_i e_i <= this (m) ...
-ASSEMBLY_TOLERANCE = 0.05
-#: ... for at least this long (s).
-ASSEMBLY_HOLD = 0.5
+#: Assembly: max_i e_i <= this (m) held for ASSEMBLY_HOLD s (safeform.metrics defines both).
+ASSEMBLY_TOLERANCE = ASSEMBLY_TOL
 #: Slack added to the broad-phase reach around FCL's own accuracy (m).
 _FCL_PAD = 1e-6
 #: Rows x pairs per chunk of the vectorised pair checks.
@@ -425,6 +424,12 @@ def _check_record(traj: Trajectory, sc: Scenario) -> None:
 # ---- running reductions ----------------------------------------------------------------
 
 
+
+def _first_of_each(order: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """From entries sorted by column (``order``), the first entry of each column."""
+    cs = cols[order]
+    return order[np.r_[0, np.flatnonzero(np.diff(cs)) + 1]]
+
 class _Tracker:
     """Running reduction of a margin table: rows = samples or steps, columns = entities.
 
@@ -493,10 +498,7 @@ class _Tracker:
         cols = np.asarray(cols, dtype=np.int64)
         M, V, VAL = np.asarray(M, dtype=float), np.asarray(V, dtype=bool), np.asarray(VAL, dtype=float)
         F = np.zeros(len(rows)) if F is None else np.asarray(F, dtype=float)
-        order = np.lexsort((rows, M, cols))
-        cs = cols[order]
-        starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
-        idx = order[starts]
+        idx = _first_of_each(np.lexsort((rows, M, cols)), cols)
         c = cols[idx]
         better = M[idx] < self.min[c]
         ib, cb = idx[better], c[better]
@@ -504,10 +506,7 @@ class _Tracker:
         vi = np.flatnonzero(V)
         if len(vi):
             np.add.at(self.count, cols[vi], 1)
-            order = vi[np.lexsort((rows[vi], cols[vi]))]
-            cs = cols[order]
-            starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
-            idx = order[starts]
+            idx = _first_of_each(vi[np.lexsort((rows[vi], cols[vi]))], cols)
             c = cols[idx]
             new = rows[idx] < self.first_row[c]
             inew, cnew = idx[new], c[new]
@@ -1076,20 +1075,6 @@ def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
 # ---- formation error (soft) ------------------------------------------------------------
 
 
-def _assembly_index(t: np.ndarray, ok: np.ndarray) -> int | None:
-    """First row from which ``ok`` holds for at least ASSEMBLY_HOLD seconds, or None."""
-    if not ok.any():
-        return None
-    x = np.r_[False, ok, False].astype(np.int8)
-    edges = np.diff(x)
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1) - 1  # last ok row of each run
-    for s, e in zip(starts, ends):
-        if t[e] - t[s] >= ASSEMBLY_HOLD - 1e-9:
-            return int(s)
-    return None
-
-
 def _check_formation(P, t, names, leader: int, offsets: np.ndarray) -> ConstraintResult:
     """Formation error e_i = ||p_i - p_leader - offset_i||, soft (see module doc)."""
     T, n, _ = P.shape
@@ -1097,7 +1082,7 @@ def _check_formation(P, t, names, leader: int, offsets: np.ndarray) -> Constrain
     emax = E.max(axis=1)
     lim = ASSEMBLY_TOLERANCE
     within = emax <= lim * (1.0 + REL_TOL)
-    k0 = _assembly_index(t, within)
+    k0 = first_sustained_index(within, t, ASSEMBLY_HOLD)
     window = slice(k0, T) if k0 is not None else slice(0, T)
     Ew, ew, tw = E[window], emax[window], t[window]
     start = k0 if k0 is not None else 0

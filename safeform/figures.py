@@ -27,13 +27,14 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
+from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained
 from .scenario import Scenario
 from .trajectory import Trajectory, atomic_write
 
 #: Samples beyond a limit by more than this (m or m/s) count as violations.
 TOL = 1e-9
 #: Formation error below which the formation counts as assembled (m).
-ASSEMBLY_THRESHOLD = 0.05
+ASSEMBLY_THRESHOLD = ASSEMBLY_TOL
 #: Default cap on plotted points per curve (min/max per bin are kept).
 MAX_POINTS = 2000
 
@@ -512,15 +513,6 @@ def _fig_positions(traj, sc, chk, max_points) -> Figure:
     return fig
 
 
-def assembly_time(formation_error: np.ndarray, t: np.ndarray, leader: int, threshold: float = ASSEMBLY_THRESHOLD) -> float | None:
-    """First t at which every follower's formation error is below ``threshold`` (m), or None."""
-    fe = np.delete(np.asarray(formation_error), leader, axis=1)
-    if fe.shape[1] == 0:
-        return float(t[0])
-    ok = np.flatnonzero(fe.max(axis=1) < threshold)
-    return float(t[ok[0]]) if len(ok) else None
-
-
 def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     t = traj.t
     names = [str(s) for s in traj.names]
@@ -541,7 +533,8 @@ def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     ax2.yaxis.set_major_formatter(FormatStrFormatter("%g"))
     ax2.yaxis.set_minor_formatter(NullFormatter())
     ax2.text(t[0], ASSEMBLY_THRESHOLD, f"  {ASSEMBLY_THRESHOLD:g} m (assembled)", va="bottom", fontsize=8)
-    ta = assembly_time(chk.formation_error, t, lead)
+    # the project's one definition (safeform.metrics): max_i e_i <= 0.05 m held for 0.5 s
+    ta = first_sustained(chk.formation_error.max(axis=1) <= ASSEMBLY_TOL, t, ASSEMBLY_HOLD)
     if ta is not None:
         for ax in (ax1, ax2):
             ax.axvline(ta, color="green", linestyle="-.", linewidth=1.0)

@@ -26,8 +26,8 @@ def formation_errors(traj: Trajectory) -> np.ndarray:
     return np.linalg.norm(traj.p - traj.p[:, [traj.leader]] - traj.offsets[None], axis=2)
 
 
-def first_sustained(mask: np.ndarray, t: np.ndarray, hold: float) -> float | None:
-    """First t[k] from which ``mask`` stays True for at least ``hold`` seconds.
+def first_sustained_index(mask: np.ndarray, t: np.ndarray, hold: float) -> int | None:
+    """First row k from which ``mask`` stays True for at least ``hold`` seconds, or None.
 
     A run that ends while the mask is still True counts only if the hold was reached.
     """
@@ -38,8 +38,14 @@ def first_sustained(mask: np.ndarray, t: np.ndarray, hold: float) -> float | Non
     ends = np.flatnonzero(np.diff(m) == -1) - 1  # last index of each True run
     for s, e in zip(starts, ends):
         if t[e] - t[s] >= hold - 1e-9:
-            return float(t[s])
+            return int(s)
     return None
+
+
+def first_sustained(mask: np.ndarray, t: np.ndarray, hold: float) -> float | None:
+    """First t[k] from which ``mask`` stays True for at least ``hold`` seconds, or None."""
+    k = first_sustained_index(mask, t, hold)
+    return None if k is None else float(t[k])
 
 
 def assembly_time(traj: Trajectory, tol: float = ASSEMBLY_TOL, hold: float = ASSEMBLY_HOLD) -> float | None:
