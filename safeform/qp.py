@@ -413,60 +413,19 @@ def _range_braking(d: np.ndarray, w: np.ndarray, a: float, dt: float, R_C: float
 
 
 @dataclass(frozen=True)
-class SafetyQP:
-    """One step's QP in OSQP form: minimise 1/2 x'Px + q'x subject to l <= Ax <= u.
-
-    x = [z (3n), sigma (M)]: z the velocity change in units of ``scale`` = a_max dt
-    (per axis, repeated per agent), sigma the slacks in units of ``s_ref`` = a_min dt.
-    Row blocks of A: the z box (3n), the slack box (M), the safety rows (M).
+class StepVectors:
+    """The per-step numbers of a QP (everything but the sparsity pattern).
 
     Attributes:
-        v0: (3n,) velocity before the step; v = v0 + scale * z.
+        q, l, u: OSQP's cost vector and bounds; Px, A_values: the values of P and A in
+            their fixed pattern (A's in the COO order of ``_A_pattern``).
+        v0: (3n,) velocity before the step; v = v0 + scale * z (scale = a_max dt per axis).
+        s_ref: a_min dt, the unit of the slacks and of the safety rows.
         z_lo, z_hi: (3n,) the exact box (velocity and acceleration limits together).
         rhs: (M,) safety-row bounds in z-units without the margin (-inf when open), each
             row normalised to a unit coefficient vector in z-space.
-        Az: (M, 3n) sparse safety-row coefficients on z.
-        cost_scale: the factor the objective was divided by, 1 + max|z_nom|.
+        z_nom: (3n,) the requested change, capped at Z_CAP.
     """
-
-    P: sp.csc_matrix
-    q: np.ndarray
-    A: sp.csc_matrix
-    l: np.ndarray
-    u: np.ndarray
-    n: int
-    M: int
-    v0: np.ndarray
-    scale: np.ndarray
-    s_ref: float
-    z_lo: np.ndarray
-    z_hi: np.ndarray
-    rhs: np.ndarray
-    Az: sp.csr_matrix
-    cost_scale: float
-    rows: SafetyRows
-
-    def velocities(self, x: np.ndarray) -> np.ndarray:
-        """Velocities (n, 3) from a solution x, after clipping z into the exact box."""
-        z = np.clip(x[: 3 * self.n], self.z_lo, self.z_hi)
-        return (self.v0 + self.scale * z).reshape(self.n, 3)
-
-    def z_of(self, v: np.ndarray) -> np.ndarray:
-        """The z (3n,) of velocities v (n, 3)."""
-        return (np.asarray(v, float).ravel() - self.v0) / self.scale
-
-    def residuals(self, v: np.ndarray) -> np.ndarray:
-        """Safety-row residuals (M,) in m/s at velocities v (n, 3); >= 0 means kept.
-
-        Open rows give +inf.
-        """
-        r = (self.Az @ self.z_of(v) - self.rhs) * self.s_ref
-        return np.where(np.isfinite(self.rhs), r, np.inf)
-
-
-@dataclass(frozen=True)
-class _Vectors:
-    """The per-step numbers of a QP (everything but the sparsity pattern)."""
 
     q: np.ndarray
     l: np.ndarray
@@ -479,8 +438,62 @@ class _Vectors:
     z_lo: np.ndarray
     z_hi: np.ndarray
     rhs: np.ndarray
-    cost_scale: float
     z_nom: np.ndarray
+
+
+@dataclass(frozen=True)
+class SafetyQP:
+    """One step's QP in OSQP form: minimise 1/2 x'Px + q'x subject to l <= Ax <= u.
+
+    x = [z (3n), sigma (M)]: z the velocity change in units of a_max dt (per axis,
+    repeated per agent), sigma the slacks in units of a_min dt. Row blocks of A: the z
+    box (3n), the slack box (M), the safety rows (M). ``Az`` (M, 3n) is the safety-row
+    block on z; ``vec`` holds the step's numbers, ``rows`` what they were built from.
+    """
+
+    P: sp.csc_matrix
+    A: sp.csc_matrix
+    Az: sp.csr_matrix
+    vec: StepVectors
+    rows: SafetyRows
+
+    @property
+    def q(self) -> np.ndarray:
+        """OSQP's linear cost."""
+        return self.vec.q
+
+    @property
+    def l(self) -> np.ndarray:
+        """OSQP's lower bounds."""
+        return self.vec.l
+
+    @property
+    def u(self) -> np.ndarray:
+        """OSQP's upper bounds."""
+        return self.vec.u
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return self.rows.layout.n
+
+    def velocities(self, x: np.ndarray) -> np.ndarray:
+        """Velocities (n, 3) from a solution x, after clipping z into the exact box."""
+        z = np.clip(x[: 3 * self.n], self.vec.z_lo, self.vec.z_hi)
+        return (self.vec.v0 + self.vec.scale * z).reshape(self.n, 3)
+
+    def z_of(self, v: np.ndarray) -> np.ndarray:
+        """The z (3n,) of velocities v (n, 3)."""
+        return (np.asarray(v, float).ravel() - self.vec.v0) / self.vec.scale
+
+    def residuals(self, v: np.ndarray) -> np.ndarray:
+        """Safety-row residuals (M,) in m/s at velocities v (n, 3); >= 0 means kept.
+
+        Open rows give +inf.
+        """
+        rhs = self.vec.rhs
+        r = (self.Az @ self.z_of(v) - rhs) * self.vec.s_ref
+        return np.where(np.isfinite(rhs), r, np.inf)
 
 
 def _A_pattern(lay: RowLayout) -> tuple[np.ndarray, np.ndarray]:
@@ -529,7 +542,7 @@ class _Workspace:
 
 
 def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
-             ws: _Workspace | None = None) -> _Vectors:
+             ws: _Workspace | None = None) -> StepVectors:
     lay = rows.layout
     ws = ws or _Workspace(lay, limits)
     N = ws.N
@@ -555,7 +568,7 @@ def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterL
     ws.u[:N] = z_hi
     ws.A_values[ws.a0 : ws.a1] = Ci.reshape(-1)
     ws.A_values[ws.a1 : ws.a2] = -Ci[ws.has_j].reshape(-1)
-    return _Vectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, COST_SCALE, z_nom)
+    return StepVectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, z_nom)
 
 
 def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits) -> SafetyQP:
@@ -575,8 +588,7 @@ def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: 
     A = sp.csc_matrix((vec.A_values, (r, c)), shape=(N + 2 * M, N + M))
     P = sp.csc_matrix((vec.Px, (np.arange(N + M), np.arange(N + M))), shape=(N + M, N + M))
     Az = A[N + M :, :N].tocsr()
-    return SafetyQP(P, vec.q, A, vec.l, vec.u, n, M, vec.v0, vec.scale, vec.s_ref, vec.z_lo, vec.z_hi,
-                    vec.rhs, Az, vec.cost_scale, rows)
+    return SafetyQP(P, A, Az, vec, rows)
 
 
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
@@ -704,7 +716,7 @@ class QPFilter:
             return self._fallback(v, iters, solve_time)
         return out
 
-    def _certify(self, rows: SafetyRows, vec: _Vectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
+    def _certify(self, rows: SafetyRows, vec: StepVectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
         v_new = (vec.v0 + vec.scale * z).reshape(self.n, 3)
         lhs = np.einsum("mc,mc->m", rows.Ji, v_new[self.layout.i])
