@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .exceptions import SafeformError, ScenarioError, UsageError
+from .exceptions import SafeformError
 
 EXIT_OK, EXIT_VIOLATION, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -220,10 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except ScenarioError as exc:
-        print(f"safeform: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except (SafeformError, UsageError) as exc:
+    except SafeformError as exc:  # scenario, run folder or usage: one line, exit 2
         print(f"safeform: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
