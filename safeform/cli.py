@@ -57,9 +57,9 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fmt(x, unit: str = "", digits: int = 3) -> str:
+def _fmt(x, unit: str = "", digits: int = 3, none: str = "never") -> str:
     if x is None:
-        return "never"
+        return none
     return f"{x:.{digits}g} {unit}".strip()
 
 
@@ -75,10 +75,11 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
               f">= {bounds.assembly_leader_steady:.2f} s (leader steady), >= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)")
     t.add_row("leader arrival (within goal tolerance)", _fmt(summary.arrival_time, "s"),
               f">= {bounds.arrival_pass:.2f} s (passing), >= {bounds.arrival_stop:.2f} s (stopping)")
-    t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m"),
+    t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
               "> R_O + R_S")
-    t.add_row("min pair distance", _fmt(summary.min_pair_distance, "m"), f">= 2 R_S = {2 * lim.R_S:g} m")
-    t.add_row("max pair distance", _fmt(summary.max_pair_distance, "m"), f"<= R_C = {lim.R_C:g} m")
+    t.add_row("min obstacle clearance (centre distance - R_O - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
+    t.add_row("min pair distance", _fmt(summary.min_pair_distance, "m", 6, "n/a"), f">= 2 R_S = {2 * lim.R_S:g} m")
+    t.add_row("max pair distance", _fmt(summary.max_pair_distance, "m", 6, "n/a"), f"<= R_C = {lim.R_C:g} m")
     t.add_row("peak speed per axis", _fmt(summary.peak_axis_speed, "m/s"), f"<= {max(lim.v_max):g} m/s")
     t.add_row("peak acceleration per axis", _fmt(summary.peak_axis_acceleration, "m/s^2"), f"<= {max(lim.a_max):g} m/s^2")
     t.add_row("steps the filter could not certify", str(summary.uncertified_steps), "0")
