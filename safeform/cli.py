@@ -156,6 +156,7 @@ def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_
             "assembly lower bound, leader cooperating (s)": round(bounds.assembly_leader_cooperating, 3),
             "arrival lower bound, passing / stopping (s)": f"{bounds.arrival_pass:.2f} / {bounds.arrival_stop:.2f}",
             "min QUAV-obstacle centre distance (m)": summary.min_obstacle_centre_distance,
+            "min obstacle clearance, centre distance - R_O - R_S (m)": summary.min_obstacle_clearance,
             "min / max pair distance (m)": f"{summary.min_pair_distance:.3f} / {summary.max_pair_distance:.3f}" if summary.min_pair_distance is not None else "n/a",
             "peak speed per axis (m/s)": summary.peak_axis_speed,
             "peak acceleration per axis (m/s^2)": summary.peak_axis_acceleration,
