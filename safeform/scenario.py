@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .exceptions import ScenarioError
 
@@ -62,9 +62,51 @@ class SphereObstacle(_Strict):
     radius: Positive
 
 
-# Room for boxes, cylinders and meshes: each is one more member of this union,
-# discriminated by ``type``.
-Obstacle = Annotated[Union[SphereObstacle], Field(discriminator="type")]
+class BoxObstacle(_Strict):
+    """A box: ``size`` the full edge lengths (m) along its own axes, turned by ``rpy``.
+
+    ``rpy`` = (roll, pitch, yaw) in radians; the box's axes in the world are the columns
+    of R = Rz(yaw) Ry(pitch) Rx(roll).
+    """
+
+    type: Literal["box"]
+    name: str | None = None
+    center: Vec3
+    size: PositiveVec3
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+
+
+class CylinderObstacle(_Strict):
+    """A vertical cylinder: axis along z through ``center`` (the axis' midpoint), m."""
+
+    type: Literal["cylinder"]
+    name: str | None = None
+    center: Vec3
+    radius: Positive
+    height: Positive
+
+
+class MeshObstacle(_Strict):
+    """A triangle mesh read from an STL or OBJ file, scaled, turned by ``rpy``, moved to ``position``.
+
+    A file vertex x lands at position + R (scale x), R = Rz(yaw) Ry(pitch) Rx(roll).
+    ``file`` is relative to the scenario file's folder (to the working directory for a
+    scenario given as a mapping); once loaded it holds the resolved absolute path, so the
+    copy of the scenario in a run folder still finds the mesh.
+    """
+
+    type: Literal["mesh"]
+    name: str | None = None
+    file: Annotated[str, Field(min_length=1)]
+    position: Vec3 = (0.0, 0.0, 0.0)
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+    scale: Positive = 1.0
+
+
+#: Obstacle types a scenario may use (the ``type`` key).
+OBSTACLE_TYPES = ("sphere", "box", "cylinder", "mesh")
+
+Obstacle = Annotated[Union[SphereObstacle, BoxObstacle, CylinderObstacle, MeshObstacle], Field(discriminator="type")]
 
 
 class Limits(_Strict):
@@ -83,6 +125,40 @@ class Limits(_Strict):
     range_pairs: Literal["all", "edges"] = "all"
 
 
+class MPCParams(_Strict):
+    """The receding-horizon MPC planner (``planner.kind: mpc``; not in the paper).
+
+    step (s): the MPC's time step h; horizon: number of steps N (N h s of look-ahead;
+    N h >= v_max / a_max lets it plan a stop from full speed); replan_every (s): how
+    often it re-solves (between solves the plan's velocities are interpolated);
+    w_goal, w_formation, w_smooth: cost weights on the leader's squared distance to
+    the goal (m^2), the followers' squared formation error (m^2) and the squared
+    velocity change per step ((m/s)^2); obstacle_rows: nearest obstacles linearised
+    per agent and step; margin (m): extra clearance the plan keeps beyond R_O + R_S and
+    2 R_S; range_margin (m): the plan keeps linked pairs within R_C - range_margin (the
+    filter's range rows brake relative motion well before R_C, and a plan that rides
+    R_C is slowed by them); slack_weight: L1 price of violating a linearised row (per m); solver: the
+    QP solver casadi calls. OSQP warm-started from the previous plan (the default)
+    took a median ~50 ms per solve in flight on eleven_spheres, HiGHS ~250 ms (HiGHS
+    wins only from a cold start: ~30 ms against OSQP's ~90 ms for the first solve);
+    leader_speed_fraction: the leader plans with this fraction of v_max, so followers
+    that lag have speed in reserve to close up (at v_max they never could).
+    """
+
+    step: Annotated[float, Field(gt=0, le=1)] = 0.2
+    horizon: Annotated[int, Field(ge=2, le=200)] = 15
+    replan_every: Annotated[float, Field(gt=0, le=1)] = 0.1
+    w_goal: Positive = 1.0
+    w_formation: Positive = 100.0
+    w_smooth: NonNegative = 1.0
+    obstacle_rows: Annotated[int, Field(ge=0, le=16)] = 3
+    margin: NonNegative = 0.05
+    range_margin: NonNegative = 0.5
+    slack_weight: Positive = 1.0e4
+    solver: Literal["osqp", "highs"] = "osqp"
+    leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
+
+
 class PlannerParams(_Strict):
     """The nominal planner and its parameters, named as in the paper.
 
@@ -97,7 +173,7 @@ class PlannerParams(_Strict):
     (true: "combined force", (17)-(18)) or only the repulsion (false: as in (25)).
     """
 
-    kind: Literal["paper"] = "paper"
+    kind: Literal["paper", "mpc"] = "paper"
     protocol: Literal[2, 3, 4, 5, 26] = 26
     apf: Literal["improved", "traditional"] = "improved"
     segmentation: bool = True
@@ -117,16 +193,23 @@ class PlannerParams(_Strict):
     follower_attraction: bool = True
     seed: int = 0
     check_delay_bound: bool = True
+    mpc: MPCParams = MPCParams()
 
 
 class SimulationParams(_Strict):
-    """Time grid and stopping rule. dt is the control period (s)."""
+    """Time grid and stopping rule. dt is the control period (s).
+
+    record_every: keep every k-th control step in the trajectory (1 = every step). The
+    filter record of a kept row aggregates the steps up to the next kept row (worst status,
+    max slack, ...); the audit says what it can and cannot check between rows.
+    """
 
     dt: Positive
     t_max: Positive
     goal_tolerance: Positive = 0.1
     stop_at_arrival: bool = True
     hold_after_arrival: NonNegative = 0.0
+    record_every: Annotated[int, Field(ge=1, le=1_000_000)] = 1
 
 
 class FilterParams(_Strict):
@@ -151,6 +234,38 @@ class FilterParams(_Strict):
     braking_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
 
 
+ClaimQuantity = Literal[
+    "assembly_time", "arrival_time", "min_obstacle_centre_distance", "min_obstacle_clearance",
+    "min_pair_distance", "max_pair_distance", "formation_error_after_assembly_max", "formation_kept",
+]
+
+
+class Claim(_Strict):
+    """One thing the paper reports for a variant of this scenario (``safeform reproduce``).
+
+    Exactly one test: ``about`` (within ``rel_tol`` of the value), ``above``, ``below``,
+    ``equals`` (for ``formation_kept``) or ``earlier_than`` (another variant's value is
+    larger, or never happens). ``source`` quotes where the paper says it.
+    """
+
+    variant: str
+    quantity: ClaimQuantity
+    about: float | None = None
+    rel_tol: Annotated[float, Field(gt=0, le=1)] = 0.2
+    above: float | None = None
+    below: float | None = None
+    equals: bool | None = None
+    earlier_than: str | None = None
+    source: Annotated[str, Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _one_test(self) -> "Claim":
+        tests = [self.about, self.above, self.below, self.equals, self.earlier_than]
+        if sum(t is not None for t in tests) != 1:
+            raise ValueError("give exactly one of about, above, below, equals, earlier_than")
+        return self
+
+
 class Scenario(_Strict):
     """A whole scenario file. See ``scenarios/eleven_spheres.yaml`` for a documented one."""
 
@@ -164,6 +279,7 @@ class Scenario(_Strict):
     planner: PlannerParams
     simulation: SimulationParams
     filter: FilterParams = FilterParams()
+    paper_claims: list[Claim] = []
 
     # ---- derived quantities (arrays the algorithms take) ---------------------------
 
@@ -273,7 +389,7 @@ def _loc_to_field(loc: tuple[Any, ...]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("sphere",):  # discriminator tags pydantic inserts
+        elif part in OBSTACLE_TYPES:  # discriminator tags pydantic inserts
             continue
         else:
             out += ("." if out else "") + str(part)
@@ -304,9 +420,9 @@ def _first_error(exc: ValidationError, path: str | None) -> ScenarioError:
         msg = "required field is missing"
     elif kind == "union_tag_invalid":
         tag = err.get("input", {}).get("type") if isinstance(err.get("input"), dict) else None
-        msg = f"unsupported obstacle type {tag!r}; supported: sphere"
+        msg = f"unsupported obstacle type {tag!r}; supported: {', '.join(OBSTACLE_TYPES)}"
     elif kind == "union_tag_not_found":
-        msg = "an obstacle needs a 'type' (supported: sphere)"
+        msg = f"an obstacle needs a 'type' (supported: {', '.join(OBSTACLE_TYPES)})"
     elif "input" in err and kind != "model_type":
         msg = f"{msg.removeprefix('Value error, ')} (got {err['input']!r})"
     return ScenarioError(_loc_to_field(loc), msg, path)
@@ -326,11 +442,31 @@ def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise _first_error(exc, path) from None
+    sc = _resolve_mesh_files(sc, path)
     try:
         check_semantics(sc)
     except ScenarioError as exc:
         raise exc.with_path(path) if path else exc
     return sc
+
+
+def _resolve_mesh_files(sc: Scenario, path: str | None) -> Scenario:
+    """The scenario with every mesh ``file`` made absolute.
+
+    Relative names are taken relative to the folder of the scenario file ``path``, or to
+    the working directory when the scenario came from a mapping without a file. Whether
+    the file can be read is checked when the geometry is built (:func:`check_semantics`).
+    """
+    if not any(isinstance(o, MeshObstacle) for o in sc.obstacles):
+        return sc
+    base = Path(path).resolve().parent if path else Path.cwd()
+    obstacles = []
+    for o in sc.obstacles:
+        if isinstance(o, MeshObstacle):
+            f = Path(o.file).expanduser()
+            o = o.model_copy(update={"file": str((f if f.is_absolute() else base / f).resolve())})
+        obstacles.append(o)
+    return sc.model_copy(update={"obstacles": obstacles})
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -358,15 +494,6 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 # ---- semantic checks ----------------------------------------------------------------
-
-
-def _sphere_clearance(points: np.ndarray, sc: Scenario) -> np.ndarray:
-    """Distance from each point to each obstacle surface inflated by R_S, shape (P, K)."""
-    if not sc.obstacles:
-        return np.full((len(points), 0), np.inf)
-    C = np.array([o.center for o in sc.obstacles])
-    R = np.array([o.radius for o in sc.obstacles]) + sc.limits.R_S
-    return np.linalg.norm(points[:, None, :] - C[None], axis=2) - R[None]
 
 
 def check_semantics(sc: Scenario) -> None:
@@ -431,7 +558,12 @@ def check_semantics(sc: Scenario) -> None:
     if lim.R_C <= 2 * lim.R_S:
         raise ScenarioError("limits.R_C", f"R_C ({lim.R_C}) must exceed the minimum separation 2 R_S ({2 * lim.R_S})")
 
-    clear = _sphere_clearance(sc.p0, sc)
+    # The exact shapes (spheres, boxes, cylinders, meshes), each inflated by R_S; building
+    # them also reads the mesh files (an unreadable one is reported as obstacles[k].file).
+    from .geometry import ObstacleSet
+
+    obstacles = ObstacleSet.from_scenario(sc)
+    clear = obstacles.clearance(sc.p0, lim.R_S)
     for i in range(sc.n):
         if clear.shape[1] and clear[i].min() <= 0:
             k = int(clear[i].argmin())
@@ -439,11 +571,11 @@ def check_semantics(sc: Scenario) -> None:
                 f"agents[{i}].initial_position",
                 f"{names[i]} starts inside obstacles[{k}] inflated by R_S (clearance {clear[i, k]:.3g} m)",
             )
-    gclear = _sphere_clearance(np.array([sc.goal]), sc)
+    gclear = obstacles.clearance(np.array([sc.goal]), lim.R_S)
     if gclear.shape[1] and gclear.min() <= 0:
         raise ScenarioError("goal", f"the goal lies inside obstacles[{int(gclear.argmin())}] inflated by R_S")
 
-    slots = _sphere_clearance(np.asarray(sc.goal, float) + sc.offsets, sc)
+    slots = obstacles.clearance(np.asarray(sc.goal, float) + sc.offsets, lim.R_S)
     for i in range(sc.n):
         if slots.shape[1] and slots[i].min() <= 0:
             raise ScenarioError(f"agents[{i}].offset", f"{names[i]}'s slot at the goal (goal + offset) lies inside obstacles[{int(slots[i].argmin())}] inflated by R_S")
