@@ -3,9 +3,14 @@
 Each class evaluates many barriers at once and returns ``h`` (m,) and a unit direction
 ``n`` (m, 3) with the convention of the rows the filter builds:
 
-* ObstacleBarriers, h = distance(p_i, obstacle k) - R_O - R_S, dh/dp_i = n. The distance
-  to a convex set is convex, so h(p + dp) >= h(p) + n . dp: the linear row is a lower
-  bound and a step that satisfies it cannot enter the obstacle.
+* ObstacleBarriers, h = distance(p_i, obstacle k) - R_S, dh/dp_i = n: for a sphere
+  ||p_i - c_k|| - R_O - R_S (closed form), for a box, cylinder or mesh the signed distance
+  to the exact surface (``ObstacleSet.surface_distance``) with n the outward normal at the
+  nearest point q, so the row is the half-space n . (p + dp - q) >= ... about q. The
+  (signed) distance to a convex set is convex, so h(p + dp) >= h(p) + n . dp: the linear
+  row is a lower bound and a step that satisfies it cannot enter the obstacle. That holds
+  for spheres, boxes, cylinders and convex meshes; for a non-convex mesh the row is only
+  the local first-order barrier (the audit still checks the exact shape).
 * SeparationBarriers, h = ||p_i - p_j|| - 2 R_S, dh/dp_i = n, dh/dp_j = -n (n from j to i);
   the norm is convex, so the same lower-bound argument holds.
 * RangeBarriers, h = R_C - ||p_i - p_j||, dh/dp_i = -n, dh/dp_j = n. Here the linearisation
@@ -19,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import ObstacleSet
+from .geometry import SPHERE, ObstacleSet
 
 
 @dataclass(frozen=True)
@@ -39,16 +44,29 @@ def _unit(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ObstacleBarriers:
-    """Agent-versus-obstacle clearance h = ||p_i - c_k|| - R_O,k - R_S (spheres)."""
+    """Agent-versus-obstacle clearance h = distance(p_i, obstacle k) - R_S, any shape.
+
+    ``dist`` is the distance to the sphere's centre for spheres (h = dist - R_O - R_S) and
+    the signed distance to the exact surface for the other shapes (h = dist - R_S).
+    """
 
     def __init__(self, obstacles: ObstacleSet, R_S: float):
         self.obstacles = obstacles
         self.R_S = R_S
 
     def evaluate(self, p: np.ndarray, agent: np.ndarray, obstacle: np.ndarray) -> BarrierValues:
-        """Barriers for the (agent, obstacle) index pairs; p is (n, 3)."""
-        dist, n = _unit(p[agent] - self.obstacles.centers[obstacle])
-        return BarrierValues(h=dist - self.obstacles.radii[obstacle] - self.R_S, n=n, dist=dist)
+        """Barriers for the (agent, obstacle) index pairs (m,); p is (n, 3)."""
+        agent = np.asarray(agent, dtype=int)
+        obstacle = np.asarray(obstacle, dtype=int)
+        obs = self.obstacles
+        dist, n = _unit(p[agent] - obs.centers[obstacle])
+        h = dist - obs.radii[obstacle] - self.R_S
+        ex = np.flatnonzero(obs.kind[obstacle] != SPHERE)
+        if len(ex):
+            sd, n[ex], _ = obs.surface_distance(p[agent[ex]], obstacle[ex])
+            dist[ex] = sd
+            h[ex] = sd - self.R_S
+        return BarrierValues(h=h, n=n, dist=dist)
 
 
 class SeparationBarriers:

@@ -10,12 +10,21 @@ Problem (SPEC.md, "The safety-filter QP"), decision v (n, 3) and slacks s >= 0::
 Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and n):
 
 * obstacle / pair separation, discrete CBF: h + dt n.(dv) >= (1 - kappa) h, so
-  n . v >= -kappa h / dt; exact lower bound of the next h for convex sets.
+  n . v >= -kappa h / dt; exact lower bound of the next h for convex sets. Sphere
+  obstacles use the closed form about their centre; a box, cylinder or mesh is
+  linearised every step at the nearest point q of its exact surface (signed distance and
+  outward normal from ``ObstacleSet.surface_distance``), which makes the row the
+  half-space n . (p + dt v - q) - R_S >= (1 - kappa) h about q. That is an exact
+  lower bound for convex shapes (boxes, cylinders, convex meshes); for a non-convex mesh
+  it is the local first-order barrier, and the audit checks the exact shape anyway.
 * communication range, the sufficient row of SPEC.md: with d = p_i - p_j, e = dt (v_i - v_j)
   and ||e|| <= delta = 2 sqrt(3) v_max dt, 2 d.e <= kappa (R_C^2 - ||d||^2) - delta^2.
 * braking awareness for all three: the closing (or, for range, opening) speed stays within
-  what braking at a_min = min_c a_max,c can still stop before the surface,
-  c <= braking_speed(h) ~ sqrt(2 a_brake h), a_brake = braking_fraction * a_min. For range the opening speed is not enough:
+  what braking along the row's normal n can still stop before the surface,
+  c <= braking_speed(h) ~ sqrt(2 a_n h), a_n = braking_fraction * sum_c a_max,c |n_c| (the
+  per-axis box decelerates along n by up to sum_c a_max,c |n_c|: a_min head-on to an axis,
+  sqrt(3) a_max on a diagonal; planning with a_min everywhere braked diagonal flight
+  towards every obstacle from ~5 m away). For range the opening speed is not enough:
   a pair turning about itself opens even at constant velocity (its tangential speed
   turns into opening speed), and a bound on the opening speed needed slack when agents
   swung past each other at 2 m/s. The range braking row keeps the pair's stopping point
@@ -72,7 +81,7 @@ from scipy.spatial import cKDTree
 
 from .barriers import ObstacleBarriers, RangeBarriers, SeparationBarriers, braking_speed
 from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
-from .geometry import ObstacleSet
+from .geometry import SPHERE, ObstacleSet
 from .scenario import Scenario
 
 #: Row kinds (the ``kind`` array of a layout).
@@ -259,7 +268,9 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     ``CANDIDATE_POOL * K`` nearest centres, the K most urgent are kept: the smallest
     margin left after braking, h - c^2 / (2 a_brake) - ||v_max|| horizon, with c the
     closing speed. (Nearest-centre order alone let an obstacle straight ahead enter the
-    rows too late in clutter, while closer ones beside the path held the slots.)
+    rows too late in clutter, while closer ones beside the path held the slots.) Boxes,
+    cylinders and meshes always join the pool (a large shape's centre can be far while its
+    surface is near) and are ranked by their exact distance and normal.
     Returns (n, K) obstacle indices, -1 where a slot stays empty.
     """
     n = len(p)
@@ -271,12 +282,26 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
     kq = min(CANDIDATE_POOL * K, len(obstacles))
     _, idx = obstacles.nearest(p, kq, float(reach.max()))
+    if len(obstacles.non_spheres):
+        # A shape's bounding sphere can be much larger than the shape, so the nearest
+        # centres may miss a wall the agent is about to touch: every non-sphere joins the
+        # pool, with its exact distance.
+        idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
+        idx = np.concatenate([idx, np.broadcast_to(obstacles.non_spheres, (n, len(obstacles.non_spheres)))], axis=1)
     valid = idx < len(obstacles)
     safe = np.where(valid, idx, 0)
     d = p[:, None, :] - obstacles.centers[safe]
     dist = np.sqrt(np.einsum("ikc,ikc->ik", d, d))
     h = dist - obstacles.radii[safe] - limits.R_S
     closing = np.maximum(-np.einsum("ikc,ic->ik", d, v) / np.maximum(dist, 1e-12), 0.0)
+    exact = valid & (obstacles.kind[safe] != SPHERE)
+    if exact.any():
+        # bounding-sphere lower bound first; the exact query only where it may matter
+        exact &= h + limits.R_S <= reach[:, None]
+        ii, kk = np.nonzero(exact)
+        sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
+        h[ii, kk] = sd - limits.R_S
+        closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
     urgency = h - closing**2 / (2 * limits.a_brake) - vnorm * horizon
     ok = valid & (h + limits.R_S <= reach[:, None])
     urgency = np.where(ok, urgency, np.inf)
@@ -285,25 +310,18 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     keep = np.isfinite(np.take_along_axis(urgency, order, axis=1))
     out[:, : chosen.shape[1]] = np.where(keep, chosen, -1)
     return out
-    speed = np.sqrt(np.einsum("ic,ic->i", v, v))
-    vnorm = float(np.linalg.norm(limits.v_max))
-    reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
-    kq = min(K, len(obstacles))
-    _, idx = obstacles.nearest(p, kq, float(reach.max()))
-    idx = np.where(idx < len(obstacles), idx, -1)
-    safe = np.maximum(idx, 0)
-    surf = np.linalg.norm(p[:, None, :] - obstacles.centers[safe], axis=2) - obstacles.radii[safe]
-    out[:, :kq] = np.where((idx >= 0) & (surf <= reach[:, None]), idx, -1)
-    return out
 
 
 @dataclass(frozen=True)
 class SlotTable:
     """What stays fixed between broad-phase refreshes: who each slot compares.
 
-    Slot s compares agent ``me[s]`` with either a fixed point ``fixed[s]`` (an obstacle
-    centre) or agent ``other_agent[s]`` (``-1`` for obstacles), at ``radius[s]``
-    (R_O + R_S, or 2 R_S). Per row: ``active`` and ``obstacle`` (index or -1).
+    Slot s compares agent ``me[s]`` with either a fixed point ``fixed[s]`` (a sphere
+    obstacle's centre) or agent ``other_agent[s]`` (``-1`` for obstacles), at ``radius[s]``
+    (R_O + R_S, or 2 R_S). A slot holding a box, cylinder or mesh (``exact_slots``, with
+    its obstacle in ``slot_obstacle``) has no fixed centre: every step it is evaluated at
+    the nearest point of the exact shape (radius R_S), see :func:`safety_rows`. Per row:
+    ``active`` and ``obstacle`` (index or -1).
     """
 
     me: np.ndarray
@@ -313,6 +331,8 @@ class SlotTable:
     active: np.ndarray
     obstacle: np.ndarray
     pair_slots: slice
+    exact_slots: np.ndarray | None = None
+    slot_obstacle: np.ndarray | None = None
 
 
 def slot_table(layout: RowLayout, candidates: np.ndarray, obstacles: ObstacleSet, limits: FilterLimits) -> SlotTable:
@@ -335,7 +355,11 @@ def slot_table(layout: RowLayout, candidates: np.ndarray, obstacles: ObstacleSet
     is_obs = lay.slot < nO
     active[is_obs] = has_obs[lay.slot[is_obs]]
     obstacle[is_obs] = cand[lay.slot[is_obs]]
-    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(I)))
+    exact = np.flatnonzero(has_obs & (obstacles.kind[safe] != SPHERE)) if nO and not obstacles.all_spheres else np.zeros(0, int)
+    if len(exact):
+        radius[exact] = limits.R_S
+    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(I)),
+                     exact_slots=exact, slot_obstacle=cand[exact])
 
 
 def safety_rows(
@@ -369,6 +393,14 @@ def safety_rows(
     d = p[table.me] - other
     dist = np.sqrt(np.einsum("sc,sc->s", d, d))
     nrm = d / np.maximum(dist, 1e-12)[:, None]
+    ex = table.exact_slots
+    if ex is not None and len(ex):
+        # Boxes, cylinders, meshes: signed distance to the exact surface and its outward
+        # normal at the nearest point. The row n . v >= -kappa (dist - R_S) / dt is then
+        # the half-space n . (p + dt v - q) >= (1 - kappa) (dist - R_S) + R_S about the
+        # nearest point q: an exact lower bound for a convex shape (the signed distance is
+        # convex), the local first-order barrier for a non-convex mesh.
+        dist[ex], nrm[ex], _ = obstacles.surface_distance(p[table.me[ex]], table.slot_obstacle)
     rate = np.einsum("sc,sc->s", nrm, rel)  # d/dt of dist at the previous velocity
 
     kind = lay.kind
@@ -378,7 +410,10 @@ def safety_rows(
     h_row = np.where(is_range, limits.R_C - ds, ds - table.radius[sl])
     cbf = -kappa * h_row / dt
     range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - ds**2)) / (2 * dt * np.maximum(ds, 1e-9))
-    brake = -braking_speed(h_row, a, dt)
+    # Braking along a row's normal n can use the whole per-axis box: the largest
+    # deceleration along n is sum_c a_max[c] |n_c| (>= a_min, sqrt(3) a_max on a diagonal).
+    a_dir = limits.braking_fraction * (np.abs(nrm) @ limits.a_max)
+    brake = -braking_speed(h_row, a_dir[sl], dt)
     b = np.where(kind == RANGE, range_cbf, np.where((kind == OBSTACLE) | (kind == SEPARATION), cbf, brake))
     Ji = lay.sign[:, None] * nrm[sl]
     lhs_now = lay.sign * rate[sl]
@@ -692,10 +727,14 @@ class QPFilter:
             vec = _vectors(v, v_nom, rows, lim, self._ws)
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)
-            if not np.isfinite(vec.rhs).any() and np.all(np.isfinite(vec.z_nom)):
-                # No row can bind anywhere in the box: the QP is separable and its exact
-                # solution is the nominal clipped into the box. No solver call needed.
-                return self._certify(rows, vec, np.clip(vec.z_nom, vec.z_lo, vec.z_hi), 0, time.perf_counter() - t0)
+            if np.all(np.isfinite(vec.z_nom)):
+                # The nominal clipped into the box minimises the cost over the box alone; if
+                # every safety row holds there (re-checked exactly, in m/s), it is the QP's
+                # exact solution and no solver call is needed (steps where the filter only
+                # clips to the acceleration and velocity boxes end here).
+                z_box = np.clip(vec.z_nom, vec.z_lo, vec.z_hi)
+                if self._rows_hold(vec, z_box):
+                    return self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
             if new_layout or self.solver is None:
                 self._setup(build_safety_qp(v, v_nom, rows, lim))
             else:
@@ -715,6 +754,20 @@ class QPFilter:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time)
         return out
+
+    def _rows_hold(self, vec: StepVectors, z: np.ndarray) -> bool:
+        """Does z (3n,) keep every safety row of the QP, margin included (z-space)?"""
+        rhs = vec.rhs
+        open_ = ~np.isfinite(rhs)
+        if open_.all():
+            return True
+        ws, lay = self._ws, self.layout
+        Z = z.reshape(self.n, 3)
+        Ci = vec.A_values[ws.a0:ws.a1].reshape(-1, 3)
+        lhs = np.einsum("mc,mc->m", Ci, Z[lay.i])
+        hj = self._has_j
+        lhs[hj] -= np.einsum("mc,mc->m", Ci[hj], Z[lay.j[hj]])
+        return bool(np.all(open_ | (lhs >= rhs + MARGIN_Z)))
 
     def _certify(self, rows: SafetyRows, vec: StepVectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""

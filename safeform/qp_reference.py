@@ -65,7 +65,11 @@ def solve_reference(v, v_nom, rows: SafetyRows, limits: FilterLimits, solver: st
         s = cp.Variable(len(act), nonneg=True)
         cons.append(G[act] @ x + s >= b[act])
         cost = cost + w_s * cp.sum(s) + SLACK_QUAD * COST_SCALE * cp.sum_squares(s)
-    cp.Problem(cp.Minimize(cost), cons).solve(solver=solver)
+    # The box is a_max dt = 1e-3 m/s wide, so a velocity error of 1e-5 m/s changes the cost
+    # by ~1e-10: below Clarabel's default gap tolerance (1e-8), which let it stop 2e-5 m/s
+    # short of the optimum. The reference is only a reference if it is solved tightly.
+    opts = {"tol_gap_abs": 1e-13, "tol_gap_rel": 1e-13, "tol_feas": 1e-12} if solver == "CLARABEL" else {}
+    cp.Problem(cp.Minimize(cost), cons).solve(solver=solver, **opts)
     return np.asarray(x.value).reshape(n, 3)
 
 
