@@ -19,14 +19,17 @@ R_O obstacle radius):
     included. margin = a_max[c] - |dv| / dt (m/s^2).
 ``obstacle_clearance`` (hard)
     the QUAV's safety sphere (radius R_S) must not touch an obstacle: margin =
-    distance(QUAV centre, obstacle surface) - R_S (m), by python-fcl (an ``fcl.Sphere(R_S)``
-    against the obstacle's FCL object), at every sample and, between samples, for the
-    capsule of radius R_S swept along p[k] -> p[k+1]. A KD-tree broad phase over the
-    obstacles' bounding spheres picks the few (sample, obstacle) pairs FCL must look at:
-    those whose bounding-sphere lower bound is within reach of a violation or of the worst
-    margin. The bounding spheres are ``ObstacleSet.centers`` / ``radii`` (exact for spheres;
-    another shape must provide an enclosing sphere there, or an ``ObstacleSet.bounding_spheres()``
-    method returning ``(centers (K, 3), radii (K,))``).
+    distance(QUAV centre, obstacle surface) - R_S (m), by python-fcl on the exact shape,
+    at every sample and, between samples, for the capsule of radius R_S swept along
+    p[k] -> p[k+1]. Spheres: an ``fcl.Sphere(R_S)`` against the obstacle's sphere. Boxes,
+    cylinders, meshes (which FCL cannot inflate by R_S): the distance from the QUAV centre
+    to the exact shape (``ObstacleSet.fcl_distance``: FCL's distance, the contact depth
+    inside a primitive, a winding-number inside test for meshes) minus R_S; between
+    samples the capsule against the exact shape, capped by the margins of the step's two
+    ends (a capsule wholly inside a mesh touches no triangle). A KD-tree broad phase over
+    the obstacles' bounding spheres (``ObstacleSet.bounding_spheres()``) picks the few
+    (sample, obstacle) pairs FCL must look at: those whose bounding-sphere lower bound is
+    within reach of a violation or of the worst margin.
 ``pair_separation`` (hard)
     ||p_i - p_j|| >= 2 R_S at every sample for every pair; between samples the minimum
     distance of the two linear motions over the step (closed form) as well. margin =
@@ -124,7 +127,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .exceptions import RunDirError, ScenarioError
-from .geometry import POINT_RADIUS, ObstacleSet
+from .geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
 from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
 from .scenario import Scenario, load_scenario
 from .trajectory import Trajectory, atomic_write_text
@@ -250,11 +253,14 @@ class AuditReport:
     constraints: list[ConstraintResult]
     filter_record: dict
     consistency: dict = field(default_factory=lambda: {"ok": True, "issues": [], "warnings": []})
+    coverage: dict = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
-        """No hard limit violated (and the record is self-consistent)."""
-        return all(c.ok for c in self.constraints if c.hard) and bool(self.consistency.get("ok", True))
+        """No hard limit violated (and the record is self-consistent; with record_every > 1
+        also no violation that the rows prove between them, see ``coverage``)."""
+        return (all(c.ok for c in self.constraints if c.hard) and bool(self.consistency.get("ok", True))
+                and not self.coverage.get("proven_violations"))
 
     @property
     def hard_violations(self) -> list[str]:
@@ -284,6 +290,7 @@ class AuditReport:
                 "constraints": [c.to_json() for c in self.constraints],
                 "filter_record": self.filter_record,
                 "consistency": self.consistency,
+                "coverage": self.coverage,
             }
         )
 
@@ -314,7 +321,8 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     p = np.asarray(traj.p, dtype=float)
     v = np.asarray(traj.v, dtype=float)
     t = np.asarray(traj.t, dtype=float)
-    dt = float(traj.dt)
+    k_rec = int(getattr(traj, "record_every", 1))
+    dt = float(traj.dt) * k_rec  # time between rows: the control period when every step is a row
     T, n = p.shape[:2]
     names = list(scenario.names)
     lim = scenario.limits
@@ -341,6 +349,7 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     }
     record = _filter_record(traj, t, step_viol)
     consistency = _consistency(traj, scenario, p, v, t, dt)
+    coverage = _coverage(k_rec, float(traj.dt), p, scenario, constraints)
     return AuditReport(
         run_dir=str(run_dir),
         scenario=scenario.name,
@@ -351,6 +360,7 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
         constraints=constraints,
         filter_record=record,
         consistency=consistency,
+        coverage=coverage,
     )
 
 
@@ -615,23 +625,6 @@ def _check_acceleration(v, v_before, t, dt, names, a_max):
 
 # ---- geometry helpers ------------------------------------------------------------------
 
-_DREQ = fcl.DistanceRequest(enable_nearest_points=False, enable_signed_distance=False)
-_CREQ = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
-
-
-def _fcl_margin(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> float:
-    """Distance between two FCL objects, negative (minus the penetration depth) on overlap.
-
-    FCL's signed-distance mode is avoided: it is approximate on penetration and hangs on
-    concentric spheres; the unsigned distance plus a contact query is exact for spheres.
-    """
-    d = fcl.distance(o1, o2, _DREQ, fcl.DistanceResult())
-    if d > 0.0:
-        return float(d)
-    res = fcl.CollisionResult()
-    if fcl.collide(o1, o2, _CREQ, res):
-        return -max((float(c.penetration_depth) for c in res.contacts), default=0.0)
-    return max(float(d), 0.0)
 
 
 def _capsules(a: np.ndarray, b: np.ndarray, radius: float) -> list[fcl.CollisionObject]:
@@ -692,6 +685,65 @@ def _crossing_fraction(D0: np.ndarray, W: np.ndarray, r: float, inside: bool) ->
     return min(max(s, 0.0), 1.0)
 
 
+def _segment_margin(obs: ObstacleSet, k: int, a: np.ndarray, b: np.ndarray, R_S: float,
+                    samples: int = 32, iterations: int = 60) -> float:
+    """min over s in [0, 1] of distance(a + s (b - a), obstacle k) - R_S, by python-fcl, m.
+
+    The margin of the capsule of radius R_S along a -> b. The signed distance to a convex
+    shape is convex along a line, so after sampling, a golden-section search on the
+    bracket of the best sample finds the minimum (for a non-convex mesh: the minimum of
+    the best sampled bracket, a local refinement).
+    """
+    d = b - a
+
+    def f(x):
+        return obs.fcl_distance(a + np.atleast_1d(x)[:, None] * d, k) - R_S
+
+    s = np.linspace(0.0, 1.0, samples + 1)
+    m = f(s)
+    j = int(np.argmin(m))
+    lo, hi = float(s[max(j - 1, 0)]), float(s[min(j + 1, samples)])
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    f1, f2 = f(x1)[0], f(x2)[0]
+    for _ in range(iterations):
+        if f1 <= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - g * (hi - lo)
+            f1 = f(x1)[0]
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + g * (hi - lo)
+            f2 = f(x2)[0]
+    return float(min(m.min(), f1, f2))
+
+
+def _crossing_fraction_shape(obs: ObstacleSet, k: int, a: np.ndarray, b: np.ndarray, R_S: float,
+                             samples: int = 64, iterations: int = 40) -> float | None:
+    """First s in [0, 1] at which a + s (b - a) comes within R_S of obstacle k's exact shape.
+
+    Sampled at ``samples`` + 1 points, then bisected on the first bracket; None when no
+    sample is within R_S (a graze between samples is reported by the swept margin, not
+    timed here).
+    """
+    s = np.linspace(0.0, 1.0, samples + 1)
+    m = obs.fcl_distance(a + s[:, None] * (b - a), k) - R_S
+    bad = np.flatnonzero(m < 0)
+    if not len(bad):
+        return None
+    j = int(bad[0])
+    if j == 0:
+        return 0.0
+    lo, hi = float(s[j - 1]), float(s[j])
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if obs.fcl_distance((a + mid * (b - a))[None], k)[0] - R_S < 0:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
 def _bounding_spheres(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
     get = getattr(obs, "bounding_spheres", None)
     if callable(get):
@@ -749,9 +801,16 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
         key = np.column_stack([ks.astype(float), pts_rows])
         uniq, inv = np.unique(key, axis=0, return_inverse=True)
         out = np.empty(len(uniq))
-        for j, row in enumerate(uniq):
-            quav.setTranslation(row[1:])
-            out[j] = _fcl_margin(quav, objs[int(row[0])])
+        uk = uniq[:, 0].astype(int)
+        sph = obs.kind[uk] == SPHERE
+        for j in np.flatnonzero(sph):
+            quav.setTranslation(uniq[j, 1:])
+            out[j] = fcl_signed_distance(quav, objs[uk[j]])
+        # other shapes: the distance from the QUAV centre to the exact shape, minus R_S
+        # (FCL cannot inflate a box, cylinder or mesh by R_S)
+        for k in np.unique(uk[~sph]):
+            sel = np.flatnonzero(uk == k)
+            out[sel] = obs.fcl_distance(uniq[sel, 1:], int(k)) - R_S
         fcl_calls += len(uniq)
         return out[np.asarray(inv).reshape(-1)]
 
@@ -807,8 +866,18 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
             key = np.column_stack([ks.astype(float), a[segs], b[segs]])
             uniq, inv = np.unique(key, axis=0, return_inverse=True)
             caps = _capsules(uniq[:, 1:4], uniq[:, 4:7], R_S)
-            um = np.array([_fcl_margin(cap, objs[int(u[0])]) for cap, u in zip(caps, uniq)])
+            um = np.array([fcl_signed_distance(cap, objs[int(u[0])]) for cap, u in zip(caps, uniq)])
             cap_calls += len(uniq)
+            uk = uniq[:, 0].astype(int)
+            other = np.flatnonzero(obs.kind[uk] != SPHERE)
+            if len(other):
+                # Boxes, cylinders, meshes: FCL's capsule distance is exact while the capsule
+                # is clear; on contact its depth is not the margin (it can be along the
+                # capsule's axis), and a capsule wholly inside a closed mesh touches no
+                # triangle. There the margin is found along the segment itself.
+                ends = np.minimum(point_margins(uniq[other, 1:4], uk[other]), point_margins(uniq[other, 4:7], uk[other]))
+                for j in other[(um[other] <= 0) | (ends <= 0)]:
+                    um[j] = _segment_margin(obs, int(uk[j]), uniq[j, 1:4], uniq[j, 4:7], R_S)
             M = um[np.asarray(inv).reshape(-1)]
             V = M < -tol
             M = _snap(M, V)
@@ -823,7 +892,9 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
 
     def crossing(col: int, step: int) -> float | None:
         i, k = col // K, col % K
-        return _crossing_fraction(P[step, i] - C[k], P[step + 1, i] - P[step, i], float(Rb[k] + R_S), inside=True)
+        if obs.kind[k] == SPHERE:
+            return _crossing_fraction(P[step, i] - C[k], P[step + 1, i] - P[step, i], float(Rb[k] + R_S), inside=True)
+        return _crossing_fraction_shape(obs, k, P[step, i], P[step + 1, i], R_S)
 
     res = _positional_result(
         "obstacle_clearance", R_S, t, dt, names, samp, swept, clean, who, crossing, detail,
@@ -1139,7 +1210,10 @@ def _filter_record(traj: Trajectory, t: np.ndarray, step_viol: dict[str, np.ndar
     T = len(st)
     interv = np.linalg.norm(np.asarray(traj.v, dtype=float) - np.asarray(traj.v_nom, dtype=float), axis=2).max(axis=1)
     rec_interv = np.asarray(traj.intervention, dtype=float)
-    mismatch = int(np.sum(~np.isclose(rec_interv, interv, rtol=1e-6, atol=1e-9)))
+    if int(getattr(traj, "record_every", 1)) > 1:  # a row's record is the max over its k steps
+        mismatch = int(np.sum(rec_interv < interv * (1 - 1e-6) - 1e-9))
+    else:
+        mismatch = int(np.sum(~np.isclose(rec_interv, interv, rtol=1e-6, atol=1e-9)))
     stime = np.asarray(traj.solve_time, dtype=float)
     iters = np.asarray(traj.solver_iterations, dtype=float)
     active = np.asarray(traj.active_rows, dtype=float)
@@ -1212,7 +1286,13 @@ def _consistency(traj: Trajectory, sc: Scenario, p, v, t, dt) -> dict:
     warnings: list[str] = []
     scale = float(np.abs(p).max()) if p.size else 0.0
     ptol = 1e-9 + 1e-12 * scale
-    if T >= 2:
+    k_rec = int(getattr(traj, "record_every", 1))
+    if k_rec > 1:  # v[j] is one step's velocity, rows are k_rec steps apart: nothing to compare
+        bad = np.zeros(max(T - 1, 0), dtype=bool)
+        rmax = 0.0
+        warnings.append(f"record_every = {k_rec}: positions cannot be checked against velocities between rows "
+                        "(see coverage)")
+    elif T >= 2:
         res = np.linalg.norm(p[1:] - p[:-1] - dt * v[:-1], axis=2).max(axis=1)  # (T-1,)
         bad = res > ptol
         rmax = float(res.max())
@@ -1229,8 +1309,8 @@ def _consistency(traj: Trajectory, sc: Scenario, p, v, t, dt) -> dict:
         issues.append(f"times are not on the grid t_0 + k dt (dt = {dt:g} s): off by up to {gres:.3g} s")
     if abs(t[0]) > 1e-12:
         warnings.append(f"the record starts at t = {t[0]:g} s, not 0")
-    if abs(dt - sc.simulation.dt) > REL_TOL * sc.simulation.dt:
-        warnings.append(f"trajectory dt = {dt:g} s differs from the scenario's simulation.dt = {sc.simulation.dt:g} s; "
+    if abs(dt / k_rec - sc.simulation.dt) > REL_TOL * sc.simulation.dt:
+        warnings.append(f"trajectory dt = {dt / k_rec:g} s differs from the scenario's simulation.dt = {sc.simulation.dt:g} s; "
                         "the audit uses the trajectory's")
     if int(traj.leader) != sc.leader:
         warnings.append(f"trajectory leader index {int(traj.leader)} differs from the scenario's {sc.leader}; "
@@ -1250,6 +1330,77 @@ def _consistency(traj: Trajectory, sc: Scenario, p, v, t, dt) -> dict:
         "time_grid_residual_max": gres,
         "issues": issues,
         "warnings": warnings,
+    }
+
+
+# ---- coverage of a thinned record (record_every > 1) --------------------------------------
+
+
+def _coverage(k_rec: int, dt_ctrl: float, p: np.ndarray, sc: Scenario, constraints: list) -> dict:
+    """What the checks cover when only every ``k_rec``-th control step is a row.
+
+    With every step recorded the checks are complete as each class describes. Otherwise,
+    assuming the velocity limit holds between rows (checked only at the rows and on
+    average), every point of the flown path lies within reach = ||v_max|| k dt / 2 of a
+    row's position (a row before or after it), so at any moment between two rows an
+    obstacle clearance is at least the worst row margin minus reach, a pair distance at
+    least the worst row margin minus 2 reach, a range pair distance at most the worst row
+    distance plus 2 reach (distances are 1-Lipschitz). Between-row checks then certify
+    only if those bounds stay on the safe side. An average velocity above v_max between
+    two rows proves a violation.
+    """
+    if k_rec <= 1:
+        return {"record_every": 1, "complete": True, "proven_violations": [],
+                "note": "every control step is a row: each class is checked as its detail says"}
+    lim = sc.limits
+    v_max = np.asarray(lim.v_max, dtype=float)
+    T_rec = k_rec * dt_ctrl
+    reach = float(np.linalg.norm(v_max)) * T_rec / 2
+    by = {c.name: c for c in constraints}
+    between = {}
+    for name, loss in (("obstacle_clearance", reach), ("pair_separation", 2 * reach), ("communication_range", 2 * reach)):
+        c = by.get(name)
+        if c is None:
+            continue
+        wm = float(c.worst_margin)
+        between[name] = {"worst_row_margin": wm, "reach_loss_m": loss, "guaranteed_margin": wm - loss,
+                         "certified": bool(wm - loss >= 0)}
+    avg_rows = 0
+    avg_max = 0.0
+    if len(p) >= 2:
+        avg = np.abs(np.diff(p, axis=0)) / T_rec  # (T-1, n, 3) m/s
+        over = avg > v_max * (1 + REL_TOL)
+        avg_rows = int(over.any(axis=(1, 2)).sum())
+        avg_max = float(avg.max())
+    proven = ["velocity"] if avg_rows else []
+    return {
+        "record_every": k_rec,
+        "complete": False,
+        "control_dt": dt_ctrl,
+        "row_interval": T_rec,
+        "reach_m": reach,
+        "checked": [
+            "velocity and the jump from rest at row 0: at the rows, each row's own control step",
+            "acceleration: the average between rows, (v[j] - v[j-1]) / (k dt) (a necessary condition only)",
+            "average velocity between rows, |p[j+1] - p[j]| / (k dt) per axis (a violation proves one)",
+            "obstacle clearance, pair separation, range: exactly at the rows, and swept along the straight "
+            "segment between rows (which is not the flown path)",
+            "between rows: the reach bounds in between_rows",
+        ],
+        "not_checked": [
+            "velocity and acceleration of the k - 1 control steps between rows",
+            "positions against velocities (the record's consistency)",
+            "the exact flown path between rows; the reach bounds assume |v| <= v_max per axis there",
+        ],
+        "between_rows": between,
+        "average_velocity": {"max_m_s": avg_max, "limit_m_s": [float(x) for x in v_max], "rows_violating": avg_rows},
+        "proven_violations": proven,
+        "certified_between_rows": bool(all(b["certified"] for b in between.values())) and not proven,
+        "note": (f"record_every = {k_rec}: rows are {T_rec:g} s apart (dt = {dt_ctrl:g} s). Velocity is checked "
+                 f"at the rows only and acceleration and velocity on average between rows; positional limits at the "
+                 f"rows, and between rows with the reach bound ||v_max|| k dt / 2 = {reach:.3g} m per agent, "
+                 "assuming the velocity limit held there. The filter's record aggregates each row's k steps "
+                 "(worst status, max slack, max intervention)."),
     }
 
 
@@ -1308,6 +1459,29 @@ def _limited(items: list[tuple[str, dict]]) -> tuple[list[tuple[str, dict]], int
     return sorted(items, key=key)[:_MAX_ROWS], len(items) - _MAX_ROWS
 
 
+def _coverage_markdown(cov: dict) -> list[str]:
+    """The coverage note of a thinned record (nothing when every step is a row)."""
+    if not cov or cov.get("complete", True):
+        return []
+    L = ["", "## Coverage (record_every > 1)", "", cov["note"], "",
+         "Checked: " + "; ".join(cov["checked"]) + ".", "",
+         "Not checked: " + "; ".join(cov["not_checked"]) + ".", ""]
+    L.append("| between rows | worst margin at the rows (m) | reach loss (m) | guaranteed margin (m) | certified |")
+    L.append("|---|---:|---:|---:|---|")
+    for name, b in cov["between_rows"].items():
+        L.append(f"| {name} | {_num(b['worst_row_margin'])} | {_num(b['reach_loss_m'])} | "
+                 f"{_num(b['guaranteed_margin'])} | {'yes' if b['certified'] else 'NO'} |")
+    av = cov["average_velocity"]
+    L.append("")
+    L.append(f"Average velocity between rows: max {_num(av['max_m_s'])} m/s per axis, {av['rows_violating']} "
+             f"intervals above v_max" + (" (a proven velocity violation)." if av["rows_violating"] else "."))
+    L.append("")
+    L.append("**Between rows: " + ("certified** (under the velocity assumption)." if cov["certified_between_rows"]
+                                   else "NOT certified** - the reach bounds do not exclude a violation between rows; "
+                                   "record every step (record_every: 1) to decide."))
+    return L
+
+
 def _markdown(r: AuditReport) -> str:
     L: list[str] = []
     L.append(f"# Audit of run `{r.run_dir or '-'}`: scenario {r.scenario}, filter {r.filter}")
@@ -1328,6 +1502,7 @@ def _markdown(r: AuditReport) -> str:
     L.append("")
     L.append(f"Judged from the trajectory alone: {r.T} rows, dt = {r.dt:g} s, duration {r.duration:.6g} s. "
              f"Margins: negative = violated; relative tolerance {REL_TOL:g} on comparisons with a limit.")
+    L.extend(_coverage_markdown(r.coverage))
     L.append("")
     L.append("## Summary")
     L.append("")

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .geometry import ObstacleSet
+from .geometry import SPHERE, ObstacleSet
 from .scenario import Scenario
 from .trajectory import Trajectory
 
@@ -72,12 +72,35 @@ def pair_distances(traj: Trajectory) -> tuple[np.ndarray, list[tuple[int, int]]]
 
 
 def centre_distances(traj: Trajectory, obstacles: ObstacleSet) -> np.ndarray:
-    """Distance of every QUAV centre to every obstacle centre, (T, n, K), m."""
+    """Distance of every QUAV centre to every obstacle centre, (T, n, K), m.
+
+    Meaningful for spheres (the paper's Fig. 9); for a box, cylinder or mesh the column
+    holds the distance to the centre of its bounding sphere. Use :func:`obstacle_clearances`
+    for a measure valid for every shape.
+    """
     if not len(obstacles):
         return np.full((traj.T, traj.n, 0), np.inf)
     out = np.empty((traj.T, traj.n, len(obstacles)))
     for k, c in enumerate(obstacles.centers):
         out[:, :, k] = np.linalg.norm(traj.p - c, axis=2)
+    return out
+
+
+def obstacle_clearances(traj: Trajectory, obstacles: ObstacleSet, R_S: float,
+                        centre: np.ndarray | None = None) -> np.ndarray:
+    """Clearance of every QUAV to every obstacle, (T, n, K), m: surface distance - R_S.
+
+    Spheres in closed form (centre distance - R_O - R_S, from ``centre`` if given, the
+    output of :func:`centre_distances`); other shapes from the exact signed distance to
+    their surface (negative inside). Negative means the safety sphere touches the obstacle.
+    """
+    if not len(obstacles):
+        return np.full((traj.T, traj.n, 0), np.inf)
+    cd = centre_distances(traj, obstacles) if centre is None else centre
+    out = cd - obstacles.radii[None, None, :] - R_S
+    pts = traj.p.reshape(-1, 3)
+    for k in obstacles.non_spheres:
+        out[:, :, k] = (obstacles.surface_distance(pts, int(k))[0] - R_S).reshape(traj.T, traj.n)
     return out
 
 
@@ -88,8 +111,8 @@ class RunSummary:
     assembly_time: float | None
     arrival_time: float | None
     duration: float
-    min_obstacle_centre_distance: float | None
-    min_obstacle_clearance: float | None
+    min_obstacle_centre_distance: float | None  #: over sphere obstacles only (None without spheres)
+    min_obstacle_clearance: float | None  #: surface distance - R_S, every shape
     min_pair_distance: float | None
     max_pair_distance: float | None
     peak_axis_speed: float
@@ -113,16 +136,18 @@ def summarize(traj: Trajectory, sc: Scenario) -> RunSummary:
     e = formation_errors(traj)
     t_asm = assembly_time(traj)
     after = e[traj.t >= t_asm] if t_asm is not None else None
-    acc = np.abs(traj.v - traj.v_before()) / traj.dt
+    # per-step acceleration; with record_every k > 1, the average between rows k dt apart
+    acc = np.abs(traj.v - traj.v_before()) / (traj.dt * getattr(traj, "record_every", 1))
     steps = np.diff(traj.p[:, traj.leader], axis=0)
     clearance = None
     if len(obstacles):
-        clearance = float((cd - obstacles.radii[None, None, :] - sc.limits.R_S).min())
+        clearance = float(obstacle_clearances(traj, obstacles, sc.limits.R_S, cd).min())
+    spheres = obstacles.kind == SPHERE if len(obstacles) else np.zeros(0, bool)
     return RunSummary(
         assembly_time=t_asm,
         arrival_time=arrival_time(traj, sc.goal, sc.simulation.goal_tolerance),
         duration=float(traj.t[-1]),
-        min_obstacle_centre_distance=float(cd.min()) if cd.size else None,
+        min_obstacle_centre_distance=float(cd[:, :, spheres].min()) if spheres.any() and traj.T else None,
         min_obstacle_clearance=clearance,
         min_pair_distance=float(pd.min()) if pd.size else None,
         max_pair_distance=float(pd.max()) if pd.size else None,
