@@ -2,7 +2,9 @@
 
 Distances to obstacles are measured to the obstacle surface inflated by R_S (the paper's
 Fig. 2 moves the QUAV's safety radius onto the obstacle and treats the QUAV as a point),
-so the repulsion grows without bound as a QUAV approaches R = R_O + R_S. Measured to the
+so the repulsion grows without bound as a QUAV approaches R = R_O + R_S (for a box,
+cylinder or mesh: d_obs = distance to its exact surface - R_S, n1 its outward normal at
+the nearest point; the planner gets both from ``ObstacleSet.surface_distance``). Measured to the
 centre instead, the repulsion of k_rep = 0.0002 would be about 0.3 m/s at the safety
 surface and could not keep the paper's "distance > 0.5 m".
 

@@ -5,6 +5,13 @@ the APF force F_i; the leader runs protocol (24): formation feedback + F_0 (attr
 to its current target, repulsion) + the perturbation (19). With segmentation the leader's
 target is the current sub-goal of section 5.4.
 
+Obstacle shapes: the repulsion measures d_obs to the exact surface of every obstacle
+inflated by R_S (closed form about the centre for spheres; ``ObstacleSet.surface_distance``
+minus R_S, along its outward normal, for boxes, cylinders and meshes). Segmentation works
+on spheres, as the paper's construction needs: a sphere obstacle is its own sphere,
+another shape its enclosing (bounding) sphere, as section 5.4 suggests for obstacles that
+are not spheres.
+
 Reading of F_i in (26): "the combined force of the artificial potential field on QUAV
 i", and (17)-(18) define the combined force as attraction + repulsion. Each follower is
 attracted to its own slot at the leader's target (target + o_i), so a formation in place
@@ -34,6 +41,8 @@ class PaperPlanner:
     """
 
     name = "paper"
+    #: the leader's command carries the seeded perturbation (19)
+    perturbs_leader = True
 
     def __init__(self) -> None:
         self._target = np.zeros(3)
@@ -120,10 +129,33 @@ class PaperPlanner:
         diff = p[:, None, :] - C[None, :, :]
         dist = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff))
         d_obs = dist - self._inflated_radii
+        exact = self._exact_columns(p, d_obs)
         if not (d_obs <= prm.d_max).any():
             return np.zeros_like(p)
         n1 = diff / np.maximum(dist, 1e-12)[..., None]
+        if exact is not None:
+            n1[exact[0], exact[1]] = exact[2]
         return apf.repulsion_force(p, goals, d_obs, n1, prm.k_rep, prm.d_max, self.improved)
+
+    def _exact_columns(self, p: np.ndarray, d_obs: np.ndarray):
+        """Replace the bounding-sphere d_obs of boxes, cylinders and meshes by the distance
+        to their exact surface inflated by R_S (in place, (n, K + ...)); returns (agents,
+        obstacles, normals (m, 3)) of the entries within d_max, or None.
+
+        The bounding-sphere value is a lower bound, so only entries where it is within
+        d_max need the exact query; the others are set to +inf (no repulsion).
+        """
+        ns = self.obstacles.non_spheres
+        if not len(ns):
+            return None
+        block = d_obs[:, ns]
+        ii, jj = np.nonzero(block <= self.prm.d_max)
+        block[:] = np.inf
+        if len(ii):
+            sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
+            block[ii, jj] = sd - self.R_S
+        d_obs[:, ns] = block
+        return ii, ns[jj], normal if len(ii) else np.zeros((0, 3))
 
     def step(self, obs: Observation) -> np.ndarray:
         """Nominal velocities (n, 3) at this step."""

@@ -14,6 +14,15 @@ Decisions (also stated in the scenario files):
 * The safe radius r_c is R = R_O + R_S plus an optional ``subgoal_clearance``.
 * Whether the segment meets a sphere is asked of python-fcl (a capsule of zero width
   along S-G against the sphere); the points A, B, E, F then come from (22)-(23).
+* Boxes, cylinders and meshes enter as their enclosing (bounding) spheres
+  (``ObstacleSet.centers`` / ``radii``: box half diagonal, cylinder sqrt(r^2 + (h/2)^2),
+  mesh the sphere about its vertices), as section 5.4 suggests for obstacles that are not
+  spheres. ``segment_meets`` asks about that sphere too, not the exact shape: the
+  construction of the sub-goal (A, B, M, E, F) is defined on the sphere, and a segment
+  that passes the exact shape closely but inside its sphere would otherwise fly straight
+  at a surface the sub-goals were meant to keep it away from. Only the planner's
+  sub-goals are approximate: the repulsion, the safety filter and the audit use the
+  exact shapes.
 """
 
 from __future__ import annotations
