@@ -27,6 +27,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
+from .geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
 from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained
 from .scenario import Scenario
 from .trajectory import Trajectory, atomic_write
@@ -65,8 +66,10 @@ class LimitChecks:
     """Per-sample limit checks of a trajectory against its scenario's hard limits.
 
     Attributes:
-        obstacle_dist: (T, n, K) distance of each QUAV centre to each obstacle centre, m.
-        obstacle_R: (K,) R = R_O + R_S per obstacle, m.
+        obstacle_dist: (T, n, K) distance of each QUAV centre to each sphere obstacle's
+            centre, or to the exact surface of a box, cylinder or mesh (negative inside), m.
+        obstacle_R: (K,) the limit of obstacle_dist: R = R_O + R_S for a sphere, R_S for
+            the other shapes, m (obstacle_dist - obstacle_R is the clearance).
         obstacle_bad: (T, n, K) True where obstacle_dist < R.
         pairs: (P, 2) agent indices i < j.
         pair_dist: (T, P) centre distance of each pair, m.
@@ -107,7 +110,8 @@ class LimitChecks:
 def limit_checks(traj: Trajectory, scenario: Scenario, tol: float = TOL) -> LimitChecks:
     """Check every sample of ``traj`` against the hard limits of ``scenario``.
 
-    Obstacle clearance (centre distance > R_O + R_S), pair separation (> 2 R_S), range
+    Obstacle clearance (centre distance > R_O + R_S for spheres, distance to the exact
+    surface > R_S for the other shapes), pair separation (> 2 R_S), range
     (< R_C for the pairs ``limits.range_pairs`` names), per-axis velocity (|v_c| <= v_max_c)
     and speed (||v|| <= ||v_max||). ``tol`` (m, m/s) is the slack allowed before a sample
     counts as a violation.
@@ -116,14 +120,9 @@ def limit_checks(traj: Trajectory, scenario: Scenario, tol: float = TOL) -> Limi
     v = np.asarray(traj.v, dtype=float)
     T, n = p.shape[:2]
     lim = scenario.limits
-    if scenario.obstacles:
-        C = np.array([o.center for o in scenario.obstacles], dtype=float)
-        R = np.array([o.radius for o in scenario.obstacles], dtype=float) + lim.R_S
-    else:
-        C = np.zeros((0, 3))
-        R = np.zeros(0)
-    diff = p[:, :, None, :] - C[None, None, :, :]
-    od = np.sqrt(np.einsum("tnkc,tnkc->tnk", diff, diff))
+    obstacles = ObstacleSet.from_scenario(scenario)
+    od, R = obstacles.limit_distances(p.reshape(-1, 3), lim.R_S)
+    od = od.reshape(T, n, len(obstacles))
     obad = od < R[None, None, :] - tol
 
     iu, ju = np.triu_indices(n, k=1)
@@ -310,9 +309,39 @@ def _sphere_mesh(c, r, nu: int = 13, nv: int = 8):
     return x, y, z
 
 
+def shape_faces(shape: Shape, segments: int = 24) -> list[np.ndarray]:
+    """Polygons (each (m, 3), world, m) that draw a box, cylinder or mesh obstacle exactly
+    (a cylinder's round side as ``segments`` flat strips)."""
+    if shape.kind == BOX:
+        s = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        V = shape.center + (s * shape.half) @ shape.rotation.T
+        quads = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+        return [V[list(q)] for q in quads]
+    if shape.kind == CYLINDER:
+        r, hz = float(shape.half[0]), float(shape.half[2])
+        a = np.linspace(0, 2 * np.pi, segments + 1)
+        ring = np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)]) + shape.center
+        lo, hi = ring - [0, 0, hz], ring + [0, 0, hz]
+        side = [np.array([lo[j], lo[j + 1], hi[j + 1], hi[j]]) for j in range(segments)]
+        return side + [lo[:-1], hi[:-1]]
+    return list(shape.vertices[shape.faces])
+
+
+def shape_points(shape: Shape, segments: int = 24) -> np.ndarray:
+    """Points (m, 3) whose convex hull is the shape (a mesh: its vertices), m."""
+    return np.concatenate(shape_faces(shape, segments)) if shape.kind != SPHERE else shape.center[None]
+
+
 def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points: int) -> Figure:
-    """Fig. 8: one 3-D view and the three projections (a sphere projects to a circle)."""
-    from matplotlib.patches import Circle
+    """Fig. 8: one 3-D view and the three projections.
+
+    A sphere is drawn with radius R_O + R_S (it projects to a circle); a box, cylinder or
+    mesh as its exact shape (its projections as the convex hull of its silhouette), the
+    keep-out being R_S around it.
+    """
+    from matplotlib.patches import Circle, Polygon
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    from scipy.spatial import ConvexHull
 
     p = traj.p
     T, n = p.shape[:2]
@@ -320,9 +349,13 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points:
     fig = _new_figure((12, 10))
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.93, hspace=0.2, wspace=0.15)
     pts = [p.reshape(-1, 3), np.array([sc.goal])]
-    C = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 3)
+    obstacles = ObstacleSet.from_scenario(sc)
+    C = obstacles.centers
+    Rd = np.where(obstacles.kind == SPHERE, chk.obstacle_R, 0.0)  # drawn sphere radius
+    outlines = {int(k): shape_points(obstacles.shapes[k]) for k in obstacles.non_spheres}
     if len(C):
-        pts += [C - chk.obstacle_R[:, None], C + chk.obstacle_R[:, None]]
+        sph = obstacles.kind == SPHERE
+        pts += [C[sph] - Rd[sph, None], C[sph] + Rd[sph, None]] + list(outlines.values())
     allp = np.concatenate(pts)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
     pad = 0.05 * max(float((hi - lo).max()), 1.0)
@@ -345,10 +378,14 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points:
     goal = np.asarray(sc.goal, dtype=float)
 
     ax = fig.add_subplot(2, 2, 1, projection="3d")
-    for q, o in enumerate(sc.obstacles):
-        x, y, z = _sphere_mesh(o.center, chk.obstacle_R[q])
-        ax.plot_surface(x, y, z, color=RED if obst_hit[q] else "#808080", alpha=0.5 if obst_hit[q] else 0.3,
-                        linewidth=0, shade=False)
+    for q in range(len(C)):
+        color, alpha = (RED, 0.5) if obst_hit[q] else ("#808080", 0.3)
+        if obstacles.kind[q] == SPHERE:
+            x, y, z = _sphere_mesh(C[q], chk.obstacle_R[q])
+            ax.plot_surface(x, y, z, color=color, alpha=alpha, linewidth=0, shade=False)
+        else:
+            ax.add_collection3d(Poly3DCollection(shape_faces(obstacles.shapes[q]), facecolor=color, alpha=alpha,
+                                                 edgecolor="none"))
     for i in range(n):
         c = agent_color(i)
         ax.plot(p[idx, i, 0], p[idx, i, 1], p[idx, i, 2], color=c, lw=1.2, label=names[i])
@@ -374,8 +411,16 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points:
     for k, (a, b_, title) in enumerate([(0, 1, "top view (x-y)"), (0, 2, "side view (x-z)"), (1, 2, "side view (y-z)")]):
         ax = fig.add_subplot(2, 2, k + 2)
         for q in range(len(C)):
-            ax.add_patch(Circle((C[q, a], C[q, b_]), chk.obstacle_R[q], facecolor=RED if obst_hit[q] else "#808080",
-                                alpha=0.5 if obst_hit[q] else 0.3, edgecolor="none"))
+            style = dict(facecolor=RED if obst_hit[q] else "#808080", alpha=0.5 if obst_hit[q] else 0.3, edgecolor="none")
+            if obstacles.kind[q] == SPHERE:
+                ax.add_patch(Circle((C[q, a], C[q, b_]), chk.obstacle_R[q], **style))
+            else:
+                xy = outlines[q][:, [a, b_]]
+                try:
+                    xy = xy[ConvexHull(xy).vertices]
+                except Exception:  # noqa: BLE001 - a degenerate (flat) silhouette: draw its points' outline as is
+                    pass
+                ax.add_patch(Polygon(xy, closed=True, **style))
         for i in range(n):
             c = agent_color(i)
             ax.plot(p[idx, i, a], p[idx, i, b_], color=c, lw=1.2)
@@ -402,8 +447,8 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points:
     if lines:
         _banner(fig, lines)
     else:
-        fig.suptitle("Flight (paper Fig. 8): obstacles drawn with radius R_O + R_S; o start, square end, x sub-goals",
-                     fontsize=10)
+        fig.suptitle("Flight (paper Fig. 8): spheres drawn with radius R_O + R_S, other shapes exact (keep-out R_S); "
+                     "o start, square end, x sub-goals", fontsize=10)
     return fig
 
 
@@ -431,8 +476,11 @@ def _fig_obstacle_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Fig
     for R in np.unique(chk.obstacle_R):
         ax1.axhline(R, **LIMIT_STYLE)
         ax2.axhline(R, **LIMIT_STYLE)
+    spheres = np.array([o.type == "sphere" for o in sc.obstacles], dtype=bool)
+    limit_label = "  R = R_O + R_S" if spheres.all() else ("  R_S (distance to the surface)" if not spheres.any()
+                                                           else "  R = R_O + R_S (spheres), R_S (other shapes)")
     if K:
-        ax1.text(t[0], float(chk.obstacle_R.max()), "  R = R_O + R_S", va="bottom", fontsize=8)
+        ax1.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
         # nearest obstacle per agent, zoomed on the limit
         margin = chk.obstacle_dist - chk.obstacle_R[None, None, :]
         near = np.argmin(margin, axis=2)
@@ -443,11 +491,16 @@ def _fig_obstacle_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Fig
         top = float(chk.obstacle_R.max()) * 4 + 0.5
         lowest = float(np.min(chk.obstacle_dist)) if chk.obstacle_dist.size else 0.0
         ax2.set_ylim(min(0.0, lowest - 0.05), top)
-        ax2.text(t[0], float(chk.obstacle_R.max()), "  R = R_O + R_S", va="bottom", fontsize=8)
+        ax2.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
     else:
         ax1.text(0.5, 0.5, "no obstacles in this scenario", transform=ax1.transAxes, ha="center")
-    ax1.set_ylabel("centre distance (m)")
-    ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)", fontsize=10)
+    if spheres.all():
+        ax1.set_ylabel("centre distance (m)")
+        ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)", fontsize=10)
+    else:
+        ax1.set_ylabel("distance (m)")
+        ax1.set_title("Distance of each QUAV centre to each obstacle: to a sphere's centre, to the surface of any "
+                      "other shape (paper Fig. 9)", fontsize=10)
     ax2.set_ylabel("nearest obstacle (m)")
     ax2.set_xlabel("t (s)")
     ax2.set_title("Nearest obstacle, zoomed on the limit", fontsize=10)

@@ -3,7 +3,12 @@
 The scene (paths under ``/meshcat/safeform``):
 
 * ``obstacles/<name>/core``: the obstacle, a sphere of radius R_O; ``.../inflated``: the
-  translucent sphere of radius R_O + R_S that a QUAV centre must stay out of.
+  translucent sphere of radius R_O + R_S that a QUAV centre must stay out of. A box,
+  cylinder or mesh core is the exact shape (meshcat ``Box``, ``Cylinder`` turned from
+  meshcat's y axis onto z, ``TriangularMeshGeometry``); its ``inflated`` shell is drawn
+  as an outline of the keep-out region that is not exact (FCL and meshcat have no
+  Minkowski sum): the box grown by R_S on every side, the cylinder grown by R_S in radius
+  and at both caps, the mesh itself (translucent, to turn red).
 * ``quavs/<name>``: a group moved by the animation, holding ``body`` (a small sphere) and
   ``safety`` (a translucent sphere of radius R_S).
 * ``paths/<name>``: the whole path, faint; ``trails/<name>/cNNN``: the path flown so far,
@@ -54,6 +59,7 @@ import numpy as np
 
 from .exceptions import RunDirError
 from .figures import agent_color, limit_checks
+from .geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
 from .scenario import Scenario, load_scenario
 from .trajectory import Trajectory, atomic_write_text
 
@@ -196,6 +202,31 @@ def _rotation_x_to(d: np.ndarray) -> list[float]:
     return [*(axis * math.sin(half)).tolist(), math.cos(half)]
 
 
+def _obstacle_geometry(g, shape: Shape, R_S: float):
+    """meshcat geometries (core, inflated outline) of an obstacle and their transform (4, 4).
+
+    Sphere: radius R_O and R_O + R_S. Box: the box, and the box grown by R_S per side.
+    Cylinder: meshcat's cylinder has its axis along y, turned onto z; grown by R_S in
+    radius and height for the outline. Mesh: its triangles (world coordinates), twice.
+    """
+    tf = np.eye(4)
+    tf[:3, 3] = shape.center
+    if shape.kind == SPHERE:
+        r = float(shape.half[0])
+        return g.Sphere(r), g.Sphere(r + R_S), tf
+    if shape.kind == BOX:
+        tf[:3, :3] = shape.rotation
+        size = 2.0 * shape.half
+        return g.Box(size.tolist()), g.Box((size + 2 * R_S).tolist()), tf
+    if shape.kind == CYLINDER:
+        tf[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # y -> z
+        r, h = float(shape.half[0]), float(2.0 * shape.half[2])
+        return g.Cylinder(h, r), g.Cylinder(h + 2 * R_S, r + R_S), tf
+    V = np.asarray(shape.vertices, dtype=np.float32)
+    Fc = np.asarray(shape.faces, dtype=np.uint32)
+    return g.TriangularMeshGeometry(V, Fc), g.TriangularMeshGeometry(V, Fc), np.eye(4)
+
+
 def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
                 camera: bool = True) -> SceneInfo:
     """Draw the run into meshcat visualizer ``vis`` and set its animation.
@@ -236,8 +267,9 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
 
     obst_names = [o.name or f"O{k + 1}" for k, o in enumerate(sc.obstacles)]  # for people
     obst_keys = _path_keys(obst_names)  # for meshcat paths
-    C = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 3)
-    RO = np.array([o.radius for o in sc.obstacles], dtype=float)
+    obstacles = ObstacleSet.from_scenario(sc)
+    C = obstacles.centers  # bounding spheres (the spheres themselves for sphere obstacles)
+    RO = obstacles.radii
     sg = np.asarray(traj.subgoals, dtype=float).reshape(-1, 3)
     goal = np.asarray(sc.goal, dtype=float)
     pts = [p.reshape(-1, 3), goal[None]] + ([C - RO[:, None] - lim.R_S, C + RO[:, None] + lim.R_S] if len(C) else [])
@@ -274,11 +306,12 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     obst_bad = _window_any(chk.obstacle_bad.any(axis=1), rows) if len(C) else np.zeros((F, 0), bool)
     for k in range(len(C)):
         nm, key = obst_names[k], obst_keys[k]
-        core = put(f"obstacles/{key}/core", g.Sphere(float(RO[k])), g.MeshLambertMaterial(color=0x5F6368))
-        core.set_transform(_translation(C[k]))
-        inf = put(f"obstacles/{key}/inflated", g.Sphere(float(RO[k] + lim.R_S)),
+        core_geom, inf_geom, tf = _obstacle_geometry(g, obstacles.shapes[k], lim.R_S)
+        core = put(f"obstacles/{key}/core", core_geom, g.MeshLambertMaterial(color=0x5F6368))
+        core.set_transform(tf)
+        inf = put(f"obstacles/{key}/inflated", inf_geom,
                   g.MeshLambertMaterial(color=0xB0B4B8, opacity=_SAFETY_OPACITY, transparent=True, depthWrite=False))
-        inf.set_transform(_translation(C[k]))
+        inf.set_transform(tf)
         if obst_bad[:, k].any():
             info.violations.append(f"a QUAV inside {nm} (R_O + R_S) at t = {_times(ftimes, obst_bad[:, k])}")
 

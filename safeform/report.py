@@ -38,8 +38,10 @@ CONSTRAINT_COLUMNS = [
 
 #: Captions of the figures ``safeform.figures`` writes (by file name).
 FIGURE_CAPTIONS = {
-    "flight_3d.png": "Flight in 3-D: obstacles drawn with radius R_O + R_S, trails, sub-goals and goal (paper Fig. 8)",
-    "obstacle_distance.png": "Distance of each QUAV centre to each obstacle centre, with R = R_O + R_S (paper Fig. 9)",
+    "flight_3d.png": "Flight in 3-D: spheres drawn with radius R_O + R_S, boxes, cylinders and meshes exact, "
+                     "trails, sub-goals and goal (paper Fig. 8)",
+    "obstacle_distance.png": "Distance of each QUAV centre to each sphere's centre (limit R = R_O + R_S) or to the "
+                             "surface of any other shape (limit R_S) (paper Fig. 9)",
     "pair_distance.png": "Distance between every pair of QUAVs, with 2 R_S and R_C (paper Fig. 11)",
     "positions.png": "Positions x, y, z of every QUAV (paper Fig. 12)",
     "formation_error.png": "Formation error of every follower, with the 0.05 m assembly threshold (paper Fig. 13)",
