@@ -2,6 +2,14 @@
 
 ``simulate`` returns a :class:`SimulationResult`; it does no I/O (a progress callback
 can be given) and is reproducible from ``planner.seed``.
+
+With ``simulation.record_every = k`` (default 1) only every k-th control step becomes a
+row of the trajectory: row j is step j k (p, v, v_nom and the leader's target at that
+step), and its filter record aggregates the steps j k ... j k + k - 1 that follow it up
+to the next row: worst status (ok < slack < fallback), max slack, max active rows, max
+iterations, max solve time, max intervention. A run stopped at arrival ends on the first
+recorded step at or after the stop time (at most k - 1 steps later). The result's step
+counts (``uncertified_steps``, ``fallback_steps``) stay exact: the loop counts them.
 """
 
 from __future__ import annotations
@@ -30,6 +38,9 @@ class SimulationResult:
         arrival_time: first t with the leader within the goal tolerance, or None.
         wall_time: seconds of computation for the loop.
         planner_time, filter_time: seconds spent in each stage.
+        steps: control steps simulated (= trajectory rows when record_every is 1).
+        step_uncertified, step_fallbacks: exact counts over all control steps, also
+            those between recorded rows (None: count from the trajectory's rows).
     """
 
     scenario: Scenario
@@ -38,22 +49,41 @@ class SimulationResult:
     wall_time: float
     planner_time: float
     filter_time: float
+    steps: int | None = None
+    step_uncertified: int | None = None
+    step_fallbacks: int | None = None
 
     @property
     def real_time_factor(self) -> float:
         """Simulated seconds per wall-clock second."""
-        sim = self.trajectory.t[-1] + self.trajectory.dt
+        if self.trajectory.record_every == 1 or self.steps is None:
+            sim = self.trajectory.t[-1] + self.trajectory.dt
+        else:
+            sim = self.steps * self.trajectory.dt
         return sim / self.wall_time if self.wall_time > 0 else math.inf
 
     @property
     def fallback_steps(self) -> int:
-        """Steps on which the filter fell back to braking."""
+        """Control steps on which the filter fell back to braking."""
+        if self.step_fallbacks is not None:
+            return int(self.step_fallbacks)
         return int(np.sum(self.trajectory.filter_status == STATUS_FALLBACK))
 
     @property
     def uncertified_steps(self) -> int:
-        """Steps the filter could not certify (slack or fallback)."""
+        """Control steps the filter could not certify (slack or fallback)."""
+        if self.step_uncertified is not None:
+            return int(self.step_uncertified)
         return int(np.sum(self.trajectory.filter_status != STATUS_OK))
+
+
+def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """max_i ||V - VN|| per row, (T,), m/s; in chunks of rows, so that a long record
+    needs no (T, n, 3) temporary."""
+    out = np.empty(len(V))
+    for a in range(0, len(V), chunk):
+        out[a:a + chunk] = np.linalg.norm(V[a:a + chunk] - VN[a:a + chunk], axis=2).max(axis=1)
+    return out
 
 
 def simulate(
@@ -63,7 +93,7 @@ def simulate(
     progress: Callable[[float, float], None] | None = None,
     progress_every: int = 250,
 ) -> SimulationResult:
-    """Fly ``scenario`` and record every control step.
+    """Fly ``scenario`` and record every control step (every ``record_every``-th, see above).
 
     Args:
         scenario: a validated scenario.
@@ -80,16 +110,20 @@ def simulate(
     flt.reset(sc)
 
     K = int(math.floor(sc.simulation.t_max / dt + 1e-9)) + 1
-    t = np.arange(K) * dt
-    P = np.empty((K, n, 3))
-    V = np.empty((K, n, 3))
-    VN = np.empty((K, n, 3))
-    status = np.zeros(K, dtype=np.int8)
-    slack = np.zeros(K)
-    active = np.zeros(K, dtype=np.int32)
-    iters = np.zeros(K, dtype=np.int32)
-    stime = np.zeros(K)
-    target = np.empty((K, 3))
+    ke = int(getattr(sc.simulation, "record_every", 1))
+    R = (K - 1) // ke + 1  # rows: steps 0, ke, 2 ke, ...
+    t = np.arange(R) * dt * ke
+    P = np.empty((R, n, 3))
+    V = np.empty((R, n, 3))
+    VN = np.empty((R, n, 3))
+    status = np.zeros(R, dtype=np.int8)
+    slack = np.zeros(R)
+    active = np.zeros(R, dtype=np.int32)
+    iters = np.zeros(R, dtype=np.int32)
+    stime = np.zeros(R)
+    target = np.empty((R, 3))
+    interv = np.zeros(R)  # filled in the loop when ke > 1
+    n_uncertified = n_fallback = 0
 
     D = sc.delay_steps
     ring = np.empty((D + 1, n, 3))
@@ -103,7 +137,8 @@ def simulate(
     t_stop = math.inf
     t_planner = t_filter = 0.0
     start = time.perf_counter()
-    last = K - 1
+    last = R - 1
+    steps = K
     for k in range(K):
         tk = k * dt
         ring[k % (D + 1)] = p
@@ -115,16 +150,30 @@ def simulate(
         c = time.perf_counter()
         t_planner += b - a
         t_filter += c - b
-        P[k], V[k], VN[k] = p, out.v, v_nom
-        status[k], slack[k], active[k] = out.status, out.slack, out.active
-        iters[k], stime[k] = out.iterations, out.solve_time
-        target[k] = planner.target
+        j, phase = divmod(k, ke)
+        if phase == 0:
+            P[j], V[j], VN[j] = p, out.v, v_nom
+            status[j], slack[j], active[j] = out.status, out.slack, out.active
+            iters[j], stime[j] = out.iterations, out.solve_time
+            target[j] = planner.target
+            if ke > 1:
+                interv[j] = np.linalg.norm(out.v - v_nom, axis=1).max()
+        else:  # aggregate into the row this step follows
+            status[j] = max(status[j], out.status)
+            slack[j] = max(slack[j], out.slack)
+            active[j] = max(active[j], out.active)
+            iters[j] = max(iters[j], out.iterations)
+            stime[j] = max(stime[j], out.solve_time)
+            interv[j] = max(interv[j], np.linalg.norm(out.v - v_nom, axis=1).max())
+        n_uncertified += out.status != STATUS_OK
+        n_fallback += out.status == STATUS_FALLBACK
         if arrival is None and np.linalg.norm(p[L] - goal) <= tol:
             arrival = tk
             if sc.simulation.stop_at_arrival:
                 t_stop = tk + sc.simulation.hold_after_arrival
-        if tk >= t_stop - 1e-12:
-            last = k
+        if tk >= t_stop - 1e-12 and phase == 0:
+            last = j
+            steps = k + 1
             break
         p = p + dt * out.v
         v = out.v
@@ -148,11 +197,13 @@ def simulate(
         filter_status=status[:T],
         slack=slack[:T],
         active_rows=active[:T],
-        intervention=np.linalg.norm(V[:T] - VN[:T], axis=2).max(axis=1),
+        intervention=_intervention(V[:T], VN[:T]) if ke == 1 else interv[:T],
         solver_iterations=iters[:T],
         solve_time=stime[:T],
         target=target[:T],
         subgoal_t=np.array([s[0] for s in sub], dtype=float),
         subgoals=np.array([s[1] for s in sub], dtype=float).reshape(-1, 3),
+        record_every=ke,
     )
-    return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter)
+    return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
+                            step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback))

@@ -12,7 +12,12 @@ Arrays (T rows, n agents):
     filter_status (T,) int8 (0 ok, 1 slack, 2 fallback); slack (T,); active_rows (T,) int32;
     intervention (T,) m/s = max_i ||v_i - v_nom_i||; solver_iterations (T,) int32;
     solve_time (T,) s; target (T, 3) m (the leader's target);
-    subgoal_t (S,) s, subgoals (S, 3) m (every target the leader was given, when).
+    subgoal_t (S,) s, subgoals (S, 3) m (every target the leader was given, when);
+    record_every () int: 1 = every control step is a row (the relation above holds);
+    k > 1 = row j is control step j k (t_j = j k dt, dt still the control period), v[j]
+    the velocity applied during [t_j, t_j + dt] only, and the filter arrays aggregate the
+    k steps from row j to the next (worst status, max slack / active rows / iterations /
+    solve time / intervention). Files written before this field existed load with 1.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ import numpy as np
 from .exceptions import RunDirError
 
 SCHEMA_VERSION = 1
+#: Arrays a trajectory file may lack (older files): their defaults apply.
+_OPTIONAL = ("record_every",)
 
 
 @dataclass
@@ -53,6 +60,7 @@ class Trajectory:
     target: np.ndarray
     subgoal_t: np.ndarray
     subgoals: np.ndarray
+    record_every: int = 1
 
     @property
     def n(self) -> int:
@@ -65,7 +73,8 @@ class Trajectory:
         return len(self.t)
 
     def v_before(self) -> np.ndarray:
-        """Velocity applied before each row, (T, n, 3): zero before row 0, then v[k-1]."""
+        """Velocity applied before each row, (T, n, 3): zero before row 0, then v[k-1]
+        (with record_every k > 1 that is the previous row's, k control steps earlier)."""
         out = np.empty_like(self.v)
         out[0] = 0.0
         out[1:] = self.v[:-1]
@@ -94,10 +103,13 @@ class Trajectory:
                 data = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as exc:
             raise RunDirError(f"{path}: not a readable trajectory file ({exc})") from None
-        missing = [f.name for f in fields(cls) if f.name not in data]
+        missing = [f.name for f in fields(cls) if f.name not in data and f.name not in _OPTIONAL]
         if missing:
             raise RunDirError(f"{path}: missing arrays {missing}")
-        kw = {f.name: data[f.name] for f in fields(cls)}
+        kw = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        kw["record_every"] = int(kw.get("record_every", 1))
+        if kw["record_every"] < 1:
+            raise RunDirError(f"{path}: record_every = {kw['record_every']} is not a positive whole number")
         kw["leader"] = int(kw["leader"])
         kw["dt"] = float(kw["dt"])
         kw["filter"] = str(kw["filter"])

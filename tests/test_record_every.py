@@ -1,0 +1,83 @@
+"""``simulation.record_every``: a thinned record that agrees with the full one, and an
+audit that says what it could and could not check between rows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safeform.audit import audit_trajectory
+from safeform.scenario import load_scenario
+from safeform.simulation import simulate
+from safeform.trajectory import Trajectory
+
+HEAD_ON = Path(__file__).resolve().parent.parent / "scenarios" / "head_on_swap.yaml"
+
+
+@pytest.fixture(scope="module")
+def runs():
+    sc = load_scenario(HEAD_ON).with_overrides(simulation={"t_max": 2.0})
+    out = {}
+    for kind in ("qp", "none"):
+        for k in (1, 10):
+            s = sc.with_overrides(filter={"kind": kind}, simulation={"record_every": k})
+            out[kind, k] = (s, simulate(s))
+    return out
+
+
+def test_rows_are_every_kth_step_of_the_full_record(runs):
+    for kind in ("qp", "none"):
+        full = runs[kind, 1][1].trajectory
+        thin = runs[kind, 10][1].trajectory
+        assert thin.record_every == 10 and full.record_every == 1
+        assert thin.T == (full.T - 1) // 10 + 1
+        np.testing.assert_allclose(np.diff(thin.t), 10 * full.dt)
+        np.testing.assert_array_equal(thin.p, full.p[::10][: thin.T])
+        np.testing.assert_array_equal(thin.v, full.v[::10][: thin.T])
+        # the filter record of a row aggregates its 10 steps
+        for j in range(thin.T):
+            seg = slice(10 * j, min(10 * j + 10, full.T))
+            assert thin.filter_status[j] == full.filter_status[seg].max()
+            assert thin.slack[j] == full.slack[seg].max()
+            assert thin.intervention[j] == pytest.approx(full.intervention[seg].max())
+        assert runs[kind, 10][1].uncertified_steps == runs[kind, 1][1].uncertified_steps
+        assert runs[kind, 10][1].steps == full.T
+
+
+def test_audit_coverage_note(runs):
+    s1, r1 = runs["qp", 1]
+    rep1 = audit_trajectory(r1.trajectory, s1)
+    assert rep1.coverage["complete"] is True and rep1.to_json()["coverage"]["record_every"] == 1
+    assert "Coverage" not in rep1.to_markdown()
+
+    s, r = runs["qp", 10]
+    rep = audit_trajectory(r.trajectory, s)
+    cov = rep.coverage
+    assert cov["complete"] is False and cov["record_every"] == 10
+    assert cov["reach_m"] == pytest.approx(np.linalg.norm(s.limits.v_max) * 10 * s.simulation.dt / 2)
+    b = cov["between_rows"]["pair_separation"]
+    assert b["guaranteed_margin"] == pytest.approx(b["worst_row_margin"] - 2 * cov["reach_m"])
+    assert b["certified"] == (b["guaranteed_margin"] >= 0)
+    assert rep.passed  # the qp run keeps every limit at the rows
+    assert not any("positions do not follow" in i for i in rep.consistency["issues"])
+    md = rep.to_markdown()
+    assert "## Coverage (record_every > 1)" in md and "Not checked" in md
+
+    # without the filter, the average speed between rows proves a velocity violation
+    sn, rn = runs["none", 10]
+    repn = audit_trajectory(rn.trajectory, sn)
+    assert "velocity" in repn.coverage["proven_violations"] and not repn.passed
+    assert repn.coverage["certified_between_rows"] is False
+
+
+def test_record_every_round_trips_and_old_files_load(runs, tmp_path):
+    _, r = runs["qp", 10]
+    r.trajectory.save(tmp_path / "t.npz")
+    back = Trajectory.load(tmp_path / "t.npz")
+    assert back.record_every == 10 and back.T == r.trajectory.T
+    with np.load(tmp_path / "t.npz") as z:
+        old = {k: z[k] for k in z.files if k != "record_every"}
+    np.savez(tmp_path / "old.npz", **old)
+    assert Trajectory.load(tmp_path / "old.npz").record_every == 1
