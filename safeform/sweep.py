@@ -1,0 +1,855 @@
+"""``safeform sweep``: campaigns of runs on ``dask.distributed``, tabulated and summarised.
+
+A sweep file (YAML, validated strictly: an unknown key is an error naming its field)::
+
+    name: forest                      # letters, digits, _ . -
+    description: ...
+    base: ../head_on_swap.yaml        # a scenario file (relative to the sweep file), or
+    generator:                        # a generated world (safeform.generate), one per run
+      {kind: forest, density: 10, agents: 4, formation: wedge, spacing: 1.0, length: 30,
+       yaw_max: 0, min_gap: 1.0, base: null}   # generator.base: sections to copy (default: the paper's)
+    grid:                             # the cartesian product of the listed axes, or
+      seeds: [0, 1]                   # planner.seed (and the world's seed when `worlds` is absent)
+      worlds: [0, 1]                  # the generator's seed (generator only)
+      filter: [qp, none]              # filter.kind
+      protocol: [26, 2]               # planner.protocol
+      tau: [0.01]                     # planner.tau, s
+      gains: {gamma: [4, 8], k_rep: [0.0002]}  # planner gains: alpha gamma beta k_att k_rep d0 d_max v_min lambda
+      agents: [4, 10]                 # n (generator only)
+      density: [5, 10]                # generator density (generator only)
+      formation: [wedge, grid]        # generator formation (generator only)
+      t_max: [5]                      # simulation.t_max, s
+    random:                           # ... a random sample: `count` runs drawn with `seed`
+      {count: 100, seed: 1, over: {<axis>: [values] | {low: a, high: b, log: false}, ...}}
+    t_max: 5                          # simulation.t_max of every run (an axis t_max wins)
+    overrides: {simulation: {record_every: 10}}   # sections merged into every run's scenario
+
+Each run gets an id hashed from its parameters and the sweep's fixed parts (base file
+content, generator, overrides), so editing the sweep gives new ids and rerunning an
+unchanged one skips the runs already done. A run builds its scenario
+(``Scenario.with_overrides``), flies it (``simulate``), measures it (``summarize``) and
+audits it (``audit_trajectory``; no figures); any exception is recorded in its row
+(``status: error``, ``error``) and the campaign goes on.
+
+Output folder ``DIR``: ``runs/<run_id>.json`` (one row each, written atomically as each
+run completes, so a crash loses nothing), ``results.csv`` (one row per run, in plan order;
+also ``results.parquet`` when pyarrow is installed), ``summary.json`` and ``summary.md``
+(success rate, violation rate per filter kind and per constraint class, assembly and
+arrival time quantiles), ``violation_rate.png``, ``times.png``, ``plan.json`` (every
+run's id and parameters) and ``sweep.yaml`` (a copy of the file that ran).
+
+Definitions used in the summary: a run *completed* when it raised nothing; it *violated*
+when its audit found a hard violation (``audit_passed`` false); *success* = completed and
+not violated. Violation rates are over completed runs, per filter kind.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import io
+import itertools
+import json
+import math
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .exceptions import ScenarioError
+from .trajectory import atomic_write, atomic_write_text
+
+GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda"]
+GAIN_NAMES = ("alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda")
+HARD_CLASSES = ("velocity", "acceleration", "obstacle_clearance", "pair_separation", "communication_range")
+QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
+GENERATOR_AXES = ("worlds", "agents", "density", "formation")
+NonNegative = Annotated[float, Field(ge=0)]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class SweepError(ScenarioError):
+    """A sweep file is malformed; ``str()`` is ``FILE: field: message``."""
+
+
+# ---- the sweep file ---------------------------------------------------------------------
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class GeneratorSpec(_Strict):
+    """The generated world of every run (see :class:`safeform.generate.GenerateParams`)."""
+
+    kind: Literal["forest", "urban", "spheres"]
+    density: NonNegative | None = None
+    agents: Annotated[int, Field(ge=1, le=1000)] = 4
+    formation: Literal["line", "wedge", "grid", "ring"] = "wedge"
+    spacing: Positive = 1.0
+    length: Positive = 30.0
+    yaw_max: NonNegative = 0.0
+    min_gap: NonNegative = 1.0
+    base: str | None = None
+
+
+class Range(_Strict):
+    """A continuous range to draw from (random sweeps): uniform, or log-uniform."""
+
+    low: float
+    high: float
+    log: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not self.high >= self.low:
+            raise ValueError(f"high ({self.high}) must be >= low ({self.low})")
+        if self.log and not self.low > 0:
+            raise ValueError("a log range needs low > 0")
+        return self
+
+
+def _nonempty(t):
+    return Annotated[list[t], Field(min_length=1)]
+
+
+class Axes(_Strict):
+    """The axes of a grid: each a non-empty list of values."""
+
+    seeds: _nonempty(int) | None = None
+    worlds: _nonempty(int) | None = None
+    filter: _nonempty(Literal["qp", "clamp", "none"]) | None = None
+    protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
+    tau: _nonempty(NonNegative) | None = None
+    gains: dict[GainName, _nonempty(float)] | None = None
+    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
+    density: _nonempty(NonNegative) | None = None
+    formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    t_max: _nonempty(Positive) | None = None
+
+
+FloatAxis = Union[_nonempty(float), Range]
+
+
+class RandomAxes(_Strict):
+    """The axes of a random sample: a list to choose from, or (floats) a Range."""
+
+    seeds: _nonempty(int) | None = None
+    worlds: _nonempty(int) | None = None
+    filter: _nonempty(Literal["qp", "clamp", "none"]) | None = None
+    protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
+    tau: FloatAxis | None = None
+    gains: dict[GainName, FloatAxis] | None = None
+    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
+    density: FloatAxis | None = None
+    formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    t_max: FloatAxis | None = None
+
+
+class RandomSpec(_Strict):
+    """``count`` runs, each axis drawn independently with ``numpy.random.default_rng(seed)``."""
+
+    count: Annotated[int, Field(ge=1, le=100_000)]
+    seed: int = 0
+    over: RandomAxes
+
+
+class SweepSpec(_Strict):
+    """A whole sweep file (see the module docstring)."""
+
+    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    description: str = ""
+    base: str | None = None
+    generator: GeneratorSpec | None = None
+    grid: Axes | None = None
+    random: RandomSpec | None = None
+    t_max: Positive | None = None
+    overrides: dict[Literal["limits", "planner", "simulation", "filter"], dict[str, Any]] = {}
+
+
+# ---- the plan -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run, everything a worker needs (no file access: the base scenario travels as a dict).
+
+    Attributes:
+        run_id: stable id (hash of ``params`` and the sweep's fixed parts).
+        index: position in the plan.
+        params: the swept values of this run (axis name -> value; ``gains`` a dict).
+        base: the base scenario as a dict (file sweeps), else None.
+        generator: the generator spec as a dict (generator sweeps), else None.
+        generator_base: sections the generator copies (dict), or None for the paper's.
+        overrides: sections merged into the scenario before the axes.
+        t_max: the sweep's t_max (an axis t_max wins), or None.
+    """
+
+    run_id: str
+    index: int
+    params: dict
+    base: dict | None
+    generator: dict | None
+    generator_base: dict | None
+    overrides: dict
+    t_max: float | None
+
+
+@dataclass
+class Sweep:
+    """A parsed sweep file and its plan."""
+
+    path: Path
+    spec: SweepSpec
+    runs: list[RunSpec]
+    text: str
+
+
+def _field_of(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif isinstance(part, str) and (part.startswith(("list[", "function-", "Range", "tagged-union", "literal")) or "[" in part):
+            continue  # union member names pydantic inserts
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "<top level>"
+
+
+def _validation_error(exc: ValidationError, where: str) -> SweepError:
+    rank = {"extra_forbidden": 0, "value_error": 1}  # a Range's own check beats "not a list"
+    errors = sorted(exc.errors(), key=lambda e: rank.get(e["type"], 2))
+    err = errors[0]
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key (see the keys in safeform/sweep.py's docstring or scenarios/sweeps/smoke.yaml)"
+    elif err["type"] == "missing":
+        msg = "required field is missing"
+    elif "input" in err:
+        msg = f"{msg.removeprefix('Value error, ')} (got {err['input']!r})"
+    return SweepError(_field_of(err["loc"]), msg, where)
+
+
+def _fingerprint(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _grid_points(axes: Axes) -> list[dict]:
+    names, values = [], []
+    for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+        v = getattr(axes, name)
+        if v is not None:
+            names.append(name)
+            values.append(list(v))
+    gains = axes.gains or {}
+    for g, vals in gains.items():
+        names.append(f"gains.{g}")
+        values.append(list(vals))
+    return [dict(zip(names, combo)) for combo in itertools.product(*values)] if names else [{}]
+
+
+def _draw(rng: np.random.Generator, axis) -> Any:
+    if isinstance(axis, Range):
+        if axis.log:
+            return float(math.exp(rng.uniform(math.log(axis.low), math.log(axis.high))))
+        return float(rng.uniform(axis.low, axis.high))
+    v = axis[int(rng.integers(len(axis)))]
+    return v.item() if hasattr(v, "item") else v
+
+
+def _random_points(spec: RandomSpec) -> list[dict]:
+    rng = np.random.default_rng(spec.seed)
+    over = spec.over
+    out = []
+    for _ in range(spec.count):
+        pt = {}
+        for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+            axis = getattr(over, name)
+            if axis is not None:
+                pt[name] = _draw(rng, axis)
+        for g, axis in (over.gains or {}).items():
+            pt[f"gains.{g}"] = _draw(rng, axis)
+        out.append(pt)
+    return out
+
+
+def _params(point: dict) -> dict:
+    """Axis names (plural in the file) -> run parameters."""
+    ren = {"seeds": "seed", "worlds": "world"}
+    out: dict[str, Any] = {}
+    gains = {}
+    for k, v in point.items():
+        if k.startswith("gains."):
+            gains[k[6:]] = v
+        else:
+            out[ren.get(k, k)] = v
+    if gains:
+        out["gains"] = gains
+    return out
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file and expand its plan.
+
+    Raises:
+        SweepError: ``FILE: field: message`` for a missing file, bad YAML, an unknown key,
+            a bad value, or axes that do not fit the sweep's kind (e.g. ``grid.worlds``
+            without a generator).
+    """
+    from .scenario import _UniqueKeyLoader, load_scenario
+
+    p = Path(path)
+    where = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SweepError("", "file not found", where) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepError("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise SweepError("", f"not valid YAML{line}: {getattr(exc, 'problem', None) or exc}", where) from None
+    if not isinstance(data, dict):
+        raise SweepError("", "a sweep file is a YAML mapping (name, base or generator, grid or random, ...)", where)
+    try:
+        spec = SweepSpec.model_validate(data)
+    except ValidationError as exc:
+        raise _validation_error(exc, where) from None
+    if (spec.base is None) == (spec.generator is None):
+        raise SweepError("generator" if spec.base else "base", "give exactly one of 'base' (a scenario file) and "
+                         "'generator' (a generated world)", where)
+    if (spec.grid is None) == (spec.random is None):
+        raise SweepError("random" if spec.grid else "grid", "give exactly one of 'grid' (a cartesian product) and "
+                         "'random' (a sample)", where)
+    axes_name = "grid" if spec.grid is not None else "random.over"
+    axes = spec.grid if spec.grid is not None else spec.random.over
+    if spec.base is not None:
+        for a in GENERATOR_AXES:
+            if getattr(axes, a) is not None:
+                raise SweepError(f"{axes_name}.{a}", "needs a 'generator': a base scenario file is one fixed world "
+                                 "with fixed agents", where)
+
+    def resolve(rel: str, fieldname: str) -> dict:
+        f = Path(rel)
+        if not f.is_absolute():
+            f = p.parent / f
+        try:
+            sc = load_scenario(f)
+        except ScenarioError as exc:
+            raise SweepError(fieldname, f"cannot use {rel!r}: {exc}", where) from None
+        return sc.model_dump(by_alias=True, mode="json")
+
+    base = resolve(spec.base, "base") if spec.base else None
+    gen = spec.generator.model_dump(mode="json") if spec.generator else None
+    gen_base = None
+    if gen is not None and gen.get("base"):
+        gen_base = resolve(gen["base"], "generator.base")
+    for section, values in spec.overrides.items():
+        if section == "simulation" and "t_max" in values and spec.t_max is not None:
+            raise SweepError("overrides.simulation.t_max", "t_max is given twice (also at the top level)", where)
+
+    points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)
+    fixed = (base, gen, gen_base, spec.overrides, spec.t_max)
+    runs = []
+    seen: dict[str, int] = {}
+    for i, pt in enumerate(points):
+        params = _params(pt)
+        rid = "r" + _fingerprint(params, fixed)[:12]
+        if rid in seen:  # a random sample may draw the same point twice: run it once
+            continue
+        seen[rid] = i
+        runs.append(RunSpec(rid, len(runs), params, base, gen, gen_base, copy.deepcopy(spec.overrides), spec.t_max))
+    return Sweep(p, spec, runs, text)
+
+
+# ---- one run ----------------------------------------------------------------------------------
+
+
+def build_scenario(run: RunSpec):
+    """The scenario of one run: base (or generated world), then overrides, then the axes.
+
+    Raises:
+        ScenarioError, GenerateError: the run's parameters give no valid scenario.
+    """
+    from .generate import GenerateParams, generate_scenario
+    from .scenario import scenario_from_dict
+
+    p = run.params
+    if run.generator is not None:
+        g = run.generator
+        gp = GenerateParams(kind=g["kind"], seed=int(p.get("world", p.get("seed", 0))),
+                            density=p.get("density", g["density"]), agents=int(p.get("agents", g["agents"])),
+                            formation=p.get("formation", g["formation"]), spacing=g["spacing"],
+                            length=g["length"], yaw_max=g["yaw_max"], min_gap=g["min_gap"])
+        sc = scenario_from_dict(generate_scenario(gp, run.generator_base))
+    else:
+        sc = scenario_from_dict(copy.deepcopy(run.base))
+    over: dict[str, dict] = {k: dict(v) for k, v in run.overrides.items()}
+    planner = over.setdefault("planner", {})
+    if "seed" in p:
+        planner["seed"] = int(p["seed"])
+    if "protocol" in p:
+        planner["protocol"] = int(p["protocol"])
+    if "tau" in p:
+        planner["tau"] = float(p["tau"])
+    for g, v in p.get("gains", {}).items():
+        planner[g] = float(v)
+    if "filter" in p:
+        over.setdefault("filter", {})["kind"] = p["filter"]
+    t_max = p.get("t_max", run.t_max)
+    if t_max is not None:
+        over.setdefault("simulation", {})["t_max"] = float(t_max)
+    over = {k: v for k, v in over.items() if v}
+    return sc.with_overrides(**over) if over else sc
+
+
+def _audited_clearance(rep, n_obstacles: int) -> float | None:
+    """Least distance from a QUAV's safety sphere to an obstacle surface, m (the audit's
+    exact python-fcl margin, at the samples and along the swept steps); None without obstacles."""
+    if not n_obstacles:
+        return None
+    c = rep.constraint("obstacle_clearance")
+    between = c.between_samples.get("worst_margin")
+    return float(min(c.worst_margin, between if between is not None else math.inf))
+
+
+def _one_line(exc: BaseException, limit: int = 500) -> str:
+    text = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _param_columns(run: RunSpec) -> dict:
+    row: dict[str, Any] = {}
+    for k, v in run.params.items():
+        if k == "gains":
+            for g, x in v.items():
+                row[f"gain_{g}"] = x
+        else:
+            row[k] = v
+    return row
+
+
+def run_one(run: RunSpec) -> dict:
+    """Build, simulate, summarise and audit one run; return its flat row (never raises).
+
+    Row keys: run_id, index, status (``ok`` | ``error``), error, the swept parameters,
+    the effective scenario values (scenario, filter, protocol, tau, seed, agents,
+    obstacles, t_max, record_every), assembly_time, arrival_time (s, None = never),
+    duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
+    between samples), min_pair_distance, max_pair_distance (m, at the samples),
+    peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
+    plus violating steps between samples, per hard class), audit_passed, hard_violations
+    (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
+    whole run with the audit), rtf (simulated s per wall s of the loop), worker.
+    """
+    from .audit import audit_trajectory
+    from .metrics import summarize
+    from .simulation import simulate
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"run_id": run.run_id, "index": run.index, "status": "ok", "error": ""}
+    row.update(_param_columns(run))
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    try:
+        sc = build_scenario(run)
+        row.update(scenario=sc.name, filter=sc.filter.kind, protocol=sc.planner.protocol, tau=sc.planner.tau,
+                   seed=sc.planner.seed, agents=sc.n, obstacles=len(sc.obstacles), t_max=sc.simulation.t_max,
+                   record_every=int(getattr(sc.simulation, "record_every", 1)))
+        res = simulate(sc)
+        summary = summarize(res.trajectory, sc)
+        rep = audit_trajectory(res.trajectory, sc, run.run_id)
+        row.update(
+            assembly_time=summary.assembly_time,
+            arrival_time=res.arrival_time,  # the loop's own step, exact also with record_every > 1
+            duration=summary.duration,
+            min_obstacle_clearance=_audited_clearance(rep, len(sc.obstacles)),
+            min_pair_distance=summary.min_pair_distance,
+            max_pair_distance=summary.max_pair_distance,
+            peak_axis_speed=summary.peak_axis_speed,
+            peak_axis_acceleration=summary.peak_axis_acceleration,
+        )
+        for c in rep.constraints:
+            if c.hard:
+                row[f"viol_{c.name}"] = int(c.violating_samples) + int(c.between_samples.get("steps_violating", 0))
+        row.update(
+            audit_passed=bool(rep.passed),
+            hard_violations=";".join(rep.hard_violations),
+            uncertified_steps=int(res.uncertified_steps),
+            fallback_steps=int(res.fallback_steps),
+            sim_wall_time=float(res.wall_time),
+            rtf=float(res.real_time_factor),
+        )
+    except Exception as exc:  # noqa: BLE001 - a failed run is a result, recorded with its error
+        row["status"] = "error"
+        row["error"] = _one_line(exc)
+    row["wall_time"] = time.perf_counter() - t0
+    return _clean(row)
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+# ---- the campaign -----------------------------------------------------------------------------
+
+
+@dataclass
+class SweepResult:
+    """What ``run_sweep`` did.
+
+    Attributes:
+        out: the campaign folder.
+        planned: runs in the plan.
+        skipped: runs already done before this call (resumed).
+        ran: runs executed in this call.
+        failed: rows with status ``error`` in the whole table.
+        rows: the whole table (plan order).
+        summary: the summary.json content.
+    """
+
+    out: Path
+    planned: int
+    skipped: int
+    ran: int
+    failed: int
+    rows: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+
+def _done_rows(runs_dir: Path, ids: set[str]) -> dict[str, dict]:
+    out = {}
+    if runs_dir.is_dir():
+        for f in runs_dir.glob("r*.json"):
+            try:
+                row = json.loads(f.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue  # unreadable (cannot happen with atomic writes): run it again
+            if row.get("run_id") in ids:
+                out[row["run_id"]] = row
+    return out
+
+
+def run_sweep(path: str | Path, out: str | Path | None = None, client=None, scheduler: str | None = None,
+              workers: int = 2, progress: bool = True) -> SweepResult:
+    """Run (or resume) a sweep and write its table, summary and plots.
+
+    Args:
+        path: the sweep YAML file.
+        out: campaign folder (default ``sweeps/<name>``).
+        client: an existing ``distributed.Client`` to submit to (tests); else one is made:
+            connected to ``scheduler`` if given, otherwise on a ``LocalCluster`` of
+            ``workers`` processes with one thread each. A client made here is closed here.
+        progress: show a rich progress bar.
+
+    Raises:
+        SweepError: the sweep file is malformed.
+    """
+    sweep = load_sweep(path)
+    out = Path(out) if out else Path("sweeps") / sweep.spec.name
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "sweep.yaml", sweep.text)
+    atomic_write_text(out / "plan.json", json.dumps(
+        [{"run_id": r.run_id, "index": r.index, "params": r.params} for r in sweep.runs], indent=1) + "\n")
+    ids = {r.run_id for r in sweep.runs}
+    done = _done_rows(runs_dir, ids)
+    todo = [r for r in sweep.runs if r.run_id not in done]
+    skipped = len(sweep.runs) - len(todo)
+
+    if todo:
+        own = None
+        if client is None:
+            from distributed import Client, LocalCluster
+
+            if scheduler:
+                own = client = Client(scheduler)
+            else:
+                import logging
+
+                cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1, processes=True,
+                                       dashboard_address=None, silence_logs=logging.ERROR)
+                own = client = Client(cluster)
+        try:
+            _execute(client, todo, runs_dir, done, progress, sweep.spec.name)
+        finally:
+            if own is not None:
+                cluster = getattr(own, "cluster", None)
+                own.close()
+                if cluster is not None:
+                    cluster.close()
+    rows = [done[r.run_id] for r in sweep.runs if r.run_id in done]
+    summary = write_outputs(out, sweep, rows)
+    return SweepResult(out, len(sweep.runs), skipped, len(todo), sum(r["status"] != "ok" for r in rows), rows, summary)
+
+
+def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: bool, name: str) -> None:
+    from distributed import as_completed
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    futures = {client.submit(run_one, r, key=f"safeform-{name}-{r.run_id}", pure=False): r for r in todo}
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[failed]} failed, {task.fields[violated]} violated"),
+                   TimeElapsedColumn(), TimeRemainingColumn(), disable=not progress, transient=False)
+    failed = violated = 0
+    with bar:
+        task = bar.add_task(name, total=len(todo), failed=0, violated=0)
+        for fut in as_completed(list(futures)):
+            r = futures[fut]
+            try:
+                row = fut.result()
+            except Exception as exc:  # noqa: BLE001 - the worker died (killed, lost): record it
+                row = {"run_id": r.run_id, "index": r.index, "status": "error", "error": _one_line(exc),
+                       **_param_columns(r)}
+            atomic_write_text(runs_dir / f"{r.run_id}.json", json.dumps(row, indent=1) + "\n")
+            done[r.run_id] = row
+            failed += row["status"] != "ok"
+            violated += row.get("audit_passed") is False
+            bar.update(task, advance=1, failed=failed, violated=violated)
+            fut.release()
+
+
+# ---- outputs ------------------------------------------------------------------------------------
+
+
+def _columns(rows: list[dict]) -> list[str]:
+    cols: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    return cols
+
+
+def write_table(out: Path, rows: list[dict]) -> list[Path]:
+    """``results.csv`` (always) and ``results.parquet`` (when pyarrow is installed)."""
+    cols = _columns(rows)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
+    atomic_write_text(out / "results.csv", buf.getvalue())
+    written = [out / "results.csv"]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return written
+    table = pa.Table.from_pylist([{k: r.get(k) for k in cols} for r in rows])
+    atomic_write(out / "results.parquet", lambda fh: pq.write_table(table, fh))
+    written.append(out / "results.parquet")
+    return written
+
+
+def distribution(values) -> dict:
+    """count (defined values), never (None values), mean and the QUANTILES of a list."""
+    defined = np.array([v for v in values if v is not None], dtype=float)
+    out: dict[str, Any] = {"count": int(defined.size), "never": int(sum(v is None for v in values))}
+    if defined.size:
+        out["mean"] = float(defined.mean())
+        out["quantiles"] = {f"q{int(q * 100):02d}": float(np.quantile(defined, q)) for q in QUANTILES}
+    else:
+        out["mean"] = None
+        out["quantiles"] = {f"q{int(q * 100):02d}": None for q in QUANTILES}
+    return out
+
+
+def summarize_rows(rows: list[dict]) -> dict:
+    """The summary.json content (see the module docstring for the definitions)."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    n = len(rows)
+
+    def rate(num: int, den: int) -> float | None:
+        return num / den if den else None
+
+    per_filter = {}
+    for kind in sorted({r.get("filter") for r in rows if r.get("filter")}):
+        rs = [r for r in ok if r.get("filter") == kind]
+        allk = [r for r in rows if r.get("filter") == kind]
+        viol = [r for r in rs if r.get("audit_passed") is False]
+        per_filter[kind] = {
+            "runs": len(allk),
+            "completed": len(rs),
+            "failed": len(allk) - len(rs),
+            "violated": len(viol),
+            "violation_rate": rate(len(viol), len(rs)),
+            "violation_rate_per_class": {c: rate(sum((r.get(f"viol_{c}") or 0) > 0 for r in rs), len(rs))
+                                         for c in HARD_CLASSES},
+            "arrival_rate": rate(sum(r.get("arrival_time") is not None for r in rs), len(rs)),
+            "assembly_time": distribution([r.get("assembly_time") for r in rs]),
+            "arrival_time": distribution([r.get("arrival_time") for r in rs]),
+            "min_obstacle_clearance": distribution([r.get("min_obstacle_clearance") for r in rs]),
+            "min_pair_distance": distribution([r.get("min_pair_distance") for r in rs]),
+            "uncertified_steps_total": int(sum(r.get("uncertified_steps") or 0 for r in rs)),
+        }
+    success = [r for r in ok if r.get("audit_passed") is True]
+    return {
+        "runs": n,
+        "completed": len(ok),
+        "failed": n - len(ok),
+        "success": len(success),
+        "success_rate": rate(len(success), n),
+        "completion_rate": rate(len(ok), n),
+        "violation_rate": rate(sum(r.get("audit_passed") is False for r in ok), len(ok)),
+        "per_filter": per_filter,
+        "assembly_time": distribution([r.get("assembly_time") for r in ok]),
+        "arrival_time": distribution([r.get("arrival_time") for r in ok]),
+        "wall_time_total_s": float(sum(r.get("wall_time") or 0.0 for r in rows)),
+        "wall_time_per_run_s": distribution([r.get("wall_time") for r in rows]),
+        "rtf": distribution([r.get("rtf") for r in ok]),
+        "errors": [{"run_id": r["run_id"], "error": r["error"]} for r in rows if r["status"] != "ok"][:50],
+        "definitions": {
+            "completed": "the run raised nothing",
+            "violated": "the audit found a hard violation (audit_passed false)",
+            "success": "completed and not violated",
+            "violation_rate": "violated / completed (per filter kind in per_filter)",
+            "times": "s; 'never' counts completed runs where the event did not happen within t_max",
+        },
+    }
+
+
+def _fmt(x, digits: int = 3) -> str:
+    if x is None:
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def summary_markdown(name: str, s: dict) -> str:
+    """summary.md from the summary dict."""
+    L = [f"# Sweep `{name}`", ""]
+    L.append(f"{s['runs']} runs: {s['completed']} completed, {s['failed']} failed (raised), "
+             f"{s['success']} successful (completed, audit passed): success rate {_fmt(s['success_rate'])}, "
+             f"violation rate {_fmt(s['violation_rate'])} over completed runs.")
+    L.append("")
+    L.append("## Per filter kind")
+    L.append("")
+    L.append("| filter | runs | completed | violated | violation rate | " + " | ".join(HARD_CLASSES)
+             + " | arrival rate | uncertified steps |")
+    L.append("|---|---:|---:|---:|---:|" + "---:|" * len(HARD_CLASSES) + "---:|---:|")
+    for kind, f in s["per_filter"].items():
+        L.append(f"| {kind} | {f['runs']} | {f['completed']} | {f['violated']} | {_fmt(f['violation_rate'])} | "
+                 + " | ".join(_fmt(f["violation_rate_per_class"][c]) for c in HARD_CLASSES)
+                 + f" | {_fmt(f['arrival_rate'])} | {f['uncertified_steps_total']} |")
+    L.append("")
+    L.append("## Times (s)")
+    L.append("")
+    qs = [f"q{int(q * 100):02d}" for q in QUANTILES]
+    L.append("| quantity | filter | count | never | mean | " + " | ".join(qs) + " |")
+    L.append("|---|---|---:|---:|---:|" + "---:|" * len(qs))
+    for key in ("assembly_time", "arrival_time"):
+        groups = [("all", s[key])] + [(k, f[key]) for k, f in s["per_filter"].items()]
+        for kind, d in groups:
+            L.append(f"| {key} | {kind} | {d['count']} | {d['never']} | {_fmt(d['mean'])} | "
+                     + " | ".join(_fmt(d["quantiles"][q]) for q in qs) + " |")
+    L.append("")
+    w = s["wall_time_per_run_s"]
+    L.append(f"Wall time: {_fmt(s['wall_time_total_s'])} s of worker time in all, median "
+             f"{_fmt(w['quantiles']['q50'])} s per run; real-time factor median {_fmt(s['rtf']['quantiles']['q50'])}.")
+    if s["errors"]:
+        L.append("")
+        L.append("## Failed runs")
+        L.append("")
+        for e in s["errors"][:20]:
+            L.append(f"- `{e['run_id']}`: {e['error']}")
+    L.append("")
+    L.append("Definitions: " + "; ".join(f"{k}: {v}" for k, v in s["definitions"].items()) + ".")
+    L.append("")
+    return "\n".join(L)
+
+
+def write_plots(out: Path, s: dict, rows: list[dict]) -> list[Path]:
+    """``violation_rate.png`` (per filter kind) and ``times.png`` (histograms)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        atomic_write(out / name, lambda fh: fh.write(buf.getvalue()))
+        return out / name
+
+    paths = []
+    kinds = list(s["per_filter"])
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    rates = [s["per_filter"][k]["violation_rate"] or 0.0 for k in kinds]
+    bars = ax.bar(kinds, rates, color=["#4c72b0" if k == "qp" else "#c44e52" for k in kinds])
+    for b, k in zip(bars, kinds):
+        f = s["per_filter"][k]
+        ax.annotate(f"{f['violated']}/{f['completed']}", (b.get_x() + b.get_width() / 2, b.get_height()),
+                    ha="center", va="bottom", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("violation rate (audit failed)")
+    ax.set_xlabel("filter")
+    ax.set_title("hard-limit violations per filter kind")
+    fig.tight_layout()
+    paths.append(save(fig, "violation_rate.png"))
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, key in zip(axes, ("assembly_time", "arrival_time")):
+        for k in kinds:
+            vals = [r[key] for r in rows if r["status"] == "ok" and r.get("filter") == k and r.get(key) is not None]
+            if vals:
+                ax.hist(vals, bins=20, alpha=0.6, label=f"{k} ({len(vals)})")
+        ax.set_xlabel(f"{key.replace('_', ' ')} (s)")
+        ax.set_ylabel("runs")
+        ax.set_title(key.replace("_", " ") + " (runs where it happened)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(save(fig, "times.png"))
+    return paths
+
+
+def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
+    """Table, summary (JSON and Markdown) and plots of the rows done so far."""
+    write_table(out, rows)
+    s = summarize_rows(rows)
+    s["sweep"] = sweep.spec.name
+    s["planned"] = len(sweep.runs)
+    atomic_write_text(out / "summary.json", json.dumps(_clean(s), indent=2) + "\n")
+    atomic_write_text(out / "summary.md", summary_markdown(sweep.spec.name, s))
+    write_plots(out, s, rows)
+    return s
+
+
+def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool) -> int:
+    """The ``safeform sweep`` command; returns the exit code (0: the table is complete)."""
+    if workers < 1:
+        from .exceptions import UsageError
+
+        raise UsageError(f"--workers must be >= 1 (got {workers})")
+    res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet)
+    s = res.summary
+    print(f"{res.out}: {res.planned} runs ({res.skipped} already done, {res.ran} run now), "
+          f"{res.failed} failed; success rate {_fmt(s['success_rate'])}; violation rate per filter: "
+          + ", ".join(f"{k} {_fmt(f['violation_rate'])}" for k, f in s["per_filter"].items()))
+    print(f"table {res.out / 'results.csv'}, summary {res.out / 'summary.md'}")
+    return 0
+
+
+__all__ = ["SweepSpec", "SweepError", "RunSpec", "Sweep", "SweepResult", "load_sweep", "build_scenario", "run_one",
+           "run_sweep", "summarize_rows", "distribution"]

@@ -1,0 +1,130 @@
+"""``safeform sweep`` on a small dask LocalCluster: table, summary, resume, failures, bad files."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from safeform.cli import main
+from safeform.sweep import build_scenario, load_sweep, run_one, run_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+HEAD_ON = ROOT / "scenarios" / "head_on_swap.yaml"
+
+SWEEP = f"""
+name: tiny
+description: head_on_swap collides without the filter and keeps 2 R_S with it
+base: {HEAD_ON}
+grid:
+  filter: [qp, none]
+  gains: {{alpha: [0.5, 1.5]}}   # alpha = 1.5 is outside (0, 1): that run must fail
+t_max: 1.0
+"""
+
+
+@pytest.fixture(scope="module")
+def client():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                       dashboard_address=None)
+    c = distributed.Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+def test_sweep_table_summary_resume(tmp_path, client):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(SWEEP)
+    out = tmp_path / "out"
+    res = run_sweep(path, out, client=client, progress=False)
+    assert (res.planned, res.skipped, res.ran, res.failed) == (4, 0, 4, 2)
+
+    rows = {(r["filter"], r["gain_alpha"]): r for r in res.rows}
+    qp, none = rows[("qp", 0.5)], rows[("none", 0.5)]
+    assert qp["status"] == "ok" and qp["audit_passed"] is True and qp["viol_pair_separation"] == 0
+    assert none["status"] == "ok" and none["audit_passed"] is False and none["viol_pair_separation"] > 0
+    assert qp["min_pair_distance"] >= 0.5 > none["min_pair_distance"]
+    for kind in ("qp", "none"):
+        bad = rows[(kind, 1.5)]
+        assert bad["status"] == "error" and "alpha" in bad["error"] and bad.get("audit_passed") is None
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["per_filter"]["qp"]["violation_rate"] == 0
+    assert s["per_filter"]["none"]["violation_rate"] > 0
+    assert s["per_filter"]["none"]["violation_rate_per_class"]["pair_separation"] == 1.0
+    assert s["failed"] == 2 and s["success"] == 1 and s["success_rate"] == 0.25
+    assert len(s["errors"]) == 2
+    with open(out / "results.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 4 and {t["run_id"] for t in table} == {r["run_id"] for r in res.rows}
+    for name in ("summary.md", "violation_rate.png", "times.png", "plan.json", "sweep.yaml"):
+        assert (out / name).stat().st_size > 0, name
+    assert "violation rate" in (out / "summary.md").read_text()
+    assert len(list((out / "runs").glob("r*.json"))) == 4
+
+    # resume: nothing left to run
+    again = run_sweep(path, out, client=client, progress=False)
+    assert (again.skipped, again.ran) == (4, 0)
+    assert [r["run_id"] for r in again.rows] == [r["run_id"] for r in res.rows]
+
+    # a lost run (as after a crash) is run again, the others are kept
+    (out / "runs" / f"{qp['run_id']}.json").unlink()
+    third = run_sweep(path, out, client=client, progress=False)
+    assert (third.skipped, third.ran) == (3, 1)
+
+    # editing a fixed part of the sweep gives new run ids
+    path.write_text(SWEEP.replace("t_max: 1.0", "t_max: 0.5"))
+    fourth = run_sweep(path, out, client=client, progress=False)
+    assert fourth.ran == 4
+
+
+def test_generator_sweep_builds_its_worlds(tmp_path):
+    path = tmp_path / "g.yaml"
+    path.write_text("""
+name: g
+generator: {kind: spheres, density: 10, formation: grid}
+grid: {worlds: [1, 2], agents: [3, 6], seeds: [4]}
+t_max: 0.05
+""")
+    sw = load_sweep(path)
+    assert len(sw.runs) == 4
+    scs = [build_scenario(r) for r in sw.runs]
+    assert sorted(sc.n for sc in scs) == [3, 3, 6, 6]
+    assert all(sc.planner.seed == 4 and sc.simulation.t_max == 0.05 for sc in scs)
+    assert scs[0].obstacles != scs[2].obstacles  # world 1 vs world 2
+    row = run_one(sw.runs[0])
+    assert row["status"] == "ok", row["error"]
+    assert row["agents"] == sw.runs[0].params["agents"] and row["audit_passed"] in (True, False)
+
+
+def test_random_sweep_is_reproducible(tmp_path):
+    path = tmp_path / "r.yaml"
+    path.write_text(f"""
+name: r
+base: {HEAD_ON}
+random: {{count: 5, seed: 9, over: {{filter: [qp, none], gains: {{gamma: {{low: 2, high: 8}}}}}}}}
+""")
+    a = [r.params for r in load_sweep(path).runs]
+    b = [r.params for r in load_sweep(path).runs]
+    assert a == b and len(a) == 5 and all(2 <= p["gains"]["gamma"] <= 8 for p in a)
+
+
+@pytest.mark.parametrize("body,field", [
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{filters: [qp]}}\n", "grid.filters"),
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{filter: [qp, bogus]}}\n", "grid.filter[1]"),
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{worlds: [1]}}\n", "grid.worlds"),
+    (f"name: x\nbase: {HEAD_ON}\n", "grid"),
+    ("name: x\nbase: nowhere.yaml\ngrid: {filter: [qp]}\n", "base"),
+    (f"name: x\nbase: {HEAD_ON}\nrandom: {{count: 0, over: {{}}}}\n", "random.count"),
+])
+def test_malformed_sweep_exits_2_naming_the_field(tmp_path, capsys, body, field):
+    path = tmp_path / "bad.yaml"
+    path.write_text(body)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{path}: {field}:" in err[0], err
+    assert not (tmp_path / "o").exists()
