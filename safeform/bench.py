@@ -18,6 +18,15 @@ b. Real-time factor of the closed loop (``simulate``: planner, filter, dynamics,
    baselines.
 c. Filter cost per step as the formation grows: n agents on a grid among 100 random
    sphere obstacles, generated in code.
+d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 random
+   spheres (``scaling_scenario``), each point in its own Python subprocess so that its
+   peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss`` read in the child
+   after the run) belongs to that run alone: filter cost per step, whole-loop real-time
+   factor, peak RSS. Then the memory of a long flight: 100 agents, 60 s at dt = 1 ms,
+   with record_every 1 and 10 (quick mode: 10 agents, 0.5 s), flown with the ``none``
+   filter (MEMORY_FILTER_REASON) and the qp filter's own memory measured on short flights;
+   the report says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
+   an existing bench.json.
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -64,6 +73,10 @@ TARGET_SPEEDUP_PARAMETRIC = 20.0
 TARGET_RTF = 10.0
 TARGET_N100_MEDIAN_US = 1000.0
 
+#: Why the 60 s, 100-agent memory flight uses the none filter (printed in bench.md).
+MEMORY_FILTER_REASON = (
+    "a first attempt with the qp filter (record_every 1, same scenario) was still running after 21 minutes "
+    "on this 2-core machine and was stopped; with none the flight takes about 3 minutes")
 #: Scaling scenarios: grid spacing (m), obstacles, obstacle radius (m), clearance (m).
 GRID_SPACING = 1.2
 N_OBSTACLES = 100
@@ -87,11 +100,19 @@ class BenchConfig:
     rtf_t_max: float | None  # b: None = the scenario's own t_max
     scaling_n: tuple[int, ...]  # c
     scaling_seconds: float  # c
+    curve_n: tuple[int, ...] = (4, 10, 30, 100, 200)  # d
+    curve_seconds: float = 1.0  # d, simulated per point
+    curve_obstacles: int = 200  # d
+    memory_n: int = 100  # d, the long flight
+    memory_seconds: float = 60.0  # d
+    memory_filter: str = "none"  # d: the filter of the long flight (see MEMORY_FILTER_REASON)
+    memory_record_every: tuple[int, ...] = (1, 10)  # d
 
     @classmethod
     def make(cls, quick: bool) -> "BenchConfig":
         if quick:
-            return cls("quick", 0.3, 0.7, 20, 1.0, (4, 10), 0.2)
+            return cls("quick", 0.3, 0.7, 20, 1.0, (4, 10), 0.2, curve_n=(4, 10), curve_seconds=0.1,
+                       curve_obstacles=50, memory_n=10, memory_seconds=0.5)
         return cls("full", 3.0, 2.0, 200, None, (4, 10, 30, 100), 2.0)
 
 
@@ -591,6 +612,183 @@ def bench_scaling(base: Scenario, cfg: BenchConfig) -> dict[str, Any]:
     }
 
 
+# ---- d: scaling curve and long-flight memory, one subprocess per point -------------------
+
+
+def measure_point(n: int, seconds: float, n_obstacles: int, record_every: int = 1,
+                  filter_kind: str = "qp", stop_at_arrival: bool = True) -> dict[str, Any]:
+    """Fly ``scaling_scenario(n)`` for ``seconds`` with ``n_obstacles`` spheres in *this*
+    process and measure it: filter and planner cost per step (us), real-time factor, and
+    this process's peak RSS (MiB) before and after; ``stop_at_arrival=False`` flies the
+    whole ``seconds`` even after the leader reaches the goal. Meant to run in a fresh subprocess
+    (:func:`run_point`), where the peak belongs to this run alone."""
+    import resource
+
+    base = load_scenario(SCENARIO_PATH)
+    rss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    s = scaling_scenario(n, base, seconds, n_obstacles=n_obstacles)
+    s = s.with_overrides(filter={"kind": filter_kind},
+                         simulation={"record_every": int(record_every), "stop_at_arrival": bool(stop_at_arrival)})
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    res, flt, pl, _ = _timed_simulate(s)
+    rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    traj = res.trajectory
+    record_bytes = sum(np.asarray(getattr(traj, f)).nbytes for f in
+                       ("t", "p", "v", "v_nom", "filter_status", "slack", "active_rows", "intervention",
+                        "solver_iterations", "solve_time", "target"))
+    inner = getattr(flt, "inner", None)
+    layout = getattr(inner, "layout", None)
+    return {
+        "n": n, "obstacles": len(s.obstacles), "filter": filter_kind, "record_every": int(record_every),
+        "simulated_seconds": float(res.steps * traj.dt) if res.steps else float(traj.t[-1] + traj.dt),
+        "steps": int(res.steps or traj.T), "rows": int(traj.T),
+        "safety_rows": int(layout.M) if layout is not None else None,
+        "filter_step": _stats_us(flt.times[1:]),
+        "planner_step": _stats_us(pl.times),
+        "real_time_factor": float(res.real_time_factor),
+        "wall_seconds": float(res.wall_time),
+        "uncertified_steps": int(res.uncertified_steps),
+        "record_mib": record_bytes / 2**20,
+        "peak_rss_mib_at_start": rss_start,
+        "peak_rss_mib_before_flight": rss_before,
+        "peak_rss_mib": rss_after,
+    }
+
+
+def _point_main() -> None:  # pragma: no cover - the body of run_point's subprocess
+    args = json.loads(sys.argv[1])
+    print("SAFEFORM-POINT " + json.dumps(_jsonable(measure_point(**args))), flush=True)
+
+
+def run_point(timeout: float | None = None, **kwargs) -> dict[str, Any]:
+    """:func:`measure_point` in a fresh Python subprocess; returns its dict, with
+    ``process_wall_seconds`` and, on failure, ``error`` (the last line of its stderr)."""
+    code = "from safeform.bench import _point_main; _point_main()"
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,
+                              timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {**kwargs, "error": f"timed out after {timeout} s"}
+    wall = time.perf_counter() - t0
+    for line in proc.stdout.splitlines():
+        if line.startswith("SAFEFORM-POINT "):
+            out = json.loads(line[len("SAFEFORM-POINT "):])
+            out["process_wall_seconds"] = wall
+            return out
+    err = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+    return {**kwargs, "error": err, "process_wall_seconds": wall}
+
+
+def bench_scaling_curve(cfg: BenchConfig) -> dict[str, Any]:
+    """Section d: the scaling curve (qp filter) and the long-flight memory check."""
+    points = [run_point(n=n, seconds=cfg.curve_seconds, n_obstacles=cfg.curve_obstacles) for n in cfg.curve_n]
+    ok = [p for p in points if "error" not in p]
+    first = ok[0] if ok else None
+    for p in ok:
+        p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], first["filter_step"]["median_us"])
+    memory = [run_point(n=cfg.memory_n, seconds=cfg.memory_seconds, n_obstacles=cfg.curve_obstacles,
+                        record_every=k, filter_kind=cfg.memory_filter, stop_at_arrival=False)
+              for k in cfg.memory_record_every]
+    # the qp filter's own memory at the same n, from a short flight of each kind
+    short = {kind: run_point(n=cfg.memory_n, seconds=cfg.curve_seconds, n_obstacles=cfg.curve_obstacles,
+                             record_every=max(cfg.memory_record_every), filter_kind=kind)
+             for kind in ("none", "qp")}
+    qp_extra = None
+    if all("error" not in v for v in short.values()):
+        qp_extra = short["qp"]["peak_rss_mib"] - short["none"]["peak_rss_mib"]
+    return {
+        "curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp", "points": points},
+        "memory": {"n": cfg.memory_n, "seconds": cfg.memory_seconds, "filter": cfg.memory_filter,
+                   "filter_reason": MEMORY_FILTER_REASON if cfg.memory_filter != "qp" else None,
+                   "runs": memory, "short_runs": short, "qp_extra_peak_rss_mib": qp_extra},
+    }
+
+
+def render_scaling_markdown(d: dict, mode: str) -> list[str]:
+    """The section d lines of bench.md."""
+    cv, mem = d["curve"], d["memory"]
+    L = ["## d. Scaling curve: filter cost, real-time factor and peak memory against n", ""]
+    L.append(f"n agents on a grid (as in c) among {cv['obstacles']} random spheres, {cv['seconds']:g} s simulated "
+             f"with the {cv['filter']} filter, every point in its own Python subprocess; peak RSS is that "
+             "process's `ru_maxrss` after the flight (the interpreter and imports included; the value before the "
+             "flight is shown beside it).")
+    L.append("")
+    L.append("| n | obstacles | safety rows | filter step median / p99 (us) | planner step median (us) "
+             "| real-time factor | peak RSS before / after flight (MiB) | uncertified | process wall (s) |")
+    L.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for p in cv["points"]:
+        if "error" in p:
+            L.append(f"| {p['n']} | | | failed: {p['error']} | | | | | |")
+            continue
+        L.append(f"| {p['n']} | {p['obstacles']} | {_f(p['safety_rows'])} | {_f(p['filter_step']['median_us'])} / "
+                 f"{_f(p['filter_step']['p99_us'])} | {_f(p['planner_step']['median_us'])} | "
+                 f"{_f(p['real_time_factor'])} | {_f(p['peak_rss_mib_before_flight'])} / {_f(p['peak_rss_mib'])} | "
+                 f"{p['uncertified_steps']} | {_f(p['process_wall_seconds'])} |")
+    L.append("")
+    L.append(f"### Memory of a long flight: {mem['n']} agents, {mem['seconds']:g} s at dt = 1 ms")
+    L.append("")
+    L.append(f"Measured, not estimated: each row below flew the whole {mem['seconds']:g} s (the leader does not "
+             f"stop at the goal) in its own subprocess, with the **{mem['filter']}** filter, the planner, the loop "
+             "and the record at full length. Peak RSS includes the temporaries made when the record is assembled "
+             "into a Trajectory at the end of the loop."
+             + (f" Why not qp: {mem['filter_reason']}." if mem.get("filter_reason") and mem["filter"] != "qp" else ""))
+    L.append("")
+    L.append("| record_every | steps | rows | record arrays (MiB) | peak RSS before / after flight (MiB) | wall (s) |")
+    L.append("|---:|---:|---:|---:|---:|---:|")
+    for r in mem["runs"]:
+        if "error" in r:
+            L.append(f"| {r.get('record_every')} | failed: {r['error']} | | | | |")
+            continue
+        L.append(f"| {r['record_every']} | {r['steps']} | {r['rows']} | {_f(r['record_mib'])} | "
+                 f"{_f(r['peak_rss_mib_before_flight'])} / {_f(r['peak_rss_mib'])} | {_f(r['wall_seconds'])} |")
+    L.append("")
+    sh = mem["short_runs"]
+    if mem["qp_extra_peak_rss_mib"] is not None:
+        L.append(f"Short flights ({cv['seconds']:g} s, n = {mem['n']}, record_every {sh['qp']['record_every']}): peak RSS "
+                 f"{_f(sh['none']['peak_rss_mib'])} MiB with none, {_f(sh['qp']['peak_rss_mib'])} MiB with qp: the qp "
+                 f"filter itself adds {_f(mem['qp_extra_peak_rss_mib'])} MiB"
+                 + ("; the rest of the long flight's peak is the record." if mem["filter"] == "qp" else
+                    f". The {mem['seconds']:g} s flight above used {mem['filter']}, so its peak with qp is an estimate: "
+                    "that row plus this difference."))
+    else:
+        L.append("The short comparison flights failed: " + "; ".join(f"{k}: {v.get('error')}" for k, v in sh.items()))
+    if mode == "quick":
+        L.append("")
+        L.append("(quick mode: small n and short flights, a smoke run, not for the record.)")
+    L.append("")
+    return L
+
+
+def run_scaling_only(out_dir: Path, quick: bool = False) -> Path:
+    """Run section d alone and merge it into ``out_dir/bench.json`` (kept sections a-c
+    stay as they were measured); rewrite bench.md. Returns the path of bench.md."""
+    out_dir = Path(out_dir)
+    cfg = BenchConfig.make(quick)
+    start = time.perf_counter()
+    info = machine_info(cfg.mode)
+    d = bench_scaling_curve(cfg)
+    d["machine"] = info
+    d["wall_seconds"] = time.perf_counter() - start
+    json_path, md_path = out_dir / "bench.json", out_dir / "bench.md"
+    data: dict[str, Any] = {}
+    if json_path.is_file():
+        try:
+            data = json.loads(json_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            data = {}
+    data["d"] = _jsonable(d)
+    if all(k in data for k in ("a", "b", "c", "machine")):
+        md = render_markdown(data)
+    else:
+        md = "\n".join(["# safeform benchmarks (scaling only)", "", f"- date: {info['date']}, mode {cfg.mode}",
+                        f"- machine: {info['platform']}, CPU {info['cpu_model']}, {info['cpu_count']} cores", ""]
+                       + render_scaling_markdown(data["d"], cfg.mode))
+    atomic_write_text(json_path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
+    atomic_write_text(md_path, md)
+    return md_path
+
+
 # ---- report ----------------------------------------------------------------------------
 
 
@@ -811,6 +1009,13 @@ def render_markdown(data: dict) -> str:
                  f"{_met(tc['met_on_osqp_steps'])}.")
     L.append("")
 
+    if "d" in data:
+        d = data["d"]
+        when = d.get("machine", {}).get("date")
+        L.extend(render_scaling_markdown(d, d.get("machine", {}).get("mode", h["mode"])))
+        if when and when != h["date"]:
+            L.insert(len(L) - 1, f"(section d measured separately, on {when}, with `safeform bench --scaling`.)")
+
     # summary
     L.append("## Targets")
     L.append("")
@@ -845,6 +1050,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     a = bench_filter_latency(sc, cfg)
     b = bench_real_time(sc, cfg)
     c = bench_scaling(sc, cfg)
+    d_sec = bench_scaling_curve(cfg)
     targets = {}
     for sec, d in (("a", a), ("b", b), ("c", c)):
         for k, t in d["targets"].items():
@@ -857,6 +1063,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "a": a,
         "b": b,
         "c": c,
+        "d": d_sec,
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }

@@ -45,9 +45,21 @@ def test_quick_bench_writes_both_files(tmp_path):
     for t in data["targets"].values():
         assert t["met"] in (True, False, None)
 
+    d = data["d"]  # scaling curve and long-flight memory, one subprocess per point
+    assert [p["n"] for p in d["curve"]["points"]] == [4, 10]
+    for p in d["curve"]["points"]:
+        assert "error" not in p, p.get("error")
+        assert _positive(p["filter_step"]["median_us"]) and _positive(p["real_time_factor"])
+        assert p["peak_rss_mib"] >= p["peak_rss_mib_before_flight"] > 0
+    runs = {r["record_every"]: r for r in d["memory"]["runs"]}
+    assert set(runs) == {1, 10} and all("error" not in r for r in runs.values())
+    assert runs[1]["steps"] == runs[10]["steps"] == round(d["memory"]["seconds"] / 0.001) + 1
+    assert runs[10]["rows"] == (runs[1]["rows"] - 1) // 10 + 1
+    assert runs[10]["record_mib"] < runs[1]["record_mib"]
+
     md = md_path.read_text(encoding="utf-8")
     assert "quick" in md
-    for section in ("## a.", "## b.", "## c.", "## What the numbers mean"):
+    for section in ("## a.", "## b.", "## c.", "## d.", "## What the numbers mean"):
         assert section in md
     for target in ("<= 50 us", "<= 500 us", ">= 20x", ">= 10", "< 1000 us median filter step at n = 100"):
         assert target in md, target
