@@ -8,9 +8,10 @@ from __future__ import annotations
 from safeform.scenario import Scenario
 
 from .base import NominalPlanner, Observation
+from .mpc import MPCPlanner
 from .paper import PaperPlanner
 
-PLANNERS = {"paper": PaperPlanner}
+PLANNERS = {"paper": PaperPlanner, "mpc": MPCPlanner}
 
 
 def make_planner(scenario: Scenario) -> NominalPlanner:
@@ -18,4 +19,4 @@ def make_planner(scenario: Scenario) -> NominalPlanner:
     return PLANNERS[scenario.planner.kind]()
 
 
-__all__ = ["NominalPlanner", "Observation", "PaperPlanner", "PLANNERS", "make_planner"]
+__all__ = ["MPCPlanner", "NominalPlanner", "Observation", "PaperPlanner", "PLANNERS", "make_planner"]

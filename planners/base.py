@@ -40,6 +40,9 @@ class NominalPlanner(Protocol):
     """A formation planner: scenario in at reset, nominal velocities out at each step."""
 
     name: str
+    #: True if the leader's command carries the seeded perturbation (19); a planner
+    #: without it must give the same outputs for every seed.
+    perturbs_leader: bool
 
     def reset(self, scenario: Scenario, rng: np.random.Generator) -> None:
         """Prepare for a new run of ``scenario``; all randomness comes from ``rng``."""

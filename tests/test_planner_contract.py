@@ -154,7 +154,7 @@ def test_planner_contract(planner_name, scenario):
     assert np.abs(run.outputs).max() > 0
 
 
-@pytest.mark.parametrize("planner_name", sorted(PLANNERS))
+@pytest.mark.parametrize("planner_name", sorted(n for n, c in PLANNERS.items() if c.perturbs_leader))
 def test_seed_changes_only_the_perturbation(planner_name):
     # With v_min huge, (19) triggers on every step: two seeds must then differ, and only
     # in the leader's row.
