@@ -4,7 +4,12 @@
     safeform validate FILE
     safeform audit RUN_DIR
     safeform play RUN_DIR [--port P]
-    safeform bench [--out DIR] [--quick]
+    safeform bench [--out DIR] [--quick] [--scaling]
+    safeform generate forest|urban|spheres --seed N -o FILE [--density D] [--agents N]
+                      [--formation line|wedge|grid|ring] [--spacing S] [--length L] [--base FILE]
+    safeform sweep SWEEP.yaml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]
+    safeform compare FILE [--variants a,b,...] [--out DIR] [--t-max T]
+    safeform reproduce FILE [--out DIR] [--variants ...] [--taus ...] [--gammas ...]
 
 Exit codes: 0 clean, 1 the audit found a violation of a hard limit, 2 bad input or usage.
 Every error meant for the user is one line naming the file and the field; no traceback.
@@ -13,6 +18,8 @@ Every error meant for the user is one line naming the file and the field; no tra
 from __future__ import annotations
 
 import argparse
+import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -54,6 +61,54 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="run the benchmarks and write reports/bench.md")
     bench.add_argument("--out", default="reports", help="folder for bench.md and bench.json")
     bench.add_argument("--quick", action="store_true", help="fewer steps (a smoke run, not for the record)")
+    bench.add_argument("--scaling", action="store_true",
+                       help="only the scaling curve (n up to 200, subprocess per point, peak memory) and the "
+                            "long-flight memory check; merged into an existing bench.json")
+
+    gen = sub.add_parser("generate", help="write a random world and formation as a scenario file")
+    gen.add_argument("kind", choices=["forest", "urban", "spheres"], help="vertical cylinders, a grid of boxes, or a sphere cloud")
+    gen.add_argument("--seed", type=int, required=True, help="seed of the world (and planner.seed)")
+    gen.add_argument("-o", "--out", required=True, help="scenario YAML file to write")
+    gen.add_argument("--density", type=float, help="forest/urban: obstacles per 100 m^2 of ground; spheres: per 1000 m^3")
+    gen.add_argument("--agents", type=int, default=4, help="number of QUAVs, leader included (default 4)")
+    gen.add_argument("--formation", choices=["line", "wedge", "grid", "ring"], default="wedge")
+    gen.add_argument("--spacing", type=float, default=1.0, help="distance between neighbouring slots, m")
+    gen.add_argument("--length", type=float, default=30.0, help="start-to-goal distance along +x, m")
+    gen.add_argument("--yaw-max", type=float, default=0.0, help="urban: buildings turned by up to this yaw, rad")
+    gen.add_argument("--min-gap", type=float, default=1.0, help="least distance between obstacle surfaces, m")
+    gen.add_argument("--t-max", type=float, help="simulated time, s (default: the base's)")
+    gen.add_argument("--base", help="scenario whose limits, planner, simulation and filter sections to use (default: the paper's)")
+    gen.add_argument("--name", help="scenario name (default from the parameters)")
+
+    from .compare import DEFAULT_VARIANTS, VARIANTS
+
+    variants_help = "comma-separated variants (default all): " + ", ".join(VARIANTS)
+    cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")
+    cmp_.add_argument("scenario")
+    cmp_.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
+    cmp_.add_argument("--out", help="comparison folder (default runs/<scenario name>-compare/)")
+    cmp_.add_argument("--t-max", type=float, help="override simulation.t_max, s")
+    cmp_.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
+
+    rep = sub.add_parser("reproduce", help="the paper reproduced: variants, the paper's claims, sensitivity, REPORT.md")
+    rep.add_argument("scenario")
+    rep.add_argument("--out", help="report folder (default reports/<scenario name>/)")
+    rep.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
+    rep.add_argument("--t-max", type=float, help="override simulation.t_max, s")
+    rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of pi/(2 lambda_n))")
+    rep.add_argument("--gammas", help="comma-separated gains for the gamma study (default 0.5,1,2,4,8)")
+    rep.add_argument("--sensitivity-variants", default=",".join(("paper-literal", "paper")),
+                     help="variants the studies fly (default paper-literal,paper); empty for none")
+    rep.add_argument("--braking-fractions", help="comma-separated filter.braking_fraction values flown with paper-qp "
+                     "(default 0.3,0.5,0.8,1); empty for none")
+    rep.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
+
+    sw = sub.add_parser("sweep", help="run a campaign of simulations on dask.distributed and tabulate it")
+    sw.add_argument("sweep", help="sweep YAML file (see scenarios/sweeps/)")
+    sw.add_argument("--out", help="campaign folder (default sweeps/<sweep name>/); rerunning resumes")
+    sw.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
+    sw.add_argument("--workers", type=int, default=2, help="local worker processes (default 2; ignored with --scheduler)")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -77,7 +132,7 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
               f">= {bounds.arrival_pass:.2f} s (passing), >= {bounds.arrival_stop:.2f} s (stopping)")
     t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
               "> R_O + R_S")
-    t.add_row("min obstacle clearance (centre distance - R_O - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
+    t.add_row("min obstacle clearance (distance to the surface - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
     t.add_row("min pair distance", _fmt(summary.min_pair_distance, "m", 6, "n/a"), f">= 2 R_S = {2 * lim.R_S:g} m")
     t.add_row("max pair distance", _fmt(summary.max_pair_distance, "m", 6, "n/a"), f"<= R_C = {lim.R_C:g} m")
     t.add_row("peak speed per axis", _fmt(summary.peak_axis_speed, "m/s"), f"<= {max(lim.v_max):g} m/s")
@@ -156,7 +211,7 @@ def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_
             "assembly lower bound, leader cooperating (s)": round(bounds.assembly_leader_cooperating, 3),
             "arrival lower bound, passing / stopping (s)": f"{bounds.arrival_pass:.2f} / {bounds.arrival_stop:.2f}",
             "min QUAV-obstacle centre distance (m)": summary.min_obstacle_centre_distance,
-            "min obstacle clearance, centre distance - R_O - R_S (m)": summary.min_obstacle_clearance,
+            "min obstacle clearance, distance to the surface - R_S (m)": summary.min_obstacle_clearance,
             "min / max pair distance (m)": f"{summary.min_pair_distance:.3f} / {summary.max_pair_distance:.3f}" if summary.min_pair_distance is not None else "n/a",
             "peak speed per axis (m/s)": summary.peak_axis_speed,
             "peak acceleration per axis (m/s^2)": summary.peak_axis_acceleration,
@@ -207,9 +262,12 @@ def cmd_play(args) -> int:
 
 def cmd_bench(args) -> int:
     """``safeform bench``: the benchmarks, written to reports/bench.md and bench.json."""
-    from .bench import run_benchmarks
+    from .bench import run_benchmarks, run_scaling_only
 
-    path = run_benchmarks(Path(args.out), quick=args.quick)
+    if getattr(args, "scaling", False):
+        path = run_scaling_only(Path(args.out), quick=args.quick)
+    else:
+        path = run_benchmarks(Path(args.out), quick=args.quick)
     print(f"wrote {path}")
     return EXIT_OK
 
@@ -217,9 +275,127 @@ def cmd_bench(args) -> int:
 COMMANDS = {"plan": cmd_plan, "validate": cmd_validate, "audit": cmd_audit, "play": cmd_play, "bench": cmd_bench}
 
 
+def cmd_generate(args) -> int:
+    """``safeform generate``: a random world and formation, written as a scenario file.
+
+    The file is validated before it is written (atomically) and loaded back after.
+    """
+    import yaml
+
+    from .generate import GenerateParams, generate_scenario, scenario_yaml_text
+    from .scenario import load_scenario, scenario_from_dict
+    from .trajectory import atomic_write_text
+
+    base = load_scenario(args.base) if args.base else None
+    gp = GenerateParams(kind=args.kind, seed=args.seed, density=args.density, agents=args.agents,
+                        formation=args.formation, spacing=args.spacing, length=args.length,
+                        yaw_max=args.yaw_max, min_gap=args.min_gap, t_max=args.t_max, name=args.name)
+    data = generate_scenario(gp, base)
+    text = scenario_yaml_text(data, gp)
+    scenario_from_dict(yaml.safe_load(text), args.out)  # what is written is what was checked
+    atomic_write_text(args.out, text)
+    sc = load_scenario(args.out)
+    print(f"wrote {args.out}: {sc.name}: {sc.n} agents ({args.formation}), {len(sc.obstacles)} obstacles, "
+          f"range_pairs {sc.limits.range_pairs}, {len(sc.topology.edges)} links")
+    return EXIT_OK
+
+
+def cmd_sweep(args) -> int:
+    """``safeform sweep``: a campaign on dask.distributed; exit 0 when every run completed
+    (violations are results, not errors: they are in the table and the summary)."""
+    from .sweep import run_sweep_cli
+
+    return run_sweep_cli(args.sweep, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                         quiet=args.quiet)
+
+
+def _floats(text: str | None, flag: str) -> list[float] | None:
+    from .exceptions import UsageError
+
+    if text is None:
+        return None
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"{flag}: every value must be finite")
+    return vals
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def _load_for_compare(args):
+    from .exceptions import UsageError
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    if args.t_max is not None:
+        if not (math.isfinite(args.t_max) and args.t_max > 0):
+            raise UsageError("--t-max: must be a positive number of seconds")
+        sc = sc.with_overrides(simulation={"t_max": args.t_max})
+    return sc
+
+
+def cmd_compare(args) -> int:
+    """``safeform compare``: the variants of one scenario, side by side."""
+    from rich.console import Console
+
+    from .compare import compare, get_variants
+    from .reproduction import write_comparison
+    from .runfolder import RunFolder
+
+    console = Console(stderr=True)
+    sc = _load_for_compare(args)
+    variants = get_variants(_names(args.variants))
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
+    comp = compare(sc, variants, on_start=lambda v: console.print(f"[bold]{v.name}[/bold]: {v.description}"))
+    with RunFolder(out) as folder:
+        write_comparison(comp, folder.path, per_run_figures=not args.no_figures)
+    print((out / "compare.md").read_text())
+    return EXIT_OK
+
+
+def cmd_reproduce(args) -> int:
+    """``safeform reproduce``: REPORT.md with the paper's claims, every variant and the studies."""
+    from rich.console import Console
+
+    from .compare import get_variants
+    from .reproduction import BRAKING_FRACTIONS, GAMMA_VALUES, reproduce, tau_values, write_reproduction
+    from .runfolder import RunFolder
+
+    console = Console(stderr=True)
+    sc = _load_for_compare(args)
+    variants = get_variants(_names(args.variants))
+    sens = get_variants(_names(args.sensitivity_variants))
+    taus = _floats(args.taus, "--taus")
+    gammas = _floats(args.gammas, "--gammas")
+    taus = tau_values(sc) if taus is None else taus
+    gammas = list(GAMMA_VALUES) if gammas is None else gammas
+    braking = _floats(args.braking_fractions, "--braking-fractions")
+    braking = list(BRAKING_FRACTIONS) if braking is None else braking
+    out = Path(args.out) if args.out else Path("reports") / sc.name
+    command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
+    rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s))
+    with RunFolder(out) as folder:
+        write_reproduction(rep, folder.path, command, per_run_figures=not args.no_figures)
+    held = sum(1 for v in rep.verdicts if v.holds)
+    console.print(f"{held} of {len(rep.verdicts)} paper claims hold; report: {out}/REPORT.md")
+    return EXIT_OK
+
+
+COMMANDS["compare"] = cmd_compare
+COMMANDS["reproduce"] = cmd_reproduce
+COMMANDS["generate"] = cmd_generate
+COMMANDS["sweep"] = cmd_sweep
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``safeform`` console script; returns the exit code."""
     args = _parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return COMMANDS[args.command](args)
     except SafeformError as exc:  # scenario, run folder or usage: one line, exit 2

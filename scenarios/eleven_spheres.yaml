@@ -105,3 +105,20 @@ simulation:
 filter:
   kind: qp              # the safety filter; --filter clamp gives the paper's own (20)-(21)
   clamp_reading: physical
+
+# What the paper reports for this scenario (section 7), for `safeform reproduce`. The
+# variant names are those of safeform.compare.VARIANTS. "about" claims hold within 20 %.
+# The paper does not say how its clamp reads, so its claims are judged against the
+# physical reading ("paper", a true 1 m/s^2 limit); the report shows the literal one too.
+paper_claims:
+  - {variant: paper, quantity: assembly_time, about: 1.6, source: "Fig. 12(c): the multi-QUAVs complete the desired formation at about 1.6 s"}
+  - {variant: paper, quantity: arrival_time, about: 11.3, source: "Fig. 12: the leader arrives at the target position at about 11.3 s"}
+  - {variant: paper, quantity: min_obstacle_centre_distance, above: 0.5, source: "Fig. 9: QUAV-obstacle centre distances always greater than 0.5 m"}
+  - {variant: paper, quantity: min_pair_distance, above: 0.5, source: "Fig. 11: any two QUAVs farther apart than the safe radius 2 R_S = 0.5 m"}
+  - {variant: paper, quantity: max_pair_distance, below: 3.5, source: "Fig. 11: any two QUAVs closer than the communication radius R_C = 3.5 m"}
+  - {variant: paper, quantity: formation_kept, equals: true, source: "Fig. 13: the multi-QUAVs form and maintain the desired formation"}
+  - {variant: traditional, quantity: formation_kept, equals: false, source: "Fig. 10: with the traditional APF the QUAVs cannot maintain the desired formation"}
+  - {variant: protocol4, quantity: assembly_time, about: 8.0, source: "Fig. 14: without segmentation and improved consensus, formation at about 8 s"}
+  - {variant: protocol4, quantity: arrival_time, about: 12.3, source: "Fig. 14: ... and the leader reaches the target at about 12.3 s"}
+  - {variant: paper, quantity: assembly_time, earlier_than: protocol4, source: "Fig. 14: the finite-time protocol assembles the formation faster"}
+  - {variant: paper, quantity: arrival_time, earlier_than: protocol4, source: "Fig. 14: segmentation improves task execution efficiency (earlier arrival)"}

@@ -67,3 +67,9 @@ simulation:
 
 filter:
   kind: qp
+
+# What the paper reports (section 7, Fig. 7), for `safeform reproduce`: no number, only
+# that the formation forms quickly and is kept, and the QUAVs keep R = 2 R_S apart.
+paper_claims:
+  - {variant: paper, quantity: formation_kept, equals: true, source: "Fig. 7: each QUAV quickly forms the desired formation ... and maintains it"}
+  - {variant: paper, quantity: min_pair_distance, above: 0.5, source: "Section 7: the safety radius between two QUAVs is R = 2 R_S = 0.5 m"}

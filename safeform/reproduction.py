@@ -1,0 +1,398 @@
+"""The paper reproduced side by side: run the variants and the sensitivity studies of one
+scenario, then write the comparison folder and its REPORT.md.
+
+    safeform compare FILE --variants paper,paper-qp,mpc --out DIR   # comparison only
+    safeform reproduce FILE --out reports/<name>                   # + claims, sensitivity
+
+Folder layout: ``compare.json`` / ``compare.md`` (the table), the overlaid figures of
+``safeform.overlay``, ``variants/<name>/`` (that run's audit.json, audit.md and the six
+per-run figures that correspond to the paper's Figs. 8, 9, 11, 12, 13, 15) and, for
+``reproduce``, ``REPORT.md``, ``reproduction.json`` and ``sensitivity_*.png``. Every number
+comes from the runs made by the command; nothing is typed in.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .bounds import LowerBounds, lower_bounds
+from .compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
+                      get_variants, judge, sensitivity)
+from .scenario import Scenario
+from .trajectory import atomic_write_text
+
+#: Sensitivity of the delay: these fractions of pi / (2 lambda_n), on the dt grid.
+TAU_FRACTIONS = (0.0, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 1.25)
+GAMMA_VALUES = (0.5, 1.0, 2.0, 4.0, 8.0)
+SENSITIVITY_VARIANTS = ("paper-literal", "paper")
+#: The QP filter's braking fraction (ours): the share of a_max its braking rows plan with.
+BRAKING_FRACTIONS = (0.3, 0.5, 0.8, 1.0)
+BRAKING_VARIANT = "paper-qp"
+
+
+@dataclass
+class Reproduction:
+    """A comparison plus the paper's claims judged against it and the sensitivity studies."""
+
+    comparison: Comparison
+    verdicts: list[ClaimVerdict]
+    bounds: LowerBounds
+    tau: list[SensitivityStudy] = field(default_factory=list)
+    gamma: list[SensitivityStudy] = field(default_factory=list)
+    braking: list[SensitivityStudy] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        """JSON-ready: comparison, verdicts, bounds, studies."""
+        return {
+            "comparison": self.comparison.to_json(),
+            "claims": [{"variant": v.claim.variant, "quantity": v.claim.quantity, "source": v.claim.source,
+                        "claim": v.claim.model_dump(exclude_none=True), "measured": v.measured,
+                        "holds": v.holds, "reason": v.reason} for v in self.verdicts],
+            "lower_bounds": self.bounds.to_dict(),
+            "tau_bound": self.comparison.scenario.tau_bound,
+            "sensitivity_tau": [s.to_json() for s in self.tau],
+            "sensitivity_gamma": [s.to_json() for s in self.gamma],
+            "sensitivity_braking_fraction": [s.to_json() for s in self.braking],
+        }
+
+
+def tau_values(sc: Scenario, fractions=TAU_FRACTIONS) -> list[float]:
+    """The delays of the tau study: ``fractions`` of the bound and the scenario's own tau,
+    rounded to whole control periods, sorted, without repeats (s)."""
+    dt = sc.simulation.dt
+    raw = [f * sc.tau_bound for f in fractions] + [sc.planner.tau]
+    return sorted({round(round(x / dt) * dt, 9) for x in raw})
+
+
+def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: list[float],
+              sensitivity_variants: list[Variant], braking_fractions: list[float] = (),
+              say: Callable[[str], Any] = lambda s: None) -> Reproduction:
+    """Run everything ``REPORT.md`` shows for ``sc`` (no I/O; ``say`` reports progress).
+
+    The braking-fraction study flies ``BRAKING_VARIANT`` (the paper's planner behind the
+    QP filter) with ``filter.braking_fraction`` set to each of ``braking_fractions``.
+    """
+    comp = compare(sc, variants, on_start=lambda v: say(f"variant {v.name}"))
+    verdicts = check_claims(sc, comp)
+    rep = Reproduction(comp, verdicts, lower_bounds(sc))
+    for v in sensitivity_variants:
+        if taus:
+            rep.tau.append(sensitivity(sc, v, "planner", "tau", taus, on_point=lambda x, v=v: say(f"{v.name}: tau = {x:g} s")))
+        if gammas:
+            rep.gamma.append(sensitivity(sc, v, "planner", "gamma", gammas, on_point=lambda x, v=v: say(f"{v.name}: gamma = {x:g}")))
+    if braking_fractions:
+        v = VARIANTS[BRAKING_VARIANT]
+        rep.braking.append(sensitivity(sc, v, "filter", "braking_fraction", list(braking_fractions),
+                                       on_point=lambda x: say(f"{v.name}: braking_fraction = {x:g}")))
+    return rep
+
+
+# ---- writing ---------------------------------------------------------------------------
+
+
+def _n(x: Any, digits: int = 3, none: str = "never") -> str:
+    if x is None:
+        return none
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float) and not math.isfinite(x):
+        return "n/a"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return f"{x:.{digits}g}"
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return out
+
+
+def _variant_rows(comp: Comparison) -> list[str]:
+    header = ["variant", "assembled (s)", "arrival (s)", "e after assembly max / RMS (m)", "formation kept",
+              "min obstacle clearance (m)", "min / max pair (m)", "peak axis accel (m/s^2)", "audit",
+              "path length leader / mean (m)", "filter interventions (steps, max m/s)",
+              "planner / filter (us per step)", "compute per sim s (s)"]
+    rows = []
+    for o in comp.outcomes:
+        s, a = o.summary, o.audit
+        audit = "passed" if a.passed else "FAILED: " + ", ".join(
+            f"{c.name} ({c.violating_samples} samples)" for c in a.constraints if c.hard and not c.ok)
+        rows.append([
+            f"`{o.variant.name}`", _n(s.assembly_time), _n(s.arrival_time),
+            f"{_n(s.formation_error_after_assembly_max, none='n/a')} / {_n(s.formation_error_after_assembly_rms, none='n/a')}",
+            _n(o.formation_kept), _n(s.min_obstacle_clearance, 4, "n/a"),
+            f"{_n(s.min_pair_distance, 4, 'n/a')} / {_n(s.max_pair_distance, 4, 'n/a')}",
+            _n(s.peak_axis_acceleration), audit,
+            f"{s.path_length_leader:.1f} / {o.path_length_mean:.1f}",
+            f"{o.intervention_steps}, {o.intervention_max:.3g}",
+            f"{o.planner_us_per_step:.0f} / {o.filter_us_per_step:.0f}",
+            f"{o.planner_per_sim_s + o.filter_per_sim_s:.3g}",
+        ])
+    lines = _table(header, rows)
+    lines.append("")
+    lines += [f"- `{o.variant.name}`: {o.variant.description}." for o in comp.outcomes]
+    return lines
+
+
+def comparison_markdown(comp: Comparison) -> str:
+    """compare.md: the table of every variant, with what each variant is."""
+    sc = comp.scenario
+    lines = [f"# {sc.name}: variants side by side", "",
+             f"{sc.n} agents, {len(sc.obstacles)} obstacles, dt = {sc.simulation.dt:g} s, t_max = "
+             f"{sc.simulation.t_max:g} s, tau = {sc.planner.tau:g} s. Times are the first moment the "
+             "formation error of every follower stays <= 0.05 m for 0.5 s (assembled) and the leader "
+             f"within {sc.simulation.goal_tolerance:g} m of the goal (arrival); 'never' = not within t_max. "
+             "Distances are measured on the trajectory; the audit column is the run's own audit.", ""]
+    lines += _variant_rows(comp)
+    lines += ["", "Figures: " + ", ".join(f"[{f}]({f})" for f in ("compare_formation_error.png", "compare_z_error.png",
+                                                                  "compare_leader_path.png", "compare_distances.png")),
+              "; per variant under `variants/<name>/`.", ""]
+    return "\n".join(lines)
+
+
+def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool = True) -> None:
+    """compare.json, compare.md, the overlays and ``variants/<name>/`` into ``folder``."""
+    from .audit import write_audit
+    from .overlay import write_overlays
+
+    folder = Path(folder)
+    atomic_write_text(folder / "compare.json", json.dumps(comp.to_json(), indent=1, default=_jsonable) + "\n")
+    atomic_write_text(folder / "compare.md", comparison_markdown(comp))
+    write_overlays(comp, folder)
+    for o in comp.outcomes:
+        vdir = folder / "variants" / o.variant.name
+        vdir.mkdir(parents=True, exist_ok=True)
+        write_audit(o.audit, vdir)
+        if per_run_figures:
+            from .figures import write_figures
+
+            write_figures(o.result.trajectory, o.result.scenario, vdir)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x).__name__)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("safeform")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _claims_section(rep: Reproduction) -> list[str]:
+    if not rep.verdicts:
+        return ["The scenario lists no `paper_claims`.", ""]
+    rows = [[v.claim.source, f"`{v.claim.variant}`", v.claim.quantity, "-" if v.holds is None else _n(v.measured),
+             {True: "**holds**", False: "**does not hold**", None: "not run"}[v.holds], v.reason]
+            for v in rep.verdicts]
+    lines = _table(["the paper says", "variant", "quantity", "measured here", "verdict", "detail"], rows)
+    hold = [v for v in rep.verdicts if v.holds]
+    fail = [v for v in rep.verdicts if v.holds is False]
+    lines += ["", f"**In plain words.** {len(hold)} of {len(rep.verdicts)} claims hold here, {len(fail)} do not."]
+    if hold:
+        lines.append("Holds: " + "; ".join(f"{v.claim.source.split(':')[0]} {v.claim.quantity} ({v.claim.variant})" for v in hold) + ".")
+    if fail:
+        lines.append("Does not hold: " + "; ".join(f"{v.claim.source.split(':')[0]} {v.claim.quantity} ({v.claim.variant})" for v in fail) + ".")
+    return lines + [""]
+
+
+def _causes(rep: Reproduction) -> list[str]:
+    """Every failed claim with the measured evidence of why (numbers from these runs)."""
+    comp, b = rep.comparison, rep.bounds
+    sc = comp.scenario
+    amax = max(sc.limits.a_max)
+    lines = []
+    for v in rep.verdicts:
+        if v.holds is not False:
+            continue
+        o = comp.outcome(v.claim.variant)
+        lit = comp.outcome(v.claim.variant + "-literal") if not v.claim.variant.endswith("-literal") else None
+        q = v.claim.quantity
+        why = [f"- **{v.claim.source.split(':')[0]}, {q} (`{v.claim.variant}`)**: {v.reason}."]
+        if q == "assembly_time":
+            why.append(f"No flight within the limits assembles before {b.assembly_leader_cooperating:.2f} s "
+                       f"(leader cooperating) or {b.assembly_leader_steady:.2f} s (leader steady) (safeform.bounds).")
+        if q == "arrival_time":
+            why.append(f"No flight within the limits arrives before {b.arrival_pass:.2f} s (passing the goal) "
+                       f"or {b.arrival_stop:.2f} s (stopping at it).")
+        why.append(f"This run's peak per-axis acceleration is {o.summary.peak_axis_acceleration:.3g} m/s^2 "
+                   f"(limit {amax:g}).")
+        if lit is not None:
+            lv = judge(v.claim.model_copy(update={"variant": lit.variant.name}), comp)
+            jumps = lit.summary.peak_axis_acceleration > 1.5 * amax
+            if lv.holds:
+                why.append(f"With the clamp read literally (`{lit.variant.name}`) it holds ({_n(lv.measured)})"
+                           + (f", at a peak acceleration of {lit.summary.peak_axis_acceleration:.3g} m/s^2: the paper's "
+                              "result needs the velocity to jump, which its own limit forbids." if jumps else "."))
+            else:
+                why.append(f"Read literally (`{lit.variant.name}`) the value is {_n(lv.measured)}: the claim does not "
+                           "hold there either.")
+        if q in ("min_obstacle_centre_distance", "min_obstacle_clearance", "min_pair_distance", "max_pair_distance"):
+            name = {"min_obstacle_centre_distance": "obstacle_clearance", "min_obstacle_clearance": "obstacle_clearance",
+                    "min_pair_distance": "pair_separation", "max_pair_distance": "communication_range"}[q]
+            try:
+                c = o.audit.constraint(name)
+                why.append(f"The audit finds {c.violating_samples} violating samples of {name}, worst margin "
+                           f"{c.worst_margin:.3g} {c.unit} at t = {_n(c.worst_time)} s ({', '.join(c.worst_agents)}"
+                           f"{', ' + c.worst_obstacle if c.worst_obstacle else ''})."
+                           + (" The clamp knows no obstacle or range: only the APF and the consensus keep them, and "
+                              "they cannot when the velocity may not change faster than a_max."
+                              if o.result.trajectory.filter in ("clamp", "none") else ""))
+            except KeyError:
+                pass
+        if q == "formation_kept":
+            e = o.summary.formation_error_after_assembly_max
+            why.append("The formation never assembled." if o.summary.assembly_time is None else
+                       f"After assembly the largest follower error is {_n(e)} m (kept means <= 0.1 m).")
+        lines.append(" ".join(why))
+    if not lines:
+        lines.append("Every claim the scenario lists holds here.")
+    return lines + [""]
+
+
+def _safety(comp: Comparison) -> list[str]:
+    """Per variant: the filter, the audit's verdict and the uncertified steps, measured."""
+    out = []
+    for o in comp.outcomes:
+        a = o.audit
+        bad = ", ".join(f"{c.name} at {c.violating_samples} samples (worst margin {c.worst_margin:.3g} {c.unit})"
+                        for c in a.constraints if c.hard and not c.ok)
+        out.append(f"- `{o.variant.name}` (filter `{o.result.trajectory.filter}`): "
+                   + ("the audit finds no violation" if a.passed else f"the audit finds {bad}")
+                   + f"; {o.result.uncertified_steps} steps the filter could not certify; nominal commands changed "
+                     f"on {o.intervention_steps} of {o.result.trajectory.T} steps (largest change {o.intervention_max:.3g} m/s).")
+    qp = [o for o in comp.outcomes if o.result.trajectory.filter == "qp"]
+    other = [o for o in comp.outcomes if o.result.trajectory.filter != "qp"]
+    if qp and other:
+        out.append("")
+        out.append(f"Behind the QP filter {sum(o.audit.passed for o in qp)} of {len(qp)} variants pass the audit; "
+                   f"without it {sum(o.audit.passed for o in other)} of {len(other)} do. The filter keeps limits; it "
+                   "does not make a planner converge: compare assembly and arrival in the table above.")
+    return out + [""]
+
+
+def _study_table(studies: list[SensitivityStudy], label: str, unit: str, bound: float | None = None) -> list[str]:
+    out = []
+    for s in studies:
+        rows = [[_n(p.value, 4), _n(p.assembly_time), _n(p.arrival_time), _n(p.late_formation_error_max),
+                 "yes" if p.diverged else "no", "passed" if p.audit_passed else "FAILED " + ", ".join(p.hard_violations),
+                 p.uncertified_steps, p.error or ""] for p in s.points]
+        out += [f"`{s.variant}`:", ""]
+        out += _table([f"{label} ({unit})" if unit else label, "assembled (s)", "arrival (s)",
+                       "max e in last second (m)", "diverged (e > 2 m)", "audit", "steps the filter could not certify",
+                       "error"], rows)
+        broken = [p for p in s.points if p.diverged]
+        never = [p for p in s.points if p.assembly_time is None and not p.error]
+        note = []
+        if broken:
+            where = f"consensus breaks (errors grow past 2 m) from {label} = {_n(broken[0].value, 4)} {unit}".strip()
+            if bound:
+                where += f" ({broken[0].value / bound:.2g} of pi/(2 lambda_n))"
+            note.append(where)
+        failed = [p for p in s.points if not p.audit_passed and not p.error]
+        if failed and len(failed) < len(s.points):
+            note.append("the audit fails at " + ", ".join(_n(p.value, 4) for p in failed))
+        if never and len(never) < len(s.points):
+            note.append(f"no assembly at {label} = " + ", ".join(_n(p.value, 4) for p in never))
+        elif never:
+            note.append("no value assembles")
+        out += ["", ("Measured: " + "; ".join(note) + ".") if note else "Measured: every value assembles and none diverges.", ""]
+    return out
+
+
+def report_markdown(rep: Reproduction, command: str) -> str:
+    """REPORT.md: claims, variants, causes, figures, sensitivity (see the module docstring)."""
+    comp = rep.comparison
+    sc = comp.scenario
+    lines = [f"# Reproduction: {sc.name}", "",
+             f"> {sc.description.strip()}" if sc.description else "", "",
+             f"Regenerate with `{command}` (safeform {_version()}, commit {_git_commit()}, "
+             f"Python {platform.python_version()}). Every number below was measured by that command; the per-variant "
+             "audits are under `variants/<name>/audit.json`. The readings of the paper's garbled equations and "
+             f"every assumption are in the header of `scenarios/{sc.name}.yaml`.", "",
+             "## The paper's claims beside ours", ""]
+    lines += _claims_section(rep)
+    lines += ["## Every variant", ""]
+    lines += _variant_rows(comp)
+    lines += ["", "## Differences and their causes", ""]
+    lines += _causes(rep)
+    lines += ["## What the safety filter changes", ""]
+    lines += _safety(comp)
+    lines += ["## Figures", "",
+              "| paper | here |", "|---|---|",
+              "| Fig. 8 (flight in 3-D) | `variants/<name>/flight_3d.png`; leader paths overlaid: [compare_leader_path.png](compare_leader_path.png) |",
+              "| Fig. 9 (QUAV-obstacle distances) | `variants/<name>/obstacle_distance.png`; overlaid: [compare_distances.png](compare_distances.png) |",
+              "| Fig. 10 (traditional APF) | `variants/traditional/formation_error.png`, [compare_formation_error.png](compare_formation_error.png) |",
+              "| Fig. 11 (pair distances) | `variants/<name>/pair_distance.png` |",
+              "| Fig. 12 (positions per axis) | `variants/<name>/positions.png` |",
+              "| Fig. 13 (formation errors) | `variants/<name>/formation_error.png` |",
+              "| Fig. 14 (z error, protocol (4) without segmentation) | [compare_z_error.png](compare_z_error.png) |",
+              "| Fig. 15 (speeds) | `variants/<name>/velocity.png` |", "",
+              "![formation error](compare_formation_error.png)", "", "![z error](compare_z_error.png)", "",
+              "![leader paths](compare_leader_path.png)", "", "![distances](compare_distances.png)", ""]
+    if rep.tau or rep.gamma:
+        lines += ["## Sensitivity", ""]
+    if rep.tau:
+        lines += [f"### Delay tau (bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s, lambda_n = {sc.lambda_n:.4g})", "",
+                  "The bound is protocol (2)'s; the planner's delay check is switched off for this study so tau can "
+                  "pass it.", "", "![tau](sensitivity_tau.png)", ""]
+        lines += _study_table(rep.tau, "tau", "s", sc.tau_bound)
+    if rep.gamma:
+        lines += [f"### Gain gamma of protocol (26) (the paper: {sc.planner.gamma:g})", "", "![gamma](sensitivity_gamma.png)", ""]
+        lines += _study_table(rep.gamma, "gamma", "")
+    if rep.braking:
+        lines += ["### The QP filter's braking fraction (safeform's parameter, not the paper's)", "",
+                  "The braking rows keep every closing speed within sqrt(2 f a_max h) of a stop (h: the distance "
+                  "left to the limit), f = `filter.braking_fraction`. f = 1 leaves the filter no reserve for the "
+                  "other rows of the same step; the audit, which knows nothing of the filter, shows what that costs.",
+                  "", "![braking](sensitivity_braking.png)", ""]
+        lines += _study_table(rep.braking, "braking_fraction", "")
+    return "\n".join(lines) + "\n"
+
+
+def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_run_figures: bool = True) -> None:
+    """Everything of ``write_comparison`` plus REPORT.md, reproduction.json and the study figures."""
+    from .overlay import sensitivity_png
+    from .trajectory import atomic_write
+
+    folder = Path(folder)
+    write_comparison(rep.comparison, folder, per_run_figures)
+    sc = rep.comparison.scenario
+    for name, studies, bound, label in (("sensitivity_tau.png", rep.tau, sc.tau_bound, "tau (s)"),
+                                        ("sensitivity_gamma.png", rep.gamma, None, "gamma"),
+                                        ("sensitivity_braking.png", rep.braking, None, "filter.braking_fraction")):
+        if studies:
+            data = sensitivity_png(studies, bound, label)
+            atomic_write(folder / name, lambda fh, data=data: fh.write(data))
+    atomic_write_text(folder / "reproduction.json", json.dumps(rep.to_json(), indent=1, default=_jsonable) + "\n")
+    atomic_write_text(folder / "REPORT.md", report_markdown(rep, command))
+
+
+__all__ = ["Reproduction", "reproduce", "tau_values", "write_comparison", "write_reproduction",
+           "comparison_markdown", "report_markdown", "VARIANTS", "get_variants", "GAMMA_VALUES",
+           "SENSITIVITY_VARIANTS"]
