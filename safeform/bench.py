@@ -760,6 +760,14 @@ def render_scaling_markdown(d: dict, mode: str) -> list[str]:
     return L
 
 
+def _kept_section(json_path: Path, key: str) -> dict | None:
+    """Section ``key`` of an existing bench.json, or None."""
+    try:
+        return json.loads(json_path.read_text(encoding="utf-8")).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def run_scaling_only(out_dir: Path, quick: bool = False) -> Path:
     """Run section d alone and merge it into ``out_dir/bench.json`` (kept sections a-c
     stay as they were measured); rewrite bench.md. Returns the path of bench.md."""
@@ -1031,13 +1039,17 @@ def render_markdown(data: dict) -> str:
     return "\n".join(L)
 
 
-def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None) -> Path:
-    """Run sections a, b and c; write ``out_dir/bench.md`` and ``out_dir/bench.json``.
+def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None,
+                   scaling: bool = True) -> Path:
+    """Run sections a, b, c and d; write ``out_dir/bench.md`` and ``out_dir/bench.json``.
 
     Args:
         out_dir: folder for the two files (created if missing).
         quick: fewer steps and only n = 4, 10 in section c (a smoke run).
         scenario_path: the reference scenario (default ``scenarios/eleven_spheres.yaml``).
+        scaling: run section d (the scaling curve and the long-flight memory, the slow
+            part); False keeps the section d of an existing ``bench.json`` as it was
+            measured (its own date and machine are in it), or leaves it out.
 
     Returns:
         The path of ``bench.md``.
@@ -1050,7 +1062,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     a = bench_filter_latency(sc, cfg)
     b = bench_real_time(sc, cfg)
     c = bench_scaling(sc, cfg)
-    d_sec = bench_scaling_curve(cfg)
+    d_sec = bench_scaling_curve(cfg) if scaling else _kept_section(out_dir / "bench.json", "d")
     targets = {}
     for sec, d in (("a", a), ("b", b), ("c", c)):
         for k, t in d["targets"].items():
@@ -1063,7 +1075,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "a": a,
         "b": b,
         "c": c,
-        "d": d_sec,
+        **({"d": d_sec} if d_sec is not None else {}),
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }

@@ -64,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--scaling", action="store_true",
                        help="only the scaling curve (n up to 200, subprocess per point, peak memory) and the "
                             "long-flight memory check; merged into an existing bench.json")
+    bench.add_argument("--no-scaling", action="store_true",
+                       help="sections a-c only; section d is kept from an existing bench.json as it was measured")
 
     gen = sub.add_parser("generate", help="write a random world and formation as a scenario file")
     gen.add_argument("kind", choices=["forest", "urban", "spheres"], help="vertical cylinders, a grid of boxes, or a sphere cloud")
@@ -267,7 +269,7 @@ def cmd_bench(args) -> int:
     if getattr(args, "scaling", False):
         path = run_scaling_only(Path(args.out), quick=args.quick)
     else:
-        path = run_benchmarks(Path(args.out), quick=args.quick)
+        path = run_benchmarks(Path(args.out), quick=args.quick, scaling=not args.no_scaling)
     print(f"wrote {path}")
     return EXIT_OK
 

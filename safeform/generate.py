@@ -299,29 +299,35 @@ def _keep_out_ok(ob: dict, keep_out: np.ndarray, need: float) -> bool:
     return bool(point_distance(keep_out, ob).min() >= need)
 
 
-def _forest(rng, zone: _Zone, density: float, keep_out, need, min_gap) -> list[dict]:
-    count = int(round(density * zone.ground_area / 100.0))
-    xy = np.zeros((0, 2))
-    rad = np.zeros(0)
-    out: list[dict] = []
+def _scatter(rng, count: int, draw, keep_out, need, min_gap, what: str) -> list[dict]:
+    """Rejection sampling: ``draw(rng) -> (centre, radius, obstacle)`` until ``count``
+    obstacles keep ``min_gap`` between their (ground or 3-D) circles and clear the keep-out."""
+    C, rad, out = [], [], []
     attempts = 0
     while len(out) < count:
         attempts += 1
         if attempts > 200 * max(count, 1):
-            raise GenerateError("density", f"could place only {len(out)} of {count} trees with {min_gap:g} m between "
-                                "trunks; lower the density or min_gap")
+            raise GenerateError("density", f"could place only {len(out)} of {count} {what} with {min_gap:g} m "
+                                "between them; lower the density or min_gap")
+        c, r, ob = draw(rng)
+        if rad and (np.linalg.norm(np.asarray(C) - c, axis=1) - np.asarray(rad) - r).min() < min_gap:
+            continue
+        if not _keep_out_ok(ob, keep_out, need):
+            continue
+        C.append(c)
+        rad.append(r)
+        out.append(ob)
+    return out
+
+
+def _forest(rng, zone: _Zone, density: float, keep_out, need, min_gap) -> list[dict]:
+    def tree(rng):
         c = rng.uniform(zone.lo[:2], zone.hi[:2])
         r = float(rng.uniform(*TREE_RADIUS))
         h = float(rng.uniform(*TREE_HEIGHT))
-        if len(rad) and (np.linalg.norm(xy - c, axis=1) - rad - r).min() < min_gap:
-            continue
-        ob = {"type": "cylinder", "center": [float(c[0]), float(c[1]), h / 2], "radius": r, "height": h}
-        if not _keep_out_ok(ob, keep_out, need):
-            continue
-        xy = np.vstack([xy, c])
-        rad = np.append(rad, r)
-        out.append(ob)
-    return out
+        return c, r, {"type": "cylinder", "center": [float(c[0]), float(c[1]), h / 2], "radius": r, "height": h}
+
+    return _scatter(rng, int(round(density * zone.ground_area / 100.0)), tree, keep_out, need, min_gap, "trees")
 
 
 def _urban(rng, zone: _Zone, density: float, keep_out, need, min_gap, yaw_max) -> list[dict]:
@@ -353,27 +359,12 @@ def _urban(rng, zone: _Zone, density: float, keep_out, need, min_gap, yaw_max) -
 
 
 def _spheres(rng, zone: _Zone, density: float, keep_out, need, min_gap) -> list[dict]:
-    count = int(round(density * zone.volume / 1000.0))
-    C = np.zeros((0, 3))
-    rad = np.zeros(0)
-    out: list[dict] = []
-    attempts = 0
-    while len(out) < count:
-        attempts += 1
-        if attempts > 200 * max(count, 1):
-            raise GenerateError("density", f"could place only {len(out)} of {count} spheres with {min_gap:g} m between "
-                                "surfaces; lower the density or min_gap")
+    def ball(rng):
         c = rng.uniform(zone.lo, zone.hi)
         r = float(rng.uniform(*SPHERE_RADIUS))
-        if len(rad) and (np.linalg.norm(C - c, axis=1) - rad - r).min() < min_gap:
-            continue
-        ob = {"type": "sphere", "center": [float(x) for x in c], "radius": r}
-        if not _keep_out_ok(ob, keep_out, need):
-            continue
-        C = np.vstack([C, c])
-        rad = np.append(rad, r)
-        out.append(ob)
-    return out
+        return c, r, {"type": "sphere", "center": [float(x) for x in c], "radius": r}
+
+    return _scatter(rng, int(round(density * zone.volume / 1000.0)), ball, keep_out, need, min_gap, "spheres")
 
 
 def _base_dict(base) -> dict:

@@ -79,7 +79,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .barriers import ObstacleBarriers, RangeBarriers, SeparationBarriers, braking_speed
+from .barriers import braking_speed
 from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
 from .geometry import SPHERE, ObstacleSet
 from .scenario import Scenario

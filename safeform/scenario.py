@@ -469,28 +469,32 @@ def _resolve_mesh_files(sc: Scenario, path: str | None) -> Scenario:
     return sc.model_copy(update={"obstacles": obstacles})
 
 
+def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
+    """Parse a YAML file (duplicate keys rejected); a missing, unreadable or malformed file
+    raises ``error(field="", message, path)``."""
+    where = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error("", "file not found", where) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise error("", f"not valid YAML{line}: {problem}", where) from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read, parse and check a scenario file.
 
     Raises:
         ScenarioError: the file is missing, not YAML, fails the schema or a semantic check.
     """
-    p = Path(path)
-    where = str(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError("", "file not found", where) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
-        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ScenarioError("", f"not valid YAML{line}: {problem}", where) from None
-    return scenario_from_dict(data, where)
+    return scenario_from_dict(read_yaml(path), str(path))
 
 
 # ---- semantic checks ----------------------------------------------------------------

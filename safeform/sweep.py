@@ -60,7 +60,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .exceptions import ScenarioError
@@ -304,22 +303,12 @@ def load_sweep(path: str | Path) -> Sweep:
             a bad value, or axes that do not fit the sweep's kind (e.g. ``grid.worlds``
             without a generator).
     """
-    from .scenario import _UniqueKeyLoader, load_scenario
+    from .scenario import load_scenario, read_yaml
 
     p = Path(path)
     where = str(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SweepError("", "file not found", where) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise SweepError("", f"not valid YAML{line}: {getattr(exc, 'problem', None) or exc}", where) from None
+    data = read_yaml(p, SweepError)
+    text = p.read_text(encoding="utf-8")  # kept verbatim beside the results
     if not isinstance(data, dict):
         raise SweepError("", "a sweep file is a YAML mapping (name, base or generator, grid or random, ...)", where)
     try:

@@ -202,3 +202,36 @@ def test_pair_rows_hold_along_a_closed_loop(kind):
         worst_sep, worst_range = min(worst_sep, d), max(worst_range, d)
     assert worst_sep > 0.5
     assert worst_range < 3.5
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_rows_are_built_from_the_barrier_functions(seed):
+    # The hot path computes h and its Jacobian inline for speed; safeform.barriers is the
+    # readable definition. Both must agree on every CBF row of a random state.
+    from safeform.barriers import ObstacleBarriers, RangeBarriers, SeparationBarriers
+    from safeform.qp import OBSTACLE, RANGE, SEPARATION, safety_rows
+
+    sc = load_scenario("scenarios/eleven_spheres.yaml")
+    rng = np.random.default_rng(seed)
+    p, v, _ = random_state(sc, rng)
+    f = fresh(sc)
+    f.build(p, v, v)
+    # every obstacle slot filled (the broad phase would leave far obstacles out)
+    d = np.linalg.norm(p[:, None] - f.obstacles.centers[None], axis=2)
+    cand = np.argsort(d, axis=1)[:, : f.layout.K_obs]
+    rows = safety_rows(p, v, f.layout, f.limits, f.obstacles, candidates=cand)
+    lay = rows.layout
+    obs = (lay.kind == OBSTACLE) & rows.active
+    assert obs.sum() == sc.n * f.layout.K_obs
+    ob = ObstacleBarriers(f.obstacles, sc.limits.R_S).evaluate(p, lay.i[obs], rows.obstacle[obs])
+    np.testing.assert_allclose(rows.h[obs], ob.h, atol=1e-12)
+    np.testing.assert_allclose(rows.Ji[obs], ob.n, atol=1e-12)
+    for kind, barrier, sign in ((SEPARATION, SeparationBarriers(sc.limits.R_S), 1.0),
+                                (RANGE, RangeBarriers(sc.limits.R_C), -1.0)):
+        m = lay.kind == kind
+        bv = barrier.evaluate(p, lay.i[m], lay.j[m])
+        np.testing.assert_allclose(rows.h[m], bv.h, atol=1e-12)
+        if kind == SEPARATION:  # range CBF rows use SPEC's sufficient row, not -n
+            np.testing.assert_allclose(rows.Ji[m], sign * bv.n, atol=1e-12)
+            np.testing.assert_allclose(rows.Jj[m], -sign * bv.n, atol=1e-12)
