@@ -260,8 +260,8 @@ def _causes(rep: Reproduction) -> list[str]:
                 why.append(f"The audit finds {c.violating_samples} violating samples of {name}, worst margin "
                            f"{c.worst_margin:.3g} {c.unit} at t = {_n(c.worst_time)} s ({', '.join(c.worst_agents)}"
                            f"{', ' + c.worst_obstacle if c.worst_obstacle else ''})."
-                           + (" The clamp knows no obstacle or range: only the APF and the consensus keep them, and "
-                              "they cannot when the velocity may not change faster than a_max."
+                           + (" The clamp knows no obstacle, neighbour or range: only the APF and the consensus keep "
+                              "them, and they cannot when the velocity may not change faster than a_max."
                               if o.result.trajectory.filter in ("clamp", "none") else ""))
             except KeyError:
                 pass
@@ -367,9 +367,11 @@ def report_markdown(rep: Reproduction, command: str) -> str:
         lines += _study_table(rep.gamma, "gamma", "")
     if rep.braking:
         lines += ["### The QP filter's braking fraction (safeform's parameter, not the paper's)", "",
-                  "The braking rows keep every closing speed within sqrt(2 f a_max h) of a stop (h: the distance "
-                  "left to the limit), f = `filter.braking_fraction`. f = 1 leaves the filter no reserve for the "
-                  "other rows of the same step; the audit, which knows nothing of the filter, shows what that costs.",
+                  "The braking rows keep every closing speed within about sqrt(2 f a_n h) (h: the distance left to "
+                  "the limit; a_n: the deceleration the per-axis box gives along the row's normal), f = "
+                  "`filter.braking_fraction`. f = 1 leaves the filter no reserve for the other rows of the same "
+                  "step; the steps it could not certify and the audit, which knows nothing of the filter, show what "
+                  "each value costs.",
                   "", "![braking](sensitivity_braking.png)", ""]
         lines += _study_table(rep.braking, "braking_fraction", "")
     return "\n".join(lines) + "\n"
