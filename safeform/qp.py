@@ -654,6 +654,7 @@ class QPFilter:
         self._next_refresh = 0
         self._table: SlotTable | None = None
         self._ws: _Workspace | None = None
+        self._prev_active = 0
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
         self._pairs_fixed = {(i, j) for i in range(self.n) for j in range(i + 1, self.n) if self.range_mask[i, j]}
         self._all_pairs = self.n <= 30
@@ -727,14 +728,18 @@ class QPFilter:
             vec = _vectors(v, v_nom, rows, lim, self._ws)
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)
-            if np.all(np.isfinite(vec.z_nom)):
+            if np.all(np.isfinite(vec.z_nom)) and (self._prev_active == 0 or not np.isfinite(vec.rhs).any()):
                 # The nominal clipped into the box minimises the cost over the box alone; if
-                # every safety row holds there (re-checked exactly, in m/s), it is the QP's
-                # exact solution and no solver call is needed (steps where the filter only
-                # clips to the acceleration and velocity boxes end here).
+                # every safety row holds there (margin included), it is the QP's exact
+                # solution and no solver call is needed (steps where the filter only clips
+                # to the acceleration and velocity boxes end here). Tried only when no row
+                # was active in the previous step: while rows bind, the check nearly always
+                # fails and would only add its cost to the solve.
                 z_box = np.clip(vec.z_nom, vec.z_lo, vec.z_hi)
                 if self._rows_hold(vec, z_box):
-                    return self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
+                    out = self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
+                    self._prev_active = out.active
+                    return out
             if new_layout or self.solver is None:
                 self._setup(build_safety_qp(v, v_nom, rows, lim))
             else:
@@ -750,6 +755,7 @@ class QPFilter:
             return self._fallback(v, 0, 0.0)
         z = np.clip(x[: 3 * self.n], vec.z_lo, vec.z_hi)
         out = self._certify(rows, vec, z, iters, solve_time)
+        self._prev_active = out.active
         if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time)
