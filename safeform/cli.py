@@ -165,21 +165,22 @@ def cmd_plan(args) -> int:
     if overrides:
         sc = sc.with_overrides(**overrides)
     out = Path(args.out) if args.out else Path("runs") / sc.name
+    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
 
-    if args.quiet:
-        result = simulate(sc)
-    else:
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("t = {task.completed:.2f} s"),
-                      TimeRemainingColumn(), console=console, transient=True) as bar:
-            task = bar.add_task(f"{sc.name} ({sc.filter.kind})", total=sc.simulation.t_max)
-            result = simulate(sc, progress=lambda t, tmax: bar.update(task, completed=t))
+    with staging as folder:
+        if args.quiet:
+            result = simulate(sc)
+        else:
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("t = {task.completed:.2f} s"),
+                          TimeRemainingColumn(), console=console, transient=True) as bar:
+                task = bar.add_task(f"{sc.name} ({sc.filter.kind})", total=sc.simulation.t_max)
+                result = simulate(sc, progress=lambda t, tmax: bar.update(task, completed=t))
 
-    summary = summarize(result.trajectory, sc)
-    bounds = lower_bounds(sc)
-    record = {"scenario": sc.name, "filter": sc.filter.kind, "seed": sc.planner.seed,
-              "summary": summary.to_dict(), "lower_bounds": bounds.to_dict(),
-              "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
-    with RunFolder(out) as folder:
+        summary = summarize(result.trajectory, sc)
+        bounds = lower_bounds(sc)
+        record = {"scenario": sc.name, "filter": sc.filter.kind, "seed": sc.planner.seed,
+                  "summary": summary.to_dict(), "lower_bounds": bounds.to_dict(),
+                  "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
         write_core(folder.path, result, record, args.scenario)
         report = _audit_and_artifacts(folder.path, str(out), result, summary, bounds, with_artifacts=not args.no_artifacts)
     _print_summary(console, sc, summary, bounds, result)
@@ -353,8 +354,9 @@ def cmd_compare(args) -> int:
     sc = _load_for_compare(args)
     variants = get_variants(_names(args.variants))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
-    comp = compare(sc, variants, on_start=lambda v: console.print(f"[bold]{v.name}[/bold]: {v.description}"))
-    with RunFolder(out) as folder:
+    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
+    with staging as folder:
+        comp = compare(sc, variants, on_start=lambda v: console.print(f"[bold]{v.name}[/bold]: {v.description}"))
         write_comparison(comp, folder.path, per_run_figures=not args.no_figures)
     print((out / "compare.md").read_text())
     return EXIT_OK
@@ -380,8 +382,9 @@ def cmd_reproduce(args) -> int:
     braking = list(BRAKING_FRACTIONS) if braking is None else braking
     out = Path(args.out) if args.out else Path("reports") / sc.name
     command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
-    rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s))
-    with RunFolder(out) as folder:
+    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
+    with staging as folder:
+        rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s))
         write_reproduction(rep, folder.path, command, per_run_figures=not args.no_figures)
     held = sum(1 for v in rep.verdicts if v.holds)
     console.print(f"{held} of {len(rep.verdicts)} paper claims hold; report: {out}/REPORT.md")
@@ -402,6 +405,10 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except SafeformError as exc:  # scenario, run folder or usage: one line, exit 2
         print(f"safeform: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:  # a file or folder that cannot be read or written
+        where = exc.filename or "output"
+        print(f"safeform: error: {where}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("safeform: interrupted", file=sys.stderr)

@@ -39,5 +39,9 @@ class RunDirError(SafeformError):
     """A run folder is missing, incomplete or corrupt."""
 
 
+class OutputError(SafeformError):
+    """An output file or folder cannot be written (missing parent, no permission...)."""
+
+
 class UsageError(SafeformError):
     """A command was called with arguments that do not make sense together."""

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import yaml
 
+from .exceptions import OutputError
 from .scenario import Scenario
 from .simulation import SimulationResult
 from .trajectory import atomic_write_text
@@ -46,8 +47,12 @@ class RunFolder:
 
     def __init__(self, final: str | Path):
         self.final = Path(final)
-        self.final.parent.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.", dir=self.final.parent))
+        try:
+            self.final.parent.mkdir(parents=True, exist_ok=True)
+            self.path = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.", dir=self.final.parent))
+        except OSError as exc:
+            raise OutputError(f"{self.final}: cannot write the output folder here "
+                              f"({exc.strerror or exc.__class__.__name__}); choose another --out") from None
 
     def __enter__(self) -> "RunFolder":
         return self
