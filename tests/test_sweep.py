@@ -128,3 +128,26 @@ def test_malformed_sweep_exits_2_naming_the_field(tmp_path, capsys, body, field)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{path}: {field}:" in err[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_sweep_on_an_existing_scheduler(tmp_path):
+    # --scheduler: the campaign goes to a cluster it did not start (and leaves it running)
+    distributed = pytest.importorskip("distributed")
+    from safeform.cli import main
+
+    path = tmp_path / "two.yaml"
+    path.write_text(SWEEP.replace("gains: {alpha: [0.5, 1.5]}   # alpha = 1.5 is outside (0, 1): that run must fail",
+                                  "gains: {alpha: [0.5]}"))
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        workers = set(cluster.scheduler_info["workers"])
+        assert main(["sweep", str(path), "--scheduler", cluster.scheduler_address,
+                     "--out", str(tmp_path / "out"), "--quiet"]) == 0
+        rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv", newline="")))
+        # the in-process cluster's worker ran them (a LocalCluster of its own would use
+        # worker processes with other pids)
+        import os
+        import socket
+
+        assert len(rows) == 2 and {r["worker"] for r in rows} == {f"{socket.gethostname()}:{os.getpid()}"}
+        assert set(cluster.scheduler_info["workers"]) == workers  # still up
