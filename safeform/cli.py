@@ -4,7 +4,7 @@
     safeform validate FILE
     safeform audit RUN_DIR
     safeform play RUN_DIR [--port P]
-    safeform bench [--out DIR] [--quick] [--scaling]
+    safeform bench [--out DIR] [--quick] [--scaling | --no-scaling]
     safeform generate forest|urban|spheres --seed N -o FILE [--density D] [--agents N]
                       [--formation line|wedge|grid|ring] [--spacing S] [--length L] [--base FILE]
     safeform sweep SWEEP.yaml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]
