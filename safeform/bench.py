@@ -680,13 +680,21 @@ def run_point(timeout: float | None = None, **kwargs) -> dict[str, Any]:
     return {**kwargs, "error": err, "process_wall_seconds": wall}
 
 
-def bench_scaling_curve(cfg: BenchConfig) -> dict[str, Any]:
-    """Section d: the scaling curve (qp filter) and the long-flight memory check."""
+def bench_scaling_curve(cfg: BenchConfig, kept_memory: dict | None = None) -> dict[str, Any]:
+    """Section d: the scaling curve (qp filter) and the long-flight memory check.
+
+    ``kept_memory``: a memory part measured earlier (``d["memory"]`` of a bench.json) to
+    keep instead of flying the long flights again (they take most of section d's time).
+    """
     points = [run_point(n=n, seconds=cfg.curve_seconds, n_obstacles=cfg.curve_obstacles) for n in cfg.curve_n]
     ok = [p for p in points if "error" not in p]
     first = ok[0] if ok else None
     for p in ok:
         p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], first["filter_step"]["median_us"])
+    if kept_memory is not None:
+        return {"curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp",
+                          "points": points},
+                "memory": kept_memory}
     memory = [run_point(n=cfg.memory_n, seconds=cfg.memory_seconds, n_obstacles=cfg.curve_obstacles,
                         record_every=k, filter_kind=cfg.memory_filter, stop_at_arrival=False)
               for k in cfg.memory_record_every]
@@ -768,14 +776,23 @@ def _kept_section(json_path: Path, key: str) -> dict | None:
         return None
 
 
-def run_scaling_only(out_dir: Path, quick: bool = False) -> Path:
+def run_scaling_only(out_dir: Path, quick: bool = False, keep_memory: bool = False) -> Path:
     """Run section d alone and merge it into ``out_dir/bench.json`` (kept sections a-c
-    stay as they were measured); rewrite bench.md. Returns the path of bench.md."""
+    stay as they were measured); rewrite bench.md. Returns the path of bench.md.
+
+    ``keep_memory``: re-measure only the curve; the long-flight memory part of the
+    existing section d is kept as it was measured (it is the slow part)."""
     out_dir = Path(out_dir)
     cfg = BenchConfig.make(quick)
     start = time.perf_counter()
     info = machine_info(cfg.mode)
-    d = bench_scaling_curve(cfg)
+    kept = None
+    if keep_memory:
+        prev = _kept_section(out_dir / "bench.json", "d") or {}
+        kept = prev.get("memory")
+        if kept is not None:
+            kept.setdefault("measured_on", prev.get("machine", {}).get("date", "an earlier run"))
+    d = bench_scaling_curve(cfg, kept)
     d["machine"] = info
     d["wall_seconds"] = time.perf_counter() - start
     json_path, md_path = out_dir / "bench.json", out_dir / "bench.md"
@@ -1022,7 +1039,10 @@ def render_markdown(data: dict) -> str:
         when = d.get("machine", {}).get("date")
         L.extend(render_scaling_markdown(d, d.get("machine", {}).get("mode", h["mode"])))
         if when and when != h["date"]:
-            L.insert(len(L) - 1, f"(section d measured separately, on {when}, with `safeform bench --scaling`.)")
+            kept = d.get("memory", {}).get("measured_on")
+            L.insert(len(L) - 1, f"(section d measured separately, on {when}, with `safeform bench --scaling`"
+                     + (f"; the long-flight memory rows were measured on {kept} and kept (`--keep-memory`)" if kept else "")
+                     + ".)")
 
     # summary
     L.append("## Targets")

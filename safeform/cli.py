@@ -64,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--scaling", action="store_true",
                        help="only the scaling curve (n up to 200, subprocess per point, peak memory) and the "
                             "long-flight memory check; merged into an existing bench.json")
+    bench.add_argument("--keep-memory", action="store_true",
+                       help="with --scaling: re-measure the curve only, keep the long-flight memory as measured")
     bench.add_argument("--no-scaling", action="store_true",
                        help="sections a-c only; section d is kept from an existing bench.json as it was measured")
 
@@ -268,7 +270,7 @@ def cmd_bench(args) -> int:
     from .bench import run_benchmarks, run_scaling_only
 
     if getattr(args, "scaling", False):
-        path = run_scaling_only(Path(args.out), quick=args.quick)
+        path = run_scaling_only(Path(args.out), quick=args.quick, keep_memory=args.keep_memory)
     else:
         path = run_benchmarks(Path(args.out), quick=args.quick, scaling=not args.no_scaling)
     print(f"wrote {path}")

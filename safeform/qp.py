@@ -110,6 +110,10 @@ COST_SCALE = 1.0 + Z_CAP
 #: strongly convex in the slacks; without it OSQP needed its 4000 iterations on steps
 #: that need slack.
 SLACK_QUAD = 1.0
+#: Pairs that may need rows are searched every this many steps (n > 30), with the
+#: distance two agents can close in that time added to the search radius.
+PAIR_REFRESH = 20
+
 #: Obstacle candidates are searched every this many steps, with the reach an agent can
 #: cover in that time added (temporal coherence of the broad phase).
 CANDIDATE_REFRESH = 20
@@ -656,37 +660,47 @@ class QPFilter:
         self._ws: _Workspace | None = None
         self._prev_active = 0
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
-        self._pairs_fixed = {(i, j) for i in range(self.n) for j in range(i + 1, self.n) if self.range_mask[i, j]}
+        iu, ju = np.triu_indices(self.n, 1)
+        keep = self.range_mask[iu, ju]
+        self._pairs_fixed = np.column_stack([iu[keep], ju[keep]]).astype(int).reshape(-1, 2)
         self._all_pairs = self.n <= 30
+        self._next_pair_check = 0
 
     # ---- the pair set and the layout -------------------------------------------------
 
-    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> set[tuple[int, int]]:
+    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
+        n <= 30; else the range pairs and the pairs within braking reach plus the distance
+        two agents can close until the next check (PAIR_REFRESH steps)."""
         if self._all_pairs:
-            return {(i, j) for i in range(self.n) for j in range(i + 1, self.n)}
+            return np.column_stack(np.triu_indices(self.n, 1))
         lim = self.limits
         v_dev = float(np.sqrt(np.einsum("ic,ic->i", v - v.mean(0), v - v.mean(0))).max(initial=0.0))
         rel = 2 * v_dev + 2 * lim.a_min * lim.dt
-        radius = 2 * lim.R_S + rel**2 / (2 * lim.a_brake) + 2 * rel * lim.dt + 1.0
-        near = cKDTree(p).query_pairs(radius, output_type="ndarray")
-        return self._pairs_fixed | {(int(a), int(b)) for a, b in near}
+        closing = 2 * float(np.linalg.norm(lim.v_max)) * PAIR_REFRESH * lim.dt
+        radius = 2 * lim.R_S + rel**2 / (2 * lim.a_brake) + 2 * rel * lim.dt + closing + 1.0
+        near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        return np.concatenate([self._pairs_fixed, np.sort(near, axis=1)])
 
     def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
-        if self._all_pairs and self.layout is not None:
-            return False  # every pair has its slot already
+        if self.layout is not None and (self._all_pairs or self.k < self._next_pair_check):
+            return False  # every pair has its slot already, or the last check still covers now
+        self._next_pair_check = self.k + PAIR_REFRESH
         wanted = self._wanted_pairs(p, v)
-        if self.layout is not None and wanted <= self._layout_pairs:
-            return False
         if self.layout is not None:
+            new = ~self._laid[wanted[:, 0], wanted[:, 1]]
+            if not new.any():
+                return False
             # Keep the pairs already laid out (their rows just open when not needed):
             # dropping them made pairs leave and come back, each time a new OSQP setup.
-            wanted = wanted | self._layout_pairs
-        pairs = np.array(sorted(wanted), dtype=int).reshape(-1, 2)
+            wanted = np.concatenate([self.layout.pairs, wanted[new]])
+        self._laid = np.zeros((self.n, self.n), dtype=bool)
+        self._laid[wanted[:, 0], wanted[:, 1]] = True
+        pairs = np.column_stack(np.nonzero(np.triu(self._laid, 1)))
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         K = self.limits.K_obs if len(self.obstacles) else 0
         self.layout = RowLayout.build(self.n, K, pairs, rp)
         self._has_j = self.layout.j >= 0
-        self._layout_pairs = wanted
         return True
 
     # ---- one step ----------------------------------------------------------------------

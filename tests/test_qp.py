@@ -235,3 +235,19 @@ def test_rows_are_built_from_the_barrier_functions(seed):
         if kind == SEPARATION:  # range CBF rows use SPEC's sufficient row, not -n
             np.testing.assert_allclose(rows.Ji[m], sign * bv.n, atol=1e-12)
             np.testing.assert_allclose(rows.Jj[m], -sign * bv.n, atol=1e-12)
+
+
+def test_many_agents_pair_rows_come_in_time():
+    # n > 30: pairs are searched every PAIR_REFRESH steps, not all laid out; the flight
+    # must still keep every limit (the audit judges the trajectory) with few OSQP setups
+    from safeform.audit import audit_trajectory
+    from safeform.bench import scaling_scenario
+    from safeform.qp import PAIR_REFRESH
+    from safeform.simulation import simulate
+
+    sc = scaling_scenario(40, load_scenario("scenarios/eleven_spheres.yaml"), 0.6)
+    f = QPFilter()
+    res = simulate(sc, safety_filter=f)
+    assert not f._all_pairs and len(f.layout.pairs) < 40 * 39 // 2
+    assert f.setups <= res.trajectory.T // PAIR_REFRESH + 1
+    assert audit_trajectory(res.trajectory, sc).passed
