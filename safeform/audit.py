@@ -127,6 +127,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .exceptions import RunDirError, ScenarioError
+from .formatting import fmt_number as _num
+from .formatting import jsonable as _jsonable
+from .formatting import markdown_table as _table
 from .geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
 from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
 from .scenario import Scenario, load_scenario
@@ -1405,47 +1408,6 @@ def _coverage(k_rec: int, dt_ctrl: float, p: np.ndarray, sc: Scenario, constrain
 
 
 # ---- JSON and Markdown -----------------------------------------------------------------
-
-
-def _jsonable(x: Any) -> Any:
-    """Plain Python types for json.dumps; non-finite floats become None."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
-
-
-def _num(x: Any, digits: int = 4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, (bool, np.bool_)):
-        return "yes" if x else "no"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    if isinstance(x, (float, np.floating)):
-        if math.isnan(x):
-            return "-"
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return f"{x:.{digits}g}"
-    return str(x)
-
-
-def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    for r in rows:
-        out.append("| " + " | ".join(_num(c) if not isinstance(c, str) else c for c in r) + " |")
-    return out
 
 
 _MAX_ROWS = 20

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from .filter import STATUS_OK, make_filter
+from .formatting import jsonable as _jsonable
 from .qp import (
     CANDIDATE_REFRESH,
     QPFilter,
@@ -1108,21 +1109,6 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     atomic_write_text(json_path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
     atomic_write_text(md_path, md)
     return md_path
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if np.isfinite(x) else None
-    return x
 
 
 if __name__ == "__main__":  # pragma: no cover

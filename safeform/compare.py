@@ -321,15 +321,14 @@ def sensitivity(sc: Scenario, variant: Variant, section: str, parameter: str, va
         except ScenarioError as exc:
             study.points.append(SensitivityPoint(x, None, None, math.nan, math.nan, False, (), 0, False, str(exc)))
             continue
-        r = simulate(s)
-        summ = summarize(r.trajectory, s)
-        rep = audit_trajectory(r.trajectory, s, variant.name)
-        e = formation_errors(r.trajectory)
-        late = e[r.trajectory.t >= r.trajectory.t[-1] - 1.0]
+        o = measure(variant, simulate(s))
+        tr = o.result.trajectory
+        e = formation_errors(tr)
+        late = e[tr.t >= tr.t[-1] - 1.0]
         study.points.append(SensitivityPoint(
-            value=float(x), assembly_time=summ.assembly_time, arrival_time=summ.arrival_time,
+            value=float(x), assembly_time=o.summary.assembly_time, arrival_time=o.summary.arrival_time,
             final_formation_error_max=float(e[-1].max()), late_formation_error_max=float(late.max()),
-            audit_passed=rep.passed, hard_violations=tuple(rep.hard_violations),
-            uncertified_steps=r.uncertified_steps,
+            audit_passed=o.audit.passed, hard_violations=tuple(o.audit.hard_violations),
+            uncertified_steps=o.result.uncertified_steps,
             diverged=bool(not np.isfinite(late).all() or late.max() > DIVERGED_ERROR)))
     return study

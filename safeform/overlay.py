@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from .compare import Comparison, SensitivityStudy  # noqa: E402
 from .geometry import ObstacleSet  # noqa: E402
-from .metrics import formation_errors, pair_distances  # noqa: E402
+from .metrics import formation_errors, obstacle_clearances, pair_distances  # noqa: E402
 from .trajectory import atomic_write  # noqa: E402
 
 MAX_POINTS = 2000
@@ -74,7 +74,8 @@ def z_error_png(comp: Comparison) -> bytes:
 
 
 def leader_path_png(comp: Comparison) -> bytes:
-    """The leader's path per variant in the x-y and x-z planes, obstacles as R_O + R_S."""
+    """The leader's path per variant in the x-y and x-z planes; obstacles as their
+    bounding spheres grown by R_S (exact for spheres), projected."""
     sc = comp.scenario
     obs = ObstacleSet.from_scenario(sc)
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
@@ -91,7 +92,7 @@ def leader_path_png(comp: Comparison) -> bytes:
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"{sc.name}: leader paths (obstacles grown by R_S, projected)")
+    fig.suptitle(f"{sc.name}: leader paths (obstacles' bounding spheres grown by R_S, projected)")
     return _png(fig)
 
 
@@ -103,7 +104,7 @@ def distances_png(comp: Comparison) -> bytes:
     for o in comp.outcomes:
         tr = o.result.trajectory
         if len(obs):
-            d = np.linalg.norm(tr.p[:, :, None, :] - obs.centers[None, None], axis=3) - obs.radii - sc.limits.R_S
+            d = obstacle_clearances(tr, obs, sc.limits.R_S)  # exact for every shape
             t, y = _decimate(tr.t, d.reshape(tr.T, -1).min(axis=1), np.min)
             axes[0].plot(t, y, label=o.variant.name, lw=1.1)
         pd, _ = pair_distances(tr)

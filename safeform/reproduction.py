@@ -26,6 +26,7 @@ import numpy as np
 from .bounds import LowerBounds, lower_bounds
 from .compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
                       get_variants, judge, sensitivity)
+from .formatting import jsonable, markdown_table
 from .scenario import Scenario
 from .trajectory import atomic_write_text
 
@@ -110,12 +111,6 @@ def _n(x: Any, digits: int = 3, none: str = "never") -> str:
     return f"{x:.{digits}g}"
 
 
-def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return out
-
-
 def _variant_rows(comp: Comparison) -> list[str]:
     header = ["variant", "assembled (s)", "arrival (s)", "e after assembly max / RMS (m)", "formation kept",
               "min obstacle clearance (m)", "min / max pair (m)", "peak axis accel (m/s^2)", "audit",
@@ -137,7 +132,7 @@ def _variant_rows(comp: Comparison) -> list[str]:
             f"{o.planner_us_per_step:.0f} / {o.filter_us_per_step:.0f}",
             f"{o.planner_per_sim_s + o.filter_per_sim_s:.3g}",
         ])
-    lines = _table(header, rows)
+    lines = markdown_table(header, rows)
     lines.append("")
     lines += [f"- `{o.variant.name}`: {o.variant.description}." for o in comp.outcomes]
     return lines
@@ -165,7 +160,7 @@ def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool
     from .overlay import write_overlays
 
     folder = Path(folder)
-    atomic_write_text(folder / "compare.json", json.dumps(comp.to_json(), indent=1, default=_jsonable) + "\n")
+    atomic_write_text(folder / "compare.json", json.dumps(jsonable(comp.to_json()), indent=1) + "\n")
     atomic_write_text(folder / "compare.md", comparison_markdown(comp))
     write_overlays(comp, folder)
     for o in comp.outcomes:
@@ -176,14 +171,6 @@ def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool
             from .figures import write_figures
 
             write_figures(o.result.trajectory, o.result.scenario, vdir)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x).__name__)
 
 
 def _version() -> str:
@@ -210,7 +197,7 @@ def _claims_section(rep: Reproduction) -> list[str]:
     rows = [[v.claim.source, f"`{v.claim.variant}`", v.claim.quantity, "-" if v.holds is None else _n(v.measured),
              {True: "**holds**", False: "**does not hold**", None: "not run"}[v.holds], v.reason]
             for v in rep.verdicts]
-    lines = _table(["the paper says", "variant", "quantity", "measured here", "verdict", "detail"], rows)
+    lines = markdown_table(["the paper says", "variant", "quantity", "measured here", "verdict", "detail"], rows)
     hold = [v for v in rep.verdicts if v.holds]
     fail = [v for v in rep.verdicts if v.holds is False]
     lines += ["", f"**In plain words.** {len(hold)} of {len(rep.verdicts)} claims hold here, {len(fail)} do not."]
@@ -303,7 +290,7 @@ def _study_table(studies: list[SensitivityStudy], label: str, unit: str, bound: 
                  "yes" if p.diverged else "no", "passed" if p.audit_passed else "FAILED " + ", ".join(p.hard_violations),
                  p.uncertified_steps, p.error or ""] for p in s.points]
         out += [f"`{s.variant}`:", ""]
-        out += _table([f"{label} ({unit})" if unit else label, "assembled (s)", "arrival (s)",
+        out += markdown_table([f"{label} ({unit})" if unit else label, "assembled (s)", "arrival (s)",
                        "max e in last second (m)", "diverged (e > 2 m)", "audit", "steps the filter could not certify",
                        "error"], rows)
         broken = [p for p in s.points if p.diverged]
@@ -391,7 +378,7 @@ def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_
         if studies:
             data = sensitivity_png(studies, bound, label)
             atomic_write(folder / name, lambda fh, data=data: fh.write(data))
-    atomic_write_text(folder / "reproduction.json", json.dumps(rep.to_json(), indent=1, default=_jsonable) + "\n")
+    atomic_write_text(folder / "reproduction.json", json.dumps(jsonable(rep.to_json()), indent=1) + "\n")
     atomic_write_text(folder / "REPORT.md", report_markdown(rep, command))
 
 
