@@ -28,8 +28,11 @@ Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and
   a pair turning about itself opens even at constant velocity (its tangential speed
   turns into opening speed), and a bound on the opening speed needed slack when agents
   swung past each other at 2 m/s. The range braking row keeps the pair's stopping point
-  d + 1.5 dt w + w |w| / (2 a_brake) inside R_C instead (see ``_range_braking``). Without these rows a hard QP discovers a
-  wall too late and goes infeasible within a few hundred steps.
+  d + 1.5 dt w + w |w| / (2 a_brake) inside R_C instead (see ``_range_braking``). Without
+  these rows a hard QP discovers a wall too late and goes infeasible within a few hundred
+  steps. For an obstacle or a pair the braking row and the CBF row bound the same
+  n . v, so they are one row with the larger bound (SafetyRows.braking says which);
+  as two rows they doubled the KKT system OSQP refactors every step for nothing.
 
 Formulation choices (improvements on SPEC.md, also in README "Design"):
 
@@ -84,9 +87,11 @@ from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
 from .geometry import SPHERE, ObstacleSet
 from .scenario import Scenario
 
-#: Row kinds (the ``kind`` array of a layout).
-OBSTACLE, OBSTACLE_BRAKE, SEPARATION, SEPARATION_BRAKE, RANGE, RANGE_BRAKE = range(6)
-ROW_KIND_NAMES = ("obstacle", "obstacle_brake", "separation", "separation_brake", "range", "range_brake")
+#: Row kinds (the ``kind`` array of a layout). An obstacle or separation row carries both
+#: its CBF bound and its braking bound (they share the normal, see "Safety rows"); a range
+#: pair has two rows, the range CBF row and the range braking row.
+OBSTACLE, SEPARATION, RANGE, RANGE_BRAKE = range(4)
+ROW_KIND_NAMES = ("obstacle", "separation", "range", "range_brake")
 
 #: Solver outcomes whose iterate is worth checking: solved, or stopped early (the rows
 #: then decide, after clipping, whether the step is certified).
@@ -186,8 +191,8 @@ class RowLayout:
 
     Rows hang off *slots*. Slots 0 .. n K_obs - 1 are obstacle slots (agent
     ``s // K_obs``, its nearest-obstacle rank ``s % K_obs``); the next P slots are the
-    pairs of ``pairs``. Each slot has a CBF row and a braking row; each range pair has
-    two more (range CBF, range braking). Per row: ``kind``, agents ``i`` and ``j``
+    pairs of ``pairs``. Each slot has one row (its CBF and braking bounds together), and
+    row r < n_slots is slot r; each range pair has two more (range CBF, range braking). Per row: ``kind``, agents ``i`` and ``j``
     (``j = -1`` for obstacle rows), ``slot`` and ``sign`` (the row's Jacobian on agent i
     is ``sign * n[slot]``; on agent j it is the opposite).
     """
@@ -224,9 +229,7 @@ class RowLayout:
         agent_of_obs = obs_slots // max(K_obs, 1)
         parts = [
             (OBSTACLE, obs_slots, agent_of_obs, -np.ones(nO, int), 1.0),
-            (OBSTACLE_BRAKE, obs_slots, agent_of_obs, -np.ones(nO, int), 1.0),
             (SEPARATION, pair_slots, pairs[:, 0], pairs[:, 1], 1.0),
-            (SEPARATION_BRAKE, pair_slots, pairs[:, 0], pairs[:, 1], 1.0),
             (RANGE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
             (RANGE_BRAKE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
         ]
@@ -250,7 +253,9 @@ class SafetyRows:
     ``Ji``, ``Jj`` (M, 3) (Jj is zero for obstacle rows); ``b`` (M,); ``active`` (M,)
     False for unused slots; ``obstacle`` (M,) the obstacle index of obstacle rows, else -1;
     ``h`` (M,) the barrier value (m) the row was built from; ``lhs_now`` (M,) the row's
-    left side at the velocity of the previous step.
+    left side at the velocity of the previous step; ``braking`` (M,) True where ``b`` is
+    a braking bound (for an obstacle or separation row: the braking bound exceeds the
+    CBF bound).
     """
 
     layout: RowLayout
@@ -261,6 +266,7 @@ class SafetyRows:
     obstacle: np.ndarray
     h: np.ndarray
     lhs_now: np.ndarray
+    braking: np.ndarray
 
 
 def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: ObstacleSet, limits: FilterLimits,
@@ -407,26 +413,26 @@ def safety_rows(
         dist[ex], nrm[ex], _ = obstacles.surface_distance(p[table.me[ex]], table.slot_obstacle)
     rate = np.einsum("sc,sc->s", nrm, rel)  # d/dt of dist at the previous velocity
 
-    kind = lay.kind
-    sl = lay.slot
-    ds = dist[sl]
-    is_range = kind >= RANGE
-    h_row = np.where(is_range, limits.R_C - ds, ds - table.radius[sl])
-    cbf = -kappa * h_row / dt
-    range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - ds**2)) / (2 * dt * np.maximum(ds, 1e-9))
-    # Braking along a row's normal n can use the whole per-axis box: the largest
-    # deceleration along n is sum_c a_max[c] |n_c| (>= a_min, sqrt(3) a_max on a diagonal).
-    a_dir = limits.braking_fraction * (np.abs(nrm) @ limits.a_max)
-    brake = -braking_speed(h_row, a_dir[sl], dt)
-    b = np.where(kind == RANGE, range_cbf, np.where((kind == OBSTACLE) | (kind == SEPARATION), cbf, brake))
-    Ji = lay.sign[:, None] * nrm[sl]
-    lhs_now = lay.sign * rate[sl]
-    rb = np.flatnonzero(kind == RANGE_BRAKE)
-    if len(rb):
-        G, b_rb, lhs_rb = _range_braking(d[sl[rb]], rel[sl[rb]], a, dt, limits.R_C)
-        Ji[rb], b[rb], lhs_now[rb] = -G, b_rb, lhs_rb
+    # Slot rows (obstacle, separation): the CBF bound and the braking bound constrain the
+    # same n . v (the braking row's normal is the CBF row's), so one row takes the larger.
+    # Braking along n can use the whole per-axis box: the largest deceleration along n is
+    # sum_c a_max[c] |n_c| (>= a_min, sqrt(3) a_max on a diagonal).
+    h_slot = dist - table.radius
+    cbf = -kappa * h_slot / dt
+    brake = -braking_speed(h_slot, limits.braking_fraction * (np.abs(nrm) @ limits.a_max), dt)
+    # Range pairs: SPEC's sufficient CBF row and the stopping-point braking row.
+    rs = lay.slot[lay.n_slots : lay.n_slots + int(lay.range_pair.sum())]
+    d_r = dist[rs]
+    h_r = limits.R_C - d_r
+    range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - d_r**2)) / (2 * dt * np.maximum(d_r, 1e-9))
+    G, b_rb, lhs_rb = _range_braking(d[rs], rel[rs], a, dt, limits.R_C)
+    Ji = np.concatenate([nrm, -nrm[rs], -G])
+    b = np.concatenate([np.maximum(cbf, brake), range_cbf, b_rb])
+    h_row = np.concatenate([h_slot, h_r, h_r])
+    lhs_now = np.concatenate([rate, -rate[rs], lhs_rb])
+    braking = np.concatenate([brake > cbf, np.zeros(len(rs), bool), np.ones(len(rs), bool)])
     Jj = np.where((lay.j >= 0)[:, None], -Ji, 0.0)
-    return SafetyRows(lay, Ji, Jj, b, table.active, table.obstacle, h_row, lhs_now)
+    return SafetyRows(lay, Ji, Jj, b, table.active, table.obstacle, h_row, lhs_now, braking)
 
 
 def _range_braking(d: np.ndarray, w: np.ndarray, a: float, dt: float, R_C: float):
@@ -574,7 +580,7 @@ class _Workspace:
         self.N, self.M = N, M
         self.q = np.concatenate([np.zeros(N), np.full(M, limits.slack_weight)])
         self.l = np.zeros(N + 2 * M)
-        self.u = np.concatenate([np.zeros(N), np.full(2 * M, np.inf)])
+        self.u = np.concatenate([np.zeros(N), np.full(2 * M, OSQP_INFTY)])
         n_j = int(self.has_j.sum())
         self.A_values = np.ones(N + M + 3 * M + 3 * n_j + M)
         self.a0, self.a1, self.a2 = N + M, N + M + 3 * M, N + M + 3 * M + 3 * n_j
@@ -603,7 +609,7 @@ def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterL
 
     ws.q[:N] = -2.0 * ws.w * z_nom
     ws.l[:N] = z_lo
-    ws.l[N + ws.M :] = rhs + MARGIN_Z
+    ws.l[N + ws.M :] = np.maximum(rhs + MARGIN_Z, -OSQP_INFTY)
     ws.u[:N] = z_hi
     ws.A_values[ws.a0 : ws.a1] = Ci.reshape(-1)
     ws.A_values[ws.a1 : ws.a2] = -Ci[ws.has_j].reshape(-1)
@@ -630,6 +636,52 @@ def build_safety_qp(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: 
     return SafetyQP(P, A, Az, vec, rows)
 
 
+#: OSQP's infinity: bounds beyond it are clipped to it before they reach the solver.
+OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
+
+
+class _Solver:
+    """One OSQP problem with a fixed pattern: set up once, then updated and solved.
+
+    ``osqp.OSQP.update`` and ``solve`` spend ~60 us per step in Python around the C calls
+    (clipping bounds, a derivative cache, an info namespace rebuilt per solve), more
+    than OSQP's own solve of the 4-agent QP. The C extension object behind them
+    (``OSQP._solver``, osqp >= 1.0) is called directly when it is there; with any other
+    osqp the public calls are used.
+    """
+
+    def __init__(self, qp: "SafetyQP", limits: FilterLimits):
+        self.osqp = osqp.OSQP()
+        self.osqp.setup(
+            qp.P, qp.q, qp.A, qp.l, qp.u,
+            eps_abs=limits.eps, eps_rel=limits.eps, max_iter=limits.max_iter,
+            # Polishing factors a second, smaller KKT system per solve, but without it
+            # the answer is off by up to 6 % of the acceleration box (the relative
+            # tolerance scales with the slack weight in q), and tightening eps instead
+            # costs more iterations than polishing takes.
+            polishing=True, warm_starting=True, verbose=False, check_termination=5, check_dualgap=False,
+        )
+        ext = getattr(self.osqp, "_solver", None)
+        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve")) else None
+
+    def update(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, Ax: np.ndarray) -> None:
+        """New cost, bounds (already within +-OSQP_INFTY) and A values in OSQP's CSC order."""
+        if self._ext is None:
+            self.osqp.update(q=q, l=l, u=u, Ax=Ax)
+            return
+        self._ext.update_data_vec(q=q, l=l, u=u)
+        self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+
+    def solve(self) -> tuple[np.ndarray | None, int, int]:
+        """Solve from the warm start: (x, status value, iterations)."""
+        if self._ext is None:
+            res = self.osqp.solve(raise_error=False)
+            return res.x, int(res.info.status_val), int(res.info.iter)
+        self._ext.solve()
+        info = self._ext.info
+        return self._ext.solution.x, int(info.status_val), int(info.iter)
+
+
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     """The strongest braking inside the acceleration box: each axis towards zero by a dt."""
     dv = limits.a_max * limits.dt
@@ -651,7 +703,7 @@ class QPFilter:
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
         self.range_mask = sc.range_pair_mask
-        self.solver: osqp.OSQP | None = None
+        self.solver: _Solver | None = None
         self.layout: RowLayout | None = None
         self.setups = 0
         self.k = 0
@@ -712,13 +764,7 @@ class QPFilter:
         return build_safety_qp(v, v_nom, rows, self.limits)
 
     def _setup(self, qp: SafetyQP) -> None:
-        lim = self.limits
-        self.solver = osqp.OSQP()
-        self.solver.setup(
-            qp.P, qp.q, qp.A, qp.l, qp.u,
-            eps_abs=lim.eps, eps_rel=lim.eps, max_iter=lim.max_iter,
-            polishing=True, warm_starting=True, verbose=False, check_termination=5, check_dualgap=False,
-        )
+        self.solver = _Solver(qp, self.limits)
         # Where each value of the fixed COO order lands in OSQP's CSC data array.
         r, c = _A_pattern(self.layout)
         ids = sp.csc_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)), shape=qp.A.shape)
@@ -757,12 +803,9 @@ class QPFilter:
             if new_layout or self.solver is None:
                 self._setup(build_safety_qp(v, v_nom, rows, lim))
             else:
-                self.solver.update(q=vec.q, l=vec.l, u=vec.u, Ax=vec.A_values[self._perm])
-            res = self.solver.solve(raise_error=False)
+                self.solver.update(vec.q, vec.l, vec.u, vec.A_values[self._perm])
+            x, status, iters = self.solver.solve()
             solve_time = time.perf_counter() - t0
-            iters = int(res.info.iter)
-            status = res.info.status_val
-            x = res.x
             if x is None or not np.all(np.isfinite(x)) or status not in _USABLE:
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):

@@ -22,7 +22,8 @@ from safeform.cli import main
 from safeform.exceptions import ScenarioError
 from safeform.geometry import BOX, CYLINDER, MESH, POINT_RADIUS, ObstacleSet, rpy_matrix
 from safeform.metrics import obstacle_clearances, summarize
-from safeform.qp import OBSTACLE, OBSTACLE_BRAKE, QPFilter
+from safeform.barriers import braking_speed
+from safeform.qp import OBSTACLE, QPFilter
 from safeform.scenario import BoxObstacle, CylinderObstacle, MeshObstacle, load_scenario, scenario_from_dict
 from safeform.trajectory import Trajectory
 
@@ -268,8 +269,10 @@ def test_qp_row_matches_fcl_distance_and_bounds_the_next_step(shape, tmp_path):
         if np.linalg.norm(grad) > 0.999:  # off a ridge of the distance
             np.testing.assert_allclose(rows.Ji[r], grad, atol=1e-4)  # Jacobian = FCL's normal
             checked += 1
-        brake = np.flatnonzero((rows.layout.kind == OBSTACLE_BRAKE) & rows.active)
-        np.testing.assert_allclose(rows.Ji[brake[0]], rows.Ji[r])
+        # one row carries the CBF bound and the braking bound (same normal): the larger
+        a_n = f.limits.braking_fraction * (np.abs(rows.Ji[r]) @ f.limits.a_max)
+        brake = -braking_speed(rows.h[r], a_n, sc.simulation.dt)
+        assert rows.b[r] == pytest.approx(max(-f.limits.kappa * rows.h[r] / sc.simulation.dt, brake), abs=1e-12)
         # a velocity that keeps the row exactly: the next distance (FCL) is at least the row's promise
         n = rows.Ji[r]
         for _ in range(5):
