@@ -28,7 +28,7 @@ Safety rows, each one written J . v >= b in m/s (see safeform.barriers for h and
   a pair turning about itself opens even at constant velocity (its tangential speed
   turns into opening speed), and a bound on the opening speed needed slack when agents
   swung past each other at 2 m/s. The range braking row keeps the pair's stopping point
-  d + 1.5 dt w + w |w| / (2 a_brake) inside R_C instead (see ``_range_braking``). Without
+  d + 1.5 dt w + w |w| / (2 a_brake) inside R_C instead (see ``safety_rows``). Without
   these rows a hard QP discovers a wall too late and goes infeasible within a few hundred
   steps. For an obstacle or a pair the braking row and the CBF row bound the same
   n . v, so they are one row with the larger bound (SafetyRows.braking says which);
@@ -82,7 +82,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .barriers import braking_speed
+from . import kernels
 from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
 from .geometry import SPHERE, ObstacleSet
 from .scenario import Scenario
@@ -211,6 +211,12 @@ class RowLayout:
     def M(self) -> int:
         """Number of safety rows."""
         return len(self.kind)
+
+    @property
+    def range_slots(self) -> np.ndarray:
+        """Slots of the range pairs, in the order of their range rows."""
+        S = self.n_slots
+        return self.slot[S : S + int(self.range_pair.sum())]
 
     @property
     def n_slots(self) -> int:
@@ -394,15 +400,7 @@ def safety_rows(
         if candidates is None:
             candidates = obstacle_candidates(p, v, lay.K_obs, obstacles, limits, dt)
         table = slot_table(lay, candidates, obstacles, limits)
-    ps = table.pair_slots
-    J = table.other_agent[ps]
-    other = table.fixed.copy()
-    other[ps] = p[J]
-    rel = v[table.me]
-    rel[ps] -= v[J]
-    d = p[table.me] - other
-    dist = np.sqrt(np.einsum("sc,sc->s", d, d))
-    nrm = d / np.maximum(dist, 1e-12)[:, None]
+    d, dist, nrm, rel = kernels.slot_geometry(p, v, table.me, table.other_agent, table.fixed)
     ex = table.exact_slots
     if ex is not None and len(ex):
         # Boxes, cylinders, meshes: signed distance to the exact surface and its outward
@@ -411,50 +409,25 @@ def safety_rows(
         # nearest point q: an exact lower bound for a convex shape (the signed distance is
         # convex), the local first-order barrier for a non-convex mesh.
         dist[ex], nrm[ex], _ = obstacles.surface_distance(p[table.me[ex]], table.slot_obstacle)
-    rate = np.einsum("sc,sc->s", nrm, rel)  # d/dt of dist at the previous velocity
-
-    # Slot rows (obstacle, separation): the CBF bound and the braking bound constrain the
-    # same n . v (the braking row's normal is the CBF row's), so one row takes the larger.
-    # Braking along n can use the whole per-axis box: the largest deceleration along n is
-    # sum_c a_max[c] |n_c| (>= a_min, sqrt(3) a_max on a diagonal).
-    h_slot = dist - table.radius
-    cbf = -kappa * h_slot / dt
-    brake = -braking_speed(h_slot, limits.braking_fraction * (np.abs(nrm) @ limits.a_max), dt)
-    # Range pairs: SPEC's sufficient CBF row and the stopping-point braking row.
-    rs = lay.slot[lay.n_slots : lay.n_slots + int(lay.range_pair.sum())]
-    d_r = dist[rs]
-    h_r = limits.R_C - d_r
-    range_cbf = (limits.delta**2 - kappa * (limits.R_C**2 - d_r**2)) / (2 * dt * np.maximum(d_r, 1e-9))
-    G, b_rb, lhs_rb = _range_braking(d[rs], rel[rs], a, dt, limits.R_C)
-    Ji = np.concatenate([nrm, -nrm[rs], -G])
-    b = np.concatenate([np.maximum(cbf, brake), range_cbf, b_rb])
-    h_row = np.concatenate([h_slot, h_r, h_r])
-    lhs_now = np.concatenate([rate, -rate[rs], lhs_rb])
-    braking = np.concatenate([brake > cbf, np.zeros(len(rs), bool), np.ones(len(rs), bool)])
-    Jj = np.where((lay.j >= 0)[:, None], -Ji, 0.0)
+    # Slot rows (obstacle, separation): the CBF bound -kappa h / dt and the braking bound
+    # -braking_speed(h, a_n) constrain the same n . v (the braking row's normal is the CBF
+    # row's), so one row takes the larger. Braking along n can use the whole per-axis box:
+    # a_n = braking_fraction sum_c a_max[c] |n_c| (>= a_min, sqrt(3) a_max on a diagonal).
+    # Range pairs: SPEC's sufficient CBF row, then the range braking row (below).
+    #
+    # Range braking, linearised at the previous relative velocity: with d = p_i - p_j and
+    # w = v_i - v_j, braking the relative motion in a straight line at a_brake (after one
+    # more step) ends at the stopping point s(w) = d + 1.5 dt w + w |w| / (2 a_brake).
+    # The segment from d to s lies in the ball ||.|| <= R_C if s does, and braking keeps s
+    # where it is, so ||s(w)|| <= R_C is the braking condition; unlike a bound on the
+    # opening speed it also covers a pair that turns about itself (the tangential speed
+    # becomes opening speed). Linearised at w0: g0 + grad . (w - w0) <= R_C with
+    # grad = lead s_hat + (w0 . s_hat) / (2 a_brake) w0_hat, lead = 1.5 dt + |w0| / (2 a_brake),
+    # i.e. the row -grad . v_i + grad . v_j >= g0 - grad . w0 - R_C.
+    Ji, Jj, b, h_row, lhs_now, braking = kernels.row_values(
+        d, dist, nrm, rel, table.radius, lay.range_slots, lay.j, limits.a_max, limits.braking_fraction, kappa, dt,
+        a, limits.R_C, limits.delta)
     return SafetyRows(lay, Ji, Jj, b, table.active, table.obstacle, h_row, lhs_now, braking)
-
-
-def _range_braking(d: np.ndarray, w: np.ndarray, a: float, dt: float, R_C: float):
-    """Range braking rows, linearised at the previous relative velocity.
-
-    With relative position d = p_i - p_j and relative velocity w = v_i - v_j, braking the
-    relative motion in a straight line at ``a`` (after one more step) ends at the stopping
-    point s(w) = d + 1.5 dt w + w |w| / (2a). The segment from d to s lies in the ball
-    ||.|| <= R_C if s does, and braking keeps s where it is, so ||s(w)|| <= R_C is the
-    braking condition; unlike a bound on the opening speed it also covers a pair that
-    turns about itself (the tangential speed becomes opening speed). Linearised at
-    w0: g0 + grad . (w - w0) <= R_C, returned as (grad (m, 3), b, grad . w0) for the row
-    -grad . v_i + grad . v_j >= b with b = g0 - grad . w0 - R_C.
-    """
-    speed = np.sqrt(np.einsum("mc,mc->m", w, w))
-    stop = d + (1.5 * dt + speed / (2 * a))[:, None] * w
-    g0 = np.sqrt(np.einsum("mc,mc->m", stop, stop))
-    s_hat = stop / np.maximum(g0, 1e-12)[:, None]
-    w_hat = w / np.maximum(speed, 1e-12)[:, None]
-    grad = (1.5 * dt + speed / (2 * a))[:, None] * s_hat + (np.einsum("mc,mc->m", w, s_hat) / (2 * a))[:, None] * w_hat
-    gw0 = np.einsum("mc,mc->m", grad, w)
-    return grad, g0 - gw0 - R_C, -gw0
 
 
 @dataclass(frozen=True)
@@ -590,29 +563,14 @@ def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterL
              ws: _Workspace | None = None) -> StepVectors:
     lay = rows.layout
     ws = ws or _Workspace(lay, limits)
-    N = ws.N
     v0 = np.asarray(v, float).reshape(-1)
-    z_lo = np.maximum(-1.0, (-ws.vmax - v0) / ws.scale)
-    z_hi = np.minimum(1.0, (ws.vmax - v0) / ws.scale)
-    z_lo = np.minimum(z_lo, z_hi)  # a start outside the velocity box: move towards it
-    z_nom = np.clip((np.asarray(v_nom, float).reshape(-1) - v0) / ws.scale, -Z_CAP, Z_CAP)
-
-    Ci = rows.Ji * ws.coef
     # Rows are normalised to unit length in z-space, so that every multiplier is bounded
-    # by the objective's gradient and one slack weight fits all rows.
-    norm = np.sqrt(np.einsum("mc,mc->m", Ci, Ci) * ws.pair_factor)
-    norm = np.maximum(norm, 1e-12)
-    Ci = Ci / norm[:, None]
-    rhs = (rows.b - rows.lhs_now) / (ws.s_ref * norm)
-    reach = np.abs(Ci).sum(axis=1) * ws.pair_factor
-    rhs = np.where(~rows.active | (rhs < -reach - OPEN_BELOW), -np.inf, rhs)
-
-    ws.q[:N] = -2.0 * ws.w * z_nom
-    ws.l[:N] = z_lo
-    ws.l[N + ws.M :] = np.maximum(rhs + MARGIN_Z, -OSQP_INFTY)
-    ws.u[:N] = z_hi
-    ws.A_values[ws.a0 : ws.a1] = Ci.reshape(-1)
-    ws.A_values[ws.a1 : ws.a2] = -Ci[ws.has_j].reshape(-1)
+    # by the objective's gradient and one slack weight fits all rows; rows that cannot
+    # bind anywhere in the box are opened (see the module docstring).
+    z_lo, z_hi, z_nom, rhs = kernels.step_vectors(
+        v0, np.asarray(v_nom, float).reshape(-1), ws.vmax, ws.scale, ws.w, rows.Ji, rows.b, rows.lhs_now,
+        rows.active, ws.has_j, ws.coef, ws.s_ref, Z_CAP, OPEN_BELOW, MARGIN_Z, OSQP_INFTY, ws.q, ws.l, ws.u,
+        ws.A_values, ws.a0, ws.a1)
     return StepVectors(ws.q, ws.l, ws.u, ws.Px, ws.A_values, v0, ws.scale, ws.s_ref, z_lo, z_hi, rhs, z_nom)
 
 
@@ -820,29 +778,17 @@ class QPFilter:
 
     def _rows_hold(self, vec: StepVectors, z: np.ndarray) -> bool:
         """Does z (3n,) keep every safety row of the QP, margin included (z-space)?"""
-        rhs = vec.rhs
-        open_ = ~np.isfinite(rhs)
-        if open_.all():
-            return True
-        ws, lay = self._ws, self.layout
-        Z = z.reshape(self.n, 3)
-        Ci = vec.A_values[ws.a0:ws.a1].reshape(-1, 3)
-        lhs = np.einsum("mc,mc->m", Ci, Z[lay.i])
-        hj = self._has_j
-        lhs[hj] -= np.einsum("mc,mc->m", Ci[hj], Z[lay.j[hj]])
-        return bool(np.all(open_ | (lhs >= rhs + MARGIN_Z)))
+        lay = self.layout
+        return bool(kernels.rows_hold(vec.A_values, self._ws.a0, lay.i, lay.j, z, vec.rhs, MARGIN_Z))
 
     def _certify(self, rows: SafetyRows, vec: StepVectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
-        v_new = (vec.v0 + vec.scale * z).reshape(self.n, 3)
-        lhs = np.einsum("mc,mc->m", rows.Ji, v_new[self.layout.i])
-        hj = self._has_j
-        lhs[hj] += np.einsum("mc,mc->m", rows.Jj[hj], v_new[self.layout.j[hj]])
-        r = np.where(np.isfinite(vec.rhs), lhs - rows.b, np.inf)
-        slack = float(np.maximum(-r, 0.0).sum())
-        active = int(np.sum(r <= (ACTIVE_TOL + MARGIN_Z) * vec.s_ref))
+        lay = self.layout
+        v_new, slack, active = kernels.certify(vec.v0, vec.scale, z, rows.Ji, rows.Jj, lay.i, lay.j, rows.b, vec.rhs,
+                                               (ACTIVE_TOL + MARGIN_Z) * vec.s_ref)
         status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
-        return FilterStep(v=v_new, status=status, slack=slack, active=active, iterations=iters, solve_time=solve_time)
+        return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),
+                          iterations=iters, solve_time=solve_time)
 
     def _fallback(self, v: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         self.solver = None  # set up afresh on the next step

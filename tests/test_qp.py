@@ -251,3 +251,44 @@ def test_many_agents_pair_rows_come_in_time():
     assert not f._all_pairs and len(f.layout.pairs) < 40 * 39 // 2
     assert f.setups <= res.trajectory.T // PAIR_REFRESH + 1
     assert audit_trajectory(res.trajectory, sc).passed
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_range_braking_row_is_the_linearised_stopping_point(seed):
+    # The compiled range braking row must be the first-order expansion, in the relative
+    # velocity w, of ||s(w)|| <= R_C with s(w) = d + (1.5 dt + |w| / (2a)) w (the stopping
+    # point), checked against finite differences of s itself.
+    from safeform import kernels
+
+    rng = np.random.default_rng(seed)
+    a, dt, R_C, kappa = 0.5, DT, 3.5, 0.5
+    d = rng.uniform(-2, 2, (1, 3))
+    w = rng.uniform(-2, 2, (1, 3))
+    dist = np.linalg.norm(d, axis=1)
+    Ji, Jj, b, h, lhs, braking = kernels.row_values(
+        d, dist, d / dist[:, None], w, np.array([0.5]), np.array([0]), np.array([1, 1, 1]), np.ones(3), 0.5, kappa,
+        dt, a, R_C, 0.01)
+
+    def g(wv):
+        return np.linalg.norm(d[0] + (1.5 * dt + np.linalg.norm(wv) / (2 * a)) * wv)
+
+    eps = 1e-6
+    grad = np.array([(g(w[0] + eps * e) - g(w[0] - eps * e)) / (2 * eps) for e in np.eye(3)])
+    r = 2  # slot row, range CBF row, range braking row
+    assert braking[r] and not braking[1]
+    np.testing.assert_allclose(-Ji[r], grad, atol=1e-7)
+    np.testing.assert_allclose(Jj[r], -Ji[r])
+    assert lhs[r] == pytest.approx(-grad @ w[0], abs=1e-7)
+    assert b[r] == pytest.approx(g(w[0]) - grad @ w[0] - R_C, abs=1e-7)
+    # the row at the previous velocity says exactly ||s(w0)|| <= R_C
+    assert (lhs[r] >= b[r]) == (g(w[0]) <= R_C)
+
+
+def test_certify_never_passes_a_non_finite_velocity():
+    from safeform import kernels
+
+    Ji = np.array([[1.0, 0.0, 0.0]])
+    z = np.array([np.nan, 0.0, 0.0])
+    v, slack, _ = kernels.certify(np.zeros(3), np.full(3, 1e-3), z, Ji, np.zeros((1, 3)), np.array([0]),
+                                  np.array([-1]), np.array([-1.0]), np.array([0.0]), 1e-7)
+    assert np.isnan(v[0]) and slack == np.inf

@@ -1,0 +1,246 @@
+"""Compiled per-step kernels of the QP safety filter (numba).
+
+At n = 4 the QP filter's arithmetic is ~40 rows of 3-vectors: NumPy spends far longer
+dispatching its ~150 small array operations per step (~1 us each) than computing them.
+These loops do the same arithmetic in one compiled call each. They are the hot path of
+:mod:`safeform.qp`, which documents the formulas (module docstring, ``safety_rows``,
+``_range_braking``); :mod:`safeform.barriers` holds the readable definitions of h and
+its Jacobians, and ``tests/test_qp.py`` checks these kernels against both.
+
+Compiled on first use and cached beside this file (``cache=True``); set
+``NUMBA_DISABLE_JIT=1`` to run them as plain Python when debugging.
+Shapes: n agents, S slots, M rows, N = 3 n decision variables.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def braking_speed(h: float, a: float, dt: float) -> float:
+    """Scalar :func:`safeform.barriers.braking_speed`: largest closing speed (m/s) that
+    braking at ``a`` (m/s^2) stops within ``h`` (m), one more step of dt included."""
+    k = 1.5 * a * dt
+    return -k + math.sqrt(k * k + 2.0 * a * max(h, 0.0))
+
+
+@njit(cache=True)
+def slot_geometry(p, v, me, other_agent, fixed):
+    """Relative position, distance, unit normal and relative velocity of every slot.
+
+    p, v (n, 3); me, other_agent (S,) (other_agent -1: compare with fixed[s] (3,), a
+    sphere obstacle's centre, at zero velocity). Returns d (S, 3) = p_me - other,
+    dist (S,), nrm (S, 3) = d / dist, rel (S, 3) = v_me - v_other.
+    """
+    S = me.shape[0]
+    d = np.empty((S, 3))
+    nrm = np.empty((S, 3))
+    rel = np.empty((S, 3))
+    dist = np.empty(S)
+    for s in range(S):
+        i = me[s]
+        j = other_agent[s]
+        acc = 0.0
+        for c in range(3):
+            if j >= 0:
+                dc = p[i, c] - p[j, c]
+                rel[s, c] = v[i, c] - v[j, c]
+            else:
+                dc = p[i, c] - fixed[s, c]
+                rel[s, c] = v[i, c]
+            d[s, c] = dc
+            acc += dc * dc
+        r = math.sqrt(acc)
+        dist[s] = r
+        r = max(r, 1e-12)
+        for c in range(3):
+            nrm[s, c] = d[s, c] / r
+    return d, dist, nrm, rel
+
+
+@njit(cache=True)
+def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fraction, kappa, dt, a_brake,
+               R_C, delta):
+    """Every row's Ji, Jj (M, 3), b, h, lhs_now (M,) and braking (M,) from the slot geometry.
+
+    Rows 0 .. S-1 are the slots' rows (obstacle or separation: b = max(CBF bound,
+    braking bound), same normal); then one range CBF row and one range braking row per
+    entry of ``range_slots``. ``row_j`` (M,) the second agent of each row (-1: none).
+    Formulas: ``safeform.qp.safety_rows`` and ``safeform.qp._range_braking``.
+    """
+    S = dist.shape[0]
+    R = range_slots.shape[0]
+    M = S + 2 * R
+    Ji = np.empty((M, 3))
+    Jj = np.zeros((M, 3))
+    b = np.empty(M)
+    h = np.empty(M)
+    lhs = np.empty(M)
+    braking = np.zeros(M, dtype=np.bool_)
+    for s in range(S):
+        rate = 0.0
+        a_n = 0.0
+        for c in range(3):
+            Ji[s, c] = nrm[s, c]
+            rate += nrm[s, c] * rel[s, c]
+            a_n += a_max[c] * abs(nrm[s, c])
+        hs = dist[s] - radius[s]
+        cbf = -kappa * hs / dt
+        brake = -braking_speed(hs, braking_fraction * a_n, dt)
+        b[s] = max(cbf, brake)
+        braking[s] = brake > cbf
+        h[s] = hs
+        lhs[s] = rate
+    for k in range(R):
+        s = range_slots[k]
+        r_cbf = S + k
+        r_brk = S + R + k
+        dr = dist[s]
+        rate = 0.0
+        for c in range(3):
+            Ji[r_cbf, c] = -nrm[s, c]
+            rate += nrm[s, c] * rel[s, c]
+        b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
+        h[r_cbf] = R_C - dr
+        lhs[r_cbf] = -rate
+        # stopping point of the relative motion braked at a_brake, linearised at w = rel
+        speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
+        lead = 1.5 * dt + speed / (2.0 * a_brake)
+        g0 = 0.0
+        for c in range(3):
+            g0 += (d[s, c] + lead * rel[s, c]) ** 2
+        g0 = math.sqrt(g0)
+        inv_g = 1.0 / max(g0, 1e-12)
+        inv_w = 1.0 / max(speed, 1e-12)
+        ws = 0.0
+        for c in range(3):
+            ws += rel[s, c] * (d[s, c] + lead * rel[s, c]) * inv_g
+        gw0 = 0.0
+        for c in range(3):
+            grad = lead * (d[s, c] + lead * rel[s, c]) * inv_g + ws / (2.0 * a_brake) * rel[s, c] * inv_w
+            Ji[r_brk, c] = -grad
+            gw0 += grad * rel[s, c]
+        b[r_brk] = g0 - gw0 - R_C
+        h[r_brk] = R_C - dr
+        lhs[r_brk] = -gw0
+        braking[r_brk] = True
+    for r in range(M):
+        if row_j[r] >= 0:
+            for c in range(3):
+                Jj[r, c] = -Ji[r, c]
+    return Ji, Jj, b, h, lhs, braking
+
+
+@njit(cache=True)
+def step_vectors(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef, s_ref, z_cap, open_below,
+                 margin, osqp_infty, q, l, u, A_values, a0, a1):
+    """Fill OSQP's q, l, u and A values (in place) for one step; return z_lo, z_hi, z_nom, rhs.
+
+    v0, v_nom, vmax, scale, w (N,); Ji (M, 3); b, lhs_now (M,); active, has_j (M,) bool;
+    coef (3,) = a_max dt / (a_min dt). Rows are normalised to unit length in z-space
+    (pair rows have the same coefficients on both agents, opposite in sign); a row that
+    is inactive or cannot bind anywhere in the box (bound below -reach - open_below) is
+    opened: rhs = -inf, l = -osqp_infty. See ``safeform.qp._vectors``.
+    """
+    N = v0.shape[0]
+    M = b.shape[0]
+    z_lo = np.empty(N)
+    z_hi = np.empty(N)
+    z_nom = np.empty(N)
+    rhs = np.empty(M)
+    for k in range(N):
+        lo = max(-1.0, (-vmax[k] - v0[k]) / scale[k])
+        hi = min(1.0, (vmax[k] - v0[k]) / scale[k])
+        lo = min(lo, hi)  # a start outside the velocity box: move towards it
+        zn = (v_nom[k] - v0[k]) / scale[k]  # a NaN stays NaN: the caller checks
+        if zn > z_cap:
+            zn = z_cap
+        elif zn < -z_cap:
+            zn = -z_cap
+        z_lo[k] = lo
+        z_hi[k] = hi
+        z_nom[k] = zn
+        q[k] = -2.0 * w[k] * zn
+        l[k] = lo
+        u[k] = hi
+    t = a1
+    for r in range(M):
+        factor = 2.0 if has_j[r] else 1.0
+        nn = 0.0
+        for c in range(3):
+            nn += (Ji[r, c] * coef[c]) ** 2
+        norm = max(math.sqrt(nn * factor), 1e-12)
+        reach = 0.0
+        for c in range(3):
+            ci = Ji[r, c] * coef[c] / norm
+            A_values[a0 + 3 * r + c] = ci
+            reach += abs(ci)
+            if has_j[r]:
+                A_values[t + c] = -ci
+        if has_j[r]:
+            t += 3
+        reach *= factor
+        x = (b[r] - lhs_now[r]) / (s_ref * norm)
+        if not active[r] or x < -reach - open_below:
+            rhs[r] = -np.inf
+            l[N + M + r] = -osqp_infty
+        else:
+            rhs[r] = x
+            l[N + M + r] = max(x + margin, -osqp_infty)
+    return z_lo, z_hi, z_nom, rhs
+
+
+@njit(cache=True)
+def rows_hold(A_values, a0, row_i, row_j, z, rhs, margin):
+    """Does z (N,) keep every finite row of the normalised QP, margin included?"""
+    M = rhs.shape[0]
+    for r in range(M):
+        if not math.isfinite(rhs[r]):
+            continue
+        i = row_i[r]
+        j = row_j[r]
+        lhs = 0.0
+        for c in range(3):
+            ci = A_values[a0 + 3 * r + c]
+            lhs += ci * z[3 * i + c]
+            if j >= 0:
+                lhs -= ci * z[3 * j + c]
+        if lhs < rhs[r] + margin:
+            return False
+    return True
+
+
+@njit(cache=True)
+def certify(v0, scale, z, Ji, Jj, row_i, row_j, b, rhs, active_tol):
+    """Velocities v = v0 + scale z (N,) and every finite row re-checked in m/s.
+
+    Returns (v (N,), total slack (m/s), rows within ``active_tol`` (m/s) of binding).
+    """
+    N = v0.shape[0]
+    v = np.empty(N)
+    for k in range(N):
+        v[k] = v0[k] + scale[k] * z[k]
+    slack = 0.0
+    active = 0
+    for r in range(b.shape[0]):
+        if not math.isfinite(rhs[r]):
+            continue
+        i = row_i[r]
+        j = row_j[r]
+        lhs = 0.0
+        for c in range(3):
+            lhs += Ji[r, c] * v[3 * i + c]
+            if j >= 0:
+                lhs += Jj[r, c] * v[3 * j + c]
+        res = lhs - b[r]
+        if not math.isfinite(res):
+            slack = np.inf  # never certify a non-finite velocity
+        elif res < 0.0:
+            slack -= res
+        if res <= active_tol:
+            active += 1
+    return v, slack, active
