@@ -75,6 +75,7 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -608,10 +609,11 @@ class _Solver:
     osqp the public calls are used.
     """
 
-    def __init__(self, qp: "SafetyQP", limits: FilterLimits):
+    def __init__(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
+                 limits: FilterLimits):
         self.osqp = osqp.OSQP()
         self.osqp.setup(
-            qp.P, qp.q, qp.A, qp.l, qp.u,
+            P, q, A, l, u,
             eps_abs=limits.eps, eps_rel=limits.eps, max_iter=limits.max_iter,
             # Polishing factors a second, smaller KKT system per solve, but without it
             # the answer is off by up to 6 % of the acceleration box (the relative
@@ -640,6 +642,48 @@ class _Solver:
         return self._ext.solution.x, int(info.status_val), int(info.iter)
 
 
+class _Reduced:
+    """The step's QP restricted to its finite rows F and the agents they involve.
+
+    A row with l = -inf never binds and its slack is zero at the optimum, and an agent
+    that no finite row involves has a separable cost over its box, minimised by the
+    clipped nominal. So the QP over all agents equals this one over the agents of F
+    (their z), the slacks of F and the rows of F, with every other agent at its clipped
+    nominal: exact, not an approximation. Its matrices are a sub-matrix of the full
+    fixed pattern, so every value is read from the full layout's arrays (``cols`` index
+    x, ``rows`` index l and u, ``src`` indexes the full A values in COO order, in the
+    reduced CSC order). The OSQP problem is set up when F first appears and is then
+    updated and warm-started while F stays the same.
+    """
+
+    def __init__(self, ids: sp.csc_matrix, lay: RowLayout, F: np.ndarray, ws: "_Workspace", limits: FilterLimits):
+        N, M = ws.N, ws.M
+        jF = lay.j[F]
+        agents = np.unique(np.concatenate([lay.i[F], jF[jF >= 0]]))
+        self.coords = (3 * agents[:, None] + np.arange(3)).ravel()
+        self.cols = np.concatenate([self.coords, N + F])
+        self.rows = np.concatenate([self.coords, N + F, N + M + F])
+        sub = ids[self.rows][:, self.cols].tocsc()
+        sub.sort_indices()
+        self.src = sub.data.astype(np.int64) - 1
+        A = sp.csc_matrix((ws.A_values[self.src], sub.indices, sub.indptr), shape=sub.shape)
+        P = sp.diags(ws.Px[self.cols], format="csc")
+        self.solver = _Solver(P, ws.q[self.cols], A, ws.l[self.rows], ws.u[self.rows], limits)
+        self.fresh = True
+
+    def solve(self, ws: "_Workspace") -> tuple[np.ndarray | None, int, int]:
+        """Solve with the workspace's current values: (x of the reduced QP, status, iterations)."""
+        if not self.fresh:
+            self.solver.update(ws.q[self.cols], ws.l[self.rows], ws.u[self.rows], ws.A_values[self.src])
+        self.fresh = False
+        return self.solver.solve()
+
+
+#: Reduced problems kept per filter (by finite-row set): flickering between a few sets
+#: reuses their OSQP setups.
+REDUCED_CACHE = 8
+
+
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     """The strongest braking inside the acceleration box: each axis towards zero by a dt."""
     dv = limits.a_max * limits.dt
@@ -661,14 +705,14 @@ class QPFilter:
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
         self.range_mask = sc.range_pair_mask
-        self.solver: _Solver | None = None
+        self._reduced: OrderedDict[bytes, _Reduced] = OrderedDict()
+        self._ids: sp.csc_matrix | None = None
         self.layout: RowLayout | None = None
         self.setups = 0
         self.k = 0
         self._next_refresh = 0
         self._table: SlotTable | None = None
         self._ws: _Workspace | None = None
-        self._prev_active = 0
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
         iu, ju = np.triu_indices(self.n, 1)
         keep = self.range_mask[iu, ju]
@@ -721,13 +765,25 @@ class QPFilter:
         rows = safety_rows(p, v, self.layout, self.limits, self.obstacles)
         return build_safety_qp(v, v_nom, rows, self.limits)
 
-    def _setup(self, qp: SafetyQP) -> None:
-        self.solver = _Solver(qp, self.limits)
-        # Where each value of the fixed COO order lands in OSQP's CSC data array.
-        r, c = _A_pattern(self.layout)
-        ids = sp.csc_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)), shape=qp.A.shape)
-        self._perm = ids.data.astype(int) - 1
+    def _reduced_for(self, F: np.ndarray) -> _Reduced:
+        """The reduced problem of finite rows F (set up on first sight, then reused)."""
+        key = F.tobytes()
+        red = self._reduced.get(key)
+        if red is not None:
+            self._reduced.move_to_end(key)
+            return red
+        if self._ids is None:
+            # Where each value of the fixed COO order sits: a matrix of the full pattern
+            # whose values are 1 + their COO position.
+            r, c = _A_pattern(self.layout)
+            ws = self._ws
+            self._ids = sp.csc_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)),
+                                      shape=(ws.N + 2 * ws.M, ws.N + ws.M))
+        red = self._reduced[key] = _Reduced(self._ids, self.layout, F, self._ws, self.limits)
+        if len(self._reduced) > REDUCED_CACHE:
+            self._reduced.popitem(last=False)
         self.setups += 1
+        return red
 
     def step(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> FilterStep:
         """Filter one step: solve, check, clip; brake if the solver fails."""
@@ -743,34 +799,31 @@ class QPFilter:
             t0 = time.perf_counter()
             if new_layout or self._ws is None:
                 self._ws = _Workspace(self.layout, lim)
+                self._reduced.clear()
+                self._ids = None
             vec = _vectors(v, v_nom, rows, lim, self._ws)
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)
-            if np.all(np.isfinite(vec.z_nom)) and (self._prev_active == 0 or not np.isfinite(vec.rhs).any()):
-                # The nominal clipped into the box minimises the cost over the box alone; if
-                # every safety row holds there (margin included), it is the QP's exact
-                # solution and no solver call is needed (steps where the filter only clips
-                # to the acceleration and velocity boxes end here). Tried only when no row
-                # was active in the previous step: while rows bind, the check nearly always
-                # fails and would only add its cost to the solve.
-                z_box = np.clip(vec.z_nom, vec.z_lo, vec.z_hi)
-                if self._rows_hold(vec, z_box):
-                    out = self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
-                    self._prev_active = out.active
-                    return out
-            if new_layout or self.solver is None:
-                self._setup(build_safety_qp(v, v_nom, rows, lim))
-            else:
-                self.solver.update(vec.q, vec.l, vec.u, vec.A_values[self._perm])
-            x, status, iters = self.solver.solve()
+            if not np.all(np.isfinite(vec.z_nom)):
+                return self._fallback(v, 0, time.perf_counter() - t0)
+            # The nominal clipped into the box minimises the cost over the box alone; if
+            # every safety row holds there (margin included), it is the QP's exact
+            # solution and no solver call is needed (steps where the filter only clips to
+            # the acceleration and velocity boxes end here).
+            z_box = np.clip(vec.z_nom, vec.z_lo, vec.z_hi)
+            if self._rows_hold(vec, z_box):
+                return self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
+            red = self._reduced_for(np.flatnonzero(np.isfinite(vec.rhs)))
+            x, status, iters = red.solve(self._ws)
             solve_time = time.perf_counter() - t0
             if x is None or not np.all(np.isfinite(x)) or status not in _USABLE:
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return self._fallback(v, 0, 0.0)
-        z = np.clip(x[: 3 * self.n], vec.z_lo, vec.z_hi)
+        z = z_box  # agents no finite row involves keep their clipped nominal
+        c = red.coords
+        z[c] = np.clip(x[: len(c)], vec.z_lo[c], vec.z_hi[c])
         out = self._certify(rows, vec, z, iters, solve_time)
-        self._prev_active = out.active
         if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time)
@@ -791,7 +844,7 @@ class QPFilter:
                           iterations=iters, solve_time=solve_time)
 
     def _fallback(self, v: np.ndarray, iters: int, solve_time: float) -> FilterStep:
-        self.solver = None  # set up afresh on the next step
+        self._reduced.clear()  # set up afresh on the next step
         return FilterStep(
             v=braking_fallback(np.asarray(v, float), self.limits),
             status=STATUS_FALLBACK,
