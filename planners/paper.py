@@ -28,7 +28,7 @@ import numpy as np
 from safeform.geometry import ObstacleSet
 from safeform.scenario import Scenario
 
-from . import apf, consensus
+from . import apf, consensus, kernels
 from .base import Observation
 from .perturbation import perturbation
 from .segmentation import Sphere, merge_overlapping, next_subgoal
@@ -79,7 +79,13 @@ class PaperPlanner:
         if self.prm.repel_agents:
             own = np.where(np.eye(sc.n, dtype=bool), -np.inf, 2 * self.R_S)
             R = np.concatenate([R, own], axis=1)
-        self._inflated_radii = np.ascontiguousarray(R)
+        # Boxes, cylinders and meshes are measured to their exact surface (_exact_repulsion),
+        # so the sphere kernel leaves their columns out.
+        R = np.array(R, dtype=float)
+        R[:, self.obstacles.non_spheres] = -np.inf
+        self._sphere_radii = np.ascontiguousarray(R)
+        ii, jj = np.nonzero(self.A)
+        self._links = (ii.astype(np.int64), jj.astype(np.int64), np.ascontiguousarray(self.A[ii, jj], dtype=float))
 
     @property
     def target(self) -> np.ndarray:
@@ -104,58 +110,48 @@ class PaperPlanner:
         self.subgoals.append((t, self._target.copy()))
 
     def _consensus(self, obs: Observation) -> np.ndarray:
-        prm, A, O = self.prm, self.A, self.offsets
-        if prm.protocol == 2:
-            return consensus.protocol_2(obs.p_delayed, O, A)
-        if prm.protocol == 3:
-            return consensus.protocol_3(obs.p, O, A, prm.alpha)
-        if prm.protocol == 4:
-            return consensus.protocol_4(obs.p_delayed, O, A, prm.alpha)
-        if prm.protocol == 5:
-            return consensus.protocol_5(obs.p_delayed, O, A, prm.alpha, prm.beta)
-        return consensus.protocol_26(obs.p_delayed, O, A, prm.alpha, prm.gamma)
+        """The followers' protocol (planners.consensus), summed over the links only."""
+        prm = self.prm
+        X = obs.p if prm.protocol == 3 else obs.p_delayed
+        # (sig coefficient, linear coefficient, adaptive weight) of each protocol
+        sig_coef, lin_coef, adaptive = {
+            2: (0.0, 1.0, False), 3: (1.0, 0.0, False), 4: (1.0, 0.0, False), 5: (1.0, prm.beta, False),
+        }.get(prm.protocol, (1.0, prm.gamma, True))
+        ei, ej, a = self._links
+        return kernels.consensus(X - self.offsets, ei, ej, a, prm.alpha, sig_coef, lin_coef, adaptive)
 
     def _repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
 
         The other QUAVs are spheres of radius R_S, so their inflated radius is 2 R_S;
-        both kinds go through one table of surface distances d_obs (n, K + n).
+        sphere obstacles and agents go through one compiled table (planners.kernels),
+        other shapes through their exact surface distance.
         """
-        prm = self.prm
-        if prm.repel_agents:
-            C = np.concatenate([self._obs_centers, p])
-        else:
-            C = self._obs_centers
-        diff = p[:, None, :] - C[None, :, :]
-        dist = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff))
-        d_obs = dist - self._inflated_radii
-        exact = self._exact_columns(p, d_obs)
-        if not (d_obs <= prm.d_max).any():
-            return np.zeros_like(p)
-        n1 = diff / np.maximum(dist, 1e-12)[..., None]
-        if exact is not None:
-            n1[exact[0], exact[1]] = exact[2]
-        return apf.repulsion_force(p, goals, d_obs, n1, prm.k_rep, prm.d_max, self.improved)
+        C = np.concatenate([self._obs_centers, p]) if self.prm.repel_agents else self._obs_centers
+        F = kernels.sphere_repulsion(p, goals, C, self._sphere_radii, self.prm.k_rep, self.prm.d_max, self.improved,
+                                     apf.D_OBS_FLOOR)
+        if len(self.obstacles.non_spheres):
+            F += self._exact_repulsion(p, goals)
+        return F
 
-    def _exact_columns(self, p: np.ndarray, d_obs: np.ndarray):
-        """Replace the bounding-sphere d_obs of boxes, cylinders and meshes by the distance
-        to their exact surface inflated by R_S (in place, (n, K + ...)); returns (agents,
-        obstacles, normals (m, 3)) of the entries within d_max, or None.
+    def _exact_repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Repulsion from boxes, cylinders and meshes, d_obs measured to their exact surface
+        inflated by R_S, along its outward normal at the nearest point.
 
-        The bounding-sphere value is a lower bound, so only entries where it is within
-        d_max need the exact query; the others are set to +inf (no repulsion).
+        The bounding sphere gives a lower bound of d_obs, so only entries where it is
+        within d_max need the exact query; the others are +inf (no repulsion).
         """
         ns = self.obstacles.non_spheres
-        if not len(ns):
-            return None
-        block = d_obs[:, ns]
-        ii, jj = np.nonzero(block <= self.prm.d_max)
-        block[:] = np.inf
+        diff = p[:, None, :] - self._obs_centers[ns][None]
+        lower = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff)) - (self.obstacles.radii[ns] + self.R_S)
+        d_obs = np.full(lower.shape, np.inf)
+        n1 = np.zeros((*lower.shape, 3))
+        ii, jj = np.nonzero(lower <= self.prm.d_max)
         if len(ii):
             sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
-            block[ii, jj] = sd - self.R_S
-        d_obs[:, ns] = block
-        return ii, ns[jj], normal if len(ii) else np.zeros((0, 3))
+            d_obs[ii, jj] = sd - self.R_S
+            n1[ii, jj] = normal
+        return apf.repulsion_force(p, goals, d_obs, n1, self.prm.k_rep, self.prm.d_max, self.improved)
 
     def step(self, obs: Observation) -> np.ndarray:
         """Nominal velocities (n, 3) at this step."""
