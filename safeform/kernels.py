@@ -41,6 +41,13 @@ def slot_geometry(p, v, me, other_agent, fixed):
     nrm = np.empty((S, 3))
     rel = np.empty((S, 3))
     dist = np.empty(S)
+    _slot_geometry_into(p, v, me, other_agent, fixed, d, dist, nrm, rel)
+    return d, dist, nrm, rel
+
+
+@njit(cache=True)
+def _slot_geometry_into(p, v, me, other_agent, fixed, d, dist, nrm, rel):
+    S = me.shape[0]
     for s in range(S):
         i = me[s]
         j = other_agent[s]
@@ -59,7 +66,6 @@ def slot_geometry(p, v, me, other_agent, fixed):
         r = max(r, 1e-12)
         for c in range(3):
             nrm[s, c] = d[s, c] / r
-    return d, dist, nrm, rel
 
 
 @njit(cache=True)
@@ -72,15 +78,24 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
     entry of ``range_slots``. ``row_j`` (M,) the second agent of each row (-1: none).
     Formulas: ``safeform.qp.safety_rows`` and ``safeform.qp._range_braking``.
     """
-    S = dist.shape[0]
-    R = range_slots.shape[0]
-    M = S + 2 * R
+    M = dist.shape[0] + 2 * range_slots.shape[0]
     Ji = np.empty((M, 3))
-    Jj = np.zeros((M, 3))
+    Jj = np.empty((M, 3))
     b = np.empty(M)
     h = np.empty(M)
     lhs = np.empty(M)
-    braking = np.zeros(M, dtype=np.bool_)
+    braking = np.empty(M, dtype=np.bool_)
+    _row_values_into(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fraction, kappa, dt, a_brake,
+                     R_C, delta, Ji, Jj, b, h, lhs, braking)
+    return Ji, Jj, b, h, lhs, braking
+
+
+@njit(cache=True)
+def _row_values_into(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fraction, kappa, dt, a_brake,
+                     R_C, delta, Ji, Jj, b, h, lhs, braking):
+    S = dist.shape[0]
+    R = range_slots.shape[0]
+    M = S + 2 * R
     for s in range(S):
         rate = 0.0
         a_n = 0.0
@@ -107,6 +122,7 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
         b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
         h[r_cbf] = R_C - dr
         lhs[r_cbf] = -rate
+        braking[r_cbf] = False
         # stopping point of the relative motion braked at a_brake, linearised at w = rel
         speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
         lead = 1.5 * dt + speed / (2.0 * a_brake)
@@ -129,10 +145,9 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
         lhs[r_brk] = -gw0
         braking[r_brk] = True
     for r in range(M):
-        if row_j[r] >= 0:
-            for c in range(3):
-                Jj[r, c] = -Ji[r, c]
-    return Ji, Jj, b, h, lhs, braking
+        sign = -1.0 if row_j[r] >= 0 else 0.0
+        for c in range(3):
+            Jj[r, c] = sign * Ji[r, c]
 
 
 @njit(cache=True)
@@ -147,11 +162,20 @@ def step_vectors(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef,
     opened: rhs = -inf, l = -osqp_infty. See ``safeform.qp._vectors``.
     """
     N = v0.shape[0]
-    M = b.shape[0]
     z_lo = np.empty(N)
     z_hi = np.empty(N)
     z_nom = np.empty(N)
-    rhs = np.empty(M)
+    rhs = np.empty(b.shape[0])
+    _step_vectors_into(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef, s_ref, z_cap, open_below,
+                       margin, osqp_infty, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs)
+    return z_lo, z_hi, z_nom, rhs
+
+
+@njit(cache=True)
+def _step_vectors_into(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef, s_ref, z_cap, open_below,
+                       margin, osqp_infty, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs):
+    N = v0.shape[0]
+    M = b.shape[0]
     for k in range(N):
         lo = max(-1.0, (-vmax[k] - v0[k]) / scale[k])
         hi = min(1.0, (vmax[k] - v0[k]) / scale[k])
@@ -191,7 +215,6 @@ def step_vectors(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef,
         else:
             rhs[r] = x
             l[N + M + r] = max(x + margin, -osqp_infty)
-    return z_lo, z_hi, z_nom, rhs
 
 
 @njit(cache=True)
@@ -244,3 +267,36 @@ def certify(v0, scale, z, Ji, Jj, row_i, row_j, b, rhs, active_tol):
         if res <= active_tol:
             active += 1
     return v, slack, active
+
+
+@njit(cache=True)
+def prepare_step(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist, ex_nrm, range_slots, row_i, row_j,
+                 active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w, coef, s_ref,
+                 z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs, braking, q, l, u,
+                 A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box):
+    """One step's rows and QP vectors into the filter's buffers, in one call.
+
+    The same arithmetic as :func:`slot_geometry`, :func:`row_values` and
+    :func:`step_vectors` in sequence (exact-shape slots ``ex_slots`` take the given
+    ``ex_dist`` and ``ex_nrm`` after the geometry), then z_box = the nominal clipped into
+    the box. Returns -1 if the nominal is not finite, 1 if z_box keeps every row (the
+    QP's exact solution), else 0.
+    """
+    n = p.shape[0]
+    p3 = p.reshape((n, 3))
+    v3 = v0.reshape((n, 3))
+    _slot_geometry_into(p3, v3, me, other_agent, fixed, d, dist, nrm, rel)
+    for e in range(ex_slots.shape[0]):
+        s = ex_slots[e]
+        dist[s] = ex_dist[e]
+        for c in range(3):
+            nrm[s, c] = ex_nrm[e, c]
+    _row_values_into(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fraction, kappa, dt, a_brake,
+                     R_C, delta, Ji, Jj, b, h, lhs, braking)
+    _step_vectors_into(v0, v_nom, vmax, scale, w, Ji, b, lhs, active, has_j, coef, s_ref, z_cap, open_below,
+                       margin, osqp_infty, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs)
+    for k in range(z_nom.shape[0]):
+        if not math.isfinite(z_nom[k]):
+            return -1
+        z_box[k] = min(max(z_nom[k], z_lo[k]), z_hi[k])
+    return 1 if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin) else 0

@@ -77,6 +77,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import osqp
@@ -164,12 +165,12 @@ class FilterLimits:
             braking_fraction=f.braking_fraction,
         )
 
-    @property
+    @cached_property
     def a_min(self) -> float:
         """Smallest per-axis acceleration: a deceleration available in every direction."""
         return float(self.a_max.min())
 
-    @property
+    @cached_property
     def a_brake(self) -> float:
         """Deceleration the braking rows plan with: a fraction of a_min, m/s^2.
 
@@ -180,7 +181,7 @@ class FilterLimits:
         """
         return self.braking_fraction * self.a_min
 
-    @property
+    @cached_property
     def delta(self) -> float:
         """Bound on ||dt (v_i - v_j)||: 2 ||v_max|| dt, m."""
         return float(2.0 * np.linalg.norm(self.v_max) * self.dt)
@@ -558,6 +559,17 @@ class _Workspace:
         n_j = int(self.has_j.sum())
         self.A_values = np.ones(N + M + 3 * M + 3 * n_j + M)
         self.a0, self.a1, self.a2 = N + M, N + M + 3 * M, N + M + 3 * M + 3 * n_j
+        # the filter's hot path (kernels.prepare_step) writes each step into these
+        S = lay.n_slots
+        self.range_slots = np.ascontiguousarray(lay.range_slots)
+        self.d, self.nrm, self.rel = np.empty((S, 3)), np.empty((S, 3)), np.empty((S, 3))
+        self.dist = np.empty(S)
+        self.Ji, self.Jj = np.empty((M, 3)), np.empty((M, 3))
+        self.b, self.h, self.lhs = np.empty(M), np.empty(M), np.empty(M)
+        self.braking = np.empty(M, dtype=bool)
+        self.z_lo, self.z_hi, self.z_nom, self.z_box = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+        self.rhs = np.empty(M)
+        self.no_exact = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)))
 
 
 def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
@@ -795,50 +807,59 @@ class QPFilter:
                 cand = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt)
                 self._table = slot_table(self.layout, cand, self.obstacles, lim)
                 self._next_refresh = self.k + CANDIDATE_REFRESH
-            rows = safety_rows(p, v, self.layout, lim, self.obstacles, table=self._table)
             t0 = time.perf_counter()
             if new_layout or self._ws is None:
                 self._ws = _Workspace(self.layout, lim)
                 self._reduced.clear()
                 self._ids = None
-            vec = _vectors(v, v_nom, rows, lim, self._ws)
+            ws, tb, lay = self._ws, self._table, self.layout
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)
-            if not np.all(np.isfinite(vec.z_nom)):
+            v0 = np.ascontiguousarray(v, dtype=float).reshape(-1)
+            ex = tb.exact_slots
+            if ex is not None and len(ex):
+                # Boxes, cylinders, meshes: the exact surface's signed distance and normal
+                # (see safety_rows), evaluated before the compiled call.
+                ex_dist, ex_nrm, _ = self.obstacles.surface_distance(p[tb.me[ex]], tb.slot_obstacle)
+                exact = (ex.astype(np.int64), ex_dist, np.ascontiguousarray(ex_nrm))
+            else:
+                exact = ws.no_exact
+            # safety_rows and _vectors in one compiled call into the workspace, then the
+            # nominal clipped into the box: if every row holds there (margin included) it
+            # minimises the cost over the box and is the QP's exact solution, and no
+            # solver call is needed (steps where the filter only clips end here).
+            code = kernels.prepare_step(
+                np.ascontiguousarray(p, dtype=float), v0, np.ascontiguousarray(v_nom, dtype=float).reshape(-1),
+                tb.me, tb.other_agent, tb.fixed, tb.radius, *exact, ws.range_slots, lay.i, lay.j, tb.active,
+                ws.has_j, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.a_brake, lim.R_C, lim.delta,
+                ws.vmax, ws.scale, ws.w, ws.coef, ws.s_ref, Z_CAP, OPEN_BELOW, MARGIN_Z, OSQP_INFTY,
+                ws.d, ws.dist, ws.nrm, ws.rel, ws.Ji, ws.Jj, ws.b, ws.h, ws.lhs, ws.braking,
+                ws.q, ws.l, ws.u, ws.A_values, ws.a0, ws.a1, ws.z_lo, ws.z_hi, ws.z_nom, ws.rhs, ws.z_box)
+            if code < 0:
                 return self._fallback(v, 0, time.perf_counter() - t0)
-            # The nominal clipped into the box minimises the cost over the box alone; if
-            # every safety row holds there (margin included), it is the QP's exact
-            # solution and no solver call is needed (steps where the filter only clips to
-            # the acceleration and velocity boxes end here).
-            z_box = np.clip(vec.z_nom, vec.z_lo, vec.z_hi)
-            if self._rows_hold(vec, z_box):
-                return self._certify(rows, vec, z_box, 0, time.perf_counter() - t0)
-            red = self._reduced_for(np.flatnonzero(np.isfinite(vec.rhs)))
-            x, status, iters = red.solve(self._ws)
+            z = ws.z_box.copy()
+            if code == 1:
+                return self._certify(v0, z, 0, time.perf_counter() - t0)
+            red = self._reduced_for(np.flatnonzero(np.isfinite(ws.rhs)))
+            x, status, iters = red.solve(ws)
             solve_time = time.perf_counter() - t0
             if x is None or not np.all(np.isfinite(x)) or status not in _USABLE:
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return self._fallback(v, 0, 0.0)
-        z = z_box  # agents no finite row involves keep their clipped nominal
-        c = red.coords
-        z[c] = np.clip(x[: len(c)], vec.z_lo[c], vec.z_hi[c])
-        out = self._certify(rows, vec, z, iters, solve_time)
+        c = red.coords  # agents no finite row involves keep their clipped nominal
+        z[c] = np.clip(x[: len(c)], ws.z_lo[c], ws.z_hi[c])
+        out = self._certify(v0, z, iters, solve_time)
         if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time)
         return out
 
-    def _rows_hold(self, vec: StepVectors, z: np.ndarray) -> bool:
-        """Does z (3n,) keep every safety row of the QP, margin included (z-space)?"""
-        lay = self.layout
-        return bool(kernels.rows_hold(vec.A_values, self._ws.a0, lay.i, lay.j, z, vec.rhs, MARGIN_Z))
-
-    def _certify(self, rows: SafetyRows, vec: StepVectors, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
+    def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
-        lay = self.layout
-        v_new, slack, active = kernels.certify(vec.v0, vec.scale, z, rows.Ji, rows.Jj, lay.i, lay.j, rows.b, vec.rhs,
-                                               (ACTIVE_TOL + MARGIN_Z) * vec.s_ref)
+        ws, lay = self._ws, self.layout
+        v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, ws.Jj, lay.i, lay.j, ws.b, ws.rhs,
+                                               (ACTIVE_TOL + MARGIN_Z) * ws.s_ref)
         status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
         return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),
                           iterations=iters, solve_time=solve_time)

@@ -292,3 +292,30 @@ def test_certify_never_passes_a_non_finite_velocity():
     v, slack, _ = kernels.certify(np.zeros(3), np.full(3, 1e-3), z, Ji, np.zeros((1, 3)), np.array([0]),
                                   np.array([-1]), np.array([-1.0]), np.array([0.0]), 1e-7)
     assert np.isnan(v[0]) and slack == np.inf
+
+
+@pytest.mark.parametrize("name", ["eleven_spheres", "box_corridor", "cylinder_forest"])
+def test_the_filters_compiled_step_evaluates_the_rows_safety_rows_defines(name):
+    # QPFilter.step evaluates rows and QP vectors in one compiled call into its buffers;
+    # they must equal the inspectable safety_rows / build_safety_qp of the same state
+    from safeform.qp import build_safety_qp, safety_rows
+
+    sc = load_scenario(f"scenarios/{name}.yaml")
+    f = fresh(sc)
+    rng = np.random.default_rng(11)
+    checked = 0
+    for k in range(40):
+        i = rng.integers(len(f.obstacles))
+        p = f.obstacles.centers[i] + rng.normal(size=(sc.n, 3)) * (f.obstacles.radii[i] + 1.0)
+        v = rng.uniform(-3, 3, (sc.n, 3))
+        v_nom = v + rng.uniform(-0.01, 0.01, (sc.n, 3))
+        f.step(p, v, v_nom)
+        rows = safety_rows(p, v, f.layout, f.limits, f.obstacles, table=f._table)
+        vec = build_safety_qp(v, v_nom, rows, f.limits).vec
+        ws = f._ws
+        for got, want in ((ws.Ji, rows.Ji), (ws.Jj, rows.Jj), (ws.b, rows.b), (ws.h, rows.h), (ws.lhs, rows.lhs_now),
+                          (ws.rhs, vec.rhs), (ws.l, vec.l), (ws.q, vec.q), (ws.A_values, vec.A_values)):
+            np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(ws.braking, rows.braking)
+        checked += int(np.isfinite(vec.rhs).any())
+    assert checked >= 10
