@@ -300,3 +300,90 @@ def prepare_step(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist
             return -1
         z_box[k] = min(max(z_nom[k], z_lo[k]), z_hi[k])
     return 1 if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin) else 0
+
+
+@njit(cache=True)
+def keep_slots(prev, new):
+    """Obstacle slots (n, K) holding the candidates ``new``, each kept in its ``prev`` slot.
+
+    Rows are agents, entries obstacle indices (-1: empty). A candidate that was already
+    in a slot stays there; the others fill the free slots in their order in ``new``.
+    The QP is the same for any order, but a row index that follows its obstacle keeps
+    the set of finite rows, and with it the OSQP problem set up for it, across a
+    broad-phase refresh.
+    """
+    n, K = new.shape
+    out = np.full((n, K), -1, dtype=np.int64)
+    for i in range(n):
+        placed = np.zeros(K, dtype=np.bool_)
+        for k in range(K):
+            o = prev[i, k]
+            if o < 0:
+                continue
+            for m in range(K):
+                if new[i, m] == o:
+                    out[i, k] = o
+                    placed[m] = True
+                    break
+        slot = 0
+        for m in range(K):
+            if new[i, m] < 0 or placed[m]:
+                continue
+            while out[i, slot] >= 0:
+                slot += 1
+            out[i, slot] = new[i, m]
+    return out
+
+
+@njit(cache=True)
+def candidate_geometry(p, v, idx, centers, radii, R_S):
+    """Barrier value and closing speed of every (agent, pooled obstacle) pair, about the
+    obstacles' (bounding) spheres.
+
+    idx (n, k) obstacle indices, ``len(centers)`` for a missing neighbour. Returns
+    h (n, k) = ||p - c|| - r - R_S (m), closing (n, k) = max(-n . v, 0) (m/s) and
+    valid (n, k).
+    """
+    n, kq = idx.shape
+    K = centers.shape[0]
+    h = np.full((n, kq), np.inf)
+    closing = np.zeros((n, kq))
+    valid = np.zeros((n, kq), dtype=np.bool_)
+    for i in range(n):
+        for m in range(kq):
+            o = idx[i, m]
+            if o >= K:
+                continue
+            valid[i, m] = True
+            d0 = p[i, 0] - centers[o, 0]
+            d1 = p[i, 1] - centers[o, 1]
+            d2 = p[i, 2] - centers[o, 2]
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            h[i, m] = dist - radii[o] - R_S
+            closing[i, m] = max(-(d0 * v[i, 0] + d1 * v[i, 1] + d2 * v[i, 2]) / max(dist, 1e-12), 0.0)
+    return h, closing, valid
+
+
+@njit(cache=True)
+def most_urgent(idx, h, closing, valid, reach, R_S, a_brake, travel, K):
+    """For each agent the K pooled obstacles with the smallest margin after braking,
+    h - closing^2 / (2 a_brake) - travel, among those whose surface is within ``reach``
+    (n,) (h + R_S <= reach); most urgent first, -1 where fewer qualify. Returns (n, K).
+    """
+    n, kq = idx.shape
+    out = np.full((n, K), -1, dtype=np.int64)
+    urgency = np.empty(kq)
+    for i in range(n):
+        for m in range(kq):
+            ok = valid[i, m] and h[i, m] + R_S <= reach[i]
+            urgency[m] = h[i, m] - closing[i, m] ** 2 / (2.0 * a_brake) - travel if ok else np.inf
+        for slot in range(K):
+            best = -1
+            for m in range(kq):
+                if math.isfinite(urgency[m]) and (best < 0 or urgency[m] < urgency[best]):
+                    best = m
+            if best < 0:
+                break
+            out[i, slot] = idx[i, best]
+            urgency[best] = np.inf
+    return out

@@ -291,10 +291,11 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     surface is near) and are ranked by their exact distance and normal.
     Returns (n, K) obstacle indices, -1 where a slot stays empty.
     """
+    p = np.ascontiguousarray(p, dtype=float)
+    v = np.ascontiguousarray(v, dtype=float)
     n = len(p)
-    out = np.full((n, K), -1, dtype=int)
     if not len(obstacles) or K == 0:
-        return out
+        return np.full((n, K), -1, dtype=np.int64)
     speed = np.sqrt(np.einsum("ic,ic->i", v, v))
     vnorm = float(np.linalg.norm(limits.v_max))
     reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
@@ -306,28 +307,18 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
         # pool, with its exact distance.
         idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
         idx = np.concatenate([idx, np.broadcast_to(obstacles.non_spheres, (n, len(obstacles.non_spheres)))], axis=1)
-    valid = idx < len(obstacles)
-    safe = np.where(valid, idx, 0)
-    d = p[:, None, :] - obstacles.centers[safe]
-    dist = np.sqrt(np.einsum("ikc,ikc->ik", d, d))
-    h = dist - obstacles.radii[safe] - limits.R_S
-    closing = np.maximum(-np.einsum("ikc,ic->ik", d, v) / np.maximum(dist, 1e-12), 0.0)
-    exact = valid & (obstacles.kind[safe] != SPHERE)
-    if exact.any():
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    h, closing, valid = kernels.candidate_geometry(p, v, idx, obstacles.centers, obstacles.radii, limits.R_S)
+    if len(obstacles.non_spheres):
         # bounding-sphere lower bound first; the exact query only where it may matter
-        exact &= h + limits.R_S <= reach[:, None]
+        safe = np.where(valid, idx, 0)
+        exact = valid & (obstacles.kind[safe] != SPHERE) & (h + limits.R_S <= reach[:, None])
         ii, kk = np.nonzero(exact)
-        sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
-        h[ii, kk] = sd - limits.R_S
-        closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
-    urgency = h - closing**2 / (2 * limits.a_brake) - vnorm * horizon
-    ok = valid & (h + limits.R_S <= reach[:, None])
-    urgency = np.where(ok, urgency, np.inf)
-    order = np.argsort(urgency, axis=1)[:, :K]
-    chosen = np.take_along_axis(idx, order, axis=1)
-    keep = np.isfinite(np.take_along_axis(urgency, order, axis=1))
-    out[:, : chosen.shape[1]] = np.where(keep, chosen, -1)
-    return out
+        if len(ii):
+            sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
+            h[ii, kk] = sd - limits.R_S
+            closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
+    return kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
 
 
 @dataclass(frozen=True)
@@ -724,6 +715,7 @@ class QPFilter:
         self.k = 0
         self._next_refresh = 0
         self._table: SlotTable | None = None
+        self._cand: np.ndarray | None = None
         self._ws: _Workspace | None = None
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
         iu, ju = np.triu_indices(self.n, 1)
@@ -805,6 +797,9 @@ class QPFilter:
             new_layout = self._ensure_layout(p, v)
             if new_layout or self.k >= self._next_refresh:
                 cand = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt)
+                if self._cand is not None and self._cand.shape == cand.shape:
+                    cand = kernels.keep_slots(self._cand, cand)
+                self._cand = cand
                 self._table = slot_table(self.layout, cand, self.obstacles, lim)
                 self._next_refresh = self.k + CANDIDATE_REFRESH
             t0 = time.perf_counter()

@@ -319,3 +319,19 @@ def test_the_filters_compiled_step_evaluates_the_rows_safety_rows_defines(name):
         np.testing.assert_array_equal(ws.braking, rows.braking)
         checked += int(np.isfinite(vec.rhs).any())
     assert checked >= 10
+
+
+def test_keep_slots_holds_the_new_candidates_and_keeps_the_old_ones_in_place():
+    from safeform import kernels
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n, K = 3, 5
+        prev = np.array([np.where(rng.random(K) < 0.3, -1, rng.permutation(12)[:K]) for _ in range(n)])
+        new = np.array([np.where(rng.random(K) < 0.3, -1, rng.permutation(12)[:K]) for _ in range(n)])
+        out = kernels.keep_slots(prev, new)
+        for i in range(n):
+            assert sorted(out[i][out[i] >= 0]) == sorted(new[i][new[i] >= 0])
+            for k in range(K):
+                if prev[i, k] >= 0 and prev[i, k] in new[i]:
+                    assert out[i, k] == prev[i, k]
