@@ -303,6 +303,34 @@ def prepare_step(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist
 
 
 @njit(cache=True)
+def finite_rows(rhs):
+    """Indices (int64) of the rows with a finite bound: the rows of the reduced QP."""
+    count = 0
+    for r in range(rhs.shape[0]):
+        if math.isfinite(rhs[r]):
+            count += 1
+    out = np.empty(count, dtype=np.int64)
+    count = 0
+    for r in range(rhs.shape[0]):
+        if math.isfinite(rhs[r]):
+            out[count] = r
+            count += 1
+    return out
+
+
+@njit(cache=True)
+def place(x, coords, z_lo, z_hi, z):
+    """z[coords] = x[:len(coords)] clipped into [z_lo, z_hi]; False if x is not all finite."""
+    for k in range(x.shape[0]):
+        if not math.isfinite(x[k]):
+            return False
+    for m in range(coords.shape[0]):
+        c = coords[m]
+        z[c] = min(max(x[m], z_lo[c]), z_hi[c])
+    return True
+
+
+@njit(cache=True)
 def keep_slots(prev, new):
     """Obstacle slots (n, K) holding the candidates ``new``, each kept in its ``prev`` slot.
 

@@ -835,15 +835,14 @@ class QPFilter:
             z = ws.z_box.copy()
             if code == 1:
                 return self._certify(v0, z, 0, time.perf_counter() - t0)
-            red = self._reduced_for(np.flatnonzero(np.isfinite(ws.rhs)))
+            red = self._reduced_for(kernels.finite_rows(ws.rhs))
             x, status, iters = red.solve(ws)
             solve_time = time.perf_counter() - t0
-            if x is None or not np.all(np.isfinite(x)) or status not in _USABLE:
+            # agents no finite row involves keep their clipped nominal
+            if x is None or status not in _USABLE or not kernels.place(x, red.coords, ws.z_lo, ws.z_hi, z):
                 return self._fallback(v, iters, solve_time)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return self._fallback(v, 0, 0.0)
-        c = red.coords  # agents no finite row involves keep their clipped nominal
-        z[c] = np.clip(x[: len(c)], ws.z_lo[c], ws.z_hi[c])
         out = self._certify(v0, z, iters, solve_time)
         if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
