@@ -125,8 +125,9 @@ PAIR_REFRESH = 20
 #: cover in that time added (temporal coherence of the broad phase).
 CANDIDATE_REFRESH = 20
 #: The broad phase scores this many times K_obs nearest obstacles and keeps the K_obs
-#: most urgent ones.
-CANDIDATE_POOL = 4
+#: most urgent ones. (4 was too few in the bench's dense corridor: the nearest centres,
+#: beside and behind an agent at speed, crowded out the obstacle ahead.)
+CANDIDATE_POOL = 8
 #: Rows whose bound is this far below the reachable range (z-units) are opened.
 OPEN_BELOW = 1.0
 
@@ -550,6 +551,7 @@ class _Workspace:
         n_j = int(self.has_j.sum())
         self.A_values = np.ones(N + M + 3 * M + 3 * n_j + M)
         self.a0, self.a1, self.a2 = N + M, N + M + 3 * M, N + M + 3 * M + 3 * n_j
+        self.j_rank = np.cumsum(self.has_j) - 1  # a pair row's place among the pair rows
         # the filter's hot path (kernels.prepare_step) writes each step into these
         S = lay.n_slots
         self.range_slots = np.ascontiguousarray(lay.range_slots)
@@ -659,18 +661,35 @@ class _Reduced:
     updated and warm-started while F stays the same.
     """
 
-    def __init__(self, ids: sp.csc_matrix, lay: RowLayout, F: np.ndarray, ws: "_Workspace", limits: FilterLimits):
+    def __init__(self, lay: RowLayout, F: np.ndarray, ws: "_Workspace", limits: FilterLimits):
         N, M = ws.N, ws.M
-        jF = lay.j[F]
-        agents = np.unique(np.concatenate([lay.i[F], jF[jF >= 0]]))
+        iF, jF = lay.i[F], lay.j[F]
+        pair = jF >= 0
+        agents = np.unique(np.concatenate([iF, jF[pair]]))
         self.coords = (3 * agents[:, None] + np.arange(3)).ravel()
         self.cols = np.concatenate([self.coords, N + F])
         self.rows = np.concatenate([self.coords, N + F, N + M + F])
-        sub = ids[self.rows][:, self.cols].tocsc()
-        sub.sort_indices()
-        self.src = sub.data.astype(np.int64) - 1
-        A = sp.csc_matrix((ws.A_values[self.src], sub.indices, sub.indptr), shape=sub.shape)
-        P = sp.diags(ws.Px[self.cols], format="csc")
+        # The reduced A in COO form, each entry with its index in the full A's values
+        # (the block order of _A_pattern): z box, slack box, then the safety rows'
+        # coefficients on agent i, on agent j (pair rows) and on their own slack.
+        nz, nF = len(self.coords), len(F)
+        local = np.full(N, -1)
+        local[self.coords] = np.arange(nz)
+        three = np.arange(3)
+        safety = nz + nF + np.arange(nF)
+        r = [np.arange(nz), nz + np.arange(nF), np.repeat(safety, 3), np.repeat(safety[pair], 3), safety]
+        c = [np.arange(nz), nz + np.arange(nF), local[3 * iF[:, None] + three].ravel(),
+             local[3 * jF[pair][:, None] + three].ravel(), nz + np.arange(nF)]
+        src = [self.coords, N + F, (ws.a0 + 3 * F[:, None] + three).ravel(),
+               (ws.a1 + 3 * ws.j_rank[F[pair]][:, None] + three).ravel(), ws.a2 + F]
+        r, c, src = np.concatenate(r), np.concatenate(c), np.concatenate(src)
+        shape = (nz + 2 * nF, nz + nF)
+        order = np.lexsort((r, c))  # CSC order: by column, then row (entries are distinct)
+        self.src = src[order]  # full-A index of each reduced CSC value
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=shape[1]))])
+        A = sp.csc_matrix((ws.A_values[self.src], r[order], indptr), shape=shape)
+        m = len(self.cols)
+        P = sp.csc_matrix((ws.Px[self.cols], np.arange(m), np.arange(m + 1)), shape=(m, m))
         self.solver = _Solver(P, ws.q[self.cols], A, ws.l[self.rows], ws.u[self.rows], limits)
         self.fresh = True
 
@@ -709,7 +728,6 @@ class QPFilter:
         self.n = sc.n
         self.range_mask = sc.range_pair_mask
         self._reduced: OrderedDict[bytes, _Reduced] = OrderedDict()
-        self._ids: sp.csc_matrix | None = None
         self.layout: RowLayout | None = None
         self.setups = 0
         self.k = 0
@@ -776,14 +794,7 @@ class QPFilter:
         if red is not None:
             self._reduced.move_to_end(key)
             return red
-        if self._ids is None:
-            # Where each value of the fixed COO order sits: a matrix of the full pattern
-            # whose values are 1 + their COO position.
-            r, c = _A_pattern(self.layout)
-            ws = self._ws
-            self._ids = sp.csc_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)),
-                                      shape=(ws.N + 2 * ws.M, ws.N + ws.M))
-        red = self._reduced[key] = _Reduced(self._ids, self.layout, F, self._ws, self.limits)
+        red = self._reduced[key] = _Reduced(self.layout, F, self._ws, self.limits)
         if len(self._reduced) > REDUCED_CACHE:
             self._reduced.popitem(last=False)
         self.setups += 1
@@ -806,7 +817,6 @@ class QPFilter:
             if new_layout or self._ws is None:
                 self._ws = _Workspace(self.layout, lim)
                 self._reduced.clear()
-                self._ids = None
             ws, tb, lay = self._ws, self._table, self.layout
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)

@@ -219,7 +219,10 @@ class FilterParams(_Strict):
     clamp_reading: ``physical`` (rate limit against the applied velocity) or ``literal``
     (rate limit on the change of the command, as (20) can also be read).
     kappa: discrete CBF rate, h_{k+1} >= (1 - kappa) h_k. slack_weight: L1 weight rho.
-    max_obstacle_rows: obstacle rows per agent (nearest first).
+    max_obstacle_rows: obstacle rows per agent (the most urgent candidates of the broad
+    phase). 8: in the 200-sphere bench corridor at n = 100 (3 s), 6 rows left obstacles
+    ahead out until braking for them needed slack on 474 of 3000 steps; 8 needed none.
+    A row that cannot bind costs the QP nothing (it is not in the solved problem).
     braking_fraction: share of a_max the braking rows plan with (the rest resolves
     conflicts between rows).
     """
@@ -228,7 +231,7 @@ class FilterParams(_Strict):
     clamp_reading: Literal["physical", "literal"] = "physical"
     kappa: Annotated[float, Field(gt=0, le=1)] = 0.1
     slack_weight: Positive = 100.0
-    max_obstacle_rows: Annotated[int, Field(ge=1, le=64)] = 6
+    max_obstacle_rows: Annotated[int, Field(ge=1, le=64)] = 8
     eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-4
     max_iter: Annotated[int, Field(ge=10)] = 4000
     braking_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5

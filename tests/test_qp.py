@@ -253,6 +253,22 @@ def test_many_agents_pair_rows_come_in_time():
     assert audit_trajectory(res.trajectory, sc).passed
 
 
+def test_a_fast_formation_in_dense_clutter_never_needs_slack():
+    # 100 agents at up to 3.7 m/s into the bench's 200-sphere corridor: an obstacle ahead
+    # must enter the rows while braking for it is still possible (with 6 rows from a pool
+    # of the 4 K nearest centres, 474 of these 3000 steps needed slack on braking rows)
+    from safeform.audit import audit_trajectory
+    from safeform.bench import scaling_scenario
+    from safeform.simulation import simulate
+
+    sc = scaling_scenario(100, load_scenario("scenarios/eleven_spheres.yaml"), 3.0, n_obstacles=200)
+    sc = sc.with_overrides(simulation={"stop_at_arrival": False})
+    res = simulate(sc)
+    assert res.trajectory.v.max() > 2.5  # fast enough that braking reach matters
+    assert res.uncertified_steps == 0
+    assert audit_trajectory(res.trajectory, sc).passed
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_range_braking_row_is_the_linearised_stopping_point(seed):
     # The compiled range braking row must be the first-order expansion, in the relative
