@@ -23,9 +23,9 @@ d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 ra
    peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss`` read in the child
    after the run) belongs to that run alone: filter cost per step, whole-loop real-time
    factor, peak RSS. Then the memory of a long flight: 100 agents, 60 s at dt = 1 ms,
-   with record_every 1 and 10 (quick mode: 10 agents, 0.5 s), flown with the ``none``
-   filter (MEMORY_FILTER_REASON) and the qp filter's own memory measured on short flights;
-   the report says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
+   with record_every 1 and 10 (quick mode: 10 agents, 0.5 s), flown with the qp filter,
+   and the qp filter's own memory measured on short flights against none; the report
+   says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
    an existing bench.json.
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
@@ -74,10 +74,6 @@ TARGET_SPEEDUP_PARAMETRIC = 20.0
 TARGET_RTF = 10.0
 TARGET_N100_MEDIAN_US = 1000.0
 
-#: Why the 60 s, 100-agent memory flight uses the none filter (printed in bench.md).
-MEMORY_FILTER_REASON = (
-    "a first attempt with the qp filter (record_every 1, same scenario) was still running after 21 minutes "
-    "on this 2-core machine and was stopped; with none the flight takes about 3 minutes")
 #: Scaling scenarios: grid spacing (m), obstacles, obstacle radius (m), clearance (m).
 GRID_SPACING = 1.2
 N_OBSTACLES = 100
@@ -106,7 +102,7 @@ class BenchConfig:
     curve_obstacles: int = 200  # d
     memory_n: int = 100  # d, the long flight
     memory_seconds: float = 60.0  # d
-    memory_filter: str = "none"  # d: the filter of the long flight (see MEMORY_FILTER_REASON)
+    memory_filter: str = "qp"  # d: the filter of the long flight
     memory_record_every: tuple[int, ...] = (1, 10)  # d
 
     @classmethod
@@ -317,11 +313,13 @@ def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
     osqp_iters = np.empty(T, dtype=int)
     osqp_v = np.empty_like(V)
     status = np.empty(T, dtype=int)
+    solved_rows = np.zeros(T, dtype=int)
     for k in range(T):
         t0 = time.perf_counter()
         out = f.step(P[k], V[k], VN[k])
         osqp_total[k] = time.perf_counter() - t0
         osqp_solve[k], osqp_iters[k], status[k] = out.solve_time, out.iterations, out.status
+        solved_rows[k] = f.solved_rows
         osqp_v[k] = out.v
     replay_matches = float(np.abs(osqp_v - V_rec).max())
 
@@ -406,6 +404,8 @@ def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
             "whole_step_solver_skipped": _stats_us(osqp_total[1:][~called]),
             "iterations": {"median": float(np.median(osqp_iters[1:][called])) if called.any() else math.nan,
                            "max": int(osqp_iters.max())},
+            "solved_rows": {"median": float(np.median(solved_rows[1:][called])) if called.any() else math.nan,
+                            "max": int(solved_rows.max())},
             "uncertified_steps": int(np.sum(status != STATUS_OK)),
             "osqp_setups": int(f.setups),
             "replay_max_abs_diff_from_record_m_s": replay_matches,
@@ -709,7 +709,6 @@ def bench_scaling_curve(cfg: BenchConfig, kept_memory: dict | None = None) -> di
     return {
         "curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp", "points": points},
         "memory": {"n": cfg.memory_n, "seconds": cfg.memory_seconds, "filter": cfg.memory_filter,
-                   "filter_reason": MEMORY_FILTER_REASON if cfg.memory_filter != "qp" else None,
                    "runs": memory, "short_runs": short, "qp_extra_peak_rss_mib": qp_extra},
     }
 
@@ -740,17 +739,18 @@ def render_scaling_markdown(d: dict, mode: str) -> list[str]:
     L.append(f"Measured, not estimated: each row below flew the whole {mem['seconds']:g} s (the leader does not "
              f"stop at the goal) in its own subprocess, with the **{mem['filter']}** filter, the planner, the loop "
              "and the record at full length. Peak RSS includes the temporaries made when the record is assembled "
-             "into a Trajectory at the end of the loop."
-             + (f" Why not qp: {mem['filter_reason']}." if mem.get("filter_reason") and mem["filter"] != "qp" else ""))
+             "into a Trajectory at the end of the loop.")
     L.append("")
-    L.append("| record_every | steps | rows | record arrays (MiB) | peak RSS before / after flight (MiB) | wall (s) |")
-    L.append("|---:|---:|---:|---:|---:|---:|")
+    L.append("| record_every | steps | rows | record arrays (MiB) | peak RSS before / after flight (MiB) | wall (s) "
+             "| uncertified steps |")
+    L.append("|---:|---:|---:|---:|---:|---:|---:|")
     for r in mem["runs"]:
         if "error" in r:
-            L.append(f"| {r.get('record_every')} | failed: {r['error']} | | | | |")
+            L.append(f"| {r.get('record_every')} | failed: {r['error']} | | | | | |")
             continue
         L.append(f"| {r['record_every']} | {r['steps']} | {r['rows']} | {_f(r['record_mib'])} | "
-                 f"{_f(r['peak_rss_mib_before_flight'])} / {_f(r['peak_rss_mib'])} | {_f(r['wall_seconds'])} |")
+                 f"{_f(r['peak_rss_mib_before_flight'])} / {_f(r['peak_rss_mib'])} | {_f(r['wall_seconds'])} | "
+                 f"{r.get('uncertified_steps', '')} |")
     L.append("")
     sh = mem["short_runs"]
     if mem["qp_extra_peak_rss_mib"] is not None:
@@ -839,13 +839,15 @@ def _meaning(a: dict, b: dict, c: dict) -> str:
     runs = b["runs"]
     qp = runs["qp"]
     parts = [
-        f"On {a['scenario']} (n = {a['n_agents']}, {a['safety_rows']} safety rows, "
-        f"{3 * a['n_agents'] + a['safety_rows']} QP variables) the median OSQP-direct filter step is "
-        f"{_f(tot)} us. Of that, {_f(100 * outside, 2)} % lies outside the part the filter reports as "
-        f"`solve_time` (layout check, broad phase, evaluating the safety rows before the solve, re-checking "
-        f"every row after it), Python and NumPy work around the solver. `solve_time` ({_f(sol)} us) itself holds building the step's vectors, `OSQP.update` "
-        f"(new constraint-matrix values, so OSQP refactors its KKT matrix) and `OSQP.solve` "
-        f"(a median of {_f(od['iterations']['median'])} iterations when called).",
+        f"On {a['scenario']} (n = {a['n_agents']}, {a['safety_rows']} safety rows laid out) the median "
+        f"OSQP-direct filter step is {_f(tot)} us. OSQP solves only the rows that can bind in the step and "
+        f"the agents they involve (an exact reduction): a median of {_f(od['solved_rows']['median'])} rows "
+        f"(max {od['solved_rows']['max']}) on the steps that called it. Of the step, {_f(100 * outside, 2)} % "
+        f"lies outside the part the filter reports as `solve_time` (layout check, broad phase, re-checking "
+        f"every row after the solve, Python around the calls). `solve_time` ({_f(sol)} us) holds evaluating "
+        f"every row and the QP's vectors (one compiled call), `OSQP.update` (new constraint-matrix values, so "
+        f"OSQP refactors its KKT matrix) and `OSQP.solve` with polishing (a median of "
+        f"{_f(od['iterations']['median'])} iterations when called).",
     ]
     if np.isfinite(outside):
         parts.append(
@@ -854,7 +856,8 @@ def _meaning(a: dict, b: dict, c: dict) -> str:
             "Even at this small n the `solve_time` part is the larger share of the step."
         )
     parts.append(
-        f"cvxpy with parameters needs {_f(pr['whole_step']['median_us'])} us per step for the same rows, "
+        f"cvxpy with parameters needs {_f(pr['whole_step']['median_us'])} us per step for the same rows "
+        f"(all {a['safety_rows']} of them: its parameters fix the problem's shape), "
         f"of which cvxpy reports {_f(pr['solver_time']['median_us'])} us as OSQP's time: the rest is cvxpy "
         f"mapping parameters into the canonical problem and back, which the direct path avoids. OSQP direct is "
         f"{_f(a['speedup_vs_cvxpy_parametric'])}x faster per step (median) than cvxpy with parameters and "
@@ -959,7 +962,8 @@ def render_markdown(data: dict) -> str:
     L.append("")
     L.append(f"OSQP direct: OSQP was called on {od['solver_called_steps']} of {od['whole_step']['n']} steps, "
              f"median {_f(od['iterations']['median'])} iterations when called (max {od['iterations']['max']}), "
-             f"{od['uncertified_steps']} uncertified steps, {od['osqp_setups']} OSQP setup(s); the replay reproduces "
+             f"{od['uncertified_steps']} uncertified steps, {od['osqp_setups']} OSQP setups (one per new set of rows "
+             f"that can bind); the replay reproduces "
              f"the recorded velocities to {_f(od['replay_max_abs_diff_from_record_m_s'])} m/s. Largest difference "
              f"from OSQP direct: cvxpy with parameters {_f(pr['max_abs_diff_from_osqp_m_s'])} m/s "
              f"({pr['failures']} failures; tolerances eps = {_f(pr['options']['eps_abs'])} like the filter), "

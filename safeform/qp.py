@@ -730,6 +730,8 @@ class QPFilter:
         self._reduced: OrderedDict[bytes, _Reduced] = OrderedDict()
         self.layout: RowLayout | None = None
         self.setups = 0
+        #: safety rows in the problem OSQP solved on the last step (0: no solve)
+        self.solved_rows = 0
         self.k = 0
         self._next_refresh = 0
         self._table: SlotTable | None = None
@@ -843,9 +845,12 @@ class QPFilter:
             if code < 0:
                 return self._fallback(v, 0, time.perf_counter() - t0)
             z = ws.z_box.copy()
+            self.solved_rows = 0
             if code == 1:
                 return self._certify(v0, z, 0, time.perf_counter() - t0)
-            red = self._reduced_for(kernels.finite_rows(ws.rhs))
+            finite = kernels.finite_rows(ws.rhs)
+            self.solved_rows = len(finite)
+            red = self._reduced_for(finite)
             x, status, iters = red.solve(ws)
             solve_time = time.perf_counter() - t0
             # agents no finite row involves keep their clipped nominal
