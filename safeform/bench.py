@@ -20,7 +20,7 @@ c. Filter cost per step as the formation grows: n agents on a grid among 100 ran
    sphere obstacles, generated in code.
 d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 random
    spheres (``scaling_scenario``), each point in its own Python subprocess so that its
-   peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss`` read in the child
+   peak resident memory (``peak_rss_mib``: VmHWM read in the child
    after the run) belongs to that run alone: filter cost per step, whole-loop real-time
    factor, peak RSS. Then the memory of a long flight: 100 agents, 60 s at dt = 1 ms,
    with record_every 1 and 10 (quick mode: 10 agents, 0.5 s), flown with the qp filter,
@@ -616,6 +616,25 @@ def bench_scaling(base: Scenario, cfg: BenchConfig) -> dict[str, Any]:
 # ---- d: scaling curve and long-flight memory, one subprocess per point -------------------
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory, MiB.
+
+    Linux: VmHWM of /proc/self/status, the high-water mark of this process's own memory
+    since exec. ``getrusage(...).ru_maxrss`` is not used there: Linux carries it over
+    fork and exec, so a child of a large ``safeform bench`` process reported the parent's
+    peak (303 MiB for every point) instead of its own. Elsewhere ru_maxrss is the fallback.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def measure_point(n: int, seconds: float, n_obstacles: int, record_every: int = 1,
                   filter_kind: str = "qp", stop_at_arrival: bool = True) -> dict[str, Any]:
     """Fly ``scaling_scenario(n)`` for ``seconds`` with ``n_obstacles`` spheres in *this*
@@ -623,16 +642,14 @@ def measure_point(n: int, seconds: float, n_obstacles: int, record_every: int = 
     this process's peak RSS (MiB) before and after; ``stop_at_arrival=False`` flies the
     whole ``seconds`` even after the leader reaches the goal. Meant to run in a fresh subprocess
     (:func:`run_point`), where the peak belongs to this run alone."""
-    import resource
-
     base = load_scenario(SCENARIO_PATH)
-    rss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    rss_start = peak_rss_mib()
     s = scaling_scenario(n, base, seconds, n_obstacles=n_obstacles)
     s = s.with_overrides(filter={"kind": filter_kind},
                          simulation={"record_every": int(record_every), "stop_at_arrival": bool(stop_at_arrival)})
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    rss_before = peak_rss_mib()
     res, flt, pl, _ = _timed_simulate(s)
-    rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    rss_after = peak_rss_mib()
     traj = res.trajectory
     record_bytes = sum(np.asarray(getattr(traj, f)).nbytes for f in
                        ("t", "p", "v", "v_nom", "filter_status", "slack", "active_rows", "intervention",
@@ -719,7 +736,7 @@ def render_scaling_markdown(d: dict, mode: str) -> list[str]:
     L = ["## d. Scaling curve: filter cost, real-time factor and peak memory against n", ""]
     L.append(f"n agents on a grid (as in c) among {cv['obstacles']} random spheres, {cv['seconds']:g} s simulated "
              f"with the {cv['filter']} filter, every point in its own Python subprocess; peak RSS is that "
-             "process's `ru_maxrss` after the flight (the interpreter and imports included; the value before the "
+             "process's own peak (VmHWM) after the flight (the interpreter and imports included; the value before the "
              "flight is shown beside it).")
     L.append("")
     L.append("| n | obstacles | safety rows | filter step median / p99 (us) | planner step median (us) "

@@ -54,19 +54,26 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   inexactness; after solving, z is clipped back into the boxes exactly and every row is
   re-checked with the clipped value: a step is certified only if all rows hold without
   slack.
-* Fixed sparsity: one slot of rows per (agent, nearest-obstacle rank) and per pair of a
-  pair set; an unused slot is opened to (-inf, +inf). OSQP is set up once and updated
-  (q, l, u, P and A values) every step, warm-started. The pair set is all range pairs plus
-  the pairs a broad phase finds close enough to matter; it is rebuilt (a new OSQP setup)
-  only when a new pair becomes relevant.
+* Fixed layout: one slot of rows per (agent, obstacle rank) and per pair of a pair
+  set; an unused slot is opened to (-inf, +inf). The pair set is all range pairs plus
+  the pairs a broad phase finds close enough to matter; it changes only when a new
+  pair becomes relevant.
+* Reduced solve: OSQP is given only the finite rows, their slacks and the agents they
+  involve; every other agent takes its clipped nominal. That is the whole QP's
+  solution (see ``_Reduced``), with a KKT system of a few rows instead of all of them.
+  The reduced problem is a sub-matrix of the fixed pattern, set up when its row set
+  first appears and then updated (q, l, u, A values) and warm-started while it lasts.
 * Nominal cap. The objective uses the requested change clipped per axis to +-Z_CAP
   boxes. The feasible change is within +-1 box, so a request beyond Z_CAP can only mean
   "as far as possible this way"; without the cap an APF nominal of 1000 m/s (the
   repulsion grows without bound near a surface) turns the QP into an ill-conditioned,
   nearly linear program that OSQP does not finish in 4000 iterations. The cap is per axis,
   so with no safety row active the QP still returns exactly the paper's clamp.
-* Shortcut. When every row is open the QP is separable and its exact solution is the
-  nominal clipped into the box; the solver is then not called (iterations recorded as 0).
+* Shortcut. When the nominal clipped into the box keeps every row (margin included),
+  it is the QP's exact solution; the solver is then not called (iterations recorded as 0).
+* The per-step arithmetic runs in compiled kernels (``safeform.kernels``); the NumPy
+  functions here (``safety_rows``, ``build_safety_qp``) build the same rows and QP for
+  inspection and tests.
 * Failure: a solve stopped early (max_iter, inaccurate) is used only if the exact
   re-check of every row certifies it; any other status, or a non-finite answer, gives
   the strongest braking the acceleration box allows, and the step is marked.
@@ -715,7 +722,9 @@ def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
 class QPFilter:
     """The per-step OSQP safety filter (``filter: qp``).
 
-    ``build(p, v, v_nom)`` returns the QP a step would solve, for inspection. Set ``inject_failure`` to a step count to make the solver "fail" on that step (tests).
+    ``build(p, v, v_nom)`` returns a step's whole QP, for inspection; ``step`` solves its
+    exact reduction. Set ``inject_failure`` to a step count to make the solver "fail" on
+    that step (tests).
     """
 
     name = "qp"
@@ -778,13 +787,14 @@ class QPFilter:
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         K = self.limits.K_obs if len(self.obstacles) else 0
         self.layout = RowLayout.build(self.n, K, pairs, rp)
-        self._has_j = self.layout.j >= 0
         return True
 
     # ---- one step ----------------------------------------------------------------------
 
     def build(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> SafetyQP:
-        """The QP this filter would solve at (p, v, v_nom), without solving it."""
+        """The whole QP of a step at (p, v, v_nom), for inspection, without solving it.
+
+        ``step`` solves its exact reduction to the rows that can bind (``_Reduced``)."""
         self._ensure_layout(p, v)
         rows = safety_rows(p, v, self.layout, self.limits, self.obstacles)
         return build_safety_qp(v, v_nom, rows, self.limits)
