@@ -5,9 +5,9 @@
 # wedge and the paper's gains and limits, flies 6 s of it (dt = 1 ms) and audits it.
 # density = trees per 100 m^2 of ground in the obstacle zone. planner.seed = the world seed.
 #
-# Cost: the whole campaign took 21 min 45 s on the 2-core development machine with the
-# default 2 local workers (2590 s of worker time, median 12.5 s per run); its results are
-# committed under reports/sweeps/forest/:
+# Cost: the whole campaign took 14 min on the 2-core development machine with the
+# default 2 local workers (1640 s of worker time, median 7.75 s per run, most of it the
+# audit); its results are committed under reports/sweeps/forest/:
 #   safeform sweep scenarios/sweeps/forest.yaml --out reports/sweeps/forest
 # What it measures is safety, not arrival: 6 s is shorter than the 8.13 s a flight within
 # the limits needs for the 20 m from rest (safeform.bounds: 3 s at 1 m/s^2, then 3 m/s),

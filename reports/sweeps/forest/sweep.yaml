@@ -5,11 +5,14 @@
 # wedge and the paper's gains and limits, flies 6 s of it (dt = 1 ms) and audits it.
 # density = trees per 100 m^2 of ground in the obstacle zone. planner.seed = the world seed.
 #
-# Cost, measured with run_one on the 2-core development machine (load ~1): a 6 s run took
-# 6.3-9.7 s with qp and 3.2-5.6 s with none (simulation plus audit; 6 runs of seeds 0-1),
-# so the 200 runs need about 20 minutes of worker time, ~10-15 minutes on 2 local
-# workers (not run in full: an estimate from those 6 runs):
-#   safeform sweep scenarios/sweeps/forest.yaml --out sweeps/forest
+# Cost: the whole campaign took 14 min on the 2-core development machine with the
+# default 2 local workers (1640 s of worker time, median 7.75 s per run, most of it the
+# audit); its results are committed under reports/sweeps/forest/:
+#   safeform sweep scenarios/sweeps/forest.yaml --out reports/sweeps/forest
+# What it measures is safety, not arrival: 6 s is shorter than the 8.13 s a flight within
+# the limits needs for the 20 m from rest (safeform.bounds: 3 s at 1 m/s^2, then 3 m/s),
+# so no run that keeps the limits can arrive; runs without the filter ignore them and 9
+# of 100 do.
 name: forest
 description: 4 QUAVs in a wedge through random forests, with and without the QP filter
 generator:
