@@ -273,14 +273,15 @@ def certify(v0, scale, z, Ji, Jj, row_i, row_j, b, rhs, active_tol):
 def prepare_step(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist, ex_nrm, range_slots, row_i, row_j,
                  active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w, coef, s_ref,
                  z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs, braking, q, l, u,
-                 A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box):
+                 A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite):
     """One step's rows and QP vectors into the filter's buffers, in one call.
 
     The same arithmetic as :func:`slot_geometry`, :func:`row_values` and
     :func:`step_vectors` in sequence (exact-shape slots ``ex_slots`` take the given
     ``ex_dist`` and ``ex_nrm`` after the geometry), then z_box = the nominal clipped into
-    the box. Returns -1 if the nominal is not finite, 1 if z_box keeps every row (the
-    QP's exact solution), else 0.
+    the box. Returns -1 if the nominal is not finite, 0 if z_box keeps every row (the
+    QP's exact solution), else the number F of finite rows, whose indices are then
+    ``finite[:F]`` (the rows of the reduced QP).
     """
     n = p.shape[0]
     p3 = p.reshape((n, 3))
@@ -299,23 +300,14 @@ def prepare_step(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist
         if not math.isfinite(z_nom[k]):
             return -1
         z_box[k] = min(max(z_nom[k], z_lo[k]), z_hi[k])
-    return 1 if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin) else 0
-
-
-@njit(cache=True)
-def finite_rows(rhs):
-    """Indices (int64) of the rows with a finite bound: the rows of the reduced QP."""
+    if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin):
+        return 0
     count = 0
     for r in range(rhs.shape[0]):
         if math.isfinite(rhs[r]):
+            finite[count] = r
             count += 1
-    out = np.empty(count, dtype=np.int64)
-    count = 0
-    for r in range(rhs.shape[0]):
-        if math.isfinite(rhs[r]):
-            out[count] = r
-            count += 1
-    return out
+    return count
 
 
 @njit(cache=True)

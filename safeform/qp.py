@@ -569,6 +569,7 @@ class _Workspace:
         self.braking = np.empty(M, dtype=bool)
         self.z_lo, self.z_hi, self.z_nom, self.z_box = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
         self.rhs = np.empty(M)
+        self.finite = np.empty(M, dtype=np.int64)
         self.no_exact = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)))
 
 
@@ -745,6 +746,7 @@ class QPFilter:
         self._next_refresh = 0
         self._table: SlotTable | None = None
         self._cand: np.ndarray | None = None
+        self._args: tuple[tuple, tuple] | None = None
         self._ws: _Workspace | None = None
         self.inject_failure: int | None = getattr(self, "inject_failure", None)
         iu, ju = np.triu_indices(self.n, 1)
@@ -825,11 +827,15 @@ class QPFilter:
                 self._cand = cand
                 self._table = slot_table(self.layout, cand, self.obstacles, lim)
                 self._next_refresh = self.k + CANDIDATE_REFRESH
+                self._args = None
             t0 = time.perf_counter()
             if new_layout or self._ws is None:
                 self._ws = _Workspace(self.layout, lim)
                 self._reduced.clear()
-            ws, tb, lay = self._ws, self._table, self.layout
+                self._args = None
+            ws, tb = self._ws, self._table
+            if self._args is None:
+                self._args = self._kernel_arguments()
             if self.inject_failure is not None and self.k == self.inject_failure:
                 return self._fallback(v, 0, 0.0)
             v0 = np.ascontiguousarray(v, dtype=float).reshape(-1)
@@ -845,22 +851,16 @@ class QPFilter:
             # nominal clipped into the box: if every row holds there (margin included) it
             # minimises the cost over the box and is the QP's exact solution, and no
             # solver call is needed (steps where the filter only clips end here).
-            code = kernels.prepare_step(
-                np.ascontiguousarray(p, dtype=float), v0, np.ascontiguousarray(v_nom, dtype=float).reshape(-1),
-                tb.me, tb.other_agent, tb.fixed, tb.radius, *exact, ws.range_slots, lay.i, lay.j, tb.active,
-                ws.has_j, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.a_brake, lim.R_C, lim.delta,
-                ws.vmax, ws.scale, ws.w, ws.coef, ws.s_ref, Z_CAP, OPEN_BELOW, MARGIN_Z, OSQP_INFTY,
-                ws.d, ws.dist, ws.nrm, ws.rel, ws.Ji, ws.Jj, ws.b, ws.h, ws.lhs, ws.braking,
-                ws.q, ws.l, ws.u, ws.A_values, ws.a0, ws.a1, ws.z_lo, ws.z_hi, ws.z_nom, ws.rhs, ws.z_box)
-            if code < 0:
+            head, tail = self._args
+            F = kernels.prepare_step(np.ascontiguousarray(p, dtype=float), v0,
+                                     np.ascontiguousarray(v_nom, dtype=float).reshape(-1), *head, *exact, *tail)
+            if F < 0:
                 return self._fallback(v, 0, time.perf_counter() - t0)
             z = ws.z_box.copy()
-            self.solved_rows = 0
-            if code == 1:
+            self.solved_rows = F
+            if F == 0:
                 return self._certify(v0, z, 0, time.perf_counter() - t0)
-            finite = kernels.finite_rows(ws.rhs)
-            self.solved_rows = len(finite)
-            red = self._reduced_for(finite)
+            red = self._reduced_for(ws.finite[:F])
             x, status, iters = red.solve(ws)
             solve_time = time.perf_counter() - t0
             # agents no finite row involves keep their clipped nominal
@@ -873,6 +873,18 @@ class QPFilter:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time)
         return out
+
+    def _kernel_arguments(self) -> tuple[tuple, tuple]:
+        """The arguments of kernels.prepare_step before and after the exact-shape ones
+        that stay fixed until the next broad-phase refresh or layout change."""
+        ws, tb, lay, lim = self._ws, self._table, self.layout, self.limits
+        head = (tb.me, tb.other_agent, tb.fixed, tb.radius)
+        tail = (ws.range_slots, lay.i, lay.j, tb.active, ws.has_j, lim.a_max, lim.braking_fraction, lim.kappa,
+                lim.dt, lim.a_brake, lim.R_C, lim.delta, ws.vmax, ws.scale, ws.w, ws.coef, ws.s_ref, Z_CAP,
+                OPEN_BELOW, MARGIN_Z, OSQP_INFTY, ws.d, ws.dist, ws.nrm, ws.rel, ws.Ji, ws.Jj, ws.b, ws.h, ws.lhs,
+                ws.braking, ws.q, ws.l, ws.u, ws.A_values, ws.a0, ws.a1, ws.z_lo, ws.z_hi, ws.z_nom, ws.rhs,
+                ws.z_box, ws.finite)
+        return head, tail
 
     def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
