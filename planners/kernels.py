@@ -86,3 +86,25 @@ def sphere_repulsion(p, goals, centers, radii, k_rep, d_max, improved, d_floor):
             F[i, 1] += f2 * tg1
             F[i, 2] += f2 * tg2
     return F
+
+
+@njit(cache=True)
+def attraction(q, goals, k_att, d0, improved):
+    """APF attraction on every agent: ``apf.attraction_force`` (improved, (13)) or
+    ``apf.traditional_attraction_force``. q, goals (n, 3); returns (n, 3), m/s."""
+    n = q.shape[0]
+    F = np.empty((n, 3))
+    for i in range(n):
+        x0 = goals[i, 0] - q[i, 0]
+        x1 = goals[i, 1] - q[i, 1]
+        x2 = goals[i, 2] - q[i, 2]
+        scale = 1.0
+        if improved:
+            d = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            if d > d0:
+                scale = d0 / max(d, 1e-300)
+        c = k_att * scale  # in apf's order of operations, so that the two agree to the bit
+        F[i, 0] = c * x0
+        F[i, 1] = c * x1
+        F[i, 2] = c * x2
+    return F

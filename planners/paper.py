@@ -164,10 +164,7 @@ class PaperPlanner:
                 self._replan(obs.t, p_lead)
         u = self._consensus(obs)
         goals = self._target + self.offsets
-        if self.improved:
-            F_att = apf.attraction_force(obs.p, goals, prm.k_att, prm.d0)
-        else:
-            F_att = apf.traditional_attraction_force(obs.p, goals, prm.k_att)
+        F_att = kernels.attraction(obs.p, goals, prm.k_att, prm.d0, self.improved)  # apf's (13) or traditional
         F = self._repulsion(obs.p, goals)
         F_lead = F_att[L] + F[L]
         if prm.follower_attraction:

@@ -167,7 +167,7 @@ def simulate(
             interv[j] = max(interv[j], np.linalg.norm(out.v - v_nom, axis=1).max())
         n_uncertified += out.status != STATUS_OK
         n_fallback += out.status == STATUS_FALLBACK
-        if arrival is None and np.linalg.norm(p[L] - goal) <= tol:
+        if arrival is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
             arrival = tk
             if sc.simulation.stop_at_arrival:
                 t_stop = tk + sc.simulation.hold_after_arrival

@@ -1,4 +1,4 @@
-"""The planner's compiled repulsion equals the readable definition, apf.repulsion_force.
+"""The planner's compiled repulsion and attraction equal the readable definitions in apf.
 
 (The consensus kernel is checked against planners.consensus in test_consensus.py.)
 """
@@ -51,3 +51,15 @@ def test_repulsion_matches_the_dense_definition(name, apf_kind):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
         nonzero += int(np.any(np.abs(want) > 1e-6))
     assert nonzero >= 10  # the states must exercise the field
+
+
+@pytest.mark.parametrize("improved", [True, False])
+def test_attraction_matches_the_definition(improved):
+    from planners import kernels
+
+    rng = np.random.default_rng(9)
+    q = rng.uniform(-10, 10, (50, 3))
+    goals = q + rng.normal(size=(50, 3)) * rng.choice([0.1, 1.0, 10.0], size=(50, 1))
+    goals[0] = q[0]  # at the goal
+    want = apf.attraction_force(q, goals, 2.0, 2.0) if improved else apf.traditional_attraction_force(q, goals, 2.0)
+    np.testing.assert_array_equal(kernels.attraction(q, goals, 2.0, 2.0, improved), want)
