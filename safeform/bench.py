@@ -170,7 +170,7 @@ def _source_hashes() -> dict[str, str]:
 
     here = Path(__file__).resolve().parent
     out = {}
-    for name in ("qp.py", "simulation.py", "qp_reference.py"):
+    for name in ("qp.py", "kernels.py", "simulation.py", "qp_reference.py"):
         try:
             out[name] = hashlib.sha256((here / name).read_bytes()).hexdigest()[:12]
         except OSError:
@@ -202,6 +202,7 @@ def machine_info(mode: str) -> dict[str, Any]:
         "scipy": _version("scipy"),
         "osqp": _version("osqp"),
         "cvxpy": _version("cvxpy"),
+        "numba": _version("numba"),
         "safeform_revision": _git_revision(),
         "source_sha256": _source_hashes(),
     }
@@ -937,7 +938,7 @@ def render_markdown(data: dict) -> str:
              f"at end {h.get('load_average_at_end', [])}")
     L.append("- measured sources (sha256): " + ", ".join(f"{k} {v}" for k, v in h["source_sha256"].items()))
     L.append(f"- versions: Python {h['python']}, numpy {h['numpy']}, scipy {h['scipy']}, osqp {h['osqp']}, "
-             f"cvxpy {h['cvxpy']}; safeform {h['safeform_revision']}")
+             f"cvxpy {h['cvxpy']}, numba {h.get('numba', 'n/a')}; safeform {h['safeform_revision']}")
     L.append(f"- bench wall time: {data['bench_wall_seconds']:.1f} s")
     L.append("")
     L.append("All numbers below were measured in this run; ratios are against baselines measured in this run.")
