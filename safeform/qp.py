@@ -202,9 +202,9 @@ class RowLayout:
     Rows hang off *slots*. Slots 0 .. n K_obs - 1 are obstacle slots (agent
     ``s // K_obs``, its nearest-obstacle rank ``s % K_obs``); the next P slots are the
     pairs of ``pairs``. Each slot has one row (its CBF and braking bounds together), and
-    row r < n_slots is slot r; each range pair has two more (range CBF, range braking). Per row: ``kind``, agents ``i`` and ``j``
-    (``j = -1`` for obstacle rows), ``slot`` and ``sign`` (the row's Jacobian on agent i
-    is ``sign * n[slot]``; on agent j it is the opposite).
+    row r < n_slots is slot r; each range pair has two more (range CBF, range braking).
+    Per row: ``kind``, agents ``i`` and ``j`` (``j = -1`` for obstacle rows; a pair row's
+    Jacobian on j is the opposite of its Jacobian on i) and ``slot``.
     """
 
     n: int
@@ -215,7 +215,6 @@ class RowLayout:
     i: np.ndarray
     j: np.ndarray
     slot: np.ndarray
-    sign: np.ndarray
 
     @property
     def M(self) -> int:
@@ -244,21 +243,20 @@ class RowLayout:
         range_slots = pair_slots[range_pair]
         agent_of_obs = obs_slots // max(K_obs, 1)
         parts = [
-            (OBSTACLE, obs_slots, agent_of_obs, -np.ones(nO, int), 1.0),
-            (SEPARATION, pair_slots, pairs[:, 0], pairs[:, 1], 1.0),
-            (RANGE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
-            (RANGE_BRAKE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1], -1.0),
+            (OBSTACLE, obs_slots, agent_of_obs, -np.ones(nO, int)),
+            (SEPARATION, pair_slots, pairs[:, 0], pairs[:, 1]),
+            (RANGE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1]),
+            (RANGE_BRAKE, range_slots, pairs[range_pair, 0], pairs[range_pair, 1]),
         ]
         return cls(
             n=n,
             K_obs=K_obs,
             pairs=pairs,
             range_pair=range_pair,
-            kind=np.concatenate([np.full(len(sl), kd) for kd, sl, *_ in parts]).astype(np.int8),
-            i=np.concatenate([ii for _, _, ii, _, _ in parts]).astype(int),
-            j=np.concatenate([jj for _, _, _, jj, _ in parts]).astype(int),
-            slot=np.concatenate([sl for _, sl, *_ in parts]).astype(int),
-            sign=np.concatenate([np.full(len(sl), sg) for _, sl, _, _, sg in parts]),
+            kind=np.concatenate([np.full(len(sl), kd) for kd, sl, _, _ in parts]).astype(np.int8),
+            i=np.concatenate([ii for _, _, ii, _ in parts]).astype(int),
+            j=np.concatenate([jj for _, _, _, jj in parts]).astype(int),
+            slot=np.concatenate([sl for _, sl, _, _ in parts]).astype(int),
         )
 
 
@@ -550,7 +548,6 @@ class _Workspace:
         self.Px = np.concatenate([2.0 * self.w, np.full(M, 2.0 * SLACK_QUAD)])
         self.coef = self.scale3 / self.s_ref
         self.has_j = lay.j >= 0
-        self.pair_factor = np.where(self.has_j, 2.0, 1.0)  # Jj = -Ji on pair rows
         self.N, self.M = N, M
         self.q = np.concatenate([np.zeros(N), np.full(M, limits.slack_weight)])
         self.l = np.zeros(N + 2 * M)
