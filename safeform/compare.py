@@ -13,6 +13,7 @@ No I/O here: ``safeform.reproduction`` writes the folders, ``safeform.overlay`` 
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -21,6 +22,7 @@ import numpy as np
 from .audit import AuditReport, audit_trajectory
 from .exceptions import UsageError
 from .metrics import RunSummary, formation_errors, summarize
+from .qp import QPFilter
 from .scenario import Claim, Scenario
 from .simulation import SimulationResult, simulate
 
@@ -96,6 +98,9 @@ class Outcome:
         intervention_max: largest ||v - v_nom|| of one agent in one step, m/s.
         planner_per_sim_s, filter_per_sim_s: compute seconds per simulated second.
         planner_us_per_step, filter_us_per_step: mean compute per control step, us.
+        leader_bound: with the qp filter, on how many steps each kind of safety row bound
+            the leader's velocity (:func:`leader_binding`; a step can count for several
+            kinds), and ``any`` for steps with at least one; None otherwise.
     """
 
     variant: Variant
@@ -110,6 +115,7 @@ class Outcome:
     filter_per_sim_s: float
     planner_us_per_step: float
     filter_us_per_step: float
+    leader_bound: dict[str, int] | None = None
 
     def metric(self, quantity: str) -> Any:
         """The measured value of a claim's ``quantity`` (None = never / not defined)."""
@@ -133,6 +139,7 @@ class Outcome:
             "intervention_steps": self.intervention_steps,
             "intervention_max": self.intervention_max,
             "uncertified_steps": self.result.uncertified_steps,
+            "leader_bound_steps": self.leader_bound,
             "compute": {
                 "planner_s_per_sim_s": self.planner_per_sim_s,
                 "filter_s_per_sim_s": self.filter_per_sim_s,
@@ -141,6 +148,31 @@ class Outcome:
                 "real_time_factor": self.result.real_time_factor,
             },
         }
+
+
+def leader_binding(result: SimulationResult) -> dict[str, int] | None:
+    """On how many steps each kind of safety row bound the leader's velocity (qp runs).
+
+    The recorded steps (p, the velocity before the step, v_nom) are replayed through a
+    fresh QPFilter and ``QPFilter.binding_kinds`` is read after each: the filter is
+    deterministic, so the replay gives the run's own steps (``safeform bench`` checks
+    the same replay reproduces the recorded velocities) without timing the count into
+    the run. ``any`` counts the steps with at least one kind. None when the run did not
+    use the qp filter or did not record every step.
+    """
+    traj, sc = result.trajectory, result.scenario
+    if traj.filter != "qp" or traj.record_every != 1:
+        return None
+    f = QPFilter()
+    f.reset(sc)
+    counts: Counter[str] = Counter()
+    v_before = traj.v_before()
+    for k in range(traj.T):
+        out = f.step(traj.p[k], v_before[k], traj.v_nom[k])
+        kinds = f.binding_kinds(out.v, sc.leader)
+        counts.update(kinds)
+        counts["any"] += bool(kinds)
+    return dict(sorted(counts.items()))
 
 
 def measure(variant: Variant, result: SimulationResult) -> Outcome:
@@ -158,6 +190,7 @@ def measure(variant: Variant, result: SimulationResult) -> Outcome:
         intervention_max=float(traj.intervention.max()),
         planner_per_sim_s=result.planner_time / sim_s, filter_per_sim_s=result.filter_time / sim_s,
         planner_us_per_step=1e6 * result.planner_time / traj.T, filter_us_per_step=1e6 * result.filter_time / traj.T,
+        leader_bound=leader_binding(result),
     )
 
 

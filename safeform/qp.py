@@ -100,7 +100,7 @@ from .scenario import Scenario
 #: its CBF bound and its braking bound (they share the normal, see "Safety rows"); a range
 #: pair has two rows, the range CBF row and the range braking row.
 OBSTACLE, SEPARATION, RANGE, RANGE_BRAKE = range(4)
-ROW_KIND_NAMES = ("obstacle", "separation", "range", "range_brake")
+ROW_KIND_NAMES = ("obstacle", "separation", "range", "range_braking")
 
 #: Solver outcomes whose iterate is worth checking: solved, or stopped early (the rows
 #: then decide, after clipping, whether the step is certified).
@@ -882,6 +882,34 @@ class QPFilter:
                 ws.braking, ws.q, ws.l, ws.u, ws.A_values, ws.a0, ws.a1, ws.z_lo, ws.z_hi, ws.z_nom, ws.rhs,
                 ws.z_box, ws.finite)
         return head, tail
+
+    def binding_kinds(self, v: np.ndarray, agent: int) -> set[str]:
+        """Which kinds of safety row bind ``agent``'s velocity in the step just filtered.
+
+        ``v`` (n, 3) is that step's output. A row binds when its residual is at most the
+        margin plus ACTIVE_TOL (at its bound, or beyond it on a step that needed slack). Kinds: ``obstacle`` / ``separation`` (their CBF
+        bound), ``obstacle_braking`` / ``separation_braking`` (their braking bound is
+        the larger), ``range``, ``range_braking``. Empty before the first step. For
+        reports; the filter itself never needs it.
+        """
+        ws, lay = self._ws, self.layout
+        if ws is None or lay is None:
+            return set()
+        v = np.asarray(v, float)
+        rows = np.flatnonzero(np.isfinite(ws.rhs) & ((lay.i == agent) | (lay.j == agent)))
+        if not len(rows):
+            return set()
+        lhs = np.einsum("mc,mc->m", ws.Ji[rows], v[lay.i[rows]])
+        pair = lay.j[rows] >= 0
+        lhs[pair] += np.einsum("mc,mc->m", ws.Jj[rows[pair]], v[lay.j[rows[pair]]])
+        bound = rows[lhs - ws.b[rows] <= (ACTIVE_TOL + MARGIN_Z) * ws.s_ref]
+        out = set()
+        for r in bound:
+            kind = ROW_KIND_NAMES[lay.kind[r]]
+            if kind in ("obstacle", "separation") and ws.braking[r]:
+                kind += "_braking"
+            out.add(kind)
+        return out
 
     def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""

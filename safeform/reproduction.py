@@ -262,6 +262,18 @@ def _causes(rep: Reproduction) -> list[str]:
     return lines + [""]
 
 
+def _leader_bound_text(o) -> str:
+    """Which safety rows held the leader back, and how often (qp variants only)."""
+    lb = o.leader_bound
+    if not lb:
+        return ""
+    kinds = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in sorted(lb.items(), key=lambda kv: -kv[1])
+                      if k != "any")
+    T = o.result.trajectory.T
+    return (f" A safety row bound the leader's velocity on {lb.get('any', 0)} of {T} steps "
+            f"({100 * lb.get('any', 0) / T:.3g} %" + (f"; by kind: {kinds}" if kinds else "") + ").")
+
+
 def _safety(comp: Comparison) -> list[str]:
     """Per variant: the filter, the audit's verdict and the uncertified steps, measured."""
     out = []
@@ -272,7 +284,8 @@ def _safety(comp: Comparison) -> list[str]:
         out.append(f"- `{o.variant.name}` (filter `{o.result.trajectory.filter}`): "
                    + ("the audit finds no violation" if a.passed else f"the audit finds {bad}")
                    + f"; {o.result.uncertified_steps} steps the filter could not certify; nominal commands changed "
-                     f"on {o.intervention_steps} of {o.result.trajectory.T} steps (largest change {o.intervention_max:.3g} m/s).")
+                     f"on {o.intervention_steps} of {o.result.trajectory.T} steps (largest change {o.intervention_max:.3g} m/s)."
+                   + _leader_bound_text(o))
     qp = [o for o in comp.outcomes if o.result.trajectory.filter == "qp"]
     other = [o for o in comp.outcomes if o.result.trajectory.filter != "qp"]
     if qp and other:

@@ -67,6 +67,14 @@ def test_compare_numbers_are_the_audits_numbers(small_report):
     assert "acceleration" in by["paper-literal"]["hard_violations"]
     assert by["mpc"]["audit_passed"]
     assert by["mpc"]["compute"]["planner_us_per_step"] > 0
+    # which rows held the leader: counted for the qp variant (mpc) only, within the run
+    assert by["paper"]["leader_bound_steps"] is None
+    lb = by["mpc"]["leader_bound_steps"]
+    steps = by["mpc"]["summary"]["duration"] / sc.simulation.dt
+    assert set(lb) <= {"any", "obstacle", "obstacle_braking", "separation", "separation_braking", "range",
+                       "range_braking"}
+    assert all(0 <= lb[k] <= lb.get("any", 0) for k in lb)
+    assert lb.get("any", 0) <= steps + 1
 
 
 def test_report_states_every_claim_with_a_verdict(small_report):

@@ -74,6 +74,9 @@ def test_single_active_row_gives_the_analytic_projection():
     expected[0, 0] = -c_max + MARGIN_Z * 1.0 * DT
     assert out.status == STATUS_OK
     np.testing.assert_allclose(out.v, expected, atol=1e-7)
+    # the row that moved v_x is the obstacle's braking bound (the approach is too fast)
+    assert f.binding_kinds(out.v, 0) == {"obstacle_braking"}
+    assert f.binding_kinds(np.array([[0.5, 0.0, 0.0]]), 0) == set()  # moving away: nothing binds
 
 
 def random_state(sc, rng, tight: float = 0.5):
