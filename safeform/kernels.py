@@ -76,7 +76,7 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
     Rows 0 .. S-1 are the slots' rows (obstacle or separation: b = max(CBF bound,
     braking bound), same normal); then one range CBF row and one range braking row per
     entry of ``range_slots``. ``row_j`` (M,) the second agent of each row (-1: none).
-    Formulas: ``safeform.qp.safety_rows`` and ``safeform.qp._range_braking``.
+    Formulas: the comments of ``safeform.qp.safety_rows``.
     """
     M = dist.shape[0] + 2 * range_slots.shape[0]
     Ji = np.empty((M, 3))
