@@ -3,9 +3,10 @@
 At n = 4 the QP filter's arithmetic is ~40 rows of 3-vectors: NumPy spends far longer
 dispatching its ~150 small array operations per step (~1 us each) than computing them.
 These loops do the same arithmetic in one compiled call each. They are the hot path of
-:mod:`safeform.qp`, which documents the formulas (module docstring, ``safety_rows``,
-``_range_braking``); :mod:`safeform.barriers` holds the readable definitions of h and
-its Jacobians, and ``tests/test_qp.py`` checks these kernels against both.
+:mod:`safeform.qp`, which documents the formulas (module docstring, ``safety_rows``);
+:mod:`safeform.barriers` holds the readable definitions of h and its Jacobians, and
+``tests/test_qp.py`` checks the rows against them, the range braking row against finite
+differences and the filter's compiled step against ``safety_rows``.
 
 Compiled on first use and cached beside this file (``cache=True``); set
 ``NUMBA_DISABLE_JIT=1`` to run them as plain Python when debugging.
