@@ -354,3 +354,22 @@ def test_keep_slots_holds_the_new_candidates_and_keeps_the_old_ones_in_place():
             for k in range(K):
                 if prev[i, k] >= 0 and prev[i, k] in new[i]:
                     assert out[i, k] == prev[i, k]
+
+
+def test_the_public_osqp_api_gives_the_same_steps(monkeypatch):
+    # _Solver calls OSQP's C object directly when osqp has one; with only the public
+    # API (another osqp version) a closed loop must come out the same
+    from safeform import qp as Q
+    from safeform.simulation import simulate
+
+    sc = load_scenario("scenarios/head_on_swap.yaml").with_overrides(simulation={"t_max": 3.0})
+    fast = simulate(sc).trajectory
+    assert np.sum(fast.solver_iterations > 0) >= 50  # OSQP was called
+    init = Q._Solver.__init__
+
+    def public_only(self, *a, **k):
+        init(self, *a, **k)
+        self._ext = None
+
+    monkeypatch.setattr(Q._Solver, "__init__", public_only)
+    np.testing.assert_array_equal(simulate(sc).trajectory.v, fast.v)
