@@ -86,6 +86,12 @@ class PaperPlanner:
         self._sphere_radii = np.ascontiguousarray(R)
         ii, jj = np.nonzero(self.A)
         self._links = (ii.astype(np.int64), jj.astype(np.int64), np.ascontiguousarray(self.A[ii, jj], dtype=float))
+        # The kernels are pure: one call here compiles them (or loads numba's cache) before
+        # the loop, so the first control step is not timed with the JIT.
+        p0 = np.ascontiguousarray(sc.p0, dtype=float)
+        self._consensus(Observation(k=0, t=0.0, p=p0, p_delayed=p0, v=np.zeros_like(p0)))
+        self._repulsion(p0, self._target + self.offsets)
+        kernels.attraction(p0, self._target + self.offsets, self.prm.k_att, self.prm.d0, self.improved)
 
     @property
     def target(self) -> np.ndarray:

@@ -717,6 +717,27 @@ def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     return np.clip(v - np.clip(v, -dv, dv), -limits.v_max, limits.v_max)
 
 
+#: Whether this process has run the filter's kernels once (see ``_warm_up``).
+_warmed = False
+
+
+def _warm_up(scenario: Scenario) -> None:
+    """Compile (or load from numba's cache) the filter's kernels before a run's loop.
+
+    Two steps of a throwaway filter at the scenario's start, once per process, from
+    ``QPFilter.reset``: so the first compile (~4 s in a fresh install) is not timed as
+    the first control step, and a real-time factor measures the loop, not the JIT.
+    """
+    global _warmed
+    _warmed = True
+    f = QPFilter()
+    f.reset(scenario)
+    p = np.asarray(scenario.p0, float)
+    rest = np.zeros_like(p)
+    f.step(p, rest, rest)
+    f.step(p, rest, np.full_like(p, 3.0))
+
+
 class QPFilter:
     """The per-step OSQP safety filter (``filter: qp``).
 
@@ -751,6 +772,8 @@ class QPFilter:
         self._pairs_fixed = np.column_stack([iu[keep], ju[keep]]).astype(int).reshape(-1, 2)
         self._all_pairs = self.n <= 30
         self._next_pair_check = 0
+        if not _warmed:
+            _warm_up(sc)
 
     # ---- the pair set and the layout -------------------------------------------------
 
