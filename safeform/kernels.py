@@ -219,30 +219,37 @@ def _step_vectors_into(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j,
 
 
 @njit(cache=True)
+def _row_lhs(C, r, x, i, j):
+    """Row r's left side C[r] . x_i - C[r] . x_j (the second term only for j >= 0: a
+    pair row's Jacobian on j is the opposite of its Jacobian on i); x (N,) per agent."""
+    lhs = 0.0
+    for c in range(3):
+        lhs += C[r, c] * x[3 * i + c]
+        if j >= 0:
+            lhs -= C[r, c] * x[3 * j + c]
+    return lhs
+
+
+@njit(cache=True)
 def rows_hold(A_values, a0, row_i, row_j, z, rhs, margin):
-    """Does z (N,) keep every finite row of the normalised QP, margin included?"""
+    """Does z (N,) keep every finite row of the normalised QP, margin included?
+
+    The rows' coefficients on agent i are A_values[a0 : a0 + 3 M] (see step_vectors).
+    """
     M = rhs.shape[0]
+    C = A_values[a0 : a0 + 3 * M].reshape((M, 3))
     for r in range(M):
-        if not math.isfinite(rhs[r]):
-            continue
-        i = row_i[r]
-        j = row_j[r]
-        lhs = 0.0
-        for c in range(3):
-            ci = A_values[a0 + 3 * r + c]
-            lhs += ci * z[3 * i + c]
-            if j >= 0:
-                lhs -= ci * z[3 * j + c]
-        if lhs < rhs[r] + margin:
+        if math.isfinite(rhs[r]) and _row_lhs(C, r, z, row_i[r], row_j[r]) < rhs[r] + margin:
             return False
     return True
 
 
 @njit(cache=True)
-def certify(v0, scale, z, Ji, Jj, row_i, row_j, b, rhs, active_tol):
+def certify(v0, scale, z, Ji, row_i, row_j, b, rhs, active_tol):
     """Velocities v = v0 + scale z (N,) and every finite row re-checked in m/s.
 
-    Returns (v (N,), total slack (m/s), rows within ``active_tol`` (m/s) of binding).
+    Ji (M, 3): the rows' Jacobians on agent i (on j it is -Ji). Returns (v (N,), total
+    slack (m/s), rows within ``active_tol`` (m/s) of binding).
     """
     N = v0.shape[0]
     v = np.empty(N)
@@ -253,14 +260,7 @@ def certify(v0, scale, z, Ji, Jj, row_i, row_j, b, rhs, active_tol):
     for r in range(b.shape[0]):
         if not math.isfinite(rhs[r]):
             continue
-        i = row_i[r]
-        j = row_j[r]
-        lhs = 0.0
-        for c in range(3):
-            lhs += Ji[r, c] * v[3 * i + c]
-            if j >= 0:
-                lhs += Jj[r, c] * v[3 * j + c]
-        res = lhs - b[r]
+        res = _row_lhs(Ji, r, v, row_i[r], row_j[r]) - b[r]
         if not math.isfinite(res):
             slack = np.inf  # never certify a non-finite velocity
         elif res < 0.0:

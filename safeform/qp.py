@@ -937,7 +937,7 @@ class QPFilter:
     def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
         ws, lay = self._ws, self.layout
-        v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, ws.Jj, lay.i, lay.j, ws.b, ws.rhs,
+        v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b, ws.rhs,
                                                (ACTIVE_TOL + MARGIN_Z) * ws.s_ref)
         status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
         return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),

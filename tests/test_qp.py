@@ -308,7 +308,7 @@ def test_certify_never_passes_a_non_finite_velocity():
 
     Ji = np.array([[1.0, 0.0, 0.0]])
     z = np.array([np.nan, 0.0, 0.0])
-    v, slack, _ = kernels.certify(np.zeros(3), np.full(3, 1e-3), z, Ji, np.zeros((1, 3)), np.array([0]),
+    v, slack, _ = kernels.certify(np.zeros(3), np.full(3, 1e-3), z, Ji, np.array([0]),
                                   np.array([-1]), np.array([-1.0]), np.array([0.0]), 1e-7)
     assert np.isnan(v[0]) and slack == np.inf
 
