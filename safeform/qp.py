@@ -736,6 +736,10 @@ def _warm_up(scenario: Scenario) -> None:
     rest = np.zeros_like(p)
     f.step(p, rest, rest)
     f.step(p, rest, np.full_like(p, 3.0))
+    # the kernels those two steps may not reach: a refresh that keeps slots, a solved step
+    slots = np.full((1, 2), -1, dtype=np.int64)
+    kernels.keep_slots(slots, slots)
+    kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
 
 
 class QPFilter:
