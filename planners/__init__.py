@@ -1,22 +1,33 @@
 """Nominal planners: they propose velocities, the safety filter decides.
 
-``make_planner(scenario)`` returns the planner a scenario asks for.
+``make_planner(scenario)`` returns the planner a scenario asks for (``planner.kind``),
+looked up in ``PLANNERS``: the built-ins ``paper`` (the paper's method) and ``mpc``, and
+any that another package registers under the ``safeform.planners`` entry-point group.
+Each is imported only when asked for (``mpc`` needs casadi).
 """
 
 from __future__ import annotations
 
-from safeform.scenario import Scenario
+from safeform.registry import Registry
+from safeform.world.scenario import Scenario
 
 from .base import NominalPlanner, Observation
-from .mpc import MPCPlanner
-from .paper import PaperPlanner
 
-PLANNERS = {"paper": PaperPlanner, "mpc": MPCPlanner}
+PLANNERS = Registry("safeform.planners", {
+    "paper": "planners.paper:PaperPlanner",
+    "mpc": "planners.mpc:MPCPlanner",
+})
 
 
 def make_planner(scenario: Scenario) -> NominalPlanner:
     """Instantiate the planner named by ``scenario.planner.kind`` (not yet reset)."""
-    return PLANNERS[scenario.planner.kind]()
+    return PLANNERS.load(scenario.planner.kind)()
+
+
+def __getattr__(name: str):
+    if name in ("PaperPlanner", "MPCPlanner"):
+        return PLANNERS.load({"PaperPlanner": "paper", "MPCPlanner": "mpc"}[name])
+    raise AttributeError(f"module 'planners' has no attribute {name!r}")
 
 
 __all__ = ["MPCPlanner", "NominalPlanner", "Observation", "PaperPlanner", "PLANNERS", "make_planner"]

@@ -1,7 +1,7 @@
 """The nominal-planner contract: a small reset/step interface every planner keeps.
 
 A planner proposes velocities; it never integrates, filters, logs or plots. The loop in
-``safeform.simulation`` calls ``reset`` once and ``step`` every control period.
+``safeform.sim.loop`` calls ``reset`` once and ``step`` every control period.
 ``tests/test_planner_contract.py`` runs one checker against every planner.
 """
 
@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from safeform.scenario import Scenario
+from safeform.world.scenario import Scenario
 
 
 @dataclass(frozen=True)

@@ -46,8 +46,8 @@ import casadi as ca
 import numpy as np
 
 from safeform.barriers import braking_speed
-from safeform.geometry import ObstacleSet
-from safeform.scenario import Scenario
+from safeform.world.geometry import ObstacleSet
+from safeform.world.scenario import Scenario
 
 from .base import Observation
 

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from safeform.geometry import ObstacleSet
-from safeform.scenario import Scenario
+from safeform.world.geometry import ObstacleSet
+from safeform.world.scenario import Scenario
 
 from . import apf, consensus, kernels
 from .base import Observation

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import fcl
 import numpy as np
 
-from safeform.geometry import fcl_intersects, fcl_segment
+from safeform.world.geometry import fcl_intersects, fcl_segment
 
 
 @dataclass(frozen=True)

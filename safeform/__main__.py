@@ -1,5 +1,5 @@
 """``python -m safeform`` runs the command line."""
 
-from .cli import _entry
+from safeform.cli import _entry
 
 _entry()

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import SPHERE, ObstacleSet
+from safeform.world.geometry import SPHERE, ObstacleSet
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from .exceptions import SafeformError
+from safeform.errors import SafeformError
 
 EXIT_OK, EXIT_VIOLATION, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -84,7 +84,7 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--base", help="scenario whose limits, planner, simulation and filter sections to use (default: the paper's)")
     gen.add_argument("--name", help="scenario name (default from the parameters)")
 
-    from .compare import DEFAULT_VARIANTS, VARIANTS
+    from safeform.workflows.compare import DEFAULT_VARIANTS, VARIANTS
 
     variants_help = "comma-separated variants (default all): " + ", ".join(VARIANTS)
     cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")
@@ -151,11 +151,11 @@ def cmd_plan(args) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from .bounds import lower_bounds
-    from .metrics import summarize
-    from .runfolder import RunFolder, write_core
-    from .scenario import load_scenario
-    from .simulation import simulate
+    from safeform.analysis.bounds import lower_bounds
+    from safeform.analysis.metrics import summarize
+    from safeform.sim.runfolder import RunFolder, write_core
+    from safeform.world.scenario import load_scenario
+    from safeform.sim.loop import simulate
 
     console = Console()
     sc = load_scenario(args.scenario)
@@ -197,14 +197,14 @@ def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_
 
     ``name`` is the run folder's final path, which the reports show.
     """
-    from . import audit
+    from safeform.analysis import audit
 
     report = audit.audit_trajectory(result.trajectory, result.scenario, name)
     audit.write_audit(report, folder)
     if with_artifacts:
-        from .figures import write_figures
-        from .playback import write_playback_html
-        from .report import write_report_html
+        from safeform.present.figures import write_figures
+        from safeform.present.playback import write_playback_html
+        from safeform.present.report import write_report_html
 
         figs = write_figures(result.trajectory, result.scenario, folder)
         table = {
@@ -229,7 +229,7 @@ def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_
 
 def cmd_validate(args) -> int:
     """``safeform validate``: schema and semantic checks only."""
-    from .scenario import load_scenario
+    from safeform.world.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
     print(f"{args.scenario}: ok ({sc.name}: {sc.n} agents, {len(sc.obstacles)} obstacles, "
@@ -239,7 +239,7 @@ def cmd_validate(args) -> int:
 
 def cmd_audit(args) -> int:
     """``safeform audit``: judge a run folder from its files alone."""
-    from . import audit
+    from safeform.analysis import audit
 
     report = audit.audit_run(args.run_dir)
     audit.write_audit(report, args.run_dir)
@@ -251,7 +251,7 @@ def cmd_play(args) -> int:
     """``safeform play``: a live meshcat viewer on loopback until Ctrl-C."""
     import time
 
-    from .playback import serve_playback
+    from safeform.present.playback import serve_playback
 
     server = serve_playback(args.run_dir, port=args.port, open_browser=args.open)
     print(f"meshcat viewer at {server.url} (Ctrl-C to stop)")
@@ -267,7 +267,7 @@ def cmd_play(args) -> int:
 
 def cmd_bench(args) -> int:
     """``safeform bench``: the benchmarks, written to reports/bench.md and bench.json."""
-    from .bench import run_benchmarks, run_scaling_only
+    from safeform.workflows.bench import run_benchmarks, run_scaling_only
 
     if getattr(args, "scaling", False):
         path = run_scaling_only(Path(args.out), quick=args.quick, keep_memory=args.keep_memory)
@@ -287,9 +287,9 @@ def cmd_generate(args) -> int:
     """
     import yaml
 
-    from .generate import GenerateParams, generate_scenario, scenario_yaml_text
-    from .scenario import load_scenario, scenario_from_dict
-    from .trajectory import atomic_write_text
+    from safeform.world.generate import GenerateParams, generate_scenario, scenario_yaml_text
+    from safeform.world.scenario import load_scenario, scenario_from_dict
+    from safeform.sim.trajectory import atomic_write_text
 
     base = load_scenario(args.base) if args.base else None
     gp = GenerateParams(kind=args.kind, seed=args.seed, density=args.density, agents=args.agents,
@@ -308,14 +308,14 @@ def cmd_generate(args) -> int:
 def cmd_sweep(args) -> int:
     """``safeform sweep``: a campaign on dask.distributed; exit 0 when every run completed
     (violations are results, not errors: they are in the table and the summary)."""
-    from .sweep import run_sweep_cli
+    from safeform.workflows.sweep import run_sweep_cli
 
     return run_sweep_cli(args.sweep, out=args.out, scheduler=args.scheduler, workers=args.workers,
                          quiet=args.quiet)
 
 
 def _floats(text: str | None, flag: str) -> list[float] | None:
-    from .exceptions import UsageError
+    from safeform.errors import UsageError
 
     if text is None:
         return None
@@ -333,8 +333,8 @@ def _names(text: str) -> list[str]:
 
 
 def _load_for_compare(args):
-    from .exceptions import UsageError
-    from .scenario import load_scenario
+    from safeform.errors import UsageError
+    from safeform.world.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
     if args.t_max is not None:
@@ -348,9 +348,9 @@ def cmd_compare(args) -> int:
     """``safeform compare``: the variants of one scenario, side by side."""
     from rich.console import Console
 
-    from .compare import compare, get_variants
-    from .reproduction import write_comparison
-    from .runfolder import RunFolder
+    from safeform.workflows.compare import compare, get_variants
+    from safeform.workflows.reproduction import write_comparison
+    from safeform.sim.runfolder import RunFolder
 
     console = Console(stderr=True)
     sc = _load_for_compare(args)
@@ -368,9 +368,9 @@ def cmd_reproduce(args) -> int:
     """``safeform reproduce``: REPORT.md with the paper's claims, every variant and the studies."""
     from rich.console import Console
 
-    from .compare import get_variants
-    from .reproduction import BRAKING_FRACTIONS, GAMMA_VALUES, reproduce, tau_values, write_reproduction
-    from .runfolder import RunFolder
+    from safeform.workflows.compare import get_variants
+    from safeform.workflows.reproduction import BRAKING_FRACTIONS, GAMMA_VALUES, reproduce, tau_values, write_reproduction
+    from safeform.sim.runfolder import RunFolder
 
     console = Console(stderr=True)
     sc = _load_for_compare(args)

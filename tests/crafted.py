@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safeform.trajectory import Trajectory
+from safeform.sim.trajectory import Trajectory
 
 
 def make_traj(sc, T: int = 300, dt: float = 0.01, violate: bool = False) -> Trajectory:

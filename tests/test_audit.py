@@ -1,4 +1,4 @@
-"""Tests of the independent audit (safeform.audit) on small crafted trajectories."""
+"""Tests of the independent audit (safeform.analysis.audit) on small crafted trajectories."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from safeform.audit import (
+from safeform.analysis.audit import (
     CONSTRAINT_NAMES,
     SCHEMA_VERSION,
     AuditReport,
@@ -17,9 +17,9 @@ from safeform.audit import (
     audit_trajectory,
     write_audit,
 )
-from safeform.exceptions import RunDirError
-from safeform.scenario import Scenario, load_scenario, scenario_from_dict
-from safeform.trajectory import Trajectory
+from safeform.errors import RunDirError
+from safeform.world.scenario import Scenario, load_scenario, scenario_from_dict
+from safeform.sim.trajectory import Trajectory
 
 DT = 0.1
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import math
 
-from safeform.bench import run_benchmarks
+from safeform.workflows.bench import run_benchmarks
 
 
 def _positive(x) -> bool:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from safeform.figures import write_figures
-from safeform.playback import write_playback_html
-from safeform.report import write_report_html
-from safeform.scenario import load_scenario
+from safeform.present.figures import write_figures
+from safeform.present.playback import write_playback_html
+from safeform.present.report import write_report_html
+from safeform.world.scenario import load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_playback import make_traj  # noqa: E402  (the same short test run)

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from safeform.cli import main
-from safeform.compare import (VARIANTS, Comparison, check_claims, get_variants, judge, run_variant,
+from safeform.workflows.compare import (VARIANTS, Comparison, check_claims, get_variants, judge, run_variant,
                               sensitivity)
-from safeform.exceptions import ScenarioError, UsageError
-from safeform.scenario import Claim, load_scenario, scenario_from_dict
+from safeform.errors import ScenarioError, UsageError
+from safeform.world.scenario import Claim, load_scenario, scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 ELEVEN = ROOT / "scenarios" / "eleven_spheres.yaml"

@@ -32,7 +32,7 @@ import pytest
 from planners import PaperPlanner
 from planners import consensus as C
 from planners.base import Observation
-from safeform.scenario import load_scenario
+from safeform.world.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 ELEVEN = ROOT / "scenarios" / "eleven_spheres.yaml"

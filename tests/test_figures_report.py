@@ -1,4 +1,4 @@
-"""Figures (safeform.figures) and the HTML report (safeform.report)."""
+"""Figures (safeform.present.figures) and the HTML report (safeform.present.report)."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from safeform.figures import FIGURE_FILES, decimate_indices, limit_checks, write_figures
-from safeform.report import audit_as_dict, write_report_html
-from safeform.scenario import load_scenario
-from safeform.trajectory import Trajectory
+from safeform.present.figures import FIGURE_FILES, decimate_indices, limit_checks, write_figures
+from safeform.present.report import audit_as_dict, write_report_html
+from safeform.world.scenario import load_scenario
+from safeform.sim.trajectory import Trajectory
 
 from crafted import make_traj
 
@@ -178,7 +178,7 @@ def test_report_accepts_the_report_object(tmp_path, figures_clean):
 
 
 def test_figures_take_the_audit_for_annotation(scenario):
-    from safeform.figures import _audit_marks, _fig_pair_distance, _png_bytes
+    from safeform.present.figures import _audit_marks, _fig_pair_distance, _png_bytes
 
     # failed constraints are marked at their first violation; passed ones are not
     assert _audit_marks(AUDIT, ("pair", "separation")) == [("pair_separation", 1.5)]

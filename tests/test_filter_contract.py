@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from safeform.filter import STATUS_NAMES, FilterStep, NoFilter, SafetyFilter, make_filter
-from safeform.scenario import load_scenario
+from safeform.world.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = [("none", "physical"), ("clamp", "physical"), ("clamp", "literal"), ("qp", "physical")]

@@ -10,7 +10,7 @@ import yaml
 from scipy.spatial.distance import pdist
 
 from safeform.cli import main
-from safeform.generate import (
+from safeform.world.generate import (
     FORMATIONS,
     GenerateError,
     GenerateParams,
@@ -18,8 +18,8 @@ from safeform.generate import (
     generate_scenario,
     point_distance,
 )
-from safeform.geometry import ObstacleSet
-from safeform.scenario import load_scenario, scenario_from_dict
+from safeform.world.geometry import ObstacleSet
+from safeform.world.scenario import load_scenario, scenario_from_dict
 
 
 def _connected(n, edges):

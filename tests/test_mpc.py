@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from planners import MPCPlanner, Observation
-from safeform.audit import audit_trajectory
-from safeform.metrics import summarize
-from safeform.scenario import load_scenario
-from safeform.simulation import simulate
+from safeform.analysis.audit import audit_trajectory
+from safeform.analysis.metrics import summarize
+from safeform.world.scenario import load_scenario
+from safeform.sim.loop import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "scenarios").glob("*.yaml"))

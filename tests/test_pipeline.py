@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from safeform import audit
-from safeform.bounds import lower_bounds, rest_to_pass_time, rest_to_rest_time
+from safeform.analysis import audit
+from safeform.analysis.bounds import lower_bounds, rest_to_pass_time, rest_to_rest_time
 from safeform.cli import main
-from safeform.metrics import assembly_time, first_sustained, summarize
-from safeform.scenario import load_scenario
-from safeform.simulation import simulate
-from safeform.trajectory import Trajectory
+from safeform.analysis.metrics import assembly_time, first_sustained, summarize
+from safeform.world.scenario import load_scenario
+from safeform.sim.loop import simulate
+from safeform.sim.trajectory import Trajectory
 
 
 def test_bang_bang_bounds_by_hand():

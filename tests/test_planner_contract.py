@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from planners import PLANNERS, NominalPlanner, Observation
-from safeform.scenario import Scenario, load_scenario
+from safeform.world.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = {

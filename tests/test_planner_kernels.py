@@ -10,7 +10,7 @@ import pytest
 
 from planners import apf
 from planners.paper import PaperPlanner
-from safeform.scenario import load_scenario
+from safeform.world.scenario import load_scenario
 
 
 def dense_repulsion(pl: PaperPlanner, p: np.ndarray, goals: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Meshcat playback (safeform.playback): the offline page and the live viewer."""
+"""Meshcat playback (safeform.present.playback): the offline page and the live viewer."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import umsgpack
 
-from safeform.playback import serve_playback, write_playback_html
-from safeform.scenario import load_scenario
-from safeform.trajectory import Trajectory
+from safeform.present.playback import serve_playback, write_playback_html
+from safeform.world.scenario import load_scenario
+from safeform.sim.trajectory import Trajectory
 
 from crafted import make_traj
 
@@ -175,7 +175,7 @@ async def _websocket_messages(url: str) -> list[bytes]:
 
 
 def test_serve_playback_refuses_a_bad_run_dir(tmp_path):
-    from safeform.exceptions import RunDirError
+    from safeform.errors import RunDirError
 
     with pytest.raises(RunDirError):
         serve_playback(tmp_path / "missing")

@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 
 from safeform.barriers import braking_speed
 from safeform.filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK
-from safeform.qp import MARGIN_Z, QPFilter, braking_fallback
-from safeform.qp_reference import ParametricReference, solve_reference
-from safeform.scenario import load_scenario, scenario_from_dict
+from safeform.filter.qp.filter import MARGIN_Z, QPFilter, braking_fallback
+from safeform.filter.reference import ParametricReference, solve_reference
+from safeform.world.scenario import load_scenario, scenario_from_dict
 
 DT = 0.001
 
@@ -213,7 +213,7 @@ def test_rows_are_built_from_the_barrier_functions(seed):
     # The hot path computes h and its Jacobian inline for speed; safeform.barriers is the
     # readable definition. Both must agree on every CBF row of a random state.
     from safeform.barriers import ObstacleBarriers, RangeBarriers, SeparationBarriers
-    from safeform.qp import OBSTACLE, RANGE, SEPARATION, safety_rows
+    from safeform.filter.qp.filter import OBSTACLE, RANGE, SEPARATION, safety_rows
 
     sc = load_scenario("scenarios/eleven_spheres.yaml")
     rng = np.random.default_rng(seed)
@@ -243,10 +243,10 @@ def test_rows_are_built_from_the_barrier_functions(seed):
 def test_many_agents_pair_rows_come_in_time():
     # n > 30: pairs are searched every PAIR_REFRESH steps, not all laid out; the flight
     # must still keep every limit (the audit judges the trajectory) with few OSQP setups
-    from safeform.audit import audit_trajectory
-    from safeform.bench import scaling_scenario
-    from safeform.qp import PAIR_REFRESH
-    from safeform.simulation import simulate
+    from safeform.analysis.audit import audit_trajectory
+    from safeform.workflows.bench import scaling_scenario
+    from safeform.filter.qp.filter import PAIR_REFRESH
+    from safeform.sim.loop import simulate
 
     sc = scaling_scenario(40, load_scenario("scenarios/eleven_spheres.yaml"), 0.6)
     f = QPFilter()
@@ -260,9 +260,9 @@ def test_a_fast_formation_in_dense_clutter_never_needs_slack():
     # 100 agents at up to 3.7 m/s into the bench's 200-sphere corridor: an obstacle ahead
     # must enter the rows while braking for it is still possible (with 6 rows from a pool
     # of the 4 K nearest centres, 474 of these 3000 steps needed slack on braking rows)
-    from safeform.audit import audit_trajectory
-    from safeform.bench import scaling_scenario
-    from safeform.simulation import simulate
+    from safeform.analysis.audit import audit_trajectory
+    from safeform.workflows.bench import scaling_scenario
+    from safeform.sim.loop import simulate
 
     sc = scaling_scenario(100, load_scenario("scenarios/eleven_spheres.yaml"), 3.0, n_obstacles=200)
     sc = sc.with_overrides(simulation={"stop_at_arrival": False})
@@ -277,7 +277,7 @@ def test_range_braking_row_is_the_linearised_stopping_point(seed):
     # The compiled range braking row must be the first-order expansion, in the relative
     # velocity w, of ||s(w)|| <= R_C with s(w) = d + (1.5 dt + |w| / (2a)) w (the stopping
     # point), checked against finite differences of s itself.
-    from safeform import kernels
+    from safeform.filter.qp import kernels
 
     rng = np.random.default_rng(seed)
     a, dt, R_C, kappa = 0.5, DT, 3.5, 0.5
@@ -304,7 +304,7 @@ def test_range_braking_row_is_the_linearised_stopping_point(seed):
 
 
 def test_certify_never_passes_a_non_finite_velocity():
-    from safeform import kernels
+    from safeform.filter.qp import kernels
 
     Ji = np.array([[1.0, 0.0, 0.0]])
     z = np.array([np.nan, 0.0, 0.0])
@@ -317,7 +317,7 @@ def test_certify_never_passes_a_non_finite_velocity():
 def test_the_filters_compiled_step_evaluates_the_rows_safety_rows_defines(name):
     # QPFilter.step evaluates rows and QP vectors in one compiled call into its buffers;
     # they must equal the inspectable safety_rows / build_safety_qp of the same state
-    from safeform.qp import build_safety_qp, safety_rows
+    from safeform.filter.qp.filter import build_safety_qp, safety_rows
 
     sc = load_scenario(f"scenarios/{name}.yaml")
     f = fresh(sc)
@@ -341,7 +341,7 @@ def test_the_filters_compiled_step_evaluates_the_rows_safety_rows_defines(name):
 
 
 def test_keep_slots_holds_the_new_candidates_and_keeps_the_old_ones_in_place():
-    from safeform import kernels
+    from safeform.filter.qp import kernels
 
     rng = np.random.default_rng(4)
     for _ in range(200):
@@ -359,8 +359,8 @@ def test_keep_slots_holds_the_new_candidates_and_keeps_the_old_ones_in_place():
 def test_the_public_osqp_api_gives_the_same_steps(monkeypatch):
     # _Solver calls OSQP's C object directly when osqp has one; with only the public
     # API (another osqp version) a closed loop must come out the same
-    from safeform import qp as Q
-    from safeform.simulation import simulate
+    from safeform.filter.qp import filter as Q
+    from safeform.sim.loop import simulate
 
     sc = load_scenario("scenarios/head_on_swap.yaml").with_overrides(simulation={"t_max": 3.0})
     fast = simulate(sc).trajectory

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safeform.audit import audit_trajectory
-from safeform.scenario import load_scenario
-from safeform.simulation import simulate
-from safeform.trajectory import Trajectory
+from safeform.analysis.audit import audit_trajectory
+from safeform.world.scenario import load_scenario
+from safeform.sim.loop import simulate
+from safeform.sim.trajectory import Trajectory
 
 HEAD_ON = Path(__file__).resolve().parent.parent / "scenarios" / "head_on_swap.yaml"
 

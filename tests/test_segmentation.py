@@ -18,7 +18,7 @@ from planners.segmentation import (
     next_subgoal,
     segment_meets,
 )
-from safeform.scenario import load_scenario
+from safeform.world.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 ELEVEN = ROOT / "scenarios" / "eleven_spheres.yaml"

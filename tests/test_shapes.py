@@ -17,15 +17,15 @@ import pytest
 import trimesh
 import yaml
 
-from safeform.audit import audit_trajectory
+from safeform.analysis.audit import audit_trajectory
 from safeform.cli import main
-from safeform.exceptions import ScenarioError
-from safeform.geometry import BOX, CYLINDER, MESH, POINT_RADIUS, ObstacleSet, rpy_matrix
-from safeform.metrics import obstacle_clearances, summarize
+from safeform.errors import ScenarioError
+from safeform.world.geometry import BOX, CYLINDER, MESH, POINT_RADIUS, ObstacleSet, rpy_matrix
+from safeform.analysis.metrics import obstacle_clearances, summarize
 from safeform.barriers import braking_speed
-from safeform.qp import OBSTACLE, QPFilter
-from safeform.scenario import BoxObstacle, CylinderObstacle, MeshObstacle, load_scenario, scenario_from_dict
-from safeform.trajectory import Trajectory
+from safeform.filter.qp.filter import OBSTACLE, QPFilter
+from safeform.world.scenario import BoxObstacle, CylinderObstacle, MeshObstacle, load_scenario, scenario_from_dict
+from safeform.sim.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 TORUS = ROOT / "scenarios" / "meshes" / "torus.stl"

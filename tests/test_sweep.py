@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from safeform.cli import main
-from safeform.sweep import build_scenario, load_sweep, run_one, run_sweep
+from safeform.workflows.sweep import build_scenario, load_sweep, run_one, run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 HEAD_ON = ROOT / "scenarios" / "head_on_swap.yaml"

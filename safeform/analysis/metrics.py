@@ -13,9 +13,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .geometry import SPHERE, ObstacleSet
-from .scenario import Scenario
-from .trajectory import Trajectory
+from safeform.world.geometry import SPHERE, ObstacleSet
+from safeform.world.scenario import Scenario
+from safeform.sim.trajectory import Trajectory
 
 ASSEMBLY_TOL = 0.05  #: m
 ASSEMBLY_HOLD = 0.5  #: s

@@ -3,7 +3,7 @@
 At n = 4 the QP filter's arithmetic is ~40 rows of 3-vectors: NumPy spends far longer
 dispatching its ~150 small array operations per step (~1 us each) than computing them.
 These loops do the same arithmetic in one compiled call each. They are the hot path of
-:mod:`safeform.qp`, which documents the formulas (module docstring, ``safety_rows``);
+:mod:`safeform.filter.qp.filter`, which documents the formulas (module docstring, ``safety_rows``);
 :mod:`safeform.barriers` holds the readable definitions of h and its Jacobians, and
 ``tests/test_qp.py`` checks the rows against them, the range braking row against finite
 differences and the filter's compiled step against ``safety_rows``.
@@ -77,7 +77,7 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
     Rows 0 .. S-1 are the slots' rows (obstacle or separation: b = max(CBF bound,
     braking bound), same normal); then one range CBF row and one range braking row per
     entry of ``range_slots``. ``row_j`` (M,) the second agent of each row (-1: none).
-    Formulas: the comments of ``safeform.qp.safety_rows``.
+    Formulas: the comments of ``safeform.filter.qp.filter.safety_rows``.
     """
     M = dist.shape[0] + 2 * range_slots.shape[0]
     Ji = np.empty((M, 3))
@@ -160,7 +160,7 @@ def step_vectors(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j, coef,
     coef (3,) = a_max dt / (a_min dt). Rows are normalised to unit length in z-space
     (pair rows have the same coefficients on both agents, opposite in sign); a row that
     is inactive or cannot bind anywhere in the box (bound below -reach - open_below) is
-    opened: rhs = -inf, l = -osqp_infty. See ``safeform.qp._vectors``.
+    opened: rhs = -inf, l = -osqp_infty. See ``safeform.filter.qp.filter._vectors``.
     """
     N = v0.shape[0]
     z_lo = np.empty(N)

@@ -71,7 +71,7 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   so with no safety row active the QP still returns exactly the paper's clamp.
 * Shortcut. When the nominal clipped into the box keeps every row (margin included),
   it is the QP's exact solution; the solver is then not called (iterations recorded as 0).
-* The per-step arithmetic runs in compiled kernels (``safeform.kernels``); the NumPy
+* The per-step arithmetic runs in compiled kernels (``safeform.filter.qp.kernels``); the NumPy
   functions here (``safety_rows``, ``build_safety_qp``) build the same rows and QP for
   inspection and tests.
 * Failure: a solve stopped early (max_iter, inaccurate) is used only if the exact
@@ -91,10 +91,10 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from . import kernels
-from .filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
-from .geometry import SPHERE, ObstacleSet
-from .scenario import Scenario
+from safeform.filter.qp import kernels
+from safeform.filter.base import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
+from safeform.world.geometry import SPHERE, ObstacleSet
+from safeform.world.scenario import Scenario
 
 #: Row kinds (the ``kind`` array of a layout). An obstacle or separation row carries both
 #: its CBF bound and its braking bound (they share the normal, see "Safety rows"); a range

@@ -5,7 +5,7 @@ record, then the figures, embedded as base64 PNG ``data:`` URIs. Styling is inli
 there are no scripts and no external URLs, so the file opens offline and can be mailed
 or archived on its own. Every piece of text is escaped with :func:`html.escape`.
 
-The audit comes from ``safeform.audit`` (an ``AuditReport``); this module reads it loosely,
+The audit comes from ``safeform.analysis.audit`` (an ``AuditReport``); this module reads it loosely,
 from the object or from its ``to_json()`` form, so it renders whatever fields are present.
 """
 
@@ -20,7 +20,7 @@ from html import escape
 from pathlib import Path
 from typing import Any, Iterable
 
-from .trajectory import atomic_write_text
+from safeform.sim.trajectory import atomic_write_text
 
 #: Constraint columns shown first, in this order (any other field follows).
 CONSTRAINT_COLUMNS = [
@@ -36,7 +36,7 @@ CONSTRAINT_COLUMNS = [
     ("ok", "verdict"),
 ]
 
-#: Captions of the figures ``safeform.figures`` writes (by file name).
+#: Captions of the figures ``safeform.present.figures`` writes (by file name).
 FIGURE_CAPTIONS = {
     "flight_3d.png": "Flight in 3-D: spheres drawn with radius R_O + R_S, boxes, cylinders and meshes exact, "
                      "trails, sub-goals and goal (paper Fig. 8)",

@@ -7,7 +7,7 @@ is the number the run's own audit gives. ``check_claims`` puts the paper's claim
 scenario's ``paper_claims``) beside the measurements; ``sensitivity`` sweeps one
 parameter (tau, gamma, ...) over a list of values.
 
-No I/O here: ``safeform.reproduction`` writes the folders, ``safeform.overlay`` draws.
+No I/O here: ``safeform.workflows.reproduction`` writes the folders, ``safeform.present.overlay`` draws.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .audit import AuditReport, audit_trajectory
-from .exceptions import UsageError
-from .metrics import RunSummary, formation_errors, summarize
-from .qp import QPFilter
-from .scenario import Claim, Scenario
-from .simulation import SimulationResult, simulate
+from safeform.analysis.audit import AuditReport, audit_trajectory
+from safeform.errors import UsageError
+from safeform.analysis.metrics import RunSummary, formation_errors, summarize
+from safeform.filter.qp.filter import QPFilter
+from safeform.world.scenario import Claim, Scenario
+from safeform.sim.loop import SimulationResult, simulate
 
 #: A formation counts as kept when, after assembly, no follower's error exceeds this (m):
 #: twice the assembly tolerance (metrics.ASSEMBLY_TOL).
@@ -337,7 +337,7 @@ def sensitivity(sc: Scenario, variant: Variant, section: str, parameter: str, va
     tau can go past pi/(2 lambda_n) on purpose. A value the scenario rejects is recorded
     with its error and the study goes on.
     """
-    from .exceptions import ScenarioError
+    from safeform.errors import ScenarioError
 
     base = apply_variant(sc, variant)
     study = SensitivityStudy(section, parameter, variant.name)

@@ -50,7 +50,7 @@ start positions fits inside R_C, otherwise ``edges`` (only linked pairs must sta
 R_C, and each link is shorter than R_C by construction).
 
 Limits, planner, simulation and filter come from ``base`` (a scenario dict or
-:class:`~safeform.scenario.Scenario`), by default the paper's values (``PAPER_BASE``).
+:class:`~safeform.world.scenario.Scenario`), by default the paper's values (``PAPER_BASE``).
 A draw the scenario's semantic checks reject is drawn again from the same generator
 (deterministic); after ``MAX_DRAWS`` the error is raised.
 """
@@ -64,7 +64,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .exceptions import SafeformError
+from safeform.errors import SafeformError
 
 Kind = Literal["forest", "urban", "spheres"]
 Formation = Literal["line", "wedge", "grid", "ring"]
@@ -425,8 +425,9 @@ def generate_scenario(params: GenerateParams, base=None) -> dict:
     """
     from pydantic import ValidationError
 
-    from .exceptions import ScenarioError
-    from .scenario import Scenario, _first_error, check_semantics
+    from safeform.errors import ScenarioError
+    from safeform.world.scenario import Scenario, _first_error
+    from safeform.world.validate import check_semantics
 
     gp = params
     sections = _base_dict(base)

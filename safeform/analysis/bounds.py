@@ -11,8 +11,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .metrics import ASSEMBLY_TOL
-from .scenario import Scenario
+from safeform.analysis.metrics import ASSEMBLY_TOL
+from safeform.world.scenario import Scenario
 
 
 def rest_to_rest_time(d: float, a: float, v: float) -> float:

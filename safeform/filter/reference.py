@@ -1,6 +1,6 @@
 """The safety-filter QP written in cvxpy: the reference the OSQP path is checked against.
 
-It is formulated independently of ``safeform.qp``'s scaling and sparse layout, in
+It is formulated independently of ``safeform.filter.qp.filter``'s scaling and sparse layout, in
 velocity units, from the same inputs (the rows J . v >= b of :class:`SafetyRows`, the
 limits and the nominal)::
 
@@ -23,7 +23,7 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 
-from .qp import COST_SCALE, MARGIN_Z, SLACK_QUAD, Z_CAP, FilterLimits, SafetyRows
+from safeform.filter.qp.filter import COST_SCALE, MARGIN_Z, SLACK_QUAD, Z_CAP, FilterLimits, SafetyRows
 
 #: A bound that stands for "no row" in the parametric problem (parameters cannot be -inf).
 _FAR = -1.0e6

@@ -16,10 +16,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .compare import Comparison, SensitivityStudy  # noqa: E402
-from .geometry import ObstacleSet  # noqa: E402
-from .metrics import formation_errors, obstacle_clearances, pair_distances  # noqa: E402
-from .trajectory import atomic_write  # noqa: E402
+from safeform.workflows.compare import Comparison, SensitivityStudy  # noqa: E402
+from safeform.world.geometry import ObstacleSet  # noqa: E402
+from safeform.analysis.metrics import formation_errors, obstacle_clearances, pair_distances  # noqa: E402
+from safeform.sim.trajectory import atomic_write  # noqa: E402
 
 MAX_POINTS = 2000
 OVERLAY_FILES = ("compare_formation_error.png", "compare_z_error.png", "compare_leader_path.png",

@@ -1,7 +1,7 @@
 """Figures of a recorded run, after the paper's Figs. 8, 9, 11, 12, 13 and 15.
 
-Everything here reads a :class:`~safeform.trajectory.Trajectory` and its
-:class:`~safeform.scenario.Scenario` and draws; nothing here feeds back into planning.
+Everything here reads a :class:`~safeform.sim.trajectory.Trajectory` and its
+:class:`~safeform.world.scenario.Scenario` and draws; nothing here feeds back into planning.
 Matplotlib is used through :class:`matplotlib.figure.Figure` objects on the Agg canvas
 only (no ``pyplot``, so no global figure state), and each PNG is rendered to memory,
 then written atomically.
@@ -27,10 +27,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
-from .geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
-from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained
-from .scenario import Scenario
-from .trajectory import Trajectory, atomic_write
+from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
+from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained
+from safeform.world.scenario import Scenario
+from safeform.sim.trajectory import Trajectory, atomic_write
 
 #: Samples beyond a limit by more than this (m or m/s) count as violations.
 TOL = 1e-9
@@ -263,7 +263,7 @@ def _audit_marks(violations: Any, keywords: Sequence[str]) -> list[tuple[str, fl
     """(name, time) of failed audit constraints whose name contains one of ``keywords``."""
     if violations is None:
         return []
-    from .report import audit_as_dict
+    from safeform.present.report import audit_as_dict
 
     try:
         cons = audit_as_dict(violations).get("constraints") or []
@@ -586,7 +586,7 @@ def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     ax2.yaxis.set_major_formatter(FormatStrFormatter("%g"))
     ax2.yaxis.set_minor_formatter(NullFormatter())
     ax2.text(t[0], ASSEMBLY_THRESHOLD, f"  {ASSEMBLY_THRESHOLD:g} m (assembled)", va="bottom", fontsize=8)
-    # the project's one definition (safeform.metrics): max_i e_i <= 0.05 m held for 0.5 s
+    # the project's one definition (safeform.analysis.metrics): max_i e_i <= 0.05 m held for 0.5 s
     ta = first_sustained(chk.formation_error.max(axis=1) <= ASSEMBLY_TOL, t, ASSEMBLY_HOLD)
     if ta is not None:
         for ax in (ax1, ax2):

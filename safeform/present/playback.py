@@ -57,11 +57,11 @@ from typing import Any
 
 import numpy as np
 
-from .exceptions import RunDirError
-from .figures import agent_color, limit_checks
-from .geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
-from .scenario import Scenario, load_scenario
-from .trajectory import Trajectory, atomic_write_text
+from safeform.errors import RunDirError
+from safeform.present.figures import agent_color, limit_checks
+from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
+from safeform.world.scenario import Scenario, load_scenario
+from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 #: Longest animation, in frames, unless told otherwise (~30 s at 30 fps).
 MAX_FRAMES = 900

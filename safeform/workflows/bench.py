@@ -8,8 +8,8 @@ the same call. Three sections:
 a. Filter latency per step on ``eleven_spheres``. A closed-loop run with the qp filter is
    recorded first; its steps (p, v before the step, v_nom) are then replayed through
    (1) ``QPFilter.step`` (OSQP direct, one instance, in order, so warm start works),
-   (2) :class:`~safeform.qp_reference.ParametricReference` (cvxpy with parameters, OSQP)
-   and (3) :func:`~safeform.qp_reference.solve_reference` (cvxpy rebuilt each step, OSQP,
+   (2) :class:`~safeform.filter.reference.ParametricReference` (cvxpy with parameters, OSQP)
+   and (3) :func:`~safeform.filter.reference.solve_reference` (cvxpy rebuilt each step, OSQP,
    on a subset of the steps). The cvxpy forms get exactly the filter's safety rows (same
    layout, same broad-phase refresh), evaluated inside their timed step, so the three
    "whole step" times differ only in how the QP is posed and solved.
@@ -51,21 +51,21 @@ from typing import Any
 
 import numpy as np
 
-from .filter import STATUS_OK, make_filter
-from .formatting import jsonable as _jsonable
-from .qp import (
+from safeform.filter import STATUS_OK, make_filter
+from safeform.formatting import jsonable as _jsonable
+from safeform.filter.qp.filter import (
     CANDIDATE_REFRESH,
     QPFilter,
     obstacle_candidates,
     safety_rows,
     slot_table,
 )
-from .scenario import Scenario, load_scenario, scenario_from_dict
-from .simulation import simulate
-from .trajectory import atomic_write_text
+from safeform.world.scenario import Scenario, load_scenario, scenario_from_dict
+from safeform.sim.loop import simulate
+from safeform.sim.trajectory import atomic_write_text
 
 #: The reference scenario of sections a and b.
-SCENARIO_PATH = Path(__file__).resolve().parent.parent / "scenarios" / "eleven_spheres.yaml"
+SCENARIO_PATH = Path(__file__).resolve().parents[2] / "scenarios" / "eleven_spheres.yaml"
 
 #: Targets, checked against what is measured (never against a fixed number).
 TARGET_OSQP_MEDIAN_US = 50.0
@@ -153,7 +153,7 @@ def _cpu_model() -> str:
 
 
 def _git_revision() -> str:
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
                              text=True, timeout=5, check=True).stdout.strip()
@@ -168,9 +168,9 @@ def _source_hashes() -> dict[str, str]:
     """Short content hashes of the modules measured (others may edit them between runs)."""
     import hashlib
 
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parents[1]
     out = {}
-    for name in ("qp.py", "kernels.py", "simulation.py", "qp_reference.py"):
+    for name in ("filter/qp/filter.py", "filter/qp/kernels.py", "sim/loop.py", "filter/reference.py"):
         try:
             out[name] = hashlib.sha256((here / name).read_bytes()).hexdigest()[:12]
         except OSError:
@@ -288,7 +288,7 @@ def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
     """Section a: one recorded closed loop replayed through three forms of the filter."""
     import cvxpy as cp
 
-    from .qp_reference import ParametricReference, solve_reference
+    from safeform.filter.reference import ParametricReference, solve_reference
 
     # Record lead + window seconds, then replay the window that starts where the recorded
     # filter first called OSQP (before that the QP may be solved without it, e.g. while
@@ -682,7 +682,7 @@ def _point_main() -> None:  # pragma: no cover - the body of run_point's subproc
 def run_point(timeout: float | None = None, **kwargs) -> dict[str, Any]:
     """:func:`measure_point` in a fresh Python subprocess; returns its dict, with
     ``process_wall_seconds`` and, on failure, ``error`` (the last line of its stderr)."""
-    code = "from safeform.bench import _point_main; _point_main()"
+    code = "from safeform.workflows.bench import _point_main; _point_main()"
     t0 = time.perf_counter()
     try:
         proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True,

@@ -1,13 +1,13 @@
 """The run folder of ``safeform plan``: what is written, and how (atomically, all or none).
 
 Layout of ``DIR``:
-    trajectory.npz   the record (safeform.trajectory)
+    trajectory.npz   the record (safeform.sim.trajectory)
     scenario.yaml    the scenario that ran, overrides applied (loadable by load_scenario)
     summary.json     measured metrics and the limits' lower bounds
-    audit.json, audit.md   the independent audit (safeform.audit)
-    *.png            figures (safeform.figures)
-    report.html      one self-contained page (safeform.report)
-    playback.html    standalone meshcat animation (safeform.playback)
+    audit.json, audit.md   the independent audit (safeform.analysis.audit)
+    *.png            figures (safeform.present.figures)
+    report.html      one self-contained page (safeform.present.report)
+    playback.html    standalone meshcat animation (safeform.present.playback)
 
 Everything is first written into a temporary folder beside ``DIR``, which then replaces
 ``DIR`` in one rename, so a failed or interrupted run leaves the previous folder intact.
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import yaml
 
-from .exceptions import OutputError
-from .scenario import Scenario
-from .simulation import SimulationResult
-from .trajectory import atomic_write_text
+from safeform.errors import OutputError
+from safeform.world.scenario import Scenario
+from safeform.sim.loop import SimulationResult
+from safeform.sim.trajectory import atomic_write_text
 
 
 def scenario_yaml(sc: Scenario, source: str | None = None) -> str:

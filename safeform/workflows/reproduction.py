@@ -5,7 +5,7 @@ scenario, then write the comparison folder and its REPORT.md.
     safeform reproduce FILE --out reports/<name>                   # + claims, sensitivity
 
 Folder layout: ``compare.json`` / ``compare.md`` (the table), the overlaid figures of
-``safeform.overlay``, ``variants/<name>/`` (that run's audit.json, audit.md and the six
+``safeform.present.overlay``, ``variants/<name>/`` (that run's audit.json, audit.md and the six
 per-run figures that correspond to the paper's Figs. 8, 9, 11, 12, 13, 15) and, for
 ``reproduce``, ``REPORT.md``, ``reproduction.json`` and ``sensitivity_*.png``. Every number
 comes from the runs made by the command; nothing is typed in.
@@ -23,12 +23,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .bounds import LowerBounds, lower_bounds
-from .compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
+from safeform.analysis.bounds import LowerBounds, lower_bounds
+from safeform.workflows.compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
                       get_variants, judge, sensitivity)
-from .formatting import jsonable, markdown_table
-from .scenario import Scenario
-from .trajectory import atomic_write_text
+from safeform.formatting import jsonable, markdown_table
+from safeform.world.scenario import Scenario
+from safeform.sim.trajectory import atomic_write_text
 
 #: Sensitivity of the delay: these fractions of pi / (2 lambda_n), on the dt grid.
 TAU_FRACTIONS = (0.0, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 1.25)
@@ -156,8 +156,8 @@ def comparison_markdown(comp: Comparison) -> str:
 
 def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool = True) -> None:
     """compare.json, compare.md, the overlays and ``variants/<name>/`` into ``folder``."""
-    from .audit import write_audit
-    from .overlay import write_overlays
+    from safeform.analysis.audit import write_audit
+    from safeform.present.overlay import write_overlays
 
     folder = Path(folder)
     atomic_write_text(folder / "compare.json", json.dumps(jsonable(comp.to_json()), indent=1) + "\n")
@@ -168,7 +168,7 @@ def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool
         vdir.mkdir(parents=True, exist_ok=True)
         write_audit(o.audit, vdir)
         if per_run_figures:
-            from .figures import write_figures
+            from safeform.present.figures import write_figures
 
             write_figures(o.result.trajectory, o.result.scenario, vdir)
 
@@ -223,7 +223,7 @@ def _causes(rep: Reproduction) -> list[str]:
         why = [f"- **{v.claim.source.split(':')[0]}, {q} (`{v.claim.variant}`)**: {v.reason}."]
         if q == "assembly_time":
             why.append(f"No flight within the limits assembles before {b.assembly_leader_cooperating:.2f} s "
-                       f"(leader cooperating) or {b.assembly_leader_steady:.2f} s (leader steady) (safeform.bounds).")
+                       f"(leader cooperating) or {b.assembly_leader_steady:.2f} s (leader steady) (safeform.analysis.bounds).")
         if q == "arrival_time":
             why.append(f"No flight within the limits arrives before {b.arrival_pass:.2f} s (passing the goal) "
                        f"or {b.arrival_stop:.2f} s (stopping at it).")
@@ -379,8 +379,8 @@ def report_markdown(rep: Reproduction, command: str) -> str:
 
 def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_run_figures: bool = True) -> None:
     """Everything of ``write_comparison`` plus REPORT.md, reproduction.json and the study figures."""
-    from .overlay import sensitivity_png
-    from .trajectory import atomic_write
+    from safeform.present.overlay import sensitivity_png
+    from safeform.sim.trajectory import atomic_write
 
     folder = Path(folder)
     write_comparison(rep.comparison, folder, per_run_figures)

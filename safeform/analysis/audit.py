@@ -5,7 +5,7 @@ hard limit of the scenario against the recorded motion, never against the filter
 bookkeeping (``filter_status``, ``slack``, ...). Those are only reported, and compared with
 what the trajectory shows (``filter_record["claims_vs_trajectory"]``).
 
-The recorded motion (see :mod:`safeform.trajectory`): row k is the state at t_k; v[k] is
+The recorded motion (see :mod:`safeform.sim.trajectory`): row k is the state at t_k; v[k] is
 applied during [t_k, t_k + dt], so p[k+1] = p[k] + dt v[k] and the agents move on straight
 segments between samples. The velocity before row 0 is zero.
 
@@ -126,20 +126,20 @@ import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .exceptions import RunDirError, ScenarioError
-from .formatting import fmt_number as _num
-from .formatting import jsonable as _jsonable
-from .formatting import markdown_table as _table
-from .geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
-from .metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
-from .scenario import Scenario, load_scenario
-from .trajectory import Trajectory, atomic_write_text
+from safeform.errors import RunDirError, ScenarioError
+from safeform.formatting import fmt_number as _num
+from safeform.formatting import jsonable as _jsonable
+from safeform.formatting import markdown_table as _table
+from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
+from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
+from safeform.world.scenario import Scenario, load_scenario
+from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 SCHEMA_VERSION = 1
 
 #: Relative tolerance on comparisons with a limit: exactly-at-limit is not a violation.
 REL_TOL = 1e-9
-#: Assembly: max_i e_i <= this (m) held for ASSEMBLY_HOLD s (safeform.metrics defines both).
+#: Assembly: max_i e_i <= this (m) held for ASSEMBLY_HOLD s (safeform.analysis.metrics defines both).
 ASSEMBLY_TOLERANCE = ASSEMBLY_TOL
 #: Slack added to the broad-phase reach around FCL's own accuracy (m).
 _FCL_PAD = 1e-6

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exceptions import RunDirError
+from safeform.errors import RunDirError
 
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.

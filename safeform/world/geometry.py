@@ -39,14 +39,18 @@ import functools
 import math
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .exceptions import ScenarioError
-from .scenario import BoxObstacle, CylinderObstacle, MeshObstacle, Scenario, SphereObstacle
+from safeform.errors import ScenarioError
+from safeform.world.obstacles import BoxObstacle, CylinderObstacle, MeshObstacle, SphereObstacle
+
+if TYPE_CHECKING:
+    from safeform.world.scenario import Scenario
 
 # A sphere of radius 0 makes FCL's GJK return wrong distances against boxes; points are
 # represented by spheres this small instead.

@@ -1,10 +1,8 @@
-"""Scenario files: schema, loading and the semantic checks a run relies on.
+"""Scenario files: the schema and the YAML reader.
 
 A scenario is a YAML mapping validated by pydantic models with ``extra="forbid"``
-(an unknown key is an error) and no NaN or infinity anywhere. After the schema,
-:func:`check_semantics` rejects problems that are well-formed but impossible: a
-disconnected topology, a delay past the stability bound of protocol (2), an agent that
-starts inside an obstacle, a formation that does not fit inside the communication range.
+(an unknown key is an error) and no NaN or infinity anywhere. The checks that need the
+geometry (and loading a file end to end) live in :mod:`safeform.world.validate`.
 
 Units are SI throughout: metres, seconds, m/s, m/s^2. Positions are ``(x, y, z)``.
 """
@@ -20,21 +18,12 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .exceptions import ScenarioError
+from safeform.errors import ScenarioError
+from safeform.world.obstacles import (OBSTACLE_TYPES, BoxObstacle, CylinderObstacle, MeshObstacle, NonNegative, Obstacle,
+                                      Positive, PositiveVec3, SphereObstacle, Strict, Vec3)
+from safeform.world.validate import check_semantics
 
-Vec3 = tuple[float, float, float]
-PositiveVec3 = tuple[
-    Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]
-]
-Positive = Annotated[float, Field(gt=0)]
-NonNegative = Annotated[float, Field(ge=0)]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True)
-
-
-class Agent(_Strict):
+class Agent(Strict):
     """One QUAV: its role, where it starts and its slot in the formation.
 
     ``offset`` is the paper's "desired position": the agent's place relative to the leader
@@ -47,69 +36,13 @@ class Agent(_Strict):
     offset: Vec3
 
 
-class Topology(_Strict):
+class Topology(Strict):
     """Undirected communication graph: a list of ``[name, name]`` links (a_ij = 1)."""
 
     edges: list[tuple[str, str]]
 
 
-class SphereObstacle(_Strict):
-    """A sphere of radius R_O (the obstacle's own radius, without R_S)."""
-
-    type: Literal["sphere"]
-    name: str | None = None
-    center: Vec3
-    radius: Positive
-
-
-class BoxObstacle(_Strict):
-    """A box: ``size`` the full edge lengths (m) along its own axes, turned by ``rpy``.
-
-    ``rpy`` = (roll, pitch, yaw) in radians; the box's axes in the world are the columns
-    of R = Rz(yaw) Ry(pitch) Rx(roll).
-    """
-
-    type: Literal["box"]
-    name: str | None = None
-    center: Vec3
-    size: PositiveVec3
-    rpy: Vec3 = (0.0, 0.0, 0.0)
-
-
-class CylinderObstacle(_Strict):
-    """A vertical cylinder: axis along z through ``center`` (the axis' midpoint), m."""
-
-    type: Literal["cylinder"]
-    name: str | None = None
-    center: Vec3
-    radius: Positive
-    height: Positive
-
-
-class MeshObstacle(_Strict):
-    """A triangle mesh read from an STL or OBJ file, scaled, turned by ``rpy``, moved to ``position``.
-
-    A file vertex x lands at position + R (scale x), R = Rz(yaw) Ry(pitch) Rx(roll).
-    ``file`` is relative to the scenario file's folder (to the working directory for a
-    scenario given as a mapping); once loaded it holds the resolved absolute path, so the
-    copy of the scenario in a run folder still finds the mesh.
-    """
-
-    type: Literal["mesh"]
-    name: str | None = None
-    file: Annotated[str, Field(min_length=1)]
-    position: Vec3 = (0.0, 0.0, 0.0)
-    rpy: Vec3 = (0.0, 0.0, 0.0)
-    scale: Positive = 1.0
-
-
-#: Obstacle types a scenario may use (the ``type`` key).
-OBSTACLE_TYPES = ("sphere", "box", "cylinder", "mesh")
-
-Obstacle = Annotated[Union[SphereObstacle, BoxObstacle, CylinderObstacle, MeshObstacle], Field(discriminator="type")]
-
-
-class Limits(_Strict):
+class Limits(Strict):
     """Hard limits the plan must keep (and the audit checks).
 
     ``v_max`` and ``a_max`` are per axis (m/s, m/s^2). ``R_S`` is the QUAV safety radius
@@ -125,7 +58,7 @@ class Limits(_Strict):
     range_pairs: Literal["all", "edges"] = "all"
 
 
-class MPCParams(_Strict):
+class MPCParams(Strict):
     """The receding-horizon MPC planner (``planner.kind: mpc``; not in the paper).
 
     step (s): the MPC's time step h; horizon: number of steps N (N h s of look-ahead;
@@ -159,7 +92,7 @@ class MPCParams(_Strict):
     leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
 
 
-class PlannerParams(_Strict):
+class PlannerParams(Strict):
     """The nominal planner and its parameters, named as in the paper.
 
     protocol: which consensus law drives the followers: 2, 3, 4, 5 or 26.
@@ -196,7 +129,7 @@ class PlannerParams(_Strict):
     mpc: MPCParams = MPCParams()
 
 
-class SimulationParams(_Strict):
+class SimulationParams(Strict):
     """Time grid and stopping rule. dt is the control period (s).
 
     record_every: keep every k-th control step in the trajectory (1 = every step). The
@@ -212,7 +145,7 @@ class SimulationParams(_Strict):
     record_every: Annotated[int, Field(ge=1, le=1_000_000)] = 1
 
 
-class FilterParams(_Strict):
+class FilterParams(Strict):
     """Which safety filter runs between planner and dynamics, and its settings.
 
     kind: ``qp`` (OSQP safety filter), ``clamp`` (the paper's (20)-(21)) or ``none``.
@@ -243,7 +176,7 @@ ClaimQuantity = Literal[
 ]
 
 
-class Claim(_Strict):
+class Claim(Strict):
     """One thing the paper reports for a variant of this scenario (``safeform reproduce``).
 
     Exactly one test: ``about`` (within ``rel_tol`` of the value), ``above``, ``below``,
@@ -269,7 +202,7 @@ class Claim(_Strict):
         return self
 
 
-class Scenario(_Strict):
+class Scenario(Strict):
     """A whole scenario file. See ``scenarios/eleven_spheres.yaml`` for a documented one."""
 
     name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
@@ -431,6 +364,25 @@ def _first_error(exc: ValidationError, path: str | None) -> ScenarioError:
     return ScenarioError(_loc_to_field(loc), msg, path)
 
 
+def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
+    """Parse a YAML file (duplicate keys rejected); a missing, unreadable or malformed file
+    raises ``error(field="", message, path)``."""
+    where = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error("", "file not found", where) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise error("", f"not valid YAML{line}: {problem}", where) from None
+
+
 def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
     """Validate a mapping (as read from YAML) into a :class:`Scenario`.
 
@@ -472,25 +424,6 @@ def _resolve_mesh_files(sc: Scenario, path: str | None) -> Scenario:
     return sc.model_copy(update={"obstacles": obstacles})
 
 
-def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
-    """Parse a YAML file (duplicate keys rejected); a missing, unreadable or malformed file
-    raises ``error(field="", message, path)``."""
-    where = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error("", "file not found", where) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
-        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise error("", f"not valid YAML{line}: {problem}", where) from None
-
-
 def load_scenario(path: str | Path) -> Scenario:
     """Read, parse and check a scenario file.
 
@@ -501,102 +434,3 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 # ---- semantic checks ----------------------------------------------------------------
-
-
-def check_semantics(sc: Scenario) -> None:
-    """Reject scenarios that are well-formed but cannot be flown as described.
-
-    Raises:
-        ScenarioError: naming the field at fault and what to change.
-    """
-    seen_names: dict[str, int] = {}
-    for i, a in enumerate(sc.agents):
-        if a.name in seen_names:
-            raise ScenarioError(f"agents[{i}].name", f"{a.name!r} is already the name of agents[{seen_names[a.name]}]; names must be unique")
-        seen_names[a.name] = i
-    leaders = [i for i, a in enumerate(sc.agents) if a.role == "leader"]
-    if len(leaders) != 1:
-        raise ScenarioError("agents", f"exactly one agent must have role 'leader' (found {len(leaders)})")
-    li = leaders[0]
-    if any(abs(c) > 0 for c in sc.agents[li].offset):
-        raise ScenarioError(f"agents[{li}].offset", "the leader's offset must be [0, 0, 0]: offsets are relative to the leader")
-
-    names = sc.names
-    seen_edges: set[frozenset[str]] = set()
-    for k, (u, v) in enumerate(sc.topology.edges):
-        for w in (u, v):
-            if w not in names:
-                raise ScenarioError(f"topology.edges[{k}]", f"unknown agent {w!r}; agents are {names}")
-        if u == v:
-            raise ScenarioError(f"topology.edges[{k}]", f"self-loop on {u!r}; a link joins two different agents")
-        e = frozenset((u, v))
-        if e in seen_edges:
-            raise ScenarioError(f"topology.edges[{k}]", f"link {u}-{v} is listed twice")
-        seen_edges.add(e)
-
-    if sc.n > 1:
-        A = sc.adjacency
-        reached = {li}
-        frontier = [li]
-        while frontier:
-            i = frontier.pop()
-            for j in np.flatnonzero(A[i]):
-                if j not in reached:
-                    reached.add(int(j))
-                    frontier.append(int(j))
-        if len(reached) < sc.n:
-            lost = [names[i] for i in range(sc.n) if i not in reached]
-            raise ScenarioError("topology.edges", f"the graph is not connected: {lost} cannot be reached from the leader")
-
-    dt, tau = sc.simulation.dt, sc.planner.tau
-    if sc.simulation.t_max < dt:
-        raise ScenarioError("simulation.t_max", f"t_max ({sc.simulation.t_max}) is shorter than one step dt ({dt})")
-    if abs(tau / dt - round(tau / dt)) > 1e-6:
-        raise ScenarioError("planner.tau", f"the delay tau ({tau} s) must be a whole number of control periods dt ({dt} s)")
-    if sc.planner.check_delay_bound and tau >= sc.tau_bound:
-        raise ScenarioError(
-            "planner.tau",
-            f"delay tau = {tau} s is not below the stability bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s "
-            f"of protocol (2) (lambda_n = {sc.lambda_n:.4g}); lower tau, or set planner.check_delay_bound: false "
-            "to study the unstable regime on purpose",
-        )
-
-    lim = sc.limits
-    if lim.R_C <= 2 * lim.R_S:
-        raise ScenarioError("limits.R_C", f"R_C ({lim.R_C}) must exceed the minimum separation 2 R_S ({2 * lim.R_S})")
-
-    # The exact shapes (spheres, boxes, cylinders, meshes), each inflated by R_S; building
-    # them also reads the mesh files (an unreadable one is reported as obstacles[k].file).
-    from .geometry import ObstacleSet
-
-    obstacles = ObstacleSet.from_scenario(sc)
-    clear = obstacles.clearance(sc.p0, lim.R_S)
-    for i in range(sc.n):
-        if clear.shape[1] and clear[i].min() <= 0:
-            k = int(clear[i].argmin())
-            raise ScenarioError(
-                f"agents[{i}].initial_position",
-                f"{names[i]} starts inside obstacles[{k}] inflated by R_S (clearance {clear[i, k]:.3g} m)",
-            )
-    gclear = obstacles.clearance(np.array([sc.goal]), lim.R_S)
-    if gclear.shape[1] and gclear.min() <= 0:
-        raise ScenarioError("goal", f"the goal lies inside obstacles[{int(gclear.argmin())}] inflated by R_S")
-
-    slots = obstacles.clearance(np.asarray(sc.goal, float) + sc.offsets, lim.R_S)
-    for i in range(sc.n):
-        if slots.shape[1] and slots[i].min() <= 0:
-            raise ScenarioError(f"agents[{i}].offset", f"{names[i]}'s slot at the goal (goal + offset) lies inside obstacles[{int(slots[i].argmin())}] inflated by R_S")
-
-    P, O, M = sc.p0, sc.offsets, sc.range_pair_mask
-    for i in range(sc.n):
-        for j in range(i + 1, sc.n):
-            d_off = float(np.linalg.norm(O[i] - O[j]))
-            if d_off < 2 * lim.R_S:
-                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
-            if M[i, j] and d_off >= lim.R_C:
-                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart: the formation does not fit inside R_C = {lim.R_C}")
-            d0 = float(np.linalg.norm(P[i] - P[j]))
-            if d0 < 2 * lim.R_S:
-                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
-            if M[i, j] and d0 > lim.R_C:
-                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, beyond R_C = {lim.R_C}")

@@ -5,7 +5,7 @@ A sweep file (YAML, validated strictly: an unknown key is an error naming its fi
     name: forest                      # letters, digits, _ . -
     description: ...
     base: ../head_on_swap.yaml        # a scenario file (relative to the sweep file), or
-    generator:                        # a generated world (safeform.generate), one per run
+    generator:                        # a generated world (safeform.world.generate), one per run
       {kind: forest, density: 10, agents: 4, formation: wedge, spacing: 1.0, length: 30,
        yaw_max: 0, min_gap: 1.0, base: null}   # generator.base: sections to copy (default: the paper's)
     grid:                             # the cartesian product of the listed axes, or
@@ -62,8 +62,8 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .exceptions import ScenarioError
-from .trajectory import atomic_write, atomic_write_text
+from safeform.errors import ScenarioError
+from safeform.sim.trajectory import atomic_write, atomic_write_text
 
 GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda"]
 GAIN_NAMES = ("alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda")
@@ -86,7 +86,7 @@ class _Strict(BaseModel):
 
 
 class GeneratorSpec(_Strict):
-    """The generated world of every run (see :class:`safeform.generate.GenerateParams`)."""
+    """The generated world of every run (see :class:`safeform.world.generate.GenerateParams`)."""
 
     kind: Literal["forest", "urban", "spheres"]
     density: NonNegative | None = None
@@ -303,7 +303,7 @@ def load_sweep(path: str | Path) -> Sweep:
             a bad value, or axes that do not fit the sweep's kind (e.g. ``grid.worlds``
             without a generator).
     """
-    from .scenario import load_scenario, read_yaml
+    from safeform.world.scenario import load_scenario, read_yaml
 
     p = Path(path)
     where = str(path)
@@ -371,8 +371,8 @@ def build_scenario(run: RunSpec):
     Raises:
         ScenarioError, GenerateError: the run's parameters give no valid scenario.
     """
-    from .generate import GenerateParams, generate_scenario
-    from .scenario import scenario_from_dict
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
 
     p = run.params
     if run.generator is not None:
@@ -442,9 +442,9 @@ def run_one(run: RunSpec) -> dict:
     (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
     whole run with the audit), rtf (simulated s per wall s of the loop), worker.
     """
-    from .audit import audit_trajectory
-    from .metrics import summarize
-    from .simulation import simulate
+    from safeform.analysis.audit import audit_trajectory
+    from safeform.analysis.metrics import summarize
+    from safeform.sim.loop import simulate
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run_id": run.run_id, "index": run.index, "status": "ok", "error": ""}
@@ -828,7 +828,7 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
 def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool) -> int:
     """The ``safeform sweep`` command; returns the exit code (0: the table is complete)."""
     if workers < 1:
-        from .exceptions import UsageError
+        from safeform.errors import UsageError
 
         raise UsageError(f"--workers must be >= 1 (got {workers})")
     res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet)

@@ -23,9 +23,9 @@ import numpy as np
 
 from planners import NominalPlanner, Observation, make_planner
 
-from .filter import STATUS_FALLBACK, STATUS_OK, SafetyFilter, make_filter
-from .scenario import Scenario
-from .trajectory import Trajectory
+from safeform.filter import STATUS_FALLBACK, STATUS_OK, SafetyFilter, make_filter
+from safeform.world.scenario import Scenario
+from safeform.sim.trajectory import Trajectory
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""What a user sees: figures, the report page, the meshcat playback, overlaid comparisons."""

@@ -1,0 +1,1 @@
+"""Campaigns built on plan: variant comparison, the paper's reproduction, sweeps, benchmarks."""

@@ -1,0 +1,117 @@
+"""The semantic checks a run relies on: what the schema cannot see.
+
+:func:`check_semantics` rejects scenarios that are well-formed but impossible: a
+disconnected topology, a delay past the stability bound of protocol (2), an agent that
+starts inside an obstacle, a formation that does not fit inside the communication range.
+It needs the exact shapes (:mod:`safeform.world.geometry`), so it sits between the
+geometry and the scenario schema, which calls it on every validated scenario.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from safeform.errors import ScenarioError
+from safeform.world.geometry import ObstacleSet
+
+if TYPE_CHECKING:
+    from safeform.world.scenario import Scenario
+
+
+def check_semantics(sc: Scenario) -> None:
+    """Reject scenarios that are well-formed but cannot be flown as described.
+
+    Raises:
+        ScenarioError: naming the field at fault and what to change.
+    """
+    seen_names: dict[str, int] = {}
+    for i, a in enumerate(sc.agents):
+        if a.name in seen_names:
+            raise ScenarioError(f"agents[{i}].name", f"{a.name!r} is already the name of agents[{seen_names[a.name]}]; names must be unique")
+        seen_names[a.name] = i
+    leaders = [i for i, a in enumerate(sc.agents) if a.role == "leader"]
+    if len(leaders) != 1:
+        raise ScenarioError("agents", f"exactly one agent must have role 'leader' (found {len(leaders)})")
+    li = leaders[0]
+    if any(abs(c) > 0 for c in sc.agents[li].offset):
+        raise ScenarioError(f"agents[{li}].offset", "the leader's offset must be [0, 0, 0]: offsets are relative to the leader")
+
+    names = sc.names
+    seen_edges: set[frozenset[str]] = set()
+    for k, (u, v) in enumerate(sc.topology.edges):
+        for w in (u, v):
+            if w not in names:
+                raise ScenarioError(f"topology.edges[{k}]", f"unknown agent {w!r}; agents are {names}")
+        if u == v:
+            raise ScenarioError(f"topology.edges[{k}]", f"self-loop on {u!r}; a link joins two different agents")
+        e = frozenset((u, v))
+        if e in seen_edges:
+            raise ScenarioError(f"topology.edges[{k}]", f"link {u}-{v} is listed twice")
+        seen_edges.add(e)
+
+    if sc.n > 1:
+        A = sc.adjacency
+        reached = {li}
+        frontier = [li]
+        while frontier:
+            i = frontier.pop()
+            for j in np.flatnonzero(A[i]):
+                if j not in reached:
+                    reached.add(int(j))
+                    frontier.append(int(j))
+        if len(reached) < sc.n:
+            lost = [names[i] for i in range(sc.n) if i not in reached]
+            raise ScenarioError("topology.edges", f"the graph is not connected: {lost} cannot be reached from the leader")
+
+    dt, tau = sc.simulation.dt, sc.planner.tau
+    if sc.simulation.t_max < dt:
+        raise ScenarioError("simulation.t_max", f"t_max ({sc.simulation.t_max}) is shorter than one step dt ({dt})")
+    if abs(tau / dt - round(tau / dt)) > 1e-6:
+        raise ScenarioError("planner.tau", f"the delay tau ({tau} s) must be a whole number of control periods dt ({dt} s)")
+    if sc.planner.check_delay_bound and tau >= sc.tau_bound:
+        raise ScenarioError(
+            "planner.tau",
+            f"delay tau = {tau} s is not below the stability bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s "
+            f"of protocol (2) (lambda_n = {sc.lambda_n:.4g}); lower tau, or set planner.check_delay_bound: false "
+            "to study the unstable regime on purpose",
+        )
+
+    lim = sc.limits
+    if lim.R_C <= 2 * lim.R_S:
+        raise ScenarioError("limits.R_C", f"R_C ({lim.R_C}) must exceed the minimum separation 2 R_S ({2 * lim.R_S})")
+
+    # The exact shapes (spheres, boxes, cylinders, meshes), each inflated by R_S; building
+    # them also reads the mesh files (an unreadable one is reported as obstacles[k].file).
+    obstacles = ObstacleSet.from_scenario(sc)
+    clear = obstacles.clearance(sc.p0, lim.R_S)
+    for i in range(sc.n):
+        if clear.shape[1] and clear[i].min() <= 0:
+            k = int(clear[i].argmin())
+            raise ScenarioError(
+                f"agents[{i}].initial_position",
+                f"{names[i]} starts inside obstacles[{k}] inflated by R_S (clearance {clear[i, k]:.3g} m)",
+            )
+    gclear = obstacles.clearance(np.array([sc.goal]), lim.R_S)
+    if gclear.shape[1] and gclear.min() <= 0:
+        raise ScenarioError("goal", f"the goal lies inside obstacles[{int(gclear.argmin())}] inflated by R_S")
+
+    slots = obstacles.clearance(np.asarray(sc.goal, float) + sc.offsets, lim.R_S)
+    for i in range(sc.n):
+        if slots.shape[1] and slots[i].min() <= 0:
+            raise ScenarioError(f"agents[{i}].offset", f"{names[i]}'s slot at the goal (goal + offset) lies inside obstacles[{int(slots[i].argmin())}] inflated by R_S")
+
+    P, O, M = sc.p0, sc.offsets, sc.range_pair_mask
+    for i in range(sc.n):
+        for j in range(i + 1, sc.n):
+            d_off = float(np.linalg.norm(O[i] - O[j]))
+            if d_off < 2 * lim.R_S:
+                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
+            if M[i, j] and d_off >= lim.R_C:
+                raise ScenarioError(f"agents[{j}].offset", f"offsets of {names[i]} and {names[j]} are {d_off:.3g} m apart: the formation does not fit inside R_C = {lim.R_C}")
+            d0 = float(np.linalg.norm(P[i] - P[j]))
+            if d0 < 2 * lim.R_S:
+                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
+            if M[i, j] and d0 > lim.R_C:
+                raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, beyond R_C = {lim.R_C}")

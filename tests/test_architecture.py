@@ -1,0 +1,54 @@
+"""The house: the move into subpackages changed no behaviour, and the old paths still import.
+
+The digest is of eleven_spheres' recorded p and v (float64, little-endian) with the paper
+planner and the qp filter, taken at commit 113b162 (the last commit before the move into
+subpackages). A change of behaviour re-pins it only in a commit that says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safeform.sim.loop import simulate
+from safeform.world import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: sha256 of p then v, eleven_spheres, commit 113b162 (numba JIT on).
+ELEVEN_SPHERES_DIGEST = "c58260289ae93c0a1d254fba6748fd0f22ba650cc4266c29b100c46553743997"
+
+
+def trajectory_digest(traj) -> str:
+    """sha256 over the trajectory's p then v as little-endian float64."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(traj.p, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(traj.v, dtype="<f8").tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="the digest is of the compiled kernels")
+def test_eleven_spheres_is_bit_identical_to_before_the_move():
+    r = simulate(load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml"))
+    assert r.trajectory.p.shape == (14648, 4, 3)
+    assert trajectory_digest(r.trajectory) == ELEVEN_SPHERES_DIGEST
+
+
+@pytest.mark.parametrize("old", sorted(importlib.import_module("safeform._compat").MOVED))
+def test_old_module_paths_still_import_with_a_deprecation_warning(old):
+    import sys
+
+    from safeform._compat import MOVED
+
+    sys.modules.pop(old, None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mod = importlib.import_module(old)
+    assert mod is importlib.import_module(MOVED[old])
+    assert any(issubclass(w.category, DeprecationWarning) and MOVED[old] in str(w.message) for w in caught)
