@@ -1,22 +1,24 @@
 """Nominal planners: they propose velocities, the safety filter decides.
 
 ``make_planner(scenario)`` returns the planner a scenario asks for (``planner.kind``),
-looked up in ``PLANNERS``: the built-ins ``paper`` (the paper's method) and ``mpc``, and
-any that another package registers under the ``safeform.planners`` entry-point group.
-Each is imported only when asked for (``mpc`` needs casadi).
+looked up in ``PLANNERS`` (:data:`safeform.registry.PLANNERS`): the built-ins ``paper``
+(the paper's method) and ``mpc``, and any that another package registers under the
+``safeform.planners`` entry-point group. Each is imported only when asked for (``mpc``
+needs casadi, and imports it only when it builds its QP).
+
+Writing a planner: a class with ``name``, ``perturbs_leader``, ``reset(scenario, rng)``,
+``step(obs) -> (n, 3)`` and ``target`` (see :class:`NominalPlanner`), optionally with its
+own parameters as a pydantic model ``Params`` (given in the scenario as
+``planner.<name>:``, read with ``scenario.planner.params(name)``).
+:func:`safeform.testing.check_planner` checks a class against the contract.
 """
 
 from __future__ import annotations
 
-from safeform.registry import Registry
+from safeform.registry import PLANNERS
 from safeform.world.scenario import Scenario
 
 from .base import NominalPlanner, Observation
-
-PLANNERS = Registry("safeform.planners", {
-    "paper": "planners.paper:PaperPlanner",
-    "mpc": "planners.mpc:MPCPlanner",
-})
 
 
 def make_planner(scenario: Scenario) -> NominalPlanner:

@@ -41,15 +41,54 @@ meant for formations of up to a few tens of agents.
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal
 
-import casadi as ca
 import numpy as np
+from pydantic import Field
 
 from safeform.barriers import braking_speed
 from safeform.world.geometry import ObstacleSet
+from safeform.world.obstacles import NonNegative, Positive, Strict
 from safeform.world.scenario import Scenario
 
 from .base import Observation
+
+
+class MPCParams(Strict):
+    """The receding-horizon MPC planner (``planner.kind: mpc``; not in the paper).
+
+    Given in a scenario as the section ``planner.mpc:`` (every field has a default).
+
+    step (s): the MPC's time step h; horizon: number of steps N (N h s of look-ahead;
+    N h >= v_max / a_max lets it plan a stop from full speed); replan_every (s): how
+    often it re-solves (between solves the plan's velocities are interpolated);
+    w_goal, w_formation, w_smooth: cost weights on the leader's squared distance to
+    the goal (m^2), the followers' squared formation error (m^2) and the squared
+    velocity change per step ((m/s)^2); obstacle_rows: nearest obstacles linearised
+    per agent and step; margin (m): extra clearance the plan keeps beyond R_O + R_S and
+    2 R_S; range_margin (m): the plan keeps linked pairs within R_C - range_margin (the
+    filter's range rows brake relative motion well before R_C, and a plan that rides
+    R_C is slowed by them); slack_weight: L1 price of violating a linearised row (per m); solver: the
+    QP solver casadi calls. OSQP warm-started from the previous plan (the default)
+    took a median ~50 ms per solve in flight on eleven_spheres, HiGHS ~250 ms (HiGHS
+    wins only from a cold start: ~30 ms against OSQP's ~90 ms for the first solve);
+    leader_speed_fraction: the leader plans with this fraction of v_max, so followers
+    that lag have speed in reserve to close up (at v_max they never could).
+    """
+
+    step: Annotated[float, Field(gt=0, le=1)] = 0.2
+    horizon: Annotated[int, Field(ge=2, le=200)] = 15
+    replan_every: Annotated[float, Field(gt=0, le=1)] = 0.1
+    w_goal: Positive = 1.0
+    w_formation: Positive = 100.0
+    w_smooth: NonNegative = 1.0
+    obstacle_rows: Annotated[int, Field(ge=0, le=16)] = 3
+    margin: NonNegative = 0.05
+    range_margin: NonNegative = 0.5
+    slack_weight: Positive = 1.0e4
+    solver: Literal["osqp", "highs"] = "osqp"
+    leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
+
 
 #: Inactive rows get a zero normal and this offset: 0 >= -1 always holds.
 _OFF = -1.0
@@ -85,6 +124,8 @@ class MPCPlanner:
     """
 
     name = "mpc"
+    #: the planner's own parameters, the scenario's ``planner.mpc`` section
+    Params = MPCParams
     #: no perturbation (19): the MPC's plan does not depend on the seed
     perturbs_leader = False
 
@@ -97,7 +138,7 @@ class MPCPlanner:
     def reset(self, scenario: Scenario, rng: np.random.Generator) -> None:
         """Build the parametric QP for ``scenario`` (the planner draws no random numbers)."""
         sc = scenario
-        m = sc.planner.mpc
+        m = sc.planner.params(self.name)
         self.sc, self.m = sc, m
         self.n, self.N, self.h = sc.n, m.horizon, m.step
         self.dt = sc.simulation.dt
@@ -131,6 +172,8 @@ class MPCPlanner:
     def _build(self) -> None:
         """The QP in sparse form: velocities and positions are both variables, tied by
         the model's equality rows (a dense condensed Hessian made OSQP ~100x slower)."""
+        import casadi as ca  # here, not at the top: validating a planner.mpc section imports this module
+
         n, N, h, K = self.n, self.N, self.h, self.K
         P, R = len(self.pairs), len(self.range_pairs)
         m = self.m

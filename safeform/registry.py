@@ -5,8 +5,20 @@ An outside package adds its own with an entry point in its ``pyproject.toml``::
     [project.entry-points."safeform.planners"]
     my_planner = "my_package.module:MyPlanner"
 
-Built-ins are named here as ``"module:attribute"`` strings and imported only when used,
-so that naming a filter does not import OSQP and naming a planner does not import casadi.
+(and ``"safeform.filters"`` for a filter). Built-ins are named here as
+``"module:attribute"`` strings and imported only when used, so that naming a filter does
+not import OSQP and naming a planner does not import casadi: the scenario schema checks
+``planner.kind`` and ``filter.kind`` against :data:`PLANNERS` and :data:`FILTERS` from the
+names and the entry-point metadata alone.
+
+A class may declare its own parameters as a pydantic model in a class attribute
+``Params``; a scenario then gives them in the section named after it (``planner.<name>``
+or ``filter.<name>``), and :meth:`Registry.params_schema` imports that one class's module
+to validate them. Keep such a module's top-level imports light (import a solver in
+``reset``), so that validating a scenario stays fast.
+
+This module sits at the bottom of the layers (it imports nothing of safeform), so that
+the schema in :mod:`safeform.world` can name planners and filters without importing them.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ class Registry:
     def __init__(self, group: str, builtins: dict[str, str]):
         self.group = group
         self._targets: dict[str, Any] = dict(builtins)
+        self._builtins = frozenset(builtins)
         self._scanned = False
 
     def _scan(self) -> None:
@@ -34,6 +47,11 @@ class Registry:
     def register(self, name: str, target: Any) -> None:
         """Add ``name``: a class, or a ``"module:attribute"`` string imported when first used."""
         self._targets[name] = target
+        self._builtins = self._builtins - {name}
+
+    def is_builtin(self, name: str) -> bool:
+        """``name`` is one of safeform's own (its parameters need no import to be known valid)."""
+        return name in self._builtins
 
     def names(self) -> list[str]:
         """Every name known: built-ins, registered ones and installed entry points, sorted."""
@@ -71,3 +89,38 @@ class Registry:
             target = getattr(importlib.import_module(module), attr)
         self._targets[name] = target
         return target
+
+    def params_schema(self, name: str) -> Any:
+        """The pydantic model of ``name``'s own parameters (its class attribute ``Params``), or None.
+
+        Imports the class's module (only that one).
+
+        Raises:
+            KeyError: no such name.
+            TypeError: ``Params`` is not a pydantic model.
+        """
+        cls = self.load(name)
+        schema = getattr(cls, "Params", None)
+        if schema is None:
+            return None
+        from pydantic import BaseModel
+
+        if not (isinstance(schema, type) and issubclass(schema, BaseModel)):
+            raise TypeError(f"{self.group} {name!r}: Params must be a pydantic BaseModel subclass, not {schema!r}")
+        return schema
+
+
+#: The nominal planners: ``paper`` (the paper's method) and ``mpc`` (casadi), and any that
+#: another package registers under the ``safeform.planners`` entry-point group.
+PLANNERS = Registry("safeform.planners", {
+    "paper": "planners.paper:PaperPlanner",
+    "mpc": "planners.mpc:MPCPlanner",
+})
+
+#: The safety filters: ``qp`` (OSQP), ``clamp`` (the paper's (20)-(21)) and ``none``, and
+#: any that another package registers under the ``safeform.filters`` entry-point group.
+FILTERS = Registry("safeform.filters", {
+    "qp": "safeform.filter.qp:QPFilter",
+    "clamp": "safeform.filter.clamp:ClampFilter",
+    "none": "safeform.filter.clamp:NoFilter",
+})

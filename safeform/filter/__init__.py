@@ -10,13 +10,7 @@ from __future__ import annotations
 
 from safeform.filter.base import STATUS_FALLBACK, STATUS_NAMES, STATUS_OK, STATUS_SLACK, FilterStep, SafetyFilter
 from safeform.filter.clamp import ClampFilter, NoFilter
-from safeform.registry import Registry
-
-FILTERS = Registry("safeform.filters", {
-    "qp": "safeform.filter.qp:QPFilter",
-    "clamp": "safeform.filter.clamp:ClampFilter",
-    "none": "safeform.filter.clamp:NoFilter",
-})
+from safeform.registry import FILTERS
 
 
 def make_filter(kind: str) -> SafetyFilter:

@@ -12,13 +12,15 @@ from __future__ import annotations
 import math
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from safeform.errors import ScenarioError
+from safeform.registry import FILTERS, PLANNERS, Registry
 from safeform.world.obstacles import (OBSTACLE_TYPES, BoxObstacle, CylinderObstacle, MeshObstacle, NonNegative, Obstacle,
                                       Positive, PositiveVec3, SphereObstacle, Strict, Vec3)
 from safeform.world.validate import check_semantics
@@ -58,43 +60,96 @@ class Limits(Strict):
     range_pairs: Literal["all", "edges"] = "all"
 
 
-class MPCParams(Strict):
-    """The receding-horizon MPC planner (``planner.kind: mpc``; not in the paper).
+class _Registered(Strict):
+    """A section whose ``kind`` names a registered class, with each class's own parameters.
 
-    step (s): the MPC's time step h; horizon: number of steps N (N h s of look-ahead;
-    N h >= v_max / a_max lets it plan a stop from full speed); replan_every (s): how
-    often it re-solves (between solves the plan's velocities are interpolated);
-    w_goal, w_formation, w_smooth: cost weights on the leader's squared distance to
-    the goal (m^2), the followers' squared formation error (m^2) and the squared
-    velocity change per step ((m/s)^2); obstacle_rows: nearest obstacles linearised
-    per agent and step; margin (m): extra clearance the plan keeps beyond R_O + R_S and
-    2 R_S; range_margin (m): the plan keeps linked pairs within R_C - range_margin (the
-    filter's range rows brake relative motion well before R_C, and a plan that rides
-    R_C is slowed by them); slack_weight: L1 price of violating a linearised row (per m); solver: the
-    QP solver casadi calls. OSQP warm-started from the previous plan (the default)
-    took a median ~50 ms per solve in flight on eleven_spheres, HiGHS ~250 ms (HiGHS
-    wins only from a cold start: ~30 ms against OSQP's ~90 ms for the first solve);
-    leader_speed_fraction: the leader plans with this fraction of v_max, so followers
-    that lag have speed in reserve to close up (at v_max they never could).
+    ``kind`` must be a name in ``_registry`` (checked from the names and the entry-point
+    metadata alone: nothing is imported). Besides its own fields the section may hold one
+    sub-section per registered class that declares a pydantic ``Params`` model, named after
+    it (``planner.mpc:``, ``filter.<name>:``); that sub-section is validated by the model,
+    which imports that class's module only. A registered class without ``Params`` takes no
+    sub-section; any other key is an unknown key. Read the values with :meth:`params`.
     """
 
-    step: Annotated[float, Field(gt=0, le=1)] = 0.2
-    horizon: Annotated[int, Field(ge=2, le=200)] = 15
-    replan_every: Annotated[float, Field(gt=0, le=1)] = 0.1
-    w_goal: Positive = 1.0
-    w_formation: Positive = 100.0
-    w_smooth: NonNegative = 1.0
-    obstacle_rows: Annotated[int, Field(ge=0, le=16)] = 3
-    margin: NonNegative = 0.05
-    range_margin: NonNegative = 0.5
-    slack_weight: Positive = 1.0e4
-    solver: Literal["osqp", "highs"] = "osqp"
-    leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False, frozen=True, populate_by_name=True)
+    _registry: ClassVar[Registry]
+    _what: ClassVar[str]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _own_sections(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        own = set(cls.model_fields) | {f.alias for f in cls.model_fields.values() if f.alias}
+        extra = [k for k in data if k not in own]
+        if not extra:
+            return data
+        data = dict(data)
+        for key in extra:
+            if not isinstance(key, str) or key not in cls._registry:
+                raise ValidationError.from_exception_data(cls.__name__, [
+                    {"type": "extra_forbidden", "loc": (key,), "input": data[key]}])
+            schema = cls._registry.params_schema(key)
+            if schema is None:
+                raise ValidationError.from_exception_data(cls.__name__, [{
+                    "type": PydanticCustomError("no_params", f"the {cls._what} {key!r} takes no parameters of its own"),
+                    "loc": (key,), "input": data[key]}])
+            if not isinstance(data[key], schema):
+                data[key] = _validate_section(schema, key, data[key])
+        return data
+
+    @model_validator(mode="after")
+    def _required_section(self) -> "_Registered":
+        if self.kind not in (self.__pydantic_extra__ or {}) and not self._registry.is_builtin(self.kind):
+            schema = self._registry.params_schema(self.kind)  # an outside class: its module is light by contract
+            if schema is not None and any(f.is_required() for f in schema.model_fields.values()):
+                raise ValidationError.from_exception_data(type(self).__name__, [{
+                    "type": "missing", "loc": (self.kind,), "input": None}])
+        return self
+
+    def params(self, name: str | None = None) -> BaseModel | None:
+        """The own parameters of the class registered as ``name`` (default ``kind``).
+
+        Returns the validated sub-section ``<section>.<name>``, or the defaults of the
+        class's ``Params`` when the scenario gives none, or None when it declares none.
+        """
+        name = self.kind if name is None else name
+        extra = self.__pydantic_extra__ or {}
+        if name in extra:
+            return extra[name]
+        schema = self._registry.params_schema(name)
+        return None if schema is None else schema()
 
 
-class PlannerParams(Strict):
+def _validate_section(schema: type[BaseModel], key: str, value: Any) -> BaseModel:
+    """``schema`` validated from ``value``; its errors are located under ``key``."""
+    wrapper = _wrappers.get((schema, key))
+    if wrapper is None:
+        from pydantic import create_model
+
+        wrapper = _wrappers[(schema, key)] = create_model(f"{key}_section", __config__=ConfigDict(extra="forbid"),
+                                                           **{key: (schema, ...)})
+    return getattr(wrapper.model_validate({key: value}), key)
+
+
+_wrappers: dict[tuple[type, str], type[BaseModel]] = {}
+
+
+def _known(registry: Registry, what: str, value: str) -> str:
+    if value not in registry:
+        raise ValueError(f"not a registered {what}; known: {', '.join(registry.names())}")
+    return value
+
+
+class PlannerParams(_Registered):
     """The nominal planner and its parameters, named as in the paper.
 
+    kind: the planner, a name registered in :data:`safeform.registry.PLANNERS` (``paper``,
+    ``mpc``, or one an installed package adds). The fields below are the paper's: the
+    ``paper`` planner's parameters, which the loop (tau, seed), the bounds and the checks
+    also read, so every planner is given them. A planner's own parameters go in the
+    sub-section named after it, validated by its ``Params`` model: ``planner.mpc:`` (see
+    :class:`planners.mpc.MPCParams`); read them with ``scenario.planner.params()``.
     protocol: which consensus law drives the followers: 2, 3, 4, 5 or 26.
     apf: ``improved`` (eqs 12-16) or ``traditional`` (Khatib's).
     segmentation: trajectory segmentation of section 5.4 for the leader.
@@ -106,7 +161,10 @@ class PlannerParams(Strict):
     (true: "combined force", (17)-(18)) or only the repulsion (false: as in (25)).
     """
 
-    kind: Literal["paper", "mpc"] = "paper"
+    _registry = PLANNERS
+    _what = "planner"
+
+    kind: str = "paper"
     protocol: Literal[2, 3, 4, 5, 26] = 26
     apf: Literal["improved", "traditional"] = "improved"
     segmentation: bool = True
@@ -126,7 +184,11 @@ class PlannerParams(Strict):
     follower_attraction: bool = True
     seed: int = 0
     check_delay_bound: bool = True
-    mpc: MPCParams = MPCParams()
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, value: str) -> str:
+        return _known(PLANNERS, "planner", value)
 
 
 class SimulationParams(Strict):
@@ -145,10 +207,13 @@ class SimulationParams(Strict):
     record_every: Annotated[int, Field(ge=1, le=1_000_000)] = 1
 
 
-class FilterParams(Strict):
+class FilterParams(_Registered):
     """Which safety filter runs between planner and dynamics, and its settings.
 
-    kind: ``qp`` (OSQP safety filter), ``clamp`` (the paper's (20)-(21)) or ``none``.
+    kind: ``qp`` (OSQP safety filter), ``clamp`` (the paper's (20)-(21)), ``none``, or a
+    filter an installed package registers (:data:`safeform.registry.FILTERS`); such a
+    filter's own parameters go in the sub-section ``filter.<kind>:``, validated by its
+    ``Params`` model (see :class:`PlannerParams`). The fields below are the built-ins'.
     clamp_reading: ``physical`` (rate limit against the applied velocity) or ``literal``
     (rate limit on the change of the command, as (20) can also be read).
     kappa: discrete CBF rate, h_{k+1} >= (1 - kappa) h_k. slack_weight: L1 weight rho.
@@ -160,7 +225,10 @@ class FilterParams(Strict):
     conflicts between rows).
     """
 
-    kind: Literal["qp", "clamp", "none"] = "qp"
+    _registry = FILTERS
+    _what = "filter"
+
+    kind: str = "qp"
     clamp_reading: Literal["physical", "literal"] = "physical"
     kappa: Annotated[float, Field(gt=0, le=1)] = 0.1
     slack_weight: Positive = 100.0
@@ -168,6 +236,11 @@ class FilterParams(Strict):
     eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-4
     max_iter: Annotated[int, Field(ge=10)] = 4000
     braking_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, value: str) -> str:
+        return _known(FILTERS, "filter", value)
 
 
 ClaimQuantity = Literal[
