@@ -1,6 +1,6 @@
 """The ``safeform`` command line.
 
-    safeform plan FILE [--out DIR] [--filter qp|clamp|none] [--seed N]
+    safeform plan FILE [--out DIR] [--planner NAME] [--filter NAME] [--seed N] [--no-artifacts]
     safeform validate FILE
     safeform audit RUN_DIR
     safeform play RUN_DIR [--port P]
@@ -11,8 +11,12 @@
     safeform compare FILE [--variants a,b,...] [--out DIR] [--t-max T]
     safeform reproduce FILE [--out DIR] [--variants ...] [--taus ...] [--gammas ...]
 
-Exit codes: 0 clean, 1 the audit found a violation of a hard limit, 2 bad input or usage.
-Every error meant for the user is one line naming the file and the field; no traceback.
+Exit codes: 0 clean; 1 the audit found a violation of a hard limit (a diverged, non-finite
+trajectory is one); 2 bad input or usage; 3 an internal error (a bug: one line, and the
+traceback saved to a log file under $XDG_STATE_HOME/safeform/, whose path is printed);
+130 interrupted. Every error meant for the user is one line naming the file and the
+field; no traceback. ``--planner`` and ``--filter`` take any registered name
+(:mod:`safeform.registry`), built-in or added by an installed package.
 """
 
 from __future__ import annotations
@@ -24,8 +28,9 @@ import sys
 from pathlib import Path
 
 from safeform.errors import SafeformError
+from safeform.registry import FILTERS, PLANNERS
 
-EXIT_OK, EXIT_VIOLATION, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_VIOLATION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
 
 class _Parser(argparse.ArgumentParser):
@@ -42,7 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan, filter, simulate, audit and record a scenario")
     plan.add_argument("scenario", help="scenario YAML file")
     plan.add_argument("--out", help="run folder (default runs/<scenario name>/)")
-    plan.add_argument("--filter", choices=["qp", "clamp", "none"], help="override the scenario's filter")
+    plan.add_argument("--planner", choices=PLANNERS.names(), help="override the scenario's planner (planner.kind)")
+    plan.add_argument("--filter", choices=FILTERS.names(), help="override the scenario's filter (filter.kind)")
     plan.add_argument("--seed", type=int, help="override planner.seed")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.add_argument("--no-artifacts", action="store_true", help="write trajectory, scenario and audit only (no figures, report or playback)")
@@ -147,84 +153,32 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
 
 
 def cmd_plan(args) -> int:
-    """``safeform plan``: the whole pipeline on one scenario."""
+    """``safeform plan``: the whole pipeline on one scenario (:func:`safeform.api.plan`, then ``save``)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from safeform.analysis.bounds import lower_bounds
-    from safeform.analysis.metrics import summarize
-    from safeform.sim.runfolder import RunFolder, write_core
-    from safeform.world.scenario import load_scenario
-    from safeform.sim.loop import simulate
+    from safeform.api import plan, prepare_scenario
+    from safeform.sim.runfolder import RunFolder
 
     console = Console()
-    sc = load_scenario(args.scenario)
-    overrides: dict = {}
-    if args.filter:
-        overrides["filter"] = {"kind": args.filter}
-    if args.seed is not None:
-        overrides["planner"] = {"seed": args.seed}
-    if overrides:
-        sc = sc.with_overrides(**overrides)
+    sc = prepare_scenario(args.scenario, planner=args.planner, filter=args.filter, seed=args.seed)
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
 
     with staging as folder:
         if args.quiet:
-            result = simulate(sc)
+            res = plan(sc, source=args.scenario)
         else:
             with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("t = {task.completed:.2f} s"),
                           TimeRemainingColumn(), console=console, transient=True) as bar:
                 task = bar.add_task(f"{sc.name} ({sc.filter.kind})", total=sc.simulation.t_max)
-                result = simulate(sc, progress=lambda t, tmax: bar.update(task, completed=t))
-
-        summary = summarize(result.trajectory, sc)
-        bounds = lower_bounds(sc)
-        record = {"scenario": sc.name, "filter": sc.filter.kind, "seed": sc.planner.seed,
-                  "summary": summary.to_dict(), "lower_bounds": bounds.to_dict(),
-                  "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
-        write_core(folder.path, result, record, args.scenario)
-        report = _audit_and_artifacts(folder.path, str(out), result, summary, bounds, with_artifacts=not args.no_artifacts)
-    _print_summary(console, sc, summary, bounds, result)
-    verdict = "[green]audit passed[/green]" if report.passed else "[red]audit found violations[/red]"
+                res = plan(sc, source=args.scenario, progress=lambda t, tmax: bar.update(task, completed=t))
+        res.write_into(folder.path, str(out), artifacts=not args.no_artifacts)
+    _print_summary(console, res.scenario, res.summary, res.bounds, res.result)
+    verdict = "[green]audit passed[/green]" if res.audit.passed else "[red]audit found violations[/red]"
     console.print(f"{verdict}: {out}/audit.md")
     console.print(f"run folder: {out}")
-    return EXIT_OK if report.passed else EXIT_VIOLATION
-
-
-def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_artifacts: bool):
-    """Audit the run and write audit, figures, report and playback into ``folder``.
-
-    ``name`` is the run folder's final path, which the reports show.
-    """
-    from safeform.analysis import audit
-
-    report = audit.audit_trajectory(result.trajectory, result.scenario, name)
-    audit.write_audit(report, folder)
-    if with_artifacts:
-        from safeform.present.figures import write_figures
-        from safeform.present.playback import write_playback_html
-        from safeform.present.report import write_report_html
-
-        figs = write_figures(result.trajectory, result.scenario, folder)
-        table = {
-            "scenario": result.scenario.name,
-            "filter": result.trajectory.filter,
-            "formation assembled (s)": summary.assembly_time,
-            "leader arrival (s)": summary.arrival_time,
-            "assembly lower bound, leader steady (s)": round(bounds.assembly_leader_steady, 3),
-            "assembly lower bound, leader cooperating (s)": round(bounds.assembly_leader_cooperating, 3),
-            "arrival lower bound, passing / stopping (s)": f"{bounds.arrival_pass:.2f} / {bounds.arrival_stop:.2f}",
-            "min QUAV-obstacle centre distance (m)": summary.min_obstacle_centre_distance,
-            "min obstacle clearance, distance to the surface - R_S (m)": summary.min_obstacle_clearance,
-            "min / max pair distance (m)": f"{summary.min_pair_distance:.3f} / {summary.max_pair_distance:.3f}" if summary.min_pair_distance is not None else "n/a",
-            "peak speed per axis (m/s)": summary.peak_axis_speed,
-            "peak acceleration per axis (m/s^2)": summary.peak_axis_acceleration,
-            "real-time factor": round(result.real_time_factor, 2),
-        }
-        write_report_html(folder, table, report.to_json(), figs, title=f"safeform run report: {Path(name).name}")
-        write_playback_html(result.trajectory, result.scenario, folder / "playback.html")
-    return report
+    return EXIT_OK if res.audit.passed else EXIT_VIOLATION
 
 
 def cmd_validate(args) -> int:
@@ -415,6 +369,48 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("safeform: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - anything else is a bug: exit 3, never a traceback on screen
+        log = _save_traceback(exc, args.argv)
+        where = f"traceback saved to {log}" if log else "the traceback could not be saved"
+        text = str(exc).strip().splitlines()
+        print(f"safeform: internal error: {type(exc).__name__}: {text[0] if text else ''}; {where}", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def crash_log_dirs() -> list[Path]:
+    """Folders tried, in order, for the traceback of an internal error: ``$XDG_STATE_HOME/safeform``
+    (default ``~/.local/state/safeform``), then ``<temp dir>/safeform-<user id>``. Never a run folder."""
+    import os
+    import tempfile
+
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return [Path(state) / "safeform", Path(tempfile.gettempdir()) / f"safeform-{uid}"]
+
+
+def _save_traceback(exc: BaseException, argv: list[str]) -> Path | None:
+    """Write ``exc``'s traceback to a new file in the first writable :func:`crash_log_dirs`; its path."""
+    import os
+    import tempfile
+    import time
+    import traceback
+
+    from safeform import __version__
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    text = (f"safeform {__version__} internal error, {time.strftime('%Y-%m-%d %H:%M:%S %z')}\n"
+            f"command: safeform {' '.join(shlex.quote(a) for a in argv)}\n"
+            f"working directory: {os.getcwd()}\n\n" + "".join(traceback.format_exception(exc)))
+    for folder in crash_log_dirs():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(prefix=f"crash-{stamp}-", suffix=".log", dir=folder)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+            return Path(name)
+        except OSError:
+            continue
+    return None
 
 
 def _entry() -> None:

@@ -645,9 +645,10 @@ def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
     return fig
 
 
-def render_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
-                   max_points: int = MAX_POINTS) -> dict[str, bytes]:
-    """Render every figure to PNG bytes, keyed by file name (see :data:`FIGURE_FILES`).
+def build_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
+                  max_points: int = MAX_POINTS) -> dict[str, Figure]:
+    """Every figure as a matplotlib ``Figure`` (no pyplot state), keyed by file name
+    (see :data:`FIGURE_FILES`).
 
     ``violations`` (optional) is the audit report, or its ``to_json()`` dict: failed
     constraints are marked at their first violation with a dotted red line. The red
@@ -666,7 +667,13 @@ def render_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
         "velocity.png": lambda: _fig_velocity(
             traj, scenario, chk, max_points, _audit_marks(violations, ("velocity", "speed"))),
     }
-    return {name: _png_bytes(build()) for name, build in builders.items()}
+    return {name: build() for name, build in builders.items()}
+
+
+def render_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
+                   max_points: int = MAX_POINTS) -> dict[str, bytes]:
+    """Render every figure of :func:`build_figures` to PNG bytes, keyed by file name."""
+    return {name: _png_bytes(fig) for name, fig in build_figures(traj, scenario, violations, max_points).items()}
 
 
 def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, violations: Any = None,

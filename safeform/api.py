@@ -1,0 +1,230 @@
+"""The Python API: one call flies a scenario and judges it, as ``safeform plan`` does.
+
+>>> import safeform
+>>> r = safeform.plan("scenarios/head_on_swap.yaml")      # doctest: +SKIP
+>>> r.audit.passed, r.summary.arrival_time                # doctest: +SKIP
+>>> r.save("runs/head_on_swap")                           # doctest: +SKIP
+
+:func:`plan` loads (or takes) a scenario, applies the overrides, runs the closed loop
+(:func:`safeform.sim.loop.simulate`) and measures the run three ways: the summary
+(:func:`safeform.analysis.metrics.summarize`), the limits' lower bounds
+(:func:`safeform.analysis.bounds.lower_bounds`) and the independent audit of the recorded
+trajectory (:func:`safeform.analysis.audit.audit_trajectory`). Nothing is written until
+:meth:`PlanResult.save`; the figures and the playback page are made only when asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from safeform.world.scenario import Scenario, load_scenario, scenario_from_dict
+
+if TYPE_CHECKING:  # the heavy modules are imported by plan() and the methods that need them
+    from matplotlib.figure import Figure
+
+    from safeform.analysis.audit import AuditReport
+    from safeform.analysis.bounds import LowerBounds
+    from safeform.analysis.metrics import RunSummary
+    from safeform.sim.loop import SimulationResult
+    from safeform.sim.trajectory import Trajectory
+
+__all__ = ["PlanResult", "plan", "prepare_scenario"]
+
+
+def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *,
+                     planner: str | None = None, filter: str | None = None,  # noqa: A002 - the CLI's word
+                     seed: int | None = None) -> Scenario:
+    """The validated scenario that :func:`plan` flies, overrides applied.
+
+    Args:
+        scenario_or_path: a :class:`Scenario`, a scenario YAML file, or a mapping as read
+            from one.
+        planner: a registered planner name, replaces ``planner.kind``.
+        filter: a registered filter name, replaces ``filter.kind``.
+        seed: replaces ``planner.seed``.
+
+    Raises:
+        ScenarioError: the file or mapping is not a valid scenario, or an override is not
+            (e.g. an unknown planner name); the message names the file and the field.
+    """
+    if isinstance(scenario_or_path, Scenario):
+        sc = scenario_or_path
+    elif isinstance(scenario_or_path, Mapping):
+        sc = scenario_from_dict(dict(scenario_or_path))
+    else:
+        sc = load_scenario(scenario_or_path)
+    overrides: dict[str, dict[str, Any]] = {}
+    if planner is not None:
+        overrides.setdefault("planner", {})["kind"] = planner
+    if seed is not None:
+        overrides.setdefault("planner", {})["seed"] = seed
+    if filter is not None:
+        overrides["filter"] = {"kind": filter}
+    return sc.with_overrides(**overrides) if overrides else sc
+
+
+def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, planner: str | None = None,
+         filter: str | None = None, seed: int | None = None,  # noqa: A002 - the CLI's word
+         progress: Callable[[float, float], None] | None = None, source: str | None = None) -> "PlanResult":
+    """Fly a scenario through planner, filter and dynamics, then summarise and audit it.
+
+    Args:
+        scenario_or_path: a :class:`Scenario`, a scenario YAML file, or a mapping.
+        planner: override ``planner.kind`` (a name of ``safeform.registry.PLANNERS``).
+        filter: override ``filter.kind`` (a name of ``safeform.registry.FILTERS``).
+        seed: override ``planner.seed``.
+        progress: called as ``progress(t, t_max)`` (s) while the loop runs.
+        source: the file named in the run folder's ``scenario.yaml`` header (default: the
+            path given, if one was).
+
+    Returns:
+        The :class:`PlanResult`. ``result.audit.passed`` is the verdict on the recorded
+        trajectory; a run whose state diverged (NaN or infinity) does not pass.
+
+    Raises:
+        ScenarioError: the scenario or an override is invalid (nothing was flown).
+    """
+    from safeform.analysis.audit import audit_trajectory
+    from safeform.analysis.bounds import lower_bounds
+    from safeform.analysis.metrics import summarize
+    from safeform.sim.loop import simulate
+
+    sc = prepare_scenario(scenario_or_path, planner=planner, filter=filter, seed=seed)
+    if source is None and isinstance(scenario_or_path, (str, os.PathLike)):
+        source = os.fspath(scenario_or_path)
+    result = simulate(sc, progress=progress)
+    return PlanResult(scenario=result.scenario, result=result, summary=summarize(result.trajectory, result.scenario),
+                      bounds=lower_bounds(result.scenario), audit=audit_trajectory(result.trajectory, result.scenario),
+                      source=source)
+
+
+def _fmt_time(x: float | None) -> str:
+    return "never" if x is None else f"{x:.3g} s"
+
+
+@dataclass
+class PlanResult:
+    """A flown and judged scenario: what :func:`plan` returns.
+
+    Attributes:
+        scenario: the scenario that ran, overrides applied.
+        result: the simulation result (trajectory, arrival, timings, exact step counts).
+        summary: the measured mission metrics (s, m, m/s, m/s^2).
+        bounds: the lower bounds on assembly and arrival the limits allow, s.
+        audit: the independent audit of the trajectory; ``audit.passed`` is the verdict.
+        source: the scenario file it came from, or None.
+    """
+
+    scenario: Scenario
+    result: "SimulationResult"
+    summary: "RunSummary"
+    bounds: "LowerBounds"
+    audit: "AuditReport"
+    source: str | None = None
+
+    @property
+    def trajectory(self) -> "Trajectory":
+        """The record: t (T,) s, p and v (T, n, 3) m and m/s, the filter's record per row."""
+        return self.result.trajectory
+
+    @property
+    def planner(self) -> str:
+        """The planner's registered name (``planner.kind``)."""
+        return self.scenario.planner.kind
+
+    @property
+    def filter(self) -> str:
+        """The filter's registered name (``filter.kind``)."""
+        return self.scenario.filter.kind
+
+    def __repr__(self) -> str:
+        verdict = "PASSED" if self.audit.passed else "FAILED"
+        return (f"PlanResult(scenario={self.scenario.name!r}, planner={self.planner!r}, filter={self.filter!r}, "
+                f"assembly={_fmt_time(self.summary.assembly_time)}, arrival={_fmt_time(self.summary.arrival_time)}, "
+                f"audit={verdict})")
+
+    def record(self) -> dict:
+        """The content of ``summary.json``: the metrics, the bounds and the run's timings."""
+        sc, result = self.scenario, self.result
+        return {"scenario": sc.name, "filter": sc.filter.kind, "seed": sc.planner.seed,
+                "summary": self.summary.to_dict(), "lower_bounds": self.bounds.to_dict(),
+                "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
+
+    def report_table(self) -> dict:
+        """The key numbers shown at the top of ``report.html``."""
+        s, b, result = self.summary, self.bounds, self.result
+        return {
+            "scenario": self.scenario.name,
+            "filter": result.trajectory.filter,
+            "formation assembled (s)": s.assembly_time,
+            "leader arrival (s)": s.arrival_time,
+            "assembly lower bound, leader steady (s)": round(b.assembly_leader_steady, 3),
+            "assembly lower bound, leader cooperating (s)": round(b.assembly_leader_cooperating, 3),
+            "arrival lower bound, passing / stopping (s)": f"{b.arrival_pass:.2f} / {b.arrival_stop:.2f}",
+            "min QUAV-obstacle centre distance (m)": s.min_obstacle_centre_distance,
+            "min obstacle clearance, distance to the surface - R_S (m)": s.min_obstacle_clearance,
+            "min / max pair distance (m)": (f"{s.min_pair_distance:.3f} / {s.max_pair_distance:.3f}"
+                                            if s.min_pair_distance is not None else "n/a"),
+            "peak speed per axis (m/s)": s.peak_axis_speed,
+            "peak acceleration per axis (m/s^2)": s.peak_axis_acceleration,
+            "real-time factor": round(result.real_time_factor, 2),
+        }
+
+    def figures(self) -> "dict[str, Figure]":
+        """The run's matplotlib figures, keyed by the file name ``save`` gives them (not written)."""
+        from safeform.present.figures import build_figures
+
+        return build_figures(self.trajectory, self.scenario)
+
+    def playback_html(self) -> str:
+        """The standalone meshcat playback page, as an HTML string (not written)."""
+        from safeform.present.playback import render_playback_html
+
+        return render_playback_html(self.trajectory, self.scenario)
+
+    def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True) -> None:
+        """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
+
+        ``name`` is the run folder's final path, which audit and report show (default
+        ``folder``). Use :meth:`save` unless you manage the folder yourself.
+        """
+        from safeform.analysis.audit import write_audit
+        from safeform.sim.runfolder import write_core
+
+        folder = Path(folder)
+        name = str(folder) if name is None else str(name)
+        write_core(folder, self.result, self.record(), self.source)
+        report = dataclasses.replace(self.audit, run_dir=name)
+        write_audit(report, folder)
+        if artifacts:
+            from safeform.present.figures import write_figures
+            from safeform.present.playback import write_playback_html
+            from safeform.present.report import write_report_html
+
+            figs = write_figures(self.trajectory, self.scenario, folder)
+            write_report_html(folder, self.report_table(), report.to_json(), figs,
+                              title=f"safeform run report: {Path(name).name}")
+            write_playback_html(self.trajectory, self.scenario, folder / "playback.html")
+
+    def save(self, out: str | Path, *, artifacts: bool = True) -> Path:
+        """Write the run folder ``out`` as ``safeform plan --out`` does, all or nothing; return it.
+
+        Files: trajectory.npz, scenario.yaml, summary.json, audit.json, audit.md and, with
+        ``artifacts`` (the default), the figures (*.png), report.html and playback.html.
+        Everything is written into a staging folder beside ``out`` that then replaces it
+        (:class:`safeform.sim.runfolder.RunFolder`).
+
+        Raises:
+            OutputError: ``out`` cannot be written.
+        """
+        from safeform.sim.runfolder import RunFolder
+
+        out = Path(out)
+        with RunFolder(out) as staging:
+            self.write_into(staging.path, str(out), artifacts=artifacts)
+        return out
