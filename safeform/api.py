@@ -84,11 +84,15 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
 
     Returns:
         The :class:`PlanResult`. ``result.audit.passed`` is the verdict on the recorded
-        trajectory; a run whose state diverged (NaN or infinity) does not pass.
+        trajectory. A run whose state diverged (NaN or infinity in p or v) fails the audit
+        (constraint ``finite_state``); its summary, figures and playback show the rows
+        before the divergence.
 
     Raises:
         ScenarioError: the scenario or an override is invalid (nothing was flown).
     """
+    import numpy as np
+
     from safeform.analysis.audit import audit_trajectory
     from safeform.analysis.bounds import lower_bounds
     from safeform.analysis.metrics import summarize
@@ -98,9 +102,13 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
     if source is None and isinstance(scenario_or_path, (str, os.PathLike)):
         source = os.fspath(scenario_or_path)
     result = simulate(sc, progress=progress)
-    return PlanResult(scenario=result.scenario, result=result, summary=summarize(result.trajectory, result.scenario),
-                      bounds=lower_bounds(result.scenario), audit=audit_trajectory(result.trajectory, result.scenario),
-                      source=source)
+    traj = result.trajectory
+    row = traj.first_non_finite_row()
+    measured = traj if row is None or row == 0 else traj.head(row)
+    with np.errstate(all="ignore"):  # a diverged run at row 0 has nothing finite to measure
+        summary = summarize(measured, result.scenario)
+    return PlanResult(scenario=result.scenario, result=result, summary=summary, bounds=lower_bounds(result.scenario),
+                      audit=audit_trajectory(traj, result.scenario), source=source)
 
 
 def _fmt_time(x: float | None) -> str:
@@ -131,6 +139,18 @@ class PlanResult:
     def trajectory(self) -> "Trajectory":
         """The record: t (T,) s, p and v (T, n, 3) m and m/s, the filter's record per row."""
         return self.result.trajectory
+
+    @property
+    def diverged_at(self) -> float | None:
+        """Time (s) of the first recorded row whose state is NaN or infinite, or None."""
+        row = self.trajectory.first_non_finite_row()
+        return None if row is None else float(self.trajectory.t[row])
+
+    @property
+    def finite_trajectory(self) -> "Trajectory":
+        """The record up to its first non-finite row (all of it unless the run diverged)."""
+        row = self.trajectory.first_non_finite_row()
+        return self.trajectory if row is None else self.trajectory.head(row)
 
     @property
     def planner(self) -> str:
@@ -173,19 +193,20 @@ class PlanResult:
             "peak speed per axis (m/s)": s.peak_axis_speed,
             "peak acceleration per axis (m/s^2)": s.peak_axis_acceleration,
             "real-time factor": round(result.real_time_factor, 2),
+            **({"state diverged (NaN, infinity or beyond 1e100) at (s)": self.diverged_at} if self.diverged_at is not None else {}),
         }
 
     def figures(self) -> "dict[str, Figure]":
         """The run's matplotlib figures, keyed by the file name ``save`` gives them (not written)."""
         from safeform.present.figures import build_figures
 
-        return build_figures(self.trajectory, self.scenario)
+        return build_figures(self.finite_trajectory, self.scenario)
 
     def playback_html(self) -> str:
         """The standalone meshcat playback page, as an HTML string (not written)."""
         from safeform.present.playback import render_playback_html
 
-        return render_playback_html(self.trajectory, self.scenario)
+        return render_playback_html(self.finite_trajectory, self.scenario)
 
     def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True) -> None:
         """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
@@ -206,10 +227,12 @@ class PlanResult:
             from safeform.present.playback import write_playback_html
             from safeform.present.report import write_report_html
 
-            figs = write_figures(self.trajectory, self.scenario, folder)
+            shown = self.finite_trajectory
+            figs = write_figures(shown, self.scenario, folder) if shown.T else []
             write_report_html(folder, self.report_table(), report.to_json(), figs,
                               title=f"safeform run report: {Path(name).name}")
-            write_playback_html(self.trajectory, self.scenario, folder / "playback.html")
+            if shown.T:
+                write_playback_html(shown, self.scenario, folder / "playback.html")
 
     def save(self, out: str | Path, *, artifacts: bool = True) -> Path:
         """Write the run folder ``out`` as ``safeform plan --out`` does, all or nothing; return it.

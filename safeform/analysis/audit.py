@@ -133,7 +133,7 @@ from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
 from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
-from safeform.sim.trajectory import Trajectory, atomic_write_text
+from safeform.sim.trajectory import DIVERGED_ABOVE, Trajectory, atomic_write_text
 
 SCHEMA_VERSION = 1
 
@@ -316,10 +316,18 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     Returns:
         The :class:`AuditReport`; ``report.passed`` is False on any hard violation.
 
+    A trajectory whose positions or velocities become NaN, infinite or larger than
+    ``DIVERGED_ABOVE`` (1e100) in magnitude diverged: the rows
+    before the first such row are audited as usual, and a failed hard constraint
+    ``finite_state`` (:data:`DIVERGENCE`) is added, so the audit does not pass.
+
     Raises:
         RunDirError: the trajectory is empty, does not match the scenario's agents, or has
-            arrays of inconsistent shapes or non-finite positions/velocities.
+            arrays of inconsistent shapes or non-finite times.
     """
+    diverged = traj.first_non_finite_row()
+    if diverged is not None:
+        return _audit_diverged(traj, scenario, run_dir, diverged)
     _check_record(traj, scenario)
     p = np.asarray(traj.p, dtype=float)
     v = np.asarray(traj.v, dtype=float)
@@ -365,6 +373,36 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
         consistency=consistency,
         coverage=coverage,
     )
+
+
+#: Name of the constraint a diverged run fails (positions and velocities stay finite).
+DIVERGENCE = "finite_state"
+def _audit_diverged(traj: Trajectory, scenario: Scenario, run_dir: str, row: int) -> AuditReport:
+    """The audit of a run that diverged at ``row``: its finite rows, and ``finite_state`` failed."""
+    t_row = float(np.asarray(traj.t, dtype=float)[row])
+    agents = [str(x) for x in np.asarray(traj.names).reshape(-1)]
+    with np.errstate(invalid="ignore"):
+        bad = ~((np.abs(np.asarray(traj.p)[row]) <= DIVERGED_ABOVE).all(axis=1)
+                & (np.abs(np.asarray(traj.v)[row]) <= DIVERGED_ABOVE).all(axis=1))
+    who = [agents[i] for i in np.flatnonzero(bad)] if len(agents) == len(bad) else []
+    T = int(np.shape(traj.p)[0])
+    finite = ConstraintResult(
+        name=DIVERGENCE, hard=True, limit=0.0, worst_margin=-math.inf, worst_time=t_row, worst_agents=who,
+        worst_obstacle=None, violating_samples=T - row, first_violation_time=t_row,
+        first_violation={"row": row, "time": t_row, "agents": who, "value": None, "margin": None},
+        between_samples={"steps_violating": 0, "method": "none",
+                         "reason": "not applicable: a non-finite state has no motion between samples"},
+        detail=(f"positions and velocities stay finite (within {DIVERGED_ABOVE:g} m, m/s); from row {row} "
+                f"(t = {t_row:g} s) on they are not"
+                f": the state diverged, and only the {row} rows before are checked against the limits"))
+    if row == 0:
+        return AuditReport(run_dir=str(run_dir), scenario=scenario.name, filter=str(traj.filter), T=T,
+                           dt=float(traj.dt) * int(getattr(traj, "record_every", 1)), duration=0.0,
+                           constraints=[finite], filter_record={})
+    report = audit_trajectory(traj.head(row), scenario, run_dir)
+    report.constraints.append(finite)
+    report.T = T
+    return report
 
 
 def audit_run(run_dir: str | Path) -> AuditReport:

@@ -26,7 +26,7 @@ import os
 import tempfile
 import zipfile
 import zlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,12 @@ from safeform.errors import RunDirError
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.
 _OPTIONAL = ("record_every",)
+#: A state component beyond this magnitude (m, m/s) counts as diverged, as NaN and infinity
+#: do: squared distances between such points overflow float64 (near 1.3e154).
+DIVERGED_ABOVE = 1e100
+#: The arrays with one entry per row (first axis T).
+ROW_ARRAYS = ("t", "p", "v", "v_nom", "filter_status", "slack", "active_rows", "intervention", "solver_iterations",
+              "solve_time", "target")
 
 
 @dataclass
@@ -80,6 +86,20 @@ class Trajectory:
         out[1:] = self.v[:-1]
         return out
 
+    def first_non_finite_row(self) -> int | None:
+        """The first row where the state diverged, or None: a NaN, an infinity, or a
+        component of p (m) or v (m/s) beyond :data:`DIVERGED_ABOVE` in magnitude."""
+        p, v = np.asarray(self.p), np.asarray(self.v)
+        if p.ndim != 3 or v.shape != p.shape or not len(p):
+            return None
+        with np.errstate(invalid="ignore"):
+            ok = (np.abs(p) <= DIVERGED_ABOVE).all(axis=(1, 2)) & (np.abs(v) <= DIVERGED_ABOVE).all(axis=(1, 2))
+        return int(np.argmin(ok)) if not ok.all() else None
+
+    def head(self, rows: int) -> "Trajectory":
+        """The record of the first ``rows`` rows (views of the arrays, not copies)."""
+        return replace(self, **{name: np.asarray(getattr(self, name))[:rows] for name in ROW_ARRAYS})
+
     def save(self, path: str | Path) -> None:
         """Write ``trajectory.npz`` atomically (a temporary file, then a rename)."""
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
@@ -117,8 +137,7 @@ class Trajectory:
         T, n = traj.p.shape[:2] if traj.p.ndim == 3 else (None, None)
         if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or len(traj.t) != T:
             raise RunDirError(f"{path}: arrays have inconsistent shapes (p {traj.p.shape}, v {traj.v.shape}, t {traj.t.shape})")
-        if not (np.isfinite(traj.p).all() and np.isfinite(traj.v).all()):
-            raise RunDirError(f"{path}: positions or velocities contain NaN or infinity")
+        # NaN or infinity in p or v is a diverged run, which the audit judges (a violation)
         return traj
 
 
