@@ -40,6 +40,20 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_BAD_INPUT)
 
 
+class _Names:
+    """A registry's names as argparse ``choices``, listed (entry points scanned) only when
+    help or an error shows them or a name is not a built-in, so that other commands pay nothing."""
+
+    def __init__(self, registry):
+        self.registry = registry
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.registry
+
+    def __iter__(self):
+        return iter(self.registry.names())
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -47,8 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan, filter, simulate, audit and record a scenario")
     plan.add_argument("scenario", help="scenario YAML file")
     plan.add_argument("--out", help="run folder (default runs/<scenario name>/)")
-    plan.add_argument("--planner", choices=PLANNERS.names(), help="override the scenario's planner (planner.kind)")
-    plan.add_argument("--filter", choices=FILTERS.names(), help="override the scenario's filter (filter.kind)")
+    plan.add_argument("--planner", choices=_Names(PLANNERS), help="override the scenario's planner (planner.kind)")
+    plan.add_argument("--filter", choices=_Names(FILTERS), help="override the scenario's filter (filter.kind)")
     plan.add_argument("--seed", type=int, help="override planner.seed")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.add_argument("--no-artifacts", action="store_true", help="write trajectory, scenario and audit only (no figures, report or playback)")

@@ -34,7 +34,8 @@ class Registry:
     def __init__(self, group: str, builtins: dict[str, str]):
         self.group = group
         self._targets: dict[str, Any] = dict(builtins)
-        self._builtins = frozenset(builtins)
+        #: safeform's own names and their ``"module:attribute"`` targets
+        self.builtins: dict[str, str] = dict(builtins)
         self._scanned = False
 
     def _scan(self) -> None:
@@ -47,11 +48,11 @@ class Registry:
     def register(self, name: str, target: Any) -> None:
         """Add ``name``: a class, or a ``"module:attribute"`` string imported when first used."""
         self._targets[name] = target
-        self._builtins = self._builtins - {name}
+        self.builtins.pop(name, None)
 
     def is_builtin(self, name: str) -> bool:
         """``name`` is one of safeform's own (its parameters need no import to be known valid)."""
-        return name in self._builtins
+        return name in self.builtins
 
     def names(self) -> list[str]:
         """Every name known: built-ins, registered ones and installed entry points, sorted."""
@@ -59,6 +60,8 @@ class Registry:
         return sorted(self._targets)
 
     def __contains__(self, name: object) -> bool:
+        if name in self._targets:  # a built-in or registered name: no scan of the installed packages
+            return True
         self._scan()
         return name in self._targets
 
