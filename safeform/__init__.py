@@ -7,7 +7,9 @@ The Python API (see README, "Python API")::
     result.audit.passed
 
 Names are loaded on first use, so ``import safeform`` stays light (no numba, OSQP,
-casadi, matplotlib or meshcat until a plan needs them).
+casadi, matplotlib or meshcat until a plan needs them). ``PLANNERS`` and ``FILTERS`` are
+the registries of names (:mod:`safeform.registry`); :mod:`safeform.testing` has the
+contract checkers for your own planners and filters.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ except _metadata.PackageNotFoundError:  # a source tree that was never installed
 _EXPORTS = {
     "plan": "safeform.api",
     "PlanResult": "safeform.api",
+    "prepare_scenario": "safeform.api",
+    "PLANNERS": "safeform.registry",
+    "FILTERS": "safeform.registry",
     "Scenario": "safeform.world.scenario",
     "load_scenario": "safeform.world.scenario",
     "scenario_from_dict": "safeform.world.scenario",

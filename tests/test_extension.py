@@ -169,3 +169,52 @@ def test_the_shipped_checker_passes_the_outside_planner(site):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert float(proc.stdout.split()[-1]) > 0
+
+
+# ---- a filter registered in-process, with its own parameters ---------------------------------
+
+
+def test_a_registered_filter_with_params_is_validated_checked_and_flown(monkeypatch):
+    import numpy as np
+    from pydantic import BaseModel, ConfigDict, Field
+
+    import safeform
+    from safeform.errors import ScenarioError
+    from safeform.filter import FILTERS, FilterStep
+    from safeform.testing import check_filter
+    from safeform.world.scenario import load_scenario, read_yaml, scenario_from_dict
+
+    class ScaleParams(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        factor: float = Field(0.5, gt=0, le=1)
+
+    class ScaleFilter:
+        """v = factor * v_nom, clipped to v_max (no safety claim)."""
+
+        name = "scale"
+        Params = ScaleParams
+
+        def reset(self, scenario):
+            self.factor = scenario.filter.params(self.name).factor
+            self.v_max = np.asarray(scenario.limits.v_max, dtype=float)
+
+        def step(self, p, v, v_nom):
+            return FilterStep(v=np.clip(self.factor * np.asarray(v_nom), -self.v_max, self.v_max))
+
+    monkeypatch.setitem(FILTERS._targets, "scale", ScaleFilter)
+    data = read_yaml(ROOT / "scenarios" / "head_on_swap.yaml")
+    data["filter"] = {"kind": "scale", "scale": {"factor": 0.25}}
+    data["simulation"]["t_max"] = 0.5
+    sc = scenario_from_dict(data)
+    assert sc.filter.params().factor == 0.25
+    data["filter"]["scale"] = {"factor": 2}
+    with pytest.raises(ScenarioError) as exc:
+        scenario_from_dict(data, "s.yaml")
+    assert exc.value.field == "filter.scale.factor" and "less than or equal to 1" in exc.value.message
+    check_filter(ScaleFilter, sc)
+    r = safeform.plan(sc)
+    assert r.filter == "scale" and r.trajectory.filter == "scale"
+    np.testing.assert_allclose(r.trajectory.v, np.clip(0.25 * r.trajectory.v_nom, -3, 3))
+    # the default applies when the scenario gives no section
+    assert load_scenario(ROOT / "scenarios" / "six_formation.yaml").with_overrides(
+        filter={"kind": "scale"}).filter.params().factor == 0.5
