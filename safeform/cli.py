@@ -371,9 +371,10 @@ COMMANDS["sweep"] = cmd_sweep
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``safeform`` console script; returns the exit code."""
-    args = _parser().parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    words = list(sys.argv[1:] if argv is None else argv)
     try:
+        args = _parser().parse_args(words)
+        args.argv = words
         return COMMANDS[args.command](args)
     except SafeformError as exc:  # scenario, run folder or usage: one line, exit 2
         print(f"safeform: error: {exc}", file=sys.stderr)
@@ -386,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         print("safeform: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - anything else is a bug: exit 3, never a traceback on screen
-        log = _save_traceback(exc, args.argv)
+        log = _save_traceback(exc, words)
         where = f"traceback saved to {log}" if log else "the traceback could not be saved"
         text = str(exc).strip().splitlines()
         print(f"safeform: internal error: {type(exc).__name__}: {text[0] if text else ''}; {where}", file=sys.stderr)
