@@ -167,7 +167,8 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
 
 
 def cmd_plan(args) -> int:
-    """``safeform plan``: the whole pipeline on one scenario (:func:`safeform.api.plan`, then ``save``)."""
+    """``safeform plan``: the whole pipeline on one scenario: :func:`safeform.api.plan`, then the run
+    folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
