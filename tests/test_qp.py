@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from safeform.barriers import braking_speed
 from safeform.filter import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK
+from safeform.filter.base import REASON_NOMINAL, REASON_SOLVER_STATUS
 from safeform.filter.qp.filter import MARGIN_Z, QPFilter, braking_fallback
 from safeform.filter.reference import ParametricReference, solve_reference
 from safeform.world.scenario import load_scenario, scenario_from_dict
@@ -147,18 +148,31 @@ def test_unrecoverable_approach_uses_slack_and_is_marked():
     np.testing.assert_allclose(out.v, [[-2.999, 0, 0]], atol=1e-9)  # strongest braking on x
 
 
-def test_injected_solver_failure_brakes_and_is_marked():
-    sc = load_scenario("scenarios/eleven_spheres.yaml")
-    f = fresh(sc)
-    f.inject_failure = 2
-    v = np.array([[0.1, -0.2, 0.0005], [0.3, 0, 0], [0, 0, 0], [-0.2, 0.2, 0.2]])
-    f.step(sc.p0, v, v)
-    out = f.step(sc.p0, v, v + 1.0)
-    assert out.status == STATUS_FALLBACK
+def test_a_failing_solver_brakes_and_is_marked():
+    # a solver stub in place of OSQP (QPFilter(solver=...)): the production code path
+    import osqp
+
+    class Infeasible:
+        def __init__(self, *a, **k):
+            pass
+
+        def update(self, *a):
+            pass
+
+        def solve(self):
+            return None, int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE), 7
+
+    sc = one_agent([0.51, 0, 0], obstacles=[(0, 0, 0)])
+    f = QPFilter(solver=Infeasible)
+    f.reset(sc)
+    c_max = float(braking_speed(np.array(0.01), f.limits.a_brake, DT))
+    v = np.array([[-c_max - 0.0002, 0.0, 0.0005]])
+    out = f.step(np.array([[0.51, 0, 0]]), v, v + np.array([[-0.0003, 0.0004, -0.0002]]))
+    assert out.status == STATUS_FALLBACK and out.reason == REASON_SOLVER_STATUS and out.iterations == 7
     np.testing.assert_allclose(out.v, braking_fallback(v, f.limits))
-    np.testing.assert_allclose(out.v[0], [0.099, -0.199, 0.0])
-    after = f.step(sc.p0, out.v, out.v)  # recovers on the next step
-    assert after.status == STATUS_OK
+    np.testing.assert_allclose(out.v, [[-c_max - 0.0002 + 0.001, 0.0, 0.0]])
+    after = f.step(np.array([[0.6, 0, 0]]), np.zeros((1, 3)), np.zeros((1, 3)))  # no row binds: no solver
+    assert after.status == STATUS_OK and after.reason == 0
 
 
 def test_nan_nominal_never_leaks_out():
@@ -168,7 +182,7 @@ def test_nan_nominal_never_leaks_out():
     v_nom = np.full((sc.n, 3), np.nan)
     out = f.step(sc.p0, v, v_nom)
     assert np.all(np.isfinite(out.v))
-    assert out.status == STATUS_FALLBACK
+    assert out.status == STATUS_FALLBACK and out.reason == REASON_NOMINAL
 
 
 def test_parametric_cvxpy_matches_too():

@@ -8,7 +8,8 @@ filter, :mod:`safeform.filter.qp`), ``clamp`` (the paper's (20)-(21)) or ``none`
 
 from __future__ import annotations
 
-from safeform.filter.base import STATUS_FALLBACK, STATUS_NAMES, STATUS_OK, STATUS_SLACK, FilterStep, SafetyFilter
+from safeform.filter.base import (REASON_NAMES, REASON_NONE, STATUS_FALLBACK, STATUS_NAMES, STATUS_OK, STATUS_SLACK,
+                                  FilterInputError, FilterStep, SafetyFilter)
 from safeform.filter.clamp import ClampFilter, NoFilter
 from safeform.registry import Registry
 
@@ -32,5 +33,5 @@ def make_filter(kind: str) -> SafetyFilter:
     return cls()
 
 
-__all__ = ["FILTERS", "STATUS_FALLBACK", "STATUS_NAMES", "STATUS_OK", "STATUS_SLACK", "ClampFilter", "FilterStep",
-           "NoFilter", "SafetyFilter", "make_filter"]
+__all__ = ["FILTERS", "REASON_NAMES", "REASON_NONE", "STATUS_FALLBACK", "STATUS_NAMES", "STATUS_OK", "STATUS_SLACK",
+           "ClampFilter", "FilterInputError", "FilterStep", "NoFilter", "SafetyFilter", "make_filter"]

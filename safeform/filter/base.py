@@ -25,6 +25,27 @@ STATUS_SLACK = 1  #: the QP needed slack: the step keeps the boxes but is not ce
 STATUS_FALLBACK = 2  #: the solver failed; strongest braking inside the acceleration box
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_SLACK: "slack", STATUS_FALLBACK: "fallback"}
 
+#: Why a step fell back (``FilterStep.reason``, the record's ``filter_reason``); 0 on
+#: every other step.
+REASON_NONE = 0
+REASON_SOLVER_STATUS = 1  #: OSQP stopped with a status that is not a usable solution
+REASON_SOLVER_ERROR = 2  #: OSQP refused the problem (setup, update or solve raised its error)
+REASON_NON_FINITE = 3  #: OSQP returned a non-finite iterate
+REASON_UNFINISHED = 4  #: OSQP stopped early and the exact re-check did not certify its iterate
+REASON_NOMINAL = 5  #: the nominal velocity was not finite
+REASON_OVERSPEED = 6  #: |v_prev| > v_max on some axis: braking back towards the box at a_max
+REASON_NAMES = {REASON_NONE: "", REASON_SOLVER_STATUS: "solver_status", REASON_SOLVER_ERROR: "solver_error",
+                REASON_NON_FINITE: "non_finite_solution", REASON_UNFINISHED: "unfinished_solve",
+                REASON_NOMINAL: "non_finite_nominal", REASON_OVERSPEED: "overspeed"}
+
+
+class FilterInputError(RuntimeError):
+    """A filter was given a state it cannot filter (a non-finite position or velocity).
+
+    The closed loop never makes one, so this is an internal error, not bad input: it is
+    not a :class:`safeform.errors.SafeformError` and the command line reports it as one.
+    """
+
 
 @dataclass(slots=True)
 class FilterStep:
@@ -37,6 +58,8 @@ class FilterStep:
         active: number of safety rows active (binding) at the solution.
         iterations: solver iterations (0 for filters without a solver).
         solve_time: solver time, s (0 for filters without a solver).
+        reason: why the step fell back, one of the REASON_* codes (REASON_NONE unless
+            ``status`` is STATUS_FALLBACK).
     """
 
     v: np.ndarray
@@ -45,6 +68,7 @@ class FilterStep:
     active: int = 0
     iterations: int = 0
     solve_time: float = 0.0
+    reason: int = REASON_NONE
 
 
 @runtime_checkable

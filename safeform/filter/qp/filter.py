@@ -74,9 +74,18 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
 * The per-step arithmetic runs in compiled kernels (``safeform.filter.qp.kernels``); the NumPy
   functions here (``safety_rows``, ``build_safety_qp``) build the same rows and QP for
   inspection and tests.
+* Broad phase without silent drops: an agent gets K_obs obstacle slots, the most urgent
+  of the obstacles within reach (``obstacle_candidates``); the others within reach are
+  kept aside, and a step is certified only if their rows hold at the output too (then
+  the output also solves the QP with those rows). If one does not, the agents get more
+  obstacle rows (``QPFilter.K_rows``) and the step is solved again.
 * Failure: a solve stopped early (max_iter, inaccurate) is used only if the exact
-  re-check of every row certifies it; any other status, or a non-finite answer, gives
-  the strongest braking the acceleration box allows, and the step is marked.
+  re-check of every row certifies it; any other status, OSQP's own exception, or a
+  non-finite answer gives the strongest braking the acceleration box allows, and the
+  step is marked with the reason (``FilterStep.reason``). Every other exception is a bug
+  and propagates. A previous velocity outside the velocity box is braked back towards
+  it the same way (reason ``overspeed``); a non-finite position or previous velocity is
+  refused (``FilterInputError``).
 """
 
 from __future__ import annotations
@@ -92,7 +101,9 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from safeform.filter.qp import kernels
-from safeform.filter.base import STATUS_FALLBACK, STATUS_OK, STATUS_SLACK, FilterStep
+from safeform.filter.base import (REASON_NOMINAL, REASON_NON_FINITE, REASON_OVERSPEED, REASON_SOLVER_ERROR,
+                                  REASON_SOLVER_STATUS, REASON_UNFINISHED, STATUS_FALLBACK, STATUS_OK, STATUS_SLACK,
+                                  FilterInputError, FilterStep)
 from safeform.world.geometry import SPHERE, ObstacleSet
 from safeform.world.scenario import Scenario
 
@@ -283,30 +294,59 @@ class SafetyRows:
     braking: np.ndarray
 
 
+def braking_reach(speed: np.ndarray, limits: FilterLimits, horizon: float) -> np.ndarray:
+    """Distance (n,) within which an obstacle's surface may matter in the next ``horizon`` s, m.
+
+    ``speed`` (n,) is |v| in m/s. The usual reach is |v|^2 / (2 a_brake) + ||v_max|| horizon
+    + 1 m + R_S. It is never less than the bound that makes it a guarantee: a slot row can
+    bind only where some velocity of the acceleration box breaks it, i.e. where
+    h < max(s^2 / (2 a_brake) + 1.5 s dt, s dt / kappa) with s the largest closing speed
+    the agent reaches within the horizon, |v| + ||a_max|| (horizon + dt) (braking and CBF
+    bounds of ``safety_rows``), after travelling up to ||v_max|| horizon. (With the default
+    dt the 1 m dominates; with a coarse dt or a small kappa it would not.)
+    """
+    vnorm = float(np.linalg.norm(limits.v_max))
+    usual = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
+    s = speed + float(np.linalg.norm(limits.a_max)) * (horizon + limits.dt)
+    strict = np.maximum(s**2 / (2 * limits.a_brake) + 1.5 * s * limits.dt, s * limits.dt / limits.kappa)
+    return np.maximum(usual, strict + vnorm * horizon + limits.R_S)
+
+
 def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: ObstacleSet, limits: FilterLimits,
-                        horizon: float) -> np.ndarray:
+                        horizon: float, with_dropped: bool = False):
     """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
 
-    An obstacle matters when its surface is within braking reach, |v|^2 / (2 a_brake), plus
-    what the agent can cover in ``horizon`` at up to ||v_max||, plus 1 m. Of the
-    ``CANDIDATE_POOL * K`` nearest centres, the K most urgent are kept: the smallest
+    An obstacle matters when its surface is within braking reach (:func:`braking_reach`:
+    |v|^2 / (2 a_brake), plus what the agent can cover in ``horizon`` at up to ||v_max||,
+    plus 1 m). Of the obstacles that matter, the K most urgent are kept: the smallest
     margin left after braking, h - c^2 / (2 a_brake) - ||v_max|| horizon, with c the
     closing speed. (Nearest-centre order alone let an obstacle straight ahead enter the
-    rows too late in clutter, while closer ones beside the path held the slots.) Boxes,
-    cylinders and meshes always join the pool (a large shape's centre can be far while its
-    surface is near) and are ranked by their exact distance and normal.
-    Returns (n, K) obstacle indices, -1 where a slot stays empty.
+    rows too late in clutter, while closer ones beside the path held the slots.) They are
+    searched among the ``CANDIDATE_POOL * K`` nearest centres, a pool that is enlarged
+    until it holds every obstacle within reach. Boxes, cylinders and meshes always join
+    the pool (a large shape's centre can be far while its surface is near) and are ranked
+    by their exact distance and normal.
+
+    Returns (n, K) obstacle indices, -1 where a slot stays empty; with ``with_dropped``
+    also (n, D) the obstacles that matter but did not fit into the K slots (-1 after the
+    last, D >= 0): the filter checks their rows at its output instead.
     """
     p = np.ascontiguousarray(p, dtype=float)
     v = np.ascontiguousarray(v, dtype=float)
     n = len(p)
     if not len(obstacles) or K == 0:
-        return np.full((n, K), -1, dtype=np.int64)
+        empty = np.full((n, K), -1, dtype=np.int64)
+        return (empty, np.full((n, 0), -1, dtype=np.int64)) if with_dropped else empty
     speed = np.sqrt(np.einsum("ic,ic->i", v, v))
     vnorm = float(np.linalg.norm(limits.v_max))
-    reach = speed**2 / (2 * limits.a_brake) + vnorm * horizon + 1.0 + limits.R_S
+    reach = braking_reach(speed, limits, horizon)
     kq = min(CANDIDATE_POOL * K, len(obstacles))
-    _, idx = obstacles.nearest(p, kq, float(reach.max()))
+    while True:
+        _, idx = obstacles.nearest(p, kq, float(reach.max()))
+        # a pool whose last neighbour is within the search bound may have left some out
+        if kq == len(obstacles) or not (idx[:, -1] < len(obstacles)).any():
+            break
+        kq = min(2 * kq, len(obstacles))
     if len(obstacles.non_spheres):
         # A shape's bounding sphere can be much larger than the shape, so the nearest
         # centres may miss a wall the agent is about to touch: every non-sphere joins the
@@ -324,7 +364,11 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
             sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
             h[ii, kk] = sd - limits.R_S
             closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
-    return kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
+    kept, dropped = kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
+    if not with_dropped:
+        return kept
+    D = int((dropped >= 0).sum(axis=1).max(initial=0))
+    return kept, np.ascontiguousarray(dropped[:, :D])
 
 
 @dataclass(frozen=True)
@@ -635,19 +679,36 @@ class _Solver:
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve")) else None
 
     def update(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, Ax: np.ndarray) -> None:
-        """New cost, bounds (already within +-OSQP_INFTY) and A values in OSQP's CSC order."""
-        if self._ext is None:
-            self.osqp.update(q=q, l=l, u=u, Ax=Ax)
-            return
-        self._ext.update_data_vec(q=q, l=l, u=u)
-        self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+        """New cost, bounds (already within +-OSQP_INFTY) and A values in OSQP's CSC order.
+
+        Raises:
+            osqp.OSQPException: OSQP refused the update (its C code returned an error).
+        """
+        # OSQP's C calls report an error code as a ValueError; the public API turns some of
+        # them into OSQPException. Only those calls are wrapped: a ValueError anywhere else
+        # is a bug, not a solver failure.
+        try:
+            if self._ext is None:
+                self.osqp.update(q=q, l=l, u=u, Ax=Ax)
+                return
+            self._ext.update_data_vec(q=q, l=l, u=u)
+            self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+        except ValueError as exc:
+            raise osqp.OSQPException(exc.args[0] if exc.args else None) from exc
 
     def solve(self) -> tuple[np.ndarray | None, int, int]:
-        """Solve from the warm start: (x, status value, iterations)."""
-        if self._ext is None:
-            res = self.osqp.solve(raise_error=False)
-            return res.x, int(res.info.status_val), int(res.info.iter)
-        self._ext.solve()
+        """Solve from the warm start: (x, status value, iterations).
+
+        Raises:
+            osqp.OSQPException: OSQP's solve returned an error code.
+        """
+        try:
+            if self._ext is None:
+                res = self.osqp.solve(raise_error=False)
+                return res.x, int(res.info.status_val), int(res.info.iter)
+            self._ext.solve()
+        except ValueError as exc:
+            raise osqp.OSQPException(exc.args[0] if exc.args else None) from exc
         info = self._ext.info
         return self._ext.solution.x, int(info.status_val), int(info.iter)
 
@@ -666,7 +727,8 @@ class _Reduced:
     updated and warm-started while F stays the same.
     """
 
-    def __init__(self, lay: RowLayout, F: np.ndarray, ws: "_Workspace", limits: FilterLimits):
+    def __init__(self, lay: RowLayout, F: np.ndarray, ws: "_Workspace", limits: FilterLimits,
+                 solver: type["_Solver"] | None = None):
         N, M = ws.N, ws.M
         iF, jF = lay.i[F], lay.j[F]
         pair = jF >= 0
@@ -695,7 +757,7 @@ class _Reduced:
         A = sp.csc_matrix((ws.A_values[self.src], r[order], indptr), shape=shape)
         m = len(self.cols)
         P = sp.csc_matrix((ws.Px[self.cols], np.arange(m), np.arange(m + 1)), shape=(m, m))
-        self.solver = _Solver(P, ws.q[self.cols], A, ws.l[self.rows], ws.u[self.rows], limits)
+        self.solver = (solver or _Solver)(P, ws.q[self.cols], A, ws.l[self.rows], ws.u[self.rows], limits)
         self.fresh = True
 
     def solve(self, ws: "_Workspace") -> tuple[np.ndarray | None, int, int]:
@@ -712,49 +774,46 @@ REDUCED_CACHE = 8
 
 
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
-    """The strongest braking inside the acceleration box: each axis towards zero by a dt."""
-    dv = limits.a_max * limits.dt
-    return np.clip(v - np.clip(v, -dv, dv), -limits.v_max, limits.v_max)
+    """The strongest braking inside the acceleration box: each axis towards zero by a_max dt.
 
-
-#: Whether this process has run the filter's kernels once (see ``_warm_up``).
-_warmed = False
-
-
-def _warm_up(scenario: Scenario) -> None:
-    """Compile (or load from numba's cache) the filter's kernels before a run's loop.
-
-    Two steps of a throwaway filter at the scenario's start, once per process, from
-    ``QPFilter.reset``: so the first compile (~4 s in a fresh install) is not timed as
-    the first control step, and a real-time factor measures the loop, not the JIT.
+    v (n, 3) m/s. Never past zero, and the same on either side of it; an axis beyond
+    v_max is braked by a_max dt as well (it comes back towards the velocity box, it does
+    not jump into it).
     """
-    global _warmed
-    _warmed = True
-    f = QPFilter()
-    f.reset(scenario)
-    p = np.asarray(scenario.p0, float)
-    rest = np.zeros_like(p)
-    f.step(p, rest, rest)
-    f.step(p, rest, np.full_like(p, 3.0))
-    # the kernels those two steps may not reach: a refresh that keeps slots, a solved step
-    slots = np.full((1, 2), -1, dtype=np.int64)
-    kernels.keep_slots(slots, slots)
-    kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
+    dv = limits.a_max * limits.dt
+    return v - np.clip(v, -dv, dv)
+
+
+#: A previous velocity counts as outside the velocity box when |v_c| > v_max,c (1 + this):
+#: the clipped output v0 + scale z may exceed v_max by a rounding error.
+OVERSPEED_TOL = 1e-9
 
 
 class QPFilter:
     """The per-step OSQP safety filter (``filter: qp``).
 
     ``build(p, v, v_nom)`` returns a step's whole QP, for inspection; ``step`` solves its
-    exact reduction. Set ``inject_failure`` to a step count to make the solver "fail" on
-    that step (tests).
+    exact reduction. ``solver`` is the class that wraps one OSQP problem (default
+    ``_Solver``; tests pass a stub with the same ``__init__``, ``update`` and ``solve`` to
+    make OSQP fail). After a run: ``setups`` OSQP set-ups, ``dropped_steps`` steps on which
+    the broad phase had more obstacles within reach than slots (their rows were then
+    checked at the output), ``overflow_steps`` steps on which such a row was broken and the
+    rows were enlarged (``K_rows`` obstacle rows per agent now).
     """
 
     name = "qp"
 
+    def __init__(self, solver: type | None = None) -> None:
+        self._solver_cls = solver or _Solver
+
     def reset(self, scenario: Scenario) -> None:
-        """Read limits, lay out the rows and set OSQP up for this scenario."""
+        """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
+        self._setup(scenario)
+        self.warm_up()
+
+    def _setup(self, scenario: Scenario) -> None:
         sc = scenario
+        self.scenario = sc
         self.limits = FilterLimits.from_scenario(sc)
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
@@ -768,16 +827,45 @@ class QPFilter:
         self._next_refresh = 0
         self._table: SlotTable | None = None
         self._cand: np.ndarray | None = None
+        self._dropped = np.full((self.n, 0), -1, dtype=np.int64)
         self._args: tuple[tuple, tuple] | None = None
         self._ws: _Workspace | None = None
-        self.inject_failure: int | None = getattr(self, "inject_failure", None)
+        self.K_rows = self.limits.K_obs if len(self.obstacles) else 0
+        self.dropped_steps = 0
+        self.overflow_steps = 0
+        self._sphere = self.obstacles.kind == SPHERE if len(self.obstacles) else np.zeros(0, bool)
         iu, ju = np.triu_indices(self.n, 1)
         keep = self.range_mask[iu, ju]
         self._pairs_fixed = np.column_stack([iu[keep], ju[keep]]).astype(int).reshape(-1, 2)
         self._all_pairs = self.n <= 30
         self._next_pair_check = 0
-        if not _warmed:
-            _warm_up(sc)
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the filter's kernels before a run's loop.
+
+        Two steps of a throwaway filter at the scenario's start, so that the first compile
+        (~4 s in a fresh install) is not timed as the first control step, and a real-time
+        factor measures the loop, not the JIT. Nothing to do once numba holds the kernels
+        in this process.
+        """
+        compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
+                    kernels.dropped_violations)
+        if all(k.signatures for k in compiled):
+            return
+        f = QPFilter()
+        f._setup(self.scenario)
+        p = np.asarray(self.scenario.p0, float)
+        rest = np.zeros_like(p)
+        f.step(p, rest, rest)
+        f.step(p, rest, np.full_like(p, 3.0))
+        # the kernels those two steps may not reach: a refresh that keeps slots, a solved
+        # step, a broad phase with more obstacles than slots
+        slots = np.full((1, 2), -1, dtype=np.int64)
+        kernels.keep_slots(slots, slots)
+        kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
+        kernels.dropped_violations(np.zeros((1, 3)), np.zeros((1, 3)), slots, np.zeros((1, 3)), np.ones(1),
+                                   np.ones(1, dtype=bool), np.zeros((1, 2)), np.zeros((1, 2, 3)), 0.1,
+                                   np.ones(3), 0.5, 0.1, 1e-3)
 
     # ---- the pair set and the layout -------------------------------------------------
 
@@ -811,8 +899,7 @@ class QPFilter:
         self._laid[wanted[:, 0], wanted[:, 1]] = True
         pairs = np.column_stack(np.nonzero(np.triu(self._laid, 1)))
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
-        K = self.limits.K_obs if len(self.obstacles) else 0
-        self.layout = RowLayout.build(self.n, K, pairs, rp)
+        self.layout = RowLayout.build(self.n, self.K_rows, pairs, rp)
         return True
 
     # ---- one step ----------------------------------------------------------------------
@@ -832,70 +919,132 @@ class QPFilter:
         if red is not None:
             self._reduced.move_to_end(key)
             return red
-        red = self._reduced[key] = _Reduced(self.layout, F, self._ws, self.limits)
+        red = self._reduced[key] = _Reduced(self.layout, F, self._ws, self.limits, self._solver_cls)
         if len(self._reduced) > REDUCED_CACHE:
             self._reduced.popitem(last=False)
         self.setups += 1
         return red
 
     def step(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> FilterStep:
-        """Filter one step: solve, check, clip; brake if the solver fails."""
+        """Filter one step: solve, check, clip; brake if the solver fails.
+
+        p (n, 3) m, v (n, 3) the velocity applied in the previous step, v_nom (n, 3), m/s.
+        A step is certified (STATUS_OK) only if every row that could bind holds at the
+        output: the rows of the slots, and the rows of the obstacles within reach that
+        the broad phase had no slot for (checked at the output; if one is broken, the
+        agents get more obstacle rows and the step is solved again).
+
+        Raises:
+            FilterInputError: p or v is not finite.
+        """
         self.k += 1
+        p = np.ascontiguousarray(p, dtype=float)
+        v = np.ascontiguousarray(v, dtype=float)
+        state = kernels.check_state(p, v, self.limits.v_max, OVERSPEED_TOL)
+        if state in (1, 2):
+            bad = p if state == 1 else v
+            agent = int(np.flatnonzero(~np.isfinite(bad).all(axis=1))[0])
+            what = "position p" if state == 1 else "previous velocity v"
+            raise FilterInputError(f"qp filter, step {self.k}: the {what} of agent {agent} is not finite "
+                                   f"({bad[agent].tolist()})")
+        if state == 3:
+            return self._fallback(v, 0, 0.0, REASON_OVERSPEED)
+        while True:
+            out = self._solve_step(p, v, v_nom)
+            if out.status != STATUS_OK or not self._dropped.shape[1]:
+                return out
+            self.dropped_steps += 1
+            need = self._dropped_violations(p, out.v)
+            if not need.any():
+                return out
+            self.overflow_steps += 1
+            self._grow_rows(int(need.max()))
+
+    def _dropped_violations(self, p: np.ndarray, v_out: np.ndarray) -> np.ndarray:
+        """Per agent (n,), how many rows of obstacles without a slot ``v_out`` breaks."""
+        dropped = self._dropped
         lim = self.limits
+        ex_dist = np.zeros(dropped.shape)
+        ex_nrm = np.zeros(dropped.shape + (3,))
+        if not self.obstacles.all_spheres:
+            ii, mm = np.nonzero((dropped >= 0) & ~self._sphere[np.maximum(dropped, 0)])
+            if len(ii):
+                ex_dist[ii, mm], ex_nrm[ii, mm], _ = self.obstacles.surface_distance(p[ii], dropped[ii, mm])
+        return kernels.dropped_violations(p, v_out, dropped, self.obstacles.centers, self.obstacles.radii,
+                                          self._sphere, ex_dist, ex_nrm, lim.R_S, lim.a_max, lim.braking_fraction,
+                                          lim.kappa, lim.dt)
+
+    def _grow_rows(self, extra: int) -> None:
+        """Give every agent ``extra`` (at least K_obs) more obstacle rows and refresh the broad
+        phase on the next solve: the same pairs, a new layout, workspace and OSQP set-ups."""
+        self.K_rows = min(self.K_rows + max(extra, self.limits.K_obs), len(self.obstacles))
+        lay = self.layout
+        self.layout = RowLayout.build(self.n, self.K_rows, lay.pairs, lay.range_pair)
+        self._ws = None
+        self._cand = None
+        self._next_refresh = 0
+
+    def _solve_step(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> FilterStep:
+        """One step's QP at a finite state with v inside the velocity box: solve, check, clip.
+
+        Only OSQP's own failures (its exception, an unusable status, a non-finite
+        iterate) become a fallback; any other exception is a bug and propagates.
+        """
+        lim = self.limits
+        new_layout = self._ensure_layout(p, v)
+        if new_layout or self._ws is None or self.k >= self._next_refresh:
+            cand, self._dropped = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim,
+                                                      CANDIDATE_REFRESH * lim.dt, with_dropped=True)
+            if self._cand is not None and self._cand.shape == cand.shape:
+                cand = kernels.keep_slots(self._cand, cand)
+            self._cand = cand
+            self._table = slot_table(self.layout, cand, self.obstacles, lim)
+            self._next_refresh = self.k + CANDIDATE_REFRESH
+            self._args = None
+        t0 = time.perf_counter()
+        if new_layout or self._ws is None:
+            self._ws = _Workspace(self.layout, lim)
+            self._reduced.clear()
+            self._args = None
+        ws, tb = self._ws, self._table
+        if self._args is None:
+            self._args = self._kernel_arguments()
+        v0 = v.reshape(-1)
+        ex = tb.exact_slots
+        if ex is not None and len(ex):
+            # Boxes, cylinders, meshes: the exact surface's signed distance and normal
+            # (see safety_rows), evaluated before the compiled call.
+            ex_dist, ex_nrm, _ = self.obstacles.surface_distance(p[tb.me[ex]], tb.slot_obstacle)
+            exact = (ex.astype(np.int64), ex_dist, np.ascontiguousarray(ex_nrm))
+        else:
+            exact = ws.no_exact
+        # safety_rows and _vectors in one compiled call into the workspace, then the
+        # nominal clipped into the box: if every row holds there (margin included) it
+        # minimises the cost over the box and is the QP's exact solution, and no
+        # solver call is needed (steps where the filter only clips end here).
+        head, tail = self._args
+        F = kernels.prepare_step(p, v0, np.ascontiguousarray(v_nom, dtype=float).reshape(-1), *head, *exact, *tail)
+        if F < 0:
+            return self._fallback(v, 0, time.perf_counter() - t0, REASON_NOMINAL)
+        z = ws.z_box.copy()
+        self.solved_rows = F
+        if F == 0:
+            return self._certify(v0, z, 0, time.perf_counter() - t0)
         try:
-            new_layout = self._ensure_layout(p, v)
-            if new_layout or self.k >= self._next_refresh:
-                cand = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim, CANDIDATE_REFRESH * lim.dt)
-                if self._cand is not None and self._cand.shape == cand.shape:
-                    cand = kernels.keep_slots(self._cand, cand)
-                self._cand = cand
-                self._table = slot_table(self.layout, cand, self.obstacles, lim)
-                self._next_refresh = self.k + CANDIDATE_REFRESH
-                self._args = None
-            t0 = time.perf_counter()
-            if new_layout or self._ws is None:
-                self._ws = _Workspace(self.layout, lim)
-                self._reduced.clear()
-                self._args = None
-            ws, tb = self._ws, self._table
-            if self._args is None:
-                self._args = self._kernel_arguments()
-            if self.inject_failure is not None and self.k == self.inject_failure:
-                return self._fallback(v, 0, 0.0)
-            v0 = np.ascontiguousarray(v, dtype=float).reshape(-1)
-            ex = tb.exact_slots
-            if ex is not None and len(ex):
-                # Boxes, cylinders, meshes: the exact surface's signed distance and normal
-                # (see safety_rows), evaluated before the compiled call.
-                ex_dist, ex_nrm, _ = self.obstacles.surface_distance(p[tb.me[ex]], tb.slot_obstacle)
-                exact = (ex.astype(np.int64), ex_dist, np.ascontiguousarray(ex_nrm))
-            else:
-                exact = ws.no_exact
-            # safety_rows and _vectors in one compiled call into the workspace, then the
-            # nominal clipped into the box: if every row holds there (margin included) it
-            # minimises the cost over the box and is the QP's exact solution, and no
-            # solver call is needed (steps where the filter only clips end here).
-            head, tail = self._args
-            F = kernels.prepare_step(np.ascontiguousarray(p, dtype=float), v0,
-                                     np.ascontiguousarray(v_nom, dtype=float).reshape(-1), *head, *exact, *tail)
-            if F < 0:
-                return self._fallback(v, 0, time.perf_counter() - t0)
-            z = ws.z_box.copy()
-            self.solved_rows = F
-            if F == 0:
-                return self._certify(v0, z, 0, time.perf_counter() - t0)
             red = self._reduced_for(ws.finite[:F])
             x, status, iters = red.solve(ws)
-            solve_time = time.perf_counter() - t0
-            # agents no finite row involves keep their clipped nominal
-            if x is None or status not in _USABLE or not kernels.place(x, red.coords, ws.z_lo, ws.z_hi, z):
-                return self._fallback(v, iters, solve_time)
-        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
-            return self._fallback(v, 0, 0.0)
+        except osqp.OSQPException:
+            return self._fallback(v, 0, time.perf_counter() - t0, REASON_SOLVER_ERROR)
+        solve_time = time.perf_counter() - t0
+        if status not in _USABLE:
+            return self._fallback(v, iters, solve_time, REASON_SOLVER_STATUS)
+        # agents no finite row involves keep their clipped nominal
+        if x is None or not kernels.place(x, red.coords, ws.z_lo, ws.z_hi, z):
+            return self._fallback(v, iters, solve_time, REASON_NON_FINITE)
         out = self._certify(v0, z, iters, solve_time)
         if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
-            return self._fallback(v, iters, solve_time)
+            return self._fallback(v, iters, solve_time, REASON_UNFINISHED)
         return out
 
     def _kernel_arguments(self) -> tuple[tuple, tuple]:
@@ -947,7 +1096,7 @@ class QPFilter:
         return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),
                           iterations=iters, solve_time=solve_time)
 
-    def _fallback(self, v: np.ndarray, iters: int, solve_time: float) -> FilterStep:
+    def _fallback(self, v: np.ndarray, iters: int, solve_time: float, reason: int) -> FilterStep:
         self._reduced.clear()  # set up afresh on the next step
         return FilterStep(
             v=braking_fallback(np.asarray(v, float), self.limits),
@@ -956,4 +1105,5 @@ class QPFilter:
             active=0,
             iterations=iters,
             solve_time=solve_time,
+            reason=reason,
         )

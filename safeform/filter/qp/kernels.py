@@ -180,7 +180,10 @@ def _step_vectors_into(v0, v_nom, vmax, scale, w, Ji, b, lhs_now, active, has_j,
     for k in range(N):
         lo = max(-1.0, (-vmax[k] - v0[k]) / scale[k])
         hi = min(1.0, (vmax[k] - v0[k]) / scale[k])
-        lo = min(lo, hi)  # a start outside the velocity box: move towards it
+        if lo > hi:
+            # a start outside the velocity box by more than a step: brake back towards it
+            # at a_max on that axis, the same way on either side (the filter marks it)
+            lo = hi = -1.0 if v0[k] > 0.0 else 1.0
         zn = (v_nom[k] - v0[k]) / scale[k]  # a NaN stays NaN: the caller checks
         if zn > z_cap:
             zn = z_cap
@@ -389,10 +392,14 @@ def candidate_geometry(p, v, idx, centers, radii, R_S):
 def most_urgent(idx, h, closing, valid, reach, R_S, a_brake, travel, K):
     """For each agent the K pooled obstacles with the smallest margin after braking,
     h - closing^2 / (2 a_brake) - travel, among those whose surface is within ``reach``
-    (n,) (h + R_S <= reach); most urgent first, -1 where fewer qualify. Returns (n, K).
+    (n,) (h + R_S <= reach); most urgent first, -1 where fewer qualify.
+
+    Returns (kept (n, K), dropped (n, kq)): ``dropped`` holds, per agent, the pooled
+    obstacles that qualify but did not fit into the K slots (-1 after the last one).
     """
     n, kq = idx.shape
     out = np.full((n, K), -1, dtype=np.int64)
+    dropped = np.full((n, kq), -1, dtype=np.int64)
     urgency = np.empty(kq)
     for i in range(n):
         for m in range(kq):
@@ -407,4 +414,71 @@ def most_urgent(idx, h, closing, valid, reach, R_S, a_brake, travel, K):
                 break
             out[i, slot] = idx[i, best]
             urgency[best] = np.inf
-    return out
+        rest = 0
+        for m in range(kq):
+            if math.isfinite(urgency[m]):
+                dropped[i, rest] = idx[i, m]
+                rest += 1
+    return out, dropped
+
+
+@njit(cache=True)
+def check_state(p, v, v_max, tol):
+    """0 if positions p and velocities v (n, 3) are finite and |v| <= v_max (3,) (1 + tol)
+    per axis; 1 if p is not finite, 2 if v is not finite, 3 if v is outside the box."""
+    n = p.shape[0]
+    over = False
+    for i in range(n):
+        for c in range(3):
+            if not math.isfinite(p[i, c]):
+                return 1
+            if not math.isfinite(v[i, c]):
+                return 2
+            if abs(v[i, c]) > v_max[c] * (1.0 + tol):
+                over = True
+    return 3 if over else 0
+
+
+@njit(cache=True)
+def dropped_violations(p, v, dropped, centers, radii, sphere, ex_dist, ex_nrm, R_S, a_max, braking_fraction, kappa,
+                       dt):
+    """How many of each agent's dropped obstacles' rows velocities v (n, 3) break, (n,).
+
+    ``dropped`` (n, D): obstacles the broad phase found within reach but could not give a
+    slot (-1 after the last). Each row is the one an obstacle slot would carry (see
+    :func:`row_values`): n . v >= max(-kappa h / dt, -braking_speed(h, a_n)) with
+    a_n = braking_fraction sum_c a_max,c |n_c|, evaluated from geometry: about the centre
+    for a sphere (``sphere`` (K,) bool, ``centers`` (K, 3), ``radii`` (K,)), from the
+    exact signed distance ``ex_dist`` (n, D) and normal ``ex_nrm`` (n, D, 3) otherwise.
+    """
+    n, D = dropped.shape
+    bad = np.zeros(n, dtype=np.int64)
+    nrm = np.empty(3)
+    for i in range(n):
+        for m in range(D):
+            o = dropped[i, m]
+            if o < 0:
+                break
+            if sphere[o]:
+                acc = 0.0
+                for c in range(3):
+                    nrm[c] = p[i, c] - centers[o, c]
+                    acc += nrm[c] * nrm[c]
+                dist = math.sqrt(acc)
+                r = max(dist, 1e-12)
+                for c in range(3):
+                    nrm[c] /= r
+                hs = dist - radii[o] - R_S
+            else:
+                for c in range(3):
+                    nrm[c] = ex_nrm[i, m, c]
+                hs = ex_dist[i, m] - R_S
+            rate = 0.0
+            a_n = 0.0
+            for c in range(3):
+                rate += nrm[c] * v[i, c]
+                a_n += a_max[c] * abs(nrm[c])
+            b = max(-kappa * hs / dt, -braking_speed(hs, braking_fraction * a_n, dt))
+            if not rate >= b:  # a NaN breaks the row too
+                bad[i] += 1
+    return bad
