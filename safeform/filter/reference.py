@@ -37,7 +37,11 @@ def _data(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimi
     v_sat = v + np.clip(np.asarray(v_nom, float).reshape(n, 3) - v, -Z_CAP * dv, Z_CAP * dv)
     lo = np.maximum(-limits.v_max, v - dv)
     hi = np.minimum(limits.v_max, v + dv)
-    lo = np.minimum(lo, hi)
+    # a start beyond v_max by more than a step: braking back towards the box at a_max,
+    # the same on either side (the OSQP path's box, kernels.step_vectors)
+    empty = lo > hi
+    back = np.where(v > 0, v - dv, v + dv)
+    lo, hi = np.where(empty, back, lo), np.where(empty, back, hi)
     G = np.zeros((rows.layout.M, 3 * n))
     lay = rows.layout
     for m in range(lay.M):
