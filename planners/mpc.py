@@ -30,7 +30,9 @@ planner enforces the exact limit, as it does for every planner.
 Delay: the planner is centralised and sees what arrives over the network, positions
 tau old. It predicts the present as p_delayed + tau v (v: the velocities applied during
 the last step). Between solves it plays back the plan's velocity, interpolated in time,
-so its command changes by at most a_max dt per control step.
+so its command changes by at most a_max dt per control step. After a failed solve the
+last plan plays on; once it has run out (N h after it was made) the command brakes to
+rest at a_max per axis.
 
 The QP is built once per run with ``casadi.qpsol`` (OSQP warm-started from the last plan
 by default, HiGHS on request) and its row data are parameters, so each solve only
@@ -80,8 +82,8 @@ class MPCPlanner:
     """Centralised linear MPC over all agents (see the module docstring).
 
     After a run, ``solves`` is the number of QP solves, ``solver_failures`` how many did
-    not return a solution (the previous plan is then played on), ``slack_max`` the
-    largest linearised-row violation any solve accepted (m).
+    not return a solution (the previous plan is then played on, and braked to rest where
+    it ends), ``slack_max`` the largest linearised-row violation any solve accepted (m).
     """
 
     name = "mpc"
@@ -315,6 +317,12 @@ class MPCPlanner:
             p_now = obs.p_delayed + self.tau * obs.v
             self._solve(p_now, obs.v.copy())
         s = (obs.k - self._plan_k + 1) * self.dt / self.h
+        if s >= self.N:
+            # The plan has run out (every solve since has failed): brake to rest from its
+            # last velocity at a_max per axis, never past zero. Holding that velocity flew
+            # a leader on at 2.6 m/s for as long as the solver kept failing.
+            V = self._plan_V[self.N]
+            return np.sign(V) * np.maximum(np.abs(V) - self.a_max * (s - self.N) * self.h, 0.0)
         t = min(int(math.floor(s)), self.N - 1)
         frac = min(s - t, 1.0)
         return self._plan_V[t] + frac * (self._plan_V[t + 1] - self._plan_V[t])

@@ -92,6 +92,49 @@ def test_solver_failure_plays_on_or_brakes(fail_from):
         assert np.abs(v).max() <= 1e-12
 
 
+def test_when_every_solve_fails_the_plan_plays_out_then_brakes_to_rest():
+    # one good solve, then failures only (a stub that returns NaN without solving): the
+    # command follows the plan for its horizon N h, then brakes to rest at a_max per axis
+    # (it used to hold the plan's last velocity for ever)
+    sc = _mpc(ROOT / "scenarios" / "eleven_spheres.yaml")
+    pl = MPCPlanner()
+    pl.reset(sc, np.random.default_rng(0))
+    real = pl._solver
+    state = {"calls": 0, "out": None}
+
+    class FailAfterFirst:
+        def __call__(self, **kw):
+            state["calls"] += 1
+            if state["out"] is None:
+                state["out"] = real(**kw)
+                return state["out"]
+            return {"x": state["out"]["x"] * np.nan}
+
+        def stats(self):
+            return {"success": state["calls"] <= 1}
+
+    pl._solver = FailAfterFirst()
+    dt = sc.simulation.dt
+    a_max = np.asarray(sc.limits.a_max)
+    horizon_steps = int(round(pl.N * pl.h / dt))
+    p = sc.p0.copy()
+    v = np.zeros((sc.n, 3))
+    speeds = []
+    for k in range(horizon_steps + 4000):
+        out = pl.step(Observation(k=k, t=k * dt, p=p, p_delayed=p, v=v))
+        assert np.all(np.abs(out - v) <= a_max * dt * (1 + 1e-9) + 1e-15)
+        v = out
+        p = p + dt * out
+        speeds.append(np.abs(v).max())
+    assert pl.solver_failures == pl.solves - 1 > 30
+    speeds = np.asarray(speeds)
+    at_end = speeds[horizon_steps - 1]
+    assert at_end > 0.5  # the plan ended in motion: braking had something to do
+    assert np.all(np.diff(speeds[horizon_steps:]) <= 1e-12)  # only slower after the plan's end
+    stop = horizon_steps + int(np.ceil(at_end / a_max.min() / dt)) + 1
+    assert stop < len(speeds) and np.all(speeds[stop:] == 0.0)  # at rest, within |v| / a_max
+
+
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
 def test_mpc_runs_every_shipped_scenario_and_the_audit_holds(path):
     sc = _mpc(path, t_max=1.0).with_overrides(filter={"kind": "qp"})
