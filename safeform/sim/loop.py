@@ -117,6 +117,7 @@ def simulate(
     V = np.empty((R, n, 3))
     VN = np.empty((R, n, 3))
     status = np.zeros(R, dtype=np.int8)
+    reason = np.zeros(R, dtype=np.int8)
     slack = np.zeros(R)
     active = np.zeros(R, dtype=np.int32)
     iters = np.zeros(R, dtype=np.int32)
@@ -153,13 +154,14 @@ def simulate(
         j, phase = divmod(k, ke)
         if phase == 0:
             P[j], V[j], VN[j] = p, out.v, v_nom
-            status[j], slack[j], active[j] = out.status, out.slack, out.active
+            status[j], slack[j], active[j], reason[j] = out.status, out.slack, out.active, out.reason
             iters[j], stime[j] = out.iterations, out.solve_time
             target[j] = planner.target
             if ke > 1:
                 interv[j] = np.linalg.norm(out.v - v_nom, axis=1).max()
         else:  # aggregate into the row this step follows
             status[j] = max(status[j], out.status)
+            reason[j] = reason[j] or out.reason
             slack[j] = max(slack[j], out.slack)
             active[j] = max(active[j], out.active)
             iters[j] = max(iters[j], out.iterations)
@@ -204,6 +206,7 @@ def simulate(
         subgoal_t=np.array([s[0] for s in sub], dtype=float),
         subgoals=np.array([s[1] for s in sub], dtype=float).reshape(-1, 3),
         record_every=ke,
+        filter_reason=reason[:T],
     )
     return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
                             step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback))

@@ -17,7 +17,10 @@ Arrays (T rows, n agents):
     k > 1 = row j is control step j k (t_j = j k dt, dt still the control period), v[j]
     the velocity applied during [t_j, t_j + dt] only, and the filter arrays aggregate the
     k steps from row j to the next (worst status, max slack / active rows / iterations /
-    solve time / intervention). Files written before this field existed load with 1.
+    solve time / intervention). Files written before this field existed load with 1;
+    filter_reason (T,) int8: why the step fell back (safeform.filter.base.REASON_NAMES,
+    0 when it did not; with record_every k the first reason among the row's k steps);
+    files written before it existed load with zeros.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from safeform.errors import RunDirError
 
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.
-_OPTIONAL = ("record_every",)
+_OPTIONAL = ("record_every", "filter_reason")
 
 
 @dataclass
@@ -61,6 +64,11 @@ class Trajectory:
     subgoal_t: np.ndarray
     subgoals: np.ndarray
     record_every: int = 1
+    filter_reason: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.filter_reason is None:
+            self.filter_reason = np.zeros(len(self.t), dtype=np.int8)
 
     @property
     def n(self) -> int:
