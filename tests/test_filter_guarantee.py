@@ -418,6 +418,18 @@ def test_a_flight_with_one_row_per_agent_among_eleven_spheres_keeps_every_row():
     assert audit_trajectory(res.trajectory, sc).passed
 
 
+@pytest.mark.parametrize("name", ["box_corridor", "cylinder_forest"])
+def test_boxes_and_cylinders_without_a_row_are_checked_at_their_exact_surface(name):
+    from safeform.analysis.audit import audit_trajectory
+
+    sc = load_scenario(ROOT / "scenarios" / f"{name}.yaml").with_overrides(
+        filter={"max_obstacle_rows": 1})
+    f = QPFilter()
+    res = simulate(sc, safety_filter=f)
+    assert f.dropped_steps > 500
+    assert audit_trajectory(res.trajectory, sc).passed
+
+
 # ---- solver failures, bugs, hostile inputs -----------------------------------------------
 
 

@@ -872,7 +872,9 @@ class QPFilter:
     def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
         n <= 30; else the range pairs and the pairs within braking reach plus the distance
-        two agents can close until the next check (PAIR_REFRESH steps)."""
+        two agents can close until the next check (PAIR_REFRESH steps). A pair further
+        apart has no row that any velocity of the acceleration box could break before
+        then, so leaving it out drops nothing."""
         if self._all_pairs:
             return np.column_stack(np.triu_indices(self.n, 1))
         lim = self.limits
@@ -880,6 +882,11 @@ class QPFilter:
         rel = 2 * v_dev + 2 * lim.a_min * lim.dt
         closing = 2 * float(np.linalg.norm(lim.v_max)) * PAIR_REFRESH * lim.dt
         radius = 2 * lim.R_S + rel**2 / (2 * lim.a_brake) + 2 * rel * lim.dt + closing + 1.0
+        # never below the bound that makes it a guarantee (see braking_reach): the largest
+        # closing speed s within the period, both agents accelerating
+        s = 2 * v_dev + 2 * float(np.linalg.norm(lim.a_max)) * (PAIR_REFRESH + 1) * lim.dt
+        strict = max(s**2 / (2 * lim.a_brake) + 1.5 * s * lim.dt, s * lim.dt / lim.kappa)
+        radius = max(radius, 2 * lim.R_S + strict + closing)
         near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
         return np.concatenate([self._pairs_fixed, np.sort(near, axis=1)])
 
