@@ -971,9 +971,10 @@ class QPFilter:
         """Per agent (n,), how many rows of obstacles without a slot ``v_out`` breaks."""
         dropped = self._dropped
         lim = self.limits
-        ex_dist = np.zeros(dropped.shape)
-        ex_nrm = np.zeros(dropped.shape + (3,))
-        if not self.obstacles.all_spheres:
+        if self.obstacles.all_spheres:  # the kernel reads the exact distances of non-spheres only
+            ex_dist, ex_nrm = np.zeros((0, 0)), np.zeros((0, 0, 3))
+        else:
+            ex_dist, ex_nrm = np.zeros(dropped.shape), np.zeros(dropped.shape + (3,))
             ii, mm = np.nonzero((dropped >= 0) & ~self._sphere[np.maximum(dropped, 0)])
             if len(ii):
                 ex_dist[ii, mm], ex_nrm[ii, mm], _ = self.obstacles.surface_distance(p[ii], dropped[ii, mm])
