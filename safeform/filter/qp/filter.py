@@ -660,7 +660,10 @@ class _Solver:
     (clipping bounds, a derivative cache, an info namespace rebuilt per solve), more
     than OSQP's own solve of the 4-agent QP. The C extension object behind them
     (``OSQP._solver``, osqp >= 1.0) is called directly when it is there; with any other
-    osqp the public calls are used.
+    osqp the public calls are used (pyproject pins osqp < 2, and
+    ``tests/test_qp.py::test_the_public_osqp_api_gives_the_same_steps`` checks that both
+    paths fly the same). OSQP's own errors surface as ``osqp.OSQPException``; the filter
+    turns only those into a fallback.
     """
 
     def __init__(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray,
