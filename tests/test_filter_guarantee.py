@@ -327,8 +327,10 @@ def test_certified_means_every_row_holds_and_slack_free_means_certified(seed, na
 
 
 def test_the_property_ran_on_enough_states_of_every_kind():
-    # runs after the property above (file order): >= 2000 states, most certified, some
-    # marked and judged by the reference, obstacles without rows, rows enlarged
+    # the property above, run first (file order; alone, this runs it): >= 2000 states, most
+    # certified, some marked and judged by the reference, obstacles without rows, rows enlarged
+    if not TOTALS["states"]:
+        test_certified_means_every_row_holds_and_slack_free_means_certified()
     assert TOTALS["states"] >= 2000, TOTALS
     assert TOTALS["certified"] >= 0.4 * TOTALS["states"], TOTALS
     assert TOTALS["marked"] >= 0.1 * TOTALS["states"], TOTALS
