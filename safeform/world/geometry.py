@@ -31,6 +31,10 @@ spheres, boxes, cylinders and convex meshes; for a non-convex mesh the linearisa
 only the local first-order barrier (the audit checks the exact shape regardless).
 
 Units: m. Shapes: (P, 3) for points, (K,) for obstacles, (P, K) for point-obstacle tables.
+
+python-fcl and scipy.spatial are imported where they are first needed, not with the module:
+``safeform validate`` builds an ObstacleSet of spheres and needs neither (together they
+weigh ~0.3 s of import, more than the rest of validate).
 """
 
 from __future__ import annotations
@@ -42,14 +46,15 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from pathlib import Path
 
-import fcl
 import numpy as np
-from scipy.spatial import cKDTree
 
 from safeform.errors import ScenarioError
 from safeform.world.obstacles import BoxObstacle, CylinderObstacle, MeshObstacle, SphereObstacle
 
 if TYPE_CHECKING:
+    import fcl
+    from scipy.spatial import cKDTree
+
     from safeform.world.scenario import Scenario
 
 # A sphere of radius 0 makes FCL's GJK return wrong distances against boxes; points are
@@ -62,9 +67,16 @@ KIND_NAMES = ("sphere", "box", "cylinder", "mesh")
 #: Mesh file types read (by suffix).
 MESH_SUFFIXES = (".stl", ".obj")
 
-_DREQ_NEAREST = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=False)
-_DREQ = fcl.DistanceRequest(enable_nearest_points=False, enable_signed_distance=False)
-_CREQ = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+
+
+@functools.cache
+def _fcl_requests() -> tuple[fcl.DistanceRequest, fcl.DistanceRequest, fcl.CollisionRequest]:
+    """FCL's query settings, made once: distance with nearest points, plain distance, one contact."""
+    import fcl
+
+    return (fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=False),
+            fcl.DistanceRequest(enable_nearest_points=False, enable_signed_distance=False),
+            fcl.CollisionRequest(num_max_contacts=1, enable_contact=True))
 
 
 def rpy_matrix(rpy) -> np.ndarray:
@@ -192,6 +204,8 @@ class Shape:
 
     def fcl_geometry(self) -> tuple[fcl.CollisionGeometry, fcl.Transform]:
         """The FCL geometry and its world transform (mesh vertices are already in world)."""
+        import fcl
+
         if self.kind == SPHERE:
             return fcl.Sphere(float(self.half[0])), fcl.Transform(self.center)
         if self.kind == BOX:
@@ -389,14 +403,26 @@ class ObstacleSet:
         self.kind = np.array([s.kind for s in self.shapes], dtype=np.int8).reshape(K)
         self.all_spheres = bool(np.all(self.kind == SPHERE))
         self.non_spheres = np.flatnonzero(self.kind != SPHERE)
-        self._tree = cKDTree(self.centers) if K else None
         self.max_radius = float(self.radii.max()) if K else 0.0
         # per-obstacle arrays the vectorised closed forms gather from
         self._origin = np.array([s.center for s in self.shapes], dtype=float).reshape(K, 3)
         self._rot = np.array([s.rotation for s in self.shapes], dtype=float).reshape(K, 3, 3)
         self._half = np.array([s.half for s in self.shapes], dtype=float).reshape(K, 3)
         self._fcl: dict[int, fcl.CollisionObject] = {}
-        self._probe = fcl.CollisionObject(fcl.Sphere(POINT_RADIUS), fcl.Transform())
+
+    @functools.cached_property
+    def _tree(self) -> cKDTree | None:
+        """The KD-tree on the bounding-sphere centres (None without obstacles), built on first use."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.centers) if len(self.radii) else None
+
+    @functools.cached_property
+    def _probe(self) -> fcl.CollisionObject:
+        """A point-sized FCL sphere that the mesh queries move around."""
+        import fcl
+
+        return fcl.CollisionObject(fcl.Sphere(POINT_RADIUS), fcl.Transform())
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> "ObstacleSet":
@@ -451,8 +477,10 @@ class ObstacleSet:
         n = np.empty((len(P), 3))
         q = np.empty((len(P), 3))
         kind = self.kind[idx]
-        for code in np.unique(kind):
+        for code in (SPHERE, BOX, CYLINDER, MESH):  # not np.unique: it imports numpy.ma (~7 ms)
             m = kind == code
+            if not m.any():
+                continue
             k = idx[m]
             if code == SPHERE:
                 out = sphere_distance(P[m], self._origin[k], self._half[k, 0])
@@ -506,6 +534,9 @@ class ObstacleSet:
     def _mesh_distance(self, P: np.ndarray, ks: np.ndarray):
         """Mesh rows of :meth:`surface_distance`: FCL finds the nearest triangle, the closed
         form gives the point on it, the winding number the sign."""
+        import fcl
+
+        dreq_nearest = _fcl_requests()[0]
         d = np.empty(len(P))
         n = np.empty((len(P), 3))
         q = np.empty((len(P), 3))
@@ -517,7 +548,7 @@ class ObstacleSet:
             for j, row in enumerate(m):
                 self._probe.setTranslation(P[row])
                 res = fcl.DistanceResult()
-                fcl.distance(obj, self._probe, _DREQ_NEAREST, res)
+                fcl.distance(obj, self._probe, dreq_nearest, res)
                 tri[j] = res.b1 if res.b1 >= 0 else res.b2
             A, B, C = (s.vertices[s.faces[tri, c]] for c in range(3))
             qm = closest_on_triangles(P[m], A, B, C)
@@ -547,6 +578,8 @@ class ObstacleSet:
     def _fcl_object(self, k: int) -> fcl.CollisionObject:
         obj = self._fcl.get(k)
         if obj is None:
+            import fcl
+
             obj = self._fcl[k] = fcl.CollisionObject(*self.shapes[k].fcl_geometry())
         return obj
 
@@ -559,6 +592,8 @@ class ObstacleSet:
         Raises:
             ValueError: ``inflate`` > 0 with a shape that is not a sphere.
         """
+        import fcl
+
         if inflate and not self.all_spheres:
             raise ValueError("only spheres can be inflated in FCL; compare the distance to the exact shape with R_S")
         if inflate:
@@ -573,6 +608,8 @@ class ObstacleSet:
         inside a primitive, minus the penetration depth of FCL's contact; inside a closed
         mesh (winding number), minus the distance to the nearest triangle.
         """
+        import fcl
+
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         obj = self._fcl_object(k)
         probe = fcl.CollisionObject(fcl.Sphere(POINT_RADIUS), fcl.Transform())
@@ -593,22 +630,29 @@ def fcl_signed_distance(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> flo
     distance plus a contact query is used instead. A body wholly inside a mesh does not
     touch its triangles: callers decide inside-ness of meshes themselves.
     """
-    d = fcl.distance(o1, o2, _DREQ, fcl.DistanceResult())
+    import fcl
+
+    _, dreq, creq = _fcl_requests()
+    d = fcl.distance(o1, o2, dreq, fcl.DistanceResult())
     if d > 0.0:
         return float(d)
     res = fcl.CollisionResult()
-    if fcl.collide(o1, o2, _CREQ, res):
+    if fcl.collide(o1, o2, creq, res):
         return -max((float(c.penetration_depth) for c in res.contacts), default=0.0)
     return max(float(d), 0.0)
 
 
 def fcl_point(p: np.ndarray, radius: float = POINT_RADIUS) -> fcl.CollisionObject:
     """An FCL object for a point (or a ball of ``radius``) at ``p``."""
+    import fcl
+
     return fcl.CollisionObject(fcl.Sphere(float(max(radius, POINT_RADIUS))), fcl.Transform(np.asarray(p, dtype=float)))
 
 
 def fcl_segment(a: np.ndarray, b: np.ndarray, radius: float = POINT_RADIUS) -> fcl.CollisionObject:
     """An FCL capsule of ``radius`` around the segment from ``a`` to ``b``."""
+    import fcl
+
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     d = b - a
@@ -628,4 +672,6 @@ def fcl_segment(a: np.ndarray, b: np.ndarray, radius: float = POINT_RADIUS) -> f
 
 def fcl_intersects(o1: fcl.CollisionObject, o2: fcl.CollisionObject) -> bool:
     """Do two FCL objects touch or overlap?"""
+    import fcl
+
     return fcl.collide(o1, o2, fcl.CollisionRequest(), fcl.CollisionResult()) > 0

@@ -301,7 +301,7 @@ class Scenario(Strict):
 # ---- loading ------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
+class _UniqueKeyLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml when built with it: 4x faster
     """A YAML loader that refuses a key given twice in one mapping."""
 
 
