@@ -84,7 +84,7 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--base", help="scenario whose limits, planner, simulation and filter sections to use (default: the paper's)")
     gen.add_argument("--name", help="scenario name (default from the parameters)")
 
-    from safeform.workflows.compare import DEFAULT_VARIANTS, VARIANTS
+    from safeform.workflows.variants import DEFAULT_VARIANTS, VARIANTS  # data only: --help stays light
 
     variants_help = "comma-separated variants (default all): " + ", ".join(VARIANTS)
     cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")

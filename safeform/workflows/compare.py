@@ -25,57 +25,11 @@ from safeform.analysis.metrics import RunSummary, formation_errors, summarize
 from safeform.filter.qp.filter import QPFilter
 from safeform.world.scenario import Claim, Scenario
 from safeform.sim.loop import SimulationResult, simulate
+from safeform.workflows.variants import DEFAULT_VARIANTS, VARIANTS, Variant, get_variants  # noqa: F401 - re-exported
 
 #: A formation counts as kept when, after assembly, no follower's error exceeds this (m):
 #: twice the assembly tolerance (metrics.ASSEMBLY_TOL).
 FORMATION_KEPT_TOL = 0.1
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One way of flying a scenario: ``overrides`` are ``Scenario.with_overrides`` sections."""
-
-    name: str
-    description: str
-    overrides: dict[str, dict[str, Any]]
-
-
-_PAPER = {"kind": "paper", "protocol": 26, "apf": "improved", "segmentation": True}
-_CLAMP = {"kind": "clamp", "clamp_reading": "physical"}
-_LITERAL = {"kind": "clamp", "clamp_reading": "literal"}
-
-VARIANTS: dict[str, Variant] = {v.name: v for v in [
-    Variant("paper", "the paper's method: protocol (26) + improved APF + segmentation + clamp (20)-(21) "
-            "read physically (a true 1 m/s^2 limit)", {"planner": _PAPER, "filter": _CLAMP}),
-    Variant("paper-literal", "the paper's method with the clamp read literally (the command's change is "
-            "limited, the applied velocity jumps)", {"planner": _PAPER, "filter": _LITERAL}),
-    Variant("traditional", "traditional APF instead of the improved one (paper Fig. 10), clamp physical",
-            {"planner": {**_PAPER, "apf": "traditional"}, "filter": _CLAMP}),
-    Variant("traditional-literal", "traditional APF, clamp read literally",
-            {"planner": {**_PAPER, "apf": "traditional"}, "filter": _LITERAL}),
-    Variant("protocol4", "protocol (4) without segmentation (paper Fig. 14), clamp physical",
-            {"planner": {**_PAPER, "protocol": 4, "segmentation": False}, "filter": _CLAMP}),
-    Variant("protocol4-literal", "protocol (4) without segmentation, clamp read literally",
-            {"planner": {**_PAPER, "protocol": 4, "segmentation": False}, "filter": _LITERAL}),
-    Variant("paper-qp", "the paper's planner behind safeform's QP safety filter instead of the clamp",
-            {"planner": _PAPER, "filter": {"kind": "qp"}}),
-    Variant("mpc", "casadi receding-horizon MPC (planners/mpc.py) behind the same QP safety filter",
-            {"planner": {"kind": "mpc"}, "filter": {"kind": "qp"}}),
-]}
-
-DEFAULT_VARIANTS = tuple(VARIANTS)
-
-
-def get_variants(names: list[str] | tuple[str, ...]) -> list[Variant]:
-    """The variants called ``names``; an unknown name is a UsageError listing the known ones."""
-    out = []
-    for name in names:
-        if name not in VARIANTS:
-            raise UsageError(f"--variants: unknown variant {name!r}; known: {', '.join(VARIANTS)}")
-        out.append(VARIANTS[name])
-    if len(set(names)) != len(names):
-        raise UsageError("--variants: a variant is named twice")
-    return out
 
 
 def apply_variant(sc: Scenario, variant: Variant) -> Scenario:

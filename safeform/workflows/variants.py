@@ -1,0 +1,60 @@
+"""The named variants a comparison flies: scenario overrides of the planner and the filter.
+
+Pure data and one lookup, apart from :mod:`safeform.workflows.compare` so that the command
+line can list the variants in its help without importing the simulation, the filter and
+the audit (``safeform --help`` stays light).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from safeform.errors import UsageError
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way of flying a scenario: ``overrides`` are ``Scenario.with_overrides`` sections."""
+
+    name: str
+    description: str
+    overrides: dict[str, dict[str, Any]]
+
+
+_PAPER = {"kind": "paper", "protocol": 26, "apf": "improved", "segmentation": True}
+_CLAMP = {"kind": "clamp", "clamp_reading": "physical"}
+_LITERAL = {"kind": "clamp", "clamp_reading": "literal"}
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in [
+    Variant("paper", "the paper's method: protocol (26) + improved APF + segmentation + clamp (20)-(21) "
+            "read physically (a true 1 m/s^2 limit)", {"planner": _PAPER, "filter": _CLAMP}),
+    Variant("paper-literal", "the paper's method with the clamp read literally (the command's change is "
+            "limited, the applied velocity jumps)", {"planner": _PAPER, "filter": _LITERAL}),
+    Variant("traditional", "traditional APF instead of the improved one (paper Fig. 10), clamp physical",
+            {"planner": {**_PAPER, "apf": "traditional"}, "filter": _CLAMP}),
+    Variant("traditional-literal", "traditional APF, clamp read literally",
+            {"planner": {**_PAPER, "apf": "traditional"}, "filter": _LITERAL}),
+    Variant("protocol4", "protocol (4) without segmentation (paper Fig. 14), clamp physical",
+            {"planner": {**_PAPER, "protocol": 4, "segmentation": False}, "filter": _CLAMP}),
+    Variant("protocol4-literal", "protocol (4) without segmentation, clamp read literally",
+            {"planner": {**_PAPER, "protocol": 4, "segmentation": False}, "filter": _LITERAL}),
+    Variant("paper-qp", "the paper's planner behind safeform's QP safety filter instead of the clamp",
+            {"planner": _PAPER, "filter": {"kind": "qp"}}),
+    Variant("mpc", "casadi receding-horizon MPC (planners/mpc.py) behind the same QP safety filter",
+            {"planner": {"kind": "mpc"}, "filter": {"kind": "qp"}}),
+]}
+
+DEFAULT_VARIANTS = tuple(VARIANTS)
+
+
+def get_variants(names: list[str] | tuple[str, ...]) -> list[Variant]:
+    """The variants called ``names``; an unknown name is a UsageError listing the known ones."""
+    out = []
+    for name in names:
+        if name not in VARIANTS:
+            raise UsageError(f"--variants: unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+        out.append(VARIANTS[name])
+    if len(set(names)) != len(names):
+        raise UsageError("--variants: a variant is named twice")
+    return out
