@@ -9,9 +9,15 @@ limits and the nominal)::
                (Ji . v_i + Jj . v_j) / |C| + s >= b / |C| + margin,  s >= 0   (active rows)
 
 with v_sat the nominal capped at Z_CAP acceleration boxes per axis and w_s, w_q the slack
-weights expressed in these units, and |C| each row's length in units of the
-acceleration box (the OSQP path's normalisation, which sets how slack is weighed) (rho a_min dt (1 + Z_CAP) and SLACK_QUAD (1 + Z_CAP)). The minimiser is the same
-as the OSQP problem's: the objectives differ by a positive factor only.
+weights expressed in these units (rho a_min dt (1 + Z_CAP) and SLACK_QUAD (1 + Z_CAP)), and
+|C| each row's length in units of the acceleration box (the OSQP path's normalisation,
+which sets how slack is weighed). The minimiser is the same as the OSQP problem's: the
+objectives differ by a positive factor only.
+
+The formulation's constants (Z_CAP, MARGIN_Z, COST_SCALE, SLACK_QUAD) are written down here
+again rather than imported from the filter, so that the reference does not lean on the
+code it checks; ``tests/test_layers.py`` checks that the two sets agree. Importing this
+module loads neither the QP filter nor its numba kernels: the rows and limits are only read.
 
 Two forms: :func:`solve_reference` builds and solves a fresh problem (the "cvxpy
 rebuilt each step" baseline of the benchmark) and :class:`ParametricReference` builds
@@ -20,10 +26,24 @@ one DPP problem with parameters and re-solves it (the "cvxpy with parameters" ba
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cvxpy as cp
 import numpy as np
 
-from safeform.filter.qp.filter import COST_SCALE, MARGIN_Z, SLACK_QUAD, Z_CAP, FilterLimits, SafetyRows
+if TYPE_CHECKING:
+    from safeform.filter.qp.filter import FilterLimits, SafetyRows
+
+#: The requested velocity change is capped at this many acceleration boxes per axis.
+Z_CAP = 10.0
+#: Margin added to every safety row, in units of a_min dt.
+MARGIN_Z = 1e-3
+#: The OSQP objective is divided by this (1 + Z_CAP); the slack weights carry it here.
+COST_SCALE = 1.0 + Z_CAP
+#: Quadratic weight on the slacks beside the L1 weight (z-units).
+SLACK_QUAD = 1.0
+#: What cvxpy raises when a solver fails; callers catch it without importing cvxpy.
+SolverError = cp.error.SolverError
 
 #: A bound that stands for "no row" in the parametric problem (parameters cannot be -inf).
 _FAR = -1.0e6

@@ -286,9 +286,7 @@ class _RowSource:
 
 def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
     """Section a: one recorded closed loop replayed through three forms of the filter."""
-    import cvxpy as cp
-
-    from safeform.filter.reference import ParametricReference, solve_reference
+    from safeform.filter.reference import ParametricReference, SolverError, solve_reference
 
     # Record lead + window seconds, then replay the window that starts where the recorded
     # filter first called OSQP (before that the QP may be solved without it, e.g. while
@@ -345,7 +343,7 @@ def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
         rows = src.rows(P[k], V[k])
         try:
             vk = par.solve(V[k], VN[k], rows, lim)
-        except (cp.error.SolverError, ValueError):
+        except (SolverError, ValueError):
             vk = None
         par_total[k] = time.perf_counter() - t0
         st = par.problem.solver_stats
@@ -370,7 +368,7 @@ def bench_filter_latency(sc: Scenario, cfg: BenchConfig) -> dict[str, Any]:
         rows = src.rows(P[k], V[k])
         try:
             vk = solve_reference(V[k], VN[k], rows, lim, solver="OSQP")
-        except (cp.error.SolverError, ValueError):
+        except (SolverError, ValueError):
             vk = None
         reb_total.append(time.perf_counter() - t0)
         if vk is None or not np.all(np.isfinite(vk)):
