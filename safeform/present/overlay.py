@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -16,10 +17,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from safeform.workflows.compare import Comparison, SensitivityStudy  # noqa: E402
 from safeform.world.geometry import ObstacleSet  # noqa: E402
 from safeform.analysis.metrics import formation_errors, obstacle_clearances, pair_distances  # noqa: E402
 from safeform.sim.trajectory import atomic_write  # noqa: E402
+
+if TYPE_CHECKING:  # the results it draws are made a layer up, in workflows
+    from safeform.workflows.compare import Comparison, SensitivityStudy
 
 MAX_POINTS = 2000
 OVERLAY_FILES = ("compare_formation_error.png", "compare_z_error.png", "compare_leader_path.png",

@@ -767,52 +767,6 @@ def summary_markdown(name: str, s: dict) -> str:
     return "\n".join(L)
 
 
-def write_plots(out: Path, s: dict, rows: list[dict]) -> list[Path]:
-    """``violation_rate.png`` (per filter kind) and ``times.png`` (histograms)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    def save(fig, name):
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        plt.close(fig)
-        atomic_write(out / name, lambda fh: fh.write(buf.getvalue()))
-        return out / name
-
-    paths = []
-    kinds = list(s["per_filter"])
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    rates = [s["per_filter"][k]["violation_rate"] or 0.0 for k in kinds]
-    bars = ax.bar(kinds, rates, color=["#4c72b0" if k == "qp" else "#c44e52" for k in kinds])
-    for b, k in zip(bars, kinds):
-        f = s["per_filter"][k]
-        ax.annotate(f"{f['violated']}/{f['completed']}", (b.get_x() + b.get_width() / 2, b.get_height()),
-                    ha="center", va="bottom", fontsize=8)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("violation rate (audit failed)")
-    ax.set_xlabel("filter")
-    ax.set_title("hard-limit violations per filter kind")
-    fig.tight_layout()
-    paths.append(save(fig, "violation_rate.png"))
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    for ax, key in zip(axes, ("assembly_time", "arrival_time")):
-        for k in kinds:
-            vals = [r[key] for r in rows if r["status"] == "ok" and r.get("filter") == k and r.get(key) is not None]
-            if vals:
-                ax.hist(vals, bins=20, alpha=0.6, label=f"{k} ({len(vals)})")
-        ax.set_xlabel(f"{key.replace('_', ' ')} (s)")
-        ax.set_ylabel("runs")
-        ax.set_title(key.replace("_", " ") + " (runs where it happened)")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(save(fig, "times.png"))
-    return paths
-
-
 def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
     """Table, summary (JSON and Markdown) and plots of the rows done so far."""
     write_table(out, rows)
@@ -821,6 +775,8 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
     s["planned"] = len(sweep.runs)
     atomic_write_text(out / "summary.json", json.dumps(_clean(s), indent=2) + "\n")
     atomic_write_text(out / "summary.md", summary_markdown(sweep.spec.name, s))
+    from safeform.present.sweep_plots import write_plots
+
     write_plots(out, s, rows)
     return s
 
