@@ -302,7 +302,9 @@ def _keep_out_ok(ob: dict, keep_out: np.ndarray, need: float) -> bool:
 def _scatter(rng, count: int, draw, keep_out, need, min_gap, what: str) -> list[dict]:
     """Rejection sampling: ``draw(rng) -> (centre, radius, obstacle)`` until ``count``
     obstacles keep ``min_gap`` between their (ground or 3-D) circles and clear the keep-out."""
-    C, rad, out = [], [], []
+    C: list[np.ndarray] = []
+    rad: list[float] = []
+    out: list[dict] = []
     attempts = 0
     while len(out) < count:
         attempts += 1
@@ -513,7 +515,7 @@ def generate_scenario(params: GenerateParams, base=None) -> dict:
 
 
 def _rounded(o: dict) -> dict:
-    out = {}
+    out: dict[str, Any] = {}
     for k, v in o.items():
         if isinstance(v, list):
             out[k] = [round(float(x), 9) for x in v]

@@ -199,8 +199,15 @@ class Shape:
             return self.center, float(np.linalg.norm(self.half))
         if self.kind == CYLINDER:
             return self.center, math.hypot(float(self.half[0]), float(self.half[2]))
-        c = 0.5 * (self.vertices.min(axis=0) + self.vertices.max(axis=0))
-        return c, float(np.sqrt(((self.vertices - c) ** 2).sum(axis=1)).max())
+        V, _ = self.mesh_arrays()
+        c = 0.5 * (V.min(axis=0) + V.max(axis=0))
+        return c, float(np.sqrt(((V - c) ** 2).sum(axis=1)).max())
+
+    def mesh_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """A mesh's vertices (V, 3), m, and faces (F, 3); only meshes have them."""
+        if self.vertices is None or self.faces is None:
+            raise ValueError(f"a {KIND_NAMES[self.kind]} has no vertices or faces")
+        return self.vertices, self.faces
 
     def fcl_geometry(self) -> tuple[fcl.CollisionGeometry, fcl.Transform]:
         """The FCL geometry and its world transform (mesh vertices are already in world)."""
@@ -212,9 +219,10 @@ class Shape:
             return fcl.Box(*(2.0 * self.half)), fcl.Transform(self.rotation, self.center)
         if self.kind == CYLINDER:
             return fcl.Cylinder(float(self.half[0]), float(2.0 * self.half[2])), fcl.Transform(self.center)
+        V, F = self.mesh_arrays()
         m = fcl.BVHModel()
-        m.beginModel(len(self.vertices), len(self.faces))
-        m.addSubModel(self.vertices, self.faces)
+        m.beginModel(len(V), len(F))
+        m.addSubModel(V, F)
         m.endModel()
         return m, fcl.Transform()
 
@@ -451,7 +459,10 @@ class ObstacleSet:
         Returns (dist (P, k), index (P, k)); missing neighbours have index ``len(self)``.
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
-        d, idx = self._tree.query(P, k=k, distance_upper_bound=reach + self.max_radius)
+        tree = self._tree
+        if tree is None:  # no obstacles: every neighbour is missing
+            return np.full((len(P), k), np.inf), np.full((len(P), k), len(self), dtype=np.int64)
+        d, idx = tree.query(P, k=k, distance_upper_bound=reach + self.max_radius)
         return np.asarray(d).reshape(len(P), k), np.asarray(idx).reshape(len(P), k)
 
     def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
@@ -526,9 +537,10 @@ class ObstacleSet:
         out = np.zeros(len(P), dtype=bool)
         if not s.watertight:
             return out
-        near = np.all((P >= s.vertices.min(axis=0)) & (P <= s.vertices.max(axis=0)), axis=1)
+        V, F = s.mesh_arrays()
+        near = np.all((P >= V.min(axis=0)) & (P <= V.max(axis=0)), axis=1)
         if near.any():  # outside the vertices' bounding box is outside
-            out[near] = winding_numbers(P[near], s.vertices, s.faces) > 0.5
+            out[near] = winding_numbers(P[near], V, F) > 0.5
         return out
 
     def _mesh_distance(self, P: np.ndarray, ks: np.ndarray):
@@ -550,7 +562,8 @@ class ObstacleSet:
                 res = fcl.DistanceResult()
                 fcl.distance(obj, self._probe, dreq_nearest, res)
                 tri[j] = res.b1 if res.b1 >= 0 else res.b2
-            A, B, C = (s.vertices[s.faces[tri, c]] for c in range(3))
+            V, F = s.mesh_arrays()
+            A, B, C = (V[F[tri, c]] for c in range(3))
             qm = closest_on_triangles(P[m], A, B, C)
             dist, away = _unit_rows(P[m] - qm)
             face_n = np.cross(B - A, C - A)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
@@ -301,7 +301,13 @@ class Scenario(Strict):
 # ---- loading ------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml when built with it: 4x faster
+if TYPE_CHECKING or not getattr(yaml, "__with_libyaml__", False):
+    from yaml import SafeLoader as _SafeLoader
+else:  # libyaml's parser, when PyYAML was built with it: 4x faster on eleven_spheres
+    from yaml import CSafeLoader as _SafeLoader
+
+
+class _UniqueKeyLoader(_SafeLoader):
     """A YAML loader that refuses a key given twice in one mapping."""
 
 

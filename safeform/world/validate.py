@@ -57,7 +57,7 @@ def check_semantics(sc: Scenario) -> None:
         frontier = [li]
         while frontier:
             i = frontier.pop()
-            for j in np.flatnonzero(A[i]):
+            for j in np.flatnonzero(A[i]).tolist():
                 if j not in reached:
                     reached.add(int(j))
                     frontier.append(int(j))
