@@ -8,13 +8,16 @@ from __future__ import annotations
 import json
 import math
 
-from safeform.workflows.bench import run_benchmarks
+import pytest
+
+from safeform.workflows.bench import SCENARIO_PATH, bench_validate_weight, render_validate_markdown, run_benchmarks
 
 
 def _positive(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
 
+@pytest.mark.slow
 def test_quick_bench_writes_both_files(tmp_path):
     md_path = run_benchmarks(tmp_path, quick=True)
     assert md_path == tmp_path / "bench.md"
@@ -45,6 +48,10 @@ def test_quick_bench_writes_both_files(tmp_path):
     for t in data["targets"].values():
         assert t["met"] in (True, False, None)
 
+    e = data["e"]  # validate's start-up weight
+    assert e["heavy_modules_loaded_by_validate"] == []
+    assert "e.validate_over_floor" in data["targets"]
+
     d = data["d"]  # scaling curve and long-flight memory, one subprocess per point
     assert [p["n"] for p in d["curve"]["points"]] == [4, 10]
     for p in d["curve"]["points"]:
@@ -59,8 +66,21 @@ def test_quick_bench_writes_both_files(tmp_path):
 
     md = md_path.read_text(encoding="utf-8")
     assert "quick" in md
-    for section in ("## a.", "## b.", "## c.", "## d.", "## What the numbers mean"):
+    for section in ("## a.", "## b.", "## c.", "## d.", "## e.", "## What the numbers mean"):
         assert section in md
     for target in ("<= 50 us", "<= 500 us", ">= 20x", ">= 10", "< 1000 us median filter step at n = 100"):
         assert target in md, target
     assert "NOT met" in md or "| met |" in md
+
+
+@pytest.mark.slow
+def test_validate_weight_section():
+    """Section e times the floor and validate in subprocesses and finds no heavy module."""
+    e = bench_validate_weight(SCENARIO_PATH, repeats=1)
+    assert set(e["median_s"]) == {"floor", "floor_with_a_model", "validate", "help"}
+    assert all(_positive(t) for t in e["median_s"].values())
+    assert _positive(e["validate_over_floor"]) and _positive(e["validate_over_floor_with_a_model"])
+    assert e["heavy_modules_loaded_by_validate"] == []
+    assert e["targets"]["validate_over_floor"]["met"] in (True, False)
+    md = "\n".join(render_validate_markdown(e))
+    assert "## e. Start-up weight of `safeform validate`" in md and "import numpy, yaml, pydantic" in md

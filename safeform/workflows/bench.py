@@ -3,7 +3,7 @@
 ``run_benchmarks(out_dir, quick=False)`` writes ``out_dir/bench.md`` and
 ``out_dir/bench.json`` (atomically) and returns the path of ``bench.md``. Every number in
 them is measured in that call on this machine; ratios are against baselines measured in
-the same call. Three sections:
+the same call. Five sections:
 
 a. Filter latency per step on ``eleven_spheres``. A closed-loop run with the qp filter is
    recorded first; its steps (p, v before the step, v_nom) are then replayed through
@@ -27,6 +27,9 @@ d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 ra
    and the qp filter's own memory measured on short flights against none; the report
    says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
    an existing bench.json.
+e. Start-up weight of ``safeform validate`` (``bench_validate_weight``): its wall time in
+   a subprocess beside the import floor of numpy + yaml + pydantic, and the heavy modules
+   it loads (none, by design).
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -43,6 +46,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from importlib import metadata
@@ -185,7 +189,7 @@ def machine_info(mode: str) -> dict[str, Any]:
     except OSError:
         load = []
     try:
-        usable = len(os.sched_getaffinity(0))
+        usable: int | None = len(os.sched_getaffinity(0))
     except AttributeError:
         usable = os.cpu_count()
     return {
@@ -554,7 +558,7 @@ def scaling_scenario(n: int, base: Scenario, t_max: float, seed: int = SCALING_S
 
 def bench_scaling(base: Scenario, cfg: BenchConfig) -> dict[str, Any]:
     """Section c: filter, planner and loop cost per step for growing n."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for n in cfg.scaling_n:
         s = scaling_scenario(n, base, cfg.scaling_seconds)
         res, flt, pl, _ = _timed_simulate(s)
@@ -590,7 +594,7 @@ def bench_scaling(base: Scenario, cfg: BenchConfig) -> dict[str, Any]:
         r["filter_osqp_median_ratio_to_first"] = _ratio(r["filter_step_solver_called"]["median_us"],
                                                         base_row["filter_step_solver_called"]["median_us"])
     big = next((r for r in rows if r["n"] == 100), None)
-    target = {"target": f"< {TARGET_N100_MEDIAN_US:g} us median filter step at n = 100"}
+    target: dict[str, Any] = {"target": f"< {TARGET_N100_MEDIAN_US:g} us median filter step at n = 100"}
     if big is None:
         target.update(measured=None, met=None, note=f"n = 100 not run in {cfg.mode} mode")
     else:
@@ -705,9 +709,8 @@ def bench_scaling_curve(cfg: BenchConfig, kept_memory: dict | None = None) -> di
     """
     points = [run_point(n=n, seconds=cfg.curve_seconds, n_obstacles=cfg.curve_obstacles) for n in cfg.curve_n]
     ok = [p for p in points if "error" not in p]
-    first = ok[0] if ok else None
     for p in ok:
-        p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], first["filter_step"]["median_us"])
+        p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], ok[0]["filter_step"]["median_us"])
     if kept_memory is not None:
         return {"curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp",
                           "points": points},
@@ -829,6 +832,95 @@ def run_scaling_only(out_dir: Path, quick: bool = False, keep_memory: bool = Fal
     atomic_write_text(json_path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
     atomic_write_text(md_path, md)
     return md_path
+
+
+# ---- e. start-up weight of ``safeform validate`` ----------------------------------------
+
+#: ``safeform validate`` may take at most this multiple of the import floor's wall time.
+TARGET_VALIDATE_OVER_FLOOR = 1.3
+#: Modules ``safeform validate`` and ``--help`` must not load.
+HEAVY_MODULES = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed")
+#: What each timed subprocess runs (``{scenario}`` is filled in).
+_STARTUP_COMMANDS = {
+    "floor": ["-c", "import numpy, yaml, pydantic"],
+    "floor_with_a_model": ["-c", "import numpy, yaml\nfrom pydantic import BaseModel\nclass M(BaseModel):\n    x: int"],
+    "validate": ["-m", "safeform", "validate", "{scenario}"],
+    "help": ["-m", "safeform", "--help"],
+}
+_HEAVY_PROBE = (
+    "import runpy, sys\n"
+    "sys.argv = ['safeform', 'validate', sys.argv[1]]\n"
+    "try:\n    runpy.run_module('safeform', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+    "print('heavy:' + ','.join(sorted({{m.split('.')[0] for m in sys.modules}} & set({heavy!r}))))\n"
+)
+
+
+def bench_validate_weight(scenario_path: Path, repeats: int) -> dict[str, Any]:
+    """Section e: wall time of ``safeform validate`` beside the import floor, in subprocesses.
+
+    The floor is a Python that imports numpy, yaml and pydantic. ``import pydantic`` alone
+    loads little (pydantic imports lazily; its schema machinery and its plugin scan of
+    the installed packages come with the first model), so a second floor also defines
+    one pydantic model: the least any use of pydantic costs. The commands run interleaved, ``repeats`` rounds, so a
+    change of the machine's load reaches all of them alike; medians in seconds.
+    """
+    root = Path(__file__).resolve().parents[2]
+    cmds = {k: [sys.executable, *(a.format(scenario=scenario_path) for a in v)] for k, v in _STARTUP_COMMANDS.items()}
+    times: dict[str, list[float]] = {k: [] for k in cmds}
+    with tempfile.TemporaryDirectory(prefix="safeform-pycache-") as cache:
+        # Bytecode is cached as after an install (PYTHONDONTWRITEBYTECODE would make every
+        # run compile safeform anew), but in a folder of its own, not in the source tree.
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = cache
+        for _ in range(repeats + 1):  # the first round compiles and warms the file cache; dropped
+            for k, cmd in cmds.items():
+                t0 = time.perf_counter()
+                subprocess.run(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+                times[k].append(time.perf_counter() - t0)
+        probe = subprocess.run([sys.executable, "-c", _HEAVY_PROBE.format(heavy=HEAVY_MODULES), str(scenario_path)],
+                               cwd=root, env=env, capture_output=True, text=True, check=True)
+    med = {k: float(np.median(v[1:])) for k, v in times.items()}
+    line = next(ln for ln in reversed(probe.stdout.splitlines()) if ln.startswith("heavy:"))
+    heavy = [m for m in line.removeprefix("heavy:").split(",") if m]
+    ratio = _ratio(med["validate"], med["floor"])
+    return {
+        "scenario": Path(scenario_path).name,
+        "repeats": repeats,
+        "commands": {k: " ".join(v) for k, v in _STARTUP_COMMANDS.items()},
+        "median_s": med,
+        "samples_s": {k: v[1:] for k, v in times.items()},
+        "validate_over_floor": ratio,
+        "validate_over_floor_with_a_model": _ratio(med["validate"], med["floor_with_a_model"]),
+        "heavy_modules_loaded_by_validate": heavy,
+        "targets": {
+            "validate_over_floor": {"target": f"<= {TARGET_VALIDATE_OVER_FLOOR:g}x the import floor",
+                                    "measured": ratio, "met": bool(ratio <= TARGET_VALIDATE_OVER_FLOOR)
+                                    if np.isfinite(ratio) else None},
+        },
+    }
+
+
+def render_validate_markdown(e: dict) -> list[str]:
+    """The section e lines of bench.md."""
+    m = e["median_s"]
+    L = ["## e. Start-up weight of `safeform validate`", ""]
+    L.append(f"Wall time of one Python subprocess per command, median of {e['repeats']} interleaved rounds "
+             f"(after one warm-up round that also caches the bytecode, in a temporary folder), on {e['scenario']}.")
+    L.append("")
+    L.append("| command | median (s) | / floor |")
+    L.append("|---|---:|---:|")
+    labels = {"floor": "floor: `import numpy, yaml, pydantic`",
+              "floor_with_a_model": "floor with one pydantic model defined (`class M(BaseModel): x: int`)",
+              "validate": f"`safeform validate {e['scenario']}`", "help": "`safeform --help`"}
+    for k, label in labels.items():
+        L.append(f"| {label} | {_f(m[k])} | {_f(_ratio(m[k], m['floor']))} |")
+    t = e["targets"]["validate_over_floor"]
+    L.append("")
+    L.append(f"Target: validate {t['target']}: measured {_f(t['measured'])}x, **{_met(t['met'])}** "
+             f"({_f(e['validate_over_floor_with_a_model'])}x the floor with one pydantic model). "
+             f"Heavy modules loaded by validate: {', '.join(e['heavy_modules_loaded_by_validate']) or 'none'}.")
+    L.append("")
+    return L
 
 
 # ---- report ----------------------------------------------------------------------------
@@ -1065,6 +1157,9 @@ def render_markdown(data: dict) -> str:
                      + (f"; the long-flight memory rows were measured on {kept} and kept (`--keep-memory`)" if kept else "")
                      + ".)")
 
+    if "e" in data:
+        L.extend(render_validate_markdown(data["e"]))
+
     # summary
     L.append("## Targets")
     L.append("")
@@ -1104,11 +1199,12 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     b = bench_real_time(sc, cfg)
     c = bench_scaling(sc, cfg)
     d_sec = bench_scaling_curve(cfg) if scaling else _kept_section(out_dir / "bench.json", "d")
+    e = bench_validate_weight(scenario_path or SCENARIO_PATH, repeats=3 if quick else 11)
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c)):
+    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
-    data = {
+    data: dict[str, Any] = {
         "machine": info,
         "config": {"record_seconds": cfg.record_seconds, "record_lead_seconds": cfg.record_lead_seconds, "rebuilt_steps": cfg.rebuilt_steps,
                    "rtf_t_max": cfg.rtf_t_max, "scaling_n": list(cfg.scaling_n),
@@ -1117,6 +1213,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "b": b,
         "c": c,
         **({"d": d_sec} if d_sec is not None else {}),
+        "e": e,
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }
