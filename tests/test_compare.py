@@ -33,6 +33,7 @@ def small_report(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_report_folder_is_complete(small_report):
     for name in ("REPORT.md", "compare.md", "compare.json", "reproduction.json", "sensitivity_tau.png",
                  "sensitivity_gamma.png", "sensitivity_braking.png", "compare_formation_error.png", "compare_z_error.png",
@@ -44,6 +45,7 @@ def test_report_folder_is_complete(small_report):
     assert [p.name for p in small_report.parent.iterdir()] == [small_report.name]
 
 
+@pytest.mark.slow
 def test_compare_numbers_are_the_audits_numbers(small_report):
     comp = json.loads((small_report / "compare.json").read_text())
     sc = load_scenario(ELEVEN)
@@ -77,6 +79,7 @@ def test_compare_numbers_are_the_audits_numbers(small_report):
     assert lb.get("any", 0) <= steps + 1
 
 
+@pytest.mark.slow
 def test_report_states_every_claim_with_a_verdict(small_report):
     rep = json.loads((small_report / "reproduction.json").read_text())
     text = (small_report / "REPORT.md").read_text()

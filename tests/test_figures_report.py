@@ -86,6 +86,7 @@ def test_decimation_keeps_a_one_sample_spike():
     assert len(decimate_indices(np.zeros(50), 2000)) == 50
 
 
+@pytest.mark.slow
 def test_figures_on_a_long_run(scenario, tmp_path):
     # A run as long as the reference one (12000 rows): every figure is written. How long
     # it takes is a benchmark question, not a test's.

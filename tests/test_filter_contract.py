@@ -64,7 +64,8 @@ def check_filter(make, sc) -> np.ndarray:
     return first
 
 
-@pytest.mark.parametrize("kind,reading", KINDS, ids=[f"{k}-{r}" for k, r in KINDS])
+@pytest.mark.parametrize("kind,reading", [pytest.param(k, r, marks=[pytest.mark.slow] if k == "qp" else [])
+                                          for k, r in KINDS], ids=[f"{k}-{r}" for k, r in KINDS])
 def test_filter_contract(kind, reading):
     sc = load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml").with_overrides(
         filter={"kind": kind, "clamp_reading": reading})

@@ -99,6 +99,7 @@ def test_head_on_swap_collides_without_the_filter_and_not_with_it():
             assert rep.passed and run.uncertified_steps == 0
 
 
+@pytest.mark.slow
 def test_reference_scenario_with_the_qp_filter_keeps_every_limit():
     sc = load_scenario("scenarios/eleven_spheres.yaml")
     run = simulate(sc)
@@ -119,6 +120,7 @@ def test_reference_scenario_with_the_qp_filter_keeps_every_limit():
     assert m.peak_axis_acceleration <= 1.0 * (1 + 1e-9)
 
 
+@pytest.mark.slow
 def test_plan_writes_a_complete_run_folder(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["plan", "scenarios/head_on_swap.yaml", "--out", str(out), "--quiet"])
@@ -145,6 +147,7 @@ def test_plan_exits_1_when_the_audit_finds_a_violation(tmp_path):
     assert "pair_separation" in report["hard_violations"]
 
 
+@pytest.mark.slow
 def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
     import signal
     import subprocess

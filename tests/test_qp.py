@@ -107,6 +107,7 @@ def random_state(sc, rng, tight: float = 0.5):
     raise AssertionError("no recoverable velocity found")
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1))
 def test_osqp_matches_cvxpy_reference(seed):
@@ -256,6 +257,7 @@ def test_many_agents_pair_rows_come_in_time():
     assert audit_trajectory(res.trajectory, sc).passed
 
 
+@pytest.mark.slow
 def test_a_fast_formation_in_dense_clutter_never_needs_slack():
     # 100 agents at up to 3.7 m/s into the bench's 200-sphere corridor: an obstacle ahead
     # must enter the rows while braking for it is still possible (with 6 rows from a pool

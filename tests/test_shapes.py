@@ -421,6 +421,7 @@ def test_summary_clearance_is_exact_for_every_shape():
     assert s.min_obstacle_centre_distance == pytest.approx(np.linalg.norm(P - [-4, 0, 0], axis=1).min())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["box_corridor", "cylinder_forest", "mesh_obstacle"])
 def test_shipped_shape_scenario_plans_with_qp_and_passes_the_audit(name, tmp_path, capsys):
     path = ROOT / "scenarios" / f"{name}.yaml"
