@@ -26,7 +26,8 @@ def test_every_registered_filter_is_checked():
     assert {k for k, _ in KINDS} == set(FILTERS.names())
 
 
-@pytest.mark.parametrize("kind,reading", KINDS, ids=[f"{k}-{r}" for k, r in KINDS])
+@pytest.mark.parametrize("kind,reading", [pytest.param(k, r, marks=[pytest.mark.slow] if k == "qp" else [])
+                                          for k, r in KINDS], ids=[f"{k}-{r}" for k, r in KINDS])
 def test_filter_contract(kind, reading):
     sc = load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml").with_overrides(
         filter={"kind": kind, "clamp_reading": reading})

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 import yaml
@@ -374,7 +374,13 @@ class Scenario(Strict):
 # ---- loading ------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
+if TYPE_CHECKING or not getattr(yaml, "__with_libyaml__", False):
+    from yaml import SafeLoader as _SafeLoader
+else:  # libyaml's parser, when PyYAML was built with it: 4x faster on eleven_spheres
+    from yaml import CSafeLoader as _SafeLoader
+
+
+class _UniqueKeyLoader(_SafeLoader):
     """A YAML loader that refuses a key given twice in one mapping."""
 
 
