@@ -10,6 +10,7 @@ Units are SI throughout: metres, seconds, m/s, m/s^2. Positions are ``(x, y, z)`
 from __future__ import annotations
 
 import math
+import os
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Union
@@ -100,11 +101,12 @@ class _Registered(Strict):
 
     @model_validator(mode="after")
     def _required_section(self) -> "_Registered":
-        if self.kind not in (self.__pydantic_extra__ or {}) and not self._registry.is_builtin(self.kind):
-            schema = self._registry.params_schema(self.kind)  # an outside class: its module is light by contract
+        kind: str = getattr(self, "kind")  # every subclass declares it, with its own default
+        if kind not in (self.__pydantic_extra__ or {}) and not self._registry.is_builtin(kind):
+            schema = self._registry.params_schema(kind)  # an outside class: its module is light by contract
             if schema is not None and any(f.is_required() for f in schema.model_fields.values()):
                 raise ValidationError.from_exception_data(type(self).__name__, [{
-                    "type": "missing", "loc": (self.kind,), "input": None}])
+                    "type": "missing", "loc": (kind,), "input": None}])
         return self
 
     def params(self, name: str | None = None) -> BaseModel | None:
@@ -113,7 +115,7 @@ class _Registered(Strict):
         Returns the validated sub-section ``<section>.<name>``, or the defaults of the
         class's ``Params`` when the scenario gives none, or None when it declares none.
         """
-        name = self.kind if name is None else name
+        name = getattr(self, "kind") if name is None else name
         extra = self.__pydantic_extra__ or {}
         if name in extra:
             return extra[name]
@@ -127,8 +129,9 @@ def _validate_section(schema: type[BaseModel], key: str, value: Any) -> BaseMode
     if wrapper is None:
         from pydantic import create_model
 
+        fields: dict[str, Any] = {key: (schema, ...)}
         wrapper = _wrappers[(schema, key)] = create_model(f"{key}_section", __config__=ConfigDict(extra="forbid"),
-                                                           **{key: (schema, ...)})
+                                                           **fields)
     return getattr(wrapper.model_validate({key: value}), key)
 
 
@@ -443,7 +446,7 @@ def _first_error(exc: ValidationError, path: str | None) -> ScenarioError:
     return ScenarioError(_loc_to_field(loc), msg, path)
 
 
-def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
+def read_yaml(path: str | os.PathLike[str], error: type[ScenarioError] = ScenarioError) -> Any:
     """Parse a YAML file (duplicate keys rejected); a missing, unreadable or malformed file
     raises ``error(field="", message, path)``."""
     where = str(path)
@@ -503,7 +506,7 @@ def _resolve_mesh_files(sc: Scenario, path: str | None) -> Scenario:
     return sc.model_copy(update={"obstacles": obstacles})
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
     """Read, parse and check a scenario file.
 
     Raises:
