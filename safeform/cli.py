@@ -133,7 +133,9 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
     t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fmt(summary.assembly_time, "s"),
               f">= {bounds.assembly_leader_steady:.2f} s (leader steady), >= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)")
     t.add_row("leader arrival (within goal tolerance)", _fmt(summary.arrival_time, "s"),
-              f">= {bounds.arrival_pass:.2f} s (passing), >= {bounds.arrival_stop:.2f} s (stopping)")
+              f">= {bounds.arrival_pass:.2f} s (passing)")
+    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)", _fmt(summary.settled_time, "s"),
+              f">= {bounds.arrival_stop:.2f} s (stopping)")
     t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
               "> R_O + R_S")
     t.add_row("min obstacle clearance (distance to the surface - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
@@ -212,6 +214,7 @@ def _audit_and_artifacts(folder: Path, name: str, result, summary, bounds, with_
             "filter": result.trajectory.filter,
             "formation assembled (s)": summary.assembly_time,
             "leader arrival (s)": summary.arrival_time,
+            "leader settled, <= 0.1 m/s per axis (s)": summary.settled_time,
             "assembly lower bound, leader steady (s)": round(bounds.assembly_leader_steady, 3),
             "assembly lower bound, leader cooperating (s)": round(bounds.assembly_leader_cooperating, 3),
             "arrival lower bound, passing / stopping (s)": f"{bounds.arrival_pass:.2f} / {bounds.arrival_stop:.2f}",

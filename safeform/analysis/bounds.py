@@ -2,6 +2,14 @@
 
 Nothing can assemble or arrive faster than the per-axis acceleration and velocity limits
 allow, whatever the planner. These bounds are printed beside the measured times.
+
+``arrival_pass`` is a lower bound of ``arrival_time`` (first entry into the goal
+tolerance, at any speed). ``arrival_stop`` (from rest to rest at the tolerance's edge) is
+the lower bound of ``settled_time`` (``analysis.metrics``: from then on within the
+tolerance at <= v_s = 0.1 m/s per axis). Strictly, settling ends at v_s, not at rest, and
+a bang-bang axis that may end at v_s saves at most v_s / a - v_s^2 / (2 a v_max) on the
+rest-to-rest time (0.098 s at a = 1 m/s^2, v_max = 3 m/s): settled_time >= arrival_stop
+- v_s / a.
 """
 
 from __future__ import annotations
@@ -56,7 +64,8 @@ def lower_bounds(sc: Scenario) -> LowerBounds:
     leader holds its velocity (``leader_steady``: 1 m at 1 m/s^2 takes 2 s), and at most
     2 a_max if the leader accelerates the opposite way and then brakes for the follower
     (``leader_cooperating``). Arrival: the leader's per-axis bang-bang profile from rest,
-    either passing the goal (``pass``) or stopping there (``stop``).
+    either passing the goal (``pass``, a lower bound of ``arrival_time``) or stopping
+    there (``stop``, the lower bound of ``settled_time``, to within v_s / a: see above).
     """
     a = np.asarray(sc.limits.a_max, float)
     vmax = np.asarray(sc.limits.v_max, float)

@@ -4,7 +4,10 @@ Definitions used throughout safeform (code, tests and reports):
 
 * formation error e_i(t) = ||p_i - p_leader - offset_i||, m;
 * assembly time: the first t from which max_i e_i <= 0.05 m holds for at least 0.5 s;
-* arrival time: the first t at which the leader is within the goal tolerance of the goal.
+* arrival time: the first t at which the leader is within the goal tolerance of the goal;
+* settled time: the first t from which, to the end of the run, the leader stays within the
+  goal tolerance with every axis speed <= SETTLE_SPEED (arrival that means arrival: a
+  leader crossing the goal at speed has arrived but not settled).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import numpy as np
 
 from safeform.world.geometry import SPHERE, ObstacleSet
 from safeform.world.scenario import Scenario
+from safeform.sim.loop import SETTLE_SPEED
 from safeform.sim.trajectory import Trajectory
 
 ASSEMBLY_TOL = 0.05  #: m
@@ -58,6 +62,24 @@ def arrival_time(traj: Trajectory, goal, tol: float) -> float | None:
     d = np.linalg.norm(traj.p[:, traj.leader] - np.asarray(goal, float), axis=1)
     hit = np.flatnonzero(d <= tol)
     return float(traj.t[hit[0]]) if len(hit) else None
+
+
+def settled_mask(p_leader: np.ndarray, v_leader: np.ndarray, goal, tol: float,
+                 speed: float = SETTLE_SPEED) -> np.ndarray:
+    """Rows (T,) where the leader is within ``tol`` (m) of ``goal`` with every axis of its
+    applied velocity at most ``speed`` (m/s). p_leader, v_leader: (T, 3)."""
+    d = p_leader - np.asarray(goal, float)
+    return (np.einsum("tc,tc->t", d, d) <= tol * tol) & (np.abs(v_leader).max(axis=1) <= speed)
+
+
+def settled_time(traj: Trajectory, goal, tol: float, speed: float = SETTLE_SPEED) -> float | None:
+    """First t from which the leader stays settled (:func:`settled_mask`) to the end of
+    the run, or None (not settled at the last row)."""
+    m = settled_mask(traj.p[:, traj.leader], traj.v[:, traj.leader], goal, tol, speed)
+    if not len(m) or not m[-1]:
+        return None
+    out = np.flatnonzero(~m)
+    return float(traj.t[out[-1] + 1 if len(out) else 0])
 
 
 def pair_distances(traj: Trajectory) -> tuple[np.ndarray, list[tuple[int, int]]]:
@@ -110,6 +132,7 @@ class RunSummary:
 
     assembly_time: float | None
     arrival_time: float | None
+    settled_time: float | None  #: from here on within the tolerance at <= SETTLE_SPEED per axis
     duration: float
     min_obstacle_centre_distance: float | None  #: over sphere obstacles only (None without spheres)
     min_obstacle_clearance: float | None  #: surface distance - R_S, every shape
@@ -146,6 +169,7 @@ def summarize(traj: Trajectory, sc: Scenario) -> RunSummary:
     return RunSummary(
         assembly_time=t_asm,
         arrival_time=arrival_time(traj, sc.goal, sc.simulation.goal_tolerance),
+        settled_time=settled_time(traj, sc.goal, sc.simulation.goal_tolerance),
         duration=float(traj.t[-1]),
         min_obstacle_centre_distance=float(cd[:, :, spheres].min()) if spheres.any() and traj.T else None,
         min_obstacle_clearance=clearance,

@@ -8,7 +8,12 @@ row of the trajectory: row j is step j k (p, v, v_nom and the leader's target at
 step), and its filter record aggregates the steps j k ... j k + k - 1 that follow it up
 to the next row: worst status (ok < slack < fallback), max slack, max active rows, max
 iterations, max solve time, max intervention. A run stopped at arrival ends on the first
-recorded step at or after the stop time (at most k - 1 steps later). The result's step
+recorded step at or after the stop time (at most k - 1 steps later).
+
+Stop rule (``simulation.stop_at_arrival``): the run goes on past the first entry into the
+goal tolerance (``arrival_time``) until the leader has settled: within the tolerance with
+every axis of its applied velocity <= ``SETTLE_SPEED`` (0.1 m/s). It then flies
+``hold_after_arrival`` more seconds, or stops at t_max. The result's step
 counts (``uncertified_steps``, ``fallback_steps``) stay exact: the loop counts them.
 """
 
@@ -27,6 +32,10 @@ from safeform.filter import STATUS_FALLBACK, STATUS_OK, SafetyFilter, make_filte
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import Trajectory
 
+#: m/s per axis: the leader has settled at the goal when it is within the goal tolerance
+#: and no axis of its applied velocity exceeds this (``analysis.metrics.settled_time``).
+SETTLE_SPEED = 0.1
+
 
 @dataclass
 class SimulationResult:
@@ -36,6 +45,9 @@ class SimulationResult:
         scenario: what ran (with any overrides applied).
         trajectory: the record, one row per control step.
         arrival_time: first t with the leader within the goal tolerance, or None.
+        settled_time: first t at which the leader was settled (within the tolerance, every
+            axis speed <= 0.1 m/s), or None; the trajectory's ``metrics.settled_time``
+            also asks that it stays so to the end of the run.
         wall_time: seconds of computation for the loop.
         planner_time, filter_time: seconds spent in each stage.
         steps: control steps simulated (= trajectory rows when record_every is 1).
@@ -52,6 +64,7 @@ class SimulationResult:
     steps: int | None = None
     step_uncertified: int | None = None
     step_fallbacks: int | None = None
+    settled_time: float | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -134,6 +147,7 @@ def simulate(
     L = sc.leader
     tol = sc.simulation.goal_tolerance
     arrival: float | None = None
+    settled: float | None = None
     t_stop = math.inf
     t_planner = t_filter = 0.0
     start = time.perf_counter()
@@ -167,10 +181,13 @@ def simulate(
             interv[j] = max(interv[j], np.linalg.norm(out.v - v_nom, axis=1).max())
         n_uncertified += out.status != STATUS_OK
         n_fallback += out.status == STATUS_FALLBACK
-        if arrival is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
-            arrival = tk
-            if sc.simulation.stop_at_arrival:
-                t_stop = tk + sc.simulation.hold_after_arrival
+        if settled is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
+            if arrival is None:
+                arrival = tk
+            if np.abs(out.v[L]).max() <= SETTLE_SPEED:
+                settled = tk
+                if sc.simulation.stop_at_arrival:
+                    t_stop = tk + sc.simulation.hold_after_arrival
         if tk >= t_stop - 1e-12 and phase == 0:
             last = j
             steps = k + 1
@@ -206,4 +223,4 @@ def simulate(
         record_every=ke,
     )
     return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
-                            step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback))
+                            step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback), settled_time=settled)

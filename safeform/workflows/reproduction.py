@@ -112,7 +112,7 @@ def _n(x: Any, digits: int = 3, none: str = "never") -> str:
 
 
 def _variant_rows(comp: Comparison) -> list[str]:
-    header = ["variant", "assembled (s)", "arrival (s)", "e after assembly max / RMS (m)", "formation kept",
+    header = ["variant", "assembled (s)", "arrival (s)", "settled (s)", "e after assembly max / RMS (m)", "formation kept",
               "min obstacle clearance (m)", "min / max pair (m)", "peak axis accel (m/s^2)", "audit",
               "path length leader / mean (m)", "filter interventions (steps, max m/s)",
               "planner / filter (us per step)", "compute per sim s (s)"]
@@ -122,7 +122,7 @@ def _variant_rows(comp: Comparison) -> list[str]:
         audit = "passed" if a.passed else "FAILED: " + ", ".join(
             f"{c.name} ({c.violating_samples} samples)" for c in a.constraints if c.hard and not c.ok)
         rows.append([
-            f"`{o.variant.name}`", _n(s.assembly_time), _n(s.arrival_time),
+            f"`{o.variant.name}`", _n(s.assembly_time), _n(s.arrival_time), _n(s.settled_time),
             f"{_n(s.formation_error_after_assembly_max, none='n/a')} / {_n(s.formation_error_after_assembly_rms, none='n/a')}",
             _n(o.formation_kept), _n(s.min_obstacle_clearance, 4, "n/a"),
             f"{_n(s.min_pair_distance, 4, 'n/a')} / {_n(s.max_pair_distance, 4, 'n/a')}",
@@ -145,7 +145,8 @@ def comparison_markdown(comp: Comparison) -> str:
              f"{sc.n} agents, {len(sc.obstacles)} obstacles, dt = {sc.simulation.dt:g} s, t_max = "
              f"{sc.simulation.t_max:g} s, tau = {sc.planner.tau:g} s. Times are the first moment the "
              "formation error of every follower stays <= 0.05 m for 0.5 s (assembled) and the leader "
-             f"within {sc.simulation.goal_tolerance:g} m of the goal (arrival); 'never' = not within t_max. "
+             f"within {sc.simulation.goal_tolerance:g} m of the goal (arrival), and from then on within it at "
+             "<= 0.1 m/s per axis (settled); 'never' = not within t_max. "
              "Distances are measured on the trajectory; the audit column is the run's own audit.", ""]
     lines += _variant_rows(comp)
     lines += ["", "Figures: " + ", ".join(f"[{f}]({f})" for f in ("compare_formation_error.png", "compare_z_error.png",
