@@ -2,7 +2,9 @@
 
 The digest is of eleven_spheres' recorded p and v (float64, little-endian) with the paper
 planner and the qp filter, taken at commit 113b162 (the last commit before the move into
-subpackages). A change of behaviour re-pins it only in a commit that says why.
+subpackages). A change of behaviour re-pins it only in a commit that says why. Re-pinned
+once: the run now goes on past arrival until the leader settles (issue 13 item 1); its
+first 14648 rows still carry the digest of 113b162.
 """
 
 from __future__ import annotations
@@ -21,22 +23,28 @@ from safeform.world import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: sha256 of p then v, eleven_spheres, commit 113b162 (numba JIT on).
-ELEVEN_SPHERES_DIGEST = "c58260289ae93c0a1d254fba6748fd0f22ba650cc4266c29b100c46553743997"
+#: sha256 of p then v, eleven_spheres, commit 113b162 (numba JIT on): the 14648 rows up
+#: to the first entry into the goal tolerance, where the run used to stop.
+ELEVEN_SPHERES_DIGEST_TO_ARRIVAL = "c58260289ae93c0a1d254fba6748fd0f22ba650cc4266c29b100c46553743997"
+ARRIVAL_ROWS = 14648
+#: The whole run since stop_at_arrival waits for the leader to settle (issue 13 item 1):
+#: the paper planner's leader never settles, so it flies on to t_max = 25 s.
+ELEVEN_SPHERES_DIGEST = "ee9fd6c51c496c762803952715663bcffff72b5a4537aff645af9cb4d28aa5fe"
 
 
-def trajectory_digest(traj) -> str:
-    """sha256 over the trajectory's p then v as little-endian float64."""
+def trajectory_digest(traj, rows: int | None = None) -> str:
+    """sha256 over the trajectory's p then v (the first ``rows`` rows) as little-endian float64."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(traj.p, dtype="<f8").tobytes())
-    h.update(np.ascontiguousarray(traj.v, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(traj.p[:rows], dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(traj.v[:rows], dtype="<f8").tobytes())
     return h.hexdigest()
 
 
 @pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="the digest is of the compiled kernels")
 def test_eleven_spheres_is_bit_identical_to_before_the_move():
     r = simulate(load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml"))
-    assert r.trajectory.p.shape == (14648, 4, 3)
+    assert r.trajectory.p.shape == (25001, 4, 3)
+    assert trajectory_digest(r.trajectory, ARRIVAL_ROWS) == ELEVEN_SPHERES_DIGEST_TO_ARRIVAL
     assert trajectory_digest(r.trajectory) == ELEVEN_SPHERES_DIGEST
 
 
