@@ -148,6 +148,15 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
     console.print(t)
 
 
+def _print_delay_warning(sc) -> None:
+    """The one-line delay warning of ``world.validate.delay_warning``, on stderr, if any."""
+    from safeform.world.validate import delay_warning
+
+    line = delay_warning(sc)
+    if line:
+        print(line, file=sys.stderr)
+
+
 def cmd_plan(args) -> int:
     """``safeform plan``: the whole pipeline on one scenario."""
     from rich.console import Console
@@ -168,6 +177,7 @@ def cmd_plan(args) -> int:
         overrides["planner"] = {"seed": args.seed}
     if overrides:
         sc = sc.with_overrides(**overrides)
+    _print_delay_warning(sc)
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
 
@@ -234,9 +244,14 @@ def cmd_validate(args) -> int:
     """``safeform validate``: schema and semantic checks only."""
     from safeform.world.scenario import load_scenario
 
+    from safeform.world.validate import delay_bound
+
     sc = load_scenario(args.scenario)
+    b = delay_bound(sc)
+    relation = "<" if sc.planner.tau < b.value else ">="
     print(f"{args.scenario}: ok ({sc.name}: {sc.n} agents, {len(sc.obstacles)} obstacles, "
-          f"tau = {sc.planner.tau:g} s < pi/(2 lambda_n) = {sc.tau_bound:.4g} s)")
+          f"tau = {sc.planner.tau:g} s {relation} {b.formula} = {b.value:.4g} s of {b.protocol})")
+    _print_delay_warning(sc)
     return EXIT_OK
 
 

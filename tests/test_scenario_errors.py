@@ -126,8 +126,11 @@ CASES: list[tuple[str, Callable[[], str], list[str]]] = [
     ("self_loop", edit_dict(_add_edge("F2", "F2")), ["topology.edges[5]", "self-loop"]),
     ("duplicate_edge", edit_dict(_add_edge("L", "F1")), ["topology.edges[5]", "twice"]),
     ("disconnected", edit_dict(_set("topology.edges", [["F1", "L"], ["F2", "L"]])), ["topology.edges", "F3", "connected"]),
-    # the shipped graph has lambda_n = 4: pi/(2*4) = 0.3927 s; 0.4 s is a whole number of dt
-    ("tau_past_bound", edit_text("tau: 0.01 ", "tau: 0.4 "), ["planner.tau", "pi/(2 lambda_n)"]),
+    # protocol (26)'s linear part on the shipped graph: pi/(2 lambda_max(gamma W L)) = 0.0401 s
+    ("tau_past_bound", edit_text("tau: 0.01 ", "tau: 0.041 "), ["planner.tau", "pi/(2 lambda_max(gamma W L))", "practical"]),
+    # protocol (2) keeps the paper's pi/(2 lambda_n) = 0.3927 s (lambda_n = 4)
+    ("tau_past_bound_protocol_2", edit_dict(_set("planner", {**DATA["planner"], "protocol": 2, "tau": 0.4})),
+     ["planner.tau", "pi/(2 lambda_n)", "protocol (2)"]),
     ("tau_not_multiple_of_dt", edit_text("tau: 0.01 ", "tau: 0.0105 "), ["planner.tau", "dt"]),
     ("negative_tau", edit_text("tau: 0.01 ", "tau: -0.01 "), ["planner.tau"]),
     ("t_max_below_dt", edit_text("t_max: 25", "t_max: 0.0001"), ["simulation.t_max"]),

@@ -1,14 +1,19 @@
 """The semantic checks a run relies on: what the schema cannot see.
 
 :func:`check_semantics` rejects scenarios that are well-formed but impossible: a
-disconnected topology, a delay past the stability bound of protocol (2), an agent that
-starts inside an obstacle, a formation that does not fit inside the communication range.
+disconnected topology, a delay past the stability bound of the protocol that flies
+(:func:`delay_bound`), an agent that starts inside an obstacle, a formation that does not
+fit inside the communication range. :func:`delay_warning` is the one-line warning that
+``safeform validate`` and ``plan`` print from 0.8 x the bound (or past it, when
+``planner.check_delay_bound: false``).
 It needs the exact shapes (:mod:`safeform.world.geometry`), so it sits between the
 geometry and the scenario schema, which calls it on every validated scenario.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -18,6 +23,102 @@ from safeform.world.geometry import ObstacleSet
 
 if TYPE_CHECKING:
     from safeform.world.scenario import Scenario
+
+
+#: The largest slope of w(D) D in protocol (26), w(D) = 2 - exp(-D^2): d/dD [w D] =
+#: 2 - (1 - 2 D^2) exp(-D^2), largest at D^2 = 3/2.
+W_SLOPE_MAX = 2.0 + 2.0 * math.exp(-1.5)
+#: From this share of the delay bound on, validate and plan warn.
+DELAY_WARN_FRACTION = 0.8
+
+
+@dataclass(frozen=True)
+class DelayBound:
+    """The delay bound of the protocol that flies, in closed form.
+
+    Attributes:
+        value: the bound on tau, s (inf without links).
+        formula: how it is written, e.g. ``pi/(2 lambda_max(gamma W L))``.
+        protocol: whose bound it is, e.g. ``protocol (26)'s linear part``.
+        detail: the numbers that enter it (gains, eigenvalue), for messages.
+        practical: True when a sig^alpha term makes the bound one of practical stability
+            only (the errors settle into a bounded oscillation, not to zero).
+    """
+
+    value: float
+    formula: str
+    protocol: str
+    detail: str
+    practical: bool
+
+    def describe(self) -> str:
+        """'pi/(2 lambda_max(gamma W L)) = 0.0401 s of protocol (26)'s linear part (...)'."""
+        return f"{self.formula} = {self.value:.4g} s of {self.protocol} ({self.detail})"
+
+
+def _lambda_max_closed_loop(sc: Scenario, follower_gain: float) -> float:
+    """Largest eigenvalue of G L: L the graph Laplacian (n, n), G = diag(g), g = follower_gain
+    on the followers' rows and 1 on the leader's (the unit-gain formation feedback of (24)).
+
+    G L is similar to the symmetric G^(1/2) L G^(1/2), so its eigenvalues are real, >= 0.
+    """
+    g = np.full(sc.n, float(follower_gain))
+    g[sc.leader] = 1.0
+    r = np.sqrt(g)
+    return float(np.linalg.eigvalsh(r[:, None] * sc.laplacian * r[None, :])[-1])
+
+
+def delay_bound(sc: Scenario) -> DelayBound:
+    """The delay bound of the consensus protocol ``sc`` flies (cheap: one eigenvalue).
+
+    The linear part of each delayed protocol is x' = -M x(t - tau) per axis, with
+    M = G L (:func:`_lambda_max_closed_loop`); each mode y' = -lambda y(t - tau) is stable
+    iff lambda tau < pi/2, so tau < pi/(2 lambda_max(M)).
+
+    * (26): the linear part is gamma w_ij (e_j - e_i) on every link, w = 2 - exp(-D^2) in
+      [1, 2). Its slope in D ranges over [gamma, W gamma], W = 2 + 2 exp(-3/2) = 2.45
+      (:data:`W_SLOPE_MAX`): tau < pi/(2 lambda_max(gamma W L)), with the followers' rows
+      scaled by gamma W. At the formation (w = 1) the local bound is W times larger, but
+      from errors near |D| = 1.2 m the loop is only as stable as the steepest slope
+      (eleven_spheres without a filter: stable at 0.9 x this bound from every start
+      tried; at 1.1 x a 1 m start swings into a 9 m oscillation). The sig^alpha term has
+      unbounded slope at 0: it gives only practical stability (a residual oscillation
+      that grows with tau, ~0.04 m at 0.9 x), not convergence to zero.
+    * (5): the linear part is beta (e_j - e_i): tau < pi/(2 lambda_max(beta L)), practical
+      for the same reason.
+    * (2), (3), (4), and the MPC planner: the paper's condition of protocol (2),
+      tau < pi/(2 lambda_n) (lambda_n: the Laplacian's largest eigenvalue). It is (2)'s
+      own bound; (3) acts on present states and (4) has no linear part, for which the
+      paper gives no other condition.
+    """
+    prm = sc.planner
+    if prm.kind == "paper" and prm.protocol == 26:
+        lam = _lambda_max_closed_loop(sc, prm.gamma * W_SLOPE_MAX)
+        return DelayBound(math.pi / (2 * lam) if lam > 0 else math.inf, "pi/(2 lambda_max(gamma W L))",
+                          "protocol (26)'s linear part",
+                          f"gamma = {prm.gamma:g}, W = {W_SLOPE_MAX:.3f} the steepest slope of the weight's w(D) D, "
+                          f"lambda_max = {lam:.4g}; the sig^alpha term gives only practical stability", True)
+    if prm.kind == "paper" and prm.protocol == 5:
+        lam = _lambda_max_closed_loop(sc, prm.beta)
+        return DelayBound(math.pi / (2 * lam) if lam > 0 else math.inf, "pi/(2 lambda_max(beta L))",
+                          "protocol (5)'s linear part",
+                          f"beta = {prm.beta:g}, lambda_max = {lam:.4g}; the sig^alpha term gives only practical stability",
+                          True)
+    return DelayBound(sc.tau_bound, "pi/(2 lambda_n)", "protocol (2)", f"lambda_n = {sc.lambda_n:.4g}", False)
+
+
+def delay_warning(sc: Scenario) -> str | None:
+    """One line when tau is at least 0.8 x the delay bound (or past it with the check off),
+    else None. Not an error: :func:`check_semantics` refuses tau >= the bound itself."""
+    b = delay_bound(sc)
+    tau = sc.planner.tau
+    if not math.isfinite(b.value) or tau < DELAY_WARN_FRACTION * b.value:
+        return None
+    if tau >= b.value:
+        return (f"warning: planner.tau: tau = {tau:g} s is past the delay bound {b.describe()} "
+                "(planner.check_delay_bound: false): the formation may not converge")
+    return (f"warning: planner.tau: tau = {tau:g} s is {tau / b.value:.2f} x the delay bound {b.describe()}; "
+            "close to it the formation converges slowly, if at all")
 
 
 def check_semantics(sc: Scenario) -> None:
@@ -70,12 +171,12 @@ def check_semantics(sc: Scenario) -> None:
         raise ScenarioError("simulation.t_max", f"t_max ({sc.simulation.t_max}) is shorter than one step dt ({dt})")
     if abs(tau / dt - round(tau / dt)) > 1e-6:
         raise ScenarioError("planner.tau", f"the delay tau ({tau} s) must be a whole number of control periods dt ({dt} s)")
-    if sc.planner.check_delay_bound and tau >= sc.tau_bound:
+    bound = delay_bound(sc)
+    if sc.planner.check_delay_bound and tau >= bound.value:
         raise ScenarioError(
             "planner.tau",
-            f"delay tau = {tau} s is not below the stability bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s "
-            f"of protocol (2) (lambda_n = {sc.lambda_n:.4g}); lower tau, or set planner.check_delay_bound: false "
-            "to study the unstable regime on purpose",
+            f"delay tau = {tau} s is not below the stability bound {bound.describe()}; lower tau, or set "
+            "planner.check_delay_bound: false to study the unstable regime on purpose",
         )
 
     lim = sc.limits
