@@ -19,12 +19,50 @@ feels equal attractions and moves as one; the consensus terms correct the errors
 intermediate protocol (25) has only F_rep(i): ``follower_attraction: false`` selects that
 reading, under which position-only consensus must lag a moving leader (at 2.6 m/s per
 axis the steady lag of (26) is about 0.15 m).
+
+Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
+bit-identical). The paper's laws stay; seven departures keep the command inside the
+per-axis limits a = a_max, v_max and the safety filter's braking rows, so that the filter
+has little left to do. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its
+slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
+
+    (A1)  u_i^c <- sat(u_i^c, sqrt(2 rho_r a^c |e_i^c|))
+          the relative velocity that consensus commands follows the braking curve of a
+          double integrator with relative acceleration rho_r a: the finite-time law that
+          stops at the slot instead of overshooting it;
+    (A2)  v_i = v_0(t - tau) + u_i + F_rep(i)
+          the leader's velocity, from its delayed positions, is fed forward; it replaces
+          the attraction to the follower's own slot (the "combined force" reading of F_i,
+          which was a feed-forward of the leader's attraction);
+    (A3)  v_0^c <- sat(v_0^c, sqrt(2 rho_g a^c |g^c - x_0^c|))  when v_0^c heads for g^c
+          the leader's command of (24) is limited by its braking distance to the goal g,
+          so it settles there instead of circling it;
+    (A4)  n_ik . v_i >= -c_brake(h_ik - m_o; rho_o a_ik)  for every obstacle k
+          every agent's closing speed on an obstacle stays within the filter's braking
+          curve (barriers.braking_speed), with rho_o times the filter's deceleration
+          a_ik = braking_fraction sum_c a^c |n_ik^c| and a margin m_o on the clearance
+          h_ik; the excess is removed along the normal n_ik, the tangent is kept;
+    (A5)  v_i <- sat(v_i(t - dt) + sat(v_i - v_i(t - dt), a dt), v_max)
+          the paper's own clamp (20)-(21), read physically, on the command: the planner
+          asks for no more than the acceleration box gives;
+    (A6)  a_0^c = a^c (1 - rho_r min(1, max_i |e_i|_inf / e_ref))  in (A5) for the
+          leader's axes that speed up: while the followers are off their slots the leader
+          speeds up at most at (1 - rho_r) a, so that (A1)'s relative acceleration rho_r a
+          is there on top of the fed-forward (A2); assembled, it has the whole box, and it
+          always brakes with the whole box (which (A3) and (A4) count on).
+    (A7)  target <- g  as soon as the segment x_0 -> g meets none of section 5.4's spheres
+          the leader drops a sub-goal once the goal is in sight (checked every
+          ``AWARE_SIGHT_EVERY`` steps) instead of flying on to within
+          ``subgoal_tolerance`` of a point on an inflated sphere.
+
+The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from safeform.barriers import braking_speed
 from safeform.world.geometry import ObstacleSet
 from safeform.world.scenario import Scenario
 
@@ -32,6 +70,20 @@ from . import apf, consensus, kernels
 from .base import Observation
 from .perturbation import perturbation
 from .segmentation import Sphere, merge_overlapping, next_subgoal
+
+
+#: (A7): every this many steps the leader looks for a free segment to the goal.
+AWARE_SIGHT_EVERY = 100
+#: rho_r of (A1): share of a_max the consensus' relative motion brakes with.
+AWARE_RELATIVE_SHARE = 0.7
+#: e_ref of (A6), m: from this formation error on, the leader leaves rho_r of a_max to the followers.
+AWARE_ASSEMBLED_ERROR = 0.1
+#: rho_g of (A3): share of a_max the leader brakes for the goal with.
+AWARE_GOAL_SHARE = 0.9
+#: rho_o of (A4): share of the filter's obstacle deceleration the planner brakes with.
+AWARE_OBSTACLE_SHARE = 1.0
+#: m_o of (A4), m: clearance kept back from the filter's braking curve.
+AWARE_OBSTACLE_MARGIN = 0.02
 
 
 class PaperPlanner:
@@ -67,6 +119,12 @@ class PaperPlanner:
             self.spheres = merge_overlapping(
                 self.obstacles.centers, self.obstacles.radii + self.R_S + self.prm.subgoal_clearance
             )
+        self.aware = bool(getattr(self.prm, "limit_aware", False))
+        self.dt = sc.simulation.dt
+        self.a_max = np.asarray(sc.limits.a_max, dtype=float)
+        self.v_max = np.asarray(sc.limits.v_max, dtype=float)
+        self.braking_fraction = sc.filter.braking_fraction
+        self._leader_delayed_prev: np.ndarray | None = None
         self._target = self.goal
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
@@ -168,11 +226,16 @@ class PaperPlanner:
             dl = p_lead - self._target
             if dl @ dl <= prm.subgoal_tolerance**2:
                 self._replan(obs.t, p_lead)
+            elif self.aware and obs.k % AWARE_SIGHT_EVERY == 0 and next_subgoal(p_lead, self.goal, self.spheres)[1] is None:
+                self._target = self.goal  # (A7): the goal is in sight
+                self.subgoals.append((obs.t, self.goal.copy()))
         u = self._consensus(obs)
         goals = self._target + self.offsets
         F_att = kernels.attraction(obs.p, goals, prm.k_att, prm.d0, self.improved)  # apf's (13) or traditional
         F = self._repulsion(obs.p, goals)
         F_lead = F_att[L] + F[L]
+        if self.aware:
+            return self._limit_aware(obs, u, F, F_lead)
         if prm.follower_attraction:
             F += F_att
         u += F
@@ -182,3 +245,65 @@ class PaperPlanner:
             u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
         u[L] = u0
         return u
+
+    def _limit_aware(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray, F_lead: np.ndarray) -> np.ndarray:
+        """(A1)-(A6) of the module docstring on the paper's terms: u the consensus of (26)
+        (n, 3), F_rep the repulsion (n, 3), F_lead the leader's F_att + F_rep (3,); m/s."""
+        prm, L, dt = self.prm, self.leader, self.dt
+        pd = obs.p_delayed
+        # (A1) the braking curve on the consensus' relative velocity
+        e = pd[L] + self.offsets - pd
+        cap = np.sqrt(2.0 * AWARE_RELATIVE_SHARE * self.a_max * np.abs(e))
+        u = np.clip(u, -cap, cap)
+        # (A2) the leader's delayed velocity fed forward: x_0(t - tau) - x_0(t - tau - dt) = dt v_0
+        prev = self._leader_delayed_prev
+        v0 = np.zeros(3) if prev is None else (pd[L] - prev) / dt
+        self._leader_delayed_prev = pd[L].copy()
+        u = u + v0 + F_rep
+        # the leader: (24) with the perturbation (19), then (A3)
+        u0 = consensus.leader_feedback(pd, self.offsets, self.A, L) + F_lead
+        p_lead = obs.p[L]
+        dg = self.goal - p_lead
+        if dg @ dg > self.sc.simulation.goal_tolerance**2:
+            u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
+        cap_g = np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(dg))
+        u0 = np.where(u0 * dg > 0, np.clip(u0, -cap_g, cap_g), u0)
+        u[L] = u0
+        # (A4) obstacle braking, then (A5) the clamp (20)-(21); (A6) the leader's share
+        u = self._obstacle_braking(obs.p, u)
+        step = np.repeat(self.a_max[None] * dt, self.sc.n, axis=0)
+        sigma = min(1.0, float(np.abs(np.delete(e, L, axis=0)).max(initial=0.0)) / AWARE_ASSEMBLED_ERROR)
+        speeding_up = np.abs(u[L]) > np.abs(obs.v[L])
+        step[L] = np.where(speeding_up, step[L] * (1.0 - AWARE_RELATIVE_SHARE * sigma), step[L])
+        return np.clip(obs.v + np.clip(u - obs.v, -step, step), -self.v_max, self.v_max)
+
+    def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the
+        braking curve, along the obstacle's outward normal; nearest obstacles first."""
+        K = len(self.obstacles)
+        if not K:
+            return v
+        v = v.copy()
+        diff = p[:, None, :] - self._obs_centers[None]
+        dist = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff))
+        h = dist - (self.obstacles.radii + self.R_S)[None]  # exact for spheres, a lower bound otherwise
+        nrm = diff / np.maximum(dist, 1e-12)[..., None]
+        ns = self.obstacles.non_spheres
+        reach = float(np.sum(self.v_max**2 / (2 * AWARE_OBSTACLE_SHARE * self.braking_fraction * self.a_max.min())))
+        if len(ns):
+            ii, jj = np.nonzero(h[:, ns] <= reach)
+            if len(ii):
+                sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
+                h[ii, ns[jj]] = sd - self.R_S
+                nrm[ii, ns[jj]] = normal
+        for k in np.argsort(h.min(axis=0)):
+            near = h[:, k] <= reach
+            if not near.any():
+                break
+            n = nrm[:, k]
+            a = AWARE_OBSTACLE_SHARE * self.braking_fraction * (np.abs(n) @ self.a_max)
+            c = braking_speed(h[:, k] - AWARE_OBSTACLE_MARGIN, a, self.dt)
+            closing = -np.einsum("pc,pc->p", v, n)
+            excess = np.where(near, np.maximum(closing - c, 0.0), 0.0)
+            v += excess[:, None] * n
+        return v

@@ -104,6 +104,8 @@ class PlannerParams(Strict):
     repel_agents: followers treat the other QUAVs as dynamic obstacles (section 5.2).
     follower_attraction: F_i of (26) includes the attraction to the follower's slot
     (true: "combined force", (17)-(18)) or only the repulsion (false: as in (25)).
+    limit_aware: the paper planner stays inside the limits by itself (planners/paper.py,
+    equations (A1)-(A7)); false (default) flies the paper as written.
     """
 
     kind: Literal["paper", "mpc"] = "paper"
@@ -126,6 +128,7 @@ class PlannerParams(Strict):
     follower_attraction: bool = True
     seed: int = 0
     check_delay_bound: bool = True
+    limit_aware: bool = False
     mpc: MPCParams = MPCParams()
 
 
