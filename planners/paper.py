@@ -75,9 +75,9 @@ from .segmentation import Sphere, merge_overlapping, next_subgoal
 #: (A7): every this many steps the leader looks for a free segment to the goal.
 AWARE_SIGHT_EVERY = 100
 #: rho_r of (A1): share of a_max the consensus' relative motion brakes with.
-AWARE_RELATIVE_SHARE = 0.7
+AWARE_RELATIVE_SHARE = 0.6
 #: e_ref of (A6), m: from this formation error on, the leader leaves rho_r of a_max to the followers.
-AWARE_ASSEMBLED_ERROR = 0.1
+AWARE_ASSEMBLED_ERROR = 0.05
 #: rho_g of (A3): share of a_max the leader brakes for the goal with.
 AWARE_GOAL_SHARE = 0.9
 #: rho_o of (A4): share of the filter's obstacle deceleration the planner brakes with.

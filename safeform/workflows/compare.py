@@ -60,9 +60,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     Variant("paper-qp", "the paper's planner behind safeform's QP safety filter instead of the clamp",
             {"planner": _PAPER, "filter": {"kind": "qp"}}),
     Variant("paper-aware", "the paper's planner made limit-aware (planner.limit_aware, equations (A1)-(A7) of "
-            "planners/paper.py) behind the QP safety filter, without segmentation (with it, sub-goals on the merged "
-            "spheres lead the formation into the sphere cluster: later and out of formation)",
-            {"planner": {**_PAPER, "limit_aware": True, "segmentation": False}, "filter": {"kind": "qp"}}),
+            "planners/paper.py) behind the QP safety filter; segmentation's sub-goal spheres are R + 1 m "
+            "(subgoal_clearance; with the paper's r_c = R the sub-goals on the merged spheres lead the formation "
+            "into the sphere cluster, where the braking curve of every sphere ahead slows it)",
+            {"planner": {**_PAPER, "limit_aware": True, "subgoal_clearance": 1.0}, "filter": {"kind": "qp"}}),
     Variant("mpc", "casadi receding-horizon MPC (planners/mpc.py) behind the same QP safety filter",
             {"planner": {"kind": "mpc"}, "filter": {"kind": "qp"}}),
 ]}
