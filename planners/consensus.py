@@ -11,6 +11,11 @@ Reading of the paper (decisions, see also scenarios/eleven_spheres.yaml):
 * (26) puts w_ij outside a sum over j; it can only mean one weight per link, so w_ij
   multiplies each link's term inside the sum, w_ij = 2 - exp(-(e_j - e_i)^2) per axis.
 
+Delay: the linear part of (26), gamma w_ij (e_j - e_i), bounds tau by
+pi / (2 lambda_max(gamma W L)) with W = 2 + 2 exp(-3/2), the steepest slope of w(D) D;
+the sig^alpha term gives only practical stability (``safeform.world.validate.delay_bound``,
+which ``safeform validate`` checks).
+
 Shapes: ``X`` (n, 3) positions, ``offsets`` (n, 3), ``A`` (n, n); result (n, 3), m/s.
 Only the follower rows are meaningful: the leader uses protocol (24) (planners.leader).
 """
