@@ -183,6 +183,7 @@ class PlanResult:
             "filter": result.trajectory.filter,
             "formation assembled (s)": s.assembly_time,
             "leader arrival (s)": s.arrival_time,
+            "leader settled, <= 0.1 m/s per axis (s)": s.settled_time,
             "assembly lower bound, leader steady (s)": round(b.assembly_leader_steady, 3),
             "assembly lower bound, leader cooperating (s)": round(b.assembly_leader_cooperating, 3),
             "arrival lower bound, passing / stopping (s)": f"{b.arrival_pass:.2f} / {b.arrival_stop:.2f}",

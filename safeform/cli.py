@@ -153,7 +153,9 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
     t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fmt(summary.assembly_time, "s"),
               f">= {bounds.assembly_leader_steady:.2f} s (leader steady), >= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)")
     t.add_row("leader arrival (within goal tolerance)", _fmt(summary.arrival_time, "s"),
-              f">= {bounds.arrival_pass:.2f} s (passing), >= {bounds.arrival_stop:.2f} s (stopping)")
+              f">= {bounds.arrival_pass:.2f} s (passing)")
+    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)", _fmt(summary.settled_time, "s"),
+              f">= {bounds.arrival_stop:.2f} s (stopping)")
     t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
               "> R_O + R_S")
     t.add_row("min obstacle clearance (distance to the surface - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
@@ -164,6 +166,15 @@ def _print_summary(console, sc, summary, bounds, result) -> None:
     t.add_row("steps the filter could not certify", str(summary.uncertified_steps), "0")
     t.add_row("real-time factor", f"{result.real_time_factor:.2f}", "")
     console.print(t)
+
+
+def _print_delay_warning(sc) -> None:
+    """The one-line delay warning of ``world.validate.delay_warning``, on stderr, if any."""
+    from safeform.world.validate import delay_warning
+
+    line = delay_warning(sc)
+    if line:
+        print(line, file=sys.stderr)
 
 
 def cmd_plan(args) -> int:
@@ -177,6 +188,7 @@ def cmd_plan(args) -> int:
 
     console = Console()
     sc = prepare_scenario(args.scenario, planner=args.planner, filter=args.filter, seed=args.seed)
+    _print_delay_warning(sc)
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
 
@@ -202,9 +214,14 @@ def cmd_validate(args) -> int:
     """``safeform validate``: schema and semantic checks only."""
     from safeform.world.scenario import load_scenario
 
+    from safeform.world.validate import delay_bound
+
     sc = load_scenario(args.scenario)
+    b = delay_bound(sc)
+    relation = "<" if sc.planner.tau < b.value else ">="
     print(f"{args.scenario}: ok ({sc.name}: {sc.n} agents, {len(sc.obstacles)} obstacles, "
-          f"tau = {sc.planner.tau:g} s < pi/(2 lambda_n) = {sc.tau_bound:.4g} s)")
+          f"tau = {sc.planner.tau:g} s {relation} {b.formula} = {b.value:.4g} s of {b.protocol})")
+    _print_delay_warning(sc)
     return EXIT_OK
 
 
