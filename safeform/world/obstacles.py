@@ -10,13 +10,26 @@ from __future__ import annotations
 from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Strict as _StrictType
 
-Vec3 = tuple[float, float, float]
-PositiveVec3 = tuple[
-    Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]
-]
-Positive = Annotated[float, Field(gt=0)]
-NonNegative = Annotated[float, Field(ge=0)]
+#: The largest magnitude a coordinate or length may have, m (1000 km). Beyond it the
+#: geometry and the figures lose every digit (1e308 m overflows to infinity on squaring).
+MAX_COORD = 1.0e6
+#: The largest magnitude any other number may have (gains, weights, times in s).
+MAX_NUMBER = 1.0e9
+
+#: A real number: booleans and strings are refused (``dt: true`` is not 1.0); ints pass.
+Number = Annotated[float, _StrictType(), Field(ge=-MAX_NUMBER, le=MAX_NUMBER)]
+#: A whole number: booleans, strings and floats (even 3.0) are refused.
+Integer = Annotated[int, _StrictType()]
+#: A true/false switch: only ``true`` or ``false``.
+Boolean = Annotated[bool, _StrictType()]
+Coord = Annotated[float, _StrictType(), Field(ge=-MAX_COORD, le=MAX_COORD)]
+PositiveCoord = Annotated[float, _StrictType(), Field(gt=0, le=MAX_COORD)]
+Vec3 = tuple[Coord, Coord, Coord]
+PositiveVec3 = tuple[PositiveCoord, PositiveCoord, PositiveCoord]
+Positive = Annotated[float, _StrictType(), Field(gt=0, le=MAX_NUMBER)]
+NonNegative = Annotated[float, _StrictType(), Field(ge=0, le=MAX_NUMBER)]
 
 
 class Strict(BaseModel):
@@ -31,7 +44,7 @@ class SphereObstacle(Strict):
     type: Literal["sphere"]
     name: str | None = None
     center: Vec3
-    radius: Positive
+    radius: PositiveCoord
 
 
 class BoxObstacle(Strict):
@@ -54,8 +67,8 @@ class CylinderObstacle(Strict):
     type: Literal["cylinder"]
     name: str | None = None
     center: Vec3
-    radius: Positive
-    height: Positive
+    radius: PositiveCoord
+    height: PositiveCoord
 
 
 class MeshObstacle(Strict):
@@ -72,7 +85,7 @@ class MeshObstacle(Strict):
     file: Annotated[str, Field(min_length=1)]
     position: Vec3 = (0.0, 0.0, 0.0)
     rpy: Vec3 = (0.0, 0.0, 0.0)
-    scale: Positive = 1.0
+    scale: Annotated[float, _StrictType(), Field(gt=0, le=MAX_COORD)] = 1.0
 
 
 #: Obstacle types a scenario may use (the ``type`` key).

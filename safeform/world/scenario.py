@@ -10,6 +10,9 @@ Units are SI throughout: metres, seconds, m/s, m/s^2. Positions are ``(x, y, z)`
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
 from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -19,8 +22,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from safeform.errors import ScenarioError
-from safeform.world.obstacles import (OBSTACLE_TYPES, BoxObstacle, CylinderObstacle, MeshObstacle, NonNegative, Obstacle,
-                                      Positive, PositiveVec3, SphereObstacle, Strict, Vec3)
+from safeform.world.obstacles import (OBSTACLE_TYPES, BoxObstacle, Boolean, CylinderObstacle, MeshObstacle,
+                                      NonNegative, Number, Obstacle, Positive, PositiveVec3, SphereObstacle, Strict,
+                                      Vec3)
+from pydantic import Strict as _StrictType
 from safeform.world.validate import check_semantics
 
 class Agent(Strict):
@@ -78,18 +83,18 @@ class MPCParams(Strict):
     that lag have speed in reserve to close up (at v_max they never could).
     """
 
-    step: Annotated[float, Field(gt=0, le=1)] = 0.2
-    horizon: Annotated[int, Field(ge=2, le=200)] = 15
-    replan_every: Annotated[float, Field(gt=0, le=1)] = 0.1
+    step: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.2
+    horizon: Annotated[int, _StrictType(), Field(ge=2, le=200)] = 15
+    replan_every: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.1
     w_goal: Positive = 1.0
     w_formation: Positive = 100.0
     w_smooth: NonNegative = 1.0
-    obstacle_rows: Annotated[int, Field(ge=0, le=16)] = 3
+    obstacle_rows: Annotated[int, _StrictType(), Field(ge=0, le=16)] = 3
     margin: NonNegative = 0.05
     range_margin: NonNegative = 0.5
     slack_weight: Positive = 1.0e4
     solver: Literal["osqp", "highs"] = "osqp"
-    leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
+    leader_speed_fraction: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.8
 
 
 class PlannerParams(Strict):
@@ -109,8 +114,8 @@ class PlannerParams(Strict):
     kind: Literal["paper", "mpc"] = "paper"
     protocol: Literal[2, 3, 4, 5, 26] = 26
     apf: Literal["improved", "traditional"] = "improved"
-    segmentation: bool = True
-    alpha: Annotated[float, Field(gt=0, lt=1)]
+    segmentation: Boolean = True
+    alpha: Annotated[float, _StrictType(), Field(gt=0, lt=1)]
     gamma: Positive
     beta: Positive
     tau: NonNegative
@@ -122,10 +127,10 @@ class PlannerParams(Strict):
     lambda_: NonNegative = Field(alias="lambda")
     subgoal_tolerance: Positive
     subgoal_clearance: NonNegative = 0.0
-    repel_agents: bool = True
-    follower_attraction: bool = True
-    seed: int = 0
-    check_delay_bound: bool = True
+    repel_agents: Boolean = True
+    follower_attraction: Boolean = True
+    seed: Annotated[int, _StrictType(), Field(ge=0, le=2**32 - 1)] = 0
+    check_delay_bound: Boolean = True
     mpc: MPCParams = MPCParams()
 
 
@@ -140,9 +145,9 @@ class SimulationParams(Strict):
     dt: Positive
     t_max: Positive
     goal_tolerance: Positive = 0.1
-    stop_at_arrival: bool = True
+    stop_at_arrival: Boolean = True
     hold_after_arrival: NonNegative = 0.0
-    record_every: Annotated[int, Field(ge=1, le=1_000_000)] = 1
+    record_every: Annotated[int, _StrictType(), Field(ge=1, le=1_000_000)] = 1
 
 
 class FilterParams(Strict):
@@ -162,12 +167,12 @@ class FilterParams(Strict):
 
     kind: Literal["qp", "clamp", "none"] = "qp"
     clamp_reading: Literal["physical", "literal"] = "physical"
-    kappa: Annotated[float, Field(gt=0, le=1)] = 0.1
+    kappa: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.1
     slack_weight: Positive = 100.0
-    max_obstacle_rows: Annotated[int, Field(ge=1, le=64)] = 8
-    eps: Annotated[float, Field(gt=0, le=1e-2)] = 1.0e-4
-    max_iter: Annotated[int, Field(ge=10)] = 4000
-    braking_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
+    max_obstacle_rows: Annotated[int, _StrictType(), Field(ge=1, le=64)] = 8
+    eps: Annotated[float, _StrictType(), Field(gt=0, le=1e-2)] = 1.0e-4
+    max_iter: Annotated[int, _StrictType(), Field(ge=10, le=1_000_000)] = 4000
+    braking_fraction: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.5
 
 
 ClaimQuantity = Literal[
@@ -186,11 +191,11 @@ class Claim(Strict):
 
     variant: str
     quantity: ClaimQuantity
-    about: float | None = None
-    rel_tol: Annotated[float, Field(gt=0, le=1)] = 0.2
-    above: float | None = None
-    below: float | None = None
-    equals: bool | None = None
+    about: Number | None = None
+    rel_tol: Annotated[float, _StrictType(), Field(gt=0, le=1)] = 0.2
+    above: Number | None = None
+    below: Number | None = None
+    equals: Boolean | None = None
     earlier_than: str | None = None
     source: Annotated[str, Field(min_length=1)]
 
@@ -301,15 +306,31 @@ class Scenario(Strict):
 # ---- loading ------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """A YAML loader that refuses a key given twice in one mapping."""
+#: Limits on a YAML file, checked before anything is built from it: its size in bytes,
+#: how deep collections may nest, and how many nodes aliases may add when expanded (a
+#: "billion laughs" file is a few hundred bytes whose aliases expand to 10^9 nodes).
+MAX_FILE_BYTES = 4 * 1024 * 1024
+MAX_DEPTH = 64
+MAX_ALIAS_NODES = 100_000
+
+_CLoader = getattr(yaml, "CSafeLoader", None) or yaml.SafeLoader  # the C loader when libyaml is there
+
+
+class _UniqueKeyLoader(_CLoader):
+    """A YAML loader (libyaml's C parser) that refuses a key given twice in one mapping and
+    reads ``1e-3`` as a number (YAML 1.2; PyYAML's 1.1 rules make it a string)."""
 
 
 def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
     mapping = {}
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=deep)
-        if key in mapping:
+        try:
+            seen = key in mapping
+        except TypeError:  # an unhashable key ([a, b]: or {a: b}:)
+            raise yaml.constructor.ConstructorError(None, None, "a key must be a plain name, not a list or mapping",
+                                                    key_node.start_mark) from None
+        if seen:
             raise yaml.constructor.ConstructorError(
                 None, None, f"key {key!r} appears twice", key_node.start_mark
             )
@@ -318,6 +339,201 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bo
 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+_UniqueKeyLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?(?:[eE][-+]?[0-9]+)
+                                |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?)$""", re.X),
+    list("-+0123456789."),
+)
+
+
+def _at(mark) -> str:
+    return f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+
+
+_PLAIN_INT = re.compile(r"[-+]?(?:0|[1-9][0-9]*)\Z")
+_PLAIN_FLOAT = re.compile(r"[-+]?(?:[0-9]+\.[0-9]*|\.[0-9]+|[0-9]+(?=[eE]))(?:[eE][-+]?[0-9]+)?\Z")
+_SAFE = yaml.constructor.SafeConstructor()
+_STANDARD_TAGS = {"tag:yaml.org,2002:" + t for t in ("str", "int", "float", "bool", "null", "seq", "map")}
+
+
+def _scalar(ev: "yaml.ScalarEvent", cache: dict) -> Any:
+    """The Python value of a scalar event, resolved as the safe loader does (YAML 1.1 plus
+    ``1e-3`` as a number); only the standard tags are accepted."""
+    tag = ev.tag
+    if tag is not None and tag != "!":
+        if tag not in _STANDARD_TAGS:
+            raise ValueError(f"tag {_short(tag, 60)} is not supported (only plain values){_at(ev.start_mark)}")
+    elif not ev.implicit[0]:  # quoted: a string
+        return ev.value
+    value = ev.value
+    if tag is None or tag == "!":
+        hit = cache.get(value, cache)
+        if hit is not cache:
+            return hit
+        if _PLAIN_INT.match(value):
+            out: Any = int(value)
+        elif _PLAIN_FLOAT.match(value):
+            out = float(value)
+        else:
+            tag = _UniqueKeyLoader.resolve(_UniqueKeyLoader, yaml.ScalarNode, value, (True, False))
+            out = _construct(tag, value, ev)
+        if len(value) < 64:
+            cache[value] = out
+        return out
+    return _construct(tag, value, ev)
+
+
+def _construct(tag: str, value: str, ev) -> Any:
+    ctor = _SAFE.yaml_constructors.get(tag)
+    if ctor is None:  # timestamps and other types a scenario never has: keep the text
+        return value
+    try:
+        return ctor(_SAFE, yaml.ScalarNode(tag, value, ev.start_mark, ev.end_mark))
+    except (ValueError, yaml.YAMLError):
+        raise ValueError(f"{_short(value, 40)!r} is not a valid {tag.rsplit(':', 1)[-1]}{_at(ev.start_mark)}") from None
+
+
+def _parse_limited(text: str) -> Any:
+    """Parse one YAML document into dicts, lists and scalars from the C parser's events.
+
+    Refuses (before building anything large) collections nested deeper than MAX_DEPTH,
+    aliases that would add more than MAX_ALIAS_NODES nodes when expanded (counted as a
+    copy would be, though the object is shared), an alias to an unfinished (recursive)
+    anchor, a key given twice in a mapping, and explicit tags other than the standard
+    ones. ``<<`` merge keys work as in the safe loader.
+
+    Raises:
+        ValueError: the message says what and where (line, column).
+        yaml.YAMLError: the text is not YAML (from the parser).
+    """
+    cache: dict = {}
+    anchors: dict[str, tuple[Any, int]] = {}  # anchor -> (object, expanded node count)
+    count = added = 0
+    # one frame per open collection: [container, anchor, count at start, pending key, key mark, merges]
+    stack: list[list] = []
+    root: Any = None
+    docs = 0
+    _NOKEY = object()
+
+    def put(value: Any, ev) -> None:
+        nonlocal root
+        if not stack:
+            root = value
+            return
+        frame = stack[-1]
+        box = frame[0]
+        if isinstance(box, list):
+            box.append(value)
+        elif frame[3] is _NOKEY:
+            if isinstance(value, (dict, list)):
+                if ev.__class__ is yaml.AliasEvent and isinstance(value, dict) and False:
+                    pass
+                frame[3] = ("<collection>", value)
+            else:
+                frame[3] = value
+            frame[4] = ev.start_mark
+        else:
+            key = frame[3]
+            frame[3] = _NOKEY
+            if isinstance(key, tuple) and key and key[0] == "<collection>":
+                raise ValueError(f"a key must be a plain name, not a list or mapping{_at(frame[4])}")
+            if key == "<<" and frame[6]:
+                frame[5].extend(value if isinstance(value, list) else [value])
+                return
+            if key in box:
+                raise ValueError(f"key {_short(repr(key), 60)} appears twice{_at(frame[4])}")
+            box[key] = value
+
+    for ev in yaml.parse(text, Loader=_CLoader):
+        cls = ev.__class__
+        if cls is yaml.ScalarEvent:
+            count += 1
+            value = _scalar(ev, cache)
+            if ev.anchor is not None:
+                anchors[ev.anchor] = (value, 1)
+            if stack and stack[-1][3] is _NOKEY and isinstance(stack[-1][0], dict):
+                stack[-1][6] = value == "<<" and ev.implicit[0]
+            put(value, ev)
+        elif cls is yaml.MappingStartEvent or cls is yaml.SequenceStartEvent:
+            if ev.tag is not None and ev.tag != "!" and ev.tag not in _STANDARD_TAGS:
+                raise ValueError(f"tag {_short(ev.tag, 60)} is not supported (only plain values){_at(ev.start_mark)}")
+            if len(stack) >= MAX_DEPTH:
+                raise ValueError(f"collections nest deeper than {MAX_DEPTH} levels{_at(ev.start_mark)}")
+            box = {} if cls is yaml.MappingStartEvent else []
+            stack.append([box, ev.anchor, count, _NOKEY, None, [], False])
+            count += 1
+        elif cls is yaml.MappingEndEvent or cls is yaml.SequenceEndEvent:
+            box, anchor, start, _, _, merges, _ = stack.pop()
+            for m in merges:
+                if not isinstance(m, dict):
+                    raise ValueError(f"a merge key '<<' takes a mapping or a list of mappings{_at(ev.start_mark)}")
+                for k, v in m.items():
+                    box.setdefault(k, v)
+            if anchor is not None:
+                anchors[anchor] = (box, count - start)
+            put(box, ev)
+        elif cls is yaml.AliasEvent:
+            if ev.anchor not in anchors:
+                raise ValueError(f"alias *{_short(ev.anchor, 40)} refers to an anchor that is not defined or not "
+                                 f"complete (a recursive structure){_at(ev.start_mark)}")
+            value, size = anchors[ev.anchor]
+            added += size
+            count += size
+            if added > MAX_ALIAS_NODES:
+                raise ValueError(f"aliases expand to more than {MAX_ALIAS_NODES} nodes (an alias bomb?); "
+                                 f"write the values out{_at(ev.start_mark)}")
+            if stack and stack[-1][3] is _NOKEY and isinstance(stack[-1][0], dict):
+                stack[-1][6] = False
+            put(value, ev)
+        elif cls is yaml.DocumentStartEvent:
+            docs += 1
+            if docs > 1:
+                raise ValueError(f"the file holds more than one YAML document (a second '---'){_at(ev.start_mark)}")
+    return root
+
+
+def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
+    """Parse a YAML file with limits: at most MAX_FILE_BYTES, MAX_DEPTH levels of nesting
+    and MAX_ALIAS_NODES nodes added by aliases; duplicate keys rejected.
+
+    A missing, unreadable, oversized or malformed file raises ``error(field="", message,
+    path)``; the message gives the line and column where the YAML is at fault and never
+    quotes the file's content at length.
+    """
+    where = str(path)
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+            raise error("", f"cannot read the file: it is {kind}", where)
+        if st.st_size > MAX_FILE_BYTES:
+            raise error("", f"the file is {st.st_size / 2**20:.1f} MiB; a scenario may have at most "
+                            f"{MAX_FILE_BYTES // 2**20} MiB", where)
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise error("", f"the file is larger than {MAX_FILE_BYTES // 2**20} MiB, the most a scenario may have", where)
+        text = raw.decode("utf-8")
+    except FileNotFoundError:
+        raise error("", "file not found", where) from None
+    except UnicodeDecodeError as exc:
+        raise error("", f"cannot read the file: not UTF-8 text (byte {exc.start})", where) from None
+    except OSError as exc:
+        raise error("", f"cannot read the file ({exc.__class__.__name__}: {exc.strerror or exc})", where) from None
+    try:
+        return _parse_limited(text)
+    except ValueError as exc:
+        raise error("", f"not accepted as YAML: {exc}", where) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        problem = getattr(exc, "problem", None) or exc.__class__.__name__
+        raise error("", f"not valid YAML{_at(mark)}: {_short(str(problem), 200)}", where) from None
+
+
+def _short(text: str, limit: int = 80) -> str:
+    """``text`` cut to ``limit`` characters (an error message must not carry a whole input)."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _loc_to_field(loc: tuple[Any, ...]) -> str:
@@ -360,31 +576,18 @@ def _first_error(exc: ValidationError, path: str | None) -> ScenarioError:
     elif kind == "union_tag_not_found":
         msg = f"an obstacle needs a 'type' (supported: {', '.join(OBSTACLE_TYPES)})"
     elif "input" in err and kind != "model_type":
-        msg = f"{msg.removeprefix('Value error, ')} (got {err['input']!r})"
+        msg = f"{msg.removeprefix('Value error, ')} (got {_short(repr(err['input']))})"
     return ScenarioError(_loc_to_field(loc), msg, path)
 
 
-def read_yaml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
-    """Parse a YAML file (duplicate keys rejected); a missing, unreadable or malformed file
-    raises ``error(field="", message, path)``."""
-    where = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error("", "file not found", where) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error("", f"cannot read the file ({exc.__class__.__name__}: {exc})", where) from None
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
-        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise error("", f"not valid YAML{line}: {problem}", where) from None
-
-
-def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
+def scenario_from_dict(data: Any, path: str | None = None, *, resources: bool = True,
+                       allow_outside_meshes: bool = False) -> Scenario:
     """Validate a mapping (as read from YAML) into a :class:`Scenario`.
+
+    ``resources``: also refuse a flight whose record would not fit in the available memory
+    (see :func:`safeform.world.validate.check_record_memory`); False for a run already flown.
+    ``allow_outside_meshes``: a file's meshes may lie outside its folder (see
+    :func:`_resolve_mesh_files`).
 
     Raises:
         ScenarioError: naming the first offending field.
@@ -397,40 +600,57 @@ def scenario_from_dict(data: Any, path: str | None = None) -> Scenario:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise _first_error(exc, path) from None
-    sc = _resolve_mesh_files(sc, path)
+    sc = _resolve_mesh_files(sc, path, allow_outside_meshes)
     try:
-        check_semantics(sc)
+        check_semantics(sc, resources=resources)
     except ScenarioError as exc:
         raise exc.with_path(path) if path else exc
     return sc
 
 
-def _resolve_mesh_files(sc: Scenario, path: str | None) -> Scenario:
+def _resolve_mesh_files(sc: Scenario, path: str | None, allow_outside_meshes: bool = False) -> Scenario:
     """The scenario with every mesh ``file`` made absolute.
 
     Relative names are taken relative to the folder of the scenario file ``path``, or to
-    the working directory when the scenario came from a mapping without a file. Whether
+    the working directory when the scenario came from a mapping without a file. A
+    scenario read from a file may only name meshes inside its own folder (or below it):
+    checked on the real path, so neither ``../``, an absolute name nor a symbolic link can
+    reach a file elsewhere on the machine (its content would be embedded in
+    playback.html), unless ``allow_outside_meshes`` (``--allow-outside-meshes``). Whether
     the file can be read is checked when the geometry is built (:func:`check_semantics`).
+
+    Raises:
+        ScenarioError: on ``obstacles[k].file`` when the file lies outside the folder.
     """
     if not any(isinstance(o, MeshObstacle) for o in sc.obstacles):
         return sc
     base = Path(path).resolve().parent if path else Path.cwd()
+    root = os.path.realpath(base)
     obstacles = []
-    for o in sc.obstacles:
+    for k, o in enumerate(sc.obstacles):
         if isinstance(o, MeshObstacle):
             f = Path(o.file).expanduser()
-            o = o.model_copy(update={"file": str((f if f.is_absolute() else base / f).resolve())})
+            full = (f if f.is_absolute() else base / f).resolve()
+            if path and not allow_outside_meshes:
+                real = os.path.realpath(full)
+                if os.path.commonpath([root, real]) != root:
+                    raise ScenarioError(f"obstacles[{k}].file",
+                                        f"{_short(o.file, 120)!r} lies outside the scenario's folder {root}; "
+                                        "put the mesh beside the scenario (or below it), or pass "
+                                        "--allow-outside-meshes if you trust this file", path)
+            o = o.model_copy(update={"file": str(full)})
         obstacles.append(o)
     return sc.model_copy(update={"obstacles": obstacles})
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read, parse and check a scenario file.
+def load_scenario(path: str | Path, *, resources: bool = True, allow_outside_meshes: bool = False) -> Scenario:
+    """Read, parse and check a scenario file (keywords as in :func:`scenario_from_dict`).
 
     Raises:
         ScenarioError: the file is missing, not YAML, fails the schema or a semantic check.
     """
-    return scenario_from_dict(read_yaml(path), str(path))
+    return scenario_from_dict(read_yaml(path), str(path), resources=resources,
+                              allow_outside_meshes=allow_outside_meshes)
 
 
 # ---- semantic checks ----------------------------------------------------------------

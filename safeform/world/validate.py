@@ -9,6 +9,8 @@ geometry and the scenario schema, which calls it on every validated scenario.
 
 from __future__ import annotations
 
+import math
+import os
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,8 +22,11 @@ if TYPE_CHECKING:
     from safeform.world.scenario import Scenario
 
 
-def check_semantics(sc: Scenario) -> None:
+def check_semantics(sc: Scenario, resources: bool = True) -> None:
     """Reject scenarios that are well-formed but cannot be flown as described.
+
+    ``resources``: also refuse a flight whose record would not fit in the memory available
+    now (:func:`check_record_memory`); off when judging a run that was already flown.
 
     Raises:
         ScenarioError: naming the field at fault and what to change.
@@ -78,6 +83,9 @@ def check_semantics(sc: Scenario) -> None:
             "to study the unstable regime on purpose",
         )
 
+    if resources:
+        check_record_memory(sc)
+
     lim = sc.limits
     if lim.R_C <= 2 * lim.R_S:
         raise ScenarioError("limits.R_C", f"R_C ({lim.R_C}) must exceed the minimum separation 2 R_S ({2 * lim.R_S})")
@@ -115,3 +123,59 @@ def check_semantics(sc: Scenario) -> None:
                 raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, less than 2 R_S = {2 * lim.R_S}")
             if M[i, j] and d0 > lim.R_C:
                 raise ScenarioError(f"agents[{j}].initial_position", f"{names[i]} and {names[j]} start {d0:.3g} m apart, beyond R_C = {lim.R_C}")
+
+
+def record_bytes(sc: Scenario) -> float:
+    """Estimated memory of a flight's record, bytes: the rows the loop preallocates
+    (t, p, v, v_nom (n, 3) float64 each, target (3,) and the filter's per-row numbers: 72 n
+    + 65 bytes a row) plus the delay ring of tau / dt + 1 positions (24 n bytes each).
+
+    Computed in floating point, so a t_max / dt of 1e300 steps gives a number, not an
+    overflow.
+    """
+    n = sc.n
+    rows = math.floor(sc.simulation.t_max / sc.simulation.dt) / sc.simulation.record_every + 1.0
+    delay = sc.planner.tau / sc.simulation.dt + 1.0
+    return rows * (72.0 * n + 65.0) + delay * 24.0 * n
+
+
+def available_memory() -> float | None:
+    """Memory the kernel says a new allocation can have without swapping (``MemAvailable``
+    of /proc/meminfo), bytes; None where that cannot be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_record_memory(sc: Scenario, available: float | None = None) -> None:
+    """Refuse a flight whose record (:func:`record_bytes`) exceeds the available memory
+    (``available`` bytes, default :func:`available_memory`), suggesting ``record_every``.
+
+    Raises:
+        ScenarioError: on ``simulation.t_max`` (or ``planner.tau`` when the delay ring is
+            what does not fit).
+    """
+    need = record_bytes(sc)
+    have = available_memory() if available is None else available
+    if have is None or need <= have:
+        return
+    steps = sc.simulation.t_max / sc.simulation.dt
+    ring = (sc.planner.tau / sc.simulation.dt + 1.0) * 24.0 * sc.n
+    if ring > have:
+        raise ScenarioError("planner.tau", f"a delay of tau / dt = {sc.planner.tau / sc.simulation.dt:.3g} control "
+                                           f"periods needs {ring / 2**30:.3g} GiB of history, more than the "
+                                           f"{have / 2**30:.3g} GiB of memory available")
+    k = sc.simulation.record_every * math.ceil(need / (0.5 * have))
+    hint = (f"set simulation.record_every to {k} or more, or shorten t_max" if k <= 1_000_000 and steps / k < 1e12
+            else "shorten t_max or lengthen dt")
+    raise ScenarioError("simulation.t_max", f"t_max / dt = {steps:.3g} control steps need about {need / 2**30:.3g} GiB "
+                                            f"for the record, more than the {have / 2**30:.3g} GiB of memory "
+                                            f"available; {hint}")
