@@ -35,6 +35,21 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_BAD_INPUT)
 
 
+def _port(text: str) -> int:
+    """argparse type of ``--port``: a TCP port number 1-65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a TCP port number 1-65535 (got {text!r})") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a TCP port number 1-65535 (got {port})")
+    return port
+
+
+_FORCE_HELP = "replace DIR even if it is not a run folder safeform wrote (a file, or a folder of other things)"
+_MESH_HELP = "let mesh files lie outside the scenario's folder (only for scenario files you trust)"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -46,16 +61,19 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--seed", type=int, help="override planner.seed")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.add_argument("--no-artifacts", action="store_true", help="write trajectory, scenario and audit only (no figures, report or playback)")
+    plan.add_argument("--force", action="store_true", help=_FORCE_HELP)
+    plan.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     val = sub.add_parser("validate", help="check a scenario file without running it")
     val.add_argument("scenario")
+    val.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     aud = sub.add_parser("audit", help="audit a run folder (exit 1 on a violation)")
     aud.add_argument("run_dir")
 
     play = sub.add_parser("play", help="replay a run in a live meshcat viewer on 127.0.0.1")
     play.add_argument("run_dir")
-    play.add_argument("--port", type=int, default=None)
+    play.add_argument("--port", type=_port, default=None, help="TCP port 1-65535 (default: a free one)")
     play.add_argument("--open", action="store_true", help="open a browser")
 
     bench = sub.add_parser("bench", help="run the benchmarks and write reports/bench.md")
@@ -93,6 +111,8 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", help="comparison folder (default runs/<scenario name>-compare/)")
     cmp_.add_argument("--t-max", type=float, help="override simulation.t_max, s")
     cmp_.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
+    cmp_.add_argument("--force", action="store_true", help=_FORCE_HELP)
+    cmp_.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     rep = sub.add_parser("reproduce", help="the paper reproduced: variants, the paper's claims, sensitivity, REPORT.md")
     rep.add_argument("scenario")
@@ -106,6 +126,8 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--braking-fractions", help="comma-separated filter.braking_fraction values flown with paper-qp "
                      "(default 0.3,0.5,0.8,1); empty for none")
     rep.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
+    rep.add_argument("--force", action="store_true", help=_FORCE_HELP)
+    rep.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     sw = sub.add_parser("sweep", help="run a campaign of simulations on dask.distributed and tabulate it")
     sw.add_argument("sweep", help="sweep YAML file (see scenarios/sweeps/)")
@@ -158,7 +180,7 @@ def cmd_plan(args) -> int:
     from safeform.sim.loop import simulate
 
     console = Console()
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, allow_outside_meshes=args.allow_outside_meshes)
     overrides: dict = {}
     if args.filter:
         overrides["filter"] = {"kind": args.filter}
@@ -167,7 +189,7 @@ def cmd_plan(args) -> int:
     if overrides:
         sc = sc.with_overrides(**overrides)
     out = Path(args.out) if args.out else Path("runs") / sc.name
-    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
+    staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
     with staging as folder:
         if args.quiet:
@@ -231,7 +253,7 @@ def cmd_validate(args) -> int:
     """``safeform validate``: schema and semantic checks only."""
     from safeform.world.scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, allow_outside_meshes=args.allow_outside_meshes)
     print(f"{args.scenario}: ok ({sc.name}: {sc.n} agents, {len(sc.obstacles)} obstacles, "
           f"tau = {sc.planner.tau:g} s < pi/(2 lambda_n) = {sc.tau_bound:.4g} s)")
     return EXIT_OK
@@ -291,6 +313,11 @@ def cmd_generate(args) -> int:
     from safeform.world.scenario import load_scenario, scenario_from_dict
     from safeform.sim.trajectory import atomic_write_text
 
+    out = Path(args.out)
+    if out.is_dir():
+        from safeform.errors import UsageError
+
+        raise UsageError(f"{out}: is a folder; -o names the scenario file to write, e.g. {out / 'world.yaml'}")
     base = load_scenario(args.base) if args.base else None
     gp = GenerateParams(kind=args.kind, seed=args.seed, density=args.density, agents=args.agents,
                         formation=args.formation, spacing=args.spacing, length=args.length,
@@ -336,7 +363,7 @@ def _load_for_compare(args):
     from safeform.errors import UsageError
     from safeform.world.scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, allow_outside_meshes=args.allow_outside_meshes)
     if args.t_max is not None:
         if not (math.isfinite(args.t_max) and args.t_max > 0):
             raise UsageError("--t-max: must be a positive number of seconds")
@@ -356,7 +383,7 @@ def cmd_compare(args) -> int:
     sc = _load_for_compare(args)
     variants = get_variants(_names(args.variants))
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
-    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
+    staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:
         comp = compare(sc, variants, on_start=lambda v: console.print(f"[bold]{v.name}[/bold]: {v.description}"))
         write_comparison(comp, folder.path, per_run_figures=not args.no_figures)
@@ -384,7 +411,7 @@ def cmd_reproduce(args) -> int:
     braking = list(BRAKING_FRACTIONS) if braking is None else braking
     out = Path(args.out) if args.out else Path("reports") / sc.name
     command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
-    staging = RunFolder(out)  # fail on an unwritable --out before flying, not after
+    staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:
         rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s))
         write_reproduction(rep, folder.path, command, per_run_figures=not args.no_figures)

@@ -320,7 +320,7 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
         RunDirError: the trajectory is empty, does not match the scenario's agents, or has
             arrays of inconsistent shapes or non-finite positions/velocities.
     """
-    _check_record(traj, scenario)
+    _check_record(traj, scenario, str(Path(run_dir) / "trajectory.npz") if run_dir else "trajectory")
     p = np.asarray(traj.p, dtype=float)
     v = np.asarray(traj.v, dtype=float)
     t = np.asarray(traj.t, dtype=float)
@@ -386,11 +386,11 @@ def audit_run(run_dir: str | Path) -> AuditReport:
     except RunDirError:
         raise
     except Exception as exc:  # noqa: BLE001 - any failure to decode the file means a corrupt record
-        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__}: {exc})") from None
+        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__})") from None
     if not spath.is_file():
         raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
     try:
-        scenario = load_scenario(spath)
+        scenario = load_scenario(spath, resources=False)
     except ScenarioError as exc:
         raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
     return audit_trajectory(traj, scenario, str(run_dir))
@@ -407,31 +407,51 @@ def write_audit(report: AuditReport, run_dir: str | Path) -> None:
 # ---- input checks ----------------------------------------------------------------------
 
 
-def _check_record(traj: Trajectory, sc: Scenario) -> None:
+def _check_record(traj: Trajectory, sc: Scenario, where: str = "trajectory") -> None:
+    """Refuse a record that is not a complete, finite run of ``sc``'s agents.
+
+    ``where`` names the record in the messages (``DIR/trajectory.npz`` for a run folder).
+
+    Raises:
+        RunDirError: naming ``where`` and what is wrong.
+    """
     p = np.asarray(traj.p)
     if p.ndim != 3 or p.shape[2] != 3:
-        raise RunDirError(f"trajectory: positions have shape {p.shape}, expected (T, n, 3)")
+        raise RunDirError(f"{where}: positions have shape {p.shape}, expected (T, n, 3)")
     T, n = p.shape[:2]
     if T == 0:
-        raise RunDirError("trajectory: the record is empty (no rows)")
+        raise RunDirError(f"{where}: the record is empty (no rows)")
     names = [str(x) for x in np.asarray(traj.names).reshape(-1)]
     if n != sc.n:
-        raise RunDirError(f"trajectory has {n} agents but scenario {sc.name!r} has {sc.n}: they are not the same run")
+        raise RunDirError(f"{where}: the trajectory has {n} agents but scenario {sc.name!r} has {sc.n}: "
+                          "they are not the same run")
     if names != list(sc.names):
-        raise RunDirError(f"trajectory agents {names} differ from scenario {sc.name!r} agents {sc.names}")
+        raise RunDirError(f"{where}: trajectory agents {names} differ from scenario {sc.name!r} agents {sc.names}")
     for name, shape in (("v", (T, n, 3)), ("v_nom", (T, n, 3)), ("t", (T,)), ("filter_status", (T,)),
                         ("slack", (T,)), ("active_rows", (T,)), ("intervention", (T,)),
                         ("solver_iterations", (T,)), ("solve_time", (T,))):
         got = np.shape(getattr(traj, name))
         if tuple(got) != shape:
-            raise RunDirError(f"trajectory: array {name} has shape {tuple(got)}, expected {shape}")
+            raise RunDirError(f"{where}: array {name} has shape {tuple(got)}, expected {shape}")
     if not (np.isfinite(p).all() and np.isfinite(np.asarray(traj.v, dtype=float)).all()):
-        raise RunDirError("trajectory: positions or velocities contain NaN or infinity")
+        raise RunDirError(f"{where}: positions or velocities contain NaN or infinity")
     if not np.isfinite(np.asarray(traj.t, dtype=float)).all():
-        raise RunDirError("trajectory: times contain NaN or infinity")
+        raise RunDirError(f"{where}: times contain NaN or infinity")
     dt = float(traj.dt)
     if not (math.isfinite(dt) and dt > 0):
-        raise RunDirError(f"trajectory: dt = {dt} is not a positive time step")
+        raise RunDirError(f"{where}: dt = {dt} is not a positive time step")
+    leader = int(traj.leader)
+    if not 0 <= leader < n:
+        raise RunDirError(f"{where}: leader index {leader} is out of range for {n} agents")
+    if leader != sc.leader:
+        raise RunDirError(f"{where}: leader index {leader} differs from scenario {sc.name!r}'s leader {sc.leader} "
+                          f"({sc.names[sc.leader]}): they are not the same run")
+    offs = np.asarray(traj.offsets)
+    if offs.shape != (n, 3):
+        raise RunDirError(f"{where}: array offsets has shape {offs.shape}, expected {(n, 3)}")
+    if offs.dtype.kind not in "biuf" or not np.allclose(offs.astype(float), sc.offsets, rtol=0, atol=1e-9):
+        raise RunDirError(f"{where}: offsets differ from scenario {sc.name!r}'s agents' offsets: "
+                          "they are not the same run")
 
 
 # ---- running reductions ----------------------------------------------------------------

@@ -43,6 +43,7 @@ a ``meshcat.Visualizer`` and returns a :class:`PlaybackServer`.
 from __future__ import annotations
 
 import asyncio
+import errno
 import base64
 import json
 import math
@@ -771,6 +772,10 @@ def start_viewer(host: str = _LOOPBACK, port: int | None = None) -> PlaybackServ
         try:
             bridge = Bridge(zmq_url=zmq_url, host=_LOOPBACK, port=0 if port is None else int(port))
             bridge.fileserver_port = bridge.app.bound_port
+            if port is not None and bridge.fileserver_port != int(port):  # meshcat moves on to the next free port
+                raise OSError(errno.EADDRINUSE, f"port {port} is taken (the viewer would have used "
+                                                f"{bridge.fileserver_port}); choose another --port or leave it out",
+                              f"127.0.0.1:{port}")
             bridge.web_url = f"http://{_LOOPBACK}:{bridge.fileserver_port}/static/"
             box["bridge"], box["ioloop"] = bridge, bridge.ioloop
         except BaseException as exc:  # noqa: BLE001 - handed to the caller
@@ -826,7 +831,7 @@ def serve_playback(run_dir: str | Path, host: str = _LOOPBACK, port: int | None 
     sc_path = run_dir / "scenario.yaml"
     if not sc_path.is_file():
         raise RunDirError(f"{sc_path}: no such file (a run folder holds the scenario it flew)")
-    scenario = load_scenario(sc_path)
+    scenario = load_scenario(sc_path, resources=False)
     server = start_viewer(host=host, port=port)
     try:
         server.info = build_scene(server.visualizer, traj, scenario, fps=fps, max_frames=max_frames)

@@ -22,6 +22,7 @@ Arrays (T rows, n agents):
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 import zipfile
@@ -98,24 +99,48 @@ class Trajectory:
         path = Path(path)
         if not path.is_file():
             raise RunDirError(f"{path}: no such file (a run folder holds trajectory.npz; run 'safeform plan' first)")
+        bad = f"{path}: not a readable trajectory file"
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(4)
+        except OSError as exc:
+            raise RunDirError(f"{bad} ({exc.strerror or exc.__class__.__name__})") from None
+        if head != b"PK\x03\x04":  # an npz is a zip archive; anything else would reach numpy's pickle path
+            raise RunDirError(f"{bad} (not an npz archive; rerun 'safeform plan' to make it again)")
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as exc:
-            raise RunDirError(f"{path}: not a readable trajectory file ({exc})") from None
+        except ValueError as exc:
+            why = ("an array of Python objects, which safeform never writes" if "pickle" in str(exc)
+                   else "a damaged array header")
+            raise RunDirError(f"{bad} ({why})") from None
+        except (OSError, zipfile.BadZipFile, EOFError, zlib.error, KeyError, RuntimeError) as exc:
+            raise RunDirError(f"{bad} (a damaged archive: {exc.__class__.__name__})") from None
         missing = [f.name for f in fields(cls) if f.name not in data and f.name not in _OPTIONAL]
         if missing:
             raise RunDirError(f"{path}: missing arrays {missing}")
+        for name, arr in data.items():
+            if arr.dtype.kind not in "biuf" and name not in ("names", "filter"):
+                raise RunDirError(f"{path}: array {name} has dtype {arr.dtype}, expected numbers")
+        for name in ("names", "filter"):
+            if data[name].dtype.kind != "U":
+                raise RunDirError(f"{path}: array {name} has dtype {data[name].dtype}, expected text")
+        for name in ("leader", "dt", "filter", "record_every"):
+            if name in data and data[name].shape != ():
+                raise RunDirError(f"{path}: array {name} has shape {data[name].shape}, expected a single value")
         kw = {f.name: data[f.name] for f in fields(cls) if f.name in data}
-        kw["record_every"] = int(kw.get("record_every", 1))
+        try:
+            kw["record_every"] = int(kw.get("record_every", 1))
+            kw["leader"] = int(kw["leader"])
+            kw["dt"] = float(kw["dt"])
+        except (TypeError, ValueError, OverflowError):
+            raise RunDirError(f"{path}: leader, dt or record_every is not a number") from None
         if kw["record_every"] < 1:
             raise RunDirError(f"{path}: record_every = {kw['record_every']} is not a positive whole number")
-        kw["leader"] = int(kw["leader"])
-        kw["dt"] = float(kw["dt"])
         kw["filter"] = str(kw["filter"])
         traj = cls(**kw)
         T, n = traj.p.shape[:2] if traj.p.ndim == 3 else (None, None)
-        if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or len(traj.t) != T:
+        if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or traj.t.shape != (T,):
             raise RunDirError(f"{path}: arrays have inconsistent shapes (p {traj.p.shape}, v {traj.v.shape}, t {traj.t.shape})")
         if not (np.isfinite(traj.p).all() and np.isfinite(traj.v).all()):
             raise RunDirError(f"{path}: positions or velocities contain NaN or infinity")
@@ -129,12 +154,17 @@ def atomic_write(path: str | Path, write) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:  # name the file the caller asked for, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         try:
             os.unlink(tmp)

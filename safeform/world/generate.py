@@ -71,6 +71,13 @@ Formation = Literal["line", "wedge", "grid", "ring"]
 KINDS = ("forest", "urban", "spheres")
 FORMATIONS = ("line", "wedge", "grid", "ring")
 
+#: The most obstacles a generated world may have: rejection sampling costs O(count^2), and
+#: a density of 1e6 would otherwise never end.
+MAX_OBSTACLES = 5000
+#: The most agents and the longest distances (m) a generated world may have.
+MAX_AGENTS = 1000
+MAX_LENGTH = 10_000.0
+
 #: Default density per kind (see the module docstring for the unit of each).
 DEFAULT_DENSITY = {"forest": 10.0, "urban": 2.0, "spheres": 20.0}
 #: Slots closer than this many spacings are linked.
@@ -302,11 +309,14 @@ def _keep_out_ok(ob: dict, keep_out: np.ndarray, need: float) -> bool:
 def _scatter(rng, count: int, draw, keep_out, need, min_gap, what: str) -> list[dict]:
     """Rejection sampling: ``draw(rng) -> (centre, radius, obstacle)`` until ``count``
     obstacles keep ``min_gap`` between their (ground or 3-D) circles and clear the keep-out."""
+    if count > MAX_OBSTACLES:
+        raise GenerateError("density", f"{count} {what} in this zone is more than the {MAX_OBSTACLES} a generated "
+                            "world may have; lower the density (or the length)")
     C, rad, out = [], [], []
     attempts = 0
     while len(out) < count:
         attempts += 1
-        if attempts > 200 * max(count, 1):
+        if attempts > 50 * count + 2000:  # the zone is full: each draw costs O(count), so stop early
             raise GenerateError("density", f"could place only {len(out)} of {count} {what} with {min_gap:g} m "
                                 "between them; lower the density or min_gap")
         c, r, ob = draw(rng)
@@ -380,11 +390,16 @@ def _check_params(gp: GenerateParams, R_S: float, R_C: float) -> None:
         raise GenerateError("kind", f"unknown kind {gp.kind!r}; choose one of {list(KINDS)}")
     if gp.formation not in FORMATIONS:
         raise GenerateError("formation", f"unknown formation {gp.formation!r}; choose one of {list(FORMATIONS)}")
-    if not isinstance(gp.agents, int) or gp.agents < 1:
-        raise GenerateError("agents", f"must be a whole number >= 1 (got {gp.agents!r})")
+    if not isinstance(gp.agents, int) or not 1 <= gp.agents <= MAX_AGENTS:
+        raise GenerateError("agents", f"must be a whole number from 1 to {MAX_AGENTS} (got {gp.agents!r})")
     dens = gp.resolved_density()
     if not (math.isfinite(dens) and dens >= 0):
         raise GenerateError("density", f"must be >= 0 (got {gp.density!r})")
+    for name, top in (("length", MAX_LENGTH), ("spacing", MAX_LENGTH), ("min_gap", MAX_LENGTH)):
+        if not getattr(gp, name) <= top:
+            raise GenerateError(name, f"must be at most {top:g} m (got {getattr(gp, name)!r})")
+    if gp.t_max is not None and not gp.t_max <= 1e6:
+        raise GenerateError("t_max", f"must be at most 1e6 s (got {gp.t_max!r})")
     if gp.kind == "urban" and dens == 0:
         raise GenerateError("density", "urban needs a density > 0 (it sets the block pitch 10 / sqrt(density) m)")
     for name in ("length", "margin", "altitude", "sphere_band"):
