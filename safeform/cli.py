@@ -135,6 +135,8 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
     sw.add_argument("--workers", type=int, default=2, help="local worker processes (default 2; ignored with --scheduler)")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--retry-errors", action="store_true",
+                    help="run again the runs recorded with status 'error' (otherwise every recorded run counts as done)")
     return p
 
 
@@ -338,7 +340,7 @@ def cmd_sweep(args) -> int:
     from safeform.workflows.sweep import run_sweep_cli
 
     return run_sweep_cli(args.sweep, out=args.out, scheduler=args.scheduler, workers=args.workers,
-                         quiet=args.quiet)
+                         quiet=args.quiet, retry_errors=args.retry_errors)
 
 
 def _floats(text: str | None, flag: str) -> list[float] | None:

@@ -51,6 +51,7 @@ import hashlib
 import io
 import itertools
 import json
+import sys
 import math
 import os
 import socket
@@ -524,7 +525,10 @@ class SweepResult:
     summary: dict = field(default_factory=dict)
 
 
-def _done_rows(runs_dir: Path, ids: set[str]) -> dict[str, dict]:
+def _done_rows(runs_dir: Path, ids: set[str], retry_errors: bool = False) -> dict[str, dict]:
+    """The rows already recorded under ``runs_dir`` for the runs ``ids``, by run id; with
+    ``retry_errors`` the rows whose status is ``error`` (the run raised) are left out, so
+    those runs are run again."""
     out = {}
     if runs_dir.is_dir():
         for f in runs_dir.glob("r*.json"):
@@ -532,13 +536,13 @@ def _done_rows(runs_dir: Path, ids: set[str]) -> dict[str, dict]:
                 row = json.loads(f.read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 continue  # unreadable (cannot happen with atomic writes): run it again
-            if row.get("run_id") in ids:
+            if row.get("run_id") in ids and not (retry_errors and row.get("status") == "error"):
                 out[row["run_id"]] = row
     return out
 
 
 def run_sweep(path: str | Path, out: str | Path | None = None, client=None, scheduler: str | None = None,
-              workers: int = 2, progress: bool = True) -> SweepResult:
+              workers: int = 2, progress: bool = True, retry_errors: bool = False) -> SweepResult:
     """Run (or resume) a sweep and write its table, summary and plots.
 
     Args:
@@ -548,6 +552,8 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
             connected to ``scheduler`` if given, otherwise on a ``LocalCluster`` of
             ``workers`` processes with one thread each. A client made here is closed here.
         progress: show a rich progress bar.
+        retry_errors: run again the runs whose recorded row has status ``error``
+            (otherwise every recorded row counts as done).
 
     Raises:
         SweepError: the sweep file is malformed.
@@ -560,7 +566,7 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
     atomic_write_text(out / "plan.json", json.dumps(
         [{"run_id": r.run_id, "index": r.index, "params": r.params} for r in sweep.runs], indent=1) + "\n")
     ids = {r.run_id for r in sweep.runs}
-    done = _done_rows(runs_dir, ids)
+    done = _done_rows(runs_dir, ids, retry_errors)
     todo = [r for r in sweep.runs if r.run_id not in done]
     skipped = len(sweep.runs) - len(todo)
 
@@ -574,8 +580,7 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
             else:
                 import logging
 
-                cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.ERROR)
+                cluster = _local_cluster(LocalCluster, workers, logging.ERROR)
                 own = client = Client(cluster)
         try:
             _execute(client, todo, runs_dir, done, progress, sweep.spec.name)
@@ -588,6 +593,23 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
     rows = [done[r.run_id] for r in sweep.runs if r.run_id in done]
     summary = write_outputs(out, sweep, rows)
     return SweepResult(out, len(sweep.runs), skipped, len(todo), sum(r["status"] != "ok" for r in rows), rows, summary)
+
+
+def _local_cluster(LocalCluster, workers: int, log_level: int):
+    """A LocalCluster whose worker processes ignore SIGINT (the disposition is inherited
+    when they are started): Ctrl-C then reaches this process alone, which closes the
+    cluster, instead of printing a traceback from every worker."""
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        return LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1, processes=True,
+                            dashboard_address=None, silence_logs=log_level)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: bool, name: str) -> None:
@@ -825,13 +847,34 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
     return s
 
 
-def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool) -> int:
-    """The ``safeform sweep`` command; returns the exit code (0: the table is complete)."""
+def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool,
+                  retry_errors: bool = False) -> int:
+    """The ``safeform sweep`` command; returns the exit code (0: the table is complete,
+    130: interrupted by Ctrl-C or SIGTERM, after one line saying how to resume)."""
+    import signal
+    import threading
+
     if workers < 1:
         from safeform.errors import UsageError
 
         raise UsageError(f"--workers must be >= 1 (got {workers})")
-    res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet)
+
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _term) if main else None
+    try:
+        res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet,
+                        retry_errors=retry_errors)
+    except KeyboardInterrupt:
+        where = out or "the campaign folder"
+        print(f"safeform: sweep interrupted; the finished runs are kept in {where}/runs, "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
     s = res.summary
     print(f"{res.out}: {res.planned} runs ({res.skipped} already done, {res.ran} run now), "
           f"{res.failed} failed; success rate {_fmt(s['success_rate'])}; violation rate per filter: "
