@@ -1,0 +1,2 @@
+name: x
+agents: &a [1, *a]

@@ -1,0 +1,2 @@
+- name: eleven_spheres
+- agents: []
