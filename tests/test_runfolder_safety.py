@@ -205,8 +205,11 @@ def test_sigterm_keeps_the_previous_folder_and_leaves_no_staging(short, tmp_path
     before = (out / "trajectory.npz").read_bytes()
     long = tmp_path / "long.yaml"
     long.write_text(SWAP.replace("t_max: 6", "t_max: 600").replace("stop_at_arrival: true", "stop_at_arrival: false"))
-    # a child flies a long run into the same folder; SIGTERM once its staging folder exists
+    # a child flies a long run into the same folder; SIGTERM once its staging folder exists.
+    # It flies a short run first, so the kernels are compiled (or loaded) before the signal.
+    warm = tmp_path / "warm"
     code = ("import sys; from safeform.cli import main; "
+            f"main(['plan', {str(short)!r}, '--out', {str(warm)!r}, '--quiet', '--no-artifacts']); "
             f"sys.exit(main(['plan', {str(long)!r}, '--out', {str(out)!r}, '--quiet', '--no-artifacts']))")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -226,7 +229,19 @@ def test_sigterm_keeps_the_previous_folder_and_leaves_no_staging(short, tmp_path
     assert proc.returncode == 130, (proc.returncode, err)
     assert "Traceback" not in err
     assert (out / "trajectory.npz").read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.yaml", "run", "short.yaml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.yaml", "run", "short.yaml", "warm"]
+
+
+def test_full_disk_in_atomic_write_names_the_target_not_the_temp_file(tmp_path):
+    from safeform.sim.trajectory import atomic_write
+
+    def fill(fh):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as info:
+        atomic_write(tmp_path / "audit.json", fill)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(tmp_path / "audit.json")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_full_disk_keeps_the_previous_folder(short, tmp_path, capsys, monkeypatch):

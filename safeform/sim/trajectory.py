@@ -150,7 +150,8 @@ class Trajectory:
 def atomic_write(path: str | Path, write) -> None:
     """Write a file atomically: ``write(fh)`` fills a temporary file beside it, then rename.
 
-    A crash or error leaves either the old file or none, never half a file.
+    A crash or error leaves either the old file or none, never half a file. An OSError
+    (a full disk, a folder in the way) names ``path``, never the temporary file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -161,15 +162,14 @@ def atomic_write(path: str | Path, write) -> None:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-        try:
-            os.replace(tmp, path)
-        except OSError as exc:  # name the file the caller asked for, not the temporary one
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
-    except BaseException:
+        os.replace(tmp, path)
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None:  # a full disk, say: name the file asked for, not tmp
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
 
 
