@@ -70,11 +70,13 @@ def _parser() -> argparse.ArgumentParser:
 
     aud = sub.add_parser("audit", help="audit a run folder (exit 1 on a violation)")
     aud.add_argument("run_dir")
+    aud.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     play = sub.add_parser("play", help="replay a run in a live meshcat viewer on 127.0.0.1")
     play.add_argument("run_dir")
     play.add_argument("--port", type=_port, default=None, help="TCP port 1-65535 (default: a free one)")
     play.add_argument("--open", action="store_true", help="open a browser")
+    play.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     bench = sub.add_parser("bench", help="run the benchmarks and write reports/bench.md")
     bench.add_argument("--out", default="reports", help="folder for bench.md and bench.json")
@@ -265,7 +267,7 @@ def cmd_audit(args) -> int:
     """``safeform audit``: judge a run folder from its files alone."""
     from safeform.analysis import audit
 
-    report = audit.audit_run(args.run_dir)
+    report = audit.audit_run(args.run_dir, allow_outside_meshes=args.allow_outside_meshes)
     audit.write_audit(report, args.run_dir)
     print(report.to_markdown())
     return EXIT_OK if report.passed else EXIT_VIOLATION
@@ -277,7 +279,8 @@ def cmd_play(args) -> int:
 
     from safeform.present.playback import serve_playback
 
-    server = serve_playback(args.run_dir, port=args.port, open_browser=args.open)
+    server = serve_playback(args.run_dir, port=args.port, open_browser=args.open,
+                            allow_outside_meshes=args.allow_outside_meshes)
     print(f"meshcat viewer at {server.url} (Ctrl-C to stop)")
     try:
         while True:

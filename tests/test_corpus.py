@@ -427,3 +427,17 @@ def test_mutation_fuzzer_over_the_shipped_scenarios(tmp_path, capsys):
         audit_trajectory(result.trajectory, sc)
     assert refused > N_MUTANTS // 3 and accepted > 10, (refused, accepted)
     assert not [p for p in tmp_path.rglob("*") if p.suffix not in (".yaml", ".stl", "") and p.is_file()]
+
+
+def test_old_run_folder_with_an_absolute_mesh_path_needs_the_flag(base_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(base_run, run)
+    mesh = ROOT / "scenarios" / "meshes" / "torus.stl"
+    text = (run / "scenario.yaml").read_text(encoding="utf-8")
+    (run / "scenario.yaml").write_text(text.replace(
+        "obstacles:\n", f"obstacles:\n- {{type: mesh, file: {mesh}, position: [50, 50, 50]}}\n", 1), encoding="utf-8")
+    assert main(["audit", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "outside" in err and "--allow-outside-meshes" in err
+    assert main(["audit", str(run), "--allow-outside-meshes"]) == 0
+    capsys.readouterr()

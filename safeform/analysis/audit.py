@@ -367,8 +367,11 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     )
 
 
-def audit_run(run_dir: str | Path) -> AuditReport:
+def audit_run(run_dir: str | Path, allow_outside_meshes: bool = False) -> AuditReport:
     """Load ``run_dir/trajectory.npz`` and ``run_dir/scenario.yaml`` and audit them.
+
+    The scenario's meshes must lie inside ``run_dir`` (runs write them to ``meshes/``),
+    unless ``allow_outside_meshes`` (older run folders named them by absolute path).
 
     Raises:
         RunDirError: the folder, the trajectory or the scenario is missing or corrupt, or
@@ -390,7 +393,7 @@ def audit_run(run_dir: str | Path) -> AuditReport:
     if not spath.is_file():
         raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
     try:
-        scenario = load_scenario(spath, resources=False)
+        scenario = load_scenario(spath, resources=False, allow_outside_meshes=allow_outside_meshes)
     except ScenarioError as exc:
         raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
     return audit_trajectory(traj, scenario, str(run_dir))

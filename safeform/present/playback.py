@@ -811,13 +811,15 @@ def start_viewer(host: str = _LOOPBACK, port: int | None = None) -> PlaybackServ
 
 
 def serve_playback(run_dir: str | Path, host: str = _LOOPBACK, port: int | None = None, open_browser: bool = False,
-                   fps: float = 30, max_frames: int = MAX_FRAMES) -> PlaybackServer:
+                   fps: float = 30, max_frames: int = MAX_FRAMES, allow_outside_meshes: bool = False) -> PlaybackServer:
     """Replay a run folder in a live meshcat viewer on 127.0.0.1; return the server.
 
     Reads ``run_dir/trajectory.npz`` and ``run_dir/scenario.yaml``, starts the viewer
     (see :func:`start_viewer`), loads the scene and the animation, and optionally opens
     the page in a browser. The caller waits (e.g. for Ctrl-C) and then calls
-    ``server.close()``; the server is also a context manager.
+    ``server.close()``; the server is also a context manager. ``allow_outside_meshes``:
+    the run's meshes may lie outside ``run_dir`` (older run folders named them by
+    absolute path).
 
     Raises:
         RunDirError: the run folder lacks its trajectory or scenario.
@@ -831,7 +833,7 @@ def serve_playback(run_dir: str | Path, host: str = _LOOPBACK, port: int | None 
     sc_path = run_dir / "scenario.yaml"
     if not sc_path.is_file():
         raise RunDirError(f"{sc_path}: no such file (a run folder holds the scenario it flew)")
-    scenario = load_scenario(sc_path, resources=False)
+    scenario = load_scenario(sc_path, resources=False, allow_outside_meshes=allow_outside_meshes)
     server = start_viewer(host=host, port=port)
     try:
         server.info = build_scene(server.visualizer, traj, scenario, fps=fps, max_frames=max_frames)
