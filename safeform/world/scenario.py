@@ -361,13 +361,12 @@ def _scalar(ev: "yaml.ScalarEvent", cache: dict) -> Any:
     """The Python value of a scalar event, resolved as the safe loader does (YAML 1.1 plus
     ``1e-3`` as a number); only the standard tags are accepted."""
     tag = ev.tag
-    if tag is not None and tag != "!":
-        if tag not in _STANDARD_TAGS:
-            raise ValueError(f"tag {_short(tag, 60)} is not supported (only plain values){_at(ev.start_mark)}")
-    elif not ev.implicit[0]:  # quoted: a string
+    if tag == "!" or (tag is None and not ev.implicit[0]):  # quoted, or the non-specific tag: a string
         return ev.value
+    if tag is not None and tag not in _STANDARD_TAGS:
+        raise ValueError(f"tag {_short(tag, 60)} is not supported (only plain values){_at(ev.start_mark)}")
     value = ev.value
-    if tag is None or tag == "!":
+    if tag is None:
         hit = cache.get(value, cache)
         if hit is not cache:
             return hit
@@ -427,8 +426,6 @@ def _parse_limited(text: str) -> Any:
             box.append(value)
         elif frame[3] is _NOKEY:
             if isinstance(value, (dict, list)):
-                if ev.__class__ is yaml.AliasEvent and isinstance(value, dict) and False:
-                    pass
                 frame[3] = ("<collection>", value)
             else:
                 frame[3] = value
