@@ -260,3 +260,16 @@ def test_full_disk_keeps_the_previous_folder(short, tmp_path, capsys, monkeypatc
     assert ".tmp" not in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "short.yaml"]
+
+
+def test_force_never_replaces_the_working_or_home_directory(tmp_path, monkeypatch):
+    work = tmp_path / "project"
+    (work / "sub").mkdir(parents=True)
+    monkeypatch.chdir(work / "sub")
+    for target in (work, work / "sub", Path(".")):
+        with pytest.raises(OutputError, match="working directory"):
+            check_replaceable(target, force=True)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    (tmp_path / "home").mkdir()
+    with pytest.raises(OutputError, match="home directory"):
+        check_replaceable(tmp_path / "home", force=True)

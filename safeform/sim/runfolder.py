@@ -82,13 +82,22 @@ def is_run_folder(path: str | Path) -> bool:
 
 def check_replaceable(final: str | Path, force: bool = False) -> None:
     """Refuse to replace ``final`` unless it is absent, an empty folder, a run folder
-    safeform wrote (:data:`MARKER`), or ``force``.
+    safeform wrote (:data:`MARKER`), or ``force``. A folder that holds the working
+    directory or the home directory is refused even with ``force``.
 
     Raises:
         OutputError: naming the path and what is in the way.
     """
     final = Path(final)
-    if force or not os.path.lexists(final):
+    if not os.path.lexists(final):
+        return
+    real = os.path.realpath(final)
+    if final.is_dir() and not final.is_symlink() and any(
+            real == os.path.realpath(p) or os.path.realpath(p).startswith(real.rstrip(os.sep) + os.sep)
+            for p in (os.getcwd(), os.path.expanduser("~"))):
+        raise OutputError(f"{final}: holds the working directory or the home directory; safeform never replaces "
+                          "it, not even with --force; choose another --out")
+    if force:
         return
     if final.is_symlink():
         what = "a symbolic link"
