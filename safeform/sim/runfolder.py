@@ -240,7 +240,11 @@ class RunFolder:
             # locked under another name first, so that no one can see the lock unlocked
             making = Path(str(self.path) + ".making")
             self._lock_fd = os.open(making, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            try:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:  # a file system without locks: run unlocked; no one can then clean it up
+                if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
+                    raise
             os.write(self._lock_fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode() + b"\n")
             os.rename(making, self.lock)
             (self.path / MARKER).write_text(_MARKER_TEXT, encoding="utf-8")
