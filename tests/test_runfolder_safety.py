@@ -273,3 +273,27 @@ def test_force_never_replaces_the_working_or_home_directory(tmp_path, monkeypatc
     (tmp_path / "home").mkdir()
     with pytest.raises(OutputError, match="home directory"):
         check_replaceable(tmp_path / "home", force=True)
+
+
+def test_sigkill_leftovers_are_cleaned_by_the_next_run(short, tmp_path):
+    """A real SIGKILL mid-run (no handler can run): the staging folder and its lock stay;
+    the next run at the same DIR removes them, because the dead owner's flock is gone."""
+    out = tmp_path / "run"
+    long = tmp_path / "long.yaml"
+    long.write_text(SWAP.replace("t_max: 6", "t_max: 600").replace("stop_at_arrival: true", "stop_at_arrival: false"))
+    code = ("import sys; from safeform.cli import main; "
+            f"sys.exit(main(['plan', {str(long)!r}, '--out', {str(out)!r}, '--quiet', '--no-artifacts']))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        for _ in range(1200):
+            if list(tmp_path.glob(".run.*.lock")) or proc.poll() is not None:
+                break
+            subprocess.run(["sleep", "0.1"])
+        assert list(tmp_path.glob(".run.*.lock")), proc.communicate()
+    finally:
+        proc.kill()
+        proc.wait(60)
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".run."))
+    assert any(n.endswith(".lock") for n in left) and any(not n.endswith(".lock") for n in left), left
+    assert _plan(short, out) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.yaml", "run", "short.yaml"]
