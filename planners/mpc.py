@@ -47,6 +47,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field
+from pydantic import Strict as PydanticStrict
 
 from safeform.barriers import braking_speed
 from safeform.world.geometry import ObstacleSet
@@ -78,18 +79,18 @@ class MPCParams(Strict):
     that lag have speed in reserve to close up (at v_max they never could).
     """
 
-    step: Annotated[float, Field(gt=0, le=1)] = 0.2
-    horizon: Annotated[int, Field(ge=2, le=200)] = 15
-    replan_every: Annotated[float, Field(gt=0, le=1)] = 0.1
+    step: Annotated[float, PydanticStrict(), Field(gt=0, le=1)] = 0.2
+    horizon: Annotated[int, PydanticStrict(), Field(ge=2, le=200)] = 15
+    replan_every: Annotated[float, PydanticStrict(), Field(gt=0, le=1)] = 0.1
     w_goal: Positive = 1.0
     w_formation: Positive = 100.0
     w_smooth: NonNegative = 1.0
-    obstacle_rows: Annotated[int, Field(ge=0, le=16)] = 3
+    obstacle_rows: Annotated[int, PydanticStrict(), Field(ge=0, le=16)] = 3
     margin: NonNegative = 0.05
     range_margin: NonNegative = 0.5
     slack_weight: Positive = 1.0e4
     solver: Literal["osqp", "highs"] = "osqp"
-    leader_speed_fraction: Annotated[float, Field(gt=0, le=1)] = 0.8
+    leader_speed_fraction: Annotated[float, PydanticStrict(), Field(gt=0, le=1)] = 0.8
 
 
 #: Inactive rows get a zero normal and this offset: 0 >= -1 always holds.

@@ -38,7 +38,7 @@ __all__ = ["PlanResult", "plan", "prepare_scenario"]
 
 def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *,
                      planner: str | None = None, filter: str | None = None,  # noqa: A002 - the CLI's word
-                     seed: int | None = None) -> Scenario:
+                     seed: int | None = None, allow_outside_meshes: bool = False) -> Scenario:
     """The validated scenario that :func:`plan` flies, overrides applied.
 
     Args:
@@ -47,6 +47,8 @@ def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[st
         planner: a registered planner name, replaces ``planner.kind``.
         filter: a registered filter name, replaces ``filter.kind``.
         seed: replaces ``planner.seed``.
+        allow_outside_meshes: let a scenario file's meshes lie outside its folder (only for
+            files you trust; see :func:`safeform.world.scenario.scenario_from_dict`).
 
     Raises:
         ScenarioError: the file or mapping is not a valid scenario, or an override is not
@@ -57,7 +59,7 @@ def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[st
     elif isinstance(scenario_or_path, Mapping):
         sc = scenario_from_dict(dict(scenario_or_path))
     else:
-        sc = load_scenario(scenario_or_path)
+        sc = load_scenario(scenario_or_path, allow_outside_meshes=allow_outside_meshes)
     overrides: dict[str, dict[str, Any]] = {}
     if planner is not None:
         overrides.setdefault("planner", {})["kind"] = planner
@@ -235,20 +237,21 @@ class PlanResult:
             if shown.T:
                 write_playback_html(shown, self.scenario, folder / "playback.html")
 
-    def save(self, out: str | Path, *, artifacts: bool = True) -> Path:
+    def save(self, out: str | Path, *, artifacts: bool = True, force: bool = False) -> Path:
         """Write the run folder ``out`` as ``safeform plan --out`` does, all or nothing; return it.
 
         Files: trajectory.npz, scenario.yaml, summary.json, audit.json, audit.md and, with
         ``artifacts`` (the default), the figures (*.png), report.html and playback.html.
         Everything is written into a staging folder beside ``out`` that then replaces it
-        (:class:`safeform.sim.runfolder.RunFolder`).
+        (:class:`safeform.sim.runfolder.RunFolder`). Only a folder that safeform wrote (its
+        marker file) or an empty one is replaced, unless ``force``.
 
         Raises:
-            OutputError: ``out`` cannot be written.
+            OutputError: ``out`` cannot be written, or holds something safeform did not write.
         """
         from safeform.sim.runfolder import RunFolder
 
         out = Path(out)
-        with RunFolder(out) as staging:
+        with RunFolder(out, force=force) as staging:
             self.write_into(staging.path, str(out), artifacts=artifacts)
         return out
