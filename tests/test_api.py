@@ -152,10 +152,10 @@ def test_cli_choices_come_from_the_registries(capsys):
 
 
 def _diverging(tmp_path: Path) -> Path:
-    """head_on_swap without a filter and with gamma = 1e90: the state overflows within ~10 ms."""
+    """head_on_swap without a filter and with gamma = 1e9: the state passes 1e100 within ~20 ms."""
     data = yaml.safe_load(Path(SWAP).read_text())
-    data["planner"]["gamma"] = 1e90
-    data["planner"]["check_delay_bound"] = False  # (26)'s delay bound at this gain is 6e-91 s: diverging is the point
+    data["planner"]["gamma"] = 1e9  # the largest gain validate accepts: explicit Euler multiplies errors by ~1e6 a step
+    data["planner"]["check_delay_bound"] = False  # (26)'s delay bound at this gain is 6e-10 s: diverging is the point
     data["filter"]["kind"] = "none"
     data["simulation"]["t_max"] = 0.2
     path = tmp_path / "diverging.yaml"
