@@ -609,7 +609,7 @@ scenarios:
   exit: 2
   field: planner.tau
   needles:
-  - pi/(2 lambda_n)
+  - stability bound
 - file: 140_tau_not_multiple_of_dt.yaml
   exit: 2
   field: planner.tau
@@ -734,11 +734,11 @@ runs:
   exit: 2
   needle: trajectory.npz
 - damage: p_nan
-  exit: 2
-  needle: NaN
+  exit: 1
+  needle: finite_state
 - damage: v_inf
-  exit: 2
-  needle: NaN
+  exit: 1
+  needle: finite_state
 - damage: t_nan
   exit: 2
   needle: trajectory.npz
