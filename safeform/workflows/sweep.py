@@ -60,9 +60,10 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from safeform.errors import ScenarioError
+from safeform.world.obstacles import Strict as _Strict
 from safeform.sim.trajectory import atomic_write, atomic_write_text
 
 GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda"]
@@ -79,10 +80,6 @@ class SweepError(ScenarioError):
 
 
 # ---- the sweep file ---------------------------------------------------------------------
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
 class GeneratorSpec(_Strict):
