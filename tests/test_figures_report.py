@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from safeform.present.figures import FIGURE_FILES, decimate_indices, limit_checks, write_figures
+from safeform.analysis.limits import check_limits
+from safeform.present.figures import FIGURE_FILES, decimate_indices, write_figures
 from safeform.present.report import audit_as_dict, write_report_html
 from safeform.world.scenario import load_scenario
 from safeform.sim.trajectory import Trajectory
@@ -49,10 +50,10 @@ def figures_bad(scenario, tmp_path_factory):
 
 
 def test_clean_trajectory_has_no_violation(scenario):
-    chk = limit_checks(make_traj(scenario), scenario)
+    chk = check_limits(make_traj(scenario), scenario)
     assert not chk.agent_bad.any()
-    chk = limit_checks(make_traj(scenario, violate=True), scenario)
-    assert chk.pair_close_bad.any() and chk.v_bad.any()
+    chk = check_limits(make_traj(scenario, violate=True), scenario)
+    assert chk.close_bad.any() and chk.v_bad.any()
 
 
 def test_figures_written(figures_clean):
@@ -175,16 +176,3 @@ def test_report_accepts_the_report_object(tmp_path, figures_clean):
     assert audit_as_dict('{"passed": false}') == {"passed": False}
     html = _report(tmp_path, [], audit=WithJson()).read_text(encoding="utf-8")
     assert "fallback_steps" in html
-
-
-def test_figures_take_the_audit_for_annotation(scenario):
-    from safeform.present.figures import _audit_marks, _fig_pair_distance, _png_bytes
-
-    # failed constraints are marked at their first violation; passed ones are not
-    assert _audit_marks(AUDIT, ("pair", "separation")) == [("pair_separation", 1.5)]
-    assert _audit_marks(AUDIT, ("velocity",)) == []
-    assert _audit_marks(None, ("pair",)) == [] and _audit_marks({"constraints": "junk"}, ("pair",)) == []
-    traj = make_traj(scenario, violate=True)
-    png = _png_bytes(_fig_pair_distance(traj, scenario, limit_checks(traj, scenario), 2000,
-                                        _audit_marks(AUDIT, ("pair",))))
-    assert png.startswith(b"\x89PNG")

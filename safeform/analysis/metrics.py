@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from safeform.world.geometry import SPHERE, ObstacleSet
+from safeform.world.geometry import ObstacleSet
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import Trajectory
 
@@ -61,7 +61,11 @@ def arrival_time(traj: Trajectory, goal, tol: float) -> float | None:
 
 
 def pair_distances(traj: Trajectory) -> tuple[np.ndarray, list[tuple[int, int]]]:
-    """Distances of every pair, (T, P), and the pair list [(i, j), ...] with i < j."""
+    """Distances of every pair, (T, P), and the pair list [(i, j), ...] with i < j.
+
+    Dense, T n^2 / 2 values: for small swarms and tests; the limits and the summary use
+    the streamed :mod:`safeform.analysis.limits`.
+    """
     n = traj.n
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     if not pairs:
@@ -72,7 +76,8 @@ def pair_distances(traj: Trajectory) -> tuple[np.ndarray, list[tuple[int, int]]]
 
 
 def centre_distances(traj: Trajectory, obstacles: ObstacleSet) -> np.ndarray:
-    """Distance of every QUAV centre to every obstacle centre, (T, n, K), m.
+    """Distance of every QUAV centre to every obstacle centre, (T, n, K), m (dense: for
+    small runs and tests; the summary uses :mod:`safeform.analysis.limits`).
 
     Meaningful for spheres (the paper's Fig. 9); for a box, cylinder or mesh the column
     holds the distance to the centre of its bounding sphere. Use :func:`obstacle_clearances`
@@ -106,7 +111,10 @@ def obstacle_clearances(traj: Trajectory, obstacles: ObstacleSet, R_S: float,
 
 @dataclass(frozen=True)
 class RunSummary:
-    """The numbers ``safeform plan`` prints after a run (SI units; None = never)."""
+    """The numbers ``safeform plan`` prints after a run (SI units; None = never).
+
+    ``uncertified_steps`` counts control steps (exact also with record_every > 1).
+    """
 
     assembly_time: float | None
     arrival_time: float | None
@@ -128,34 +136,52 @@ class RunSummary:
         return asdict(self)
 
 
+def exact_step_counts(traj: Trajectory) -> tuple[int, int, int]:
+    """(steps, uncertified, fallbacks): control steps flown, and those the filter could not
+    certify / fell back on, counted over every control step.
+
+    The loop counts them exactly (``Trajectory.steps`` etc.); a record without them (an
+    older file) is counted from its rows, which with record_every k > 1 undercounts (a row
+    aggregates k steps).
+    """
+    from safeform.filter.base import STATUS_FALLBACK, STATUS_OK
+
+    status = np.asarray(traj.filter_status)
+    steps = int(getattr(traj, "steps", -1))
+    unc = int(getattr(traj, "step_uncertified", -1))
+    fb = int(getattr(traj, "step_fallbacks", -1))
+    return (steps if steps >= 0 else int(len(status)),
+            unc if unc >= 0 else int(np.sum(status != STATUS_OK)),
+            fb if fb >= 0 else int(np.sum(status == STATUS_FALLBACK)))
+
+
 def summarize(traj: Trajectory, sc: Scenario) -> RunSummary:
-    """Measure a run's mission metrics from its trajectory."""
-    obstacles = ObstacleSet.from_scenario(sc)
-    cd = centre_distances(traj, obstacles)
-    pd, _ = pair_distances(traj)
+    """Measure a run's mission metrics from its trajectory.
+
+    The limit quantities (clearances, pair distances, peak speed and acceleration) come
+    from the one per-sample checker, :func:`safeform.analysis.limits.limits_of` (computed
+    once per trajectory and shared with the figures and the playback).
+    """
+    from safeform.analysis.limits import limits_of
+
+    lim = limits_of(traj, sc)
     e = formation_errors(traj)
-    t_asm = assembly_time(traj)
+    t_asm = first_sustained(e.max(axis=1) <= ASSEMBLY_TOL, traj.t, ASSEMBLY_HOLD)
     after = e[traj.t >= t_asm] if t_asm is not None else None
-    # per-step acceleration; with record_every k > 1, the average between rows k dt apart
-    acc = np.abs(traj.v - traj.v_before()) / (traj.dt * getattr(traj, "record_every", 1))
     steps = np.diff(traj.p[:, traj.leader], axis=0)
-    clearance = None
-    if len(obstacles):
-        clearance = float(obstacle_clearances(traj, obstacles, sc.limits.R_S, cd).min())
-    spheres = obstacles.kind == SPHERE if len(obstacles) else np.zeros(0, bool)
     return RunSummary(
         assembly_time=t_asm,
         arrival_time=arrival_time(traj, sc.goal, sc.simulation.goal_tolerance),
         duration=float(traj.t[-1]),
-        min_obstacle_centre_distance=float(cd[:, :, spheres].min()) if spheres.any() and traj.T else None,
-        min_obstacle_clearance=clearance,
-        min_pair_distance=float(pd.min()) if pd.size else None,
-        max_pair_distance=float(pd.max()) if pd.size else None,
-        peak_axis_speed=float(np.abs(traj.v).max()),
-        peak_speed=float(np.linalg.norm(traj.v, axis=2).max()),
-        peak_axis_acceleration=float(acc.max()),
+        min_obstacle_centre_distance=lim.min_sphere_centre_distance,
+        min_obstacle_clearance=lim.min_obstacle_clearance,
+        min_pair_distance=lim.min_pair_distance,
+        max_pair_distance=lim.max_pair_distance,
+        peak_axis_speed=lim.peak_axis_speed,
+        peak_speed=lim.peak_speed,
+        peak_axis_acceleration=lim.peak_axis_acceleration,
         formation_error_after_assembly_max=float(after.max()) if after is not None else None,
         formation_error_after_assembly_rms=float(np.sqrt(np.mean(after**2))) if after is not None else None,
         path_length_leader=float(np.linalg.norm(steps, axis=1).sum()),
-        uncertified_steps=int(np.sum(traj.filter_status != 0)),
+        uncertified_steps=exact_step_counts(traj)[1],
     )

@@ -6,9 +6,10 @@ Matplotlib is used through :class:`matplotlib.figure.Figure` objects on the Agg 
 only (no ``pyplot``, so no global figure state), and each PNG is rendered to memory,
 then written atomically.
 
-Violations are judged here, from the trajectory and the scenario alone (see
-:func:`limit_checks`), never from the audit: every sample beyond a hard limit is drawn in
-red, and a red banner names the worst one. Long runs are decimated for plotting with a
+Violations are judged from the trajectory and the scenario alone, by the one per-sample
+checker (:func:`safeform.analysis.limits.limits_of`, shared with the summary and the
+playback), never from the audit: every sample beyond a hard limit is drawn in red, and a
+red banner names the worst one. Long runs are decimated for plotting with a
 min/max-per-bin rule (:func:`decimate_indices`), so the extreme samples (and with them a
 violation lasting a single step) always survive.
 
@@ -20,7 +21,6 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -28,12 +28,12 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
 from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
-from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained
+from safeform.analysis.limits import (Limits, Violations, limits_of, obstacle_distance_series,
+                                      pair_distance_series)
+from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained, formation_errors
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import Trajectory, atomic_write
 
-#: Samples beyond a limit by more than this (m or m/s) count as violations.
-TOL = 1e-9
 #: Formation error below which the formation counts as assembled (m).
 ASSEMBLY_THRESHOLD = ASSEMBLY_TOL
 #: Default cap on plotted points per curve (min/max per bin are kept).
@@ -58,99 +58,27 @@ def agent_color(i: int) -> str:
     return AGENT_COLORS[i % len(AGENT_COLORS)]
 
 
-# ---- the limit checks (numpy only; the playback page uses them too) ---------------------
+# ---- what the figures draw from the one limit checker ------------------------------------
+
+#: Most (agent, obstacle) curves drawn one by one in obstacle_distance.png; beyond it the
+#: upper panel shows each obstacle's closest approach instead.
+MAX_OBSTACLE_CURVES = 60
+#: Most pairs drawn one by one in pair_distance.png; beyond it each agent's nearest
+#: neighbour and the largest range-pair distance are drawn.
+MAX_PAIR_CURVES = 45
 
 
-@dataclass
-class LimitChecks:
-    """Per-sample limit checks of a trajectory against its scenario's hard limits.
-
-    Attributes:
-        obstacle_dist: (T, n, K) distance of each QUAV centre to each sphere obstacle's
-            centre, or to the exact surface of a box, cylinder or mesh (negative inside), m.
-        obstacle_R: (K,) the limit of obstacle_dist: R = R_O + R_S for a sphere, R_S for
-            the other shapes, m (obstacle_dist - obstacle_R is the clearance).
-        obstacle_bad: (T, n, K) True where obstacle_dist < R.
-        pairs: (P, 2) agent indices i < j.
-        pair_dist: (T, P) centre distance of each pair, m.
-        pair_close_bad: (T, P) True where pair_dist < 2 R_S.
-        pair_range_bad: (T, P) True where the pair must keep within R_C and does not.
-        range_checked: (P,) True for pairs the R_C limit applies to.
-        v: (T, n, 3) applied velocity, m/s. v_max: (3,) per-axis limit, m/s.
-        v_bad: (T, n, 3) True where |v_c| > v_max_c.
-        speed: (T, n) ||v||, m/s. speed_max: ||v_max||, m/s.
-        speed_bad: (T, n) True where speed > ||v_max||.
-        formation_error: (T, n) ||p_i - p_leader - offset_i||, m.
-        agent_bad: (T, n) True where agent i breaks any of the limits above.
-    """
-
-    obstacle_dist: np.ndarray
-    obstacle_R: np.ndarray
-    obstacle_bad: np.ndarray
-    pairs: np.ndarray
-    pair_dist: np.ndarray
-    pair_close_bad: np.ndarray
-    pair_range_bad: np.ndarray
-    range_checked: np.ndarray
-    v: np.ndarray
-    v_max: np.ndarray
-    v_bad: np.ndarray
-    speed: np.ndarray
-    speed_max: float
-    speed_bad: np.ndarray
-    formation_error: np.ndarray
-    agent_bad: np.ndarray
-
-    @property
-    def pair_bad(self) -> np.ndarray:
-        """(T, P) True where a pair is too close or out of range."""
-        return self.pair_close_bad | self.pair_range_bad
-
-
-def limit_checks(traj: Trajectory, scenario: Scenario, tol: float = TOL) -> LimitChecks:
-    """Check every sample of ``traj`` against the hard limits of ``scenario``.
-
-    Obstacle clearance (centre distance > R_O + R_S for spheres, distance to the exact
-    surface > R_S for the other shapes), pair separation (> 2 R_S), range
-    (< R_C for the pairs ``limits.range_pairs`` names), per-axis velocity (|v_c| <= v_max_c)
-    and speed (||v|| <= ||v_max||). ``tol`` (m, m/s) is the slack allowed before a sample
-    counts as a violation.
-    """
-    p = np.asarray(traj.p, dtype=float)
-    v = np.asarray(traj.v, dtype=float)
-    T, n = p.shape[:2]
-    lim = scenario.limits
-    obstacles = ObstacleSet.from_scenario(scenario)
-    od, R = obstacles.limit_distances(p.reshape(-1, 3), lim.R_S)
-    od = od.reshape(T, n, len(obstacles))
-    obad = od < R[None, None, :] - tol
-
-    iu, ju = np.triu_indices(n, k=1)
-    pairs = np.stack([iu, ju], axis=1).astype(int)
-    dp = p[:, iu, :] - p[:, ju, :]
-    pd = np.sqrt(np.einsum("tpc,tpc->tp", dp, dp))
-    mask = scenario.range_pair_mask if scenario.n == n else ~np.eye(n, dtype=bool)
-    rchk = mask[iu, ju].astype(bool)
-    close_bad = pd < 2 * lim.R_S - tol
-    range_bad = (pd > lim.R_C + tol) & rchk[None, :]
-
-    vmax = np.asarray(lim.v_max, dtype=float)
-    vbad = np.abs(v) > vmax[None, None, :] + tol
-    speed = np.linalg.norm(v, axis=2)
-    smax = float(np.linalg.norm(vmax))
-    sbad = speed > smax + tol
-
-    lead = int(traj.leader)
-    off = np.asarray(traj.offsets, dtype=float).reshape(n, 3)
-    fe = np.linalg.norm(p - p[:, lead : lead + 1, :] - off[None], axis=2)
-
-    agent_bad = obad.any(axis=2) | vbad.any(axis=2) | sbad
-    pbad = close_bad | range_bad
-    if len(pairs):
-        for q, (i, j) in enumerate(pairs):
-            agent_bad[:, i] |= pbad[:, q]
-            agent_bad[:, j] |= pbad[:, q]
-    return LimitChecks(od, R, obad, pairs, pd, close_bad, range_bad, rchk, v, vmax, vbad, speed, smax, sbad, fe, agent_bad)
+def _worst_per_entity(v: Violations, key: np.ndarray) -> dict[int, int]:
+    """For each distinct key of the violations, the index of its smallest margin."""
+    out: dict[int, int] = {}
+    if not len(v):
+        return out
+    order = np.lexsort((v.rows, v.margin, key))
+    ks = key[order]
+    first = order[np.r_[0, np.flatnonzero(np.diff(ks)) + 1]]
+    for j in first:
+        out[int(key[j])] = int(j)
+    return out
 
 
 # ---- decimation ---------------------------------------------------------------------------
@@ -259,44 +187,6 @@ def _banner(fig: Figure, lines: list[str]) -> None:
                      color=RED, fontsize=10, fontweight="bold")
 
 
-def _audit_marks(violations: Any, keywords: Sequence[str]) -> list[tuple[str, float]]:
-    """(name, time) of failed audit constraints whose name contains one of ``keywords``."""
-    if violations is None:
-        return []
-    from safeform.present.report import audit_as_dict
-
-    try:
-        cons = audit_as_dict(violations).get("constraints") or []
-    except Exception:  # noqa: BLE001 - the audit only annotates; never block a figure
-        return []
-    out = []
-    for c in cons:
-        if not isinstance(c, dict) or c.get("ok", True):
-            continue
-        name = str(c.get("name", ""))
-        if not any(k in name.lower() for k in keywords):
-            continue
-        tt = c.get("first_violation_time")
-        if tt is None:
-            tt = c.get("worst_time")
-        try:
-            out.append((name, float(tt)))
-        except (TypeError, ValueError):
-            continue
-    return out
-
-
-def _draw_audit_marks(axes, marks: list[tuple[str, float]]) -> None:
-    for ax in axes:
-        for name, tt in marks:
-            ax.axvline(tt, color=RED, linestyle=":", linewidth=1.0)
-    if marks and len(axes):
-        ax0 = axes[0]
-        for name, tt in marks:
-            ax0.annotate(f"audit: {name}", xy=(tt, 1.0), xycoords=("data", "axes fraction"),
-                         color=RED, fontsize=7, rotation=90, va="top", ha="right")
-
-
 # ---- the figures --------------------------------------------------------------------------
 
 
@@ -332,7 +222,7 @@ def shape_points(shape: Shape, segments: int = 24) -> np.ndarray:
     return np.concatenate(shape_faces(shape, segments)) if shape.kind != SPHERE else shape.center[None]
 
 
-def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points: int) -> Figure:
+def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int) -> Figure:
     """Fig. 8: one 3-D view and the three projections.
 
     A sphere is drawn with radius R_O + R_S (it projects to a circle); a box, cylinder or
@@ -363,11 +253,10 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: LimitChecks, max_points:
     # rows to draw: a uniform stride, plus each bin's closest approach to any obstacle
     stride = max(1, T // max_points)
     idx = np.arange(0, T, stride)
-    if chk.obstacle_dist.shape[2]:
-        clear = (chk.obstacle_dist - chk.obstacle_R[None, None, :]).min(axis=2)
-        idx = np.union1d(idx, decimate_indices(clear, max_points))
+    if chk.K:
+        idx = np.union1d(idx, decimate_indices(chk.obstacle_margin, max_points))
     idx = np.union1d(idx, [T - 1])
-    obst_hit = chk.obstacle_bad.any(axis=(0, 1)) if chk.obstacle_bad.size else np.zeros(0, bool)
+    obst_hit = chk.obstacle_rows_bad.any(axis=0)
     bad_rows = []
     for i in range(n):
         bad = np.flatnonzero(chk.agent_bad[:, i])
@@ -457,91 +346,117 @@ def _obstacle_names(sc: Scenario) -> list[str]:
     return [(o.name or f"O{k + 1}").replace("$", r"\$") for k, o in enumerate(sc.obstacles)]
 
 
-def _fig_obstacle_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
+    """Fig. 9: the distance of each QUAV to each obstacle (upper panel; beyond
+    MAX_OBSTACLE_CURVES curves, each obstacle's closest approach), and each QUAV's nearest
+    obstacle zoomed on the limit (lower panel)."""
     t = traj.t
-    n = traj.n
+    n, K = traj.n, chk.K
     names = [str(s) for s in traj.names]
-    K = chk.obstacle_dist.shape[2]
+    onames = _obstacle_names(sc)
     fig = _new_figure((10, 7.5))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ax1, ax2 = fig.subplots(2, 1, sharex=K and n * K <= MAX_OBSTACLE_CURVES)
     lines = []
-    per_curve = max(150, max_points // max(1, K))
-    for i in range(n):
-        for k in range(K):
-            bad = chk.obstacle_bad[:, i, k]
-            _plot_curve(ax1, t, chk.obstacle_dist[:, i, k], bad, agent_color(i), names[i] if k == 0 else None, per_curve, lw=0.8)
-            if bad.any():
-                r = int(np.argmin(chk.obstacle_dist[:, i, k] - chk.obstacle_R[k]))
-                lines.append(f"{names[i]} in {_obstacle_names(sc)[k]} by {chk.obstacle_R[k] - chk.obstacle_dist[r, i, k]:.3g} m at t={t[r]:.3f} s")
-    for R in np.unique(chk.obstacle_R):
-        ax1.axhline(R, **LIMIT_STYLE)
-        ax2.axhline(R, **LIMIT_STYLE)
+    v = chk.obstacles
+    for j in sorted(_worst_per_entity(v, v.a * max(K, 1) + v.b).values(), key=lambda j: v.margin[j])[:6]:
+        lines.append(f"{names[v.a[j]]} in {onames[v.b[j]]} by {-v.margin[j]:.3g} m at t={t[v.rows[j]]:.3f} s")
     spheres = np.array([o.type == "sphere" for o in sc.obstacles], dtype=bool)
     limit_label = "  R = R_O + R_S" if spheres.all() else ("  R_S (distance to the surface)" if not spheres.any()
                                                            else "  R = R_O + R_S (spheres), R_S (other shapes)")
-    if K:
+    if K and n * K <= MAX_OBSTACLE_CURVES:
+        obstacles = ObstacleSet.from_scenario(sc)
+        agents, ks = np.divmod(np.arange(n * K), K)
+        D = obstacle_distance_series(traj.p, obstacles, agents, ks, chk.R_S)
+        bad = np.zeros(D.shape, dtype=bool)
+        bad[v.rows, v.a * K + v.b] = True
+        per_curve = max(150, max_points // max(1, K))
+        for m, (i, k) in enumerate(zip(agents, ks)):
+            _plot_curve(ax1, t, D[:, m], bad[:, m], agent_color(i), names[i] if k == 0 else None, per_curve, lw=0.8)
+        for R in np.unique(chk.obstacle_R):
+            ax1.axhline(R, **LIMIT_STYLE)
         ax1.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
+        ax1.set_ylabel("centre distance (m)" if spheres.all() else "distance (m)")
+        ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)" if spheres.all() else
+                      "Distance of each QUAV centre to each obstacle: to a sphere's centre, to the surface of any "
+                      "other shape (paper Fig. 9)", fontsize=10)
+        _legend(ax1, fontsize=8, loc="upper right")
+    elif K:
+        # too many curves to read: each obstacle's closest approach over the run, as a clearance
+        hit = chk.obstacle_rows_bad.any(axis=0)
+        ax1.plot(np.arange(K), chk.obstacle_worst, linestyle="none", marker="o", ms=3, color="#5F6368")
+        ax1.plot(np.flatnonzero(hit), chk.obstacle_worst[hit], linestyle="none", marker="o", ms=5, color=RED)
+        ax1.axhline(0.0, **LIMIT_STYLE)
+        ax1.set_xlabel("obstacle (index in the scenario)")
+        ax1.set_ylabel("least clearance (m)")
+        ax1.set_title(f"Closest approach of any QUAV to each of the {K} obstacles: distance to the surface - R_S "
+                      f"({n} x {K} curves are too many to draw; paper Fig. 9)", fontsize=10)
+        ax1.set_xlim(-0.5, K - 0.5)
+    else:
+        ax1.text(0.5, 0.5, "no obstacles in this scenario", transform=ax1.transAxes, ha="center")
+    if K:
         # nearest obstacle per agent, zoomed on the limit
-        margin = chk.obstacle_dist - chk.obstacle_R[None, None, :]
-        near = np.argmin(margin, axis=2)
         for i in range(n):
-            d = np.take_along_axis(chk.obstacle_dist[:, i, :], near[:, i : i + 1], axis=1)[:, 0]
-            bad = chk.obstacle_bad[:, i, :].any(axis=1)
-            _plot_curve(ax2, t, d, bad, agent_color(i), names[i], max_points)
+            _plot_curve(ax2, t, chk.obstacle_dist[:, i], chk.obstacle_bad[:, i], agent_color(i), names[i], max_points)
+        for R in np.unique(chk.obstacle_R):
+            ax2.axhline(R, **LIMIT_STYLE)
         top = float(chk.obstacle_R.max()) * 4 + 0.5
         lowest = float(np.min(chk.obstacle_dist)) if chk.obstacle_dist.size else 0.0
         ax2.set_ylim(min(0.0, lowest - 0.05), top)
         ax2.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
-    else:
-        ax1.text(0.5, 0.5, "no obstacles in this scenario", transform=ax1.transAxes, ha="center")
-    if spheres.all():
-        ax1.set_ylabel("centre distance (m)")
-        ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)", fontsize=10)
-    else:
-        ax1.set_ylabel("distance (m)")
-        ax1.set_title("Distance of each QUAV centre to each obstacle: to a sphere's centre, to the surface of any "
-                      "other shape (paper Fig. 9)", fontsize=10)
     ax2.set_ylabel("nearest obstacle (m)")
     ax2.set_xlabel("t (s)")
     ax2.set_title("Nearest obstacle, zoomed on the limit", fontsize=10)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
-    _legend(ax1, fontsize=8, loc="upper right")
-    _draw_audit_marks([ax1, ax2], marks)
     _banner(fig, lines)
     return fig
 
 
-def _fig_pair_distance(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+def _fig_pair_distance(traj, sc, chk: Limits, max_points) -> Figure:
+    """Fig. 11: the distance of every pair (beyond MAX_PAIR_CURVES pairs: each agent's
+    nearest neighbour, and the largest distance of a range pair), with 2 R_S and R_C."""
     t = traj.t
+    n = traj.n
     names = [str(s) for s in traj.names]
     lim = sc.limits
     fig = _new_figure((10, 6))
     ax = fig.add_subplot(1, 1, 1)
     lines = []
-    for q, (i, j) in enumerate(chk.pairs):
-        bad = chk.pair_close_bad[:, q] | chk.pair_range_bad[:, q]
-        color = AGENT_COLORS[q % len(AGENT_COLORS)]
-        style_lbl = f"D {names[i]}-{names[j]}" + ("" if chk.range_checked[q] else " (no R_C limit)")
-        _plot_curve(ax, t, chk.pair_dist[:, q], bad, color, style_lbl, max_points)
-        if chk.pair_close_bad[:, q].any():
-            r = int(np.argmin(chk.pair_dist[:, q]))
-            lines.append(f"{names[i]}-{names[j]} {chk.pair_dist[r, q]:.3g} m < 2 R_S at t={t[r]:.3f} s")
-        if chk.pair_range_bad[:, q].any():
-            r = int(np.argmax(chk.pair_dist[:, q]))
-            lines.append(f"{names[i]}-{names[j]} {chk.pair_dist[r, q]:.3g} m > R_C at t={t[r]:.3f} s")
+    for vv, word in ((chk.close, "< 2 R_S"), (chk.range, "> R_C")):
+        worst = sorted(_worst_per_entity(vv, vv.a * n + vv.b).values(), key=lambda j: vv.margin[j])[:4]
+        lines += [f"{names[vv.a[j]]}-{names[vv.b[j]]} {vv.value[j]:.3g} m {word} at t={t[vv.rows[j]]:.3f} s"
+                  for j in worst]
+    iu, ju = np.triu_indices(n, k=1)
+    hi_data = chk.max_pair_distance or 0.0
+    if len(iu) <= MAX_PAIR_CURVES:
+        pairs = np.column_stack([iu, ju])
+        D = pair_distance_series(traj.p, pairs)
+        close_bad, range_bad = chk.pair_flags(pairs)
+        rset = {(int(a), int(b)) for a, b in chk.range_pairs}
+        for q, (i, j) in enumerate(pairs):
+            color = AGENT_COLORS[q % len(AGENT_COLORS)]
+            style_lbl = f"D {names[i]}-{names[j]}" + ("" if (i, j) in rset else " (no R_C limit)")
+            _plot_curve(ax, t, D[:, q], close_bad[:, q] | range_bad[:, q], color, style_lbl, max_points)
+        ax.set_title("Distance between every pair of QUAVs (paper Fig. 11)", fontsize=10)
+    elif n > 1:
+        for i in range(n):
+            _plot_curve(ax, t, chk.pair_nn[:, i], chk.close_bad[:, i], agent_color(i), None, max_points, lw=0.8)
+        rbad = np.zeros(len(t), dtype=bool)
+        rbad[chk.range.rows] = True
+        if len(chk.range_pairs):
+            _plot_curve(ax, t, chk.range_max, rbad, "black", "largest range-pair distance", max_points)
+        ax.set_title(f"Each QUAV's nearest neighbour, and the largest distance of a pair that must keep R_C "
+                     f"({len(iu)} pairs are too many to draw; paper Fig. 11)", fontsize=10)
+        hi_data = max(float(chk.range_max.max()) if len(chk.range_pairs) else 0.0, float(chk.pair_nn.max()))
     ax.axhline(2 * lim.R_S, **LIMIT_STYLE)
     ax.axhline(lim.R_C, **LIMIT_STYLE)
     ax.text(t[0], 2 * lim.R_S, f"  2 R_S = {2 * lim.R_S:g} m", va="bottom", fontsize=8)
     ax.text(t[0], lim.R_C, f"  R_C = {lim.R_C:g} m", va="bottom", fontsize=8)
-    hi = max(lim.R_C * 1.1, float(chk.pair_dist.max()) * 1.05 if chk.pair_dist.size else 0.0)
-    ax.set_ylim(0, hi)
+    ax.set_ylim(0, max(lim.R_C * 1.1, hi_data * 1.05))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("pair distance (m)")
-    ax.set_title("Distance between every pair of QUAVs (paper Fig. 11)", fontsize=10)
     ax.grid(alpha=0.3)
     _legend(ax, fontsize=8, loc="upper right", ncol=2)
-    _draw_audit_marks([ax], marks)
     _banner(fig, lines)
     return fig
 
@@ -566,8 +481,9 @@ def _fig_positions(traj, sc, chk, max_points) -> Figure:
     return fig
 
 
-def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
+def _fig_formation_error(traj, sc, chk, max_points) -> Figure:
     t = traj.t
+    fe = formation_errors(traj)
     names = [str(s) for s in traj.names]
     fig = _new_figure((10, 7.5))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -575,7 +491,7 @@ def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     for i in range(traj.n):
         if i == lead:
             continue
-        e = chk.formation_error[:, i]
+        e = fe[:, i]
         _plot_curve(ax1, t, e, None, agent_color(i), names[i], max_points)
         _plot_curve(ax2, t, np.maximum(e, 1e-6), None, agent_color(i), names[i], max_points)
     for ax in (ax1, ax2):
@@ -587,7 +503,7 @@ def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     ax2.yaxis.set_minor_formatter(NullFormatter())
     ax2.text(t[0], ASSEMBLY_THRESHOLD, f"  {ASSEMBLY_THRESHOLD:g} m (assembled)", va="bottom", fontsize=8)
     # the project's one definition (safeform.analysis.metrics): max_i e_i <= 0.05 m held for 0.5 s
-    ta = first_sustained(chk.formation_error.max(axis=1) <= ASSEMBLY_TOL, t, ASSEMBLY_HOLD)
+    ta = first_sustained(fe.max(axis=1) <= ASSEMBLY_TOL, t, ASSEMBLY_HOLD)
     if ta is not None:
         for ax in (ax1, ax2):
             ax.axvline(ta, color="green", linestyle="-.", linewidth=1.0)
@@ -597,12 +513,12 @@ def _fig_formation_error(traj, sc, chk, max_points, marks) -> Figure:
     ax2.set_xlabel("t (s)")
     ax1.set_title("Formation error e_i = ||p_i - p_leader - offset_i|| (paper Fig. 13)", fontsize=10)
     _legend(ax1, fontsize=8, loc="upper right")
-    _draw_audit_marks([ax1, ax2], marks)
     return fig
 
 
-def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
+def _fig_velocity(traj, sc, chk: Limits, max_points) -> Figure:
     t = traj.t
+    v = np.asarray(traj.v, dtype=float)
     names = [str(s) for s in traj.names]
     fig = _new_figure((12, 8))
     axes = fig.subplots(2, 2, sharex=True).ravel()
@@ -612,15 +528,15 @@ def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
         vm = chk.v_max[c]
         for i in range(traj.n):
             bad = chk.v_bad[:, i, c]
-            _plot_curve(ax, t, chk.v[:, i, c], bad, agent_color(i), names[i], max_points)
+            _plot_curve(ax, t, v[:, i, c], bad, agent_color(i), names[i], max_points)
             if bad.any():
-                r = int(np.argmax(np.abs(chk.v[:, i, c])))
-                lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(chk.v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
+                r = int(np.argmax(np.abs(v[:, i, c])))
+                lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
         ax.axhline(vm, **LIMIT_STYLE)
         ax.axhline(-vm, **LIMIT_STYLE)
         ax.set_ylabel(f"v{'xyz'[c]} (m/s)")
         ax.set_title(f"({'abc'[c]}) v{'xyz'[c]}, limit ±{vm:g} m/s", fontsize=10)
-        _limit_view(ax, t, chk.v[:, :, c], -vm, vm)
+        _limit_view(ax, t, v[:, :, c], -vm, vm)
     ax = axes[3]
     for i in range(traj.n):
         bad = chk.speed_bad[:, i]
@@ -637,7 +553,6 @@ def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
     for ax in axes[2:]:
         ax.set_xlabel("t (s)")
     _legend(axes[0], fontsize=8, loc="upper right")
-    _draw_audit_marks(list(axes), marks)
     if lines:
         _banner(fig, lines)
     else:
@@ -645,32 +560,27 @@ def _fig_velocity(traj, sc, chk: LimitChecks, max_points, marks) -> Figure:
     return fig
 
 
-def render_figures(traj: Trajectory, scenario: Scenario, violations: Any = None,
-                   max_points: int = MAX_POINTS) -> dict[str, bytes]:
+def render_figures(traj: Trajectory, scenario: Scenario, max_points: int = MAX_POINTS,
+                   limits: Limits | None = None) -> dict[str, bytes]:
     """Render every figure to PNG bytes, keyed by file name (see :data:`FIGURE_FILES`).
 
-    ``violations`` (optional) is the audit report, or its ``to_json()`` dict: failed
-    constraints are marked at their first violation with a dotted red line. The red
-    samples do not depend on it.
+    ``limits`` is the run's :class:`~safeform.analysis.limits.Limits` if already computed
+    (default: :func:`~safeform.analysis.limits.limits_of`, computed once per trajectory).
     """
-    chk = limit_checks(traj, scenario)
+    chk = limits if limits is not None else limits_of(traj, scenario)
     builders = {
-        "flight_3d.png": lambda: _fig_flight_3d(traj, scenario, chk, max_points),
-        "obstacle_distance.png": lambda: _fig_obstacle_distance(
-            traj, scenario, chk, max_points, _audit_marks(violations, ("obstacle", "clearance", "collision"))),
-        "pair_distance.png": lambda: _fig_pair_distance(
-            traj, scenario, chk, max_points, _audit_marks(violations, ("pair", "separation", "range", "communication"))),
-        "positions.png": lambda: _fig_positions(traj, scenario, chk, max_points),
-        "formation_error.png": lambda: _fig_formation_error(
-            traj, scenario, chk, max_points, _audit_marks(violations, ("formation",))),
-        "velocity.png": lambda: _fig_velocity(
-            traj, scenario, chk, max_points, _audit_marks(violations, ("velocity", "speed"))),
+        "flight_3d.png": _fig_flight_3d,
+        "obstacle_distance.png": _fig_obstacle_distance,
+        "pair_distance.png": _fig_pair_distance,
+        "positions.png": _fig_positions,
+        "formation_error.png": _fig_formation_error,
+        "velocity.png": _fig_velocity,
     }
-    return {name: _png_bytes(build()) for name, build in builders.items()}
+    return {name: _png_bytes(build(traj, scenario, chk, max_points)) for name, build in builders.items()}
 
 
-def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, violations: Any = None,
-                  max_points: int = MAX_POINTS) -> list[Path]:
+def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, max_points: int = MAX_POINTS,
+                  limits: Limits | None = None) -> list[Path]:
     """Write the run's figures as PNG files into ``out_dir``; return their paths.
 
     Files (in this order): ``flight_3d.png`` (Fig. 8: the flight in 3-D, four views,
@@ -679,21 +589,22 @@ def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, vio
     R_C), ``positions.png`` (Fig. 12), ``formation_error.png`` (Fig. 13, with the
     0.05 m assembly threshold) and ``velocity.png`` (Fig. 15, with ±v_max and ||v_max||).
 
-    Every sample beyond a hard limit is drawn in red, computed here from ``traj`` and
-    ``scenario``. Curves are decimated to about ``max_points`` points, keeping each bin's
-    minimum and maximum. Each file is rendered in memory, then written atomically.
+    Every sample beyond a hard limit is drawn in red, as the one per-sample checker
+    (:mod:`safeform.analysis.limits`) finds it from ``traj`` and ``scenario``. Curves are
+    decimated to about ``max_points`` points, keeping each bin's minimum and maximum.
+    Each file is rendered in memory, then written atomically.
 
     Args:
         traj: the recorded run.
         scenario: the scenario it flew (limits, obstacles, goal).
         out_dir: folder to write into (created if missing).
-        violations: optional audit report (object or ``to_json()`` dict), for annotation.
         max_points: plotted points per curve (before the extremes are added back).
+        limits: the run's limit checks, if already computed.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, data in render_figures(traj, scenario, violations, max_points).items():
+    for name, data in render_figures(traj, scenario, max_points, limits).items():
         path = out_dir / name
         atomic_write(path, lambda fh, data=data: fh.write(data))
         paths.append(path)

@@ -58,7 +58,8 @@ from typing import Any
 import numpy as np
 
 from safeform.errors import RunDirError
-from safeform.present.figures import agent_color, limit_checks
+from safeform.analysis.limits import Limits, limits_of
+from safeform.present.figures import agent_color
 from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
@@ -228,7 +229,7 @@ def _obstacle_geometry(g, shape: Shape, R_S: float):
 
 
 def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
-                camera: bool = True) -> SceneInfo:
+                camera: bool = True, limits: Limits | None = None) -> SceneInfo:
     """Draw the run into meshcat visualizer ``vis`` and set its animation.
 
     ``vis`` is a ``meshcat.Visualizer`` (live, or over a recording window). The animation
@@ -260,7 +261,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     T, n = p.shape[:2]
     names = [str(s) for s in traj.names]
     lim = sc.limits
-    chk = limit_checks(traj, sc)
+    chk = limits if limits is not None else limits_of(traj, sc)  # the one per-sample checker
     rows, ftimes, clip_fps = _frame_rows(t, fps, max_frames)
     F = len(rows)
     info.frames, info.fps, info.frame_times = F, clip_fps, ftimes
@@ -303,7 +304,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                                   g.LineBasicMaterial(color=0x9AA0A6, opacity=0.6, transparent=True)))
 
     # obstacles
-    obst_bad = _window_any(chk.obstacle_bad.any(axis=1), rows) if len(C) else np.zeros((F, 0), bool)
+    obst_bad = _window_any(chk.obstacle_rows_bad, rows) if len(C) else np.zeros((F, 0), bool)
     for k in range(len(C)):
         nm, key = obst_names[k], obst_keys[k]
         core_geom, inf_geom, tf = _obstacle_geometry(g, obstacles.shapes[k], lim.R_S)
@@ -347,16 +348,18 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
             info.violations.append(f"{nm} breaks a limit at t = {_times(ftimes, agent_bad[:, i])}")
 
     # pair links, only for pairs that ever break the separation or range limit
-    pair_bad = _window_any(chk.pair_bad, rows) if len(chk.pairs) else np.zeros((F, 0), bool)
-    link_pairs = [q for q in range(len(chk.pairs)) if pair_bad[:, q].any()]
+    bad_pairs = chk.violating_pairs()  # (Q, 2): only these can get a link
+    close_bad, range_bad = chk.pair_flags(bad_pairs)
+    pair_bad = _window_any(close_bad | range_bad, rows) if len(bad_pairs) else np.zeros((F, 0), bool)
+    link_pairs = [q for q in range(len(bad_pairs)) if pair_bad[:, q].any()]
     for q in link_pairs:
-        i, j = chk.pairs[q]
+        i, j = bad_pairs[q]
         put(f"links/{names[i]}-{names[j]}", g.Line(g.PointsGeometry(np.array([[0, 0, 0], [1, 0, 0]], dtype=np.float32).T),
                                                    g.LineBasicMaterial(color=_RED, linewidth=3)))
         what = []
-        if chk.pair_close_bad[:, q].any():
+        if close_bad[:, q].any():
             what.append("closer than 2 R_S")
-        if chk.pair_range_bad[:, q].any():
+        if range_bad[:, q].any():
             what.append("beyond R_C")
         info.violations.append(f"pair {names[i]}-{names[j]} {' and '.join(what)} at t = {_times(ftimes, pair_bad[:, q])}")
 
@@ -395,7 +398,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                 "material.opacity", "number", keys, [_BAD_OPACITY if obst_bad[f, k] else _SAFETY_OPACITY for f in keys],
                 _INTERPOLATE_DISCRETE)
     for q in link_pairs:
-        i, j = chk.pairs[q]
+        i, j = bad_pairs[q]
         d = fp[:, j, :] - fp[:, i, :]
         L = np.linalg.norm(d, axis=1)
         u = d / np.where(L > 1e-12, L, 1.0)[:, None]
