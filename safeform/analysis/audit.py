@@ -96,7 +96,8 @@ as null (e.g. the worst obstacle margin of a scenario without obstacles)::
          "metrics": {...},                 # class-specific (formation: assembly_time, ...)
          "detail": str}
       ],
-      "filter_record": {"filter", "certifies", "steps", "status_counts",
+      "filter_record": {"filter", "certifies", "steps" (control steps, exact), "rows",
+                        "uncertified_steps", "status_counts" (of rows),
                         "steps_with_slack", "fallback_steps", "slack_total", "slack_max",
                         "first_slack_time", "first_fallback_time",
                         "intervention_max", "intervention_median", "intervention_p99",
@@ -131,7 +132,7 @@ from safeform.formatting import fmt_number as _num
 from safeform.formatting import jsonable as _jsonable
 from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
-from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
+from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, exact_step_counts, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 
@@ -1250,15 +1251,21 @@ def _filter_record(traj: Trajectory, t: np.ndarray, step_viol: dict[str, np.ndar
     if not certifies:
         claims["note"] = (f"the {fname!r} filter makes no certification claim: status 0 there means "
                           "'no solver problem', so these counts describe the trajectory, not a false claim")
+    # exact counts over every control step (the loop's); the rows undercount them when a
+    # row aggregates record_every > 1 steps
+    n_steps, n_unc, n_fb = exact_step_counts(traj)
     return {
         "filter": fname,
         "certifies": certifies,
-        "steps": int(T),
+        "steps": int(n_steps),
+        "rows": int(T),
+        "uncertified_steps": int(n_unc),
         "status_counts": {"ok": int((st == 0).sum()), "slack": int((st == 1).sum()),
                           "fallback": int((st == 2).sum()), "other": int((~np.isin(st, (0, 1, 2))).sum())},
-        "steps_with_slack": int((st == 1).sum()),
+        "status_counts_of": "rows",
+        "steps_with_slack": int(n_unc - n_fb),
         "steps_with_positive_slack": int((slack > 0).sum()),
-        "fallback_steps": int((st == 2).sum()),
+        "fallback_steps": int(n_fb),
         "slack_total": float(np.nansum(slack)),
         "slack_max": float(np.nanmax(slack)) if T else 0.0,
         "first_slack_time": first_time(st == 1),

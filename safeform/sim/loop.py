@@ -204,6 +204,9 @@ def simulate(
         subgoal_t=np.array([s[0] for s in sub], dtype=float),
         subgoals=np.array([s[1] for s in sub], dtype=float).reshape(-1, 3),
         record_every=ke,
+        steps=int(steps),
+        step_uncertified=int(n_uncertified),
+        step_fallbacks=int(n_fallback),
     )
     return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
                             step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback))

@@ -18,6 +18,10 @@ Arrays (T rows, n agents):
     the velocity applied during [t_j, t_j + dt] only, and the filter arrays aggregate the
     k steps from row j to the next (worst status, max slack / active rows / iterations /
     solve time / intervention). Files written before this field existed load with 1.
+    steps, step_uncertified, step_fallbacks () int: control steps flown, and those the
+    filter did not certify / fell back on, counted exactly over every step (with
+    record_every > 1 the rows alone undercount them); -1 = not recorded (older files:
+    count from the rows).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from safeform.errors import RunDirError
 
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.
-_OPTIONAL = ("record_every",)
+_OPTIONAL = ("record_every", "steps", "step_uncertified", "step_fallbacks")
 
 
 @dataclass
@@ -61,6 +65,9 @@ class Trajectory:
     subgoal_t: np.ndarray
     subgoals: np.ndarray
     record_every: int = 1
+    steps: int = -1
+    step_uncertified: int = -1
+    step_fallbacks: int = -1
 
     @property
     def n(self) -> int:
@@ -110,6 +117,8 @@ class Trajectory:
         kw["record_every"] = int(kw.get("record_every", 1))
         if kw["record_every"] < 1:
             raise RunDirError(f"{path}: record_every = {kw['record_every']} is not a positive whole number")
+        for name in ("steps", "step_uncertified", "step_fallbacks"):
+            kw[name] = int(kw.get(name, -1))
         kw["leader"] = int(kw["leader"])
         kw["dt"] = float(kw["dt"])
         kw["filter"] = str(kw["filter"])
