@@ -132,18 +132,21 @@ from safeform.formatting import fmt_number as _num
 from safeform.formatting import jsonable as _jsonable
 from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
+from safeform.analysis.limits import REL_TOL, Limits, limits_of, obstacle_margins
 from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, exact_step_counts, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 SCHEMA_VERSION = 1
 
-#: Relative tolerance on comparisons with a limit: exactly-at-limit is not a violation.
-REL_TOL = 1e-9
 #: Assembly: max_i e_i <= this (m) held for ASSEMBLY_HOLD s (safeform.analysis.metrics defines both).
 ASSEMBLY_TOLERANCE = ASSEMBLY_TOL
 #: Slack added to the broad-phase reach around FCL's own accuracy (m).
 _FCL_PAD = 1e-6
+#: Samples this close to contact (m) are re-measured with python-fcl as a second line.
+FCL_BAND = 1e-4
+#: Largest difference (m) of python-fcl and the closed form not counted as a disagreement.
+FCL_AGREEMENT = 1e-6
 #: Rows x pairs per chunk of the vectorised pair checks.
 _CHUNK = 1_000_000
 
@@ -338,7 +341,8 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     v_before = np.zeros_like(v)
     v_before[1:] = v[:-1]
     acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max)
-    obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S))
+    chk = limits_of(traj, scenario)  # the one per-sample checker, shared with summary and figures
+    obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S), chk)
     sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
                                                 scenario.range_pair_mask, lim.range_pairs)
     form = _check_formation(p, t, names, scenario.leader, scenario.offsets)
@@ -353,6 +357,14 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     }
     record = _filter_record(traj, t, step_viol)
     consistency = _consistency(traj, scenario, p, v, t, dt)
+    fc = obs.metrics.get("fcl_sample_check") or {}
+    if fc.get("verdict_disagreements"):
+        d = fc["first_disagreement"]
+        consistency["issues"].append(
+            f"python-fcl and the closed-form clearance disagree on {fc['verdict_disagreements']} samples "
+            f"(first {d['agent']} at {d['obstacle']}, t = {d['time']:.6g} s: {d['closed_form_margin']:.3g} m vs "
+            f"{d['fcl_margin']:.3g} m)")
+        consistency["ok"] = False
     coverage = _coverage(k_rec, float(traj.dt), p, scenario, constraints)
     return AuditReport(
         run_dir=str(run_dir),
@@ -768,8 +780,9 @@ def _flatten(lists, n_lists: int) -> tuple[np.ndarray, np.ndarray]:
 # ---- obstacle clearance ----------------------------------------------------------------
 
 
-def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[ConstraintResult, np.ndarray]:
-    """Obstacle clearance at the samples and along the swept capsules (see module doc)."""
+def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float, chk: Limits) -> tuple[ConstraintResult, np.ndarray]:
+    """Obstacle clearance at the samples (from the one checker ``chk``, re-measured with
+    python-fcl where it decides the verdict) and along the swept capsules (see module doc)."""
     T, n, _ = P.shape
     K = len(obs)
     detail = (f"distance(QUAV centre, obstacle surface) - R_S must stay > 0 (R_S = {R_S:g} m): the safety "
@@ -818,21 +831,52 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
         fcl_calls += len(uniq)
         return out[np.asarray(inv).reshape(-1)]
 
-    # samples: per agent, the nearest sample to each obstacle gives an exact upper bound
-    # tau on that pair's worst margin; FCL then looks at every sample whose bounding-sphere
-    # lower bound is within max(tau, 0) (all violations and the worst).
+    # samples: the one per-sample checker (safeform.analysis.limits) measured every sample
+    # on the exact shape (closed forms; pruned, exact where it matters). Its entries feed
+    # the tracker: each (row, agent)'s nearest obstacle, each obstacle's closest approach,
+    # and every violating sample.
+    ov = chk.obstacles
+    e_rows = np.concatenate([np.repeat(np.arange(T), n), chk.obstacle_worst_row, ov.rows]).astype(np.int64)
+    e_agent = np.concatenate([np.tile(np.arange(n), T), chk.obstacle_worst_agent, ov.a]).astype(np.int64)
+    e_k = np.concatenate([chk.obstacle_nearest.ravel(), np.arange(K), ov.b]).astype(np.int64)
+    e_m = np.concatenate([chk.obstacle_margin.ravel(), chk.obstacle_worst, ov.margin])
+    ok_e = (e_rows >= 0) & (e_k >= 0)
+    e_rows, e_agent, e_k, e_m = e_rows[ok_e], e_agent[ok_e], e_k[ok_e], e_m[ok_e]
+    _, first = np.unique(e_rows * m + e_agent * K + e_k, return_index=True)
+    e_rows, e_agent, e_k, e_m = e_rows[first], e_agent[first], e_k[first], e_m[first]
+    V = e_m < -tol
+    M = _snap(e_m, V)
+    samp.sparse(e_rows, e_agent * K + e_k, M, V, M + R_S)
     for i in range(n):
-        pts = P[:, i]
-        tree = cKDTree(pts)
-        _, inn = tree.query(C, k=1)
-        tau = point_margins(pts[inn], np.arange(K))
-        radius = Rb + R_S + np.maximum(tau, 0.0) + _FCL_PAD
-        rows, ks = _flatten(tree.query_ball_point(C, radius), K)
-        M = point_margins(pts[rows], ks)
-        V = M < -tol
-        M = _snap(M, V)
-        samp.sparse(rows, i * K + ks, M, V, M + R_S)
-        sample_viol_keys.append(rows[V] * K + ks[V])
+        sel = V & (e_agent == i)
+        sample_viol_keys.append(e_rows[sel] * K + e_k[sel])
+
+    # python-fcl, independently, at the samples that decide the verdict: every violating
+    # sample, each agent's and each obstacle's closest approach, and every sample within
+    # FCL_BAND of contact. A verdict they disagree on fails the audit (consistency).
+    a_row = np.argmin(chk.obstacle_margin, axis=0)
+    near_r, near_i = np.nonzero(chk.obstacle_margin < FCL_BAND)
+    f_rows = np.concatenate([ov.rows, a_row, chk.obstacle_worst_row, near_r]).astype(np.int64)
+    f_agent = np.concatenate([ov.a, np.arange(n), chk.obstacle_worst_agent, near_i]).astype(np.int64)
+    f_k = np.concatenate([ov.b, chk.obstacle_nearest[a_row, np.arange(n)], np.arange(K),
+                          chk.obstacle_nearest[near_r, near_i]]).astype(np.int64)
+    okf = (f_rows >= 0) & (f_k >= 0)
+    key = np.unique((f_rows[okf] * n + f_agent[okf]) * K + f_k[okf])
+    f_k, f_ra = key % K, key // K
+    f_rows, f_agent = f_ra // n, f_ra % n
+    closed = obstacle_margins(obs, P[f_rows, f_agent], f_k, R_S)
+    via_fcl = point_margins(P[f_rows, f_agent], f_k)
+    differ = (closed < -tol) != (via_fcl < -tol)
+    differ &= np.abs(closed - via_fcl) > FCL_AGREEMENT
+    fcl_check = {
+        "samples": int(len(key)),
+        "max_difference": float(np.abs(closed - via_fcl).max()) if len(key) else 0.0,
+        "verdict_disagreements": int(differ.sum()),
+        "first_disagreement": None if not differ.any() else {
+            "time": float(t[f_rows[differ][0]]), "agent": names[int(f_agent[differ][0])],
+            "obstacle": onames[int(f_k[differ][0])], "closed_form_margin": float(closed[differ][0]),
+            "fcl_margin": float(via_fcl[differ][0])},
+    }
 
     # swept capsules between samples
     w_samp = samp.worst()
@@ -879,7 +923,8 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
                 # is clear; on contact its depth is not the margin (it can be along the
                 # capsule's axis), and a capsule wholly inside a closed mesh touches no
                 # triangle. There the margin is found along the segment itself.
-                ends = np.minimum(point_margins(uniq[other, 1:4], uk[other]), point_margins(uniq[other, 4:7], uk[other]))
+                ends = np.minimum(obstacle_margins(obs, uniq[other, 1:4], uk[other], R_S),
+                                  obstacle_margins(obs, uniq[other, 4:7], uk[other], R_S))
                 for j in other[(um[other] <= 0) | (ends <= 0)]:
                     um[j] = _segment_margin(obs, int(uk[j]), uniq[j, 1:4], uniq[j, 4:7], R_S)
             M = um[np.asarray(inv).reshape(-1)]
@@ -919,7 +964,7 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
         }
     res.per_obstacle = per_obs
     res.metrics.update({"fcl_sphere_queries": int(fcl_calls), "fcl_capsule_queries": int(cap_calls),
-                        "obstacles": K})
+                        "obstacles": K, "fcl_sample_check": fcl_check})
     step_rows = _step_rows(samp.row_flag, swept.row_flag, T)
     return res, step_rows
 

@@ -48,6 +48,8 @@ from safeform.sim.trajectory import Trajectory
 REL_TOL = 1e-9
 #: Rows per chunk of the streamed pass (bounded further so a chunk holds <= CHUNK_POINTS points).
 CHUNK_ROWS = 32
+#: Motion (m) of the fastest agent over a chunk, which sets the rows per chunk.
+CHUNK_MOTION = 0.5
 #: Most sample points (rows x agents) or pair distances held at once in a chunk.
 CHUNK_POINTS = 1 << 18
 #: Nearest enclosing spheres looked at first for each sample point.
@@ -290,21 +292,49 @@ def _axis_pass(X: np.ndarray, lim: np.ndarray) -> tuple[np.ndarray, Violations]:
     return bad, Violations(r, i, c, A[r, i, c], lim[c] - A[r, i, c])
 
 
+def _aabbs(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounding boxes of the obstacles: lower and upper corners (K, 3), m."""
+    cached = obs.__dict__.get("_limits_aabb")
+    if cached is not None:
+        return cached
+    lo = np.empty((len(obs), 3))
+    hi = np.empty((len(obs), 3))
+    for k, sh in enumerate(obs.shapes):
+        if sh.vertices is not None:
+            lo[k], hi[k] = sh.vertices.min(axis=0), sh.vertices.max(axis=0)
+        else:  # sphere, box (turned), cylinder: centre -/+ |R| half
+            ext = np.abs(sh.rotation) @ sh.half
+            lo[k], hi[k] = sh.center - ext, sh.center + ext
+    obs.__dict__["_limits_aabb"] = (lo, hi)
+    return lo, hi
+
+
+def _lower_bound(obs: ObstacleSet, X: np.ndarray, ks: np.ndarray, R_S: float, d_centre: np.ndarray | None = None):
+    """A lower bound (m,) of the clearance of points X (m, 3) to obstacles ks (m,): the
+    larger of the enclosing sphere's and the bounding box's distance, minus R_S, m."""
+    lo, hi = _aabbs(obs)
+    g = np.maximum(0.0, np.maximum(lo[ks] - X, X - hi[ks]))
+    box = np.sqrt(np.einsum("mc,mc->m", g, g))
+    if d_centre is None:
+        d_centre = np.linalg.norm(X - obs.centers[ks], axis=1)
+    return np.maximum(box, d_centre - obs.radii[ks]) - R_S
+
+
 def _nearest_obstacle(obs: ObstacleSet, X: np.ndarray, R_S: float) -> tuple[np.ndarray, np.ndarray]:
     """Clearance to the nearest obstacle of each point X (m, 3) and its index, exact.
 
-    The ``_FIRST_NEIGHBOURS`` nearest enclosing spheres first; a point whose best
-    clearance is above the lower bound of the rest (centre distance - largest radius)
-    asks the KD-tree for every enclosing sphere within reach.
+    The few nearest enclosing-sphere centres (KD-tree) first, measured in the order of
+    their lower bound and only where that bound can beat the best so far; then every
+    obstacle whose enclosing sphere is within reach of the best (a bounded KD-tree query,
+    pruned by the bounding boxes), so the answer is exact.
     """
     K = len(obs)
     m = len(X)
-    k0 = min(K, _FIRST_NEIGHBOURS)
+    k0 = min(K, 4)
     d, idx = obs._tree.query(X, k=k0)
     d = np.asarray(d, dtype=float).reshape(m, k0)
     idx = np.asarray(idx, dtype=np.int64).reshape(m, k0)
-    # exact margins in order of the enclosing-sphere lower bound, each only where it can win
-    lbs = d - obs.radii[idx] - R_S
+    lbs = _lower_bound(obs, np.repeat(X, k0, axis=0), idx.ravel(), R_S, d.ravel()).reshape(m, k0)
     order = np.argsort(lbs, axis=1)
     rows = np.arange(m)
     best = np.full(m, np.inf)
@@ -319,70 +349,98 @@ def _nearest_obstacle(obs: ObstacleSet, X: np.ndarray, R_S: float) -> tuple[np.n
         b = mm < best[todo]
         best[todo[b]] = mm[b]
         bk[todo[b]] = ks[todo[b]]
-    if k0 < K:
-        lb_rest = d[:, -1] - obs.max_radius - R_S
-        need = np.flatnonzero(lb_rest <= best + _PAD)
-        if len(need):
-            lists = obs._tree.query_ball_point(X[need], best[need] + R_S + obs.max_radius + _PAD)
-            ks, loc = _flatten(lists, len(need))
-            if len(ks):
-                mm = obstacle_margins(obs, X[need[loc]], ks, R_S)
-                order = np.lexsort((mm, loc))
-                first = order[np.r_[0, np.flatnonzero(np.diff(loc[order])) + 1]]
-                pts = need[loc[first]]
-                better = mm[first] < best[pts]
-                best[pts[better]] = mm[first][better]
-                bk[pts[better]] = ks[first][better]
+    if k0 == K:
+        return best, bk
+    need = np.flatnonzero(d[:, -1] - obs.max_radius - R_S <= best + _PAD)
+    if not len(need):
+        return best, bk
+    k1 = min(K, _FIRST_NEIGHBOURS * 4)
+    reach = best[need] + R_S + obs.max_radius + _PAD
+    d2, idx2 = obs._tree.query(X[need], k=k1, distance_upper_bound=float(reach.max()))
+    d2 = np.asarray(d2, dtype=float).reshape(len(need), k1)
+    idx2 = np.asarray(idx2, dtype=np.int64).reshape(len(need), k1)
+    idx2[d2 > reach[:, None]] = K  # beyond this point's own reach
+    loc, col = np.nonzero(idx2[:, k0:] < K)
+    col += k0
+    cand_pt, cand_k, cand_d = need[loc], idx2[loc, col], d2[loc, col]
+    if k1 < K:  # more enclosing spheres within reach than the bounded query returned
+        full = np.flatnonzero(idx2[:, -1] < K)
+        if len(full):
+            lists = obs._tree.query_ball_point(X[need[full]], reach[full])
+            ks, where = _flatten(lists, len(full))
+            cand_pt = np.concatenate([cand_pt, need[full[where]]])
+            cand_k = np.concatenate([cand_k, ks])
+            cand_d = np.concatenate([cand_d, np.linalg.norm(X[need[full[where]]] - obs.centers[ks], axis=1)])
+    if len(cand_pt):
+        keep = _lower_bound(obs, X[cand_pt], cand_k, R_S, cand_d) <= best[cand_pt] + _PAD
+        cand_pt, cand_k = cand_pt[keep], cand_k[keep]
+    if len(cand_pt):
+        mm = obstacle_margins(obs, X[cand_pt], cand_k, R_S)
+        order = np.lexsort((mm, cand_pt))
+        first = order[np.r_[0, np.flatnonzero(np.diff(cand_pt[order])) + 1]]
+        pts = cand_pt[first]
+        better = mm[first] < best[pts]
+        best[pts[better]] = mm[first][better]
+        bk[pts[better]] = cand_k[first][better]
     return best, bk
 
 
-def _obstacle_violations(obs: ObstacleSet, X: np.ndarray, pts: np.ndarray, R_S: float, tol: float):
-    """Every obstacle the points X[pts] (already known to violate one) violate:
-    (point, obstacle, margin) of each entry with margin < -tol."""
-    lists = obs._tree.query_ball_point(X[pts], R_S + obs.max_radius + _PAD)
-    ks, loc = _flatten(lists, len(pts))
-    mm = obstacle_margins(obs, X[pts[loc]], ks, R_S)
-    bad = mm < -tol
-    return pts[loc[bad]], ks[bad], mm[bad]
+def _box_lower_bound(obs: ObstacleSet, lo: np.ndarray, hi: np.ndarray, ai: np.ndarray, ks: np.ndarray,
+                      R_S: float) -> np.ndarray:
+    """Lower bound (C,) of the clearance to obstacle ks[c] of any point in the box
+    [lo, hi][ai[c]]: the distance between the box and the obstacle's bounding box - R_S, m."""
+    olo, ohi = _aabbs(obs)
+    g = np.maximum(0.0, np.maximum(olo[ks] - hi[ai], lo[ai] - ohi[ks]))
+    return np.sqrt(np.einsum("cd,cd->c", g, g)) - R_S
 
 
-def _obstacle_worst_update(obs: ObstacleSet, X: np.ndarray, R_S: float, worst: np.ndarray,
-                           worst_pt: np.ndarray, centre_min: np.ndarray) -> None:
-    """Fold a chunk's points X (m, 3) into each obstacle's smallest clearance (in place).
+def _obstacle_chunk(obs: ObstacleSet, Pc: np.ndarray, R_S: float):
+    """Obstacle clearances of a chunk of rows Pc (R, n, 3), exact where they matter.
 
-    The nearest point to each enclosing-sphere centre bounds the obstacle's worst margin
-    from above (exact for a sphere); the points within that bound of the enclosing sphere
-    are then measured exactly. ``worst_pt`` gets the chunk-local point index (-1 if not
-    improved); ``centre_min`` (K,) the least centre distance (spheres).
+    Broad phase on the boxes the agents sweep over the chunk: clearance is 1-Lipschitz in
+    the position, so an agent's nearest clearance over the chunk is at most its clearance
+    at the first row plus its box diagonal, and likewise for each obstacle's closest agent.
+    Only the (agent, obstacle) pairs whose box-to-box lower bound is within those bounds
+    (or below zero) are measured, at every row of the chunk.
+
+    Returns (candidate agents (C,), obstacles (C,), margins (R, C)).
     """
+    R, n, _ = Pc.shape
+    K = len(obs)
+    lo, hi = Pc.min(axis=0), Pc.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    h = 0.5 * np.linalg.norm(hi - lo, axis=1)  # (n,) half diagonals
+    # per agent: its nearest obstacle at the chunk's first row bounds the chunk's nearest
+    u, uk = _nearest_obstacle(obs, Pc[0], R_S)
+    thr_a = np.maximum(u + 2.0 * h, 0.0) + _PAD
+    lists = obs._tree.query_ball_point(centre, thr_a + R_S + h + obs.max_radius + _PAD)
+    ks_a, ai_a = _flatten(lists, n)
+    # per obstacle: the agent nearest to it at the first row bounds its closest approach
     from scipy.spatial import cKDTree
 
-    K = len(obs)
-    tree = cKDTree(X)
+    tree = cKDTree(Pc[0])
     _, near = tree.query(obs.centers, k=1)
-    near = np.asarray(near, dtype=np.int64)
-    tau = obstacle_margins(obs, X[near], np.arange(K), R_S)
-    sph = obs.kind == SPHERE
-    cd = np.linalg.norm(X[near] - obs.centers, axis=1)
-    centre_min[sph] = np.minimum(centre_min[sph], cd[sph])
-    worst_pt[:] = -1
-    better = tau < worst
-    worst[better] = tau[better]
-    worst_pt[better] = near[better]
-    other = np.flatnonzero(~sph)
-    if len(other):
-        bound = np.minimum(worst[other], tau[other])
-        lists = tree.query_ball_point(obs.centers[other], obs.radii[other] + R_S + np.maximum(bound, 0.0) + _PAD)
-        pts, loc = _flatten(lists, len(other))
-        if len(pts):
-            ks = other[loc]
-            mm = obstacle_margins(obs, X[pts], ks, R_S)
-            order = np.lexsort((mm, ks))
-            first = order[np.r_[0, np.flatnonzero(np.diff(ks[order])) + 1]]
-            k1 = ks[first]
-            b = mm[first] < worst[k1]
-            worst[k1[b]] = mm[first][b]
-            worst_pt[k1[b]] = pts[first][b]
+    near = np.asarray(near, dtype=np.int64).reshape(K)
+    w = obstacle_margins(obs, Pc[0][near], np.arange(K), R_S)
+    thr_o = np.maximum(w + 2.0 * h[near], 0.0) + _PAD
+    lists = cKDTree(centre).query_ball_point(obs.centers, thr_o + R_S + obs.radii + h.max() + _PAD)
+    ai_o, ks_o = _flatten(lists, K)
+    ai = np.concatenate([ai_a, ai_o, np.arange(n), near])
+    ks = np.concatenate([ks_a, ks_o, uk, np.arange(K)])
+    key = np.unique(ai * K + ks)
+    ai, ks = key // K, key % K
+    lb = _box_lower_bound(obs, lo, hi, ai, ks, R_S)
+    keep = (lb <= np.maximum(thr_a[ai], 0.0) + _PAD) | (lb <= thr_o[ks])
+    keep[np.searchsorted(key, np.arange(n) * K + uk)] = True  # each agent keeps one obstacle
+    keep[np.searchsorted(key, near * K + np.arange(K))] = True  # each obstacle keeps one agent
+    ai, ks = ai[keep], ks[keep]
+    M = np.empty((R, len(ai)))
+    per = max(1, CHUNK_POINTS // max(R, 1))
+    for c0 in range(0, len(ai), per):
+        a_, k_ = ai[c0:c0 + per], ks[c0:c0 + per]
+        X = Pc[:, a_].reshape(-1, 3)
+        M[:, c0:c0 + per] = obstacle_margins(obs, X, np.tile(k_, R), R_S).reshape(R, len(a_))
+    return ai, ks, M
 
 
 def _box_bounds(lo: np.ndarray, hi: np.ndarray, iu: np.ndarray, ju: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -392,18 +450,23 @@ def _box_bounds(lo: np.ndarray, hi: np.ndarray, iu: np.ndarray, ju: np.ndarray) 
     return np.sqrt(np.einsum("pc,pc->p", gap, gap)), np.sqrt(np.einsum("pc,pc->p", span, span))
 
 
-def _extreme_per_agent(D: np.ndarray, ic: np.ndarray, jc: np.ndarray, n: int, largest: bool):
+def _extreme_per_agent(D: np.ndarray, ic: np.ndarray, jc: np.ndarray, n: int, largest: bool,
+                       one_sided: bool = False):
     """Per row and agent, the min (or max) of D (R, C) over the candidate pairs (ic, jc)
-    touching the agent: values (R, n) (+inf / -inf where none) and the partner (R, n)."""
+    touching the agent: values (R, n) (+inf / -inf where none) and the partner (R, n).
+    ``one_sided``: only ic are agents (jc are obstacles, say)."""
     R = D.shape[0]
     fill = -np.inf if largest else np.inf
     val = np.full((R, n), fill)
     who = np.full((R, n), -1, dtype=np.int64)
     if not D.size:
         return val, who
-    agents = np.concatenate([ic, jc])
-    partners = np.concatenate([jc, ic])
-    DD = np.concatenate([D, D], axis=1)  # (R, 2C)
+    if one_sided:
+        agents, partners, DD = ic, jc, D
+    else:
+        agents = np.concatenate([ic, jc])
+        partners = np.concatenate([jc, ic])
+        DD = np.concatenate([D, D], axis=1)  # (R, 2C)
     flat = (np.arange(R)[:, None] * n + agents[None, :]).ravel()
     v = DD.ravel()
     (np.maximum if largest else np.minimum).at(val.reshape(-1), flat, v)
@@ -462,10 +525,12 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
     peak_acc = 0.0
     vl, sl, al, ol, cl, rl = [], [], [], [], [], []
 
-    # rows per chunk: few when there are many agents (tight boxes for the pair broad phase),
-    # many for a small swarm (fewer passes); never more than CHUNK_POINTS sample points
-    per_row = n * (n - 1) // 2 + n * min(K, _FIRST_NEIGHBOURS) + n
-    step = int(min(max(int(chunk_rows), CHUNK_POINTS // max(per_row, 1)), 4096, max(1, CHUNK_POINTS // max(n, 1))))
+    # rows per chunk: as many as keep the boxes the agents sweep small (CHUNK_MOTION at
+    # the peak speed seen; the broad phases prune by those boxes), at least chunk_rows,
+    # and never more than CHUNK_POINTS sample points
+    peak = float(np.sqrt(np.einsum("tic,tic->ti", v, v).max())) if v.size else 0.0
+    by_motion = int(CHUNK_MOTION / max(peak * dt_row, 1e-12))
+    step = int(max(1, min(max(int(chunk_rows), by_motion), 4096, CHUNK_POINTS // max(n, 1))))
     for r0 in range(0, T, step):
         r1 = min(T, r0 + step)
         R = r1 - r0
@@ -494,23 +559,26 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
         al.append(viol)
 
         Pc = p[r0:r1]
-        X = Pc.reshape(-1, 3)
         # obstacles: nearest per sample, every violated one, and each obstacle's worst
         if K:
-            best, bk = _nearest_obstacle(obs, X, R_S)
-            o_margin[r0:r1] = best.reshape(R, n)
-            o_near[r0:r1] = bk.reshape(R, n)
-            badp = np.flatnonzero(best < -tol_o)
-            if len(badp):
-                pt, ks, mm = _obstacle_violations(obs, X, badp, R_S, tol_o)
-                rows = r0 + pt // n
-                ol.append(Violations(rows, pt % n, ks, mm + R_S, mm))
-                o_rows_bad[rows, ks] = True
-            wpt = np.full(K, -1, dtype=np.int64)
-            _obstacle_worst_update(obs, X, R_S, o_worst, wpt, centre_min)
-            upd = wpt >= 0
-            o_worst_row[upd] = r0 + wpt[upd] // n
-            o_worst_agent[upd] = wpt[upd] % n
+            ai, ks, M = _obstacle_chunk(obs, Pc, R_S)
+            val, who = _extreme_per_agent(M, ai, ks, n, largest=False, one_sided=True)
+            o_margin[r0:r1] = val
+            o_near[r0:r1] = who
+            rr, cc = np.nonzero(M < -tol_o)
+            if len(rr):
+                ol.append(Violations(rr + r0, ai[cc], ks[cc], M[rr, cc] + R_S, M[rr, cc]))
+                o_rows_bad[rr + r0, ks[cc]] = True
+            # each obstacle's worst over the chunk
+            j = np.argmin(M, axis=0)
+            mj = M[j, np.arange(len(ai))]
+            order = np.lexsort((j, mj, ks))
+            first = order[np.r_[0, np.flatnonzero(np.diff(ks[order])) + 1]]
+            kf = ks[first]
+            b = mj[first] < o_worst[kf]
+            o_worst[kf[b]] = mj[first][b]
+            o_worst_row[kf[b]] = r0 + j[first][b]
+            o_worst_agent[kf[b]] = ai[first][b]
         # pairs: box broad phase over the chunk's motion
         if n > 1:
             lo, hi = Pc.min(axis=0), Pc.max(axis=0)
@@ -550,6 +618,10 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
                 rr, qq = np.nonzero(D > R_C + tol_r)
                 rl.append(Violations(rr + r0, ri[qq], rj[qq], D[rr, qq], R_C - D[rr, qq]))
 
+    if K:
+        sph_k = np.flatnonzero((obs.kind == SPHERE) & (o_worst_row >= 0))
+        # a sphere's least centre distance is at its least clearance (measured afresh)
+        centre_min[sph_k] = np.linalg.norm(p[o_worst_row[sph_k], o_worst_agent[sph_k]] - obs.centers[sph_k], axis=1)
     oR = obstacle_limit(obs, R_S)
     o_dist = np.where(o_near >= 0, o_margin + (oR[np.maximum(o_near, 0)] if K else 0.0), np.inf)
     obstacles_v = Violations.concat(ol)
