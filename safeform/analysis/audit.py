@@ -132,7 +132,7 @@ from safeform.formatting import fmt_number as _num
 from safeform.formatting import jsonable as _jsonable
 from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
-from safeform.analysis.limits import REL_TOL, Limits, limits_of, obstacle_margins
+from safeform.analysis.limits import REL_TOL, Limits, limits_of, obstacle_boxes, obstacle_margins
 from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, exact_step_counts, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
@@ -344,7 +344,7 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     chk = limits_of(traj, scenario)  # the one per-sample checker, shared with summary and figures
     obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S), chk)
     sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
-                                                scenario.range_pair_mask, lim.range_pairs)
+                                                scenario.range_pair_mask, lim.range_pairs, chk)
     form = _check_formation(p, t, names, scenario.leader, scenario.offsets)
     constraints = [vel, acc, obs, sep, rng, form]
 
@@ -558,11 +558,15 @@ class _Tracker:
 
 
 def _group_cols(col_groups: np.ndarray, n_groups: int) -> list[np.ndarray]:
-    """For each group, the columns that belong to it."""
-    out = []
-    for g in range(n_groups):
-        out.append(np.flatnonzero((col_groups == g).any(axis=1)))
-    return out
+    """For each group, the columns that belong to it (sorted)."""
+    cols = np.repeat(np.arange(len(col_groups)), col_groups.shape[1])
+    g = np.asarray(col_groups).ravel()
+    keep = (g >= 0) & (g < n_groups)
+    cols, g = cols[keep], g[keep]
+    order = np.lexsort((cols, g))
+    cols, g = cols[order], g[order]
+    bounds = np.searchsorted(g, np.arange(n_groups + 1))
+    return [np.unique(cols[bounds[k]:bounds[k + 1]]) for k in range(n_groups)]
 
 
 def _snap(margin: np.ndarray, viol: np.ndarray) -> np.ndarray:
@@ -884,6 +888,7 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float, chk: Limits)
     reach = max(tau_g, 0.0) + _FCL_PAD
     swept = _Tracker(max(T - 1, 0), m, groups)
     clean = _Tracker(max(T - 1, 0), m, groups)
+    olo, ohi = obstacle_boxes(obs)
     cap_calls = 0
     if T >= 2:
         for i in range(n):
@@ -908,6 +913,11 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float, chk: Limits)
                 continue
             dist, frac = _closest_on_segments(a[segs], b[segs], C[ks])
             keep = dist - Rb[ks] - R_S <= reach
+            # and the step's own box against the obstacle's bounding box (tight where the
+            # enclosing sphere is not: a tall cylinder, a long box)
+            seg_lo, seg_hi = np.minimum(a[segs], b[segs]), np.maximum(a[segs], b[segs])
+            gap = np.maximum(0.0, np.maximum(olo[ks] - seg_hi, seg_lo - ohi[ks]))
+            keep &= np.sqrt(np.einsum("jc,jc->j", gap, gap)) - R_S <= reach
             segs, ks, frac = segs[keep], ks[keep], frac[keep]
             if len(segs) == 0:
                 continue
@@ -1069,8 +1079,9 @@ def _positional_result(name, limit, t, dt, names, samp: _Tracker, swept: _Tracke
 # ---- pairs: separation and communication range -----------------------------------------
 
 
-def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
-    """Pair separation (samples + closed-form between samples) and communication range."""
+def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs, chk: Limits):
+    """Pair separation (samples from the one checker ``chk``, closed form between samples)
+    and communication range (samples suffice)."""
     T, n, _ = P.shape
     iu, ju = np.triu_indices(n, 1)
     m = len(iu)
@@ -1084,54 +1095,63 @@ def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
     clean = _Tracker(max(T - 1, 0), m, pair_groups)
     rsamp = _Tracker(T, len(rc), rng_groups)
     step_len = np.linalg.norm(np.diff(P, axis=0), axis=2) if T >= 2 else np.zeros((0, n))  # (T-1, n)
-    best_sep = np.full(n, np.inf)  # per agent: worst separation margin so far
-    best_rng = np.full(n, np.inf)  # per agent: worst range margin so far
-    rc_i, rc_j = iu[rc], ju[rc]
+
+    def col_of(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        i, j = np.minimum(a, b), np.maximum(a, b)
+        return i * (2 * n - i - 1) // 2 + (j - i - 1)
+
+    def feed(tr: _Tracker, rows, cols, d, viol_of, margin_of) -> None:
+        ok = cols >= 0
+        rows, cols, d = rows[ok], cols[ok], d[ok]
+        _, first = np.unique(rows * max(tr.n_cols, 1) + cols, return_index=True)
+        rows, cols, d = rows[first], cols[first], d[first]
+        V = viol_of(d)
+        tr.sparse(rows, cols, _snap(margin_of(d), V), V, d)
 
     if m:
+        # samples: the one per-sample checker (safeform.analysis.limits); its entries are
+        # each (row, agent)'s nearest (farthest range) partner and every violating pair
+        rows_all = np.repeat(np.arange(T), n)
+        agents_all = np.tile(np.arange(n), T)
+        w = chk.pair_nn_with.ravel()
+        cv = chk.close
+        feed(samp, np.concatenate([rows_all[w >= 0], cv.rows]),
+             np.concatenate([col_of(agents_all[w >= 0], w[w >= 0]), col_of(cv.a, cv.b)]),
+             np.concatenate([chk.pair_nn.ravel()[w >= 0], cv.value]),
+             lambda d: d < lim - tol_s, lambda d: d - lim)
+        if len(rc):
+            w = chk.range_far_with.ravel()
+            rv = chk.range
+            pc = np.concatenate([col_of(agents_all[w >= 0], w[w >= 0]), col_of(rv.a, rv.b)])
+            pos = np.minimum(np.searchsorted(rc, pc), len(rc) - 1)
+            rcol = np.where(rc[pos] == pc, pos, -1)
+            feed(rsamp, np.concatenate([rows_all[w >= 0], rv.rows]), rcol,
+                 np.concatenate([chk.range_far.ravel()[w >= 0], rv.value]),
+                 lambda d: d > R_C + tol_r, lambda d: R_C - d)
+
+    if m and T >= 2:
+        # between samples: the pairs whose boxes over a chunk come within reach of the
+        # worst sample margin (or of a violation), then the closed-form minimum of the two
+        # linear motions over each step whose lower bound is within reach
+        w0 = samp.worst()
+        reach = max(float(samp.min[w0]), 0.0) + 1e-9 if w0 is not None else math.inf
         R = int(min(4096, max(64, _CHUNK // m)))
-        for r0 in range(0, T, R):
-            r1 = min(T, r0 + R)
-            re = min(T, r1 + 1)
-            Pc = P[r0:re]
-            # box broad phase over the chunk: a pair is looked at only if it can violate or
-            # improve the worst margin of one of its agents (the straight step between two
-            # samples stays in the box, so the bound covers the motion between samples too)
-            lo, hi = Pc.min(axis=0), Pc.max(axis=0)  # (n, 3)
+        for r0 in range(0, T - 1, R):
+            r1 = min(T - 1, r0 + R)  # steps r0 .. r1 - 1
+            Pc = P[r0:r1 + 1]
+            lo, hi = Pc.min(axis=0), Pc.max(axis=0)  # (n, 3); each step stays in its box
             gap = np.maximum(0.0, np.maximum(lo[ju] - hi[iu], lo[iu] - hi[ju]))
             box_lb = np.sqrt(np.einsum("mc,mc->m", gap, gap))
-            need = np.maximum(np.maximum(best_sep[iu], best_sep[ju]), 0.0) + 1e-9
-            sel = np.flatnonzero(box_lb - lim <= need)
-            if len(rc):
-                span = np.maximum(np.abs(hi[rc_j] - lo[rc_i]), np.abs(hi[rc_i] - lo[rc_j]))
-                box_ub = np.sqrt(np.einsum("mc,mc->m", span, span))
-                rneed = np.maximum(np.maximum(best_rng[rc_i], best_rng[rc_j]), 0.0) + 1e-9
-                rsel = np.flatnonzero(R_C - box_ub <= rneed)
-                if len(rsel):
-                    Dr = Pc[: r1 - r0][:, rc_i[rsel]] - Pc[: r1 - r0][:, rc_j[rsel]]
-                    dr = np.sqrt(np.einsum("rmc,rmc->rm", Dr, Dr))
-                    Vr = dr > R_C + tol_r
-                    rsamp.dense(r0, _snap(R_C - dr, Vr), Vr, dr, cols=rsel)
-                    np.minimum.at(best_rng, rc_i, rsamp.min)
-                    np.minimum.at(best_rng, rc_j, rsamp.min)
+            smax = 2.0 * float(step_len[r0:r1].max()) if r1 > r0 else 0.0
+            sel = np.flatnonzero(box_lb - smax - lim <= reach)
             if len(sel) == 0:
                 continue
             isel, jsel = iu[sel], ju[sel]
-            D = Pc[:, isel] - Pc[:, jsel]  # (re - r0, len(sel), 3)
-            d = np.sqrt(np.einsum("rmc,rmc->rm", D, D))
+            D = Pc[:, isel] - Pc[:, jsel]  # (r1 - r0 + 1, len(sel), 3)
+            d = np.linalg.norm(D, axis=2)
             bad = d < lim - tol_s
-            ds = d[: r1 - r0]
-            Vs = bad[: r1 - r0]
-            samp.dense(r0, _snap(ds - lim, Vs), Vs, ds, cols=sel)
-            np.minimum.at(best_sep, iu, samp.min)
-            np.minimum.at(best_sep, ju, samp.min)
-            ns = min(r1, T - 1) - r0
-            if ns <= 0:
-                continue
-            # steps: the pair gets closer than min(d0, d1) by at most the two step lengths
-            w0 = samp.worst()
-            reach = max(float(samp.min[w0]), 0.0) + 1e-9 if w0 is not None else math.inf
-            sl = step_len[r0:r0 + ns]
+            ns = r1 - r0
+            sl = step_len[r0:r1]
             lb = np.minimum(d[:ns], d[1:ns + 1]) - (sl[:, isel] + sl[:, jsel])
             rr, cc = np.nonzero(lb - lim <= reach)
             if len(rr) == 0:
@@ -1139,14 +1159,14 @@ def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
             D0 = D[rr, cc]
             Wd = D[rr + 1, cc] - D0
             ww = np.einsum("jc,jc->j", Wd, Wd)
-            s = -np.einsum("jc,jc->j", D0, Wd) / np.where(ww > 0, ww, 1.0)
-            s = np.where(ww > 0, np.clip(s, 0.0, 1.0), 0.0)
-            dmin = np.linalg.norm(D0 + s[:, None] * Wd, axis=1)
+            s_ = -np.einsum("jc,jc->j", D0, Wd) / np.where(ww > 0, ww, 1.0)
+            s_ = np.where(ww > 0, np.clip(s_, 0.0, 1.0), 0.0)
+            dmin = np.linalg.norm(D0 + s_[:, None] * Wd, axis=1)
             V = dmin < lim - tol_s
             M = _snap(dmin - lim, V)
-            swept.sparse(r0 + rr, sel[cc], M, V, dmin, s)
+            swept.sparse(r0 + rr, sel[cc], M, V, dmin, s_)
             cl = V & ~bad[rr, cc] & ~bad[rr + 1, cc]
-            clean.sparse(r0 + rr[cl], sel[cc[cl]], M[cl], V[cl], dmin[cl], s[cl])
+            clean.sparse(r0 + rr[cl], sel[cc[cl]], M[cl], V[cl], dmin[cl], s_[cl])
 
     def who(col: int) -> tuple[list[str], None]:
         return [names[iu[col]], names[ju[col]]], None

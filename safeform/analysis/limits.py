@@ -126,6 +126,8 @@ class Limits:
             (a < b the pair, value = distance).
         range_pairs: (E, 2) the pairs that must stay within R_C (i < j).
         range_max: (T,) the largest distance of a range pair at each row, m (0 if E = 0).
+        range_far: (T, n) distance to the agent's farthest range partner, m (-inf if it
+            has none); range_far_with: (T, n) that partner (-1 none).
         range_bad: (T, n) the agent is beyond R_C from a range partner; range:
             :class:`Violations` (a < b the pair, value = distance).
         agent_bad: (T, n) the agent breaks the velocity box, the speed, an obstacle, the
@@ -171,6 +173,8 @@ class Limits:
     close: Violations
     range_pairs: np.ndarray
     range_max: np.ndarray
+    range_far: np.ndarray
+    range_far_with: np.ndarray
     range_bad: np.ndarray
     range: Violations
     agent_bad: np.ndarray
@@ -292,7 +296,7 @@ def _axis_pass(X: np.ndarray, lim: np.ndarray) -> tuple[np.ndarray, Violations]:
     return bad, Violations(r, i, c, A[r, i, c], lim[c] - A[r, i, c])
 
 
-def _aabbs(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
+def obstacle_boxes(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned bounding boxes of the obstacles: lower and upper corners (K, 3), m."""
     cached = obs.__dict__.get("_limits_aabb")
     if cached is not None:
@@ -312,7 +316,7 @@ def _aabbs(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
 def _lower_bound(obs: ObstacleSet, X: np.ndarray, ks: np.ndarray, R_S: float, d_centre: np.ndarray | None = None):
     """A lower bound (m,) of the clearance of points X (m, 3) to obstacles ks (m,): the
     larger of the enclosing sphere's and the bounding box's distance, minus R_S, m."""
-    lo, hi = _aabbs(obs)
+    lo, hi = obstacle_boxes(obs)
     g = np.maximum(0.0, np.maximum(lo[ks] - X, X - hi[ks]))
     box = np.sqrt(np.einsum("mc,mc->m", g, g))
     if d_centre is None:
@@ -389,7 +393,7 @@ def _box_lower_bound(obs: ObstacleSet, lo: np.ndarray, hi: np.ndarray, ai: np.nd
                       R_S: float) -> np.ndarray:
     """Lower bound (C,) of the clearance to obstacle ks[c] of any point in the box
     [lo, hi][ai[c]]: the distance between the box and the obstacle's bounding box - R_S, m."""
-    olo, ohi = _aabbs(obs)
+    olo, ohi = obstacle_boxes(obs)
     g = np.maximum(0.0, np.maximum(olo[ks] - hi[ai], lo[ai] - ohi[ks]))
     return np.sqrt(np.einsum("cd,cd->c", g, g)) - R_S
 
@@ -471,7 +475,11 @@ def _extreme_per_agent(D: np.ndarray, ic: np.ndarray, jc: np.ndarray, n: int, la
     v = DD.ravel()
     (np.maximum if largest else np.minimum).at(val.reshape(-1), flat, v)
     hit = v == val.reshape(-1)[flat]
-    who.reshape(-1)[flat[hit]] = np.broadcast_to(partners, DD.shape).ravel()[hit]
+    # on a tie, the lowest partner index (as an argmin over a dense table would)
+    low = np.full(R * n, np.iinfo(np.int64).max)
+    np.minimum.at(low, flat[hit], np.broadcast_to(partners, DD.shape).ravel()[hit])
+    got = low < np.iinfo(np.int64).max
+    who.reshape(-1)[got] = low[got]
     return val, who
 
 
@@ -522,6 +530,8 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
     far = np.full((T, n), 0.0 if n > 1 else 0.0)
     far_with = np.full((T, n), -1, dtype=np.int64)
     range_max = np.zeros(T)
+    range_far = np.full((T, n), -np.inf)
+    range_far_with = np.full((T, n), -1, dtype=np.int64)
     peak_acc = 0.0
     vl, sl, al, ol, cl, rl = [], [], [], [], [], []
 
@@ -615,6 +625,7 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
             if not range_all and len(rsel):
                 D = np.linalg.norm(Pc[:, ri] - Pc[:, rj], axis=2)  # (R, E): E communication edges
                 range_max[r0:r1] = D.max(axis=1)
+                range_far[r0:r1], range_far_with[r0:r1] = _extreme_per_agent(D, ri, rj, n, largest=True)
                 rr, qq = np.nonzero(D > R_C + tol_r)
                 rl.append(Violations(rr + r0, ri[qq], rj[qq], D[rr, qq], R_C - D[rr, qq]))
 
@@ -622,6 +633,8 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
         sph_k = np.flatnonzero((obs.kind == SPHERE) & (o_worst_row >= 0))
         # a sphere's least centre distance is at its least clearance (measured afresh)
         centre_min[sph_k] = np.linalg.norm(p[o_worst_row[sph_k], o_worst_agent[sph_k]] - obs.centers[sph_k], axis=1)
+    if range_all:
+        range_far, range_far_with = far, far_with
     oR = obstacle_limit(obs, R_S)
     o_dist = np.where(o_near >= 0, o_margin + (oR[np.maximum(o_near, 0)] if K else 0.0), np.inf)
     obstacles_v = Violations.concat(ol)
@@ -652,6 +665,7 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
         pair_nn=nn, pair_nn_with=nn_with, pair_far=far, pair_far_with=far_with,
         close_bad=close_bad, close=close_v,
         range_pairs=np.column_stack([ri, rj]).astype(np.int64), range_max=range_max,
+        range_far=range_far, range_far_with=range_far_with,
         range_bad=range_bad, range=range_v, agent_bad=agent_bad,
     )
 
