@@ -38,6 +38,8 @@ from safeform.sim.trajectory import Trajectory, atomic_write
 ASSEMBLY_THRESHOLD = ASSEMBLY_TOL
 #: Default cap on plotted points per curve (min/max per bin are kept).
 MAX_POINTS = 2000
+#: Beyond this many curves in a panel, they are drawn together as one collection.
+MANY_CURVES = 24
 
 RED = "#e00000"
 LIMIT_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
@@ -147,6 +149,39 @@ def _plot_curve(ax, t: np.ndarray, y: np.ndarray, bad: np.ndarray | None, color:
     ax.plot(ts, np.where(seg, ys, np.nan), color=RED, lw=lw + 1.0)
     ax.plot(ts[b], ys[b], linestyle="none", marker="o", markersize=3.5, color=RED)
     return True
+
+
+def _plot_curves(ax, t: np.ndarray, Y: np.ndarray, bad: np.ndarray | None, colors: list[str],
+                 labels: list[str | None] | None, max_points: int, lw: float = 1.2) -> None:
+    """Plot the curves Y (T, m), the samples flagged in ``bad`` (T, m) in red.
+
+    Up to MANY_CURVES curves one by one (:func:`_plot_curve`, each decimated on its
+    own); beyond that as one LineCollection on rows decimated over all curves together,
+    the red samples as one scatter, no legend entries (a swarm's hundreds of lines are
+    read as a band, not one by one).
+    """
+    T, m = Y.shape
+    if m <= MANY_CURVES:
+        for q in range(m):
+            _plot_curve(ax, t, Y[:, q], None if bad is None else bad[:, q], colors[q],
+                        None if labels is None else labels[q], max_points, lw=lw)
+        return
+    from matplotlib.collections import LineCollection
+
+    idx = decimate_indices(Y, max_points)
+    if bad is not None and bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        if len(rows) <= max_points:
+            idx = np.union1d(idx, rows)
+    seg = np.stack([np.broadcast_to(t[idx, None], (len(idx), m)), Y[idx]], axis=2).transpose(1, 0, 2)
+    ax.add_collection(LineCollection(seg, colors=colors, linewidths=0.6 * lw))
+    ax.autoscale_view()
+    if bad is not None and bad.any():
+        rr, qq = np.nonzero(bad)
+        if len(rr) > 20 * max_points:
+            keep = np.linspace(0, len(rr) - 1, 20 * max_points).astype(int)
+            rr, qq = rr[keep], qq[keep]
+        ax.plot(t[rr], Y[rr, qq], linestyle="none", marker="o", markersize=3, color=RED)
 
 
 def _limit_view(ax, t: np.ndarray, Y: np.ndarray, lo: float, hi: float, floor: float | None = None) -> None:
@@ -275,8 +310,19 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
         else:
             ax.add_collection3d(Poly3DCollection(shape_faces(obstacles.shapes[q]), facecolor=color, alpha=alpha,
                                                  edgecolor="none"))
-    for i in range(n):
-        c = agent_color(i)
+    colors = [agent_color(i) for i in range(n)]
+    many = n > MANY_CURVES  # a swarm: one collection per kind of mark, no legend per agent
+    bad_pts = np.concatenate([p[b, i] for i, b in enumerate(bad_rows)]) if any(len(b) for b in bad_rows) else None
+    if many:
+        from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+        ax.add_collection3d(Line3DCollection(p[idx].transpose(1, 0, 2), colors=colors, linewidths=0.7))
+        ax.scatter(p[0, :, 0], p[0, :, 1], p[0, :, 2], c=colors, marker="o", s=6)
+        ax.scatter(p[-1, :, 0], p[-1, :, 1], p[-1, :, 2], c=colors, marker="s", s=6)
+        if bad_pts is not None:
+            ax.scatter(bad_pts[:, 0], bad_pts[:, 1], bad_pts[:, 2], color=RED, s=8, depthshade=False)
+    for i in range(0 if many else n):
+        c = colors[i]
         ax.plot(p[idx, i, 0], p[idx, i, 1], p[idx, i, 2], color=c, lw=1.2, label=names[i])
         ax.scatter(*p[0, i], color=c, marker="o", s=25)
         ax.scatter(*p[-1, i], color=c, marker="s", s=25)
@@ -310,8 +356,16 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
                 except Exception:  # noqa: BLE001 - a degenerate (flat) silhouette: draw its points' outline as is
                     pass
                 ax.add_patch(Polygon(xy, closed=True, **style))
-        for i in range(n):
-            c = agent_color(i)
+        if many:
+            from matplotlib.collections import LineCollection
+
+            ax.add_collection(LineCollection(p[idx][:, :, [a, b_]].transpose(1, 0, 2), colors=colors, linewidths=0.7))
+            ax.scatter(p[0, :, a], p[0, :, b_], c=colors, marker="o", s=6)
+            ax.scatter(p[-1, :, a], p[-1, :, b_], c=colors, marker="s", s=6)
+            if bad_pts is not None:
+                ax.plot(bad_pts[:, a], bad_pts[:, b_], linestyle="none", marker="o", ms=3, color=RED)
+        for i in range(0 if many else n):
+            c = colors[i]
             ax.plot(p[idx, i, a], p[idx, i, b_], color=c, lw=1.2)
             ax.plot(p[0, i, a], p[0, i, b_], "o", color=c, ms=5)
             ax.plot(p[-1, i, a], p[-1, i, b_], "s", color=c, ms=5)
@@ -388,15 +442,14 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
         ax1.axhline(0.0, **LIMIT_STYLE)
         ax1.set_xlabel("obstacle (index in the scenario)")
         ax1.set_ylabel("least clearance (m)")
-        ax1.set_title(f"Closest approach of any QUAV to each of the {K} obstacles: distance to the surface - R_S "
-                      f"({n} x {K} curves are too many to draw; paper Fig. 9)", fontsize=10)
+        ax1.set_title(f"Closest approach of any QUAV to each obstacle, surface distance - R_S (paper Fig. 9; "
+                      f"{n} x {K} curves)", fontsize=10)
         ax1.set_xlim(-0.5, K - 0.5)
     else:
         ax1.text(0.5, 0.5, "no obstacles in this scenario", transform=ax1.transAxes, ha="center")
     if K:
         # nearest obstacle per agent, zoomed on the limit
-        for i in range(n):
-            _plot_curve(ax2, t, chk.obstacle_dist[:, i], chk.obstacle_bad[:, i], agent_color(i), names[i], max_points)
+        _plot_curves(ax2, t, chk.obstacle_dist, chk.obstacle_bad, [agent_color(i) for i in range(n)], names, max_points)
         for R in np.unique(chk.obstacle_R):
             ax2.axhline(R, **LIMIT_STYLE)
         top = float(chk.obstacle_R.max()) * 4 + 0.5
@@ -439,14 +492,13 @@ def _fig_pair_distance(traj, sc, chk: Limits, max_points) -> Figure:
             _plot_curve(ax, t, D[:, q], close_bad[:, q] | range_bad[:, q], color, style_lbl, max_points)
         ax.set_title("Distance between every pair of QUAVs (paper Fig. 11)", fontsize=10)
     elif n > 1:
-        for i in range(n):
-            _plot_curve(ax, t, chk.pair_nn[:, i], chk.close_bad[:, i], agent_color(i), None, max_points, lw=0.8)
+        _plot_curves(ax, t, chk.pair_nn, chk.close_bad, [agent_color(i) for i in range(n)], None, max_points, lw=0.8)
         rbad = np.zeros(len(t), dtype=bool)
         rbad[chk.range.rows] = True
         if len(chk.range_pairs):
             _plot_curve(ax, t, chk.range_max, rbad, "black", "largest range-pair distance", max_points)
-        ax.set_title(f"Each QUAV's nearest neighbour, and the largest distance of a pair that must keep R_C "
-                     f"({len(iu)} pairs are too many to draw; paper Fig. 11)", fontsize=10)
+        ax.set_title(f"Each QUAV's nearest neighbour; largest distance of a pair that must keep R_C "
+                     f"(paper Fig. 11; {len(iu)} pairs)", fontsize=10)
         hi_data = max(float(chk.range_max.max()) if len(chk.range_pairs) else 0.0, float(chk.pair_nn.max()))
     ax.axhline(2 * lim.R_S, **LIMIT_STYLE)
     ax.axhline(lim.R_C, **LIMIT_STYLE)
@@ -468,8 +520,7 @@ def _fig_positions(traj, sc, chk, max_points) -> Figure:
     axes = fig.subplots(3, 1, sharex=True)
     bad_any = chk.agent_bad
     for c, ax in enumerate(axes):
-        for i in range(traj.n):
-            _plot_curve(ax, t, p[:, i, c], bad_any[:, i], agent_color(i), names[i], max_points)
+        _plot_curves(ax, t, p[:, :, c], bad_any, [agent_color(i) for i in range(traj.n)], names, max_points)
         ax.axhline(sc.goal[c], color="gold", linestyle="--", linewidth=1.0)
         ax.set_ylabel(f"{'xyz'[c]} (m)")
         ax.grid(alpha=0.3)
@@ -488,12 +539,10 @@ def _fig_formation_error(traj, sc, chk, max_points) -> Figure:
     fig = _new_figure((10, 7.5))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     lead = int(traj.leader)
-    for i in range(traj.n):
-        if i == lead:
-            continue
-        e = fe[:, i]
-        _plot_curve(ax1, t, e, None, agent_color(i), names[i], max_points)
-        _plot_curve(ax2, t, np.maximum(e, 1e-6), None, agent_color(i), names[i], max_points)
+    foll = [i for i in range(traj.n) if i != lead]
+    cols = [agent_color(i) for i in foll]
+    _plot_curves(ax1, t, fe[:, foll], None, cols, [names[i] for i in foll], max_points)
+    _plot_curves(ax2, t, np.maximum(fe[:, foll], 1e-6), None, cols, [names[i] for i in foll], max_points)
     for ax in (ax1, ax2):
         ax.axhline(ASSEMBLY_THRESHOLD, **LIMIT_STYLE)
         ax.grid(alpha=0.3)
@@ -526,24 +575,20 @@ def _fig_velocity(traj, sc, chk: Limits, max_points) -> Figure:
     for c in range(3):
         ax = axes[c]
         vm = chk.v_max[c]
-        for i in range(traj.n):
-            bad = chk.v_bad[:, i, c]
-            _plot_curve(ax, t, v[:, i, c], bad, agent_color(i), names[i], max_points)
-            if bad.any():
-                r = int(np.argmax(np.abs(v[:, i, c])))
-                lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
+        _plot_curves(ax, t, v[:, :, c], chk.v_bad[:, :, c], [agent_color(i) for i in range(traj.n)], names, max_points)
+        for i in np.flatnonzero(chk.v_bad[:, :, c].any(axis=0)):
+            r = int(np.argmax(np.abs(v[:, i, c])))
+            lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
         ax.axhline(vm, **LIMIT_STYLE)
         ax.axhline(-vm, **LIMIT_STYLE)
         ax.set_ylabel(f"v{'xyz'[c]} (m/s)")
         ax.set_title(f"({'abc'[c]}) v{'xyz'[c]}, limit ±{vm:g} m/s", fontsize=10)
         _limit_view(ax, t, v[:, :, c], -vm, vm)
     ax = axes[3]
-    for i in range(traj.n):
-        bad = chk.speed_bad[:, i]
-        _plot_curve(ax, t, chk.speed[:, i], bad, agent_color(i), names[i], max_points)
-        if bad.any():
-            r = int(np.argmax(chk.speed[:, i]))
-            lines.append(f"{names[i]} speed {chk.speed[r, i]:.4g} > {chk.speed_max:.4g} m/s at t={t[r]:.3f} s")
+    _plot_curves(ax, t, chk.speed, chk.speed_bad, [agent_color(i) for i in range(traj.n)], names, max_points)
+    for i in np.flatnonzero(chk.speed_bad.any(axis=0)):
+        r = int(np.argmax(chk.speed[:, i]))
+        lines.append(f"{names[i]} speed {chk.speed[r, i]:.4g} > {chk.speed_max:.4g} m/s at t={t[r]:.3f} s")
     ax.axhline(chk.speed_max, **LIMIT_STYLE)
     _limit_view(ax, t, chk.speed, 0.0, chk.speed_max, floor=0.0)
     ax.set_ylabel("||v|| (m/s)")

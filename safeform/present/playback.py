@@ -66,8 +66,10 @@ from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 #: Longest animation, in frames, unless told otherwise (~30 s at 30 fps).
 MAX_FRAMES = 900
-#: The flown trail of each QUAV appears in this many pieces.
+#: The flown trail of each QUAV appears in this many pieces ...
 TRAIL_CHUNKS = 60
+#: ... or fewer, so that the trail pieces of all QUAVs are at most about this many objects.
+TRAIL_OBJECTS = 3000
 #: Root of the scene in meshcat's tree.
 ROOT = "safeform"
 
@@ -95,6 +97,26 @@ def _hex(color: str) -> int:
 # ---- recording meshcat commands without a server -----------------------------------------
 
 
+_PACKER = None
+
+
+def _packb(data) -> bytes:
+    """msgpack bytes of a lowered meshcat command, as meshcat's own umsgpack would write
+    them (byte for byte), by the C msgpack (meshcat depends on both; ~10x faster)."""
+    global _PACKER
+    if _PACKER is None:
+        import msgpack
+        import umsgpack
+
+        def ext(o):
+            if isinstance(o, umsgpack.Ext):
+                return msgpack.ExtType(o.type, o.data)
+            raise TypeError(f"cannot pack {type(o).__name__}")
+
+        _PACKER = msgpack.Packer(use_bin_type=True, default=ext)
+    return _PACKER.pack(data)
+
+
 class _RecordingWindow:
     """Stands in for ``meshcat.visualizer.ViewerWindow``: keeps each command instead of
     sending it. ``packed`` holds the msgpack bytes meshcat would put on the wire."""
@@ -104,11 +126,9 @@ class _RecordingWindow:
         self.packed: list[bytes] = []
 
     def send(self, command) -> None:
-        import umsgpack
-
         data = command.lower()
         self.commands.append(data)
-        self.packed.append(umsgpack.packb(data))
+        self.packed.append(_packb(data))
 
 
 class _ZmqWindow:
@@ -128,10 +148,8 @@ class _ZmqWindow:
         self.socket.connect(zmq_url)
 
     def send(self, command) -> None:
-        import umsgpack
-
         data = command.lower()
-        self.socket.send_multipart([data["type"].encode("utf-8"), data["path"].encode("utf-8"), umsgpack.packb(data)])
+        self.socket.send_multipart([data["type"].encode("utf-8"), data["path"].encode("utf-8"), _packb(data)])
         self.socket.recv()
 
     def close(self) -> None:
@@ -326,7 +344,8 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     agent_bad = _window_any(chk.agent_bad, rows)
     body_r = max(0.03, 0.35 * lim.R_S)
     fp = p[rows]  # (F, n, 3) positions shown at each frame
-    edges = np.unique(np.linspace(0, F - 1, min(TRAIL_CHUNKS, max(F - 1, 1)) + 1).round().astype(int))
+    n_chunks = min(TRAIL_CHUNKS, max(4, TRAIL_OBJECTS // max(n, 1)))  # a swarm: fewer, longer pieces
+    edges = np.unique(np.linspace(0, F - 1, min(n_chunks, max(F - 1, 1)) + 1).round().astype(int))
     chunks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])] or [(0, 0)]
     for i in range(n):
         nm = names[i]
