@@ -3,7 +3,7 @@
 ``run_benchmarks(out_dir, quick=False)`` writes ``out_dir/bench.md`` and
 ``out_dir/bench.json`` (atomically) and returns the path of ``bench.md``. Every number in
 them is measured in that call on this machine; ratios are against baselines measured in
-the same call. Three sections:
+the same call. Sections:
 
 a. Filter latency per step on ``eleven_spheres``. A closed-loop run with the qp filter is
    recorded first; its steps (p, v before the step, v_nom) are then replayed through
@@ -27,6 +27,11 @@ d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 ra
    and the qp filter's own memory measured on short flights against none; the report
    says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
    an existing bench.json.
+e. Whole plans at scale (``bench_plans``), each ``safeform plan`` with every artefact in
+   its own subprocess: a generated 400-agent forest flown 1 s (peak RSS <= 1 GiB,
+   post-processing <= 2x the loop's time) and the long flight of d with record_every 10
+   (peak RSS <= 2 GiB); quick mode: 40 agents for 0.3 s, 10 agents for 0.5 s. Like d, it
+   runs only with ``scaling`` (otherwise an existing bench.json's section e is kept).
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -833,6 +838,150 @@ def run_scaling_only(out_dir: Path, quick: bool = False, keep_memory: bool = Fal
     return md_path
 
 
+# ---- e: post-processing memory and time of whole plans, one subprocess per plan ------------
+
+#: Targets of section e (issue 12): peak RSS (MiB) of a plan with all artefacts, and the
+#: post-processing (everything after the flight) as a multiple of the loop's time.
+TARGET_PLAN400_PEAK_MIB = 1024.0
+TARGET_PLAN400_POST_RATIO = 2.0
+TARGET_LONG100_PEAK_MIB = 2048.0
+
+
+def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's subprocess
+    """``safeform plan SCENARIO --out DIR --quiet`` in this process, with the loop timed:
+    simulate is wrapped before anything imports it, so the post-processing (summary,
+    audit, figures, report, playback, the files) is what follows its return."""
+    args = json.loads(sys.argv[1])
+    import safeform.sim.loop as loop
+
+    inner = loop.simulate
+    marks: dict[str, float] = {}
+
+    def timed(*a, **kw):
+        res = inner(*a, **kw)
+        marks["loop_end"] = time.perf_counter()
+        marks["loop_wall"] = float(res.wall_time)
+        marks["rss_after_loop"] = peak_rss_mib()
+        marks["steps"] = int(res.steps or res.trajectory.T)
+        marks["rows"] = int(res.trajectory.T)
+        return res
+
+    loop.simulate = timed
+    from safeform.cli import main
+
+    rss0 = peak_rss_mib()
+    rc = main(["plan", args["scenario"], "--out", args["out"], "--quiet"])
+    end = time.perf_counter()
+    out = {"exit_code": rc, "peak_rss_mib_at_start": rss0, "peak_rss_mib": peak_rss_mib()}
+    if "loop_end" in marks:
+        out.update(loop_seconds=marks["loop_wall"], post_seconds=end - marks["loop_end"],
+                   peak_rss_mib_after_loop=marks["rss_after_loop"], steps=marks["steps"], rows=marks["rows"])
+    print("SAFEFORM-PLAN " + json.dumps(_jsonable(out)), flush=True)
+
+
+def run_plan_point(scenario: Path, out: Path, timeout: float | None = None) -> dict[str, Any]:
+    """A whole ``safeform plan`` (all artefacts) in a fresh subprocess: its own peak RSS
+    (VmHWM), the loop's wall time and the post-processing wall time."""
+    code = "from safeform.workflows.bench import _plan_main; _plan_main()"
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, json.dumps({"scenario": str(scenario), "out": str(out)})],
+                              capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout} s"}
+    wall = time.perf_counter() - t0
+    for line in proc.stdout.splitlines():
+        if line.startswith("SAFEFORM-PLAN "):
+            res = json.loads(line[len("SAFEFORM-PLAN "):])
+            res["process_wall_seconds"] = wall
+            if res.get("loop_seconds"):
+                res["post_to_loop_ratio"] = res["post_seconds"] / res["loop_seconds"]
+            return res
+    err = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+    return {"error": err, "process_wall_seconds": wall}
+
+
+def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
+    """Section e: two whole plans with every artefact, each in its own subprocess.
+
+    (1) a generated forest, ``safeform generate forest --seed 5 --agents N --formation
+    grid --t-max T``: peak RSS <= 1 GiB and post-processing <= 2x the loop's time;
+    (2) the long flight of section d (n agents, 60 s, no stop at the goal) with
+    ``record_every: 10``: peak RSS <= 2 GiB. Scenario files and run folders go to ``work``.
+    """
+    from safeform.sim.runfolder import scenario_yaml
+
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    n_forest, t_forest = (40, 0.3) if cfg.mode == "quick" else (400, 1.0)
+    forest = work / f"forest{n_forest}.yaml"
+    gen = subprocess.run([sys.executable, "-m", "safeform", "generate", "forest", "--seed", "5", "--agents",
+                          str(n_forest), "--formation", "grid", "--t-max", f"{t_forest:g}", "-o", str(forest)],
+                         capture_output=True, text=True, check=False)
+    if gen.returncode != 0:
+        a = {"error": (gen.stderr.strip().splitlines() or ["generate failed"])[-1]}
+    else:
+        a = run_plan_point(forest, work / "run_forest")
+    a.update(agents=n_forest, t_max=t_forest, command=f"safeform generate forest --seed 5 --agents {n_forest} "
+             f"--formation grid --t-max {t_forest:g}; safeform plan (all artefacts)")
+    long_sc = scaling_scenario(cfg.memory_n, load_scenario(SCENARIO_PATH), cfg.memory_seconds,
+                               n_obstacles=cfg.curve_obstacles)
+    long_sc = long_sc.with_overrides(simulation={"record_every": 10, "stop_at_arrival": False})
+    long_path = work / f"long{cfg.memory_n}.yaml"
+    atomic_write_text(long_path, scenario_yaml(long_sc, "safeform bench, section e"))
+    b = run_plan_point(long_path, work / "run_long")
+    b.update(agents=cfg.memory_n, t_max=cfg.memory_seconds, record_every=10, obstacles=cfg.curve_obstacles)
+
+    def met(x, ok):
+        return None if x is None else bool(ok(x))
+
+    targets = {
+        "forest_peak_rss": {"target": f"<= {TARGET_PLAN400_PEAK_MIB:g} MiB peak RSS, {n_forest} agents, all artefacts",
+                            "measured": a.get("peak_rss_mib"),
+                            "met": met(a.get("peak_rss_mib"), lambda x: x <= TARGET_PLAN400_PEAK_MIB)},
+        "forest_post_ratio": {"target": f"post-processing <= {TARGET_PLAN400_POST_RATIO:g}x the loop's time",
+                              "measured": a.get("post_to_loop_ratio"),
+                              "met": met(a.get("post_to_loop_ratio"), lambda x: x <= TARGET_PLAN400_POST_RATIO)},
+        "long_peak_rss": {"target": f"<= {TARGET_LONG100_PEAK_MIB:g} MiB peak RSS, {cfg.memory_n} agents, "
+                                    f"{cfg.memory_seconds:g} s, record_every 10, all artefacts",
+                          "measured": b.get("peak_rss_mib"),
+                          "met": met(b.get("peak_rss_mib"), lambda x: x <= TARGET_LONG100_PEAK_MIB)},
+    }
+    return {"forest": a, "long": b, "targets": targets}
+
+
+def render_plans_markdown(e: dict, mode: str) -> list[str]:
+    """The section e lines of bench.md."""
+    L = ["## e. Whole plans at scale: peak memory and post-processing time", ""]
+    L.append("Each row is one `safeform plan SCENARIO --out DIR` with every artefact (summary, audit, figures, "
+             "report, playback), in its own Python subprocess. Peak RSS is that process's VmHWM (imports and "
+             "the flight included; after the loop in brackets). Post-processing is the wall time from the "
+             "end of the flight to the end of the command; the loop's time is the simulation's own.")
+    L.append("")
+    L.append("| plan | steps / rows | loop (s) | post-processing (s) | post / loop | peak RSS (MiB) | exit |")
+    L.append("|---|---:|---:|---:|---:|---:|---:|")
+    for key, label in (("forest", f"forest, {e['forest'].get('agents')} agents, {_f(e['forest'].get('t_max'))} s"),
+                       ("long", f"grid, {e['long'].get('agents')} agents, {_f(e['long'].get('t_max'))} s, "
+                                "record_every 10")):
+        r = e[key]
+        if "error" in r:
+            L.append(f"| {label} | failed: {r['error']} | | | | | |")
+            continue
+        L.append(f"| {label} | {r.get('steps')} / {r.get('rows')} | {_f(r.get('loop_seconds'))} | "
+                 f"{_f(r.get('post_seconds'))} | {_f(r.get('post_to_loop_ratio'))} | {_f(r.get('peak_rss_mib'))} "
+                 f"({_f(r.get('peak_rss_mib_after_loop'))}) | {r.get('exit_code')} |")
+    L.append("")
+    L.append("| target | measured | |")
+    L.append("|---|---:|---|")
+    for t in e["targets"].values():
+        L.append(f"| {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
+    if mode == "quick":
+        L.append("")
+        L.append("(quick mode: a 40-agent forest and a 10-agent flight, a smoke run; the targets are for the full sizes.)")
+    L.append("")
+    return L
+
+
 # ---- report ----------------------------------------------------------------------------
 
 
@@ -1066,6 +1215,8 @@ def render_markdown(data: dict) -> str:
             L.insert(len(L) - 1, f"(section d measured separately, on {when}, with `safeform bench --scaling`"
                      + (f"; the long-flight memory rows were measured on {kept} and kept (`--keep-memory`)" if kept else "")
                      + ".)")
+    if "e" in data:
+        L.extend(render_plans_markdown(data["e"], h["mode"]))
 
     # summary
     L.append("## Targets")
@@ -1106,8 +1257,12 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     b = bench_real_time(sc, cfg)
     c = bench_scaling(sc, cfg)
     d_sec = bench_scaling_curve(cfg) if scaling else _kept_section(out_dir / "bench.json", "d")
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="safeform-bench-e-") as work:
+        e = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "e")
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c)):
+    for sec, d in (("a", a), ("b", b), ("c", c)) + ((("e", e),) if e is not None else ()):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
     data = {
@@ -1119,6 +1274,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "b": b,
         "c": c,
         **({"d": d_sec} if d_sec is not None else {}),
+        **({"e": e} if e is not None else {}),
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }
