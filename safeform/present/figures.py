@@ -38,8 +38,10 @@ from safeform.sim.trajectory import Trajectory, atomic_write
 ASSEMBLY_THRESHOLD = ASSEMBLY_TOL
 #: Default cap on plotted points per curve (min/max per bin are kept).
 MAX_POINTS = 2000
-#: Beyond this many curves in a panel, they are drawn together as one collection.
+#: Beyond this many curves in a panel, they are drawn together as one collection ...
 MANY_CURVES = 24
+#: ... of about this many vertices in all.
+COLLECTION_VERTICES = 100_000
 
 RED = "#e00000"
 LIMIT_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
@@ -168,13 +170,11 @@ def _plot_curves(ax, t: np.ndarray, Y: np.ndarray, bad: np.ndarray | None, color
         return
     from matplotlib.collections import LineCollection
 
-    idx = decimate_indices(Y, max_points)
-    if bad is not None and bad.any():
-        rows = np.flatnonzero(bad.any(axis=1))
-        if len(rows) <= max_points:
-            idx = np.union1d(idx, rows)
+    # about COLLECTION_VERTICES vertices in all: each bin keeps the rows of the extremes
+    # over every curve, and the red samples are drawn on their own below
+    idx = decimate_indices(Y, max(64, min(max_points, COLLECTION_VERTICES // m)))
     seg = np.stack([np.broadcast_to(t[idx, None], (len(idx), m)), Y[idx]], axis=2).transpose(1, 0, 2)
-    ax.add_collection(LineCollection(seg, colors=colors, linewidths=0.6 * lw))
+    ax.add_collection(LineCollection(seg, colors=colors, linewidths=0.6 * lw, antialiaseds=False))
     ax.autoscale_view()
     if bad is not None and bad.any():
         rr, qq = np.nonzero(bad)

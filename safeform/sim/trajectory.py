@@ -93,7 +93,7 @@ class Trajectory:
         arrays["names"] = np.asarray(self.names, dtype="U32")
         arrays["filter"] = np.asarray(self.filter, dtype="U16")
         arrays["schema_version"] = np.asarray(SCHEMA_VERSION)
-        atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+        atomic_write(path, lambda fh: _savez_fast(fh, arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> "Trajectory":
@@ -129,6 +129,25 @@ class Trajectory:
         if not (np.isfinite(traj.p).all() and np.isfinite(traj.v).all()):
             raise RunDirError(f"{path}: positions or velocities contain NaN or infinity")
         return traj
+
+
+def _savez_fast(fh, arrays: dict[str, np.ndarray]) -> None:
+    """What ``numpy.savez_compressed`` writes (a zip of .npy members, read back by
+    ``numpy.load``), but the large members are stored, not deflated: float records
+    shrink by only about a quarter, and deflating them was the slowest part of writing a
+    big run (2.2 s against 0.1 s for a 400-agent, 1001-row record). Members under
+    _DEFLATE_BELOW bytes are deflated."""
+    with zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            arr = np.asanyarray(arr)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED if arr.nbytes < _DEFLATE_BELOW else zipfile.ZIP_STORED
+            with zf.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, arr, allow_pickle=False)
+
+
+#: trajectory.npz members smaller than this (bytes) are deflated, larger ones stored.
+_DEFLATE_BELOW = 1 << 20
 
 
 def atomic_write(path: str | Path, write) -> None:
