@@ -30,3 +30,31 @@ def make_traj(sc, T: int = 300, dt: float = 0.01, violate: bool = False) -> Traj
         target=np.repeat(np.array([[4.0, 4.0, 1.0]]), T, 0), subgoal_t=np.array([0.0]),
         subgoals=np.array([[4.0, 4.0, 1.0]]),
     )
+
+
+def violate_everything(traj: Trajectory, sc) -> Trajectory:
+    """Put a violation of every hard limit into ``traj`` (in place; returned):
+
+    * agent 1 sits on the surface of obstacle 0 (rows 100-103) if the scenario has
+      obstacles;
+    * the last agent jumps 3 R_C away from everyone at rows 200-201 (range and, with
+      the jump, velocity and acceleration);
+    * agents 0 and 1 overlap at rows T/2 .. T/2 + 2 (``make_traj(violate=True)`` does
+      that already; repeated here for any record).
+    Velocities are recomputed from the positions, so the record stays consistent.
+    """
+    from safeform.world.geometry import ObstacleSet
+
+    p = traj.p
+    T = len(p)
+    if sc.obstacles:
+        obs = ObstacleSet.from_scenario(sc)
+        q = obs.surface_distance(obs.centers[:1], 0)[2][0]  # on the surface (a mesh may be hollow)
+        p[100:104, 1] = q + np.array([0.01, 0.0, 0.0]) * np.arange(4)[:, None]
+    p[200:202, -1] += np.array([3 * sc.limits.R_C, 0.0, 0.0])
+    k = T // 2
+    p[k:k + 3, 0] = p[k:k + 3, 1] + np.array([0.2, 0.0, 0.0])
+    traj.v[:-1] = np.diff(p, axis=0) / traj.dt
+    traj.v[-1] = 0.0
+    traj.v_nom[:] = traj.v
+    return traj

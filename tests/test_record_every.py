@@ -81,3 +81,33 @@ def test_record_every_round_trips_and_old_files_load(runs, tmp_path):
         old = {k: z[k] for k in z.files if k != "record_every"}
     np.savez(tmp_path / "old.npz", **old)
     assert Trajectory.load(tmp_path / "old.npz").record_every == 1
+
+
+def test_exact_step_counts_are_recorded_and_used(runs, tmp_path):
+    from safeform.analysis.metrics import summarize
+
+    s, r = runs["qp", 10]
+    tr = r.trajectory
+    assert tr.steps == r.steps and tr.step_uncertified == r.uncertified_steps
+    assert tr.step_fallbacks == r.fallback_steps
+    tr.save(tmp_path / "t.npz")
+    back = Trajectory.load(tmp_path / "t.npz")
+    assert (back.steps, back.step_uncertified, back.step_fallbacks) == (tr.steps, tr.step_uncertified,
+                                                                        tr.step_fallbacks)
+    # a record whose rows aggregate 10 steps: 3 rows flagged, 21 steps uncertified (1 fallback)
+    back.filter_status[:] = 0
+    back.filter_status[[2, 5]] = 1
+    back.filter_status[7] = 2
+    back.step_uncertified, back.step_fallbacks = 21, 1
+    assert summarize(back, s).uncertified_steps == 21
+    rec = audit_trajectory(back, s).filter_record
+    assert rec["steps"] == tr.steps and rec["rows"] == tr.T
+    assert rec["uncertified_steps"] == 21 and rec["fallback_steps"] == 1 and rec["steps_with_slack"] == 20
+    assert rec["status_counts"]["slack"] == 2  # of rows
+    # an older file without the counts: counted from its rows
+    with np.load(tmp_path / "t.npz") as z:
+        old = {k: z[k] for k in z.files if k not in ("steps", "step_uncertified", "step_fallbacks")}
+    old["filter_status"] = back.filter_status
+    np.savez(tmp_path / "old.npz", **old)
+    legacy = Trajectory.load(tmp_path / "old.npz")
+    assert legacy.steps == -1 and summarize(legacy, s).uncertified_steps == 3
