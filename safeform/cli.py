@@ -117,9 +117,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fmt(x, unit: str = "", digits: int = 3, none: str = "never") -> str:
-    if x is None:
-        return none
-    return f"{x:.{digits}g} {unit}".strip()
+    from safeform.formatting import fmt_number  # the one number formatter
+
+    return fmt_number(x, digits, none=none, unit=unit, nan="nan")
 
 
 def _print_summary(console, sc, summary, bounds, result) -> None:

@@ -1,8 +1,9 @@
 """Numbers for files: JSON-ready values and Markdown tables, shared by every writer.
 
 ``jsonable`` turns numpy scalars and arrays into plain Python (non-finite floats become
-None, so the JSON is valid); ``fmt_number`` prints a value for a table cell;
-``markdown_table`` lays out rows under a header.
+None, so the JSON is valid); ``fmt_number`` is the one number formatter (every writer:
+CLI, audit, report, comparison, sweep, bench); ``markdown_table`` lays out rows under a
+header.
 """
 
 from __future__ import annotations
@@ -31,20 +32,37 @@ def jsonable(x: Any) -> Any:
     return x
 
 
-def fmt_number(x: Any, digits: int = 4) -> str:
-    """A table cell: ``-`` for None or NaN, yes/no for booleans, ``digits`` significant."""
+def fmt_number(x: Any, digits: int = 4, *, none: str = "-", unit: str = "", nan: str | None = None,
+               inf: tuple[str, str] = ("inf", "-inf"), whole_above: bool = False) -> str:
+    """The one number formatter of safeform: a value as short text for a table or a line.
+
+    Args:
+        x: None, a bool, an integer, a float (numpy scalars too) or anything else (str()).
+        digits: significant digits of a float (``g`` format).
+        none: the text for None (and for NaN unless ``nan`` is given).
+        unit: appended after a space to a number.
+        nan: the text for NaN (default: ``none``).
+        inf: the texts for +inf and -inf.
+        whole_above: a float of magnitude >= 10**digits is printed whole (``12346``),
+            not in exponent form.
+
+    Booleans print as yes/no, integers in full. Each writer binds its own conventions
+    with :func:`functools.partial` (the CLI's "never", the sweep's "n/a", ...).
+    """
     if x is None:
-        return "-"
+        return none
     if isinstance(x, (bool, np.bool_)):
         return "yes" if x else "no"
     if isinstance(x, (int, np.integer)):
-        return str(int(x))
+        return f"{int(x)} {unit}".strip() if unit else str(int(x))
     if isinstance(x, (float, np.floating)):
+        x = float(x)
         if math.isnan(x):
-            return "-"
+            return none if nan is None else nan
         if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return f"{x:.{digits}g}"
+            return inf[0] if x > 0 else inf[1]
+        text = f"{x:.0f}" if whole_above and abs(x) >= 10 ** digits else f"{x:.{digits}g}"
+        return f"{text} {unit}".strip() if unit else text
     return str(x)
 
 

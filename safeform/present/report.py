@@ -14,12 +14,12 @@ from __future__ import annotations
 import base64
 import datetime as _dt
 import json
-import math
 from dataclasses import asdict, is_dataclass
 from html import escape
 from pathlib import Path
 from typing import Any, Iterable
 
+from safeform.formatting import fmt_number
 from safeform.sim.trajectory import atomic_write_text
 
 #: Constraint columns shown first, in this order (any other field follows).
@@ -117,18 +117,8 @@ def format_value(v: Any) -> str:
     None as an em dash, lists joined by commas (long ones cut), booleans as yes/no."""
     if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
         v = v.tolist()  # numpy scalars and arrays
-    if v is None:
-        return "\u2014"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "NaN"
-        if math.isinf(v):
-            return "\u221e" if v > 0 else "-\u221e"
-        return f"{v:.4g}"
-    if isinstance(v, int):
-        return str(v)
+    if v is None or isinstance(v, (bool, int, float)):
+        return fmt_number(v, 4, none="\u2014", nan="NaN", inf=("\u221e", "-\u221e"))
     if isinstance(v, (list, tuple)):
         if not v:
             return "\u2014"

@@ -42,6 +42,7 @@ with the load, which the header records.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import math
 import os
@@ -57,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from safeform.filter import STATUS_OK, make_filter
+from safeform.formatting import fmt_number
 from safeform.formatting import jsonable as _jsonable
 from safeform.filter.qp.filter import (
     CANDIDATE_REFRESH,
@@ -867,10 +869,17 @@ def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's sub
         return res
 
     loop.simulate = timed
-    from safeform.cli import main
+    import runpy
 
     rss0 = peak_rss_mib()
-    rc = main(["plan", args["scenario"], "--out", args["out"], "--quiet"])
+    # the command itself, as `python -m safeform plan ...` runs it (no import of the CLI
+    # from this layer: workflows sit below cli)
+    sys.argv = ["safeform", "plan", args["scenario"], "--out", args["out"], "--quiet"]
+    try:
+        runpy.run_module("safeform", run_name="__main__", alter_sys=True)
+        rc = 0
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     end = time.perf_counter()
     out = {"exit_code": rc, "peak_rss_mib_at_start": rss0, "peak_rss_mib": peak_rss_mib()}
     if "loop_end" in marks:
@@ -985,12 +994,7 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
 # ---- report ----------------------------------------------------------------------------
 
 
-def _f(x, digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and not np.isfinite(x)):
-        return "n/a"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    return f"{x:.{digits}g}" if abs(x) < 10 ** digits else f"{x:.0f}"
+_f = functools.partial(fmt_number, digits=3, none="n/a", inf=("n/a", "n/a"), whole_above=True)
 
 
 def _met(m) -> str:

@@ -12,6 +12,7 @@ No I/O here: ``safeform.workflows.reproduction`` writes the folders, ``safeform.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ import numpy as np
 
 from safeform.analysis.audit import AuditReport, audit_trajectory
 from safeform.errors import UsageError
+from safeform.formatting import fmt_number
 from safeform.analysis.metrics import RunSummary, formation_errors, summarize
 from safeform.filter.qp.filter import QPFilter
 from safeform.world.scenario import Claim, Scenario
@@ -243,12 +245,7 @@ class ClaimVerdict:
     reason: str
 
 
-def _fmt(x: Any) -> str:
-    if x is None:
-        return "never"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    return f"{x:.3g}"
+_fmt = functools.partial(fmt_number, digits=3, none="never", nan="nan")
 
 
 def judge(claim: Claim, comparison: Comparison) -> ClaimVerdict:

@@ -14,19 +14,16 @@ comes from the runs made by the command; nothing is typed in.
 from __future__ import annotations
 
 import json
-import math
 import platform
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
 from safeform.analysis.bounds import LowerBounds, lower_bounds
 from safeform.workflows.compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
                       get_variants, judge, sensitivity)
-from safeform.formatting import jsonable, markdown_table
+from safeform.formatting import fmt_number, jsonable, markdown_table
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import atomic_write_text
 
@@ -100,15 +97,7 @@ def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: 
 
 
 def _n(x: Any, digits: int = 3, none: str = "never") -> str:
-    if x is None:
-        return none
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, float) and not math.isfinite(x):
-        return "n/a"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    return f"{x:.{digits}g}"
+    return fmt_number(x, digits, none=none, nan="n/a", inf=("n/a", "n/a"))  # the one formatter
 
 
 def _variant_rows(comp: Comparison) -> list[str]:

@@ -46,6 +46,7 @@ not violated. Violation rates are over completed runs, per filter kind.
 from __future__ import annotations
 
 import copy
+import functools
 import csv
 import hashlib
 import io
@@ -63,6 +64,7 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from safeform.errors import ScenarioError
+from safeform.formatting import fmt_number
 from safeform.world.obstacles import Strict as _Strict
 from safeform.sim.trajectory import atomic_write, atomic_write_text
 
@@ -713,12 +715,7 @@ def summarize_rows(rows: list[dict]) -> dict:
     }
 
 
-def _fmt(x, digits: int = 3) -> str:
-    if x is None:
-        return "n/a"
-    if isinstance(x, float):
-        return f"{x:.{digits}g}"
-    return str(x)
+_fmt = functools.partial(fmt_number, digits=3, none="n/a", nan="nan")
 
 
 def summary_markdown(name: str, s: dict) -> str:
