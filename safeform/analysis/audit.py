@@ -19,20 +19,24 @@ R_O obstacle radius):
     included. margin = a_max[c] - |dv| / dt (m/s^2).
 ``obstacle_clearance`` (hard)
     the QUAV's safety sphere (radius R_S) must not touch an obstacle: margin =
-    distance(QUAV centre, obstacle surface) - R_S (m), by python-fcl on the exact shape,
-    at every sample and, between samples, for the capsule of radius R_S swept along
-    p[k] -> p[k+1]. Spheres: an ``fcl.Sphere(R_S)`` against the obstacle's sphere. Boxes,
-    cylinders, meshes (which FCL cannot inflate by R_S): the distance from the QUAV centre
-    to the exact shape (``ObstacleSet.fcl_distance``: FCL's distance, the contact depth
-    inside a primitive, a winding-number inside test for meshes) minus R_S; between
-    samples the capsule against the exact shape, capped by the margins of the step's two
-    ends (a capsule wholly inside a mesh touches no triangle). A KD-tree broad phase over
-    the obstacles' bounding spheres (``ObstacleSet.bounding_spheres()``) picks the few
-    (sample, obstacle) pairs FCL must look at: those whose bounding-sphere lower bound is
-    within reach of a violation or of the worst margin.
+    distance(QUAV centre, obstacle surface) - R_S (m) on the exact shape. At the samples
+    the margins come from the one per-sample checker (:mod:`safeform.analysis.limits`,
+    shared with the summary, the figures and the playback: closed forms, exact signed
+    distances for boxes, cylinders and meshes); python-fcl re-measures, independently,
+    every violating sample, each agent's and each obstacle's closest approach and every
+    sample within ``FCL_BAND`` of contact (``metrics["fcl_sample_check"]``), and a verdict
+    the two disagree on fails the audit (``consistency``). Between samples: the capsule of
+    radius R_S swept along p[k] -> p[k+1], by python-fcl. Spheres: an
+    ``fcl.Sphere(R_S)``-radius capsule against the obstacle's sphere. Boxes, cylinders,
+    meshes (which FCL cannot inflate by R_S): the capsule against the exact shape, capped
+    by the margins of the step's two ends (a capsule wholly inside a mesh touches no
+    triangle). A KD-tree broad phase over the obstacles' bounding spheres, then their
+    bounding boxes, picks the few (step, obstacle) pairs FCL must look at: those within
+    reach of a violation or of the worst sample margin.
 ``pair_separation`` (hard)
-    ||p_i - p_j|| >= 2 R_S at every sample for every pair; between samples the minimum
-    distance of the two linear motions over the step (closed form) as well. margin =
+    ||p_i - p_j|| >= 2 R_S at every sample for every pair (the samples from the one
+    per-sample checker); between samples the minimum distance of the two linear motions
+    over the step (closed form) as well. margin =
     ||p_i - p_j|| - 2 R_S (m).
 ``communication_range`` (hard)
     ||p_i - p_j|| <= R_C for the pairs of ``Scenario.range_pair_mask``. The distance of two
