@@ -35,7 +35,6 @@ Units: SI (m, s, m/s, m/s^2). Shapes: T rows, n agents, K obstacles, E range pai
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -335,7 +334,9 @@ def _nearest_obstacle(obs: ObstacleSet, X: np.ndarray, R_S: float) -> tuple[np.n
     K = len(obs)
     m = len(X)
     k0 = min(K, 4)
-    d, idx = obs._tree.query(X, k=k0)
+    tree = obs._tree  # the KD-tree on the enclosing spheres' centres (K > 0 here)
+    assert tree is not None
+    d, idx = tree.query(X, k=k0)
     d = np.asarray(d, dtype=float).reshape(m, k0)
     idx = np.asarray(idx, dtype=np.int64).reshape(m, k0)
     lbs = _lower_bound(obs, np.repeat(X, k0, axis=0), idx.ravel(), R_S, d.ravel()).reshape(m, k0)
@@ -360,7 +361,7 @@ def _nearest_obstacle(obs: ObstacleSet, X: np.ndarray, R_S: float) -> tuple[np.n
         return best, bk
     k1 = min(K, _FIRST_NEIGHBOURS * 4)
     reach = best[need] + R_S + obs.max_radius + _PAD
-    d2, idx2 = obs._tree.query(X[need], k=k1, distance_upper_bound=float(reach.max()))
+    d2, idx2 = tree.query(X[need], k=k1, distance_upper_bound=float(reach.max()))
     d2 = np.asarray(d2, dtype=float).reshape(len(need), k1)
     idx2 = np.asarray(idx2, dtype=np.int64).reshape(len(need), k1)
     idx2[d2 > reach[:, None]] = K  # beyond this point's own reach
@@ -370,7 +371,7 @@ def _nearest_obstacle(obs: ObstacleSet, X: np.ndarray, R_S: float) -> tuple[np.n
     if k1 < K:  # more enclosing spheres within reach than the bounded query returned
         full = np.flatnonzero(idx2[:, -1] < K)
         if len(full):
-            lists = obs._tree.query_ball_point(X[need[full]], reach[full])
+            lists = tree.query_ball_point(X[need[full]], reach[full])
             ks, where = _flatten(lists, len(full))
             cand_pt = np.concatenate([cand_pt, need[full[where]]])
             cand_k = np.concatenate([cand_k, ks])
@@ -417,6 +418,7 @@ def _obstacle_chunk(obs: ObstacleSet, Pc: np.ndarray, R_S: float):
     # per agent: its nearest obstacle at the chunk's first row bounds the chunk's nearest
     u, uk = _nearest_obstacle(obs, Pc[0], R_S)
     thr_a = np.maximum(u + 2.0 * h, 0.0) + _PAD
+    assert obs._tree is not None
     lists = obs._tree.query_ball_point(centre, thr_a + R_S + h + obs.max_radius + _PAD)
     ks_a, ai_a = _flatten(lists, n)
     # per obstacle: the agent nearest to it at the first row bounds its closest approach
@@ -675,7 +677,7 @@ def _fingerprint(traj: Trajectory) -> str:
     for name in ("t", "p", "v"):
         a = np.ascontiguousarray(getattr(traj, name))
         h.update(str(a.shape).encode())
-        h.update(memoryview(a).cast("B"))
+        h.update(a.data)
     h.update(f"{float(traj.dt)!r} {int(getattr(traj, 'record_every', 1))}".encode())
     return h.hexdigest()
 

@@ -19,7 +19,6 @@ Units: SI (m, s, m/s). Shapes: T rows (time), n agents, K obstacles, P pairs.
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
