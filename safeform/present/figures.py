@@ -315,7 +315,11 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
     if many:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
-        ax.add_collection3d(Line3DCollection(p[idx].transpose(1, 0, 2), colors=colors, linewidths=0.7))
+        # about COLLECTION_VERTICES vertices in all (the red samples are drawn apart)
+        thin = max(1, len(idx) * n // COLLECTION_VERTICES)
+        idx = np.union1d(idx[::thin], [T - 1])
+        ax.add_collection3d(Line3DCollection(p[idx].transpose(1, 0, 2), colors=colors, linewidths=0.7,
+                                             antialiaseds=False))
         ax.scatter(p[0, :, 0], p[0, :, 1], p[0, :, 2], c=colors, marker="o", s=6)
         ax.scatter(p[-1, :, 0], p[-1, :, 1], p[-1, :, 2], c=colors, marker="s", s=6)
         if bad_pts is not None:
@@ -358,7 +362,8 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
         if many:
             from matplotlib.collections import LineCollection
 
-            ax.add_collection(LineCollection(p[idx][:, :, [a, b_]].transpose(1, 0, 2), colors=colors, linewidths=0.7))
+            ax.add_collection(LineCollection(p[idx][:, :, [a, b_]].transpose(1, 0, 2), colors=colors, linewidths=0.7,
+                                             antialiaseds=False))
             ax.scatter(p[0, :, a], p[0, :, b_], c=colors, marker="o", s=6)
             ax.scatter(p[-1, :, a], p[-1, :, b_], c=colors, marker="s", s=6)
             if bad_pts is not None:
