@@ -47,7 +47,7 @@ def fmt_number(x: Any, digits: int = 4, *, none: str = "-", unit: str = "", nan:
             not in exponent form.
 
     Booleans print as yes/no, integers in full. Each writer binds its own conventions
-    with :func:`functools.partial` (the CLI's "never", the sweep's "n/a", ...).
+    (a one-line call or :func:`functools.partial`: the CLI's "never", the sweep's "n/a", ...).
     """
     if x is None:
         return none

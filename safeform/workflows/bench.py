@@ -42,7 +42,6 @@ with the load, which the header records.
 from __future__ import annotations
 
 import datetime as _dt
-import functools
 import json
 import math
 import os
@@ -994,7 +993,8 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
 # ---- report ----------------------------------------------------------------------------
 
 
-_f = functools.partial(fmt_number, digits=3, none="n/a", inf=("n/a", "n/a"), whole_above=True)
+def _f(x, digits: int = 3) -> str:
+    return fmt_number(x, digits, none="n/a", inf=("n/a", "n/a"), whole_above=True)  # the one formatter
 
 
 def _met(m) -> str:

@@ -46,7 +46,6 @@ not violated. Violation rates are over completed runs, per filter kind.
 from __future__ import annotations
 
 import copy
-import functools
 import csv
 import hashlib
 import io
@@ -715,7 +714,8 @@ def summarize_rows(rows: list[dict]) -> dict:
     }
 
 
-_fmt = functools.partial(fmt_number, digits=3, none="n/a", nan="nan")
+def _fmt(x, digits: int = 3) -> str:
+    return fmt_number(x, digits, none="n/a", nan="nan")  # the one formatter
 
 
 def summary_markdown(name: str, s: dict) -> str:
