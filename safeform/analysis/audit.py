@@ -341,11 +341,11 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     a_max = np.asarray(lim.a_max, dtype=float)
     obstacles = ObstacleSet.from_scenario(scenario)
 
-    vel, vel_rows = _check_velocity(v, t, names, v_max)
+    chk = limits_of(traj, scenario)  # the one per-sample checker, shared with summary and figures
+    vel, vel_rows = _check_velocity(v, t, names, v_max, chk.v_bad)
     v_before = np.zeros_like(v)
     v_before[1:] = v[:-1]
-    acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max)
-    chk = limits_of(traj, scenario)  # the one per-sample checker, shared with summary and figures
+    acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max, chk.a_bad)
     obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S), chk)
     sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
                                                 scenario.range_pair_mask, lim.range_pairs, chk)
@@ -589,11 +589,12 @@ def _f(x) -> float | None:
 
 
 def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, names: list[str],
-                     value_label: str, detail: str) -> tuple[ConstraintResult, np.ndarray]:
-    """|X[k, i, c]| <= lim[c]: the result, and the rows (T,) with a violation."""
+                     value_label: str, detail: str, bad: np.ndarray) -> tuple[ConstraintResult, np.ndarray]:
+    """|X[k, i, c]| <= lim[c]: the result, and the rows (T,) with a violation. ``bad``
+    (T, n, 3): the violations, as the one per-sample checker found them."""
     T, n, _ = X.shape
     A = np.abs(X)
-    V = A > lim * (1.0 + REL_TOL)
+    V = np.asarray(bad, dtype=bool)
     M = _snap(lim - A, V)
     cols = np.arange(3 * n)
     groups = {"agent": ((cols // 3)[:, None], n)}
@@ -634,17 +635,17 @@ def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, n
     return res, tr.row_flag.copy()
 
 
-def _check_velocity(v, t, names, v_max):
+def _check_velocity(v, t, names, v_max, bad):
     detail = (f"per axis |v[k,i,c]| <= v_max[c] at every row, v_max = {list(map(float, v_max))} m/s; "
               f"limit = the largest axis limit; margin = v_max[c] - |v| (m/s); relative tolerance {REL_TOL:g}")
-    return _per_axis_result("velocity", v, v_max, t, names, "speed_on_axis", detail)
+    return _per_axis_result("velocity", v, v_max, t, names, "speed_on_axis", detail, bad)
 
 
-def _check_acceleration(v, v_before, t, dt, names, a_max):
+def _check_acceleration(v, v_before, t, dt, names, a_max, bad):
     detail = (f"per axis |v[k] - v[k-1]| / dt <= a_max[c] at every row (from rest before row 0), "
               f"a_max = {list(map(float, a_max))} m/s^2, dt = {dt:g} s; limit = the largest axis limit; "
               f"margin = a_max[c] - |dv|/dt (m/s^2); relative tolerance {REL_TOL:g}")
-    return _per_axis_result("acceleration", (v - v_before) / dt, a_max, t, names, "acceleration_on_axis", detail)
+    return _per_axis_result("acceleration", (v - v_before) / dt, a_max, t, names, "acceleration_on_axis", detail, bad)
 
 
 # ---- geometry helpers ------------------------------------------------------------------
