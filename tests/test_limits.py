@@ -155,3 +155,17 @@ def test_no_dense_tables_for_a_big_swarm():
     # and it is still exact
     obs, cl, _, _ = _brute(traj, sc)
     np.testing.assert_array_equal(chk.obstacle_margin, cl.min(axis=2))
+
+
+def test_a_diverged_record_breaks_every_limit_without_crashing():
+    sc = load_scenario(ROOT / "scenarios" / "eleven_spheres.yaml")
+    traj = make_traj(sc, T=60)
+    traj.p[40:, 1] = np.nan
+    traj.v[39:, 1] = np.inf
+    chk = check_limits(traj, sc)
+    assert not chk.passed and chk.nonfinite[39:, 1].all() and chk.agent_bad[39:, 1].all()
+    assert np.isnan(chk.min_pair_distance) and np.isnan(chk.min_obstacle_clearance)
+    # the far stand-ins of the diverged samples leave no violation of their own behind
+    assert not np.isin(chk.close.rows, np.arange(39, 60)).any() and not len(chk.range)
+    s = summarize(traj, sc)
+    assert np.isnan(s.peak_axis_speed) and np.isnan(s.max_pair_distance)

@@ -132,6 +132,9 @@ class Limits:
         agent_bad: (T, n) the agent breaks the velocity box, the speed, an obstacle, the
             separation or the range at that row (what the figures and the playback draw
             red; the acceleration is checked and reported, it has no figure).
+        nonfinite: (T, n) the sample's position or velocity is NaN or infinite (a
+            diverged run): it counts as breaking every limit, its distances are NaN and
+            so are the run's extremes.
     """
 
     T: int
@@ -177,6 +180,7 @@ class Limits:
     range_bad: np.ndarray
     range: Violations
     agent_bad: np.ndarray
+    nonfinite: np.ndarray
 
     @property
     def min_obstacle_clearance(self) -> float | None:
@@ -196,8 +200,8 @@ class Limits:
     @property
     def passed(self) -> bool:
         """No sample breaks a hard limit."""
-        return not any(len(x) for x in (self.velocity, self.speed_violations, self.acceleration,
-                                        self.obstacles, self.close, self.range))
+        return not self.nonfinite.any() and not any(len(x) for x in (
+            self.velocity, self.speed_violations, self.acceleration, self.obstacles, self.close, self.range))
 
     def pair_flags(self, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(T, P) flags of the pairs ``pairs`` (P, 2), i < j: too close, out of range."""
@@ -501,6 +505,14 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
     p = np.asarray(traj.p, dtype=float)
     v = np.asarray(traj.v, dtype=float)
     T, n = p.shape[:2]
+    # a diverged record: its non-finite samples break every limit; the geometry runs on
+    # far, finite stand-ins, and whatever they produce is replaced afterwards
+    nonfinite = ~(np.isfinite(p).all(axis=2) & np.isfinite(v).all(axis=2))
+    if nonfinite.any():
+        stand_in = np.zeros((1, n, 3))
+        stand_in[0, :, 0] = 1e12 * (1.0 + np.arange(n))
+        p = np.where(nonfinite[..., None], stand_in, p)
+        v = np.where(nonfinite[..., None], 0.0, v)
     lim = scenario.limits
     R_S, R_C = float(lim.R_S), float(lim.R_C)
     vmax = np.asarray(lim.v_max, dtype=float)
@@ -637,6 +649,23 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
         centre_min[sph_k] = np.linalg.norm(p[o_worst_row[sph_k], o_worst_agent[sph_k]] - obs.centers[sph_k], axis=1)
     if range_all:
         range_far, range_far_with = far, far_with
+    if nonfinite.any():
+        # drop what the stand-ins produced; the samples themselves are violations
+        def real(vv: Violations, pair: bool) -> Violations:
+            keep = ~nonfinite[vv.rows, vv.a]
+            if pair:
+                keep &= ~nonfinite[vv.rows, vv.b]
+            return Violations(vv.rows[keep], vv.a[keep], vv.b[keep], vv.value[keep], vv.margin[keep])
+
+        ol = [real(Violations.concat(ol), False)]
+        cl = [real(Violations.concat(cl), True)]
+        rl = [real(Violations.concat(rl), True)]
+        for arr in (o_margin, nn, far, speed, range_far):
+            arr[nonfinite] = np.nan
+        range_max[nonfinite.any(axis=1)] = np.nan
+        v_bad[nonfinite] = True
+        a_bad[nonfinite] = True
+        peak_acc = float("nan")
     oR = obstacle_limit(obs, R_S)
     o_dist = np.where(o_near >= 0, o_margin + (oR[np.maximum(o_near, 0)] if K else 0.0), np.inf)
     obstacles_v = Violations.concat(ol)
@@ -649,13 +678,14 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
     for flag, vv in ((close_bad, close_v), (range_bad, range_v)):
         flag[vv.rows, vv.a] = True
         flag[vv.rows, vv.b] = True
-    speed_bad = speed > smax * (1.0 + REL_TOL)
-    agent_bad = o_bad | v_bad.any(axis=2) | speed_bad | close_bad | range_bad
+    speed_bad = (speed > smax * (1.0 + REL_TOL)) | nonfinite
+    agent_bad = o_bad | v_bad.any(axis=2) | speed_bad | close_bad | range_bad | nonfinite
+    o_bad |= nonfinite
     sph = obs.kind == SPHERE if K else np.zeros(0, bool)
     return Limits(
         T=T, n=n, K=K, dt_row=dt_row, v_max=vmax, a_max=amax, speed_max=smax, R_S=R_S, R_C=R_C,
         v_bad=v_bad, speed=speed, speed_bad=speed_bad, a_bad=a_bad,
-        peak_axis_speed=float(np.abs(v).max()) if v.size else 0.0,
+        peak_axis_speed=(float(np.abs(v).max()) if not nonfinite.any() else float("nan")) if v.size else 0.0,
         peak_speed=float(speed.max()) if speed.size else 0.0,
         peak_axis_acceleration=peak_acc,
         velocity=Violations.concat(vl), speed_violations=Violations.concat(sl), acceleration=Violations.concat(al),
@@ -668,7 +698,7 @@ def check_limits(traj: Trajectory, scenario: Scenario, obstacles: ObstacleSet | 
         close_bad=close_bad, close=close_v,
         range_pairs=np.column_stack([ri, rj]).astype(np.int64), range_max=range_max,
         range_far=range_far, range_far_with=range_far_with,
-        range_bad=range_bad, range=range_v, agent_bad=agent_bad,
+        range_bad=range_bad, range=range_v, agent_bad=agent_bad, nonfinite=nonfinite,
     )
 
 
