@@ -19,20 +19,24 @@ R_O obstacle radius):
     included. margin = a_max[c] - |dv| / dt (m/s^2).
 ``obstacle_clearance`` (hard)
     the QUAV's safety sphere (radius R_S) must not touch an obstacle: margin =
-    distance(QUAV centre, obstacle surface) - R_S (m), by python-fcl on the exact shape,
-    at every sample and, between samples, for the capsule of radius R_S swept along
-    p[k] -> p[k+1]. Spheres: an ``fcl.Sphere(R_S)`` against the obstacle's sphere. Boxes,
-    cylinders, meshes (which FCL cannot inflate by R_S): the distance from the QUAV centre
-    to the exact shape (``ObstacleSet.fcl_distance``: FCL's distance, the contact depth
-    inside a primitive, a winding-number inside test for meshes) minus R_S; between
-    samples the capsule against the exact shape, capped by the margins of the step's two
-    ends (a capsule wholly inside a mesh touches no triangle). A KD-tree broad phase over
-    the obstacles' bounding spheres (``ObstacleSet.bounding_spheres()``) picks the few
-    (sample, obstacle) pairs FCL must look at: those whose bounding-sphere lower bound is
-    within reach of a violation or of the worst margin.
+    distance(QUAV centre, obstacle surface) - R_S (m) on the exact shape. At the samples
+    the margins come from the one per-sample checker (:mod:`safeform.analysis.limits`,
+    shared with the summary, the figures and the playback: closed forms, exact signed
+    distances for boxes, cylinders and meshes); python-fcl re-measures, independently,
+    every violating sample, each agent's and each obstacle's closest approach and every
+    sample within ``FCL_BAND`` of contact (``metrics["fcl_sample_check"]``), and a verdict
+    the two disagree on fails the audit (``consistency``). Between samples: the capsule of
+    radius R_S swept along p[k] -> p[k+1], by python-fcl. Spheres: an
+    ``fcl.Sphere(R_S)``-radius capsule against the obstacle's sphere. Boxes, cylinders,
+    meshes (which FCL cannot inflate by R_S): the capsule against the exact shape, capped
+    by the margins of the step's two ends (a capsule wholly inside a mesh touches no
+    triangle). A KD-tree broad phase over the obstacles' bounding spheres, then their
+    bounding boxes, picks the few (step, obstacle) pairs FCL must look at: those within
+    reach of a violation or of the worst sample margin.
 ``pair_separation`` (hard)
-    ||p_i - p_j|| >= 2 R_S at every sample for every pair; between samples the minimum
-    distance of the two linear motions over the step (closed form) as well. margin =
+    ||p_i - p_j|| >= 2 R_S at every sample for every pair (the samples from the one
+    per-sample checker); between samples the minimum distance of the two linear motions
+    over the step (closed form) as well. margin =
     ||p_i - p_j|| - 2 R_S (m).
 ``communication_range`` (hard)
     ||p_i - p_j|| <= R_C for the pairs of ``Scenario.range_pair_mask``. The distance of two
@@ -96,7 +100,8 @@ as null (e.g. the worst obstacle margin of a scenario without obstacles)::
          "metrics": {...},                 # class-specific (formation: assembly_time, ...)
          "detail": str}
       ],
-      "filter_record": {"filter", "certifies", "steps", "status_counts",
+      "filter_record": {"filter", "certifies", "steps" (control steps, exact), "rows",
+                        "uncertified_steps", "status_counts" (of rows),
                         "steps_with_slack", "fallback_steps", "slack_total", "slack_max",
                         "first_slack_time", "first_fallback_time",
                         "intervention_max", "intervention_median", "intervention_p99",
@@ -131,18 +136,21 @@ from safeform.formatting import fmt_number as _num
 from safeform.formatting import jsonable as _jsonable
 from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
-from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained_index
+from safeform.analysis.limits import REL_TOL, Limits, limits_of, obstacle_boxes, obstacle_margins
+from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, exact_step_counts, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import DIVERGED_ABOVE, Trajectory, atomic_write_text
 
 SCHEMA_VERSION = 1
 
-#: Relative tolerance on comparisons with a limit: exactly-at-limit is not a violation.
-REL_TOL = 1e-9
 #: Assembly: max_i e_i <= this (m) held for ASSEMBLY_HOLD s (safeform.analysis.metrics defines both).
 ASSEMBLY_TOLERANCE = ASSEMBLY_TOL
 #: Slack added to the broad-phase reach around FCL's own accuracy (m).
 _FCL_PAD = 1e-6
+#: Samples this close to contact (m) are re-measured with python-fcl as a second line.
+FCL_BAND = 1e-4
+#: Largest difference (m) of python-fcl and the closed form not counted as a disagreement.
+FCL_AGREEMENT = 1e-6
 #: Rows x pairs per chunk of the vectorised pair checks.
 _CHUNK = 1_000_000
 
@@ -341,13 +349,14 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     a_max = np.asarray(lim.a_max, dtype=float)
     obstacles = ObstacleSet.from_scenario(scenario)
 
-    vel, vel_rows = _check_velocity(v, t, names, v_max)
+    chk = limits_of(traj, scenario)  # the one per-sample checker, shared with summary and figures
+    vel, vel_rows = _check_velocity(v, t, names, v_max, chk.v_bad)
     v_before = np.zeros_like(v)
     v_before[1:] = v[:-1]
-    acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max)
-    obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S))
+    acc, acc_rows = _check_acceleration(v, v_before, t, dt, names, a_max, chk.a_bad)
+    obs, obs_rows = _check_obstacles(p, t, dt, names, obstacles, float(lim.R_S), chk)
     sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
-                                                scenario.range_pair_mask, lim.range_pairs)
+                                                scenario.range_pair_mask, lim.range_pairs, chk)
     form = _check_formation(p, t, names, scenario.leader, scenario.offsets)
     constraints = [vel, acc, obs, sep, rng, form]
 
@@ -360,6 +369,14 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     }
     record = _filter_record(traj, t, step_viol)
     consistency = _consistency(traj, scenario, p, v, t, dt)
+    fc = obs.metrics.get("fcl_sample_check") or {}
+    if fc.get("verdict_disagreements"):
+        d = fc["first_disagreement"]
+        consistency["issues"].append(
+            f"python-fcl and the closed-form clearance disagree on {fc['verdict_disagreements']} samples "
+            f"(first {d['agent']} at {d['obstacle']}, t = {d['time']:.6g} s: {d['closed_form_margin']:.3g} m vs "
+            f"{d['fcl_margin']:.3g} m)")
+        consistency["ok"] = False
     coverage = _coverage(k_rec, float(traj.dt), p, scenario, constraints)
     return AuditReport(
         run_dir=str(run_dir),
@@ -606,11 +623,15 @@ class _Tracker:
 
 
 def _group_cols(col_groups: np.ndarray, n_groups: int) -> list[np.ndarray]:
-    """For each group, the columns that belong to it."""
-    out = []
-    for g in range(n_groups):
-        out.append(np.flatnonzero((col_groups == g).any(axis=1)))
-    return out
+    """For each group, the columns that belong to it (sorted)."""
+    cols = np.repeat(np.arange(len(col_groups)), col_groups.shape[1])
+    g = np.asarray(col_groups).ravel()
+    keep = (g >= 0) & (g < n_groups)
+    cols, g = cols[keep], g[keep]
+    order = np.lexsort((cols, g))
+    cols, g = cols[order], g[order]
+    bounds = np.searchsorted(g, np.arange(n_groups + 1))
+    return [np.unique(cols[bounds[k]:bounds[k + 1]]) for k in range(n_groups)]
 
 
 def _snap(margin: np.ndarray, viol: np.ndarray) -> np.ndarray:
@@ -629,11 +650,12 @@ def _f(x) -> float | None:
 
 
 def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, names: list[str],
-                     value_label: str, detail: str) -> tuple[ConstraintResult, np.ndarray]:
-    """|X[k, i, c]| <= lim[c]: the result, and the rows (T,) with a violation."""
+                     value_label: str, detail: str, bad: np.ndarray) -> tuple[ConstraintResult, np.ndarray]:
+    """|X[k, i, c]| <= lim[c]: the result, and the rows (T,) with a violation. ``bad``
+    (T, n, 3): the violations, as the one per-sample checker found them."""
     T, n, _ = X.shape
     A = np.abs(X)
-    V = A > lim * (1.0 + REL_TOL)
+    V = np.asarray(bad, dtype=bool)
     M = _snap(lim - A, V)
     cols = np.arange(3 * n)
     groups = {"agent": ((cols // 3)[:, None], n)}
@@ -674,17 +696,17 @@ def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, n
     return res, tr.row_flag.copy()
 
 
-def _check_velocity(v, t, names, v_max):
+def _check_velocity(v, t, names, v_max, bad):
     detail = (f"per axis |v[k,i,c]| <= v_max[c] at every row, v_max = {list(map(float, v_max))} m/s; "
               f"limit = the largest axis limit; margin = v_max[c] - |v| (m/s); relative tolerance {REL_TOL:g}")
-    return _per_axis_result("velocity", v, v_max, t, names, "speed_on_axis", detail)
+    return _per_axis_result("velocity", v, v_max, t, names, "speed_on_axis", detail, bad)
 
 
-def _check_acceleration(v, v_before, t, dt, names, a_max):
+def _check_acceleration(v, v_before, t, dt, names, a_max, bad):
     detail = (f"per axis |v[k] - v[k-1]| / dt <= a_max[c] at every row (from rest before row 0), "
               f"a_max = {list(map(float, a_max))} m/s^2, dt = {dt:g} s; limit = the largest axis limit; "
               f"margin = a_max[c] - |dv|/dt (m/s^2); relative tolerance {REL_TOL:g}")
-    return _per_axis_result("acceleration", (v - v_before) / dt, a_max, t, names, "acceleration_on_axis", detail)
+    return _per_axis_result("acceleration", (v - v_before) / dt, a_max, t, names, "acceleration_on_axis", detail, bad)
 
 
 # ---- geometry helpers ------------------------------------------------------------------
@@ -828,8 +850,9 @@ def _flatten(lists, n_lists: int) -> tuple[np.ndarray, np.ndarray]:
 # ---- obstacle clearance ----------------------------------------------------------------
 
 
-def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[ConstraintResult, np.ndarray]:
-    """Obstacle clearance at the samples and along the swept capsules (see module doc)."""
+def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float, chk: Limits) -> tuple[ConstraintResult, np.ndarray]:
+    """Obstacle clearance at the samples (from the one checker ``chk``, re-measured with
+    python-fcl where it decides the verdict) and along the swept capsules (see module doc)."""
     T, n, _ = P.shape
     K = len(obs)
     detail = (f"distance(QUAV centre, obstacle surface) - R_S must stay > 0 (R_S = {R_S:g} m): the safety "
@@ -878,21 +901,52 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
         fcl_calls += len(uniq)
         return out[np.asarray(inv).reshape(-1)]
 
-    # samples: per agent, the nearest sample to each obstacle gives an exact upper bound
-    # tau on that pair's worst margin; FCL then looks at every sample whose bounding-sphere
-    # lower bound is within max(tau, 0) (all violations and the worst).
+    # samples: the one per-sample checker (safeform.analysis.limits) measured every sample
+    # on the exact shape (closed forms; pruned, exact where it matters). Its entries feed
+    # the tracker: each (row, agent)'s nearest obstacle, each obstacle's closest approach,
+    # and every violating sample.
+    ov = chk.obstacles
+    e_rows = np.concatenate([np.repeat(np.arange(T), n), chk.obstacle_worst_row, ov.rows]).astype(np.int64)
+    e_agent = np.concatenate([np.tile(np.arange(n), T), chk.obstacle_worst_agent, ov.a]).astype(np.int64)
+    e_k = np.concatenate([chk.obstacle_nearest.ravel(), np.arange(K), ov.b]).astype(np.int64)
+    e_m = np.concatenate([chk.obstacle_margin.ravel(), chk.obstacle_worst, ov.margin])
+    ok_e = (e_rows >= 0) & (e_k >= 0)
+    e_rows, e_agent, e_k, e_m = e_rows[ok_e], e_agent[ok_e], e_k[ok_e], e_m[ok_e]
+    _, first = np.unique(e_rows * m + e_agent * K + e_k, return_index=True)
+    e_rows, e_agent, e_k, e_m = e_rows[first], e_agent[first], e_k[first], e_m[first]
+    V = e_m < -tol
+    M = _snap(e_m, V)
+    samp.sparse(e_rows, e_agent * K + e_k, M, V, M + R_S)
     for i in range(n):
-        pts = P[:, i]
-        tree = cKDTree(pts)
-        _, inn = tree.query(C, k=1)
-        tau = point_margins(pts[inn], np.arange(K))
-        radius = Rb + R_S + np.maximum(tau, 0.0) + _FCL_PAD
-        rows, ks = _flatten(tree.query_ball_point(C, radius), K)
-        M = point_margins(pts[rows], ks)
-        V = M < -tol
-        M = _snap(M, V)
-        samp.sparse(rows, i * K + ks, M, V, M + R_S)
-        sample_viol_keys.append(rows[V] * K + ks[V])
+        sel = V & (e_agent == i)
+        sample_viol_keys.append(e_rows[sel] * K + e_k[sel])
+
+    # python-fcl, independently, at the samples that decide the verdict: every violating
+    # sample, each agent's and each obstacle's closest approach, and every sample within
+    # FCL_BAND of contact. A verdict they disagree on fails the audit (consistency).
+    a_row = np.argmin(chk.obstacle_margin, axis=0)
+    near_r, near_i = np.nonzero(chk.obstacle_margin < FCL_BAND)
+    f_rows = np.concatenate([ov.rows, a_row, chk.obstacle_worst_row, near_r]).astype(np.int64)
+    f_agent = np.concatenate([ov.a, np.arange(n), chk.obstacle_worst_agent, near_i]).astype(np.int64)
+    f_k = np.concatenate([ov.b, chk.obstacle_nearest[a_row, np.arange(n)], np.arange(K),
+                          chk.obstacle_nearest[near_r, near_i]]).astype(np.int64)
+    okf = (f_rows >= 0) & (f_k >= 0)
+    key = np.unique((f_rows[okf] * n + f_agent[okf]) * K + f_k[okf])
+    f_k, f_ra = key % K, key // K
+    f_rows, f_agent = f_ra // n, f_ra % n
+    closed = obstacle_margins(obs, P[f_rows, f_agent], f_k, R_S)
+    via_fcl = point_margins(P[f_rows, f_agent], f_k)
+    differ = (closed < -tol) != (via_fcl < -tol)
+    differ &= np.abs(closed - via_fcl) > FCL_AGREEMENT
+    fcl_check = {
+        "samples": int(len(key)),
+        "max_difference": float(np.abs(closed - via_fcl).max()) if len(key) else 0.0,
+        "verdict_disagreements": int(differ.sum()),
+        "first_disagreement": None if not differ.any() else {
+            "time": float(t[f_rows[differ][0]]), "agent": names[int(f_agent[differ][0])],
+            "obstacle": onames[int(f_k[differ][0])], "closed_form_margin": float(closed[differ][0]),
+            "fcl_margin": float(via_fcl[differ][0])},
+    }
 
     # swept capsules between samples
     w_samp = samp.worst()
@@ -900,6 +954,7 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
     reach = max(tau_g, 0.0) + _FCL_PAD
     swept = _Tracker(max(T - 1, 0), m, groups)
     clean = _Tracker(max(T - 1, 0), m, groups)
+    olo, ohi = obstacle_boxes(obs)
     cap_calls = 0
     if T >= 2:
         for i in range(n):
@@ -924,6 +979,11 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
                 continue
             dist, frac = _closest_on_segments(a[segs], b[segs], C[ks])
             keep = dist - Rb[ks] - R_S <= reach
+            # and the step's own box against the obstacle's bounding box (tight where the
+            # enclosing sphere is not: a tall cylinder, a long box)
+            seg_lo, seg_hi = np.minimum(a[segs], b[segs]), np.maximum(a[segs], b[segs])
+            gap = np.maximum(0.0, np.maximum(olo[ks] - seg_hi, seg_lo - ohi[ks]))
+            keep &= np.sqrt(np.einsum("jc,jc->j", gap, gap)) - R_S <= reach
             segs, ks, frac = segs[keep], ks[keep], frac[keep]
             if len(segs) == 0:
                 continue
@@ -939,7 +999,8 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
                 # is clear; on contact its depth is not the margin (it can be along the
                 # capsule's axis), and a capsule wholly inside a closed mesh touches no
                 # triangle. There the margin is found along the segment itself.
-                ends = np.minimum(point_margins(uniq[other, 1:4], uk[other]), point_margins(uniq[other, 4:7], uk[other]))
+                ends = np.minimum(obstacle_margins(obs, uniq[other, 1:4], uk[other], R_S),
+                                  obstacle_margins(obs, uniq[other, 4:7], uk[other], R_S))
                 for j in other[(um[other] <= 0) | (ends <= 0)]:
                     um[j] = _segment_margin(obs, int(uk[j]), uniq[j, 1:4], uniq[j, 4:7], R_S)
             M = um[np.asarray(inv).reshape(-1)]
@@ -979,7 +1040,7 @@ def _check_obstacles(P, t, dt, names, obs: ObstacleSet, R_S: float) -> tuple[Con
         }
     res.per_obstacle = per_obs
     res.metrics.update({"fcl_sphere_queries": int(fcl_calls), "fcl_capsule_queries": int(cap_calls),
-                        "obstacles": K})
+                        "obstacles": K, "fcl_sample_check": fcl_check})
     step_rows = _step_rows(samp.row_flag, swept.row_flag, T)
     return res, step_rows
 
@@ -1084,8 +1145,9 @@ def _positional_result(name, limit, t, dt, names, samp: _Tracker, swept: _Tracke
 # ---- pairs: separation and communication range -----------------------------------------
 
 
-def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
-    """Pair separation (samples + closed-form between samples) and communication range."""
+def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs, chk: Limits):
+    """Pair separation (samples from the one checker ``chk``, closed form between samples)
+    and communication range (samples suffice)."""
     T, n, _ = P.shape
     iu, ju = np.triu_indices(n, 1)
     m = len(iu)
@@ -1099,54 +1161,63 @@ def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
     clean = _Tracker(max(T - 1, 0), m, pair_groups)
     rsamp = _Tracker(T, len(rc), rng_groups)
     step_len = np.linalg.norm(np.diff(P, axis=0), axis=2) if T >= 2 else np.zeros((0, n))  # (T-1, n)
-    best_sep = np.full(n, np.inf)  # per agent: worst separation margin so far
-    best_rng = np.full(n, np.inf)  # per agent: worst range margin so far
-    rc_i, rc_j = iu[rc], ju[rc]
+
+    def col_of(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        i, j = np.minimum(a, b), np.maximum(a, b)
+        return i * (2 * n - i - 1) // 2 + (j - i - 1)
+
+    def feed(tr: _Tracker, rows, cols, d, viol_of, margin_of) -> None:
+        ok = cols >= 0
+        rows, cols, d = rows[ok], cols[ok], d[ok]
+        _, first = np.unique(rows * max(tr.n_cols, 1) + cols, return_index=True)
+        rows, cols, d = rows[first], cols[first], d[first]
+        V = viol_of(d)
+        tr.sparse(rows, cols, _snap(margin_of(d), V), V, d)
 
     if m:
+        # samples: the one per-sample checker (safeform.analysis.limits); its entries are
+        # each (row, agent)'s nearest (farthest range) partner and every violating pair
+        rows_all = np.repeat(np.arange(T), n)
+        agents_all = np.tile(np.arange(n), T)
+        w = chk.pair_nn_with.ravel()
+        cv = chk.close
+        feed(samp, np.concatenate([rows_all[w >= 0], cv.rows]),
+             np.concatenate([col_of(agents_all[w >= 0], w[w >= 0]), col_of(cv.a, cv.b)]),
+             np.concatenate([chk.pair_nn.ravel()[w >= 0], cv.value]),
+             lambda d: d < lim - tol_s, lambda d: d - lim)
+        if len(rc):
+            w = chk.range_far_with.ravel()
+            rv = chk.range
+            pc = np.concatenate([col_of(agents_all[w >= 0], w[w >= 0]), col_of(rv.a, rv.b)])
+            pos = np.minimum(np.searchsorted(rc, pc), len(rc) - 1)
+            rcol = np.where(rc[pos] == pc, pos, -1)
+            feed(rsamp, np.concatenate([rows_all[w >= 0], rv.rows]), rcol,
+                 np.concatenate([chk.range_far.ravel()[w >= 0], rv.value]),
+                 lambda d: d > R_C + tol_r, lambda d: R_C - d)
+
+    if m and T >= 2:
+        # between samples: the pairs whose boxes over a chunk come within reach of the
+        # worst sample margin (or of a violation), then the closed-form minimum of the two
+        # linear motions over each step whose lower bound is within reach
+        w0 = samp.worst()
+        reach = max(float(samp.min[w0]), 0.0) + 1e-9 if w0 is not None else math.inf
         R = int(min(4096, max(64, _CHUNK // m)))
-        for r0 in range(0, T, R):
-            r1 = min(T, r0 + R)
-            re = min(T, r1 + 1)
-            Pc = P[r0:re]
-            # box broad phase over the chunk: a pair is looked at only if it can violate or
-            # improve the worst margin of one of its agents (the straight step between two
-            # samples stays in the box, so the bound covers the motion between samples too)
-            lo, hi = Pc.min(axis=0), Pc.max(axis=0)  # (n, 3)
+        for r0 in range(0, T - 1, R):
+            r1 = min(T - 1, r0 + R)  # steps r0 .. r1 - 1
+            Pc = P[r0:r1 + 1]
+            lo, hi = Pc.min(axis=0), Pc.max(axis=0)  # (n, 3); each step stays in its box
             gap = np.maximum(0.0, np.maximum(lo[ju] - hi[iu], lo[iu] - hi[ju]))
             box_lb = np.sqrt(np.einsum("mc,mc->m", gap, gap))
-            need = np.maximum(np.maximum(best_sep[iu], best_sep[ju]), 0.0) + 1e-9
-            sel = np.flatnonzero(box_lb - lim <= need)
-            if len(rc):
-                span = np.maximum(np.abs(hi[rc_j] - lo[rc_i]), np.abs(hi[rc_i] - lo[rc_j]))
-                box_ub = np.sqrt(np.einsum("mc,mc->m", span, span))
-                rneed = np.maximum(np.maximum(best_rng[rc_i], best_rng[rc_j]), 0.0) + 1e-9
-                rsel = np.flatnonzero(R_C - box_ub <= rneed)
-                if len(rsel):
-                    Dr = Pc[: r1 - r0][:, rc_i[rsel]] - Pc[: r1 - r0][:, rc_j[rsel]]
-                    dr = np.sqrt(np.einsum("rmc,rmc->rm", Dr, Dr))
-                    Vr = dr > R_C + tol_r
-                    rsamp.dense(r0, _snap(R_C - dr, Vr), Vr, dr, cols=rsel)
-                    np.minimum.at(best_rng, rc_i, rsamp.min)
-                    np.minimum.at(best_rng, rc_j, rsamp.min)
+            smax = 2.0 * float(step_len[r0:r1].max()) if r1 > r0 else 0.0
+            sel = np.flatnonzero(box_lb - smax - lim <= reach)
             if len(sel) == 0:
                 continue
             isel, jsel = iu[sel], ju[sel]
-            D = Pc[:, isel] - Pc[:, jsel]  # (re - r0, len(sel), 3)
-            d = np.sqrt(np.einsum("rmc,rmc->rm", D, D))
+            D = Pc[:, isel] - Pc[:, jsel]  # (r1 - r0 + 1, len(sel), 3)
+            d = np.linalg.norm(D, axis=2)
             bad = d < lim - tol_s
-            ds = d[: r1 - r0]
-            Vs = bad[: r1 - r0]
-            samp.dense(r0, _snap(ds - lim, Vs), Vs, ds, cols=sel)
-            np.minimum.at(best_sep, iu, samp.min)
-            np.minimum.at(best_sep, ju, samp.min)
-            ns = min(r1, T - 1) - r0
-            if ns <= 0:
-                continue
-            # steps: the pair gets closer than min(d0, d1) by at most the two step lengths
-            w0 = samp.worst()
-            reach = max(float(samp.min[w0]), 0.0) + 1e-9 if w0 is not None else math.inf
-            sl = step_len[r0:r0 + ns]
+            ns = r1 - r0
+            sl = step_len[r0:r1]
             lb = np.minimum(d[:ns], d[1:ns + 1]) - (sl[:, isel] + sl[:, jsel])
             rr, cc = np.nonzero(lb - lim <= reach)
             if len(rr) == 0:
@@ -1154,14 +1225,14 @@ def _check_pairs(P, t, dt, names, R_S, R_C, mask, range_pairs):
             D0 = D[rr, cc]
             Wd = D[rr + 1, cc] - D0
             ww = np.einsum("jc,jc->j", Wd, Wd)
-            s = -np.einsum("jc,jc->j", D0, Wd) / np.where(ww > 0, ww, 1.0)
-            s = np.where(ww > 0, np.clip(s, 0.0, 1.0), 0.0)
-            dmin = np.linalg.norm(D0 + s[:, None] * Wd, axis=1)
+            s_ = -np.einsum("jc,jc->j", D0, Wd) / np.where(ww > 0, ww, 1.0)
+            s_ = np.where(ww > 0, np.clip(s_, 0.0, 1.0), 0.0)
+            dmin = np.linalg.norm(D0 + s_[:, None] * Wd, axis=1)
             V = dmin < lim - tol_s
             M = _snap(dmin - lim, V)
-            swept.sparse(r0 + rr, sel[cc], M, V, dmin, s)
+            swept.sparse(r0 + rr, sel[cc], M, V, dmin, s_)
             cl = V & ~bad[rr, cc] & ~bad[rr + 1, cc]
-            clean.sparse(r0 + rr[cl], sel[cc[cl]], M[cl], V[cl], dmin[cl], s[cl])
+            clean.sparse(r0 + rr[cl], sel[cc[cl]], M[cl], V[cl], dmin[cl], s_[cl])
 
     def who(col: int) -> tuple[list[str], None]:
         return [names[iu[col]], names[ju[col]]], None
@@ -1311,15 +1382,21 @@ def _filter_record(traj: Trajectory, t: np.ndarray, step_viol: dict[str, np.ndar
     if not certifies:
         claims["note"] = (f"the {fname!r} filter makes no certification claim: status 0 there means "
                           "'no solver problem', so these counts describe the trajectory, not a false claim")
+    # exact counts over every control step (the loop's); the rows undercount them when a
+    # row aggregates record_every > 1 steps
+    n_steps, n_unc, n_fb = exact_step_counts(traj)
     return {
         "filter": fname,
         "certifies": certifies,
-        "steps": int(T),
+        "steps": int(n_steps),
+        "rows": int(T),
+        "uncertified_steps": int(n_unc),
         "status_counts": {"ok": int((st == 0).sum()), "slack": int((st == 1).sum()),
                           "fallback": int((st == 2).sum()), "other": int((~np.isin(st, (0, 1, 2))).sum())},
-        "steps_with_slack": int((st == 1).sum()),
+        "status_counts_of": "rows",
+        "steps_with_slack": int(n_unc - n_fb),
         "steps_with_positive_slack": int((slack > 0).sum()),
-        "fallback_steps": int((st == 2).sum()),
+        "fallback_steps": int(n_fb),
         "slack_total": float(np.nansum(slack)),
         "slack_max": float(np.nanmax(slack)) if T else 0.0,
         "first_slack_time": first_time(st == 1),

@@ -59,15 +59,18 @@ from typing import Any
 import numpy as np
 
 from safeform.errors import RunDirError
-from safeform.present.figures import agent_color, limit_checks
+from safeform.analysis.limits import Limits, limits_of
+from safeform.present.figures import agent_color
 from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 #: Longest animation, in frames, unless told otherwise (~30 s at 30 fps).
 MAX_FRAMES = 900
-#: The flown trail of each QUAV appears in this many pieces.
+#: The flown trail of each QUAV appears in this many pieces ...
 TRAIL_CHUNKS = 60
+#: ... or fewer, so that the trail pieces of all QUAVs are at most about this many objects.
+TRAIL_OBJECTS = 3000
 #: Root of the scene in meshcat's tree.
 ROOT = "safeform"
 
@@ -95,6 +98,26 @@ def _hex(color: str) -> int:
 # ---- recording meshcat commands without a server -----------------------------------------
 
 
+_PACKER = None
+
+
+def _packb(data) -> bytes:
+    """msgpack bytes of a lowered meshcat command, as meshcat's own umsgpack would write
+    them (byte for byte), by the C msgpack (meshcat depends on both; ~10x faster)."""
+    global _PACKER
+    if _PACKER is None:
+        import msgpack
+        import umsgpack
+
+        def ext(o):
+            if isinstance(o, umsgpack.Ext):
+                return msgpack.ExtType(o.type, o.data)
+            raise TypeError(f"cannot pack {type(o).__name__}")
+
+        _PACKER = msgpack.Packer(use_bin_type=True, default=ext)
+    return _PACKER.pack(data)
+
+
 class _RecordingWindow:
     """Stands in for ``meshcat.visualizer.ViewerWindow``: keeps each command instead of
     sending it. ``packed`` holds the msgpack bytes meshcat would put on the wire."""
@@ -104,11 +127,9 @@ class _RecordingWindow:
         self.packed: list[bytes] = []
 
     def send(self, command) -> None:
-        import umsgpack
-
         data = command.lower()
         self.commands.append(data)
-        self.packed.append(umsgpack.packb(data))
+        self.packed.append(_packb(data))
 
 
 class _ZmqWindow:
@@ -128,10 +149,8 @@ class _ZmqWindow:
         self.socket.connect(zmq_url)
 
     def send(self, command) -> None:
-        import umsgpack
-
         data = command.lower()
-        self.socket.send_multipart([data["type"].encode("utf-8"), data["path"].encode("utf-8"), umsgpack.packb(data)])
+        self.socket.send_multipart([data["type"].encode("utf-8"), data["path"].encode("utf-8"), _packb(data)])
         self.socket.recv()
 
     def close(self) -> None:
@@ -229,7 +248,7 @@ def _obstacle_geometry(g, shape: Shape, R_S: float):
 
 
 def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
-                camera: bool = True) -> SceneInfo:
+                camera: bool = True, limits: Limits | None = None) -> SceneInfo:
     """Draw the run into meshcat visualizer ``vis`` and set its animation.
 
     ``vis`` is a ``meshcat.Visualizer`` (live, or over a recording window). The animation
@@ -261,7 +280,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     T, n = p.shape[:2]
     names = [str(s) for s in traj.names]
     lim = sc.limits
-    chk = limit_checks(traj, sc)
+    chk = limits if limits is not None else limits_of(traj, sc)  # the one per-sample checker
     rows, ftimes, clip_fps = _frame_rows(t, fps, max_frames)
     F = len(rows)
     info.frames, info.fps, info.frame_times = F, clip_fps, ftimes
@@ -304,7 +323,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                                   g.LineBasicMaterial(color=0x9AA0A6, opacity=0.6, transparent=True)))
 
     # obstacles
-    obst_bad = _window_any(chk.obstacle_bad.any(axis=1), rows) if len(C) else np.zeros((F, 0), bool)
+    obst_bad = _window_any(chk.obstacle_rows_bad, rows) if len(C) else np.zeros((F, 0), bool)
     for k in range(len(C)):
         nm, key = obst_names[k], obst_keys[k]
         core_geom, inf_geom, tf = _obstacle_geometry(g, obstacles.shapes[k], lim.R_S)
@@ -326,7 +345,8 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     agent_bad = _window_any(chk.agent_bad, rows)
     body_r = max(0.03, 0.35 * lim.R_S)
     fp = p[rows]  # (F, n, 3) positions shown at each frame
-    edges = np.unique(np.linspace(0, F - 1, min(TRAIL_CHUNKS, max(F - 1, 1)) + 1).round().astype(int))
+    n_chunks = min(TRAIL_CHUNKS, max(4, TRAIL_OBJECTS // max(n, 1)))  # a swarm: fewer, longer pieces
+    edges = np.unique(np.linspace(0, F - 1, min(n_chunks, max(F - 1, 1)) + 1).round().astype(int))
     chunks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])] or [(0, 0)]
     for i in range(n):
         nm = names[i]
@@ -348,16 +368,18 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
             info.violations.append(f"{nm} breaks a limit at t = {_times(ftimes, agent_bad[:, i])}")
 
     # pair links, only for pairs that ever break the separation or range limit
-    pair_bad = _window_any(chk.pair_bad, rows) if len(chk.pairs) else np.zeros((F, 0), bool)
-    link_pairs = [q for q in range(len(chk.pairs)) if pair_bad[:, q].any()]
+    bad_pairs = chk.violating_pairs()  # (Q, 2): only these can get a link
+    close_bad, range_bad = chk.pair_flags(bad_pairs)
+    pair_bad = _window_any(close_bad | range_bad, rows) if len(bad_pairs) else np.zeros((F, 0), bool)
+    link_pairs = [q for q in range(len(bad_pairs)) if pair_bad[:, q].any()]
     for q in link_pairs:
-        i, j = chk.pairs[q]
+        i, j = bad_pairs[q]
         put(f"links/{names[i]}-{names[j]}", g.Line(g.PointsGeometry(np.array([[0, 0, 0], [1, 0, 0]], dtype=np.float32).T),
                                                    g.LineBasicMaterial(color=_RED, linewidth=3)))
         what = []
-        if chk.pair_close_bad[:, q].any():
+        if close_bad[:, q].any():
             what.append("closer than 2 R_S")
-        if chk.pair_range_bad[:, q].any():
+        if range_bad[:, q].any():
             what.append("beyond R_C")
         info.violations.append(f"pair {names[i]}-{names[j]} {' and '.join(what)} at t = {_times(ftimes, pair_bad[:, q])}")
 
@@ -396,7 +418,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                 "material.opacity", "number", keys, [_BAD_OPACITY if obst_bad[f, k] else _SAFETY_OPACITY for f in keys],
                 _INTERPOLATE_DISCRETE)
     for q in link_pairs:
-        i, j = chk.pairs[q]
+        i, j = bad_pairs[q]
         d = fp[:, j, :] - fp[:, i, :]
         L = np.linalg.norm(d, axis=1)
         u = d / np.where(L > 1e-12, L, 1.0)[:, None]

@@ -21,6 +21,10 @@ Arrays (T rows, n agents):
     filter_reason (T,) int8: why the step fell back (safeform.filter.base.REASON_NAMES,
     0 when it did not; with record_every k the first reason among the row's k steps);
     files written before it existed load with zeros.
+    steps, step_uncertified, step_fallbacks () int: control steps flown, and those the
+    filter did not certify / fell back on, counted exactly over every step (with
+    record_every > 1 the rows alone undercount them); -1 = not recorded (older files:
+    count from the rows).
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from safeform.errors import RunDirError
 
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.
-_OPTIONAL = ("record_every", "filter_reason")
+_OPTIONAL = ("record_every", "filter_reason", "steps", "step_uncertified", "step_fallbacks")
 #: A state component beyond this magnitude (m, m/s) counts as diverged, as NaN and infinity
 #: do: squared distances between such points overflow float64 (near 1.3e154).
 DIVERGED_ABOVE = 1e100
@@ -71,6 +75,9 @@ class Trajectory:
     subgoal_t: np.ndarray
     subgoals: np.ndarray
     record_every: int = 1
+    steps: int = -1
+    step_uncertified: int = -1
+    step_fallbacks: int = -1
     filter_reason: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -115,7 +122,7 @@ class Trajectory:
         arrays["names"] = np.asarray(self.names, dtype="U32")
         arrays["filter"] = np.asarray(self.filter, dtype="U16")
         arrays["schema_version"] = np.asarray(SCHEMA_VERSION)
-        atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+        atomic_write(path, lambda fh: _savez_fast(fh, arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> "Trajectory":
@@ -165,6 +172,10 @@ class Trajectory:
             raise RunDirError(f"{path}: leader, dt or record_every is not a number") from None
         if kw["record_every"] < 1:
             raise RunDirError(f"{path}: record_every = {kw['record_every']} is not a positive whole number")
+        for name in ("steps", "step_uncertified", "step_fallbacks"):
+            kw[name] = int(kw.get(name, -1))
+        kw["leader"] = int(kw["leader"])
+        kw["dt"] = float(kw["dt"])
         kw["filter"] = str(kw["filter"])
         traj = cls(**kw)
         T, n = traj.p.shape[:2] if traj.p.ndim == 3 else (None, None)
@@ -172,6 +183,25 @@ class Trajectory:
             raise RunDirError(f"{path}: arrays have inconsistent shapes (p {traj.p.shape}, v {traj.v.shape}, t {traj.t.shape})")
         # NaN or infinity in p or v is a diverged run, which the audit judges (a violation)
         return traj
+
+
+def _savez_fast(fh, arrays: dict[str, np.ndarray]) -> None:
+    """What ``numpy.savez_compressed`` writes (a zip of .npy members, read back by
+    ``numpy.load``), but the large members are stored, not deflated: float records
+    shrink by only about a quarter, and deflating them was the slowest part of writing a
+    big run (2.2 s against 0.1 s for a 400-agent, 1001-row record). Members under
+    _DEFLATE_BELOW bytes are deflated."""
+    with zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            arr = np.asanyarray(arr)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED if arr.nbytes < _DEFLATE_BELOW else zipfile.ZIP_STORED
+            with zf.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, arr, allow_pickle=False)
+
+
+#: trajectory.npz members smaller than this (bytes) are deflated, larger ones stored.
+_DEFLATE_BELOW = 1 << 20
 
 
 def atomic_write(path: str | Path, write) -> None:

@@ -61,9 +61,11 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from safeform.errors import ScenarioError
+from safeform.formatting import fmt_number
+from safeform.world.obstacles import Strict as _Strict
 from safeform.sim.trajectory import atomic_write, atomic_write_text
 
 GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda"]
@@ -80,10 +82,6 @@ class SweepError(ScenarioError):
 
 
 # ---- the sweep file ---------------------------------------------------------------------
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
 class GeneratorSpec(_Strict):
@@ -739,11 +737,7 @@ def summarize_rows(rows: list[dict]) -> dict:
 
 
 def _fmt(x, digits: int = 3) -> str:
-    if x is None:
-        return "n/a"
-    if isinstance(x, float):
-        return f"{x:.{digits}g}"
-    return str(x)
+    return fmt_number(x, digits, none="n/a", nan="nan")  # the one formatter
 
 
 def summary_markdown(name: str, s: dict) -> str:
