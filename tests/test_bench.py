@@ -64,21 +64,21 @@ def test_quick_bench_writes_both_files(tmp_path):
     assert runs[10]["rows"] == (runs[1]["rows"] - 1) // 10 + 1
     assert runs[10]["record_mib"] < runs[1]["record_mib"]
 
-    e = data["e"]  # whole plans with every artefact, one subprocess each
+    f = data["f"]  # whole plans with every artefact, one subprocess each
     for key in ("forest", "long"):
-        r = e[key]
+        r = f[key]
         assert "error" not in r, r.get("error")
         assert r["exit_code"] == 0
         assert _positive(r["loop_seconds"]) and _positive(r["post_seconds"])
         assert r["peak_rss_mib"] >= r["peak_rss_mib_after_loop"] > 0
-    assert e["forest"]["agents"] == 40 and e["long"]["record_every"] == 10
-    assert e["long"]["rows"] == (e["long"]["steps"] - 1) // 10 + 1
-    assert set(e["targets"]) == {"forest_peak_rss", "forest_post_ratio", "long_peak_rss"}
-    assert all(f"e.{k}" in data["targets"] for k in e["targets"])
+    assert f["forest"]["agents"] == 40 and f["long"]["record_every"] == 10
+    assert f["long"]["rows"] == (f["long"]["steps"] - 1) // 10 + 1
+    assert set(f["targets"]) == {"forest_peak_rss", "forest_post_ratio", "long_peak_rss"}
+    assert all(f"f.{k}" in data["targets"] for k in f["targets"])
 
     md = md_path.read_text(encoding="utf-8")
     assert "quick" in md
-    for section in ("## a.", "## b.", "## c.", "## d.", "## e.", "## What the numbers mean"):
+    for section in ("## a.", "## b.", "## c.", "## d.", "## e.", "## f.", "## What the numbers mean"):
         assert section in md
     for target in ("<= 50 us", "<= 500 us", ">= 20x", ">= 10", "< 1000 us median filter step at n = 100"):
         assert target in md, target
