@@ -151,3 +151,41 @@ def test_sweep_on_an_existing_scheduler(tmp_path):
 
         assert len(rows) == 2 and {r["worker"] for r in rows} == {f"{socket.gethostname()}:{os.getpid()}"}
         assert set(cluster.scheduler_info["workers"]) == workers  # still up
+
+
+CASES = """
+name: cases
+description: generator kinds and fleets that vary together, crossed with worlds and planners
+generator: {kind: forest, density: 5, agents: 4, formation: wedge, length: 12}
+grid:
+  worlds: [0, 1]
+  planner: [paper]
+  cases:
+    - {kind: forest, density: 5}
+    - {kind: spheres, density: 20, agents: 3, formation: line}
+t_max: 0.05
+"""
+
+
+def test_cases_vary_together_and_cross_the_other_axes(tmp_path):
+    path = tmp_path / "cases.yaml"
+    path.write_text(CASES)
+    sw = load_sweep(path)
+    got = sorted((r.params["kind"], r.params.get("agents", 4), r.params["world"]) for r in sw.runs)
+    assert got == [("forest", 4, 0), ("forest", 4, 1), ("spheres", 3, 0), ("spheres", 3, 1)]
+    spheres = next(r for r in sw.runs if r.params["kind"] == "spheres")
+    sc = build_scenario(spheres)
+    assert sc.n == 3 and sc.planner.kind == "paper" and sc.obstacles
+    assert {o.type for o in sc.obstacles} == {"sphere"}
+    row = run_one(spheres)
+    assert row["status"] == "ok", row["error"]
+    assert row["planner"] == "paper" and row["stopping_bound"] > 0 and row["planner_fallback"] == ""
+    assert "settled_time" in row
+
+
+def test_a_case_key_that_is_also_an_axis_is_refused(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text(CASES.replace("  worlds: [0, 1]\n", "  worlds: [0, 1]\n  density: [5]\n"))
+    with pytest.raises(Exception) as exc:
+        load_sweep(path)
+    assert "grid.cases[0].density" in str(exc.value) and "also an axis" in str(exc.value)

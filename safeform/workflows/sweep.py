@@ -18,7 +18,12 @@ A sweep file (YAML, validated strictly: an unknown key is an error naming its fi
       agents: [4, 10]                 # n (generator only)
       density: [5, 10]                # generator density (generator only)
       formation: [wedge, grid]        # generator formation (generator only)
+      kind: [forest, urban]           # generator kind (generator only)
+      planner: [paper, optimal]       # planner.kind (any registered planner)
       t_max: [5]                      # simulation.t_max, s
+      cases:                          # (grid only) axes that vary together: each case is
+        - {kind: forest, density: 5}  # crossed with the other axes, e.g. 4 agents in a
+        - {kind: spheres, density: 20, agents: 10, formation: grid}   # wedge, 10 in a grid
     random:                           # ... a random sample: `count` runs drawn with `seed`
       {count: 100, seed: 1, over: {<axis>: [values] | {low: a, high: b, log: false}, ...}}
     t_max: 5                          # simulation.t_max of every run (an axis t_max wins)
@@ -72,7 +77,10 @@ GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v
 GAIN_NAMES = ("alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda")
 HARD_CLASSES = ("velocity", "acceleration", "obstacle_clearance", "pair_separation", "communication_range")
 QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
-GENERATOR_AXES = ("worlds", "agents", "density", "formation")
+GENERATOR_AXES = ("worlds", "agents", "density", "formation", "kind")
+#: Axes of a grid or a random sample, in the order of a run's parameters.
+AXIS_NAMES = ("seeds", "worlds", "filter", "planner", "protocol", "tau", "agents", "density", "formation", "kind",
+              "t_max")
 NonNegative = Annotated[float, Field(ge=0)]
 Positive = Annotated[float, Field(gt=0)]
 
@@ -118,6 +126,15 @@ def _nonempty(t):
     return Annotated[list[t], Field(min_length=1)]
 
 
+class Case(_Strict):
+    """One combination of generator axes that vary together in a grid's ``cases``."""
+
+    agents: Annotated[int, Field(ge=1, le=1000)] | None = None
+    density: NonNegative | None = None
+    formation: Literal["line", "wedge", "grid", "ring"] | None = None
+    kind: Literal["forest", "urban", "spheres"] | None = None
+
+
 class Axes(_Strict):
     """The axes of a grid: each a non-empty list of values."""
 
@@ -130,7 +147,10 @@ class Axes(_Strict):
     agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
     density: _nonempty(NonNegative) | None = None
     formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
+    planner: _nonempty(str) | None = None
     t_max: _nonempty(Positive) | None = None
+    cases: _nonempty(Case) | None = None
 
 
 FloatAxis = Union[_nonempty(float), Range]
@@ -148,6 +168,8 @@ class RandomAxes(_Strict):
     agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
     density: FloatAxis | None = None
     formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
+    planner: _nonempty(str) | None = None
     t_max: FloatAxis | None = None
 
 
@@ -242,7 +264,7 @@ def _fingerprint(*parts) -> str:
 
 def _grid_points(axes: Axes) -> list[dict]:
     names, values = [], []
-    for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+    for name in AXIS_NAMES:
         v = getattr(axes, name)
         if v is not None:
             names.append(name)
@@ -251,7 +273,12 @@ def _grid_points(axes: Axes) -> list[dict]:
     for g, vals in gains.items():
         names.append(f"gains.{g}")
         values.append(list(vals))
-    return [dict(zip(names, combo)) for combo in itertools.product(*values)] if names else [{}]
+    points = [dict(zip(names, combo)) for combo in itertools.product(*values)] if names else [{}]
+    if axes.cases:
+        cases = [c.model_dump(exclude_none=True) for c in axes.cases]
+        # (load_sweep refuses a case key that is also an axis: which value would win?)
+        points = [{**case, **pt} for case in cases for pt in points]
+    return points
 
 
 def _draw(rng: np.random.Generator, axis) -> Any:
@@ -269,7 +296,7 @@ def _random_points(spec: RandomSpec) -> list[dict]:
     out = []
     for _ in range(spec.count):
         pt = {}
-        for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+        for name in AXIS_NAMES:
             axis = getattr(over, name)
             if axis is not None:
                 pt[name] = _draw(rng, axis)
@@ -323,8 +350,8 @@ def load_sweep(path: str | Path) -> Sweep:
     axes_name = "grid" if spec.grid is not None else "random.over"
     axes = spec.grid if spec.grid is not None else spec.random.over
     if spec.base is not None:
-        for a in GENERATOR_AXES:
-            if getattr(axes, a) is not None:
+        for a in GENERATOR_AXES + ("cases",):
+            if getattr(axes, a, None) is not None:
                 raise SweepError(f"{axes_name}.{a}", "needs a 'generator': a base scenario file is one fixed world "
                                  "with fixed agents", where)
 
@@ -347,6 +374,12 @@ def load_sweep(path: str | Path) -> Sweep:
         if section == "simulation" and "t_max" in values and spec.t_max is not None:
             raise SweepError("overrides.simulation.t_max", "t_max is given twice (also at the top level)", where)
 
+    if spec.grid is not None and spec.grid.cases:
+        for k, case in enumerate(spec.grid.cases):
+            for key in case.model_dump(exclude_none=True):
+                if getattr(spec.grid, key) is not None:
+                    raise SweepError(f"grid.cases[{k}].{key}", f"{key} is also an axis of the grid; give it in one "
+                                     "place", where)
     points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)
     fixed = (base, gen, gen_base, spec.overrides, spec.t_max)
     runs = []
@@ -376,7 +409,7 @@ def build_scenario(run: RunSpec):
     p = run.params
     if run.generator is not None:
         g = run.generator
-        gp = GenerateParams(kind=g["kind"], seed=int(p.get("world", p.get("seed", 0))),
+        gp = GenerateParams(kind=p.get("kind", g["kind"]), seed=int(p.get("world", p.get("seed", 0))),
                             density=p.get("density", g["density"]), agents=int(p.get("agents", g["agents"])),
                             formation=p.get("formation", g["formation"]), spacing=g["spacing"],
                             length=g["length"], yaw_max=g["yaw_max"], min_gap=g["min_gap"])
@@ -385,6 +418,8 @@ def build_scenario(run: RunSpec):
         sc = scenario_from_dict(copy.deepcopy(run.base))
     over: dict[str, dict] = {k: dict(v) for k, v in run.overrides.items()}
     planner = over.setdefault("planner", {})
+    if "planner" in p:
+        planner["kind"] = str(p["planner"])
     if "seed" in p:
         planner["seed"] = int(p["seed"])
     if "protocol" in p:
@@ -432,8 +467,11 @@ def run_one(run: RunSpec) -> dict:
     """Build, simulate, summarise and audit one run; return its flat row (never raises).
 
     Row keys: run_id, index, status (``ok`` | ``error``), error, the swept parameters,
-    the effective scenario values (scenario, filter, protocol, tau, seed, agents,
-    obstacles, t_max, record_every), assembly_time, arrival_time (s, None = never),
+    the effective scenario values (scenario, filter, planner, protocol, tau, seed, agents,
+    obstacles, t_max, record_every), assembly_time, arrival_time, settled_time (s, None =
+    never), stopping_bound (s, ``analysis.bounds``' arrival_stop, a lower bound of
+    settled_time), settled_over_bound, planner_fallback (why a planner fell back to
+    another, e.g. ``optimal`` to the paper's; empty when it did not),
     duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
     between samples), min_pair_distance, max_pair_distance (m, at the samples),
     peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
@@ -441,7 +479,9 @@ def run_one(run: RunSpec) -> dict:
     (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
     whole run with the audit), rtf (simulated s per wall s of the loop), worker.
     """
+    from planners import make_planner
     from safeform.analysis.audit import audit_trajectory
+    from safeform.analysis.bounds import lower_bounds
     from safeform.analysis.metrics import summarize
     from safeform.sim.loop import simulate
 
@@ -451,15 +491,23 @@ def run_one(run: RunSpec) -> dict:
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     try:
         sc = build_scenario(run)
-        row.update(scenario=sc.name, filter=sc.filter.kind, protocol=sc.planner.protocol, tau=sc.planner.tau,
+        row.update(scenario=sc.name, filter=sc.filter.kind, planner=sc.planner.kind, protocol=sc.planner.protocol,
+                   tau=sc.planner.tau,
                    seed=sc.planner.seed, agents=sc.n, obstacles=len(sc.obstacles), t_max=sc.simulation.t_max,
                    record_every=int(getattr(sc.simulation, "record_every", 1)))
-        res = simulate(sc)
+        planner = make_planner(sc)
+        res = simulate(sc, planner=planner)
         summary = summarize(res.trajectory, sc)
         rep = audit_trajectory(res.trajectory, sc, run.run_id)
+        bound = lower_bounds(sc).arrival_stop
+        settled = summary.settled_time
         row.update(
             assembly_time=summary.assembly_time,
             arrival_time=res.arrival_time,  # the loop's own step, exact also with record_every > 1
+            settled_time=settled,
+            stopping_bound=bound,
+            settled_over_bound=None if settled is None or bound <= 0 else settled / bound,
+            planner_fallback=str(getattr(planner, "fallback_reason", None) or ""),
             duration=summary.duration,
             min_obstacle_clearance=_audited_clearance(rep, len(sc.obstacles)),
             min_pair_distance=summary.min_pair_distance,
