@@ -1,0 +1,1058 @@
+"""A whole-flight minimum-time formation plan for all agents together (casadi + IPOPT).
+
+Not in the paper: the planner a control engineer would write when the whole mission is
+known in advance (issue #13, "formation at the limits"). It plans once, at ``reset``,
+and is then tracked (``planners.tracking``) with delay compensation.
+
+Model (per agent i, per axis): a double integrator with piecewise-constant acceleration
+a_k on interval k of length h, exact discretisation
+
+    p_{k+1} = p_k + h v_k + h^2 / 2 a_k,      v_{k+1} = v_k + h a_k.
+
+Two phases on one grid: N_a intervals of h_a = t_a / N_a (assembly), then N_f intervals
+of h_f = (T - t_a) / N_f (the flight). t_a and T are decision variables; the objective
+is T + w_a t_a (+ a tiny acceleration regulariser, see ``OptimalParams.w_reg``).
+
+Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the safe side):
+
+* boxes, per axis: |v| <= box_margin v_max at knots (v is linear between knots, so the
+  knots bound every time), |a| <= box_margin a_max on every interval (the plan sampled
+  at dt changes its step-average velocity by at most a dt per step);
+* clearance between knots: every interval is checked at its two knots and its midpoint
+  (p + h/2 v + h^2/8 a); any time of the interval is within h/4 of one of them, where
+  the agent has moved at most ||v_s|| h/4 + ||a_max|| (h/4)^2 / 2 from the sample s.
+  Every distance row is inflated by that travel (for pairs: the relative travel, twice
+  the acceleration term). Spheres exactly: ||p - c|| >= R_O + R_S + margin + travel.
+  Boxes and cylinders: the shape grown by r = R_S + margin + travel along each half-size
+  (a box that contains the shape's Minkowski sum with the r-ball), then enclosed by a
+  superellipsoid of exponent 2m = 8 scaled by 3^(1/8) (box) / 2^(1/8) (cylinder), so that
+  it contains the grown shape's corners: F(p) >= 1 outside it. Meshes: their enclosing
+  sphere (``ObstacleSet`` bounding spheres).
+* pairs: ||p_i - p_j|| >= 2 R_S + margin + relative travel; range pairs of the scenario
+  (``Scenario.range_pair_mask``, the filter's too): ||p_i - p_j|| <= R_C - margin - travel;
+* the safety filter's own braking rows (``safeform.qp.safety_rows``, ``kernels.row_values``)
+  at every knot and midpoint, so that the filter has nothing to brake:
+  - obstacle / separation: closing speed c = -n . v (relative for pairs) within
+    braking_speed(h, a_n, dt), h the filter's barrier (||p - c|| - R_O - R_S, or
+    ||d|| - 2 R_S) less ``brake_margin``, a_n = braking_fraction sum_c a_max,c |n_c| with
+    |x| smoothed from below (sqrt(x^2 + e^2) - e). With k = 1.5 a_n dt, c <= braking_speed
+    is c^2 + 2 k c <= 2 a_n h for c >= 0; written with c+ = smooth max(c, 0) >= max(c, 0):
+    c+^2 + 2 k c+ <= 2 a_n h. The filter's CBF bound kappa h / dt is larger than the
+    braking bound once h > 2 a_n dt^2 / kappa^2 (2e-4 m at the defaults), which the
+    clearance rows guarantee, so the braking row is the binding one; it is the only one
+    written. (Box / cylinder / mesh: the braking row is written about the enclosing
+    sphere's centre, an approximation of the filter's exact-surface row; named departure.)
+  - range braking: the stopping point of the relative motion stays in the ball,
+    ||d + (1.5 dt + |w| / (2 a_b)) w|| <= R_C - margin, a_b = braking_fraction a_min,
+    |w| smoothed from above (a longer stopping distance).
+* the formation tube ||p_i - p_L - o_i|| <= eps_f at every knot and midpoint of the
+  flight phase (optionally widened near obstacles, ``tube_widen``), arrival at rest:
+  v(T) = 0 for all, p_L(T) = goal. Start at the given state (rest at p0 for ``reset``).
+
+Row pruning and the active-set loop: rows of an (agent, obstacle) or pair are built only
+where the initial guess comes within ``prune_distance`` of that constraint; after each
+solve the plan is checked densely (every ``check_dt``) against every obstacle, pair and
+range pair, and any violated one joins the problem, re-solved warm-started, for up to
+``active_set_rounds`` rounds.
+
+Initial guess: a collision-free leader path in configuration space (each obstacle
+mirrored through every formation slot, grown by R_S + margin + a buffer), the straight
+line if clear, else a shortest path on a visibility graph of points around those
+spheres; time-scaled with toppra at the plan's boxes. Followers go from their starts to
+their slots with ruckig (arriving at the leader's state at t_a), then ride the slots.
+
+If IPOPT does not converge (infeasible, time limit ``max_cpu_time``, any other failure)
+the planner says so (``fallback_reason``) and flies ``planners.paper.PaperPlanner``.
+Nothing is cached: every reset solves cold.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from safeform.geometry import BOX, CYLINDER, SPHERE, ObstacleSet
+from safeform.scenario import Scenario
+
+from .base import Observation
+
+#: After a failed re-plan the old plan is tracked for this long before the next try, s.
+REPLAN_COOLDOWN = 0.5
+#: Smoothing of norms, |.| and max(., 0) in the constraints (m, m/s or 1).
+_EPS = 1e-3
+
+
+class OptimalParams(BaseModel):
+    """Settings of the optimal planner (its own schema; SI units).
+
+    Attributes:
+        eps_f: formation tube radius on [t_a, T], m. The metrics' assembly tolerance is
+            0.05 m; the rest is room for tracking error.
+        w_a: weight of t_a in the objective T + w_a t_a (dimensionless). T is the mission
+            time, t_a only a secondary goal: 0.2 trades 1 s of assembly against 0.2 s of
+            arrival, so the solver assembles early only where it costs little arrival.
+        w_reg: weight of the acceleration regulariser w_reg sum_k h_k ||a_k||^2 / a_max^2
+            (s); it makes the singular arcs of a min-time problem (non-critical axes,
+            followers inside the tube) unique and smooth, at a cost of about w_reg T.
+        knots_assembly, knots_flight: intervals N_a and N_f of the two phases.
+        box_margin: fraction of v_max and a_max the plan may use (the rest is for the
+            tracking law's feedback).
+        clearance_margin: added to every clearance and separation row and subtracted
+            from R_C, m.
+        brake_margin: subtracted from the barrier h of the braking rows, m.
+        prune_distance: rows are built only where the guess comes this close, m.
+        active_set_rounds: maximal re-solves adding rows the dense check found violated.
+        check_dt: sampling period of the dense check, s.
+        guess_buffer: extra radius of the configuration-space spheres of the guess, m.
+        tube_widen: tube widening near obstacles, m (0: off): eps_f + tube_widen
+            max(0, 1 - d / widen_distance), d the guess formation's clearance at the knot.
+        widen_distance: see tube_widen, m.
+        max_cpu_time: IPOPT's CPU time limit per solve, s; beyond it: fallback.
+        max_iter: IPOPT's iteration limit.
+        tol: IPOPT's tolerance.
+        hessian: IPOPT's Hessian: exact (casadi's symbolic second derivatives; their
+            construction is part of the build) or limited-memory (L-BFGS).
+        k_p: the tracking law's position gain, 1/s (stable for k_p tau < pi/2 even
+            without the delay compensation, see ``tracking.delay_bound``).
+        replan_threshold: a predicted tracking error beyond this re-plans, m.
+        replan_max_cpu_time: IPOPT's CPU limit for a re-plan, s (a failed re-plan keeps
+            the old plan).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    eps_f: float = Field(0.03, gt=0)
+    w_a: float = Field(0.2, ge=0)
+    w_reg: float = Field(1e-3, ge=0)
+    knots_assembly: int = Field(16, ge=2)
+    knots_flight: int = Field(72, ge=2)
+    box_margin: float = Field(0.98, gt=0, le=1)
+    clearance_margin: float = Field(0.02, ge=0)
+    brake_margin: float = Field(0.01, ge=0)
+    prune_distance: float = Field(1.5, gt=0)
+    active_set_rounds: int = Field(3, ge=0)
+    check_dt: float = Field(0.005, gt=0)
+    guess_buffer: float = Field(0.3, ge=0)
+    tube_widen: float = Field(0.0, ge=0)
+    widen_distance: float = Field(1.0, gt=0)
+    max_cpu_time: float = Field(30.0, gt=0)
+    max_iter: int = Field(3000, ge=1)
+    tol: float = Field(1e-6, gt=0)
+    hessian: Literal["exact", "limited-memory"] = "exact"
+    k_p: float = Field(5.0, ge=0)
+    replan_threshold: float = Field(0.15, gt=0)
+    replan_max_cpu_time: float = Field(20.0, gt=0)
+
+
+# ---- the plan ---------------------------------------------------------------------------
+
+
+@dataclass
+class Plan:
+    """A piecewise-quadratic trajectory of all agents.
+
+    ``t`` (K+1,) knot times from t0, s; ``P``, ``V`` (K+1, n, 3) positions and velocities
+    at the knots, m, m/s; ``A`` (K, n, 3) the constant acceleration of each interval,
+    m/s^2. Before t[0] and after t[-1] the plan holds its end states (at rest).
+    """
+
+    t: np.ndarray
+    P: np.ndarray
+    V: np.ndarray
+    A: np.ndarray
+
+    def sample(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities at ``times`` (m,) s: two (m, n, 3) arrays (exact)."""
+        ts = np.atleast_1d(np.asarray(times, float))
+        k = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.A) - 1)
+        s = np.clip(ts - self.t[k], 0.0, self.t[k + 1] - self.t[k])[:, None, None]
+        s = np.where((ts < self.t[0])[:, None, None], 0.0, s)
+        a = self.A[k]
+        p = self.P[k] + s * self.V[k] + 0.5 * s * s * a
+        v = self.V[k] + s * a
+        after = ts >= self.t[-1]
+        p[after], v[after] = self.P[-1], self.V[-1]
+        return p, v
+
+    def step_velocities(self, t0: float, dt: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The plan sampled at dt: positions p_k = p(t0 + k dt), (steps+1, n, 3), and the
+        step-average velocities (p_{k+1} - p_k) / dt, (steps, n, 3), that fly it exactly."""
+        p, _ = self.sample(t0 + dt * np.arange(steps + 1))
+        return p, np.diff(p, axis=0) / dt
+
+
+@dataclass
+class PlanSolution:
+    """An IPOPT solve of the whole-flight problem, and the plan it gives.
+
+    Attributes:
+        success: IPOPT converged (``Solve_Succeeded`` or ``Solved_To_Acceptable_Level``)
+            and the dense check found no violated row.
+        status: IPOPT's return status.
+        iterations: IPOPT iterations, summed over the active-set rounds.
+        constraint_violation: largest violation of the NLP's rows and bounds at the
+            returned point (in the rows' units: m, m/s, m^2 ...).
+        solve_time: wall time of the solves (not the build), s.
+        build_time: wall time of building the problems and setting up the solvers
+            (casadi's derivatives), s.
+        t_a, T: assembly and arrival times of the plan (from its start), s.
+        plan: the knot arrays (see :class:`Plan`), t from 0 (or the re-plan's start).
+        rounds: solves done (1 + active-set rounds used).
+        rows: rows by kind in the last problem.
+        dense_check: worst margins of the dense check (m; < 0 is a violation), by kind.
+    """
+
+    success: bool
+    status: str
+    iterations: int
+    constraint_violation: float
+    solve_time: float
+    build_time: float
+    t_a: float
+    T: float
+    plan: Plan
+    rounds: int = 1
+    rows: dict[str, int] = field(default_factory=dict)
+    dense_check: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Scalar summary for a run's report (JSON-ready)."""
+        return {
+            "success": bool(self.success), "status": self.status, "iterations": int(self.iterations),
+            "constraint_violation": float(self.constraint_violation), "solve_time": float(self.solve_time),
+            "build_time": float(self.build_time), "t_a": float(self.t_a), "T": float(self.T),
+            "rounds": int(self.rounds), "knots": int(len(self.plan.t)), "rows": dict(self.rows),
+            "dense_check": {k: float(v) for k, v in self.dense_check.items()},
+        }
+
+
+# ---- the world, as the problem sees it --------------------------------------------------
+
+
+@dataclass(frozen=True)
+class World:
+    """What the problem needs from a scenario (vectors per axis (3,), SI units)."""
+
+    n: int
+    leader: int
+    p0: np.ndarray  # (n, 3)
+    goal: np.ndarray  # (3,)
+    offsets: np.ndarray  # (n, 3)
+    v_max: np.ndarray
+    a_max: np.ndarray
+    R_S: float
+    R_C: float
+    dt: float
+    braking_fraction: float
+    range_mask: np.ndarray  # (n, n) bool
+    obstacles: ObstacleSet
+
+    @classmethod
+    def of(cls, sc: Scenario) -> "World":
+        """Read ``sc``."""
+        return cls(sc.n, sc.leader, np.asarray(sc.p0, float), np.asarray(sc.goal, float), np.asarray(sc.offsets, float),
+                   np.asarray(sc.limits.v_max, float), np.asarray(sc.limits.a_max, float), float(sc.limits.R_S),
+                   float(sc.limits.R_C), float(sc.simulation.dt), float(sc.filter.braking_fraction),
+                   np.asarray(sc.range_pair_mask, bool), ObstacleSet.from_scenario(sc))
+
+    @property
+    def rel_offsets(self) -> np.ndarray:
+        """o_i - o_L, (n, 3), m: where each agent sits relative to the leader."""
+        return self.offsets - self.offsets[self.leader]
+
+
+def _obstacle_radius(world: World, k: int) -> float:
+    """R_O of obstacle k as the distance rows see it: the sphere's radius, or the
+    enclosing sphere's for a mesh (boxes and cylinders use their superellipsoid)."""
+    return float(world.obstacles.radii[k])
+
+
+def clearance_of_points(world: World, P: np.ndarray) -> np.ndarray:
+    """Clearance of points (..., 3) to every obstacle's enclosing sphere less R_S, (..., K), m."""
+    obs = world.obstacles
+    if not len(obs):
+        return np.full(P.shape[:-1] + (0,), np.inf)
+    return np.linalg.norm(P[..., None, :] - obs.centers, axis=-1) - obs.radii - world.R_S
+
+
+# ---- initial guess ----------------------------------------------------------------------
+
+
+@dataclass
+class Guess:
+    """An initial guess on the problem's grid: t_a, T (s) and a :class:`Plan` on the
+    two-phase knot grid (N_a + N_f intervals)."""
+
+    t_a: float
+    T: float
+    plan: Plan
+
+
+def knot_times(t_a: float, T: float, N_a: int, N_f: int) -> np.ndarray:
+    """Knot times (N_a + N_f + 1,) of the two-phase grid, s."""
+    return np.concatenate([np.linspace(0.0, t_a, N_a + 1), np.linspace(t_a, T, N_f + 1)[1:]])
+
+
+def _segment_sphere_clear(a: np.ndarray, b: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """For segments a[m] -> b[m] (m, 3): True where no sphere (C (K, 3), R (K,)) is hit."""
+    d = b - a
+    L2 = np.maximum(np.einsum("mc,mc->m", d, d), 1e-12)
+    out = np.ones(len(a), bool)
+    for c, r in zip(C, R):
+        s = np.clip(np.einsum("mc,mc->m", c - a, d) / L2, 0.0, 1.0)
+        q = a + s[:, None] * d
+        out &= np.einsum("mc,mc->m", q - c, q - c) > r * r
+    return out
+
+
+def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) -> np.ndarray:
+    """A collision-free polyline for the leader such that every slot start + o_i clears
+    every obstacle's enclosing sphere by ``grow``: waypoints (W, 3), m.
+
+    Configuration space: obstacle k seen from slot i is the sphere at c_k - o_i of radius
+    R_k + R_S + grow. The straight line if it is clear; else the shortest path on a
+    visibility graph of 26 points around each sphere (at 1.15 its radius), shortcut.
+    Returns the straight line if no path is found (the solver then has to find one).
+    """
+    obs = world.obstacles
+    if not len(obs) or np.linalg.norm(goal - start) < 1e-9:
+        return np.array([start, goal])
+    O = world.rel_offsets
+    C = (obs.centers[None] - O[:, None]).reshape(-1, 3)
+    R = np.tile(obs.radii + world.R_S + grow, world.n)
+    if _segment_sphere_clear(start[None], goal[None], C, R)[0]:
+        return np.array([start, goal])
+    dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+                    float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    nodes = (C[:, None] + 1.15 * R[:, None, None] * dirs[None]).reshape(-1, 3)
+    inside = (np.linalg.norm(nodes[:, None] - C[None], axis=2) <= R).any(axis=1)
+    nodes = np.concatenate([[start], [goal], nodes[~inside]])
+    m = len(nodes)
+    iu, ju = np.triu_indices(m, 1)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+    ok = np.zeros(len(iu), bool)
+    for s in range(0, len(iu), 20000):
+        sl = slice(s, s + 20000)
+        ok[sl] = _segment_sphere_clear(nodes[iu[sl]], nodes[ju[sl]], C, R)
+    w = np.linalg.norm(nodes[iu[ok]] - nodes[ju[ok]], axis=1)
+    G = csr_matrix((w, (iu[ok], ju[ok])), shape=(m, m))
+    dist, pred = dijkstra(G, directed=False, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        return np.array([start, goal])
+    path = [1]
+    while path[-1] != 0:
+        path.append(int(pred[path[-1]]))
+    pts = nodes[path[::-1]]
+    # shortcut: from each waypoint jump to the farthest one still visible
+    out = [pts[0]]
+    i = 0
+    while i < len(pts) - 1:
+        j = len(pts) - 1
+        while j > i + 1 and not _segment_sphere_clear(pts[i][None], pts[j][None], C, R)[0]:
+            j -= 1
+        out.append(pts[j])
+        i = j
+    return np.array(out)
+
+
+def _toppra_scale(way: np.ndarray, v: np.ndarray, a: np.ndarray):
+    """Time-optimal scaling of a spline through ``way`` (W, 3) under per-axis boxes:
+    returns (duration s, callable t -> (p (m, 3), v (m, 3)))."""
+    import toppra as ta
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+
+    seg = np.linalg.norm(np.diff(way, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ta.setup_logging("WARNING")
+        if len(way) == 2:
+            way = np.array([way[0], 0.5 * (way[0] + way[1]), way[1]])
+            s = np.array([0.0, 0.5, 1.0])
+        path = ta.SplineInterpolator(s, way, bc_type="clamped")
+        inst = algo.TOPPRA([constraint.JointVelocityConstraint(np.column_stack([-v, v])),
+                            constraint.JointAccelerationConstraint(np.column_stack([-a, a]))],
+                           path, parametrizer="ParametrizeConstAccel", gridpt_min_nb_points=200)
+        traj = inst.compute_trajectory(0, 0)
+    if traj is None:
+        raise RuntimeError("toppra found no time scaling")
+
+    def f(t):
+        t = np.clip(np.atleast_1d(t), 0.0, traj.duration)
+        return traj(t), traj(t, 1)
+
+    return float(traj.duration), f
+
+
+def _ruckig_to(p0, v0, p1, v1, v, a, t_min: float):
+    """Per-axis time-synchronised move from (p0, v0) to (p1, v1) with ruckig, at least
+    ``t_min`` s long: returns (duration, callable t -> (p, v))."""
+    import ruckig
+
+    inp = ruckig.InputParameter(3)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = list(p0), list(v0), [0.0] * 3
+    v1 = np.clip(v1, -0.999 * np.asarray(v), 0.999 * np.asarray(v))
+    inp.target_position, inp.target_velocity, inp.target_acceleration = list(p1), list(v1), [0.0] * 3
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = list(v), list(a), [50.0] * 3
+    inp.minimum_duration = t_min
+    tr = ruckig.Trajectory(3)
+    res = ruckig.Ruckig(3).calculate(inp, tr)
+    if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise RuntimeError(f"ruckig: {res}")
+
+    def f(t):
+        P, V = [], []
+        for s in np.atleast_1d(t):
+            p, vv, _ = tr.at_time(float(min(max(s, 0.0), tr.duration)))
+            P.append(p)
+            V.append(vv)
+        return np.array(P), np.array(V)
+
+    return float(tr.duration), f
+
+
+def initial_guess(world: World, params: OptimalParams, t_a: float | None = None) -> Guess:
+    """A collision-free, time-scaled guess from rest at ``world.p0`` (see the module
+    docstring): leader by toppra on :func:`leader_path`, followers by ruckig to their
+    slots at t_a, then in their slots."""
+    L, n = world.leader, world.n
+    v = params.box_margin * world.v_max
+    a = params.box_margin * world.a_max
+    O = world.rel_offsets
+    start = world.p0[L]
+    way = leader_path(world, start, world.goal, params.clearance_margin + params.guess_buffer)
+    if np.linalg.norm(world.goal - start) > 1e-6:
+        T_L, lead = _toppra_scale(way, v, a)
+    else:
+        T_L, lead = 0.0, (lambda t: (np.broadcast_to(start, (len(np.atleast_1d(t)), 3)).copy(),
+                                     np.zeros((len(np.atleast_1d(t)), 3))))
+    if t_a is None:
+        from safeform.bounds import rest_to_rest_time
+
+        delta = np.abs(world.p0 - world.p0[L] - O)
+        t_a = max(max(rest_to_rest_time(d, float(a.min()), float(v.min())) for d in delta.ravel()), 0.3)
+    followers = {}
+    for _ in range(3):  # the slot moves with the leader: settle t_a in a few passes
+        t_need = t_a
+        pL, vL = lead(t_a)
+        for i in range(n):
+            if i == L:
+                continue
+            dur, f = _ruckig_to(world.p0[i], np.zeros(3), pL[0] + O[i], vL[0], v, a, t_a)
+            followers[i] = f
+            t_need = max(t_need, dur)
+        if t_need <= t_a + 1e-9:
+            break
+        t_a = t_need
+    T = max(T_L, t_a) + 0.5
+    t = knot_times(t_a, T, params.knots_assembly, params.knots_flight)
+    pL, vL = lead(t)
+    P = np.repeat(pL[:, None], n, axis=1) + O[None]
+    V = np.repeat(vL[:, None], n, axis=1)
+    asm = t <= t_a
+    for i, f in followers.items():
+        p, vv = f(t[asm])
+        P[asm, i], V[asm, i] = p, vv
+    V[-1] = 0.0
+    A = np.diff(V, axis=0) / np.diff(t)[:, None, None]
+    return Guess(t_a, T, Plan(t, P, V, A))
+
+
+def guess_from_plan(plan: Plan, t0: float, t_a_abs: float, T_abs: float, params: OptimalParams) -> Guess:
+    """A re-plan's guess: the remaining plan from ``t0`` on a new two-phase grid, with a
+    re-assembly phase up to max(t_a_abs, t0 + 0.5 s) (all times absolute, s)."""
+    t_a = max(t_a_abs - t0, 0.5)
+    T = max(T_abs - t0, t_a + 0.5)
+    t = knot_times(t_a, T, params.knots_assembly, params.knots_flight)
+    P, V = plan.sample(t0 + t)
+    A = np.diff(V, axis=0) / np.diff(t)[:, None, None]
+    return Guess(t_a, T, Plan(t, P, V, A))
+
+
+# ---- the problem ------------------------------------------------------------------------
+
+
+@dataclass
+class OptimalProblem:
+    """The whole-flight NLP, built but not solved (inspect it, then :func:`solve_problem`).
+
+    Attributes:
+        x: the decision vector (casadi SX): [t_a, t_f, P, V, A], with P, V of agent i
+            as 3 x (K+1) blocks and A as 3 x K blocks (column k = knot / interval k).
+        f: the objective T + w_a t_a + regulariser.
+        groups: rows by kind, each (g (SX column), lbg, ubg); kinds: ``dynamics``,
+            ``boundary``, ``obstacle``, ``separation``, ``range``, ``obstacle_braking``,
+            ``separation_braking``, ``range_braking``, ``tube``.
+        lbx, ubx, x0: bounds and start point of x.
+        K, N_a, N_f, n: intervals, phase intervals, agents.
+        selection: the samples that have rows (see :func:`select_rows`); sample s < K+1
+            is knot s, sample K+1+m the midpoint of interval m.
+    """
+
+    x: ca.SX
+    f: ca.SX
+    groups: dict[str, tuple[ca.SX, np.ndarray, np.ndarray]]
+    lbx: np.ndarray
+    ubx: np.ndarray
+    x0: np.ndarray
+    K: int
+    N_a: int
+    N_f: int
+    n: int
+    selection: dict[tuple[str, int, int], np.ndarray]
+
+    @property
+    def g(self) -> ca.SX:
+        """All rows, in the order of ``groups``."""
+        return ca.vertcat(*[g for g, _, _ in self.groups.values()])
+
+    @property
+    def lbg(self) -> np.ndarray:
+        """Lower bounds of ``g``."""
+        return np.concatenate([lb for _, lb, _ in self.groups.values()])
+
+    @property
+    def ubg(self) -> np.ndarray:
+        """Upper bounds of ``g``."""
+        return np.concatenate([ub for _, _, ub in self.groups.values()])
+
+    def rows(self) -> dict[str, int]:
+        """Number of rows per kind."""
+        return {k: int(g.numel()) for k, (g, _, _) in self.groups.items()}
+
+    def pack(self, t_a: float, T: float, plan: Plan) -> np.ndarray:
+        """x from times (s) and knot arrays (P, V (K+1, n, 3), A (K, n, 3))."""
+        parts = [np.array([t_a, T - t_a])]
+        for X in (plan.P, plan.V, plan.A):
+            parts.append(np.concatenate([X[:, i, :].T.ravel(order="F") for i in range(self.n)]))
+        return np.concatenate(parts)
+
+    def unpack(self, x: np.ndarray) -> tuple[float, float, Plan]:
+        """(t_a, T, plan) from a solution x."""
+        x = np.asarray(x, float).ravel()
+        n, K = self.n, self.K
+        t_a, t_f = float(x[0]), float(x[1])
+        o = 2
+        out = []
+        for cols in (K + 1, K + 1, K):
+            X = x[o:o + 3 * cols * n].reshape(n, cols, 3)  # per agent, column-major 3 x cols
+            out.append(X.transpose(1, 0, 2).copy())
+            o += 3 * cols * n
+        t = knot_times(t_a, t_a + t_f, self.N_a, self.N_f)
+        return t_a, t_a + t_f, Plan(t, *out)
+
+
+def _snorm(x: ca.SX) -> ca.SX:
+    """Row-wise smooth norm of a 3 x m block, from above: sqrt(|x|^2 + e^2), (1, m)."""
+    return ca.sqrt(ca.sum1(x * x) + _EPS**2)
+
+
+def _sabs_below(x: ca.SX) -> ca.SX:
+    """Smooth |x| from below: sqrt(x^2 + e^2) - e <= |x|."""
+    return ca.sqrt(x * x + _EPS**2) - _EPS
+
+
+def _smax0(x: ca.SX) -> ca.SX:
+    """Smooth max(x, 0) from above."""
+    return 0.5 * (x + ca.sqrt(x * x + _EPS**2))
+
+
+def _superellipsoid(world: World, k: int, Q: ca.SX, r: ca.SX) -> ca.SX | None:
+    """F(q) >= 1 outside an enclosing superellipsoid of box/cylinder k grown by r (1, m);
+    Q (3, m). None for other shapes."""
+    sh = world.obstacles.shapes[k]
+    m = 4
+    if sh.kind == BOX:
+        Rt = np.asarray(sh.rotation, float).T
+        local = ca.mtimes(ca.DM(Rt), Q - ca.repmat(ca.DM(np.asarray(sh.center, float)), 1, Q.shape[1]))
+        s = 3.0 ** (1.0 / (2 * m))
+        F = 0
+        for c in range(3):
+            F = F + (local[c, :] / (s * (float(sh.half[c]) + r))) ** (2 * m)
+        return F
+    if sh.kind == CYLINDER:
+        local = Q - ca.repmat(ca.DM(np.asarray(sh.center, float)), 1, Q.shape[1])
+        s = 2.0 ** (1.0 / (2 * m))
+        rad = (local[0, :] ** 2 + local[1, :] ** 2) / (s * (float(sh.half[0]) + r)) ** 2
+        return rad**m + (local[2, :] / (s * (float(sh.half[2]) + r))) ** (2 * m)
+    return None
+
+
+def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Guess,
+                  start: tuple[np.ndarray, np.ndarray] | None = None,
+                  selection: dict[tuple[str, int, int], np.ndarray] | None = None) -> OptimalProblem:
+    """Build the whole-flight NLP (pure: no solve). See the module docstring for the rows.
+
+    Args:
+        scenario: the scenario (or its :class:`World`).
+        params: settings.
+        guess: the start point (its grid fixes N_a, N_f) and the source of row pruning.
+        start: (p, v), two (n, 3) arrays, the initial state (default: rest at p0).
+        selection: which samples get rows, {(kind, a, b): (2K+1,) bool} with kind
+            ``obstacle`` (a agent, b obstacle), ``separation`` or ``range`` (a < b agents);
+            default: :func:`select_rows` on the guess.
+    """
+    world = scenario if isinstance(scenario, World) else World.of(scenario)
+    prm = params
+    n, L = world.n, world.leader
+    N_a, N_f = prm.knots_assembly, prm.knots_flight
+    K = N_a + N_f
+    p_start, v_start = (world.p0, np.zeros((n, 3))) if start is None else (np.asarray(start[0], float),
+                                                                           np.asarray(start[1], float))
+    O = world.rel_offsets
+    vb = prm.box_margin * world.v_max
+    ab = prm.box_margin * world.a_max
+    a_norm = float(np.linalg.norm(ab))
+    obs = world.obstacles
+
+    t_a = ca.SX.sym("t_a")
+    t_f = ca.SX.sym("t_f")
+    Ps = [ca.SX.sym(f"P{i}", 3, K + 1) for i in range(n)]
+    Vs = [ca.SX.sym(f"V{i}", 3, K + 1) for i in range(n)]
+    As = [ca.SX.sym(f"A{i}", 3, K) for i in range(n)]
+    x = ca.vertcat(t_a, t_f, *[ca.vec(X) for X in Ps], *[ca.vec(X) for X in Vs], *[ca.vec(X) for X in As])
+    h_a, h_f = t_a / N_a, t_f / N_f
+    hk = ca.horzcat(ca.repmat(h_a, 1, N_a), ca.repmat(h_f, 1, N_f))  # (1, K)
+
+    groups: dict[str, list] = {k: [] for k in ("dynamics", "boundary", "obstacle", "separation", "range",
+                                               "obstacle_braking", "separation_braking", "range_braking", "tube")}
+
+    def add(kind, g, lb, ub):
+        g = ca.vec(g)
+        m = g.numel()
+        groups[kind].append((g, np.broadcast_to(np.asarray(lb, float), (m,)).copy(),
+                             np.broadcast_to(np.asarray(ub, float), (m,)).copy()))
+
+    H = ca.repmat(hk, 3, 1)
+    for i in range(n):
+        P, V, A = Ps[i], Vs[i], As[i]
+        add("dynamics", P[:, 1:] - P[:, :-1] - H * V[:, :-1] - 0.5 * H * H * A, 0.0, 0.0)
+        add("dynamics", V[:, 1:] - V[:, :-1] - H * A, 0.0, 0.0)
+        add("boundary", P[:, 0] - p_start[i], 0.0, 0.0)
+        add("boundary", V[:, 0] - v_start[i], 0.0, 0.0)
+        add("boundary", V[:, K], 0.0, 0.0)
+    add("boundary", Ps[L][:, K] - world.goal, 0.0, 0.0)
+
+    # samples: knots 0..K, then midpoints 0..K-1, with the h of their window
+    def samples(i):
+        P, V, A = Ps[i], Vs[i], As[i]
+        Pm = P[:, :-1] + 0.5 * H * V[:, :-1] + 0.125 * H * H * A
+        Vm = V[:, :-1] + 0.5 * H * A
+        return ca.horzcat(P, Pm), ca.horzcat(V, Vm)
+
+    h_knot = ca.horzcat(hk[:, :1], ca.fmax(hk[:, :-1], hk[:, 1:]), hk[:, -1:])
+    h_s = ca.horzcat(h_knot, hk)  # (1, 2K+1)
+    S = [samples(i) for i in range(n)]
+    q = 0.25 * h_s  # the window half-width
+    travel = [_snorm(S[i][1]) * q + 0.5 * a_norm * q * q for i in range(n)]
+
+    # rows only at the selected samples (pruning, see select_rows)
+    gS, _ = plan_samples(guess.plan)
+    if selection is None:
+        selection = select_rows(world, params, guess.plan)
+
+    a_bf = world.braking_fraction
+    dt = world.dt
+    a_b = a_bf * float(world.a_max.min())
+    for (kind, i, j), mask in selection.items():
+        idx = [int(c) for c in np.flatnonzero(mask)]
+        if not idx:
+            continue
+        qq = q[:, idx]
+        base = kind.replace("_braking", "")
+        if base == "obstacle":
+            Q, W = S[i][0][:, idx], S[i][1][:, idx]
+            D = Q - ca.repmat(ca.DM(np.asarray(obs.centers[j], float)), 1, len(idx))
+            R_k = float(obs.radii[j])
+            radius = R_k + world.R_S
+            boxy = int(obs.kind[j]) in (BOX, CYLINDER)
+        else:
+            D = S[i][0][:, idx] - S[j][0][:, idx]
+            W = S[i][1][:, idx] - S[j][1][:, idx]
+            radius = 2 * world.R_S
+        dist = ca.sqrt(ca.sum1(D * D) + 1e-9)
+        if kind == "obstacle":
+            tr = travel[i][:, idx]
+            if boxy:
+                add("obstacle", _superellipsoid(world, j, Q, world.R_S + prm.clearance_margin + tr), 1.0, np.inf)
+            else:
+                add("obstacle", dist - tr, radius + prm.clearance_margin, np.inf)
+        elif kind == "separation":
+            add("separation", dist - _snorm(W) * qq - a_norm * qq * qq, radius + prm.clearance_margin, np.inf)
+        elif kind == "range":
+            add("range", dist + _snorm(W) * qq + a_norm * qq * qq, -np.inf, world.R_C - prm.clearance_margin)
+        elif kind == "range_braking":
+            lead = 1.5 * dt + _snorm(W) / (2 * a_b)
+            stop = D + ca.repmat(lead, 3, 1) * W
+            add("range_braking", ca.sum1(stop * stop), -np.inf, (world.R_C - prm.clearance_margin) ** 2)
+        else:  # obstacle_braking, separation_braking: the filter's row (module docstring)
+            if base == "obstacle" and boxy:
+                # departure: no braking row for boxes and cylinders (the filter's row is
+                # about the exact surface, which the superellipsoid only encloses)
+                continue
+            nvec = D / ca.repmat(dist, 3, 1)
+            cp = _smax0(-ca.sum1(nvec * W))
+            a_n = a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
+            add(kind, cp * cp + 3.0 * a_n * dt * cp - 2 * a_n * (dist - radius - prm.brake_margin), -np.inf, 0.0)
+    # the formation tube on the flight phase: knots N_a..K and midpoints N_a..K-1
+    flight = list(range(N_a, K + 1)) + [K + 1 + m for m in range(N_a, K)]
+    eps = np.full(len(flight), prm.eps_f)
+    if prm.tube_widen > 0 and len(obs):
+        gform = gS[flight]
+        d = clearance_of_points(world, gform).min(axis=(1, 2))
+        eps = eps + prm.tube_widen * np.maximum(0.0, 1.0 - d / prm.widen_distance)
+    for i in range(n):
+        if i == L:
+            continue
+        E = S[i][0][:, flight] - S[L][0][:, flight] - ca.repmat(ca.DM(O[i]), 1, len(flight))
+        add("tube", ca.sum1(E * E) - ca.DM(eps**2).T, -np.inf, 0.0)
+
+    reg = 0
+    for i in range(n):
+        reg = reg + ca.sum2(hk * ca.sum1((As[i] / ca.repmat(ca.DM(world.a_max), 1, K)) ** 2))
+    f = t_a + t_f + prm.w_a * t_a + prm.w_reg * reg
+
+    # bounds: times, then P (free), V (box), A (box)
+    lbx = [np.array([0.05, 0.1])]
+    ubx = [np.array([60.0, 120.0])]
+    for _ in range(n):
+        lbx.append(np.full(3 * (K + 1), -np.inf))
+        ubx.append(np.full(3 * (K + 1), np.inf))
+    for _ in range(n):
+        lbx.append(np.tile(-vb, K + 1))
+        ubx.append(np.tile(vb, K + 1))
+    for _ in range(n):
+        lbx.append(np.tile(-ab, K))
+        ubx.append(np.tile(ab, K))
+    lbx, ubx = np.concatenate(lbx), np.concatenate(ubx)
+    merged = {}
+    for kind, parts in groups.items():
+        if parts:
+            merged[kind] = (ca.vertcat(*[g for g, _, _ in parts]), np.concatenate([lb for _, lb, _ in parts]),
+                            np.concatenate([ub for _, _, ub in parts]))
+    prob = OptimalProblem(x, f, merged, lbx, ubx, np.zeros(x.numel()), K, N_a, N_f, n, selection)
+    gp = Plan(guess.plan.t, guess.plan.P.copy(), guess.plan.V.copy(), guess.plan.A.copy())
+    gp.V = np.clip(gp.V, -vb, vb)
+    gp.A = np.clip(gp.A, -ab, ab)
+    prob.x0 = np.clip(prob.pack(guess.t_a, guess.T, gp), lbx, ubx)
+    return prob
+
+
+# ---- solving ----------------------------------------------------------------------------
+
+_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+
+
+def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: float | None = None,
+                  x0: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
+    info: status, iterations, solve_time (s, IPOPT's run), setup_time (s, casadi's
+    nlpsol set-up: derivatives and sparsity), constraint_violation, success."""
+    nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
+    opts = {
+        "ipopt": {"max_cpu_time": float(max_cpu_time or params.max_cpu_time),
+                  "max_wall_time": float(max_cpu_time or params.max_cpu_time), "max_iter": params.max_iter,
+                  "tol": params.tol, "acceptable_tol": 1e-4, "acceptable_iter": 10, "print_level": 0,
+                  "mu_strategy": "adaptive", "constr_viol_tol": 1e-7, "acceptable_constr_viol_tol": 1e-6,
+                  "nlp_scaling_method": "gradient-based", "sb": "yes",
+                  "hessian_approximation": params.hessian},
+        "print_time": False, "error_on_fail": False,
+    }
+    t_setup = time.perf_counter()
+    solver = ca.nlpsol("optimal", "ipopt", nlp, opts)
+    setup = time.perf_counter() - t_setup
+    lbg, ubg = prob.lbg, prob.ubg
+    t0 = time.perf_counter()
+    sol = solver(x0=prob.x0 if x0 is None else x0, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=ubg)
+    wall = time.perf_counter() - t0
+    st = solver.stats()
+    x = np.asarray(sol["x"], float).ravel()
+    g = np.asarray(sol["g"], float).ravel()
+    viol = max(float(np.max(np.maximum(lbg - g, 0.0), initial=0.0)), float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
+               float(np.max(np.maximum(prob.lbx - x, 0.0))), float(np.max(np.maximum(x - prob.ubx, 0.0))))
+    status = str(st.get("return_status", "unknown"))
+    return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "setup_time": setup,
+               "constraint_violation": viol, "success": status in _SUCCESS and np.all(np.isfinite(x))}
+
+
+def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+    """The problem's samples of a plan on its grid: knots 0..K then midpoints 0..K-1;
+    positions and velocities, two (2K+1, n, 3) arrays."""
+    h = np.diff(plan.t)[:, None, None]
+    Pm = plan.P[:-1] + 0.5 * h * plan.V[:-1] + 0.125 * h * h * plan.A
+    Vm = plan.V[:-1] + 0.5 * h * plan.A
+    return np.concatenate([plan.P, Pm]), np.concatenate([plan.V, Vm])
+
+
+def row_margins(world: World, P: np.ndarray, V: np.ndarray, brake_margin: float = 0.0) -> dict:
+    """Margins of every candidate row at samples P, V (m, n, 3), no inflation or margin.
+
+    Returns {(kind, a, b): (distance margin (m,) m, braking margin (m,) m^2/s^2)}:
+    ``obstacle`` (agent a, obstacle b): clearance (exact surface for non-spheres) and
+    2 a_n h - c+^2 - 3 a_n dt c+ (the filter's braking row, >= 0 kept; +inf for boxes
+    and cylinders); ``separation`` (a < b): ||d|| - 2 R_S and its braking margin;
+    ``range`` (a < b, range pairs): R_C - ||d|| and R_C^2 - ||stopping point||^2.
+    ``brake_margin`` (m) is taken off h in the braking margins.
+    """
+    obs = world.obstacles
+    out = {}
+    a_bf, dt = world.braking_fraction, world.dt
+
+    def brake(D, W, h):
+        dist = np.maximum(np.linalg.norm(D, axis=-1), 1e-12)
+        nvec = D / dist[..., None]
+        c = np.maximum(-np.einsum("...c,...c->...", nvec, W), 0.0)
+        a_n = a_bf * np.abs(nvec) @ world.a_max
+        return 2 * a_n * np.maximum(h, 0.0) - c * c - 3.0 * a_n * dt * c
+
+    for k in range(len(obs)):
+        D = P - obs.centers[k]
+        dist = np.linalg.norm(D, axis=-1)
+        if obs.kind[k] == SPHERE:
+            cl = dist - obs.radii[k] - world.R_S
+        else:
+            cl = (obs.surface_distance(P.reshape(-1, 3), k)[0] - world.R_S).reshape(P.shape[:2])
+        if obs.kind[k] in (BOX, CYLINDER):
+            bm = np.full_like(cl, np.inf)
+        else:
+            bm = brake(D, V, dist - obs.radii[k] - world.R_S - brake_margin)
+        for i in range(world.n):
+            out[("obstacle", i, k)] = (cl[:, i], bm[:, i])
+    a_b = a_bf * float(world.a_max.min())
+    for i, j in zip(*np.triu_indices(world.n, 1)):
+        i, j = int(i), int(j)
+        D, W = P[:, i] - P[:, j], V[:, i] - V[:, j]
+        dist = np.linalg.norm(D, axis=-1)
+        out[("separation", i, j)] = (dist - 2 * world.R_S, brake(D, W, dist - 2 * world.R_S - brake_margin))
+        if world.range_mask[i, j]:
+            w = np.linalg.norm(W, axis=-1)
+            stop = D + (1.5 * dt + w / (2 * a_b))[:, None] * W
+            out[("range", i, j)] = (world.R_C - dist, world.R_C**2 - np.einsum("mc,mc->m", stop, stop))
+    return out
+
+
+def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[str, int, int], np.ndarray]:
+    """Pruning: which samples (2K+1,) of each candidate row get a row.
+
+    Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
+    (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
+    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Braking rows
+    (``*_braking``): every knot, for every obstacle and pair: the filter's braking rows
+    bind at any distance when the closing speed is high (at 4 m/s it brakes from ~9 m
+    away), so no distance prunes them; midpoints are left to the dense check. The
+    active-set loop adds any sample the solution violates.
+    """
+    P, V = plan_samples(plan)
+    K = len(plan.A)
+    sel = {}
+    knots = np.zeros(2 * K + 1, bool)
+    knots[:K + 1] = True
+    for key, (dm, _) in row_margins(world, P, V).items():
+        mask = dm < params.prune_distance
+        if key[0] == "range":
+            w = np.linalg.norm(V[:, key[1]] - V[:, key[2]], axis=-1)
+            mask |= w > 0.3
+        if mask.any():
+            sel[key] = mask
+        sel[(key[0] + "_braking",) + key[1:]] = knots.copy()
+    return sel
+
+
+def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | None = None) -> dict[str, Any]:
+    """Check a plan every ``dt`` (default ``params.check_dt``) against every candidate row
+    in its exact form (no inflation, no margins; see :func:`row_margins`).
+
+    Returns the worst distance margin of each kind (``obstacle``, ``separation``,
+    ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``,
+    m^2/s^2), and ``violated``: {(kind, a, b): sorted interval indices} where a
+    distance margin (kind) or braking margin (kind + ``_braking``) is negative.
+    """
+    dt = dt or params.check_dt
+    ts = np.arange(plan.t[0], plan.t[-1] + dt, dt)
+    P, V = plan.sample(ts)
+    m = row_margins(world, P, V)
+    out: dict[str, Any] = {}
+    violated = {}
+    interval = np.clip(np.searchsorted(plan.t, ts, side="right") - 1, 0, len(plan.A) - 1)
+    for key, (dm, bm) in m.items():
+        kind = key[0]
+        out[kind] = min(out.get(kind, math.inf), float(dm.min()))
+        bk = kind + "_braking"
+        out[bk] = min(out.get(bk, math.inf), float(bm.min()))
+        for kk, bad in ((key, dm < 0), ((bk,) + key[1:], bm < 0)):
+            if bad.any():
+                violated[kk] = sorted(set(interval[bad].tolist()))
+    out["violated"] = violated
+    return out
+
+
+def _widen(selection: dict, violated: dict, K: int) -> bool:
+    """Add to ``selection`` the samples of the violated intervals and their neighbours
+    (knots m-1 .. m+2, midpoints m-1 .. m+1); True if anything was new."""
+    new = False
+    for key, intervals in violated.items():
+        mask = selection.setdefault(key, np.zeros(2 * K + 1, bool))
+        before = mask.copy()
+        for m in intervals:
+            for mm in range(max(m - 1, 0), min(m + 2, K)):
+                mask[mm] = mask[mm + 1] = mask[K + 1 + mm] = True
+        new |= bool((mask != before).any())
+    return new
+
+
+def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess | None = None,
+                start: tuple[np.ndarray, np.ndarray] | None = None, max_cpu_time: float | None = None,
+                t0: float = 0.0) -> PlanSolution:
+    """Build and solve the whole-flight problem, with the active-set loop (module
+    docstring). ``t0`` shifts the returned plan's times (a re-plan's start), s."""
+    world = scenario if isinstance(scenario, World) else World.of(scenario)
+    guess = guess or initial_guess(world, params)
+    tb = time.perf_counter()
+    prob = build_problem(world, params, guess, start)
+    build = time.perf_counter() - tb
+    x0 = None
+    iters = 0
+    solve_time = 0.0
+    rounds = 0
+    budget = float(max_cpu_time or params.max_cpu_time)
+    while True:
+        rounds += 1
+        x, info = solve_problem(prob, params, max_cpu_time=max(budget - solve_time, 1.0), x0=x0)
+        iters += info["iterations"]
+        solve_time += info["solve_time"]
+        build += info["setup_time"]
+        t_a, T, plan = prob.unpack(x)
+        check = dense_check(world, params, plan)
+        if not info["success"] or rounds > params.active_set_rounds:
+            break
+        selection = {k: v.copy() for k, v in prob.selection.items()}
+        if not _widen(selection, check["violated"], prob.K):
+            break
+        tb = time.perf_counter()
+        x0 = x
+        prob = build_problem(world, params, guess, start, selection)
+        build += time.perf_counter() - tb
+    clean = not check["violated"]
+    plan.t = plan.t + t0
+    dense = {k: v for k, v in check.items() if isinstance(v, float)}
+    dense["violated_rows"] = float(len(check["violated"]))
+    return PlanSolution(success=bool(info["success"] and clean), status=info["status"], iterations=iters,
+                        constraint_violation=info["constraint_violation"], solve_time=solve_time, build_time=build,
+                        t_a=t_a, T=T, plan=plan, rounds=rounds, rows=prob.rows(), dense_check=dense)
+
+
+# ---- the planner ------------------------------------------------------------------------
+
+
+class OptimalPlanner:
+    """The whole-flight min-time plan, tracked with delay compensation (NominalPlanner).
+
+    ``reset`` solves (cold); ``step`` runs :class:`planners.tracking.TrackingLaw` on the
+    plan and re-plans when the predicted tracking error exceeds
+    ``params.replan_threshold``. If the first solve fails, ``fallback_reason`` says why
+    and the paper's planner flies instead (``perturbs_leader`` then becomes True).
+    ``solution`` is the last :class:`PlanSolution`; ``plan_info`` the summary for the
+    report (the first solve, and every re-plan).
+    """
+
+    name = "optimal"
+    perturbs_leader = False
+
+    def __init__(self, params: OptimalParams | None = None) -> None:
+        self.params = params or OptimalParams()
+        self.fallback_reason: str | None = None
+        self.plan_info: dict = {}
+        self.solution: PlanSolution | None = None
+        self._fallback = None
+        self._target = np.zeros(3)
+        self.subgoals: list[tuple[float, np.ndarray]] = []
+
+    @property
+    def target(self) -> np.ndarray:
+        """The leader's plan goal, (3,), m (the fallback's target if it flies)."""
+        if self._fallback is not None:
+            return self._fallback.target
+        return self._target.copy()
+
+    def reset(self, scenario: Scenario, rng: np.random.Generator) -> None:
+        """Solve the whole flight from rest at the scenario's start (no cache)."""
+        from .tracking import TrackingLaw
+
+        self.sc = scenario
+        self.world = World.of(scenario)
+        self._target = self.world.goal.copy()
+        self.subgoals = [(0.0, self._target.copy())]
+        self.fallback_reason = None
+        self._fallback = None
+        self.perturbs_leader = False
+        self.replans: list[dict] = []
+        try:
+            sol = plan_flight(self.world, self.params)
+        except Exception as exc:  # a guess or build that cannot be made is a failed solve too
+            sol = None
+            reason = f"optimal plan could not be built: {type(exc).__name__}: {exc}"
+        else:
+            reason = None if sol.success else (
+                f"IPOPT status {sol.status} after {sol.iterations} iterations, {sol.solve_time:.1f} s "
+                f"(constraint violation {sol.constraint_violation:.2g}, dense check {sol.dense_check})")
+        self.solution = sol
+        self.plan_info = {"initial": sol.to_dict() if sol is not None else None, "replans": self.replans}
+        if reason is not None:
+            from .paper import PaperPlanner
+
+            warnings.warn(f"optimal planner falls back to the paper planner: {reason}", RuntimeWarning, stacklevel=2)
+            self.fallback_reason = reason
+            self.plan_info["fallback_reason"] = reason
+            self._fallback = PaperPlanner()
+            self._fallback.reset(scenario, rng)
+            self.perturbs_leader = True
+            self.subgoals = self._fallback.subgoals
+            return
+        self.law = TrackingLaw(self.world.v_max, self.world.a_max, self.world.dt, scenario.delay_steps,
+                               self.params.k_p, self.world.n)
+        self._t_a_abs, self._T_abs = sol.t_a, sol.T
+        self._next_replan = 0.0
+
+    def step(self, obs: Observation) -> np.ndarray:
+        """Nominal velocities (n, 3), m/s: the tracking law on the plan (see tracking)."""
+        if self._fallback is not None:
+            return self._fallback.step(obs)
+        plan = self.solution.plan
+        p_hat = self.law.predict(obs.p_delayed)
+        p_ref, _ = plan.sample(obs.t)
+        err = float(np.linalg.norm(p_ref[0] - p_hat, axis=1).max())
+        if err > self.params.replan_threshold and obs.t < self._T_abs and obs.t >= self._next_replan:
+            self._replan(obs.t, p_hat)
+            plan = self.solution.plan
+        return self.law.command(plan, obs.t, obs.p_delayed)
+
+    def _replan(self, t: float, p_hat: np.ndarray) -> None:
+        """Re-plan from the predicted state (p_hat, the last command), warm-started from
+        the remaining plan; a failed re-plan keeps the old plan (and is recorded)."""
+        v_now = self.law.last_command()
+        guess = guess_from_plan(self.solution.plan, t, self._t_a_abs, self._T_abs, self.params)
+        guess.plan.P[0], guess.plan.V[0] = p_hat, v_now
+        try:
+            sol = plan_flight(self.world, self.params, guess, start=(p_hat, v_now),
+                              max_cpu_time=self.params.replan_max_cpu_time, t0=t)
+        except Exception as exc:
+            self.replans.append({"t": t, "success": False, "status": f"{type(exc).__name__}: {exc}"})
+            self._next_replan = t + REPLAN_COOLDOWN
+            return
+        rec = {"t": t} | sol.to_dict()
+        self.replans.append(rec)
+        if sol.success:
+            self.solution = sol
+            self._t_a_abs, self._T_abs = t + sol.t_a, t + sol.T
+        else:
+            self._next_replan = t + REPLAN_COOLDOWN
