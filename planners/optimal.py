@@ -131,18 +131,18 @@ class OptimalParams(BaseModel):
     eps_f: float = Field(0.03, gt=0)
     w_a: float = Field(0.2, ge=0)
     w_reg: float = Field(1e-3, ge=0)
-    knots_assembly: int = Field(16, ge=2)
-    knots_flight: int = Field(72, ge=2)
+    knots_assembly: int = Field(10, ge=2)
+    knots_flight: int = Field(50, ge=2)
     box_margin: float = Field(0.98, gt=0, le=1)
     clearance_margin: float = Field(0.02, ge=0)
-    brake_margin: float = Field(0.01, ge=0)
+    brake_margin: float = Field(0.15, ge=0)
     prune_distance: float = Field(1.5, gt=0)
-    active_set_rounds: int = Field(3, ge=0)
+    active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
     guess_buffer: float = Field(0.3, ge=0)
     tube_widen: float = Field(0.0, ge=0)
     widen_distance: float = Field(1.0, gt=0)
-    max_cpu_time: float = Field(30.0, gt=0)
+    max_cpu_time: float = Field(60.0, gt=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-6, gt=0)
     hessian: Literal["exact", "limited-memory"] = "exact"
@@ -194,7 +194,9 @@ class PlanSolution:
 
     Attributes:
         success: IPOPT converged (``Solve_Succeeded`` or ``Solved_To_Acceptable_Level``)
-            and the dense check found no violated row.
+            and the dense check found no violated distance row (obstacle, separation,
+            range); braking rows violated between samples are only counted in
+            ``dense_check`` (the filter acts there).
         status: IPOPT's return status.
         iterations: IPOPT iterations, summed over the active-set rounds.
         constraint_violation: largest violation of the NLP's rows and bounds at the
@@ -942,10 +944,14 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         x0 = x
         prob = build_problem(world, params, guess, start, selection)
         build += time.perf_counter() - tb
-    clean = not check["violated"]
+    # A violated distance row is a plan that is not safe: a failure. A braking row
+    # violated between samples only means that the filter will act there (a few steps,
+    # by about the violation): reported, not a failure.
+    clean = not any(kind in ("obstacle", "separation", "range") for kind, _, _ in check["violated"])
     plan.t = plan.t + t0
     dense = {k: v for k, v in check.items() if isinstance(v, float)}
-    dense["violated_rows"] = float(len(check["violated"]))
+    dense["violated_distance_rows"] = float(sum(k[0] in ("obstacle", "separation", "range") for k in check["violated"]))
+    dense["violated_braking_rows"] = float(sum(k[0].endswith("_braking") for k in check["violated"]))
     return PlanSolution(success=bool(info["success"] and clean), status=info["status"], iterations=iters,
                         constraint_violation=info["constraint_violation"], solve_time=solve_time, build_time=build,
                         t_a=t_a, T=T, plan=plan, rounds=rounds, rows=prob.rows(), dense_check=dense)

@@ -1,0 +1,216 @@
+"""The whole-flight optimal planner (planners/optimal.py) and its tracking law (planners/tracking.py).
+
+A small world (a leader, one follower, one sphere beside the path) keeps the solves to a
+few seconds; the plan is judged by the audit's and the filter's own code, not by the
+planner's claims.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planners.base import Observation
+from planners.optimal import OptimalParams, OptimalPlanner, World, build_problem, initial_guess, plan_flight
+from planners.paper import PaperPlanner
+from planners.tracking import TrackingLaw, delay_bound
+from safeform.audit import audit_trajectory
+from safeform.filter import STATUS_OK
+from safeform.qp import QPFilter
+from safeform.scenario import load_scenario, scenario_from_dict
+from safeform.trajectory import Trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = dict(knots_assembly=6, knots_flight=18, max_cpu_time=20.0)
+
+
+def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 1.2, -0.6), radius=0.3):
+    """Two agents: a leader flying 4 m and a follower assembling 1 m behind it, one sphere."""
+    data = load_scenario(ROOT / "scenarios" / "six_formation.yaml").model_dump(by_alias=True)
+    data["name"] = "small"
+    data["agents"] = [
+        {"name": "F1", "role": "follower", "initial_position": [-0.5, 0.6, 0.0], "offset": [-1.0, 0.0, 0.0]},
+        {"name": "L", "role": "leader", "initial_position": [0.0, 0.0, 0.0], "offset": [0.0, 0.0, 0.0]},
+    ]
+    data["topology"] = {"edges": [["F1", "L"]]}
+    data["goal"] = list(goal)
+    data["obstacles"] = [{"type": "sphere", "center": list(obstacle), "radius": radius}]
+    data["limits"]["range_pairs"] = "all"
+    data["simulation"].update({"t_max": 8.0, "stop_at_arrival": False})
+    data["paper_claims"] = []
+    return scenario_from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def small():
+    sc = small_world()
+    params = OptimalParams(**FAST)
+    return sc, params, plan_flight(World.of(sc), params)
+
+
+def sampled_trajectory(sc, plan, t_end: float) -> Trajectory:
+    """The plan flown exactly at dt: p_k = p(k dt), v_k = (p_{k+1} - p_k) / dt."""
+    dt = sc.simulation.dt
+    steps = int(round(t_end / dt))
+    P, V = plan.step_velocities(0.0, dt, steps)
+    P = P[:-1]
+    T = len(P)
+    z = np.zeros(T)
+    return Trajectory(t=dt * np.arange(T), p=P, v=V, v_nom=V.copy(), names=np.asarray(sc.names, dtype="U32"),
+                      leader=sc.leader, offsets=sc.offsets, dt=dt, filter="none",
+                      filter_status=np.zeros(T, np.int8), slack=z, active_rows=np.zeros(T, np.int32),
+                      intervention=z, solver_iterations=np.zeros(T, np.int32), solve_time=z,
+                      target=np.repeat(np.asarray(sc.goal, float)[None], T, axis=0), subgoal_t=np.zeros(0),
+                      subgoals=np.zeros((0, 3)))
+
+
+def test_build_problem_is_inspectable_and_groups_rows_by_kind():
+    sc = small_world()
+    params = OptimalParams(**FAST)
+    w = World.of(sc)
+    prob = build_problem(w, params, initial_guess(w, params))
+    rows = prob.rows()
+    for kind in ("dynamics", "boundary", "obstacle", "obstacle_braking", "separation_braking", "range_braking", "tube"):
+        assert rows.get(kind, 0) > 0, kind
+    assert prob.g.numel() == len(prob.lbg) == len(prob.ubg) == sum(rows.values())
+    t_a, T, plan = prob.unpack(prob.x0)
+    assert plan.P.shape == (prob.K + 1, 2, 3) and plan.A.shape == (prob.K, 2, 3)
+    assert 0 < t_a < T
+
+
+def test_the_sampled_plan_passes_the_audit_and_the_filters_own_rows(small):
+    sc, params, sol = small
+    assert sol.success, sol.to_dict()
+    assert sol.T > sol.t_a > 0
+    tr = sampled_trajectory(sc, sol.plan, sol.T + 0.5)
+    report = audit_trajectory(tr, sc)
+    assert report.passed, report.hard_violations()
+    # boxes with the planner's margin, and the tube after t_a (the audit only reports it)
+    assert np.abs(tr.v).max() <= params.box_margin * np.max(sc.limits.v_max) + 1e-9
+    after = tr.t >= sol.t_a
+    e = np.linalg.norm(tr.p[after, 0] - tr.p[after, 1] - (sc.offsets[0] - sc.offsets[1]), axis=1)
+    assert e.max() <= params.eps_f + 2e-3
+    # at rest at the goal
+    assert np.linalg.norm(tr.p[-1, sc.leader] - np.asarray(sc.goal)) < 1e-3
+    # the filter's own rows: a fresh QP filter passes every step of the plan unchanged
+    flt = QPFilter()
+    flt.reset(sc)
+    v_prev = np.zeros((2, 3))
+    worst = 0.0
+    for k in range(tr.T):
+        out = flt.step(tr.p[k], v_prev, tr.v[k])
+        assert out.status == STATUS_OK, (k, out)
+        worst = max(worst, float(np.abs(out.v - tr.v[k]).max()))
+        v_prev = out.v
+    assert worst <= 1e-3, worst
+
+
+def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
+    # the goal is inside the obstacle: no plan can arrive there
+    sc = small_world(goal=(2.0, 1.2, -0.6))
+    pl = OptimalPlanner(OptimalParams(**(FAST | {"max_cpu_time": 3.0})))
+    with pytest.warns(RuntimeWarning, match="falls back"):
+        pl.reset(sc, np.random.default_rng(0))
+    assert pl.fallback_reason is not None and "IPOPT status" in pl.fallback_reason
+    assert pl.plan_info["fallback_reason"] == pl.fallback_reason
+    assert pl.plan_info["initial"]["success"] is False
+    assert pl.perturbs_leader
+    ref = PaperPlanner()
+    ref.reset(sc, np.random.default_rng(0))
+    p0 = sc.p0.copy()
+    obs = Observation(k=0, t=0.0, p=p0, p_delayed=p0, v=np.zeros_like(p0))
+    np.testing.assert_array_equal(pl.step(obs), ref.step(obs))
+    np.testing.assert_array_equal(pl.target, ref.target)
+
+
+def _fly(pl, sc, steps, push=None):
+    """A small closed loop around the planner alone (no filter): delayed positions from a
+    ring, p += dt u. ``push`` = (step, agent, displacement (3,)). Returns (P, U, observations)."""
+    dt, D = sc.simulation.dt, sc.delay_steps
+    p = sc.p0.copy()
+    ring = np.repeat(p[None], D + 1, axis=0)
+    v = np.zeros_like(p)
+    P, U, seen = [], [], []
+    for k in range(steps):
+        if push is not None and k == push[0]:
+            p = p.copy()
+            p[push[1]] += push[2]
+        ring[k % (D + 1)] = p
+        obs = Observation(k=k, t=k * dt, p=p.copy(), p_delayed=ring[(k - D) % (D + 1)].copy(), v=v.copy())
+        u = pl.step(obs)
+        P.append(p.copy())
+        U.append(u.copy())
+        seen.append(obs)
+        p = p + dt * u
+        v = u
+    return np.array(P), np.array(U), seen
+
+
+def test_tracking_law_keeps_the_boxes_even_far_off_the_plan(small):
+    sc, params, sol = small
+    dt = sc.simulation.dt
+    v_max, a_max = np.asarray(sc.limits.v_max), np.asarray(sc.limits.a_max)
+    law = TrackingLaw(v_max, a_max, dt, sc.delay_steps, 50.0, 2)  # a high gain, to push the limits
+    p = sc.p0 + np.array([[1.5, -2.0, 1.0], [0.0, 0.0, 0.0]])  # 2.7 m off the plan
+    prev = np.zeros((2, 3))
+    for k in range(3000):
+        u = law.command(sol.plan, k * dt, p)
+        assert np.all(np.abs(u - prev) <= a_max * dt * (1 + 1e-12))
+        assert np.all(np.abs(u) <= v_max)
+        prev = u
+        p = p + dt * u
+
+
+def test_tracking_reads_only_delayed_positions_and_its_own_commands(small):
+    sc, params, sol = small
+    pl = OptimalPlanner(params)
+    pl.reset(sc, np.random.default_rng(0))
+    steps = 600
+    _, U, seen = _fly(pl, sc, steps)
+    assert np.isfinite(U).all()
+    # the same observations with the present positions replaced by NaN: same commands
+    pl.reset(sc, np.random.default_rng(0))
+    nan = np.full_like(sc.p0, np.nan)
+    U2 = np.array([pl.step(Observation(k=o.k, t=o.t, p=nan, p_delayed=o.p_delayed, v=o.v)) for o in seen])
+    np.testing.assert_array_equal(U, U2)
+
+
+def test_a_pushed_agent_triggers_a_replan_that_recovers_the_formation(small):
+    sc, params, sol = small
+    pl = OptimalPlanner(params)
+    pl.reset(sc, np.random.default_rng(0))
+    dt = sc.simulation.dt
+    k_push = int(round(0.5 * (sol.t_a + sol.T) / dt))  # mid-flight, inside the tube
+    steps = int(round((sol.T + 3.0) / dt))
+    P, U, _ = _fly(pl, sc, steps, push=(k_push, 0, np.array([0.0, 0.0, 0.4])))
+    assert len(pl.replans) >= 1, pl.plan_info
+    first = pl.replans[0]
+    assert first["success"], first
+    assert abs(first["t"] - k_push * dt) < 0.05  # re-planned as the delayed data showed the push
+    e = np.linalg.norm(P[:, 0] - P[:, 1] - (sc.offsets[0] - sc.offsets[1]), axis=1)
+    assert e[k_push + 1] > 0.3  # the push did displace it
+    assert e[-1] < 0.05 and np.linalg.norm(P[-1, sc.leader] - np.asarray(sc.goal)) < 0.05
+    dv = np.abs(np.diff(U, axis=0))
+    assert np.all(dv <= np.asarray(sc.limits.a_max) * dt * (1 + 1e-12))
+
+
+@pytest.mark.parametrize("factor, stable", [(0.9, True), (1.1, False)])
+def test_delay_bound_separates_stable_from_unstable(factor, stable):
+    params = OptimalParams(k_p=5.0)
+    tau_max = delay_bound(params)
+    assert tau_max == pytest.approx(math.pi / (2 * 5.0))
+    tau = factor * tau_max
+    h = tau / 200
+    D = 200
+    e = np.ones(D + 1)  # history of e on [-tau, 0]
+    hist = list(e)
+    for _ in range(int(40.0 / h)):
+        hist.append(hist[-1] - h * params.k_p * hist[-1 - D])
+    tail = np.abs(np.array(hist[-int(5.0 / h):])).max()
+    if stable:
+        assert tail < 0.05
+    else:
+        assert tail > 1.0
