@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(knots_assembly=6, knots_flight=18, max_cpu_time=20.0)
 
 
-def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 1.2, -0.6), radius=0.3):
+def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 1.2, -0.6), radius=0.3, R_C=3.5):
     """Two agents: a leader flying 4 m and a follower assembling 1 m behind it, one sphere."""
     data = load_scenario(ROOT / "scenarios" / "six_formation.yaml").model_dump(by_alias=True)
     data["name"] = "small"
@@ -39,6 +39,7 @@ def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 1.2, -0.6), radius=0.3):
     data["goal"] = list(goal)
     data["obstacles"] = [{"type": "sphere", "center": list(obstacle), "radius": radius}]
     data["limits"]["range_pairs"] = "all"
+    data["limits"]["R_C"] = R_C
     data["simulation"].update({"t_max": 8.0, "stop_at_arrival": False})
     data["paper_claims"] = []
     return scenario_from_dict(data)
@@ -109,9 +110,11 @@ def test_the_sampled_plan_passes_the_audit_and_the_filters_own_rows(small):
 
 
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
-    # the goal is inside the obstacle: no plan can arrive there
-    sc = small_world(goal=(2.0, 1.2, -0.6))
-    pl = OptimalPlanner(OptimalParams(**(FAST | {"max_cpu_time": 3.0})))
+    # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
+    # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
+    # (the start, 0.78 m apart, is in range; the scenario itself is valid)
+    sc = small_world(R_C=1.01)
+    pl = OptimalPlanner(OptimalParams(**(FAST | {"max_cpu_time": 3.0, "clearance_margin": 0.1})))
     with pytest.warns(RuntimeWarning, match="falls back"):
         pl.reset(sc, np.random.default_rng(0))
     assert pl.fallback_reason is not None and "IPOPT status" in pl.fallback_reason
