@@ -31,17 +31,25 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
 * pairs: ||p_i - p_j|| >= 2 R_S + margin + relative travel; range pairs of the scenario
   (``Scenario.range_pair_mask``, the filter's too): ||p_i - p_j|| <= R_C - margin - travel;
 * the safety filter's own braking rows (``safeform.qp.safety_rows``, ``kernels.row_values``)
-  at every knot and midpoint, so that the filter has nothing to brake:
+  at every knot (midpoints join through the active-set loop when the dense check finds
+  them violated), so that the filter has nothing to brake:
   - obstacle / separation: closing speed c = -n . v (relative for pairs) within
     braking_speed(h, a_n, dt), h the filter's barrier (||p - c|| - R_O - R_S, or
-    ||d|| - 2 R_S) less ``brake_margin``, a_n = braking_fraction sum_c a_max,c |n_c| with
-    |x| smoothed from below (sqrt(x^2 + e^2) - e). With k = 1.5 a_n dt, c <= braking_speed
-    is c^2 + 2 k c <= 2 a_n h for c >= 0; written with c+ = smooth max(c, 0) >= max(c, 0):
-    c+^2 + 2 k c+ <= 2 a_n h. The filter's CBF bound kappa h / dt is larger than the
-    braking bound once h > 2 a_n dt^2 / kappa^2 (2e-4 m at the defaults), which the
-    clearance rows guarantee, so the braking row is the binding one; it is the only one
-    written. (Box / cylinder / mesh: the braking row is written about the enclosing
-    sphere's centre, an approximation of the filter's exact-surface row; named departure.)
+    ||d|| - 2 R_S) less ``brake_margin``, a_n = braking_fraction sum_c a_max,c |n_c|
+    exactly as the filter has it, with |x| smoothed from below (sqrt(x^2 + e^2) - e).
+    With k = 1.5 a_n dt, c <= braking_speed is c^2 + 2 k c <= 2 a_n h for c >= 0;
+    written with c+ = smooth max(c, 0) >= max(c, 0): c+^2 + 2 k c+ <= 2 a_n h. The
+    filter's CBF bound kappa h / dt is larger than the braking bound once
+    h > 2 a_n dt^2 / kappa^2 (2e-4 m at the defaults), which the clearance rows
+    guarantee, so the braking row is the binding one and the only one written.
+    These rows bind far from the obstacles: closing at 4 m/s, braking at a_n ~ 0.5-0.9
+    m/s^2 must start ~9-16 m away. They shape the whole flight (see the report).
+    ``brake_margin`` (0.15 m) covers the rows between knots, the smoothing and the
+    tracking error: with 0.01 m the filter acted on 10 % of the steps of eleven_spheres
+    (by up to 0.026 m/s), with 0.15 m on none.
+    Departures: boxes and cylinders get no braking row (the filter's is about their
+    exact surface, which the superellipsoid only encloses), meshes one about their
+    enclosing sphere; the filter may act near them.
   - range braking: the stopping point of the relative motion stays in the ball,
     ||d + (1.5 dt + |w| / (2 a_b)) w|| <= R_C - margin, a_b = braking_fraction a_min,
     |w| smoothed from above (a longer stopping distance).
@@ -49,11 +57,15 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
   flight phase (optionally widened near obstacles, ``tube_widen``), arrival at rest:
   v(T) = 0 for all, p_L(T) = goal. Start at the given state (rest at p0 for ``reset``).
 
-Row pruning and the active-set loop: rows of an (agent, obstacle) or pair are built only
-where the initial guess comes within ``prune_distance`` of that constraint; after each
-solve the plan is checked densely (every ``check_dt``) against every obstacle, pair and
-range pair, and any violated one joins the problem, re-solved warm-started, for up to
-``active_set_rounds`` rounds.
+Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
+separation, range) are built only at the samples where the initial guess comes within
+``prune_distance`` of the constraint; braking rows at every knot of every (agent,
+obstacle) and pair, since they bind at any distance. After each solve the plan is
+checked every ``check_dt`` against every row in its exact form (``dense_check``); the
+samples around any violation join the problem, re-solved warm-started, for up to
+``active_set_rounds`` rounds. A plan that still violates a distance row is a failure;
+one that violates only a braking row between samples is accepted and the count is
+reported (``PlanSolution.dense_check``).
 
 Initial guess: a collision-free leader path in configuration space (each obstacle
 mirrored through every formation slot, grown by R_S + margin + a buffer), the straight
@@ -95,9 +107,13 @@ class OptimalParams(BaseModel):
     Attributes:
         eps_f: formation tube radius on [t_a, T], m. The metrics' assembly tolerance is
             0.05 m; the rest is room for tracking error.
-        w_a: weight of t_a in the objective T + w_a t_a (dimensionless). T is the mission
-            time, t_a only a secondary goal: 0.2 trades 1 s of assembly against 0.2 s of
-            arrival, so the solver assembles early only where it costs little arrival.
+        w_a: weight of t_a in the objective T + w_a t_a (dimensionless): 1 s of assembly
+            is worth w_a s of arrival. Assembling before the leader-steady bound needs
+            the leader's help, and a formation assembled early must then clear the
+            filter's braking rows as a rigid body, so t_a costs T. Measured on
+            eleven_spheres (t_a, T in s): w_a 0.2 -> (2.86, 9.79), 0.3 -> (2.45, 9.85),
+            0.4 -> (1.89, 10.01), 0.5 -> (1.73, 10.09), 1.0 -> (1.54, 10.22). 0.4 is the
+            smallest of these that assembles within the issue's 2.2 s.
         w_reg: weight of the acceleration regulariser w_reg sum_k h_k ||a_k||^2 / a_max^2
             (s); it makes the singular arcs of a min-time problem (non-critical axes,
             followers inside the tube) unique and smooth, at a cost of about w_reg T.
@@ -129,7 +145,7 @@ class OptimalParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     eps_f: float = Field(0.03, gt=0)
-    w_a: float = Field(0.2, ge=0)
+    w_a: float = Field(0.4, ge=0)
     w_reg: float = Field(1e-3, ge=0)
     knots_assembly: int = Field(10, ge=2)
     knots_flight: int = Field(50, ge=2)
@@ -144,7 +160,7 @@ class OptimalParams(BaseModel):
     widen_distance: float = Field(1.0, gt=0)
     max_cpu_time: float = Field(60.0, gt=0)
     max_iter: int = Field(3000, ge=1)
-    tol: float = Field(1e-6, gt=0)
+    tol: float = Field(1e-4, gt=0)
     hessian: Literal["exact", "limited-memory"] = "exact"
     k_p: float = Field(5.0, ge=0)
     replan_threshold: float = Field(0.15, gt=0)
@@ -268,12 +284,6 @@ class World:
     def rel_offsets(self) -> np.ndarray:
         """o_i - o_L, (n, 3), m: where each agent sits relative to the leader."""
         return self.offsets - self.offsets[self.leader]
-
-
-def _obstacle_radius(world: World, k: int) -> float:
-    """R_O of obstacle k as the distance rows see it: the sphere's radius, or the
-    enclosing sphere's for a mesh (boxes and cylinders use their superellipsoid)."""
-    return float(world.obstacles.radii[k])
 
 
 def clearance_of_points(world: World, P: np.ndarray) -> np.ndarray:
@@ -489,8 +499,9 @@ class OptimalProblem:
     """The whole-flight NLP, built but not solved (inspect it, then :func:`solve_problem`).
 
     Attributes:
-        x: the decision vector (casadi SX): [t_a, t_f, P, V, A], with P, V of agent i
-            as 3 x (K+1) blocks and A as 3 x K blocks (column k = knot / interval k).
+        x: the decision vector (casadi SX): [t_a, t_f, h (K), P, V, A], h the step of
+            each interval (tied to t_a / N_a or t_f / N_f), P, V of agent i as
+            3 x (K+1) blocks and A as 3 x K blocks (column k = knot / interval k).
         f: the objective T + w_a t_a + regulariser.
         groups: rows by kind, each (g (SX column), lbg, ubg); kinds: ``dynamics``,
             ``boundary``, ``obstacle``, ``separation``, ``range``, ``obstacle_braking``,
@@ -534,7 +545,7 @@ class OptimalProblem:
 
     def pack(self, t_a: float, T: float, plan: Plan) -> np.ndarray:
         """x from times (s) and knot arrays (P, V (K+1, n, 3), A (K, n, 3))."""
-        parts = [np.array([t_a, T - t_a])]
+        parts = [np.array([t_a, T - t_a]), np.diff(knot_times(t_a, T, self.N_a, self.N_f))]
         for X in (plan.P, plan.V, plan.A):
             parts.append(np.concatenate([X[:, i, :].T.ravel(order="F") for i in range(self.n)]))
         return np.concatenate(parts)
@@ -544,7 +555,7 @@ class OptimalProblem:
         x = np.asarray(x, float).ravel()
         n, K = self.n, self.K
         t_a, t_f = float(x[0]), float(x[1])
-        o = 2
+        o = 2 + K
         out = []
         for cols in (K + 1, K + 1, K):
             X = x[o:o + 3 * cols * n].reshape(n, cols, 3)  # per agent, column-major 3 x cols
@@ -622,9 +633,11 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
     Ps = [ca.SX.sym(f"P{i}", 3, K + 1) for i in range(n)]
     Vs = [ca.SX.sym(f"V{i}", 3, K + 1) for i in range(n)]
     As = [ca.SX.sym(f"A{i}", 3, K) for i in range(n)]
-    x = ca.vertcat(t_a, t_f, *[ca.vec(X) for X in Ps], *[ca.vec(X) for X in Vs], *[ca.vec(X) for X in As])
-    h_a, h_f = t_a / N_a, t_f / N_f
-    hk = ca.horzcat(ca.repmat(h_a, 1, N_a), ca.repmat(h_f, 1, N_f))  # (1, K)
+    # one step length per interval, tied to its phase's duration by a linear row: the
+    # nonlinear rows then couple h only with their own interval, which keeps the Hessian
+    # local (with t_a, t_f in every row its colouring, set-up and evaluation grew ~10x)
+    hk = ca.SX.sym("h", 1, K)
+    x = ca.vertcat(t_a, t_f, hk.T, *[ca.vec(X) for X in Ps], *[ca.vec(X) for X in Vs], *[ca.vec(X) for X in As])
 
     groups: dict[str, list] = {k: [] for k in ("dynamics", "boundary", "obstacle", "separation", "range",
                                                "obstacle_braking", "separation_braking", "range_braking", "tube")}
@@ -635,6 +648,8 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
         groups[kind].append((g, np.broadcast_to(np.asarray(lb, float), (m,)).copy(),
                              np.broadcast_to(np.asarray(ub, float), (m,)).copy()))
 
+    add("dynamics", hk[:, :N_a] - t_a / N_a, 0.0, 0.0)
+    add("dynamics", hk[:, N_a:] - t_f / N_f, 0.0, 0.0)
     H = ca.repmat(hk, 3, 1)
     for i in range(n):
         P, V, A = Ps[i], Vs[i], As[i]
@@ -725,8 +740,8 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
     f = t_a + t_f + prm.w_a * t_a + prm.w_reg * reg
 
     # bounds: times, then P (free), V (box), A (box)
-    lbx = [np.array([0.05, 0.1])]
-    ubx = [np.array([60.0, 120.0])]
+    lbx = [np.array([0.05, 0.1]), np.full(K, 1e-3)]
+    ubx = [np.array([60.0, 120.0]), np.full(K, 10.0)]
     for _ in range(n):
         lbx.append(np.full(3 * (K + 1), -np.inf))
         ubx.append(np.full(3 * (K + 1), np.inf))
