@@ -68,6 +68,21 @@ def sampled_trajectory(sc, plan, t_end: float) -> Trajectory:
                       subgoals=np.zeros((0, 3)))
 
 
+class _FastOptimal(OptimalPlanner):
+    """The optimal planner with the small grid, for the contract checker (it resets 7 times)."""
+
+    def __init__(self) -> None:
+        super().__init__(OptimalParams(**FAST))
+
+
+def test_the_planner_keeps_the_nominal_planner_contract():
+    from test_planner_contract import check_planner  # the checker every planner passes
+
+    run = check_planner(_FastOptimal, small_world())
+    assert np.abs(run.outputs).max() > 0  # it does move
+    assert _FastOptimal.name == "optimal" and _FastOptimal.perturbs_leader is False
+
+
 def test_build_problem_is_inspectable_and_groups_rows_by_kind():
     sc = small_world()
     params = OptimalParams(**FAST)
