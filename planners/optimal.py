@@ -111,9 +111,11 @@ class OptimalParams(BaseModel):
             is worth w_a s of arrival. Assembling before the leader-steady bound needs
             the leader's help, and a formation assembled early must then clear the
             filter's braking rows as a rigid body, so t_a costs T. Measured on
-            eleven_spheres (t_a, T in s): w_a 0.2 -> (2.86, 9.79), 0.3 -> (2.45, 9.85),
-            0.4 -> (1.89, 10.01), 0.5 -> (1.73, 10.09), 1.0 -> (1.54, 10.22). 0.4 is the
-            smallest of these that assembles within the issue's 2.2 s.
+            eleven_spheres (t_a, T in s; guess_buffer 0.3): w_a 0.2 -> (2.86, 9.79),
+            0.3 -> (2.45, 9.85), 0.4 -> (1.89, 10.01), 0.5 -> (1.73, 10.09), 1.0 ->
+            (1.54, 10.22). 0.4 is the smallest of these that assembles within the
+            issue's 2.2 s (with guess_buffer 1.0: (2.05, 9.95)). eps_f barely matters:
+            at w_a 0.5, eps_f 0.015 / 0.03 / 0.045 gave T = 10.06 / 10.08 / 10.06.
         w_reg: weight of the acceleration regulariser w_reg sum_k h_k ||a_k||^2 / a_max^2
             (s); it makes the singular arcs of a min-time problem (non-critical axes,
             followers inside the tube) unique and smooth, at a cost of about w_reg T.
@@ -126,7 +128,9 @@ class OptimalParams(BaseModel):
         prune_distance: rows are built only where the guess comes this close, m.
         active_set_rounds: maximal re-solves adding rows the dense check found violated.
         check_dt: sampling period of the dense check, s.
-        guess_buffer: extra radius of the configuration-space spheres of the guess, m.
+        guess_buffer: extra radius of the configuration-space spheres of the guess, m
+            (the plan ends up ~2 m from the obstacles, held off by the braking rows; a
+            guess 1 m off them converged to a better plan than one 0.3 m off).
         tube_widen: tube widening near obstacles, m (0: off): eps_f + tube_widen
             max(0, 1 - d / widen_distance), d the guess formation's clearance at the knot.
         widen_distance: see tube_widen, m.
@@ -155,7 +159,7 @@ class OptimalParams(BaseModel):
     prune_distance: float = Field(1.5, gt=0)
     active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
-    guess_buffer: float = Field(0.3, ge=0)
+    guess_buffer: float = Field(1.0, ge=0)
     tube_widen: float = Field(0.0, ge=0)
     widen_distance: float = Field(1.0, gt=0)
     max_cpu_time: float = Field(60.0, gt=0)
