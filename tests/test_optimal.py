@@ -27,8 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(knots_assembly=6, knots_flight=18, max_cpu_time=20.0)
 
 
-def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 1.2, -0.6), radius=0.3, R_C=3.5):
-    """Two agents: a leader flying 4 m and a follower assembling 1 m behind it, one sphere."""
+def small_world(goal=(4.0, 1.0, 0.5), obstacle=(2.0, 0.9, -0.2), radius=0.3, R_C=3.5):
+    """Two agents: a leader flying 4 m and a follower assembling 1 m behind it, one sphere
+    next to the straight line (a plan without the filter's braking rows makes the filter
+    change it by 0.7 m/s; this one by nothing)."""
     data = load_scenario(ROOT / "scenarios" / "six_formation.yaml").model_dump(by_alias=True)
     data["name"] = "small"
     data["agents"] = [
