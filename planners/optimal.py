@@ -391,7 +391,6 @@ def _toppra_scale(way: np.ndarray, v: np.ndarray, a: np.ndarray):
     s = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ta.setup_logging("WARNING")
         if len(way) == 2:
             way = np.array([way[0], 0.5 * (way[0] + way[1]), way[1]])
             s = np.array([0.0, 0.5, 1.0])
@@ -799,7 +798,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     st = solver.stats()
     x = np.asarray(sol["x"], float).ravel()
     g = np.asarray(sol["g"], float).ravel()
-    viol = max(float(np.max(np.maximum(lbg - g, 0.0), initial=0.0)), float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
+    viol = max(float(np.max(np.maximum(lbg - g, 0.0), initial=0.0)),
+               float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
                float(np.max(np.maximum(prob.lbx - x, 0.0))), float(np.max(np.maximum(x - prob.ubx, 0.0))))
     status = str(st.get("return_status", "unknown"))
     return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "setup_time": setup,
