@@ -129,6 +129,11 @@ class OptimalParams(BaseModel):
             from R_C, m.
         brake_margin: subtracted from the barrier h of the braking rows, m.
         prune_distance: rows are built only where the guess comes this close, m.
+        braking_rows: plan inside the filter's braking rows (True). False drops them,
+            for comparison only: on eleven_spheres that plan has T = 9.38 s (solved in
+            1.9 s), but the filter then changes the nominal on 79 % of the steps (by up
+            to 3.8 m/s), the formation error reaches 2.3 m, 21 re-plans follow and the
+            leader has not arrived at 12 s.
         active_set_rounds: maximal re-solves adding rows the dense check found violated.
         check_dt: sampling period of the dense check, s.
         guess_buffer: extra radius of the configuration-space spheres of the guess, m
@@ -160,6 +165,7 @@ class OptimalParams(BaseModel):
     clearance_margin: float = Field(0.02, ge=0)
     brake_margin: float = Field(0.15, ge=0)
     prune_distance: float = Field(1.5, gt=0)
+    braking_rows: bool = True
     active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
     guess_buffer: float = Field(1.0, ge=0)
@@ -888,7 +894,8 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
             mask |= w > 0.3
         if mask.any():
             sel[key] = mask
-        sel[(key[0] + "_braking",) + key[1:]] = knots.copy()
+        if params.braking_rows:
+            sel[(key[0] + "_braking",) + key[1:]] = knots.copy()
     return sel
 
 
@@ -960,7 +967,8 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         if not info["success"] or rounds > params.active_set_rounds:
             break
         selection = {k: v.copy() for k, v in prob.selection.items()}
-        if not _widen(selection, check["violated"], prob.K):
+        violated = {k: v for k, v in check["violated"].items() if params.braking_rows or not k[0].endswith("_braking")}
+        if not _widen(selection, violated, prob.K):
             break
         tb = time.perf_counter()
         x0 = x
