@@ -30,7 +30,7 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
   sphere (``ObstacleSet`` bounding spheres).
 * pairs: ||p_i - p_j|| >= 2 R_S + margin + relative travel; range pairs of the scenario
   (``Scenario.range_pair_mask``, the filter's too): ||p_i - p_j|| <= R_C - margin - travel;
-* the safety filter's own braking rows (``safeform.qp.safety_rows``, ``kernels.row_values``)
+* the safety filter's own braking rows (``safeform.filter.qp.filter.safety_rows``, ``kernels.row_values``)
   at every knot (midpoints join through the active-set loop when the dense check finds
   them violated), so that the filter has nothing to brake:
   - obstacle / separation: closing speed c = -n . v (relative for pairs) within
@@ -84,16 +84,18 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import casadi as ca
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from safeform.geometry import BOX, CYLINDER, SPHERE, ObstacleSet
-from safeform.scenario import Scenario
+from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet
+from safeform.world.scenario import Scenario
 
 from .base import Observation
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 #: After a failed re-plan the old plan is tracked for this long before the next try, s.
 REPLAN_COOLDOWN = 0.5
@@ -461,7 +463,7 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
         T_L, lead = 0.0, (lambda t: (np.broadcast_to(start, (len(np.atleast_1d(t)), 3)).copy(),
                                      np.zeros((len(np.atleast_1d(t)), 3))))
     if t_a is None:
-        from safeform.bounds import rest_to_rest_time
+        from safeform.barriers import rest_to_rest_time
 
         delta = np.abs(world.p0 - world.p0[L] - O)
         t_a = max(max(rest_to_rest_time(d, float(a.min()), float(v.min())) for d in delta.ravel()), 0.3)
@@ -539,6 +541,7 @@ class OptimalProblem:
     @property
     def g(self) -> ca.SX:
         """All rows, in the order of ``groups``."""
+        import casadi as ca
         return ca.vertcat(*[g for g, _, _ in self.groups.values()])
 
     @property
@@ -579,22 +582,26 @@ class OptimalProblem:
 
 def _snorm(x: ca.SX) -> ca.SX:
     """Row-wise smooth norm of a 3 x m block, from above: sqrt(|x|^2 + e^2), (1, m)."""
+    import casadi as ca
     return ca.sqrt(ca.sum1(x * x) + _EPS**2)
 
 
 def _sabs_below(x: ca.SX) -> ca.SX:
     """Smooth |x| from below: sqrt(x^2 + e^2) - e <= |x|."""
+    import casadi as ca
     return ca.sqrt(x * x + _EPS**2) - _EPS
 
 
 def _smax0(x: ca.SX) -> ca.SX:
     """Smooth max(x, 0) from above."""
+    import casadi as ca
     return 0.5 * (x + ca.sqrt(x * x + _EPS**2))
 
 
 def _superellipsoid(world: World, k: int, Q: ca.SX, r: ca.SX) -> ca.SX | None:
     """F(q) >= 1 outside an enclosing superellipsoid of box/cylinder k grown by r (1, m);
     Q (3, m). None for other shapes."""
+    import casadi as ca
     sh = world.obstacles.shapes[k]
     m = 4
     if sh.kind == BOX:
@@ -627,6 +634,7 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
             ``obstacle`` (a agent, b obstacle), ``separation`` or ``range`` (a < b agents);
             default: :func:`select_rows` on the guess.
     """
+    import casadi as ca
     world = scenario if isinstance(scenario, World) else World.of(scenario)
     prm = params
     n, L = world.n, world.leader
@@ -787,6 +795,7 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
     info: status, iterations, solve_time (s, IPOPT's run), setup_time (s, casadi's
     nlpsol set-up: derivatives and sparsity), constraint_violation, success."""
+    import casadi as ca
     nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
     opts = {
         "ipopt": {"max_cpu_time": float(max_cpu_time or params.max_cpu_time),
@@ -1003,8 +1012,11 @@ class OptimalPlanner:
 
     name = "optimal"
     perturbs_leader = False
+    #: Its own parameter schema: a scenario gives them as ``planner.optimal: {...}``.
+    Params = OptimalParams
 
     def __init__(self, params: OptimalParams | None = None) -> None:
+        self._given = params
         self.params = params or OptimalParams()
         self.fallback_reason: str | None = None
         self.plan_info: dict = {}
@@ -1024,6 +1036,9 @@ class OptimalPlanner:
         """Solve the whole flight from rest at the scenario's start (no cache)."""
         from .tracking import TrackingLaw
 
+        if self._given is None:  # built by name (make_planner): the scenario's planner.optimal section
+            own = scenario.planner.params("optimal")
+            self.params = own if isinstance(own, OptimalParams) else OptimalParams()
         self.sc = scenario
         self.world = World.of(scenario)
         self._target = self.world.goal.copy()

@@ -117,6 +117,22 @@ def _fmt_time(x: float | None) -> str:
     return "never" if x is None else f"{x:.3g} s"
 
 
+def _solve_line(info: dict | None) -> str | None:
+    """'Solve_Succeeded, 103 iterations, 4.2 s, constraint violation 1.8e-08' for a planner
+    that reports its first solve (``plan_info['initial']``, e.g. the optimal planner)."""
+    first = (info or {}).get("initial") if isinstance(info, dict) else None
+    if not isinstance(first, dict) or "status" not in first:
+        return None
+    parts = [str(first["status"])]
+    if first.get("iterations") is not None:
+        parts.append(f"{first['iterations']} iterations")
+    if first.get("solve_time") is not None:
+        parts.append(f"{float(first['solve_time']):.1f} s")
+    if first.get("constraint_violation") is not None:
+        parts.append(f"constraint violation {float(first['constraint_violation']):.2g}")
+    return ", ".join(parts)
+
+
 @dataclass
 class PlanResult:
     """A flown and judged scenario: what :func:`plan` returns.
@@ -173,15 +189,24 @@ class PlanResult:
     def record(self) -> dict:
         """The content of ``summary.json``: the metrics, the bounds and the run's timings."""
         sc, result = self.scenario, self.result
-        return {"scenario": sc.name, "filter": sc.filter.kind, "seed": sc.planner.seed,
-                "summary": self.summary.to_dict(), "lower_bounds": self.bounds.to_dict(),
-                "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
+        out = {"scenario": sc.name, "planner": sc.planner.kind, "filter": sc.filter.kind, "seed": sc.planner.seed,
+               "summary": self.summary.to_dict(), "lower_bounds": self.bounds.to_dict(),
+               "real_time_factor": result.real_time_factor, "wall_time": result.wall_time}
+        if result.planner_fallback:
+            out["planner_fallback"] = result.planner_fallback
+        if result.planner_info:
+            out["planner_info"] = result.planner_info
+        return out
 
     def report_table(self) -> dict:
         """The key numbers shown at the top of ``report.html``."""
         s, b, result = self.summary, self.bounds, self.result
         return {
             "scenario": self.scenario.name,
+            "planner": self.scenario.planner.kind,
+            **({"PLANNER FELL BACK": f"to the paper planner: {result.planner_fallback}"}
+               if result.planner_fallback else {}),
+            **({"plan solve (IPOPT)": _solve_line(result.planner_info)} if _solve_line(result.planner_info) else {}),
             "filter": result.trajectory.filter,
             "formation assembled (s)": s.assembly_time,
             "leader arrival (s)": s.arrival_time,

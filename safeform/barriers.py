@@ -20,6 +20,7 @@ Each class evaluates many barriers at once and returns ``h`` (m,) and a unit dir
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,3 +103,22 @@ def braking_speed(h: np.ndarray, a: float, dt: float) -> np.ndarray:
     """
     k = 1.5 * a * dt
     return -k + np.sqrt(k * k + 2.0 * a * np.maximum(h, 0.0))
+
+
+# ---- bang-bang kinematics (the lower bounds, and planners' initial guesses) ------------
+
+
+def rest_to_rest_time(d: float, a: float, v: float) -> float:
+    """Shortest time to move ``d`` (m) from rest to rest with |acc| <= a, |vel| <= v."""
+    d = abs(d)
+    if d <= v * v / a:
+        return 2.0 * math.sqrt(d / a)
+    return d / v + v / a
+
+
+def rest_to_pass_time(d: float, a: float, v: float) -> float:
+    """Shortest time to cover ``d`` (m) from rest, not stopping at the end."""
+    d = abs(d)
+    if d <= v * v / (2 * a):
+        return math.sqrt(2.0 * d / a)
+    return v / a + (d - v * v / (2 * a)) / v

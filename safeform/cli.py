@@ -229,6 +229,9 @@ def cmd_plan(args) -> int:
                 res = plan(sc, source=args.scenario, progress=lambda t, tmax: bar.update(task, completed=t))
         res.write_into(folder.path, str(out), artifacts=not args.no_artifacts)
     _print_summary(console, res.scenario, res.summary, res.bounds, res.result)
+    if res.result.planner_fallback:
+        console.print(f"[bold red]planner {res.scenario.planner.kind} fell back to the paper planner:[/bold red] "
+                      f"{res.result.planner_fallback}")
     if res.diverged_at is not None:
         console.print(f"[red]the state diverged (NaN, infinity or beyond 1e100) at t = {res.diverged_at:g} s[/red]")
     verdict = "[green]audit passed[/green]" if res.audit.passed else "[red]audit found violations[/red]"

@@ -118,6 +118,7 @@ class Registry:
 PLANNERS = Registry("safeform.planners", {
     "paper": "planners.paper:PaperPlanner",
     "mpc": "planners.mpc:MPCPlanner",
+    "optimal": "planners.optimal:OptimalPlanner",
 })
 
 #: The safety filters: ``qp`` (OSQP), ``clamp`` (the paper's (20)-(21)) and ``none``, and

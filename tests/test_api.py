@@ -74,7 +74,7 @@ def test_plan_takes_a_scenario_or_a_mapping_and_overrides_by_name():
     assert exc.value.field == "filter.kind" and "known: clamp, none, qp" in exc.value.message
     with pytest.raises(ScenarioError) as exc:
         safeform.plan(sc, planner="rrt")
-    assert exc.value.field == "planner.kind" and "known: mpc, paper" in exc.value.message
+    assert exc.value.field == "planner.kind" and "known: mpc, optimal, paper" in exc.value.message
 
 
 # ---- registered names and each class's own parameters in the schema -----------------------
@@ -87,7 +87,7 @@ def _edit(mod) -> dict:
 
 
 @pytest.mark.parametrize("mod,field,words", [
-    (lambda d: d["planner"].update(kind="rrt"), "planner.kind", "known: mpc, paper"),
+    (lambda d: d["planner"].update(kind="rrt"), "planner.kind", "known: mpc, optimal, paper"),
     (lambda d: d["filter"].update(kind="cbf"), "filter.kind", "known: clamp, none, qp"),
     (lambda d: d["planner"].update(mpc={"horizon": 1}), "planner.mpc.horizon", "greater than or equal to 2"),
     (lambda d: d["planner"].update(mpc={"horizn": 20}), "planner.mpc.horizn", "unknown key"),
@@ -142,7 +142,7 @@ def test_cli_choices_come_from_the_registries(capsys):
         main(["plan", SIX, "--planner", "rrt"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "invalid choice: 'rrt'" in err and "'mpc', 'paper'" in err
+    assert "invalid choice: 'rrt'" in err and "'mpc', 'optimal', 'paper'" in err
     with pytest.raises(SystemExit):
         main(["plan", SIX, "--filter", "cbf"])
     assert "'clamp', 'none', 'qp'" in capsys.readouterr().err

@@ -154,7 +154,7 @@ def test_without_the_package_the_name_is_unknown_with_the_known_names(tmp_path):
     with pytest.raises(ScenarioError) as exc:
         load_scenario(_scenario(tmp_path, {"kind": "straight"}))
     assert exc.value.field == "planner.kind"
-    assert "known: mpc, paper" in exc.value.message
+    assert "known: mpc, optimal, paper" in exc.value.message
 
 
 def test_the_shipped_checker_passes_the_outside_planner(site):

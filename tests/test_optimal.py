@@ -17,11 +17,11 @@ from planners.base import Observation
 from planners.optimal import OptimalParams, OptimalPlanner, World, build_problem, initial_guess, plan_flight
 from planners.paper import PaperPlanner
 from planners.tracking import TrackingLaw, delay_bound
-from safeform.audit import audit_trajectory
+from safeform.analysis.audit import audit_trajectory
 from safeform.filter import STATUS_OK
-from safeform.qp import QPFilter
-from safeform.scenario import load_scenario, scenario_from_dict
-from safeform.trajectory import Trajectory
+from safeform.filter.qp.filter import QPFilter
+from safeform.world.scenario import load_scenario, scenario_from_dict
+from safeform.sim.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(knots_assembly=6, knots_flight=18, max_cpu_time=20.0)

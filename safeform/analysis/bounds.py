@@ -14,29 +14,13 @@ rest-to-rest time (0.098 s at a = 1 m/s^2, v_max = 3 m/s): settled_time >= arriv
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from safeform.analysis.metrics import ASSEMBLY_TOL
+from safeform.barriers import rest_to_pass_time, rest_to_rest_time  # noqa: F401 - re-exported
 from safeform.world.scenario import Scenario
-
-
-def rest_to_rest_time(d: float, a: float, v: float) -> float:
-    """Shortest time to move ``d`` (m) from rest to rest with |acc| <= a, |vel| <= v."""
-    d = abs(d)
-    if d <= v * v / a:
-        return 2.0 * math.sqrt(d / a)
-    return d / v + v / a
-
-
-def rest_to_pass_time(d: float, a: float, v: float) -> float:
-    """Shortest time to cover ``d`` (m) from rest, not stopping at the end."""
-    d = abs(d)
-    if d <= v * v / (2 * a):
-        return math.sqrt(2.0 * d / a)
-    return v / a + (d - v * v / (2 * a)) / v
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,8 @@ class SimulationResult:
     step_uncertified: int | None = None
     step_fallbacks: int | None = None
     settled_time: float | None = None
+    planner_info: dict | None = None
+    planner_fallback: str | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -229,4 +231,6 @@ def simulate(
         step_fallbacks=int(n_fallback),
     )
     return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
-                            step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback), settled_time=settled)
+                            step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback), settled_time=settled,
+                            planner_info=getattr(planner, "plan_info", None) or None,
+                            planner_fallback=getattr(planner, "fallback_reason", None))

@@ -46,6 +46,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
             "(subgoal_clearance; with the paper's r_c = R the sub-goals on the merged spheres lead the formation "
             "into the sphere cluster, where the braking curve of every sphere ahead slows it)",
             {"planner": {**_PAPER, "limit_aware": True, "subgoal_clearance": 1.0}, "filter": {"kind": "qp"}}),
+    Variant("optimal", "safeform's minimum-time formation plan (planners/optimal.py: the whole flight for all "
+            "agents in casadi/IPOPT, inside the filter's braking rows), tracked with delay compensation, behind "
+            "the QP safety filter", {"planner": {"kind": "optimal"}, "filter": {"kind": "qp"}}),
     Variant("mpc", "casadi receding-horizon MPC (planners/mpc.py) behind the same QP safety filter",
             {"planner": {"kind": "mpc"}, "filter": {"kind": "qp"}}),
 ]}

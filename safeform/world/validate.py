@@ -87,6 +87,8 @@ def delay_bound(sc: Scenario) -> DelayBound:
       that grows with tau, ~0.04 m at 0.9 x), not convergence to zero.
     * (5): the linear part is beta (e_j - e_i): tau < pi/(2 lambda_max(beta L)), practical
       for the same reason.
+    * the optimal planner: its tracking law v = v_ref + k_p (p_ref - p(t - tau)) is, per
+      axis, e' = -k_p e(t - tau): stable iff k_p tau < pi/2, so tau < pi/(2 k_p).
     * (2), (3), (4), and the MPC planner: the paper's condition of protocol (2),
       tau < pi/(2 lambda_n) (lambda_n: the Laplacian's largest eigenvalue). It is (2)'s
       own bound; (3) acts on present states and (4) has no linear part, for which the
@@ -105,6 +107,13 @@ def delay_bound(sc: Scenario) -> DelayBound:
                           "protocol (5)'s linear part",
                           f"beta = {prm.beta:g}, lambda_max = {lam:.4g}; the sig^alpha term gives only practical stability",
                           True)
+    if prm.kind == "optimal":
+        own = prm.params("optimal")
+        k_p = float(getattr(own, "k_p", 0.0))
+        return DelayBound(math.pi / (2 * k_p) if k_p > 0 else math.inf, "pi/(2 k_p)",
+                          "the optimal planner's tracking law (planners/tracking.py)",
+                          f"k_p = {k_p:g} /s, the position feedback of v = v_ref + k_p (p_ref - p(t - tau)); the law "
+                          "predicts the present from its own commands, so this is the bound without prediction", False)
     return DelayBound(sc.tau_bound, "pi/(2 lambda_n)", "protocol (2)", f"lambda_n = {sc.lambda_n:.4g}", False)
 
 
