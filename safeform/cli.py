@@ -10,6 +10,7 @@
     safeform sweep SWEEP.yaml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]
     safeform compare FILE [--variants a,b,...] [--out DIR] [--t-max T]
     safeform reproduce FILE [--out DIR] [--variants ...] [--taus ...] [--gammas ...]
+    safeform fly RUN_DIR [--vehicle crazyflie|hummingbird] [--out DIR] [--delay S]
 
 Exit codes: 0 clean; 1 the audit found a violation of a hard limit (a diverged, non-finite
 trajectory is one); 2 bad input or usage; 3 an internal error (a bug: one line, and the
@@ -126,6 +127,14 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--braking-fractions", help="comma-separated filter.braking_fraction values flown with paper-qp "
                      "(default 0.3,0.5,0.8,1); empty for none")
     rep.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
+
+    fly = sub.add_parser("fly", help="fly a run's plan on rotorpy's rigid-body quadrotor and audit the flight "
+                                     "(needs the 'flight' extra)")
+    fly.add_argument("run_dir", help="run folder of 'safeform plan' (record_every 1)")
+    fly.add_argument("--vehicle", choices=["crazyflie", "hummingbird"], default="crazyflie")
+    fly.add_argument("--out", help="fly folder (default RUN_DIR/fly-<vehicle>/)")
+    fly.add_argument("--delay", type=float, help="how late the controller receives the reference, s "
+                                                 "(default the scenario's planner.tau)")
 
     sw = sub.add_parser("sweep", help="run a campaign of simulations on dask.distributed and tabulate it")
     sw.add_argument("sweep", help="sweep YAML file (see scenarios/sweeps/)")
@@ -381,6 +390,27 @@ def cmd_reproduce(args) -> int:
     return EXIT_OK
 
 
+def cmd_fly(args) -> int:
+    """``safeform fly``: the plan flown on rotorpy, judged, written to the fly folder; exit 1 when
+    the flight breaks a physical limit, leaves the arena, or a vehicle could not follow."""
+    from safeform.flight.run import check_out, default_out, fly_run, load_run, write_fly
+    from safeform.present.flight_plots import write_flown_vs_plan
+    from safeform.sim.runfolder import RunFolder
+
+    traj, sc = load_run(args.run_dir)  # bad input fails here, before anything is written
+    out = Path(args.out) if args.out else default_out(args.run_dir, args.vehicle)
+    check_out(out)
+    with RunFolder(out) as folder:
+        res = fly_run(args.run_dir, args.vehicle, delay=args.delay, traj=traj, scenario=sc,
+                      progress=lambda k, n: print(f"flown {k} of {n} vehicles", file=sys.stderr))
+        write_fly(res, folder.path, str(out))
+        write_flown_vs_plan(res, folder.path)
+    print((out / "fly.md").read_text(encoding="utf-8"))
+    print(f"fly folder: {out}")
+    return EXIT_OK if res.passed else EXIT_VIOLATION
+
+
+COMMANDS["fly"] = cmd_fly
 COMMANDS["compare"] = cmd_compare
 COMMANDS["reproduce"] = cmd_reproduce
 COMMANDS["generate"] = cmd_generate

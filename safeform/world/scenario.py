@@ -51,7 +51,10 @@ class Limits(Strict):
     ``v_max`` and ``a_max`` are per axis (m/s, m/s^2). ``R_S`` is the QUAV safety radius
     (pairs keep 2 R_S apart; obstacles are inflated by R_S). ``R_C`` is the communication
     radius. ``range_pairs`` says which pairs must stay within R_C: ``all`` (the paper: "any
-    two QUAVs") or only the communication ``edges``.
+    two QUAVs") or only the communication ``edges``. ``tracking_margin`` (m, below R_S) is
+    how far a vehicle flying the plan may stray from it: ``safeform fly`` fails a flight
+    whose position error exceeds it (0: the default tolerance of 0.05 m applies), and
+    reports whether the vehicle's physical radius plus the margin fits inside R_S.
     """
 
     v_max: PositiveVec3
@@ -59,6 +62,13 @@ class Limits(Strict):
     R_S: Positive
     R_C: Positive
     range_pairs: Literal["all", "edges"] = "all"
+    tracking_margin: NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _margin_below_R_S(self) -> "Limits":
+        if self.tracking_margin >= self.R_S:
+            raise ValueError(f"tracking_margin = {self.tracking_margin} m must be below R_S = {self.R_S} m")
+        return self
 
 
 class _Registered(Strict):
