@@ -20,7 +20,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "eleven_spheres.yaml"
 #: Modules that ``validate`` and ``--help`` must not import (top-level names).
-HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed")
+HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed", "rotorpy")
 
 
 def _lint(cwd: Path) -> subprocess.CompletedProcess:

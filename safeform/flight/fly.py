@@ -514,13 +514,15 @@ def follow_events(flight: Flight, plan: Trajectory, tolerance: float) -> list[di
 
 def arena_check(flight: Flight, scenario: Scenario, plan: Trajectory) -> dict:
     """The arena: above the ground (the vehicle's centre at or above ``ground``, where it
-    rests on take-off and landing) and inside the box of the plan's positions grown by R_S
-    (x, y and up), the physical sphere included. Returns limits, worst margin (m), when,
+    rests on take-off and landing) and inside the box of the plan's and the flight
+    reference's positions (braking after the plan included) grown by R_S (x, y and up),
+    the physical sphere included. Returns limits, worst margin (m), when,
     who, and the number of rows out."""
     r = flight.envelope.radius
     R_S = float(scenario.limits.R_S)
-    lo = np.min(plan.p, axis=(0, 1)) - R_S
-    hi = np.max(plan.p, axis=(0, 1)) + R_S
+    ref = flight.schedule.p
+    lo = np.minimum(np.min(plan.p, axis=(0, 1)), np.min(ref, axis=(0, 1))) - R_S
+    hi = np.maximum(np.max(plan.p, axis=(0, 1)), np.max(ref, axis=(0, 1))) + R_S
     lo[2] = flight.schedule.ground
     p = flight.p
     m_lo = p - lo - np.array([r, r, 0.0])
@@ -532,7 +534,7 @@ def arena_check(flight: Flight, scenario: Scenario, plan: Trajectory) -> dict:
     return {"ok": bool(not out.any()), "box_min": lo.tolist(), "box_max": hi.tolist(), "ground": float(lo[2]),
             "worst_margin": float(margin[k, i]), "worst_time": float(flight.schedule.t[k] - flight.schedule.t_start),
             "worst_agent": names[i], "rows_out": int(out.any(axis=1).sum()), "tolerance": ARENA_TOL,
-            "definition": "the physical sphere inside the box of the plan's positions grown by R_S (x, y, top), "
+            "definition": "the physical sphere inside the box of the reference's positions grown by R_S (x, y, top), "
                           "and the centre at or above the ground (m); a row more than the tolerance out is out"}
 
 

@@ -254,9 +254,17 @@ def fly_run(run_dir: str | Path, vehicle: str = "crazyflie", *, delay: float | N
         raise UsageError(f"--vehicle: unknown vehicle {vehicle!r}; known: {', '.join(VEHICLES)}")
     if traj is None or scenario is None:
         traj, scenario = load_run(run_dir)
+    flight = F.fly(traj, scenario, vehicle, delay=delay, predict=predict, progress=progress)
+    return judge(flight, traj, scenario, str(run_dir))
+
+
+def judge(flight: F.Flight, traj: Trajectory, scenario: Scenario, run_dir: str = "") -> FlyResult:
+    """Judge a flight of ``traj`` against ``scenario`` (its ``limits.tracking_margin`` is the
+    tracking tolerance when positive, else :data:`safeform.flight.fly.DEFAULT_TOLERANCE`)."""
+    from safeform.analysis.audit import audit_trajectory
+
     margin = float(scenario.limits.tracking_margin)
     tol = margin if margin > 0 else F.DEFAULT_TOLERANCE
-    flight = F.fly(traj, scenario, vehicle, delay=delay, predict=predict, progress=progress)
     flown = F.flown_trajectory(flight, traj)
     fsc = F.flight_scenario(scenario, flight)
     return FlyResult(run_dir=str(run_dir), plan=traj, scenario=scenario, flight=flight, flown=flown,
