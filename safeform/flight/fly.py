@@ -402,17 +402,19 @@ def flight_scenario(scenario: Scenario, flight: Flight) -> Scenario:
     pairs, the formation and the planner section are the plan's (the last for the record
     only: nothing is planned).
     """
+    from safeform.world.scenario import scenario_from_dict
+
     env = flight.envelope
-    agents = [dict(a.model_dump(by_alias=True, mode="json"), initial_position=[float(x) for x in g])
-              for a, g in zip(scenario.agents, flight.schedule.ground_points)]
-    return scenario.with_overrides(
-        name=f"{scenario.name}-fly-{flight.vehicle.name}",
-        agents=agents,
-        limits={"R_S": float(env.radius), "v_max": [float(env.v_top)] * 3, "a_max": [float(x) for x in env.a_max],
-                "tracking_margin": 0.0},
-        simulation={"dt": 1.0 / flight.rate, "t_max": float(flight.schedule.t[-1]) + 1.0 / flight.rate,
-                    "record_every": 1},
-        planner={"check_delay_bound": False})
+    data = scenario.model_dump(by_alias=True, mode="json")
+    data["name"] = f"{scenario.name}-fly-{flight.vehicle.name}"
+    for agent, g in zip(data["agents"], flight.schedule.ground_points):
+        agent["initial_position"] = [float(x) for x in g]
+    data["limits"].update(R_S=float(env.radius), v_max=[float(env.v_top)] * 3, a_max=[float(x) for x in env.a_max],
+                          tracking_margin=0.0)
+    data["simulation"].update(dt=1.0 / flight.rate, t_max=float(flight.schedule.t[-1]) + 1.0 / flight.rate,
+                              record_every=1)
+    data["planner"]["check_delay_bound"] = False
+    return scenario_from_dict(data)
 
 
 def _intervals(mask: np.ndarray, value: np.ndarray, t: np.ndarray, gap: int = 1) -> list[dict]:

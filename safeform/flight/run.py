@@ -25,6 +25,7 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from safeform.flight.vehicles import VEHICLES
 from safeform.formatting import jsonable
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 from safeform.world.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from safeform.analysis.audit import AuditReport
 
 MARKER_KIND = "safeform-fly"
 #: Events of these kinds mean the vehicle could not follow (``motor_command_clipped`` is
@@ -118,7 +122,7 @@ class FlyResult:
     flight: F.Flight
     flown: Trajectory
     flight_scenario: Scenario
-    audit: object
+    audit: "AuditReport"
     tracking: dict
     events: list
     arena: dict

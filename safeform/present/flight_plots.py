@@ -18,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from safeform.flight.run import FlyResult
-from safeform.present.figures import LIMIT_STYLE, RED, agent_color
+from safeform.present.figures import RED, agent_color
 from safeform.sim.trajectory import atomic_write
 
 FILE = "flown_vs_plan.png"
@@ -45,15 +45,15 @@ def flown_vs_plan_figure(result: FlyResult) -> Figure:
             ax_e.plot(t[bad], err[bad, i], ".", color=RED, markersize=3)
     ax_xy.set(title="top view: plan dashed, flight solid", xlabel="x (m, east)", ylabel="y (m, north)", aspect="equal")
     ax_xy.legend(fontsize=8)
-    ax_e.axhline(result.tolerance, **LIMIT_STYLE, label=f"tolerance {result.tolerance:g} m")
+    ax_e.axhline(result.tolerance, color="black", linestyle="--", linewidth=1.2, label=f"tolerance {result.tolerance:g} m")
     ax_e.set(title=f"position error over the plan's span (max {result.tracking['max_error']:.4f} m)",
              xlabel="t (s, plan clock)", ylabel="||p_flown - p_plan|| (m)")
     ax_e.legend(fontsize=8)
-    ax_f.axhline(1.0, **LIMIT_STYLE, label=f"T_max = {fl.envelope.thrust_max:.3g} N")
+    ax_f.axhline(1.0, color="black", linestyle="--", linewidth=1.2, label=f"T_max = {fl.envelope.thrust_max:.3g} N")
     ax_f.set(title="collective thrust / T_max (take-off and landing included)", xlabel="t (s, plan clock)",
              ylabel="share of T_max")
     ax_f.legend(fontsize=8)
-    ax_t.axhline(math.degrees(fl.envelope.tilt_max), **LIMIT_STYLE,
+    ax_t.axhline(math.degrees(fl.envelope.tilt_max), color="black", linestyle="--", linewidth=1.2,
                  label=f"tilt limit {math.degrees(fl.envelope.tilt_max):.3g} deg")
     ax_t.set(title="tilt", xlabel="t (s, plan clock)", ylabel="deg")
     ax_t.legend(fontsize=8)
