@@ -248,6 +248,27 @@ def test_a_tighter_tracking_margin_is_reported_interval_by_interval(flown):
     assert {e["agent"] for e in bad} <= set(sc.names)
 
 
+@pytest.mark.slow
+def test_a_diverged_vehicle_fails_the_flight_and_is_named(flown):
+    """A state that turns NaN is reported (agent, when), out of the arena, and the audit's finite_state."""
+    import dataclasses
+
+    from safeform.flight.run import judge
+
+    res = flown[3]
+    fl = res.flight
+    k = int(round((fl.schedule.t_start + 0.5) * fl.rate))
+    p = fl.p.copy()
+    p[k:, 2] = np.nan
+    broken = dataclasses.replace(fl, p=p, diverged={"F3": float(fl.schedule.t[k])})
+    bad = judge(broken, res.plan, res.scenario)
+    assert not bad.passed and not bad.arena["ok"] and "finite_state" in bad.audit.hard_violations
+    ev = [e for e in bad.cannot_follow if e["kind"] == "diverged"]
+    assert len(ev) == 1 and ev[0]["agent"] == "F3" and ev[0]["start"] == pytest.approx(0.5)
+    json.dumps(bad.to_json(), allow_nan=False)
+    assert "diverged" in bad.to_markdown()
+
+
 def _aggressive_run(tmp: Path) -> Path:
     """One crazyflie asked for 20 m/s^2 along x for 0.15 s and back: m sqrt(20^2 + g^2) = 0.67 N
     of thrust and more against T_max = 0.575 N."""

@@ -148,7 +148,7 @@ def build_schedule(traj: Trajectory, scenario: Scenario, rate: float = RATE) -> 
     t_start = h * math.ceil((REST + climb.max() + SETTLE) / h - 1e-9)
     t_plan = float(traj.t[-1] - traj.t[0])
     # braking from the plan's last velocity at a_max per axis
-    v_end = np.asarray(traj.v[-2] if traj.T > 1 else traj.v[-1], float)  # the last applied velocity
+    v_end = np.asarray(traj.v[-1], float)  # the reference's velocity at the last row
     p_end = np.asarray(traj.p[-1], float)
     t_brake = np.abs(v_end) / a_lim  # (n, 3)
     stop = p_end + v_end * t_brake - 0.5 * np.sign(v_end) * a_lim * t_brake**2
@@ -252,9 +252,12 @@ class Flight:
         demand_excess (K, n): by how much the SE3 law's rotor-speed demand left
             [omega_min, omega_max], rad/s (0 inside); sent_excess the same for the command
             sent to the motors (after the lead).
-        reference_thrust (K, n): m ||a_ref + g e_z + drag(v_ref)||, N: the thrust the
-            reference needs.
+        reference_thrust (K, n): ||m (a_ref + g e_z) + D v_ref||, N: the thrust the
+            reference needs, D the rotor drag at hover rotor speed (n_rotors omega_h k_d, k_z).
         vehicle, envelope, delay (s), predict, rate (Hz), wall_time (s).
+        scenario: what the flown record is judged against (:func:`flight_scenario`).
+        diverged: {agent name: flight time (s) of its first non-finite state}; its rows
+            from there on are NaN.
     """
 
     schedule: Schedule
@@ -272,6 +275,8 @@ class Flight:
     predict: bool
     rate: float
     wall_time: float
+    scenario: Scenario
+    diverged: dict
 
 
 def check_flyable(traj: Trajectory, where: str = "trajectory.npz") -> None:
@@ -327,6 +332,7 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
     K, n = sch.p.shape[:2]
     h = 1.0 / rate
     lag = int(round(delay * rate))
+    judged_by = flight_scenario(scenario, sch, veh, env, rate, lag * h)  # fails before the flight, not after
     shift = np.array([0.0, 0.0, -sch.ground])  # ENU -> rotorpy's frame (its ground at z = 0)
     P = np.empty((K, n, 3))
     V = np.empty((K, n, 3))
@@ -335,6 +341,7 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
     dem = np.zeros((K, n))
     sent = np.zeros((K, n))
     w_min, w_max = float(params["rotor_speed_min"]), float(params["rotor_speed_max"])
+    diverged: dict[str, float] = {}
     t0 = time.perf_counter()
     for i in range(n):
         state = {"x": sch.p[0, i] + shift, "v": np.zeros(3), "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3),
@@ -343,6 +350,11 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
                           enable_ground=False)
         ctl = TrackingController(veh, params, rate, predict)
         for k in range(K):
+            if not all(np.isfinite(state[key]).all() for key in ("x", "v", "q", "w", "rotor_speeds")):
+                diverged[str(traj.names[i])] = float(sch.t[k])
+                for arr in (P, V, Q, W):
+                    arr[k:, i] = np.nan
+                break
             P[k, i], V[k, i], Q[k, i], W[k, i] = state["x"] - shift, state["v"], state["q"], state["rotor_speeds"]
             kr = max(k - lag, 0)
             u = ctl.update(sch.t[k], state, sch.p[kr, i] + shift, sch.v[kr, i], sch.a[kr, i], (k - kr) * h)
@@ -359,10 +371,10 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
     tilt = np.arccos(np.clip(zb[..., 2], -1.0, 1.0))
     thrust = float(params["k_eta"]) * np.sum(W**2, axis=2)
     drag = np.array([params.get("k_d", 0.0), params.get("k_d", 0.0), params.get("k_z", 0.0)])
-    need = env.mass * (sch.a + np.array([0.0, 0.0, G])) + 4 * env.hover_speed * drag * sch.v
+    need = env.mass * (sch.a + np.array([0.0, 0.0, G])) + int(params["num_rotors"]) * env.hover_speed * drag * sch.v
     return Flight(schedule=sch, p=P, vel=V, q=Q, thrust=thrust, tilt=tilt, demand_excess=dem, sent_excess=sent,
                   reference_thrust=np.linalg.norm(need, axis=2), vehicle=veh, envelope=env, delay=lag * h,
-                  predict=predict, rate=rate, wall_time=wall)
+                  predict=predict, rate=rate, wall_time=wall, scenario=judged_by, diverged=diverged)
 
 
 # ---- the flown record and its judgement --------------------------------------------------
@@ -393,28 +405,36 @@ def flown_trajectory(flight: Flight, plan: Trajectory) -> Trajectory:
         subgoals=np.asarray(plan.subgoals, float), record_every=1, filter_reason=np.zeros(K, np.int8))
 
 
-def flight_scenario(scenario: Scenario, flight: Flight) -> Scenario:
+def flight_scenario(scenario: Scenario, schedule: Schedule, vehicle: Vehicle, env: Envelope, rate: float,
+                    delay: float) -> Scenario:
     """The scenario the flown record is audited against (``FLY_DIR/scenario.yaml``).
 
     The plan's, with R_S = the vehicle's physical radius, v_max = the model's top speed and
     a_max = the airframe's acceleration per axis (:class:`~safeform.flight.vehicles.Envelope`),
-    tracking_margin 0, and every agent starting where it took off. Obstacles, R_C, the
-    pairs, the formation and the planner section are the plan's (the last for the record
-    only: nothing is planned).
+    tracking_margin 0, dt = 1 / rate, tau = the flight's delay (s), and every agent starting
+    where it takes off. Obstacles, R_C, the pairs and the formation are the plan's; the
+    planner section is kept for the record only (nothing is planned).
+
+    Raises:
+        RunDirError: the flight cannot be judged against it (e.g. a take-off point inside an
+            obstacle); the message names the field.
     """
+    from safeform.errors import ScenarioError
     from safeform.world.scenario import scenario_from_dict
 
-    env = flight.envelope
     data = scenario.model_dump(by_alias=True, mode="json")
-    data["name"] = f"{scenario.name}-fly-{flight.vehicle.name}"
-    for agent, g in zip(data["agents"], flight.schedule.ground_points):
+    data["name"] = f"{scenario.name}-fly-{vehicle.name}"
+    for agent, g in zip(data["agents"], schedule.ground_points):
         agent["initial_position"] = [float(x) for x in g]
     data["limits"].update(R_S=float(env.radius), v_max=[float(env.v_top)] * 3, a_max=[float(x) for x in env.a_max],
                           tracking_margin=0.0)
-    data["simulation"].update(dt=1.0 / flight.rate, t_max=float(flight.schedule.t[-1]) + 1.0 / flight.rate,
-                              record_every=1)
-    data["planner"]["check_delay_bound"] = False
-    return scenario_from_dict(data)
+    data["simulation"].update(dt=1.0 / rate, t_max=float(schedule.t[-1]) + 1.0 / rate, record_every=1)
+    data["planner"].update(tau=float(delay), check_delay_bound=False)
+    try:
+        return scenario_from_dict(data)
+    except ScenarioError as exc:
+        raise RunDirError(f"scenario.yaml: the flight of {vehicle.name} cannot be judged against this scenario: "
+                          f"{exc}") from None
 
 
 def _intervals(mask: np.ndarray, value: np.ndarray, t: np.ndarray, gap: int = 1) -> list[dict]:
@@ -432,6 +452,13 @@ def _intervals(mask: np.ndarray, value: np.ndarray, t: np.ndarray, gap: int = 1)
     return out
 
 
+def position_error(flight: Flight) -> np.ndarray:
+    """||p_flown - p_ref|| on the flight clock, (K, n) m; infinite where the flight diverged."""
+    with np.errstate(invalid="ignore"):
+        err = np.linalg.norm(flight.p - flight.schedule.p, axis=2)
+    return np.where(np.isfinite(err), err, np.inf)
+
+
 def tracking_summary(flight: Flight, plan: Trajectory, tolerance: float) -> dict:
     """Per-agent tracking over the plan's time span, and the airframe against its limits.
 
@@ -444,7 +471,7 @@ def tracking_summary(flight: Flight, plan: Trajectory, tolerance: float) -> dict
     sch = flight.schedule
     names = [str(x) for x in np.asarray(plan.names)]
     rows = sch.plan_rows
-    err = np.linalg.norm(flight.p - sch.p, axis=2)  # (K, n) against the reference on the same clock
+    err = position_error(flight)
     env = flight.envelope
     agents = {}
     for i, name in enumerate(names):
@@ -481,14 +508,14 @@ def follow_events(flight: Flight, plan: Trajectory, tolerance: float) -> list[di
     ``thrust_saturated`` (the SE3 law asked the rotors for speeds outside their limits;
     peak excess in rad/s), ``motor_command_clipped`` (the led command was clipped, the law's
     own demand was not), ``tracking_error`` (||p_flown - p_plan|| > tolerance in the plan's
-    span; peak in m). Each: agent, kind, start, end (s on the plan's clock, negative before
+    span; peak in m), ``diverged`` (the state became non-finite; from then on). Each: agent, kind, start, end (s on the plan's clock, negative before
     its t = 0), steps, peak, peak_time, detail.
     """
     sch = flight.schedule
     names = [str(x) for x in np.asarray(plan.names)]
     t_plan = sch.t - sch.t_start
     env = flight.envelope
-    err = np.linalg.norm(flight.p - sch.p, axis=2)
+    err = position_error(flight)
     out: list[dict] = []
     for i, name in enumerate(names):
         checks = [
@@ -502,9 +529,14 @@ def follow_events(flight: Flight, plan: Trajectory, tolerance: float) -> list[di
             ("tracking_error", sch.plan_rows & (err[:, i] > tolerance), err[:, i],
              f"m from the plan, tolerance {tolerance:g} m"),
         ]
+        if name in flight.diverged:
+            t_div = flight.diverged[name] - sch.t_start
+            out.append({"agent": name, "kind": "diverged", "start": t_div, "end": float(t_plan[-1]),
+                        "steps": int(np.sum(~np.isfinite(flight.p[:, i, 0]))), "peak": math.inf, "peak_time": t_div,
+                        "unit_detail": "the rigid-body state became NaN or infinite", "phase": "diverged"})
         for kind, mask, value, unit in checks:
             for iv in _intervals(mask, value, t_plan):
-                j = int(round((iv["peak_time"] + sch.t_start) * flight.rate))
+                j = min(int(round((iv["peak_time"] + sch.t_start) * flight.rate)), len(sch.t) - 1)
                 ev = {"agent": name, "kind": kind, **iv, "unit_detail": unit,
                       "phase": PHASES[int(sch.phase[j, i])]}
                 if kind == "reference_beyond_airframe":
@@ -529,7 +561,9 @@ def arena_check(flight: Flight, scenario: Scenario, plan: Trajectory) -> dict:
     p = flight.p
     m_lo = p - lo - np.array([r, r, 0.0])
     m_hi = hi - p - r
-    margin = np.minimum(m_lo.min(axis=2), m_hi.min(axis=2))  # (K, n)
+    with np.errstate(invalid="ignore"):
+        margin = np.minimum(m_lo.min(axis=2), m_hi.min(axis=2))  # (K, n)
+    margin = np.where(np.isfinite(margin), margin, -np.inf)  # a diverged vehicle is out
     k, i = np.unravel_index(int(np.argmin(margin)), margin.shape)
     names = [str(x) for x in np.asarray(plan.names)]
     out = margin < -ARENA_TOL

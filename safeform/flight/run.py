@@ -32,7 +32,9 @@ import numpy as np
 from safeform.errors import RunDirError, ScenarioError, UsageError
 from safeform.flight import fly as F
 from safeform.flight.vehicles import VEHICLES
+from safeform.formatting import fmt_number as fmt
 from safeform.formatting import jsonable
+from safeform.formatting import markdown_table as table
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 from safeform.world.scenario import Scenario, load_scenario
 
@@ -42,7 +44,8 @@ if TYPE_CHECKING:
 MARKER_KIND = "safeform-fly"
 #: Events of these kinds mean the vehicle could not follow (``motor_command_clipped`` is
 #: reported but does not: the control law's own demand was within the rotor limits).
-CANNOT_FOLLOW = ("reference_beyond_airframe", "reference_needs_negative_thrust", "thrust_saturated", "tracking_error")
+CANNOT_FOLLOW = ("reference_beyond_airframe", "reference_needs_negative_thrust", "thrust_saturated", "tracking_error",
+                 "diverged")
 
 
 def load_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
@@ -194,53 +197,45 @@ class FlyResult:
     def to_markdown(self) -> str:
         """fly.md: the verdict, per-agent tracking, the physical audit, margins, events."""
         j = self.to_json()
-        tr, v = j["tracking"], j["vehicle"]
+        tr, v, st, ck = j["tracking"], j["vehicle"], j["settings"], j["clock"]
+        follow = ("every vehicle followed" if not self.cannot_follow
+                  else f"{len(self.cannot_follow)} intervals in which a vehicle could not follow")
+        audit = "passed" if self.audit.passed else f"failed {self.audit.hard_violations}"
         out = [f"# safeform fly: {self.scenario.name} on {v['name']}", "",
-               f"**{'PASSED' if self.passed else 'FAILED'}**: audit of the flown record "
-               f"{'passed' if self.audit.passed else 'failed ' + str(self.audit.hard_violations)}; arena "
-               f"{'kept' if self.arena['ok'] else 'left'}; "
-               f"{'every vehicle followed' if not self.cannot_follow else str(len(self.cannot_follow)) + ' intervals in which a vehicle could not follow'}.",
-               "", f"rotorpy {v['rotorpy_params']} at {j['settings']['rate_hz']:g} Hz, reference {j['settings']['delay']:g} s "
-               f"late (predictor {'on' if j['settings']['predictor'] else 'off'}); physical radius {v['physical_radius']:.4g} m, "
-               f"T_max {v['thrust_max']:.4g} N, tilt limit {v['tilt_max_deg']:.3g} deg; plan starts at "
-               f"t = {j['clock']['t_start']:g} s of a {j['clock']['flight_duration']:g} s flight; ground at "
-               f"z = {j['clock']['ground']:g} m.", "",
-               f"## Tracking over the plan's span (tolerance {tr['tolerance']:g} m)", "",
-               "| agent | max error (m) | at (s) | RMS (m) | peak tilt (deg) | peak thrust (N) | of T_max |",
-               "| --- | --- | --- | --- | --- | --- | --- |"]
-        for name, a in tr["agents"].items():
-            out.append(f"| {name} | {a['max_error']:.4f} | {a['max_error_time']:.2f} | {a['rms_error']:.4f} | "
-                       f"{a['peak_tilt_deg']:.1f} | {a['peak_thrust']:.4g} | {a['peak_thrust_fraction']:.2f} |")
-        out += ["", "## The flown record against the physical limits (hard; audit.md has the detail)", "",
-                "| constraint | ok | worst margin | limit | at (s) | who |", "| --- | --- | --- | --- | --- | --- |"]
-        for name, c in j["physical_audit"].items():
-            wm = "n/a" if c["worst_margin"] is None else f"{c['worst_margin']:.4g}"
-            at = "" if c["worst_time"] is None else f"{c['worst_time']:.2f}"
-            out.append(f"| {name} | {c['ok']} | {wm} | {c['limit']:.4g} | {at} | "
-                       f"{', '.join(c['worst_agents'])}{' / ' + c['worst_obstacle'] if c['worst_obstacle'] else ''} |")
-        a = j["arena"]
-        out.append(f"| arena | {a['ok']} | {a['worst_margin']:.4g} | box {a['box_min']} .. {a['box_max']} | "
-                   f"{a['worst_time']:.2f} | {a['worst_agent']} |")
-        out += ["", "## Margins over the plan's limits (negative: the flight went beyond the plan's limit)", "",
-                "| limit | value | margin | excess | at (s) | who |", "| --- | --- | --- | --- | --- | --- |"]
-        for name, m in j["margins_over_plan_limits"].items():
-            mm = "n/a" if m["margin"] is None else f"{m['margin']:.4g}"
-            ex = "n/a" if m["excess"] is None else f"{m['excess']:.4g}"
-            at = "" if m["time"] is None else f"{m['time']:.2f}"
-            out.append(f"| {name} | {m['limit']:.4g} | {mm} | {ex} | {at} | {', '.join(m['agents'])} |")
+               f"**{'PASSED' if self.passed else 'FAILED'}**: audit of the flown record {audit}; arena "
+               f"{'kept' if self.arena['ok'] else 'left'}; {follow}.", "",
+               f"rotorpy {v['rotorpy_params']} at {fmt(st['rate_hz'])} Hz, reference {fmt(st['delay'])} s late "
+               f"(predictor {'on' if st['predictor'] else 'off'}); physical radius {fmt(v['physical_radius'])} m, "
+               f"T_max {fmt(v['thrust_max'])} N, tilt limit {fmt(v['tilt_max_deg'], 3)} deg; the plan starts at "
+               f"t = {fmt(ck['t_start'])} s of a {fmt(ck['flight_duration'])} s flight; ground at z = {fmt(ck['ground'])} m.",
+               "", f"## Tracking over the plan's span (tolerance {fmt(tr['tolerance'])} m)", ""]
+        out += table(["agent", "max error (m)", "at (s)", "RMS (m)", "peak tilt (deg)", "peak thrust (N)", "of T_max"],
+                     [[name, a["max_error"], a["max_error_time"], a["rms_error"], a["peak_tilt_deg"], a["peak_thrust"],
+                       a["peak_thrust_fraction"]] for name, a in tr["agents"].items()])
+        out += ["", "## The flown record against the physical limits (hard; audit.md has the detail)", ""]
+        rows = [[name, c["ok"], c["worst_margin"], c["limit"], c["worst_time"],
+                 ", ".join(c["worst_agents"]) + (f" / {c['worst_obstacle']}" if c["worst_obstacle"] else "")]
+                for name, c in j["physical_audit"].items()]
+        ar = j["arena"]
+        rows.append(["arena", ar["ok"], ar["worst_margin"], f"box {[round(x, 3) for x in ar['box_min']]} .. "
+                     f"{[round(x, 3) for x in ar['box_max']]}", ar["worst_time"], ar["worst_agent"]])
+        out += table(["constraint", "ok", "worst margin", "limit", "at (s)", "who"], rows)
+        out += ["", "## Margins over the plan's limits (negative: the flight went beyond the plan's limit)", ""]
+        out += table(["limit", "value", "margin", "excess", "at (s)", "who"],
+                     [[name, m["limit"], m["margin"], m["excess"], m["time"], ", ".join(m["agents"])]
+                      for name, m in j["margins_over_plan_limits"].items()])
         out += ["", "## Events (every interval is in fly.json)", ""]
         if not j["events_summary"]:
             out.append("none")
         else:
-            out += ["| agent | kind | intervals | steps | first (s) | peak | at (s) | unit |",
-                    "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-            for g in j["events_summary"]:
-                out.append(f"| {g['agent']} | {g['kind']} | {g['intervals']} | {g['steps']} | {g['first_start']:.2f} | "
-                           f"{g['peak']:.4g} | {g['peak_time']:.2f} | {g['unit']} |")
+            out += table(["agent", "kind", "intervals", "steps", "first (s)", "peak", "at (s)", "unit"],
+                         [[g["agent"], g["kind"], g["intervals"], g["steps"], g["first_start"],
+                           math.inf if g["peak"] is None else g["peak"], g["peak_time"], g["unit"]]
+                          for g in j["events_summary"]])
         tm = j["tracking_margin"]
-        out += ["", f"Tracking margin: the plan carries {tm['plan_tracking_margin']:g} m; tolerance {tm['tolerance']:g} m; "
-                f"physical radius + tolerance {'fits' if tm['radius_plus_tolerance_fits_R_S'] else 'does not fit'} "
-                f"inside R_S = {tm['R_S']:g} m.", ""]
+        fits = "fits" if tm["radius_plus_tolerance_fits_R_S"] else "does not fit"
+        out += ["", f"Tracking margin: the plan carries {fmt(tm['plan_tracking_margin'])} m; tolerance "
+                f"{fmt(tm['tolerance'])} m; physical radius + tolerance {fits} inside R_S = {fmt(tm['R_S'])} m.", ""]
         return "\n".join(out)
 
 
@@ -270,7 +265,7 @@ def judge(flight: F.Flight, traj: Trajectory, scenario: Scenario, run_dir: str =
     margin = float(scenario.limits.tracking_margin)
     tol = margin if margin > 0 else F.DEFAULT_TOLERANCE
     flown = F.flown_trajectory(flight, traj)
-    fsc = F.flight_scenario(scenario, flight)
+    fsc = flight.scenario
     return FlyResult(run_dir=str(run_dir), plan=traj, scenario=scenario, flight=flight, flown=flown,
                      flight_scenario=fsc, audit=audit_trajectory(flown, fsc, str(run_dir)),
                      tracking=F.tracking_summary(flight, traj, tol), events=F.follow_events(flight, traj, tol),

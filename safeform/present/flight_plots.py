@@ -17,6 +17,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from safeform.flight.fly import position_error
 from safeform.flight.run import FlyResult
 from safeform.present.figures import RED, agent_color
 from safeform.sim.trajectory import atomic_write
@@ -29,7 +30,7 @@ def flown_vs_plan_figure(result: FlyResult) -> Figure:
     fl, sch = result.flight, result.flight.schedule
     names = [str(x) for x in np.asarray(result.plan.names)]
     t = sch.t - sch.t_start
-    err = np.linalg.norm(fl.p - sch.p, axis=2)
+    err = np.where(np.isfinite(position_error(fl)), position_error(fl), np.nan)
     fig = Figure(figsize=(13, 9), dpi=100)
     FigureCanvasAgg(fig)
     ax_xy, ax_e, ax_f, ax_t = (fig.add_subplot(2, 2, k) for k in range(1, 5))
