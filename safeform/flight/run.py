@@ -191,7 +191,8 @@ class FlyResult:
             "events_summary": self.event_summary(),
             "events": self.events,
             "wall_time": fl.wall_time,
-            "real_time_factor": float(sch.t[-1]) * self.plan.n / fl.wall_time if fl.wall_time > 0 else None,
+            "real_time_factor": float(sch.t[-1]) / fl.wall_time if fl.wall_time > 0 else None,
+            "vehicle_steps_per_second": len(sch.t) * self.plan.n / fl.wall_time if fl.wall_time > 0 else None,
         })
 
     def to_markdown(self) -> str:
