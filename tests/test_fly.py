@@ -317,6 +317,8 @@ def test_a_vehicle_that_cannot_follow_is_reported_which_agent_when_and_by_how_mu
     assert abs(e["reference_acceleration"][0]) == pytest.approx(20.0)
     kinds = {x["kind"] for x in rep["events"]}
     assert {"thrust_saturated", "tracking_error"} <= kinds
+    sat = [x for x in rep["events"] if x["kind"] == "thrust_saturated" and "above omega_max" in x["sides"]]
+    assert sat and sat[0]["agent"] == "L" and -0.01 <= sat[0]["start"] <= 0.30 and sat[0]["peak"] > 0
     worst = max(x["peak"] for x in rep["events"] if x["kind"] == "tracking_error")
     assert worst == pytest.approx(rep["tracking"]["max_error"]) and worst > 0.05
     assert "reference_beyond_airframe" in stdout and "FAILED" in stdout

@@ -119,11 +119,11 @@ class Schedule:
 
 def plan_reference(traj: Trajectory, tau: np.ndarray):
     """The plan's reference at plan times tau (m,) s: p linear between rows, v of the row,
-    the row's acceleration (v[k] - v[k-1]) / dt; each (m, n, 3). Times outside the record
-    are held at its ends (rest before t = 0; the last row's velocity is not extrapolated)."""
+    the row's acceleration (v[k] - v[k-1]) / dt; each (m, n, 3). A time before the first
+    row takes the first row, one after the last row the last row (p is not extrapolated)."""
     dt = float(traj.dt)
     k = np.clip(np.floor((tau - float(traj.t[0])) / dt + 1e-9).astype(int), 0, traj.T - 1)
-    frac = np.clip(tau - traj.t[k], 0.0, dt)[:, None, None]
+    frac = np.where(k < traj.T - 1, np.clip(tau - traj.t[k], 0.0, dt), 0.0)[:, None, None]
     acc = (traj.v - traj.v_before()) / dt
     return traj.p[k] + frac * traj.v[k], traj.v[k], acc[k]
 
@@ -251,7 +251,8 @@ class Flight:
         tilt (K, n): angle between the body z axis and up, rad.
         demand_excess (K, n): by how much the SE3 law's rotor-speed demand left
             [omega_min, omega_max], rad/s (0 inside); sent_excess the same for the command
-            sent to the motors (after the lead).
+            sent to the motors (after the lead); demand_low (K, n) bool: the demand was
+            below omega_min (a rotor asked to push downwards) rather than above omega_max.
         reference_thrust (K, n): ||m (a_ref + g e_z) + D v_ref||, N: the thrust the
             reference needs, D the rotor drag at hover rotor speed (n_rotors omega_h k_d, k_z).
         vehicle, envelope, delay (s), predict, rate (Hz), wall_time (s).
@@ -269,6 +270,7 @@ class Flight:
     demand_excess: np.ndarray
     sent_excess: np.ndarray
     reference_thrust: np.ndarray
+    demand_low: np.ndarray
     vehicle: Vehicle
     envelope: Envelope
     delay: float
@@ -339,6 +341,7 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
     Q = np.empty((K, n, 4))
     W = np.empty((K, n, 4))
     dem = np.zeros((K, n))
+    low = np.zeros((K, n), bool)
     sent = np.zeros((K, n))
     w_min, w_max = float(params["rotor_speed_min"]), float(params["rotor_speed_max"])
     diverged: dict[str, float] = {}
@@ -359,6 +362,7 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
             kr = max(k - lag, 0)
             u = ctl.update(sch.t[k], state, sch.p[kr, i] + shift, sch.v[kr, i], sch.a[kr, i], (k - kr) * h)
             dem[k, i] = max(0.0, float(np.max(u["demand"])) - w_max, w_min - float(np.min(u["demand"])))
+            low[k, i] = float(np.min(u["demand"])) < w_min
             sent[k, i] = max(0.0, float(np.max(u["sent"])) - w_max, w_min - float(np.min(u["sent"])))
             if k + 1 < K:
                 state = body.step(state, u, h)
@@ -373,7 +377,7 @@ def fly(traj: Trajectory, scenario: Scenario, vehicle: str | Vehicle = "crazyfli
     drag = np.array([params.get("k_d", 0.0), params.get("k_d", 0.0), params.get("k_z", 0.0)])
     need = env.mass * (sch.a + np.array([0.0, 0.0, G])) + int(params["num_rotors"]) * env.hover_speed * drag * sch.v
     return Flight(schedule=sch, p=P, vel=V, q=Q, thrust=thrust, tilt=tilt, demand_excess=dem, sent_excess=sent,
-                  reference_thrust=np.linalg.norm(need, axis=2), vehicle=veh, envelope=env, delay=lag * h,
+                  reference_thrust=np.linalg.norm(need, axis=2), demand_low=low, vehicle=veh, envelope=env, delay=lag * h,
                   predict=predict, rate=rate, wall_time=wall, scenario=judged_by, diverged=diverged)
 
 
@@ -506,7 +510,7 @@ def follow_events(flight: Flight, plan: Trajectory, tolerance: float) -> list[di
     give, m ||a + g e_z + drag(v)|| > T_max; peak in N and its share of T_max, and the
     reference acceleration there), ``reference_needs_negative_thrust`` (a_z < -g),
     ``thrust_saturated`` (the SE3 law asked the rotors for speeds outside their limits;
-    peak excess in rad/s), ``motor_command_clipped`` (the led command was clipped, the law's
+    peak excess in rad/s; ``sides``: above omega_max and/or below omega_min), ``motor_command_clipped`` (the led command was clipped, the law's
     own demand was not), ``tracking_error`` (||p_flown - p_plan|| > tolerance in the plan's
     span; peak in m), ``diverged`` (the state became non-finite; from then on). Each: agent, kind, start, end (s on the plan's clock, negative before
     its t = 0), steps, peak, peak_time, detail.
@@ -539,6 +543,12 @@ def follow_events(flight: Flight, plan: Trajectory, tolerance: float) -> list[di
                 j = min(int(round((iv["peak_time"] + sch.t_start) * flight.rate)), len(sch.t) - 1)
                 ev = {"agent": name, "kind": kind, **iv, "unit_detail": unit,
                       "phase": PHASES[int(sch.phase[j, i])]}
+                if kind == "thrust_saturated":
+                    rows = slice(int(round((iv["start"] + sch.t_start) * flight.rate)),
+                                 int(round((iv["end"] + sch.t_start) * flight.rate)) + 1)
+                    low = flight.demand_low[rows, i]
+                    ev["sides"] = (["above omega_max"] if (~low & (flight.demand_excess[rows, i] > 0)).any() else []) + \
+                        (["below omega_min"] if low.any() else [])
                 if kind == "reference_beyond_airframe":
                     ev["thrust_fraction"] = iv["peak"] / env.thrust_max
                     ev["reference_acceleration"] = [float(x) for x in sch.a[j, i]]
