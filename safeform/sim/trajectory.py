@@ -21,10 +21,15 @@ Arrays (T rows, n agents):
     filter_reason (T,) int8: why the step fell back (safeform.filter.base.REASON_NAMES,
     0 when it did not; with record_every k the first reason among the row's k steps);
     files written before it existed load with zeros.
+    steps, step_uncertified, step_fallbacks () int: control steps flown, and those the
+    filter did not certify / fell back on, counted exactly over every step (with
+    record_every > 1 the rows alone undercount them); -1 = not recorded (older files:
+    count from the rows).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 import zipfile
@@ -38,7 +43,7 @@ from safeform.errors import RunDirError
 
 SCHEMA_VERSION = 1
 #: Arrays a trajectory file may lack (older files): their defaults apply.
-_OPTIONAL = ("record_every", "filter_reason")
+_OPTIONAL = ("record_every", "filter_reason", "steps", "step_uncertified", "step_fallbacks")
 #: A state component beyond this magnitude (m, m/s) counts as diverged, as NaN and infinity
 #: do: squared distances between such points overflow float64 (near 1.3e154).
 DIVERGED_ABOVE = 1e100
@@ -70,6 +75,9 @@ class Trajectory:
     subgoal_t: np.ndarray
     subgoals: np.ndarray
     record_every: int = 1
+    steps: int = -1
+    step_uncertified: int = -1
+    step_fallbacks: int = -1
     filter_reason: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -114,7 +122,7 @@ class Trajectory:
         arrays["names"] = np.asarray(self.names, dtype="U32")
         arrays["filter"] = np.asarray(self.filter, dtype="U16")
         arrays["schema_version"] = np.asarray(SCHEMA_VERSION)
-        atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+        atomic_write(path, lambda fh: _savez_fast(fh, arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> "Trajectory":
@@ -126,47 +134,99 @@ class Trajectory:
         path = Path(path)
         if not path.is_file():
             raise RunDirError(f"{path}: no such file (a run folder holds trajectory.npz; run 'safeform plan' first)")
+        bad = f"{path}: not a readable trajectory file"
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(4)
+        except OSError as exc:
+            raise RunDirError(f"{bad} ({exc.strerror or exc.__class__.__name__})") from None
+        if head != b"PK\x03\x04":  # an npz is a zip archive; anything else would reach numpy's pickle path
+            raise RunDirError(f"{bad} (not an npz archive; rerun 'safeform plan' to make it again)")
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, KeyError) as exc:
-            raise RunDirError(f"{path}: not a readable trajectory file ({exc})") from None
+        except ValueError as exc:
+            why = ("an array of Python objects, which safeform never writes" if "pickle" in str(exc)
+                   else "a damaged array header")
+            raise RunDirError(f"{bad} ({why})") from None
+        except (OSError, zipfile.BadZipFile, EOFError, zlib.error, KeyError, RuntimeError) as exc:
+            raise RunDirError(f"{bad} (a damaged archive: {exc.__class__.__name__})") from None
         missing = [f.name for f in fields(cls) if f.name not in data and f.name not in _OPTIONAL]
         if missing:
             raise RunDirError(f"{path}: missing arrays {missing}")
+        for name, arr in data.items():
+            if arr.dtype.kind not in "biuf" and name not in ("names", "filter"):
+                raise RunDirError(f"{path}: array {name} has dtype {arr.dtype}, expected numbers")
+        for name in ("names", "filter"):
+            if data[name].dtype.kind != "U":
+                raise RunDirError(f"{path}: array {name} has dtype {data[name].dtype}, expected text")
+        for name in ("leader", "dt", "filter", "record_every"):
+            if name in data and data[name].shape != ():
+                raise RunDirError(f"{path}: array {name} has shape {data[name].shape}, expected a single value")
         kw = {f.name: data[f.name] for f in fields(cls) if f.name in data}
-        kw["record_every"] = int(kw.get("record_every", 1))
+        try:
+            kw["record_every"] = int(kw.get("record_every", 1))
+            kw["leader"] = int(kw["leader"])
+            kw["dt"] = float(kw["dt"])
+        except (TypeError, ValueError, OverflowError):
+            raise RunDirError(f"{path}: leader, dt or record_every is not a number") from None
         if kw["record_every"] < 1:
             raise RunDirError(f"{path}: record_every = {kw['record_every']} is not a positive whole number")
+        for name in ("steps", "step_uncertified", "step_fallbacks"):
+            kw[name] = int(kw.get(name, -1))
         kw["leader"] = int(kw["leader"])
         kw["dt"] = float(kw["dt"])
         kw["filter"] = str(kw["filter"])
         traj = cls(**kw)
         T, n = traj.p.shape[:2] if traj.p.ndim == 3 else (None, None)
-        if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or len(traj.t) != T:
+        if T is None or traj.p.shape[2] != 3 or traj.v.shape != traj.p.shape or traj.t.shape != (T,):
             raise RunDirError(f"{path}: arrays have inconsistent shapes (p {traj.p.shape}, v {traj.v.shape}, t {traj.t.shape})")
         # NaN or infinity in p or v is a diverged run, which the audit judges (a violation)
         return traj
 
 
+def _savez_fast(fh, arrays: dict[str, np.ndarray]) -> None:
+    """What ``numpy.savez_compressed`` writes (a zip of .npy members, read back by
+    ``numpy.load``), but the large members are stored, not deflated: float records
+    shrink by only about a quarter, and deflating them was the slowest part of writing a
+    big run (2.2 s against 0.1 s for a 400-agent, 1001-row record). Members under
+    _DEFLATE_BELOW bytes are deflated."""
+    with zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            arr = np.asanyarray(arr)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED if arr.nbytes < _DEFLATE_BELOW else zipfile.ZIP_STORED
+            with zf.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, arr, allow_pickle=False)
+
+
+#: trajectory.npz members smaller than this (bytes) are deflated, larger ones stored.
+_DEFLATE_BELOW = 1 << 20
+
+
 def atomic_write(path: str | Path, write) -> None:
     """Write a file atomically: ``write(fh)`` fills a temporary file beside it, then rename.
 
-    A crash or error leaves either the old file or none, never half a file.
+    A crash or error leaves either the old file or none, never half a file. An OSError
+    (a full disk, a folder in the way) names ``path``, never the temporary file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None:  # a full disk, say: name the file asked for, not tmp
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
 
 

@@ -3,7 +3,7 @@
 ``run_benchmarks(out_dir, quick=False)`` writes ``out_dir/bench.md`` and
 ``out_dir/bench.json`` (atomically) and returns the path of ``bench.md``. Every number in
 them is measured in that call on this machine; ratios are against baselines measured in
-the same call. Five sections:
+the same call. Sections:
 
 a. Filter latency per step on ``eleven_spheres``. A closed-loop run with the qp filter is
    recorded first; its steps (p, v before the step, v_nom) are then replayed through
@@ -30,6 +30,11 @@ d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 ra
 e. Start-up weight of ``safeform validate`` (``bench_validate_weight``): its wall time in
    a subprocess beside the import floor of numpy + yaml + pydantic, and the heavy modules
    it loads (none, by design).
+f. Whole plans at scale (``bench_plans``), each ``safeform plan`` with every artefact in
+   its own subprocess: a generated 400-agent forest flown 1 s (peak RSS <= 1 GiB,
+   post-processing <= 2x the loop's time) and the long flight of d with record_every 10
+   (peak RSS <= 2 GiB); quick mode: 40 agents for 0.3 s, 10 agents for 0.5 s. Like d, it
+   runs only with ``scaling`` (otherwise an existing bench.json's section f is kept).
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -56,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from safeform.filter import STATUS_OK, make_filter
+from safeform.formatting import fmt_number
 from safeform.formatting import jsonable as _jsonable
 from safeform.filter.qp.filter import (
     CANDIDATE_REFRESH,
@@ -923,15 +929,163 @@ def render_validate_markdown(e: dict) -> list[str]:
     return L
 
 
+# ---- f: post-processing memory and time of whole plans, one subprocess per plan ------------
+
+#: Targets of section f (issue 12): peak RSS (MiB) of a plan with all artefacts, and the
+#: post-processing (everything after the flight) as a multiple of the loop's time.
+TARGET_PLAN400_PEAK_MIB = 1024.0
+TARGET_PLAN400_POST_RATIO = 2.0
+TARGET_LONG100_PEAK_MIB = 2048.0
+
+
+def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's subprocess
+    """``safeform plan SCENARIO --out DIR --quiet`` in this process, with the loop timed:
+    simulate is wrapped before anything imports it, so the post-processing (summary,
+    audit, figures, report, playback, the files) is what follows its return."""
+    args = json.loads(sys.argv[1])
+    import safeform.sim.loop as loop
+
+    inner = loop.simulate
+    marks: dict[str, float] = {}
+
+    def timed(*a, **kw):
+        res = inner(*a, **kw)
+        marks["loop_end"] = time.perf_counter()
+        marks["loop_wall"] = float(res.wall_time)
+        marks["rss_after_loop"] = peak_rss_mib()
+        marks["steps"] = int(res.steps or res.trajectory.T)
+        marks["rows"] = int(res.trajectory.T)
+        return res
+
+    loop.simulate = timed
+    import runpy
+
+    rss0 = peak_rss_mib()
+    # the command itself, as `python -m safeform plan ...` runs it (no import of the CLI
+    # from this layer: workflows sit below cli)
+    sys.argv = ["safeform", "plan", args["scenario"], "--out", args["out"], "--quiet"]
+    try:
+        runpy.run_module("safeform", run_name="__main__", alter_sys=True)
+        rc = 0
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    end = time.perf_counter()
+    out = {"exit_code": rc, "peak_rss_mib_at_start": rss0, "peak_rss_mib": peak_rss_mib()}
+    if "loop_end" in marks:
+        out.update(loop_seconds=marks["loop_wall"], post_seconds=end - marks["loop_end"],
+                   peak_rss_mib_after_loop=marks["rss_after_loop"], steps=marks["steps"], rows=marks["rows"])
+    print("SAFEFORM-PLAN " + json.dumps(_jsonable(out)), flush=True)
+
+
+def run_plan_point(scenario: Path, out: Path, timeout: float | None = None) -> dict[str, Any]:
+    """A whole ``safeform plan`` (all artefacts) in a fresh subprocess: its own peak RSS
+    (VmHWM), the loop's wall time and the post-processing wall time."""
+    code = "from safeform.workflows.bench import _plan_main; _plan_main()"
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, json.dumps({"scenario": str(scenario), "out": str(out)})],
+                              capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout} s"}
+    wall = time.perf_counter() - t0
+    for line in proc.stdout.splitlines():
+        if line.startswith("SAFEFORM-PLAN "):
+            res = json.loads(line[len("SAFEFORM-PLAN "):])
+            res["process_wall_seconds"] = wall
+            if res.get("loop_seconds"):
+                res["post_to_loop_ratio"] = res["post_seconds"] / res["loop_seconds"]
+            return res
+    err = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+    return {"error": err, "process_wall_seconds": wall}
+
+
+def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
+    """Section f: two whole plans with every artefact, each in its own subprocess.
+
+    (1) a generated forest, ``safeform generate forest --seed 5 --agents N --formation
+    grid --t-max T``: peak RSS <= 1 GiB and post-processing <= 2x the loop's time;
+    (2) the long flight of section d (n agents, 60 s, no stop at the goal) with
+    ``record_every: 10``: peak RSS <= 2 GiB. Scenario files and run folders go to ``work``.
+    """
+    from safeform.sim.runfolder import scenario_yaml
+
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    n_forest, t_forest = (40, 0.3) if cfg.mode == "quick" else (400, 1.0)
+    forest = work / f"forest{n_forest}.yaml"
+    gen = subprocess.run([sys.executable, "-m", "safeform", "generate", "forest", "--seed", "5", "--agents",
+                          str(n_forest), "--formation", "grid", "--t-max", f"{t_forest:g}", "-o", str(forest)],
+                         capture_output=True, text=True, check=False)
+    a: dict[str, Any]
+    if gen.returncode != 0:
+        a = {"error": (gen.stderr.strip().splitlines() or ["generate failed"])[-1]}
+    else:
+        a = run_plan_point(forest, work / "run_forest")
+    a.update(agents=n_forest, t_max=t_forest, command=f"safeform generate forest --seed 5 --agents {n_forest} "
+             f"--formation grid --t-max {t_forest:g}; safeform plan (all artefacts)")
+    long_sc = scaling_scenario(cfg.memory_n, load_scenario(SCENARIO_PATH), cfg.memory_seconds,
+                               n_obstacles=cfg.curve_obstacles)
+    long_sc = long_sc.with_overrides(simulation={"record_every": 10, "stop_at_arrival": False})
+    long_path = work / f"long{cfg.memory_n}.yaml"
+    atomic_write_text(long_path, scenario_yaml(long_sc, "safeform bench, section f"))
+    b = run_plan_point(long_path, work / "run_long")
+    b.update(agents=cfg.memory_n, t_max=cfg.memory_seconds, record_every=10, obstacles=cfg.curve_obstacles)
+
+    def met(x, ok):
+        return None if x is None else bool(ok(x))
+
+    targets = {
+        "forest_peak_rss": {"target": f"<= {TARGET_PLAN400_PEAK_MIB:g} MiB peak RSS, {n_forest} agents, all artefacts",
+                            "measured": a.get("peak_rss_mib"),
+                            "met": met(a.get("peak_rss_mib"), lambda x: x <= TARGET_PLAN400_PEAK_MIB)},
+        "forest_post_ratio": {"target": f"post-processing <= {TARGET_PLAN400_POST_RATIO:g}x the loop's time",
+                              "measured": a.get("post_to_loop_ratio"),
+                              "met": met(a.get("post_to_loop_ratio"), lambda x: x <= TARGET_PLAN400_POST_RATIO)},
+        "long_peak_rss": {"target": f"<= {TARGET_LONG100_PEAK_MIB:g} MiB peak RSS, {cfg.memory_n} agents, "
+                                    f"{cfg.memory_seconds:g} s, record_every 10, all artefacts",
+                          "measured": b.get("peak_rss_mib"),
+                          "met": met(b.get("peak_rss_mib"), lambda x: x <= TARGET_LONG100_PEAK_MIB)},
+    }
+    return {"forest": a, "long": b, "targets": targets}
+
+
+def render_plans_markdown(e: dict, mode: str) -> list[str]:
+    """The section f lines of bench.md."""
+    L = ["## f. Whole plans at scale: peak memory and post-processing time", ""]
+    L.append("Each row is one `safeform plan SCENARIO --out DIR` with every artefact (summary, audit, figures, "
+             "report, playback), in its own Python subprocess. Peak RSS is that process's VmHWM (imports and "
+             "the flight included; after the loop in brackets). Post-processing is the wall time from the "
+             "end of the flight to the end of the command; the loop's time is the simulation's own.")
+    L.append("")
+    L.append("| plan | steps / rows | loop (s) | post-processing (s) | post / loop | peak RSS (MiB) | exit |")
+    L.append("|---|---:|---:|---:|---:|---:|---:|")
+    for key, label in (("forest", f"forest, {e['forest'].get('agents')} agents, {_f(e['forest'].get('t_max'))} s"),
+                       ("long", f"grid, {e['long'].get('agents')} agents, {_f(e['long'].get('t_max'))} s, "
+                                "record_every 10")):
+        r = e[key]
+        if "error" in r:
+            L.append(f"| {label} | failed: {r['error']} | | | | | |")
+            continue
+        L.append(f"| {label} | {r.get('steps')} / {r.get('rows')} | {_f(r.get('loop_seconds'))} | "
+                 f"{_f(r.get('post_seconds'))} | {_f(r.get('post_to_loop_ratio'))} | {_f(r.get('peak_rss_mib'))} "
+                 f"({_f(r.get('peak_rss_mib_after_loop'))}) | {r.get('exit_code')} |")
+    L.append("")
+    L.append("| target | measured | |")
+    L.append("|---|---:|---|")
+    for t in e["targets"].values():
+        L.append(f"| {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
+    if mode == "quick":
+        L.append("")
+        L.append("(quick mode: a 40-agent forest and a 10-agent flight, a smoke run; the targets are for the full sizes.)")
+    L.append("")
+    return L
+
+
 # ---- report ----------------------------------------------------------------------------
 
 
 def _f(x, digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and not np.isfinite(x)):
-        return "n/a"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    return f"{x:.{digits}g}" if abs(x) < 10 ** digits else f"{x:.0f}"
+    return fmt_number(x, digits, none="n/a", inf=("n/a", "n/a"), whole_above=True)  # the one formatter
 
 
 def _met(m) -> str:
@@ -1156,9 +1310,11 @@ def render_markdown(data: dict) -> str:
             L.insert(len(L) - 1, f"(section d measured separately, on {when}, with `safeform bench --scaling`"
                      + (f"; the long-flight memory rows were measured on {kept} and kept (`--keep-memory`)" if kept else "")
                      + ".)")
-
     if "e" in data:
         L.extend(render_validate_markdown(data["e"]))
+
+    if "f" in data:
+        L.extend(render_plans_markdown(data["f"], h["mode"]))
 
     # summary
     L.append("## Targets")
@@ -1200,8 +1356,12 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     c = bench_scaling(sc, cfg)
     d_sec = bench_scaling_curve(cfg) if scaling else _kept_section(out_dir / "bench.json", "d")
     e = bench_validate_weight(scenario_path or SCENARIO_PATH, repeats=3 if quick else 11)
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
+        f = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "f")
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)):
+    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
     data: dict[str, Any] = {
@@ -1214,6 +1374,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "c": c,
         **({"d": d_sec} if d_sec is not None else {}),
         "e": e,
+        **({"f": f} if f is not None else {}),
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }

@@ -18,7 +18,12 @@ A sweep file (YAML, validated strictly: an unknown key is an error naming its fi
       agents: [4, 10]                 # n (generator only)
       density: [5, 10]                # generator density (generator only)
       formation: [wedge, grid]        # generator formation (generator only)
+      kind: [forest, urban]           # generator kind (generator only)
+      planner: [paper, optimal]       # planner.kind (any registered planner)
       t_max: [5]                      # simulation.t_max, s
+      cases:                          # (grid only) axes that vary together: each case is
+        - {kind: forest, density: 5}  # crossed with the other axes, e.g. 4 agents in a
+        - {kind: spheres, density: 20, agents: 10, formation: grid}   # wedge, 10 in a grid
     random:                           # ... a random sample: `count` runs drawn with `seed`
       {count: 100, seed: 1, over: {<axis>: [values] | {low: a, high: b, log: false}, ...}}
     t_max: 5                          # simulation.t_max of every run (an axis t_max wins)
@@ -51,6 +56,7 @@ import hashlib
 import io
 import itertools
 import json
+import sys
 import math
 import os
 import socket
@@ -60,16 +66,21 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from safeform.errors import ScenarioError
+from safeform.formatting import fmt_number
+from safeform.world.obstacles import Strict as _Strict
 from safeform.sim.trajectory import atomic_write, atomic_write_text
 
 GainName = Literal["alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda"]
 GAIN_NAMES = ("alpha", "gamma", "beta", "k_att", "k_rep", "d0", "d_max", "v_min", "lambda")
 HARD_CLASSES = ("velocity", "acceleration", "obstacle_clearance", "pair_separation", "communication_range")
 QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
-GENERATOR_AXES = ("worlds", "agents", "density", "formation")
+GENERATOR_AXES = ("worlds", "agents", "density", "formation", "kind")
+#: Axes of a grid or a random sample, in the order of a run's parameters.
+AXIS_NAMES = ("seeds", "worlds", "filter", "planner", "protocol", "tau", "agents", "density", "formation", "kind",
+              "t_max")
 NonNegative = Annotated[float, Field(ge=0)]
 Positive = Annotated[float, Field(gt=0)]
 
@@ -79,10 +90,6 @@ class SweepError(ScenarioError):
 
 
 # ---- the sweep file ---------------------------------------------------------------------
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
 class GeneratorSpec(_Strict):
@@ -119,6 +126,15 @@ def _nonempty(t):
     return Annotated[list[t], Field(min_length=1)]
 
 
+class Case(_Strict):
+    """One combination of generator axes that vary together in a grid's ``cases``."""
+
+    agents: Annotated[int, Field(ge=1, le=1000)] | None = None
+    density: NonNegative | None = None
+    formation: Literal["line", "wedge", "grid", "ring"] | None = None
+    kind: Literal["forest", "urban", "spheres"] | None = None
+
+
 class Axes(_Strict):
     """The axes of a grid: each a non-empty list of values."""
 
@@ -131,7 +147,10 @@ class Axes(_Strict):
     agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
     density: _nonempty(NonNegative) | None = None
     formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
+    planner: _nonempty(str) | None = None
     t_max: _nonempty(Positive) | None = None
+    cases: _nonempty(Case) | None = None
 
 
 FloatAxis = Union[_nonempty(float), Range]
@@ -149,6 +168,8 @@ class RandomAxes(_Strict):
     agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
     density: FloatAxis | None = None
     formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
+    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
+    planner: _nonempty(str) | None = None
     t_max: FloatAxis | None = None
 
 
@@ -243,7 +264,7 @@ def _fingerprint(*parts) -> str:
 
 def _grid_points(axes: Axes) -> list[dict]:
     names, values = [], []
-    for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+    for name in AXIS_NAMES:
         v = getattr(axes, name)
         if v is not None:
             names.append(name)
@@ -252,7 +273,12 @@ def _grid_points(axes: Axes) -> list[dict]:
     for g, vals in gains.items():
         names.append(f"gains.{g}")
         values.append(list(vals))
-    return [dict(zip(names, combo)) for combo in itertools.product(*values)] if names else [{}]
+    points = [dict(zip(names, combo)) for combo in itertools.product(*values)] if names else [{}]
+    if axes.cases:
+        cases = [c.model_dump(exclude_none=True) for c in axes.cases]
+        # (load_sweep refuses a case key that is also an axis: which value would win?)
+        points = [{**case, **pt} for case in cases for pt in points]
+    return points
 
 
 def _draw(rng: np.random.Generator, axis) -> Any:
@@ -270,7 +296,7 @@ def _random_points(spec: RandomSpec) -> list[dict]:
     out = []
     for _ in range(spec.count):
         pt = {}
-        for name in ("seeds", "worlds", "filter", "protocol", "tau", "agents", "density", "formation", "t_max"):
+        for name in AXIS_NAMES:
             axis = getattr(over, name)
             if axis is not None:
                 pt[name] = _draw(rng, axis)
@@ -324,8 +350,8 @@ def load_sweep(path: str | Path) -> Sweep:
     axes_name = "grid" if spec.grid is not None else "random.over"
     axes = spec.grid if spec.grid is not None else spec.random.over
     if spec.base is not None:
-        for a in GENERATOR_AXES:
-            if getattr(axes, a) is not None:
+        for a in GENERATOR_AXES + ("cases",):
+            if getattr(axes, a, None) is not None:
                 raise SweepError(f"{axes_name}.{a}", "needs a 'generator': a base scenario file is one fixed world "
                                  "with fixed agents", where)
 
@@ -348,6 +374,12 @@ def load_sweep(path: str | Path) -> Sweep:
         if section == "simulation" and "t_max" in values and spec.t_max is not None:
             raise SweepError("overrides.simulation.t_max", "t_max is given twice (also at the top level)", where)
 
+    if spec.grid is not None and spec.grid.cases:
+        for k, case in enumerate(spec.grid.cases):
+            for key in case.model_dump(exclude_none=True):
+                if getattr(spec.grid, key) is not None:
+                    raise SweepError(f"grid.cases[{k}].{key}", f"{key} is also an axis of the grid; give it in one "
+                                     "place", where)
     points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)
     fixed = (base, gen, gen_base, spec.overrides, spec.t_max)
     runs = []
@@ -377,7 +409,7 @@ def build_scenario(run: RunSpec):
     p = run.params
     if run.generator is not None:
         g = run.generator
-        gp = GenerateParams(kind=g["kind"], seed=int(p.get("world", p.get("seed", 0))),
+        gp = GenerateParams(kind=p.get("kind", g["kind"]), seed=int(p.get("world", p.get("seed", 0))),
                             density=p.get("density", g["density"]), agents=int(p.get("agents", g["agents"])),
                             formation=p.get("formation", g["formation"]), spacing=g["spacing"],
                             length=g["length"], yaw_max=g["yaw_max"], min_gap=g["min_gap"])
@@ -386,6 +418,8 @@ def build_scenario(run: RunSpec):
         sc = scenario_from_dict(copy.deepcopy(run.base))
     over: dict[str, dict] = {k: dict(v) for k, v in run.overrides.items()}
     planner = over.setdefault("planner", {})
+    if "planner" in p:
+        planner["kind"] = str(p["planner"])
     if "seed" in p:
         planner["seed"] = int(p["seed"])
     if "protocol" in p:
@@ -433,8 +467,11 @@ def run_one(run: RunSpec) -> dict:
     """Build, simulate, summarise and audit one run; return its flat row (never raises).
 
     Row keys: run_id, index, status (``ok`` | ``error``), error, the swept parameters,
-    the effective scenario values (scenario, filter, protocol, tau, seed, agents,
-    obstacles, t_max, record_every), assembly_time, arrival_time (s, None = never),
+    the effective scenario values (scenario, filter, planner, protocol, tau, seed, agents,
+    obstacles, t_max, record_every), assembly_time, arrival_time, settled_time (s, None =
+    never), stopping_bound (s, ``analysis.bounds``' arrival_stop, a lower bound of
+    settled_time), settled_over_bound, planner_fallback (why a planner fell back to
+    another, e.g. ``optimal`` to the paper's; empty when it did not),
     duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
     between samples), min_pair_distance, max_pair_distance (m, at the samples),
     peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
@@ -442,7 +479,9 @@ def run_one(run: RunSpec) -> dict:
     (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
     whole run with the audit), rtf (simulated s per wall s of the loop), worker.
     """
+    from planners import make_planner
     from safeform.analysis.audit import audit_trajectory
+    from safeform.analysis.bounds import lower_bounds
     from safeform.analysis.metrics import summarize
     from safeform.sim.loop import simulate
 
@@ -452,15 +491,23 @@ def run_one(run: RunSpec) -> dict:
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     try:
         sc = build_scenario(run)
-        row.update(scenario=sc.name, filter=sc.filter.kind, protocol=sc.planner.protocol, tau=sc.planner.tau,
+        row.update(scenario=sc.name, filter=sc.filter.kind, planner=sc.planner.kind, protocol=sc.planner.protocol,
+                   tau=sc.planner.tau,
                    seed=sc.planner.seed, agents=sc.n, obstacles=len(sc.obstacles), t_max=sc.simulation.t_max,
                    record_every=int(getattr(sc.simulation, "record_every", 1)))
-        res = simulate(sc)
+        planner = make_planner(sc)
+        res = simulate(sc, planner=planner)
         summary = summarize(res.trajectory, sc)
         rep = audit_trajectory(res.trajectory, sc, run.run_id)
+        bound = lower_bounds(sc).arrival_stop
+        settled = summary.settled_time
         row.update(
             assembly_time=summary.assembly_time,
             arrival_time=res.arrival_time,  # the loop's own step, exact also with record_every > 1
+            settled_time=settled,
+            stopping_bound=bound,
+            settled_over_bound=None if settled is None or bound <= 0 else settled / bound,
+            planner_fallback=str(getattr(planner, "fallback_reason", None) or ""),
             duration=summary.duration,
             min_obstacle_clearance=_audited_clearance(rep, len(sc.obstacles)),
             min_pair_distance=summary.min_pair_distance,
@@ -524,7 +571,10 @@ class SweepResult:
     summary: dict = field(default_factory=dict)
 
 
-def _done_rows(runs_dir: Path, ids: set[str]) -> dict[str, dict]:
+def _done_rows(runs_dir: Path, ids: set[str], retry_errors: bool = False) -> dict[str, dict]:
+    """The rows already recorded under ``runs_dir`` for the runs ``ids``, by run id; with
+    ``retry_errors`` the rows whose status is ``error`` (the run raised) are left out, so
+    those runs are run again."""
     out = {}
     if runs_dir.is_dir():
         for f in runs_dir.glob("r*.json"):
@@ -532,13 +582,13 @@ def _done_rows(runs_dir: Path, ids: set[str]) -> dict[str, dict]:
                 row = json.loads(f.read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 continue  # unreadable (cannot happen with atomic writes): run it again
-            if row.get("run_id") in ids:
+            if row.get("run_id") in ids and not (retry_errors and row.get("status") == "error"):
                 out[row["run_id"]] = row
     return out
 
 
 def run_sweep(path: str | Path, out: str | Path | None = None, client=None, scheduler: str | None = None,
-              workers: int = 2, progress: bool = True) -> SweepResult:
+              workers: int = 2, progress: bool = True, retry_errors: bool = False) -> SweepResult:
     """Run (or resume) a sweep and write its table, summary and plots.
 
     Args:
@@ -548,6 +598,8 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
             connected to ``scheduler`` if given, otherwise on a ``LocalCluster`` of
             ``workers`` processes with one thread each. A client made here is closed here.
         progress: show a rich progress bar.
+        retry_errors: run again the runs whose recorded row has status ``error``
+            (otherwise every recorded row counts as done).
 
     Raises:
         SweepError: the sweep file is malformed.
@@ -560,7 +612,7 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
     atomic_write_text(out / "plan.json", json.dumps(
         [{"run_id": r.run_id, "index": r.index, "params": r.params} for r in sweep.runs], indent=1) + "\n")
     ids = {r.run_id for r in sweep.runs}
-    done = _done_rows(runs_dir, ids)
+    done = _done_rows(runs_dir, ids, retry_errors)
     todo = [r for r in sweep.runs if r.run_id not in done]
     skipped = len(sweep.runs) - len(todo)
 
@@ -574,8 +626,7 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
             else:
                 import logging
 
-                cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.ERROR)
+                cluster = _local_cluster(LocalCluster, workers, logging.ERROR)
                 own = client = Client(cluster)
         try:
             _execute(client, todo, runs_dir, done, progress, sweep.spec.name)
@@ -588,6 +639,23 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
     rows = [done[r.run_id] for r in sweep.runs if r.run_id in done]
     summary = write_outputs(out, sweep, rows)
     return SweepResult(out, len(sweep.runs), skipped, len(todo), sum(r["status"] != "ok" for r in rows), rows, summary)
+
+
+def _local_cluster(LocalCluster, workers: int, log_level: int):
+    """A LocalCluster whose worker processes ignore SIGINT (the disposition is inherited
+    when they are started): Ctrl-C then reaches this process alone, which closes the
+    cluster, instead of printing a traceback from every worker."""
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        return LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1, processes=True,
+                            dashboard_address=None, silence_logs=log_level)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: bool, name: str) -> None:
@@ -717,11 +785,7 @@ def summarize_rows(rows: list[dict]) -> dict:
 
 
 def _fmt(x, digits: int = 3) -> str:
-    if x is None:
-        return "n/a"
-    if isinstance(x, float):
-        return f"{x:.{digits}g}"
-    return str(x)
+    return fmt_number(x, digits, none="n/a", nan="nan")  # the one formatter
 
 
 def summary_markdown(name: str, s: dict) -> str:
@@ -781,13 +845,34 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
     return s
 
 
-def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool) -> int:
-    """The ``safeform sweep`` command; returns the exit code (0: the table is complete)."""
+def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool,
+                  retry_errors: bool = False) -> int:
+    """The ``safeform sweep`` command; returns the exit code (0: the table is complete,
+    130: interrupted by Ctrl-C or SIGTERM, after one line saying how to resume)."""
+    import signal
+    import threading
+
     if workers < 1:
         from safeform.errors import UsageError
 
         raise UsageError(f"--workers must be >= 1 (got {workers})")
-    res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet)
+
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _term) if main else None
+    try:
+        res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet,
+                        retry_errors=retry_errors)
+    except KeyboardInterrupt:
+        where = out or "the campaign folder"
+        print(f"safeform: sweep interrupted; the finished runs are kept in {where}/runs, "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
     s = res.summary
     print(f"{res.out}: {res.planned} runs ({res.skipped} already done, {res.ran} run now), "
           f"{res.failed} failed; success rate {_fmt(s['success_rate'])}; violation rate per filter: "
