@@ -159,6 +159,7 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--out", help="fly folder (default RUN_DIR/fly-<vehicle>/)")
     fly.add_argument("--delay", type=float, help="how late the controller receives the reference, s "
                                                  "(default the scenario's planner.tau)")
+    fly.add_argument("--force", action="store_true", help=_FORCE_HELP)
 
     sw = sub.add_parser("sweep", help="run a campaign of simulations on dask.distributed and tabulate it")
     sw.add_argument("sweep", help="sweep YAML file (see scenarios/sweeps/)")
@@ -426,14 +427,13 @@ def cmd_reproduce(args) -> int:
 def cmd_fly(args) -> int:
     """``safeform fly``: the plan flown on rotorpy, judged, written to the fly folder; exit 1 when
     the flight breaks a physical limit, leaves the arena, or a vehicle could not follow."""
-    from safeform.flight.run import check_out, default_out, fly_run, load_run, write_fly
+    from safeform.flight.run import default_out, fly_run, load_run, write_fly
     from safeform.present.flight_plots import write_flown_vs_plan
     from safeform.sim.runfolder import RunFolder
 
     traj, sc = load_run(args.run_dir)  # bad input fails here, before anything is written
     out = Path(args.out) if args.out else default_out(args.run_dir, args.vehicle)
-    check_out(out)
-    with RunFolder(out) as folder:
+    with RunFolder(out, force=args.force) as folder:  # a foreign --out is refused before flying
         res = fly_run(args.run_dir, args.vehicle, delay=args.delay, traj=traj, scenario=sc,
                       progress=lambda k, n: print(f"flown {k} of {n} vehicles", file=sys.stderr))
         write_fly(res, folder.path, str(out))

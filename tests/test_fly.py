@@ -132,7 +132,7 @@ def _bad_record_every(tmp: Path, run_dir: Path) -> Path:
     ("corrupt", "trajectory.npz: not a readable trajectory file"),
     ("no_scenario", "scenario.yaml: no such file"),
     ("record_every", "record_every = 2"),
-    ("foreign_out", "--out: a folder that safeform fly did not write"),
+    ("foreign_out", "is a folder safeform did not write"),
     ("unwritable_out", "a_file"),
 ])
 def test_bad_run_dir_is_exit_2_and_nothing_written(tmp_path, capsys, run_dir, case, needle):

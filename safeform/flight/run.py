@@ -13,8 +13,8 @@ The fly folder (default ``RUN_DIR/fly-<vehicle>/``), written all or nothing:
                      follow, the arena, the margins over the plan's R_S, v_max and a_max
     flown_vs_plan.png      written by the command (:mod:`safeform.present.flight_plots`)
 
-``fly.json`` doubles as the folder's marker: an existing ``--out`` is replaced only when it
-holds one (``"kind": "safeform-fly"``), so a folder safeform did not write is never touched.
+The fly folder is a run folder (:class:`safeform.sim.runfolder.RunFolder`): it holds the
+marker, and an existing ``--out`` that safeform did not write is refused unless ``--force``.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from safeform.world.scenario import Scenario, load_scenario
 if TYPE_CHECKING:
     from safeform.analysis.audit import AuditReport
 
+#: fly.json's "kind".
 MARKER_KIND = "safeform-fly"
 #: Events of these kinds mean the vehicle could not follow (``motor_command_clipped`` is
 #: reported but does not: the control law's own demand was within the rotor limits).
@@ -85,25 +86,6 @@ def load_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
 def default_out(run_dir: str | Path, vehicle: str) -> Path:
     """``RUN_DIR/fly-<vehicle>``."""
     return Path(run_dir) / f"fly-{vehicle}"
-
-
-def check_out(out: str | Path) -> None:
-    """Refuse an ``--out`` that safeform fly did not write.
-
-    Raises:
-        UsageError: ``out`` is a file, or a non-empty folder without a fly marker.
-    """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{out}: --out: exists and is not a folder; choose another --out")
-    if out.is_dir() and any(out.iterdir()):
-        try:
-            kind = json.loads((out / "fly.json").read_text(encoding="utf-8")).get("kind")
-        except (OSError, ValueError, AttributeError):
-            kind = None
-        if kind != MARKER_KIND:
-            raise UsageError(f"{out}: --out: a folder that safeform fly did not write (no fly.json); "
-                             "it is left alone: choose another --out")
 
 
 @dataclass
@@ -293,5 +275,4 @@ def write_fly(result: FlyResult, folder: str | Path, name: str | None = None) ->
 
     write_audit(dataclasses.replace(result.audit, run_dir=str(name or folder)), folder)
     atomic_write_text(folder / "fly.md", result.to_markdown())
-    # the marker last: a folder holding fly.json is complete
     atomic_write_text(folder / "fly.json", json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n")
