@@ -10,7 +10,7 @@
     safeform sweep SWEEP.yaml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]
     safeform compare FILE [--variants a,b,...] [--out DIR] [--t-max T]
     safeform reproduce FILE [--out DIR] [--variants ...] [--taus ...] [--gammas ...]
-    safeform fly RUN_DIR [--vehicle crazyflie|hummingbird] [--out DIR] [--delay S]
+    safeform fly RUN_DIR [--vehicle crazyflie|hummingbird] [--out DIR] [--delay S] [--force]
 
 Exit codes: 0 clean; 1 the audit found a violation of a hard limit (a diverged, non-finite
 trajectory is one); 2 bad input or usage; 3 an internal error (a bug: one line, and the

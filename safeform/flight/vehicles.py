@@ -56,10 +56,12 @@ class Vehicle:
 
 
 VEHICLES: dict[str, Vehicle] = {
-    # rotorpy's Crazyflie 2.x (Forster 2015; motor lag 72 ms, Eschmann et al. 2024). Its
-    # SE3Control gains (kp_pos 6.5, kd_pos 4) leave the rotor drag of this model (about
-    # 0.25 v m/s^2) uncorrected: 0.12 m of error on eleven_spheres. These gains and the
-    # motor lead were chosen on that flight (tests/test_fly.py keeps the result).
+    # rotorpy's Crazyflie 2.x (Forster 2015; motor lag 72 ms, Eschmann et al. 2024). With
+    # rotorpy's SE3Control gains (kp_pos 6.5, kd_pos 4, kp_att 310, kd_att 57) the error on
+    # eleven_spheres is 0.122 m, predictor and drag feedforward included: the motors lag
+    # and the plan switches its acceleration by 2 m/s^2 at once. These stiffer gains need
+    # the motor lead (without it they diverge); chosen on that flight (0.026 m; README,
+    # "Flying the plan"); tests/test_fly.py flies a short one within 5 cm.
     "crazyflie": Vehicle("crazyflie", "rotorpy.vehicles.crazyflie_params", rotor_radius=0.0225,
                          kp_pos=(40.0, 40.0, 50.0), kd_pos=(12.0, 12.0, 14.0), kp_att=800.0, kd_att=55.0,
                          motor_lead=0.8, source="rotor radius: the Crazyflie 2.x's 45 mm propeller"),
