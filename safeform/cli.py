@@ -4,6 +4,7 @@
     safeform validate FILE
     safeform audit RUN_DIR
     safeform play RUN_DIR [--port P]
+    safeform export RUN_DIR --format crazyswarm2|cflib|px4|ros2 [--out DIR]
     safeform bench [--out DIR] [--quick] [--scaling | --no-scaling]
     safeform generate forest|urban|spheres --seed N -o FILE [--density D] [--agents N]
                       [--formation line|wedge|grid|ring] [--spacing S] [--length L] [--base FILE]
@@ -77,6 +78,11 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("run_dir")
     play.add_argument("--port", type=int, default=None)
     play.add_argument("--open", action="store_true", help="open a browser")
+
+    exp = sub.add_parser("export", help="write the files Crazyswarm2, cflib, PX4 or ROS 2 load (needs the flight extra)")
+    exp.add_argument("run_dir")
+    exp.add_argument("--format", required=True, choices=["crazyswarm2", "cflib", "px4", "ros2"])
+    exp.add_argument("--out", help="export folder (default RUN_DIR/export-FORMAT/)")
 
     bench = sub.add_parser("bench", help="run the benchmarks and write reports/bench.md")
     bench.add_argument("--out", default="reports", help="folder for bench.md and bench.json")
@@ -265,7 +271,25 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"plan": cmd_plan, "validate": cmd_validate, "audit": cmd_audit, "play": cmd_play, "bench": cmd_bench}
+def cmd_export(args) -> int:
+    """``safeform export``: the run as flight-stack files, read back and measured (export.json);
+    exit 1 when the audit of the exported polynomials finds a violation."""
+    from safeform.flight.export import export
+
+    res = export(args.run_dir, args.format, args.out)
+    for name, agent in res.manifest.get("readback", {}).get("agents", {}).items():
+        err = agent.get("max_error", agent.get("max_position_error_m"))
+        extra = f", {agent['pieces']} pieces" if "pieces" in agent else f", {agent['rate_hz']:.4g} Hz"
+        print(f"{name}: max {err * 1000:.3g} mm from the record{extra}")
+    audit = res.manifest.get("audit_of_sampled_polynomials")
+    if audit is not None:
+        print("audit of the sampled polynomials: " + ("passed" if audit["passed"] else f"violations {audit['violations']}"))
+    print(f"wrote {res.out}: {', '.join(res.files)}")
+    return EXIT_OK if res.audit_passed else EXIT_VIOLATION
+
+
+COMMANDS = {"plan": cmd_plan, "validate": cmd_validate, "audit": cmd_audit, "play": cmd_play, "bench": cmd_bench,
+            "export": cmd_export}
 
 
 def cmd_generate(args) -> int:

@@ -20,7 +20,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "eleven_spheres.yaml"
 #: Modules that ``validate`` and ``--help`` must not import (top-level names).
-HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed")
+HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed", "cflib", "mcap", "clarabel")
 
 
 def _lint(cwd: Path) -> subprocess.CompletedProcess:
@@ -38,8 +38,8 @@ def test_import_contracts_are_kept():
     res = _lint(ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "0 broken" in res.stdout
-    # every contract of pyproject.toml was run: the layers, the world's order, six rooms
-    assert "8 kept" in res.stdout, res.stdout
+    # every contract of pyproject.toml was run: the layers, the world's order, seven rooms
+    assert "9 kept" in res.stdout, res.stdout
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -132,8 +133,8 @@ def check_mcap(path: Path, traj: Trajectory, sc: Scenario) -> dict:
 
     counts: dict[str, int] = {}
     last: dict[str, int] = {}
-    paths: dict[str, object] = {}
-    traj_msg = None
+    paths: dict[str, Any] = {}
+    traj_msg: Any = None
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
@@ -152,7 +153,7 @@ def check_mcap(path: Path, traj: Trajectory, sc: Scenario) -> dict:
         _fail(f"{path}: no {TOPICS['trajectory']} message naming the agents {sc.names}")
     tt = np.array([pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9 for pt in traj_msg.points]) + t0
     for i, name in enumerate(sc.names):
-        msg = paths.get(TOPICS["path"].format(agent=name))
+        msg: Any = paths.get(TOPICS["path"].format(agent=name))
         if msg is None:
             _fail(f"{path}: no path of {name}")
         tp = np.array([ps.header.stamp.sec + ps.header.stamp.nanosec * 1e-9 for ps in msg.poses])
