@@ -158,8 +158,10 @@ def stream(traj: Trajectory, rate: float = PX4_RATE) -> Stream:
     m = max(1, int(math.floor(1.0 / (rate * dt) + 1e-9)))
     rows = np.arange(0, traj.T, m)
     p = np.asarray(traj.p, dtype=float)
-    pad = np.concatenate([p[:1].repeat(m, 0), p, p[-1:].repeat(m, 0)])  # at rest before, held after
     v_rec = np.concatenate([np.zeros_like(p[:1]), np.asarray(traj.v, dtype=float)])
+    # at rest before the record (as its agents start), on at the last velocity after it
+    after = p[-1] + dt * np.arange(1, m + 1)[:, None, None] * v_rec[-1][None]
+    pad = np.concatenate([p[:1].repeat(m, 0), p, after])
     v = 0.5 * (v_rec[rows] + v_rec[rows + 1])
     k = rows + m
     a = (pad[k + m] - 2 * pad[k] + pad[k - m]) / (m * dt) ** 2
@@ -428,7 +430,7 @@ async def fly(drone, rows, start_at, sleep, clock):
     await drone.offboard.start()
     while clock() < start_at:
         await drone.offboard.set_position_velocity_acceleration_ned(*first)
-        await sleep(0.02)
+        await sleep(min(0.02, start_at - clock()))
     t0 = rows[0]["timestamp"]
     for row in rows:
         due = start_at + (row["timestamp"] - t0) * 1e-6

@@ -158,9 +158,12 @@ def fit_axis(t: np.ndarray, x: np.ndarray, tol: np.ndarray, v_max: float, a_max:
     settings.max_threads = 1
     for _ in range(rounds):
         idx = np.flatnonzero(active)
-        G = sparse.vstack([Ap[idx], Av[idx], Aa[idx]], format="csc")
-        hi = np.concatenate([xr[idx] + tol[idx], np.full(len(idx), vm), np.full(len(idx), am)])
-        lo = np.concatenate([xr[idx] - tol[idx], np.full(len(idx), -vm), np.full(len(idx), -am)])
+        # every row scaled so that its bound is +-1 about its centre: the solver sees no
+        # mix of 5 mm and 100 m/s^2 in one matrix
+        w = 1.0 / tol[idx]
+        G = sparse.vstack([sparse.diags(w) @ Ap[idx], Av[idx] / vm, Aa[idx] / am], format="csc")
+        mid = np.concatenate([xr[idx] * w, np.zeros(2 * len(idx))])
+        hi, lo = mid + 1.0, mid - 1.0
         A = sparse.vstack([Aeq, G, -G], format="csc")
         b = np.concatenate([np.zeros(r), hi, -lo])
         sol = clarabel.DefaultSolver(P, q, A, b, [clarabel.ZeroConeT(r), clarabel.NonnegativeConeT(2 * G.shape[0])],
