@@ -430,3 +430,14 @@ def test_an_out_folder_safeform_did_not_write_is_left_alone(run, tmp_path):
     with pytest.raises(safeform.errors.UsageError, match="not written by 'safeform export'"):
         ex.export(run[0], "px4", mine)
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+def test_the_fit_tolerance_shrinks_where_the_record_grazes_a_limit(run):
+    _, traj, sc = run
+    tol = ex.sample_tolerances(traj, sc)
+    assert tol.shape == (traj.T, sc.n) and tol.max() == ex.FIT_TOLERANCE
+    p = np.array(traj.p, dtype=float)
+    p[:, 1] = p[:, 0] + np.array([2 * sc.limits.R_S + 0.002, 0.0, 0.0])  # 1 mm of separation margin each
+    close = ex.sample_tolerances(replace(traj, p=p), sc)
+    assert close[:, :2].max() <= 0.9 * 0.001 / np.sqrt(3) + 1e-12
+    assert close[:, :2].min() >= ex.MIN_TOLERANCE

@@ -190,10 +190,47 @@ class Fit:
     name: str
     pieces: polyfit.PiecewisePoly
     measured: polyfit.FitMeasure
+    min_tolerance: float  # m, the least per-sample tolerance (where the record's margins are small)
+
+
+#: The least per-sample tolerance, m: below it the record's margin is taken as touching.
+MIN_TOLERANCE = 1e-5
+
+
+def sample_tolerances(traj: Trajectory, sc: Scenario, tol: float = FIT_TOLERANCE) -> np.ndarray:
+    """Per agent and sample, the per-axis tolerance that keeps the record's safety margins: (T, n) m.
+
+    An agent moved by at most e per axis moves by at most sqrt(3) e; an obstacle margin
+    (clearance, m) may take all of it, a pair's (separation over 2 R_S, range under R_C)
+    half, since both agents move. The tolerance is the least of ``tol`` and 0.9 of those
+    shares, and at least :data:`MIN_TOLERANCE`.
+    """
+    from safeform.world.geometry import ObstacleSet
+
+    p = np.asarray(traj.p, dtype=float)
+    T, n = p.shape[:2]
+    lim = sc.limits
+    margin = np.full((T, n), np.inf)
+    obs = ObstacleSet.from_scenario(sc)
+    if len(obs):
+        for i in range(n):
+            dist, limit = obs.limit_distances(p[:, i], float(lim.R_S))
+            margin[:, i] = (dist - limit[None, :]).min(axis=1)
+    mask = sc.range_pair_mask
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = np.linalg.norm(p[:, i] - p[:, j], axis=1)
+            share = (d - 2 * float(lim.R_S)) / 2
+            if mask[i, j]:
+                share = np.minimum(share, (float(lim.R_C) - d) / 2)
+            margin[:, i] = np.minimum(margin[:, i], share)
+            margin[:, j] = np.minimum(margin[:, j], share)
+    return np.clip(0.9 * margin / np.sqrt(3.0), MIN_TOLERANCE, tol)
 
 
 def fit_run(traj: Trajectory, sc: Scenario, tol: float = FIT_TOLERANCE, n_pieces: int | None = None) -> list[Fit]:
-    """Fit every agent (see :mod:`safeform.flight.polyfit`).
+    """Fit every agent (see :mod:`safeform.flight.polyfit`) within ``tol`` per axis, less
+    where the record's safety margins are smaller (:func:`sample_tolerances`).
 
     Raises:
         ExportError: an agent's flight does not fit in 31 pieces within ``tol`` and the
@@ -205,22 +242,25 @@ def fit_run(traj: Trajectory, sc: Scenario, tol: float = FIT_TOLERANCE, n_pieces
     if N > polyfit.MAX_PIECES:
         raise UsageError(f"--pieces: {N} is more than the {polyfit.MAX_PIECES} the trajectory memory holds")
     fits = []
+    tols = sample_tolerances(traj, sc, tol)
     for i, name in enumerate(sc.names):
         p = np.asarray(traj.p[:, i], dtype=float)
         try:
-            pp = polyfit.fit_agent(t, p, v_max, a_max, tol, N)
+            pp = polyfit.fit_agent(t, p, v_max, a_max, tols[:, i], N)
         except polyfit.FitError as exc:
-            need = _pieces_needed(t, p, v_max, a_max, tol, N)
+            need = _pieces_needed(t, p, v_max, a_max, tols[:, i], N)
             raise ExportError(
                 f"agent {name}: its {t[-1]:.3g} s flight does not fit in {N} pieces within {tol * 1000:g} mm of the "
                 f"record and the limits ({exc}); {need} and the Crazyflie holds at most {polyfit.MAX_PIECES}: "
                 "export a shorter flight (a smaller simulation.t_max, or stop_at_arrival)") from None
         m = polyfit.measure(pp, t, p, v_max, a_max)
-        if m.max_error > tol * (1 + 1e-6) or m.velocity_margin < 0 or m.acceleration_margin < 0:
-            raise ExportError(f"agent {name}: the fit misses: error {m.max_error:.3g} m (tolerance {tol:g}), "
+        over = float((np.abs(pp.evaluate(t) - p).max(axis=1) - tols[:, i]).max())
+        if over > 1e-9 or m.velocity_margin < 0 or m.acceleration_margin < 0:
+            raise ExportError(f"agent {name}: the fit misses: error {m.max_error:.3g} m (beyond its tolerance by "
+                              f"{over:.3g} m), "
                               f"velocity margin {m.velocity_margin:.3g} m/s, acceleration margin "
                               f"{m.acceleration_margin:.3g} m/s^2")
-        fits.append(Fit(name=name, pieces=pp, measured=m))
+        fits.append(Fit(name=name, pieces=pp, measured=m, min_tolerance=float(tols[:, i].min())))
     return fits
 
 
@@ -548,6 +588,7 @@ def _export_crazyflie(traj, sc, fmt, folder: Path, run: str) -> ExportResult:
         "frame": "world = the plan's ENU frame (z up), m; yaw 0",
         "fit_tolerance_m": FIT_TOLERANCE,
         "agents": {f.name: {"pieces": f.pieces.n_pieces, "fit": f.measured.to_json(),
+                            "least_sample_tolerance_m": f.min_tolerance,
                             **({"cflib_bytes": packed[f.name]} if f.name in packed else {})} for f in fits},
         "readback": check,
         "audit_of_sampled_polynomials": {"passed": report.passed, "violations": report.hard_violations},

@@ -188,14 +188,15 @@ def _knots(T: int, n_pieces: int) -> np.ndarray:
     return piece_layout(T, n_pieces)
 
 
-def fit_agent(t: np.ndarray, p: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, tol: float,
+def fit_agent(t: np.ndarray, p: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, tol: float | np.ndarray,
               n_pieces: int) -> PiecewisePoly:
     """Fit one agent: t (T,) s from 0 on a uniform grid, p (T, 3) m, per-axis limits (3,)
-    m/s and m/s^2, tolerance tol m per axis at every sample, ``n_pieces`` pieces of (nearly)
-    equal duration. Raises :class:`FitError` when no such fit exists."""
+    m/s and m/s^2, tolerance m per axis at every sample (a number, or (T,) per sample),
+    ``n_pieces`` pieces of (nearly) equal duration. Raises :class:`FitError` when no such
+    fit exists."""
     T = len(t)
     knots = _knots(T, n_pieces)
-    tols = np.full(T, float(tol))
+    tols = np.broadcast_to(np.asarray(tol, dtype=float), (T,)).copy()
     coeffs = np.stack([fit_axis(t, p[:, k], tols, float(v_max[k]), float(a_max[k]), knots) for k in range(3)], axis=1)
     return PiecewisePoly(durations=np.diff(t[knots]), coeffs=coeffs)
 
