@@ -284,6 +284,8 @@ def cmd_export(args) -> int:
     audit = res.manifest.get("audit_of_sampled_polynomials")
     if audit is not None:
         print("audit of the sampled polynomials: " + ("passed" if audit["passed"] else f"violations {audit['violations']}"))
+    if "warning" in res.manifest:
+        print(f"warning: {res.manifest['warning']}", file=sys.stderr)
     print(f"wrote {res.out}: {', '.join(res.files)}")
     return EXIT_OK if res.audit_passed else EXIT_VIOLATION
 
