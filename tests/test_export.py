@@ -430,6 +430,13 @@ def test_an_out_folder_safeform_did_not_write_is_left_alone(run, tmp_path):
     with pytest.raises(safeform.errors.UsageError, match="not written by 'safeform export'"):
         ex.export(run[0], "px4", mine)
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+    again = tmp_path / "again"
+    ex.export(run[0], "px4", again)
+    ex.export(run[0], "px4", again)  # its own earlier export is replaced
+    (again / "edited.txt").write_text("mine")
+    with pytest.raises(safeform.errors.UsageError, match="did not write"):
+        ex.export(run[0], "px4", again)
+    assert (again / "edited.txt").read_text() == "mine" and (again / "export.json").is_file()
 
 
 def test_the_fit_tolerance_shrinks_where_the_record_grazes_a_limit(run):

@@ -97,8 +97,18 @@ def check_out(out: Path) -> None:
     Raises:
         UsageError: ``out`` is a file, or a folder without this exporter's manifest.
     """
-    if out.exists() and (not out.is_dir() or any(out.iterdir()) and not (out / MANIFEST).is_file()):
+    if not out.exists() or out.is_dir() and not any(out.iterdir()):
+        return
+    if not out.is_dir() or not (out / MANIFEST).is_file():
         raise UsageError(f"{out}: --out exists and was not written by 'safeform export' (no {MANIFEST}); "
+                         "choose another --out")
+    try:
+        ours = set(json.loads((out / MANIFEST).read_text(encoding="utf-8")).get("files", []))
+    except (OSError, ValueError, AttributeError):
+        ours = set()
+    others = sorted(p.name for p in out.iterdir() if p.name not in ours)
+    if others:
+        raise UsageError(f"{out}: --out holds files 'safeform export' did not write ({', '.join(others[:3])}); "
                          "choose another --out")
 
 
@@ -539,9 +549,10 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None) -> Expo
     with RunFolder(out) as staging:
         result = writers[fmt](traj, sc, fmt, staging.path, str(run_dir))
         result.out = out
-        result.manifest = {"safeform export": fmt, "run_dir": str(run_dir), "scenario": sc.name, **result.manifest}
+        result.files = sorted([p.name for p in staging.path.iterdir()] + [MANIFEST])
+        result.manifest = {"safeform export": fmt, "run_dir": str(run_dir), "scenario": sc.name,
+                           "files": result.files, **result.manifest}
         atomic_write_text(staging.path / MANIFEST, json.dumps(result.manifest, indent=2, default=float) + "\n")
-        result.files = sorted(p.name for p in staging.path.iterdir())
     return result
 
 
