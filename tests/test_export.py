@@ -130,6 +130,14 @@ def test_cflib_pieces_pack_with_cflibs_classes_into_4096_bytes(run, exported):
                          Poly4D.Poly(list(r[25:33]))) for r in rows]
         size = sum(len(p.pack()) for p in pieces)
         assert size == 132 * len(rows) <= 4096
+        # the firmware's float32 coefficients: still within 1 cm and the boxes at the samples
+        _, traj, _ = run
+        r32 = rows.astype(np.float32).astype(float)
+        t = traj.t - traj.t[0]
+        i = list(sc.names).index(name)
+        assert np.abs(_eval_csv(r32, t) - traj.p[:, i]).max() <= CM
+        assert (np.abs(_eval_csv(r32, t, 2)) <= np.asarray(sc.limits.a_max)).all()
+        assert (np.abs(_eval_csv(r32, t, 1)) <= np.asarray(sc.limits.v_max)).all()
         assert res.manifest["agents"][name]["cflib_bytes"] == size
     # 31 pieces fill the memory, 32 do not fit
     assert 31 * 132 <= ex.TRAJECTORY_MEMORY < 32 * 132

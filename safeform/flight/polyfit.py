@@ -4,8 +4,8 @@ The Crazyflie's high-level commander flies a trajectory of up to 31 uncompressed
 (4096 bytes of trajectory memory, 132 bytes a piece); each piece holds, per axis x, y, z
 and yaw, eight coefficients of ascending powers of the local time tau in [0, duration]
 (the uav_trajectories CSV layout). :func:`fit_agent` fits such pieces to one agent's
-recorded positions with one quadratic program per axis (Clarabel, an interior-point solver:
-its solutions meet the tolerance rows to ~1e-8 m, where OSQP's first-order ones did not):
+recorded positions with one quadratic program per axis (Clarabel, an interior-point solver;
+OSQP at the accuracy this needs, 1e-9, ran out of iterations on the 25 s eleven_spheres record):
 
 * p, v and a are continuous at the knots; the fit starts at the record's first position,
   at rest (v = 0: the record's agents start at rest);
@@ -184,10 +184,6 @@ def fit_axis(t: np.ndarray, x: np.ndarray, tol: np.ndarray, v_max: float, a_max:
     return coeffs
 
 
-def _knots(T: int, n_pieces: int) -> np.ndarray:
-    return piece_layout(T, n_pieces)
-
-
 def fit_agent(t: np.ndarray, p: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, tol: float | np.ndarray,
               n_pieces: int) -> PiecewisePoly:
     """Fit one agent: t (T,) s from 0 on a uniform grid, p (T, 3) m, per-axis limits (3,)
@@ -195,7 +191,7 @@ def fit_agent(t: np.ndarray, p: np.ndarray, v_max: np.ndarray, a_max: np.ndarray
     ``n_pieces`` pieces of (nearly) equal duration. Raises :class:`FitError` when no such
     fit exists."""
     T = len(t)
-    knots = _knots(T, n_pieces)
+    knots = piece_layout(T, n_pieces)
     tols = np.broadcast_to(np.asarray(tol, dtype=float), (T,)).copy()
     coeffs = np.stack([fit_axis(t, p[:, k], tols, float(v_max[k]), float(a_max[k]), knots) for k in range(3)], axis=1)
     return PiecewisePoly(durations=np.diff(t[knots]), coeffs=coeffs)
