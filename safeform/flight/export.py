@@ -26,27 +26,17 @@ from pathlib import Path
 
 import numpy as np
 
-from safeform.errors import RunDirError, SafeformError, UsageError
+from safeform.errors import RunDirError, UsageError
 from safeform.flight import polyfit
+from safeform.flight.formats import (CSV_HEADER, ENU_TO_NED, FIT_TOLERANCE, FORMATS, MANIFEST, MATCH_TOLERANCE,
+                                     PX4_COLUMNS, PX4_RATE, TRAJECTORY_MEMORY, ExportError, enu_to_ned,
+                                     enu_yaw_to_ned, ned_to_enu)
 from safeform.sim.trajectory import Trajectory, atomic_write_text
 from safeform.world.scenario import Scenario
 
-FORMATS = ("crazyswarm2", "cflib", "px4", "ros2")
-#: Fit tolerance per axis at every recorded sample, m (the promise is 1 cm; this leaves room).
-FIT_TOLERANCE = 0.005
-#: What the exported files must match the record within at every sample, m.
-MATCH_TOLERANCE = 0.01
-#: Rate of the PX4 setpoint stream and of the ROS 2 samples, Hz.
-PX4_RATE = 50.0
-#: Bytes of Crazyflie trajectory memory (cflib checks the pieces against this).
-TRAJECTORY_MEMORY = 4096
-#: Name of the manifest that marks a folder as written by ``safeform export``.
-MANIFEST = "export.json"
-
-
-class ExportError(SafeformError):
-    """The run cannot be exported in this format (e.g. it does not fit the trajectory memory)."""
-
+__all__ = ["CSV_HEADER", "ENU_TO_NED", "FIT_TOLERANCE", "FORMATS", "MANIFEST", "MATCH_TOLERANCE", "PX4_COLUMNS",
+           "PX4_RATE", "TRAJECTORY_MEMORY", "ExportError", "enu_to_ned", "enu_yaw_to_ned", "ned_to_enu", "export",
+           "load_run", "fit_run", "sample_tolerances", "sampled_trajectory", "stream", "csv_text", "cflib_pack"]
 
 # ---- input ------------------------------------------------------------------------------
 
@@ -112,36 +102,6 @@ def check_out(out: Path) -> None:
                          "choose another --out")
 
 
-# ---- frames -------------------------------------------------------------------------------
-
-
-#: ENU -> NED: (north, east, down) = (y, x, -z); the matrix is its own inverse.
-ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-
-
-def enu_to_ned(x_enu: np.ndarray, origin_enu: np.ndarray | None = None) -> np.ndarray:
-    """Positions (..., 3) ENU m -> NED m about ``origin_enu`` (3,) ENU (None: vectors, no shift).
-
-    PX4's local frame is NED with its origin where the vehicle's estimator started: the
-    export takes each vehicle's origin on the ground below its start, (x0, y0, 0) ENU.
-    """
-    x = np.asarray(x_enu, dtype=float)
-    if origin_enu is not None:
-        x = x - np.asarray(origin_enu, dtype=float)
-    return x @ ENU_TO_NED.T
-
-
-def ned_to_enu(x_ned: np.ndarray, origin_enu: np.ndarray | None = None) -> np.ndarray:
-    """The inverse of :func:`enu_to_ned`."""
-    x = np.asarray(x_ned, dtype=float) @ ENU_TO_NED.T
-    return x if origin_enu is None else x + np.asarray(origin_enu, dtype=float)
-
-
-def enu_yaw_to_ned(yaw_enu: float) -> float:
-    """Heading ENU (rad from east, counter-clockwise) -> NED (rad from north, clockwise)."""
-    return float((math.pi / 2 - yaw_enu + math.pi) % (2 * math.pi) - math.pi)
-
-
 # ---- sampled streams (px4, ros2) ------------------------------------------------------------
 
 
@@ -181,7 +141,6 @@ def stream(traj: Trajectory, rate: float = PX4_RATE) -> Stream:
 # ---- crazyswarm2 / cflib ---------------------------------------------------------------------
 
 
-CSV_HEADER = ",".join(["duration"] + [f"{ax}^{j}" for ax in ("x", "y", "z", "yaw") for j in range(8)])
 
 
 def csv_text(pp: polyfit.PiecewisePoly) -> str:
@@ -609,7 +568,6 @@ def _export_crazyflie(traj, sc, fmt, folder: Path, run: str) -> ExportResult:
     return ExportResult(format=fmt, out=folder, files=[], manifest=manifest, audit_passed=report.passed)
 
 
-PX4_COLUMNS = ("timestamp", "x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "yaw")
 
 
 def _export_px4(traj, sc, fmt, folder: Path, run: str) -> ExportResult:

@@ -1,8 +1,8 @@
 """Read the exported files back with each ecosystem's own reader and measure them against the record.
 
 Every check returns a JSON-ready dict of measured numbers and raises
-:class:`safeform.flight.export.ExportError` when a promise does not hold: positions within
-:data:`~safeform.flight.export.MATCH_TOLERANCE` (1 cm) of the record at every sample,
+:class:`safeform.flight.formats.ExportError` when a promise does not hold: positions within
+:data:`~safeform.flight.formats.MATCH_TOLERANCE` (1 cm) of the record at every sample,
 timestamps strictly increasing at the stated rate, velocities that agree with the change
 of position (within max(a_max) times the sample period: the most the velocity can change
 between two samples), and for the pieces, continuity at the knots and the piece budget.
@@ -17,13 +17,13 @@ from typing import Any
 import numpy as np
 
 from safeform.flight import polyfit
+from safeform.flight.formats import (CSV_HEADER, MATCH_TOLERANCE, PX4_COLUMNS, PX4_RATE, ExportError,
+                                     ned_to_enu)
 from safeform.sim.trajectory import Trajectory
 from safeform.world.scenario import Scenario
 
 
 def _fail(msg: str):
-    from safeform.flight.export import ExportError
-
     raise ExportError(msg)
 
 
@@ -35,7 +35,6 @@ def load_crazyswarm2_csv(path: str | Path) -> np.ndarray:
 
 def read_crazyswarm2(folder: Path, names: list[str]) -> list[polyfit.PiecewisePoly]:
     """Every drone's ``<name>.csv`` as pieces (checks the header line too)."""
-    from safeform.flight.export import CSV_HEADER
 
     out = []
     for name in names:
@@ -53,7 +52,6 @@ def read_crazyswarm2(folder: Path, names: list[str]) -> list[polyfit.PiecewisePo
 
 def check_pieces(pieces: list[polyfit.PiecewisePoly], traj: Trajectory, sc: Scenario) -> dict:
     """Measure read-back pieces against the record at every recorded sample."""
-    from safeform.flight.export import MATCH_TOLERANCE
 
     t = np.asarray(traj.t, dtype=float) - float(traj.t[0])
     v_max, a_max = np.asarray(sc.limits.v_max, float), np.asarray(sc.limits.a_max, float)
@@ -79,7 +77,6 @@ def check_pieces(pieces: list[polyfit.PiecewisePoly], traj: Trajectory, sc: Scen
 def _check_stream(name: str, t: np.ndarray, p: np.ndarray, v: np.ndarray, traj: Trajectory, sc: Scenario,
                   rate: float) -> dict:
     """A sampled stream of one agent, t (M,) s, p and v (M, 3) ENU, against record agent ``name``."""
-    from safeform.flight.export import MATCH_TOLERANCE
 
     i = list(sc.names).index(name)
     dt = float(traj.dt)
@@ -106,7 +103,6 @@ def _check_stream(name: str, t: np.ndarray, p: np.ndarray, v: np.ndarray, traj: 
 
 def check_px4(folder: Path, traj: Trajectory, sc: Scenario, origins: dict) -> dict:
     """Read every ``<name>.px4.csv`` (csv module), reverse NED -> ENU, and check it."""
-    from safeform.flight.export import PX4_COLUMNS, PX4_RATE, ned_to_enu
 
     out = {}
     for name in sc.names:
@@ -128,7 +124,6 @@ def check_mcap(path: Path, traj: Trajectory, sc: Scenario) -> dict:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from safeform.flight.export import PX4_RATE
     from safeform.flight.ros2 import TOPICS
 
     counts: dict[str, int] = {}

@@ -3,7 +3,7 @@
 Topics (frame ``world``: the plan's ENU frame, m; times from the start of the record):
 
 * ``/safeform/trajectory``: ``trajectory_msgs/msg/MultiDOFJointTrajectory``, one message;
-  a joint per drone (its name), a point per sample at :data:`safeform.flight.export.PX4_RATE`
+  a joint per drone (its name), a point per sample at :data:`safeform.flight.formats.PX4_RATE`
   Hz with each drone's transform (translation; identity rotation), velocity and acceleration.
 * ``/safeform/<agent>/path``: ``nav_msgs/msg/Path``, one message per drone, a pose per sample.
 * ``/safeform/obstacles``: ``visualization_msgs/msg/MarkerArray``, one message: the obstacles
