@@ -20,7 +20,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "eleven_spheres.yaml"
 #: Modules that ``validate`` and ``--help`` must not import (top-level names).
-HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed", "rotorpy")
+HEAVY = ("numba", "osqp", "casadi", "cvxpy", "meshcat", "matplotlib", "dask", "distributed", "rotorpy", "cflib", "mcap",
+         "clarabel")
 
 
 def _lint(cwd: Path) -> subprocess.CompletedProcess:
@@ -38,8 +39,8 @@ def test_import_contracts_are_kept():
     res = _lint(ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "0 broken" in res.stdout
-    # every contract of pyproject.toml was run: the layers, the world's order, seven rooms (rotorpy: flight)
-    assert "9 kept" in res.stdout, res.stdout
+    # every contract of pyproject.toml was run: the layers, the world's order, eight rooms (rotorpy; cflib, mcap: flight)
+    assert "10 kept" in res.stdout, res.stdout
 
 
 @pytest.fixture(scope="module")
