@@ -2,4 +2,5 @@
 
 from safeform.cli import _entry
 
-_entry()
+if __name__ == "__main__":  # not when a spawned worker process imports it (safeform.present.figure_jobs)
+    _entry()

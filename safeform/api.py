@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 from safeform.world.scenario import Scenario, load_scenario, scenario_from_dict
 
 if TYPE_CHECKING:  # the heavy modules are imported by plan() and the methods that need them
+    from concurrent.futures import Executor
+
     from matplotlib.figure import Figure
 
     from safeform.analysis.audit import AuditReport
@@ -72,7 +74,8 @@ def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[st
 
 def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, planner: str | None = None,
          filter: str | None = None, seed: int | None = None,  # noqa: A002 - the CLI's word
-         progress: Callable[[float, float], None] | None = None, source: str | None = None) -> "PlanResult":
+         progress: Callable[[float, float], None] | None = None, source: str | None = None,
+         on_stage: Callable[[str], None] | None = None) -> "PlanResult":
     """Fly a scenario through planner, filter and dynamics, then summarise and audit it.
 
     Args:
@@ -83,6 +86,7 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
         progress: called as ``progress(t, t_max)`` (s) while the loop runs.
         source: the file named in the run folder's ``scenario.yaml`` header (default: the
             path given, if one was).
+        on_stage: called with ``"flying"`` before the loop and ``"auditing"`` after it.
 
     Returns:
         The :class:`PlanResult`. ``result.audit.passed`` is the verdict on the recorded
@@ -103,7 +107,11 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
     sc = prepare_scenario(scenario_or_path, planner=planner, filter=filter, seed=seed)
     if source is None and isinstance(scenario_or_path, (str, os.PathLike)):
         source = os.fspath(scenario_or_path)
+    if on_stage is not None:
+        on_stage("flying")
     result = simulate(sc, progress=progress)
+    if on_stage is not None:
+        on_stage("auditing")
     traj = result.trajectory
     row = traj.first_non_finite_row()
     measured = traj if row is None or row == 0 else traj.head(row)
@@ -211,11 +219,17 @@ class PlanResult:
 
         return render_playback_html(self.finite_trajectory, self.scenario)
 
-    def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True) -> None:
+    def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True, *,
+                   pool: "Executor | None" = None, on_stage: Callable[[str], None] | None = None) -> None:
         """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
 
         ``name`` is the run folder's final path, which audit and report show (default
         ``folder``). Use :meth:`save` unless you manage the folder yourself.
+
+        With ``pool`` (a process pool, see :func:`safeform.present.figure_jobs.start_pool`)
+        the figures render in its workers while this process writes the playback page;
+        without one, here, one after the other. The files are the same either way.
+        ``on_stage`` is called with ``"writing figures"`` before the artefacts.
         """
         from safeform.analysis.audit import write_audit
         from safeform.sim.runfolder import write_core
@@ -225,17 +239,43 @@ class PlanResult:
         write_core(folder, self.result, self.record(), self.source)
         report = dataclasses.replace(self.audit, run_dir=name)
         write_audit(report, folder)
-        if artifacts:
-            from safeform.present.figures import write_figures
-            from safeform.present.playback import write_playback_html
-            from safeform.present.report import write_report_html
+        if not artifacts:
+            return
+        if on_stage is not None:
+            on_stage("writing figures")
+        from safeform.present.figures import FIGURE_FILES, write_figures
+        from safeform.present.playback import write_playback_html
+        from safeform.present.report import write_report_html
+        from safeform.sim.trajectory import atomic_write
 
-            shown = self.finite_trajectory
-            figs = write_figures(shown, self.scenario, folder) if shown.T else []
-            write_report_html(folder, self.report_table(), report.to_json(), figs,
-                              title=f"safeform run report: {Path(name).name}")
-            if shown.T:
-                write_playback_html(shown, self.scenario, folder / "playback.html")
+        shown = self.finite_trajectory
+        figs: list[Path] = []
+        rendered: dict[str, bytes] | None = None
+        if shown.T and pool is not None:
+            from concurrent.futures.process import BrokenProcessPool
+
+            from safeform.present.figure_jobs import submit_figures
+
+            try:
+                jobs = submit_figures(pool, shown, self.scenario)
+            except (BrokenProcessPool, RuntimeError):  # no worker could start: draw them here instead
+                jobs = None
+            write_playback_html(shown, self.scenario, folder / "playback.html")
+            try:
+                rendered = None if jobs is None else {f: jobs[f].result() for f in FIGURE_FILES}
+            except BrokenProcessPool:
+                rendered = None
+            if rendered is None:
+                figs = write_figures(shown, self.scenario, folder)
+            else:
+                for fname in FIGURE_FILES:
+                    atomic_write(folder / fname, lambda fh, data=rendered[fname]: fh.write(data))
+                    figs.append(folder / fname)
+        elif shown.T:
+            figs = write_figures(shown, self.scenario, folder)
+            write_playback_html(shown, self.scenario, folder / "playback.html")
+        write_report_html(folder, self.report_table(), report.to_json(), figs,
+                          title=f"safeform run report: {Path(name).name}")
 
     def save(self, out: str | Path, *, artifacts: bool = True, force: bool = False) -> Path:
         """Write the run folder ``out`` as ``safeform plan --out`` does, all or nothing; return it.

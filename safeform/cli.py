@@ -168,30 +168,123 @@ def _fmt(x, unit: str = "", digits: int = 3, none: str = "never") -> str:
     return fmt_number(x, digits, none=none, unit=unit, nan="nan")
 
 
-def _print_summary(console, sc, summary, bounds, result) -> None:
+def _fixed(x, decimals: int, unit: str, none: str = "n/a") -> str:
+    """``x`` with a fixed number of decimals and its unit, so that a column's digits line up."""
+    if x is None:
+        return none
+    x = float(x)
+    if not math.isfinite(x):
+        return f"{x} {unit}".strip()
+    return f"{x:.{decimals}f} {unit}".strip()
+
+
+def _axis_limit(values, decimals: int, unit: str) -> str:
+    """One per-axis limit (all axes equal) or the three of them, e.g. ``3.00 m/s`` / ``(3, 3, 1) m/s``."""
+    vals = [float(v) for v in values]
+    if len(set(vals)) == 1:
+        return _fixed(vals[0], decimals, unit)
+    return "(" + ", ".join(f"{v:g}" for v in vals) + f") {unit}"
+
+
+#: Verdict cells of the summary table: a symbol and a word, in colour (the word alone
+#: carries it without colour).
+_OK, _FAIL, _NOTE = "[green]\u2713 ok[/green]", "[bold red]\u2717 FAIL[/bold red]", "[yellow]! note[/yellow]"
+
+
+def _verdict(audit, name: str) -> str:
+    """The verdict cell of the audit's class ``name`` ('' when the audit has no such class)."""
+    try:
+        return _OK if audit.constraint(name).ok else _FAIL
+    except KeyError:
+        return ""
+
+
+def result_line(audit) -> str:
+    """The one-line verdict, e.g. ``FAILED: obstacle_clearance (F3 in O6 at 6.42 s), communication_range
+    (F1-F2 at 3.10 s)``: each violated hard class with who and when it was first violated."""
+    if audit.passed:
+        return "PASSED: no hard limit violated"
+    parts = []
+    for c in audit.constraints:
+        if not c.hard or c.ok:
+            continue
+        fv = c.first_violation or {}
+        who = "-".join(fv.get("agents") or c.worst_agents or [])
+        obstacle = fv.get("obstacle") or c.worst_obstacle
+        when = c.first_violation_time
+        if when is None:
+            when = c.worst_time
+        where = " ".join(x for x in (who, f"in {obstacle}" if obstacle else "",
+                                     f"at {when:.2f} s" if when is not None else "") if x)
+        parts.append(f"{c.name} ({where})" if where else c.name)
+    if not parts:  # the classes hold but the record is inconsistent or a violation is proven between rows
+        if not audit.consistency.get("ok", True):
+            parts.append("record_consistency")
+        if audit.coverage.get("proven_violations"):
+            parts.append("between_rows")
+    return "FAILED: " + ", ".join(parts)
+
+
+def _sphere_limit(sc) -> str | None:
+    """The centre-distance limit ``R_O + R_S`` of the scenario's spheres, with its value(s); None without spheres."""
+    radii = sorted({float(o.radius) for o in sc.obstacles if getattr(o, "type", "") == "sphere"})
+    if not radii:
+        return None
+    R_S = float(sc.limits.R_S)
+    if len(radii) == 1:
+        return f"> R_O + R_S = {radii[0] + R_S:.3f} m"
+    return f"> R_O + R_S = {radii[0] + R_S:.3f}-{radii[-1] + R_S:.3f} m"
+
+
+def summary_table(sc, summary, bounds, result, audit):
+    """The table ``safeform plan`` prints: quantity, measured, bound or limit with its value, verdict.
+
+    Times in s with 2 decimals, distances in m with 3, speeds and accelerations with 2.
+    The verdict of a limit row is its audit class's (``ok`` / ``FAIL``); rows that do not
+    apply are left out: the centre distance without sphere obstacles, the uncertified
+    steps for a filter that certifies nothing (``clamp``, ``none``).
+    """
     from rich.table import Table
 
     lim = sc.limits
-    t = Table(title=f"{sc.name}: filter {result.trajectory.filter}, seed {sc.planner.seed}")
+    t = Table(title=f"{sc.name}: planner {sc.planner.kind}, filter {result.trajectory.filter}, seed {sc.planner.seed}")
     t.add_column("quantity")
     t.add_column("measured", justify="right")
-    t.add_column("bound / limit", justify="right")
-    t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fmt(summary.assembly_time, "s"),
-              f">= {bounds.assembly_leader_steady:.2f} s (leader steady), >= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)")
-    t.add_row("leader arrival (within goal tolerance)", _fmt(summary.arrival_time, "s"),
-              f">= {bounds.arrival_pass:.2f} s (passing)")
-    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)", _fmt(summary.settled_time, "s"),
-              f">= {bounds.arrival_stop:.2f} s (stopping)")
-    t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
-              "> R_O + R_S")
-    t.add_row("min obstacle clearance (distance to the surface - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
-    t.add_row("min pair distance", _fmt(summary.min_pair_distance, "m", 6, "n/a"), f">= 2 R_S = {2 * lim.R_S:g} m")
-    t.add_row("max pair distance", _fmt(summary.max_pair_distance, "m", 6, "n/a"), f"<= R_C = {lim.R_C:g} m")
-    t.add_row("peak speed per axis", _fmt(summary.peak_axis_speed, "m/s"), f"<= {max(lim.v_max):g} m/s")
-    t.add_row("peak acceleration per axis", _fmt(summary.peak_axis_acceleration, "m/s^2"), f"<= {max(lim.a_max):g} m/s^2")
-    t.add_row("steps the filter could not certify", str(summary.uncertified_steps), "0")
-    t.add_row("real-time factor", f"{result.real_time_factor:.2f}", "")
-    console.print(t)
+    t.add_column("bound / limit")
+    t.add_column("verdict")
+    t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fixed(summary.assembly_time, 2, "s", "never"),
+              f">= {bounds.assembly_leader_steady:.2f} s (leader steady), "
+              f">= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)", "")
+    t.add_row("leader arrival (within goal tolerance)", _fixed(summary.arrival_time, 2, "s", "never"),
+              f">= {bounds.arrival_pass:.2f} s (passing)", "")
+    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)",
+              _fixed(summary.settled_time, 2, "s", "never"), f">= {bounds.arrival_stop:.2f} s (stopping)", "")
+    centre = _sphere_limit(sc)
+    if centre is not None and summary.min_obstacle_centre_distance is not None:
+        t.add_row("min QUAV-sphere centre distance", _fixed(summary.min_obstacle_centre_distance, 3, "m"), centre,
+                  _verdict(audit, "obstacle_clearance"))
+    if sc.obstacles:
+        t.add_row("min obstacle clearance (distance to the surface - R_S)",
+                  _fixed(summary.min_obstacle_clearance, 3, "m"), "> 0 m", _verdict(audit, "obstacle_clearance"))
+    if sc.n > 1:
+        t.add_row("min pair distance", _fixed(summary.min_pair_distance, 3, "m"),
+                  f">= 2 R_S = {2 * lim.R_S:.3f} m", _verdict(audit, "pair_separation"))
+        t.add_row("max pair distance", _fixed(summary.max_pair_distance, 3, "m"),
+                  f"<= R_C = {lim.R_C:.3f} m", _verdict(audit, "communication_range"))
+    t.add_row("peak speed per axis", _fixed(summary.peak_axis_speed, 2, "m/s"),
+              f"<= v_max = {_axis_limit(lim.v_max, 2, 'm/s')}", _verdict(audit, "velocity"))
+    t.add_row("peak acceleration per axis", _fixed(summary.peak_axis_acceleration, 2, "m/s^2"),
+              f"<= a_max = {_axis_limit(lim.a_max, 2, 'm/s^2')}", _verdict(audit, "acceleration"))
+    if audit.filter_record.get("certifies", True):
+        n_unc = summary.uncertified_steps
+        t.add_row("steps the filter could not certify", str(n_unc), "0 (a note, not a hard limit)",
+                  _OK if n_unc == 0 else _NOTE)
+    t.add_row("real-time factor (simulated s per wall s)", f"{result.real_time_factor:.2f}", "", "")
+    return t
+
+
+def _print_summary(console, sc, summary, bounds, result, audit) -> None:
+    console.print(summary_table(sc, summary, bounds, result, audit))
 
 
 def _print_delay_warning(sc) -> None:
@@ -203,11 +296,64 @@ def _print_delay_warning(sc) -> None:
         print(line, file=sys.stderr)
 
 
+class _PlanProgress:
+    """The progress line of ``safeform plan``: the stage (planning, flying, auditing, writing
+    figures), the simulated time against the run's end (``t_max``, or "arrived at" once the
+    loop stops early) and, from the audit on, the hard limits found violated. Neutral
+    colours; red is kept for violations."""
+
+    def __init__(self, console, sc):
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.sc = sc
+        self.bar = Progress(SpinnerColumn(style="cyan"), TextColumn("[bold]{task.fields[stage]:<16}"),
+                            BarColumn(complete_style="cyan", finished_style="cyan", pulse_style="grey50"),
+                            TextColumn("{task.fields[detail]}"), TimeElapsedColumn(),
+                            console=console, transient=True)
+        self.task = self.bar.add_task(sc.name, total=None, stage="planning", detail=f"{sc.name} ({sc.filter.kind})")
+        self.t = 0.0
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def stage(self, name: str) -> None:
+        """Enter the stage ``name`` (``flying``, ``auditing``, ``writing figures``, ...)."""
+        t_max = self.sc.simulation.t_max
+        if name == "flying":  # the planner and filter load first; the bar starts at the loop's first step
+            self.bar.update(self.task, stage="planning", detail="loading the planner and the filter")
+        elif name == "auditing":
+            ended = "arrived, stopped" if self.t < t_max - 1e-9 else "ran to t_max"
+            self.bar.update(self.task, stage="auditing", total=self.t or 1.0, completed=self.t or 1.0,
+                            detail=f"{ended} at {self.t:.2f} s; checking every sample")
+        else:
+            self.bar.update(self.task, stage=name, total=None, completed=0)
+
+    def flown(self, t: float, t_max: float) -> None:
+        """The loop's progress callback: simulated time ``t`` of ``t_max`` (s)."""
+        self.t = t
+        self.bar.update(self.task, stage="flying", total=t_max, completed=t, detail=f"t = {t:.2f} of {t_max:g} s")
+
+    def audited(self, audit) -> None:
+        """Show the audit's verdict so far (the hard classes violated), for the stages after it."""
+        bad = audit.hard_violations
+        self.found = "[red]" + f"{len(bad)} violated: " + ", ".join(bad) + "[/red]" if bad else "no violation"
+        self.bar.update(self.task, detail=f"audit: {self.found}")
+
+
 def cmd_plan(args) -> int:
     """``safeform plan``: the whole pipeline on one scenario: :func:`safeform.api.plan`, then the run
-    folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``)."""
+    folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``).
+
+    With artefacts, a pool of figure workers starts warming up before the flight
+    (:func:`safeform.present.figure_jobs.start_pool`), so that the figures render in
+    parallel after it."""
+    from contextlib import ExitStack
+
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from safeform.api import plan, prepare_scenario
     from safeform.sim.runfolder import RunFolder
@@ -219,21 +365,31 @@ def cmd_plan(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
-    with staging as folder:
+    with ExitStack() as stack:
+        pool = None
+        if not args.no_artifacts:
+            from safeform.present.figure_jobs import start_pool
+
+            pool = start_pool()
+            stack.callback(pool.shutdown, cancel_futures=True)
+        folder = stack.enter_context(staging)
         if args.quiet:
             res = plan(sc, source=args.scenario)
+            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, pool=pool)
         else:
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("t = {task.completed:.2f} s"),
-                          TimeRemainingColumn(), console=console, transient=True) as bar:
-                task = bar.add_task(f"{sc.name} ({sc.filter.kind})", total=sc.simulation.t_max)
-                res = plan(sc, source=args.scenario, progress=lambda t, tmax: bar.update(task, completed=t))
-        res.write_into(folder.path, str(out), artifacts=not args.no_artifacts)
-    _print_summary(console, res.scenario, res.summary, res.bounds, res.result)
+            with _PlanProgress(console, sc) as bar:
+                res = plan(sc, source=args.scenario, progress=bar.flown, on_stage=bar.stage)
+                bar.audited(res.audit)
+                bar.stage("writing run folder" if args.no_artifacts else "writing figures")
+                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, pool=pool)
+    _print_summary(console, res.scenario, res.summary, res.bounds, res.result, res.audit)
     if res.diverged_at is not None:
         console.print(f"[red]the state diverged (NaN, infinity or beyond 1e100) at t = {res.diverged_at:g} s[/red]")
-    verdict = "[green]audit passed[/green]" if res.audit.passed else "[red]audit found violations[/red]"
-    console.print(f"{verdict}: {out}/audit.md")
-    console.print(f"run folder: {out}")
+    line = result_line(res.audit)
+    console.print(f"[bold green]{line}[/bold green]" if res.audit.passed else f"[bold red]{line}[/bold red]",
+                  highlight=False)
+    console.print(f"audit: {out}/audit.md", highlight=False)
+    console.print(f"run folder: {out}", highlight=False)
     return EXIT_OK if res.audit.passed else EXIT_VIOLATION
 
 

@@ -19,6 +19,7 @@ Units: SI (m, s, m/s). Shapes: T rows (time), n agents, K obstacles, P pairs.
 from __future__ import annotations
 
 import io
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -610,13 +611,14 @@ def _fig_velocity(traj, sc, chk: Limits, max_points) -> Figure:
 
 
 def build_figures(traj: Trajectory, scenario: Scenario, max_points: int = MAX_POINTS,
-                  limits: Limits | None = None) -> dict[str, Figure]:
+                  limits: Limits | None = None, names: "Iterable[str] | None" = None) -> dict[str, Figure]:
     """Every figure as a matplotlib ``Figure`` (no pyplot state), keyed by file name
     (see :data:`FIGURE_FILES`).
 
 
     ``limits`` is the run's :class:`~safeform.analysis.limits.Limits` if already computed
     (default: :func:`~safeform.analysis.limits.limits_of`, computed once per trajectory).
+    ``names`` builds only those of :data:`FIGURE_FILES` (default all).
     """
     chk = limits if limits is not None else limits_of(traj, scenario)
     builders = {
@@ -627,13 +629,15 @@ def build_figures(traj: Trajectory, scenario: Scenario, max_points: int = MAX_PO
         "formation_error.png": _fig_formation_error,
         "velocity.png": _fig_velocity,
     }
-    return {name: build(traj, scenario, chk, max_points) for name, build in builders.items()}
+    wanted = None if names is None else set(names)  # a subset, e.g. one figure per worker process
+    return {name: build(traj, scenario, chk, max_points) for name, build in builders.items()
+            if wanted is None or name in wanted}
 
 
 def render_figures(traj: Trajectory, scenario: Scenario, max_points: int = MAX_POINTS,
-                   limits: Limits | None = None) -> dict[str, bytes]:
-    """Render every figure of :func:`build_figures` to PNG bytes, keyed by file name."""
-    return {name: _png_bytes(fig) for name, fig in build_figures(traj, scenario, max_points, limits).items()}
+                   limits: Limits | None = None, names: "Iterable[str] | None" = None) -> dict[str, bytes]:
+    """Render every figure of :func:`build_figures` (or those in ``names``) to PNG bytes, keyed by file name."""
+    return {name: _png_bytes(fig) for name, fig in build_figures(traj, scenario, max_points, limits, names).items()}
 
 
 def write_figures(traj: Trajectory, scenario: Scenario, out_dir: str | Path, max_points: int = MAX_POINTS,
