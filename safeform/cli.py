@@ -65,12 +65,33 @@ def _port(text: str) -> int:
     return port
 
 
+#: The end of ``safeform --help``: examples and the exit codes.
+HELP_EPILOG = """examples:
+  safeform validate scenarios/eleven_spheres.yaml      check a scenario file, fly nothing
+  safeform plan scenarios/eleven_spheres.yaml          fly it; run folder runs/eleven_spheres/
+  safeform plan scenarios/eleven_spheres.yaml --filter clamp --no-artifacts
+  safeform audit runs/eleven_spheres                   judge a run folder from its files alone
+  safeform play runs/eleven_spheres --open             replay it in a browser
+  safeform reproduce scenarios/eleven_spheres.yaml     the paper's claims; runs/eleven_spheres-reproduction/
+
+exit codes:
+  0    clean: no hard limit violated (or the command has no verdict)
+  1    the audit found a violation of a hard limit (a diverged run is one)
+  2    bad input or usage: one line naming the file and the field; nothing written
+  3    internal error (a bug): one line, the traceback saved to a log file whose path is printed
+  130  interrupted (Ctrl-C)
+"""
+
 _FORCE_HELP = "replace DIR even if it is not a run folder safeform wrote (a file, or a folder of other things)"
 _MESH_HELP = "let mesh files lie outside the scenario's folder (only for scenario files you trust)"
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.")
+    from safeform import __version__
+
+    p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.",
+                epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"safeform {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     plan = sub.add_parser("plan", help="plan, filter, simulate, audit and record a scenario")
@@ -85,16 +106,17 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     val = sub.add_parser("validate", help="check a scenario file without running it")
-    val.add_argument("scenario")
+    val.add_argument("scenario", help="scenario YAML file")
     val.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     aud = sub.add_parser("audit", help="audit a run folder (exit 1 on a violation)")
-    aud.add_argument("run_dir")
+    aud.add_argument("run_dir", help="a run folder written by safeform plan (trajectory.npz, scenario.yaml)")
     aud.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     play = sub.add_parser("play", help="replay a run in a live meshcat viewer on 127.0.0.1")
-    play.add_argument("run_dir")
-    play.add_argument("--port", type=_port, default=None, help="TCP port 1-65535 (default: a free one)")
+    play.add_argument("run_dir", help="a run folder written by safeform plan")
+    play.add_argument("--port", type=_port, default=None,
+                      help="TCP port 1-65535 the viewer listens on, on 127.0.0.1 only (default: a free one, printed)")
     play.add_argument("--open", action="store_true", help="open a browser")
     play.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
@@ -128,7 +150,7 @@ def _parser() -> argparse.ArgumentParser:
 
     variants_help = "comma-separated variants (default all): " + ", ".join(VARIANTS)
     cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")
-    cmp_.add_argument("scenario")
+    cmp_.add_argument("scenario", help="scenario YAML file")
     cmp_.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
     cmp_.add_argument("--out", help="comparison folder (default runs/<scenario name>-compare/)")
     cmp_.add_argument("--t-max", type=float, help="override simulation.t_max, s")
@@ -137,8 +159,8 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     rep = sub.add_parser("reproduce", help="the paper reproduced: variants, the paper's claims, sensitivity, REPORT.md")
-    rep.add_argument("scenario")
-    rep.add_argument("--out", help="report folder (default reports/<scenario name>/)")
+    rep.add_argument("scenario", help="scenario YAML file")
+    rep.add_argument("--out", help="report folder (default runs/<scenario name>-reproduction/)")
     rep.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
     rep.add_argument("--t-max", type=float, help="override simulation.t_max, s")
     rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of pi/(2 lambda_n))")
@@ -387,7 +409,7 @@ def cmd_plan(args) -> int:
         console.print(f"[red]the state diverged (NaN, infinity or beyond 1e100) at t = {res.diverged_at:g} s[/red]")
     line = result_line(res.audit)
     console.print(f"[bold green]{line}[/bold green]" if res.audit.passed else f"[bold red]{line}[/bold red]",
-                  highlight=False)
+                  highlight=False, soft_wrap=True)
     console.print(f"audit: {out}/audit.md", highlight=False)
     console.print(f"run folder: {out}", highlight=False)
     return EXIT_OK if res.audit.passed else EXIT_VIOLATION
@@ -559,7 +581,7 @@ def cmd_reproduce(args) -> int:
     gammas = list(GAMMA_VALUES) if gammas is None else gammas
     braking = _floats(args.braking_fractions, "--braking-fractions")
     braking = list(BRAKING_FRACTIONS) if braking is None else braking
-    out = Path(args.out) if args.out else Path("reports") / sc.name
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-reproduction"  # never over the committed reports/
     command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:

@@ -1697,18 +1697,24 @@ def _markdown(r: AuditReport) -> str:
         ["solve time median / p99 / max (s)",
          f"{_num(fr.get('solve_time_median'))} / {_num(fr.get('solve_time_p99'))} / {_num(fr.get('solve_time_max'))}"],
         ["iterations median / max", f"{_num(fr.get('iterations_median'))} / {_num(fr.get('iterations_max'))}"],
-        ["certified steps (status 0)", cl.get("certified_steps")],
-        ["certified steps that violate a hard limit (false claims)", cl.get("false_claims")],
+        *([["certified steps (status 0)", cl.get("certified_steps")],
+           ["certified steps that violate a hard limit (false claims)", cl.get("false_claims")]]
+          if fr.get("certifies", True) else
+          [["status-0 steps (no claim: this filter certifies nothing)", cl.get("certified_steps")],
+           ["status-0 steps that violate a hard limit", cl.get("false_claims")]]),
         ["uncertified steps that violate a hard limit", cl.get("uncertified_steps_violating")],
     ])
     L.append("")
-    if cl.get("false_claims"):
+    if cl.get("false_claims") and not fr.get("certifies", True):
+        # status 0 of a filter that certifies nothing is no claim: count violations, not false claims
+        by = ", ".join(f"{k} {v}" for k, v in cl.get("by_constraint", {}).items() if v)
+        L.append(f"The {fr.get('filter')!r} filter makes no certification claim (its status 0 means 'no solver "
+                 f"problem'); {cl['false_claims']} of its status-0 steps violate a hard limit ({by}), the first "
+                 f"at t = {_num(cl.get('first_false_claim_time'))} s.")
+    elif cl.get("false_claims"):
         by = ", ".join(f"{k} {v}" for k, v in cl.get("by_constraint", {}).items() if v)
         L.append(f"**The filter claimed {cl['false_claims']} steps certified that the trajectory shows violating** "
                  f"({by}); first at t = {_num(cl.get('first_false_claim_time'))} s.")
-        if cl.get("note"):
-            L.append("")
-            L.append(cl["note"] + ".")
     else:
         L.append("No certified step violates a hard limit.")
     cs = r.consistency
