@@ -100,7 +100,32 @@ def _n(x: Any, digits: int = 3, none: str = "never") -> str:
     return fmt_number(x, digits, none=none, nan="n/a", inf=("n/a", "n/a"))  # the one formatter
 
 
-def _variant_rows(comp: Comparison) -> list[str]:
+def _starts_at_goal(sc: Scenario) -> bool:
+    """The leader starts within the goal tolerance (an assembly test): its arrival time is 0 by definition."""
+    import numpy as np
+
+    d = np.asarray(sc.p0[sc.leader], dtype=float) - np.asarray(sc.goal, dtype=float)
+    return float(np.linalg.norm(d)) <= sc.simulation.goal_tolerance
+
+
+def _arrival(comp: Comparison, t: float | None) -> str:
+    """The arrival cell: 'at start' for a leader that starts at its goal (nothing to measure)."""
+    return "at start" if _starts_at_goal(comp.scenario) and t == 0 else _n(t)
+
+
+def _audit_cell(a) -> str:
+    """A run's audit in a table cell: ``passed`` or ``FAILED: class (samples), ...``."""
+    return "passed" if a.passed else "FAILED: " + ", ".join(
+        f"{c.name} ({c.violating_samples} samples)" for c in a.constraints if c.hard and not c.ok)
+
+
+def _variant_definitions(comp: Comparison) -> list[str]:
+    """One line per variant: its name and what it is."""
+    return [f"- `{o.variant.name}`: {o.variant.description}." for o in comp.outcomes] + [""]
+
+
+def _variant_rows(comp: Comparison, definitions: bool = True) -> list[str]:
+    """The table of every variant, after the variants' definitions (unless ``definitions`` is False)."""
     header = ["variant", "assembled (s)", "arrival (s)", "settled (s)", "e after assembly max / RMS (m)", "formation kept",
               "min obstacle clearance (m)", "min / max pair (m)", "peak axis accel (m/s^2)", "audit",
               "path length leader / mean (m)", "filter interventions (steps, max m/s)",
@@ -108,10 +133,9 @@ def _variant_rows(comp: Comparison) -> list[str]:
     rows = []
     for o in comp.outcomes:
         s, a = o.summary, o.audit
-        audit = "passed" if a.passed else "FAILED: " + ", ".join(
-            f"{c.name} ({c.violating_samples} samples)" for c in a.constraints if c.hard and not c.ok)
+        audit = _audit_cell(a)
         rows.append([
-            f"`{o.variant.name}`", _n(s.assembly_time), _n(s.arrival_time), _n(s.settled_time),
+            f"`{o.variant.name}`", _n(s.assembly_time), _arrival(comp, s.arrival_time), _n(s.settled_time),
             f"{_n(s.formation_error_after_assembly_max, none='n/a')} / {_n(s.formation_error_after_assembly_rms, none='n/a')}",
             _n(o.formation_kept), _n(s.min_obstacle_clearance, 4, "n/a"),
             f"{_n(s.min_pair_distance, 4, 'n/a')} / {_n(s.max_pair_distance, 4, 'n/a')}",
@@ -121,9 +145,10 @@ def _variant_rows(comp: Comparison) -> list[str]:
             f"{o.planner_us_per_step:.0f} / {o.filter_us_per_step:.0f}",
             f"{o.planner_per_sim_s + o.filter_per_sim_s:.3g}",
         ])
-    lines = markdown_table(header, rows)
-    lines.append("")
-    lines += [f"- `{o.variant.name}`: {o.variant.description}." for o in comp.outcomes]
+    lines = (["The variants:", ""] + _variant_definitions(comp)) if definitions else []
+    lines += markdown_table(header, rows)
+    if _starts_at_goal(comp.scenario):
+        lines += ["", "The leader starts at its goal (an assembly test), so arrival reads 'at start'."]
     return lines
 
 
@@ -184,13 +209,30 @@ def _git_commit() -> str:
 def _claims_section(rep: Reproduction) -> list[str]:
     if not rep.verdicts:
         return ["The scenario lists no `paper_claims`.", ""]
-    rows = [[v.claim.source, f"`{v.claim.variant}`", v.claim.quantity, "-" if v.holds is None else _n(v.measured),
-             {True: "**holds**", False: "**does not hold**", None: "not run"}[v.holds], v.reason]
+    comp = rep.comparison
+
+    def audit_of(v) -> str:
+        o = comp.outcome(v.claim.variant)
+        return "-" if o is None else _audit_cell(o.audit)
+
+    def measured(v) -> str:
+        if v.holds is None:
+            return "-"
+        if v.claim.quantity == "arrival_time":
+            return _arrival(comp, v.measured)
+        return _n(v.measured)
+
+    rows = [[v.claim.source, f"`{v.claim.variant}`", v.claim.quantity, measured(v),
+             {True: "**holds**", False: "**does not hold**", None: "not run"}[v.holds], audit_of(v), v.reason]
             for v in rep.verdicts]
-    lines = markdown_table(["the paper says", "variant", "quantity", "measured here", "verdict", "detail"], rows)
+    lines = markdown_table(["the paper says", "variant", "quantity", "measured here", "verdict",
+                            "audit of that run", "detail"], rows)
     hold = [v for v in rep.verdicts if v.holds]
     fail = [v for v in rep.verdicts if v.holds is False]
-    lines += ["", f"**In plain words.** {len(hold)} of {len(rep.verdicts)} claims hold here, {len(fail)} do not."]
+    unsafe = [v for v in hold if audit_of(v).startswith("FAILED")]
+    lines += ["", f"**In plain words.** {len(hold)} of {len(rep.verdicts)} claims hold here, {len(fail)} do not"
+              + (f"; {len(unsafe)} of those that hold come from a run whose audit FAILED (the claimed value is "
+                 "reached by breaking a hard limit)." if unsafe else ".")]
     if hold:
         lines.append("Holds: " + "; ".join(f"{v.claim.source.split(':')[0]} {v.claim.quantity} ({v.claim.variant})" for v in hold) + ".")
     if fail:
@@ -204,6 +246,8 @@ def _causes(rep: Reproduction) -> list[str]:
     sc = comp.scenario
     amax = max(sc.limits.a_max)
     lines = []
+    accel_said: set[str] = set()  # the peak acceleration of a run is said once, at its first failed claim
+    said: set[str] = set()
     for v in rep.verdicts:
         if v.holds is not False:
             continue
@@ -217,8 +261,10 @@ def _causes(rep: Reproduction) -> list[str]:
         if q == "arrival_time":
             why.append(f"No flight within the limits arrives before {b.arrival_pass:.2f} s (passing the goal) "
                        f"or {b.arrival_stop:.2f} s (stopping at it).")
-        why.append(f"This run's peak per-axis acceleration is {o.summary.peak_axis_acceleration:.3g} m/s^2 "
-                   f"(limit {amax:g}).")
+        if o is not None and v.claim.variant not in accel_said and q in ("assembly_time", "arrival_time"):
+            accel_said.add(v.claim.variant)
+            why.append(f"The peak per-axis acceleration of `{v.claim.variant}` is "
+                       f"{o.summary.peak_axis_acceleration:.3g} m/s^2 (limit {amax:g}).")
         if lit is not None:
             lv = judge(v.claim.model_copy(update={"variant": lit.variant.name}), comp)
             jumps = lit.summary.peak_axis_acceleration > 1.5 * amax
@@ -246,7 +292,9 @@ def _causes(rep: Reproduction) -> list[str]:
             e = o.summary.formation_error_after_assembly_max
             why.append("The formation never assembled." if o.summary.assembly_time is None else
                        f"After assembly the largest follower error is {_n(e)} m (kept means <= 0.1 m).")
-        lines.append(" ".join(why))
+        head, rest = why[0], [w for w in why[1:] if w not in said]  # no sentence twice in the section
+        said.update(rest)
+        lines.append(" ".join([head] + rest))
     if not lines:
         lines.append("Every claim the scenario lists holds here.")
     return lines + [""]
@@ -315,8 +363,47 @@ def _study_table(studies: list[SensitivityStudy], label: str, unit: str, bound: 
     return out
 
 
+def key_findings(rep: Reproduction) -> list[str]:
+    """The 3-5 lines REPORT.md opens with, every number from the runs: the claims, the
+    audits, the fastest run that keeps every limit against the lower bounds, and where
+    the delay breaks consensus."""
+    comp, b = rep.comparison, rep.bounds
+    out = []
+    hold = [v for v in rep.verdicts if v.holds]
+    if rep.verdicts:
+        unsafe = [v for v in hold if (o := comp.outcome(v.claim.variant)) is not None and not o.audit.passed]
+        out.append(f"- **{len(hold)} of {len(rep.verdicts)} of the paper's claims hold here**"
+                   + (f"; {len(unsafe)} of them only on runs whose audit FAILED." if unsafe else "."))
+    passed = [o for o in comp.outcomes if o.audit.passed]
+    out.append(f"- {len(passed)} of {len(comp.outcomes)} variants keep every hard limit (audit passed)"
+               + (": " + ", ".join(f"`{o.variant.name}`" for o in passed) if passed else "")
+               + (f"; failed: {', '.join(f'`{o.variant.name}`' for o in comp.outcomes if not o.audit.passed)}."
+                  if len(passed) < len(comp.outcomes) else "."))
+    safe_assembled = [o for o in passed if o.summary.assembly_time is not None]
+    if safe_assembled:
+        best = min(safe_assembled, key=lambda o: o.summary.assembly_time)
+        out.append(f"- Fastest assembly that keeps every limit: `{best.variant.name}` at "
+                   f"{_n(best.summary.assembly_time)} s (arrival {_arrival(comp, best.summary.arrival_time)}"
+                   f"{' s' if best.summary.arrival_time not in (None, 0) else ''}); no flight within the limits "
+                   f"assembles before {b.assembly_leader_cooperating:.2f} s or arrives before {b.arrival_pass:.2f} s.")
+    else:
+        out.append(f"- No variant that keeps every limit assembles the formation within t_max = "
+                   f"{comp.scenario.simulation.t_max:g} s (no flight within the limits could before "
+                   f"{b.assembly_leader_cooperating:.2f} s).")
+    for st in rep.tau[:1]:
+        broken = [p for p in st.points if p.diverged]
+        if broken and comp.scenario.tau_bound:
+            out.append(f"- Delay: `{st.variant}` breaks consensus from tau = {_n(broken[0].value, 4)} s "
+                       f"({broken[0].value / comp.scenario.tau_bound:.2g} of the bound pi/(2 lambda_n)).")
+        elif st.points:
+            out.append(f"- Delay: `{st.variant}` keeps consensus at every tau studied (up to "
+                       f"{_n(max(p.value for p in st.points), 4)} s).")
+    return out[:5] + [""]
+
+
 def report_markdown(rep: Reproduction, command: str) -> str:
-    """REPORT.md: claims, variants, causes, figures, sensitivity (see the module docstring)."""
+    """REPORT.md: key findings, the variants defined, the claims (each with its run's audit), the table of
+    every variant, causes, figures, sensitivity (see the module docstring)."""
     comp = rep.comparison
     sc = comp.scenario
     lines = [f"# Reproduction: {sc.name}", "",
@@ -324,11 +411,13 @@ def report_markdown(rep: Reproduction, command: str) -> str:
              f"Regenerate with `{command}` (safeform {_version()}, commit {_git_commit()}, "
              f"Python {platform.python_version()}). Every number below was measured by that command; the per-variant "
              "audits are under `variants/<name>/audit.json`. The readings of the paper's garbled equations and "
-             f"every assumption are in the header of `scenarios/{sc.name}.yaml`.", "",
-             "## The paper's claims beside ours", ""]
+             f"every assumption are in the header of `scenarios/{sc.name}.yaml`.", ""]
+    lines[4:4] = ["## Key findings", ""] + key_findings(rep)
+    lines += ["## The variants", ""] + _variant_definitions(comp)
+    lines += ["## The paper's claims beside ours", ""]
     lines += _claims_section(rep)
     lines += ["## Every variant", ""]
-    lines += _variant_rows(comp)
+    lines += _variant_rows(comp, definitions=False)
     lines += ["", "## Differences and their causes", ""]
     lines += _causes(rep)
     lines += ["## What the safety filter changes", ""]
