@@ -920,10 +920,9 @@ def render_validate_markdown(e: dict) -> list[str]:
               "validate": f"`safeform validate {e['scenario']}`", "help": "`safeform --help`"}
     for k, label in labels.items():
         L.append(f"| {label} | {_f(m[k])} | {_f(_ratio(m[k], m['floor']))} |")
-    t = e["targets"]["validate_over_floor"]
     L.append("")
-    L.append(f"Target: validate {t['target']}: measured {_f(t['measured'])}x, **{_met(t['met'])}** "
-             f"({_f(e['validate_over_floor_with_a_model'])}x the floor with one pydantic model). "
+    L.append(f"validate takes {_f(e['validate_over_floor'])}x the floor, {_f(e['validate_over_floor_with_a_model'])}x "
+             "the floor with one pydantic model. "
              f"Heavy modules loaded by validate: {', '.join(e['heavy_modules_loaded_by_validate']) or 'none'}.")
     L.append("")
     return L
@@ -1069,14 +1068,68 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
         L.append(f"| {label} | {r.get('steps')} / {r.get('rows')} | {_f(r.get('loop_seconds'))} | "
                  f"{_f(r.get('post_seconds'))} | {_f(r.get('post_to_loop_ratio'))} | {_f(r.get('peak_rss_mib'))} "
                  f"({_f(r.get('peak_rss_mib_after_loop'))}) | {r.get('exit_code')} |")
-    L.append("")
-    L.append("| target | measured | |")
-    L.append("|---|---:|---|")
-    for t in e["targets"].values():
-        L.append(f"| {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
     if mode == "quick":
         L.append("")
         L.append("(quick mode: a 40-agent forest and a 10-agent flight, a smoke run; the targets are for the full sizes.)")
+    L.append("")
+    return L
+
+
+# ---- g: the cost of the artefacts: plan with every artefact against --no-artifacts ------
+
+#: Target of section g (issue 14): ``safeform plan`` with every artefact takes at most this
+#: multiple of ``--no-artifacts``, same scenario, same machine, same run of the bench.
+TARGET_ARTIFACTS_OVER_CORE = 1.5
+
+
+def bench_plan_artifacts(scenario_path: Path, repeats: int) -> dict[str, Any]:
+    """Section g: wall time of ``safeform plan SCENARIO --quiet`` with every artefact and with
+    ``--no-artifacts``, each in a fresh subprocess, ``repeats`` interleaved rounds after a
+    warm-up round of each (which fills the compiled-kernel cache); medians in seconds."""
+    root = Path(__file__).resolve().parents[2]
+    modes = {"no_artifacts": ["--no-artifacts"], "all_artifacts": []}
+    times: dict[str, list[float]] = {k: [] for k in modes}
+    codes: dict[str, list[int]] = {k: [] for k in modes}
+    with tempfile.TemporaryDirectory(prefix="safeform-bench-g-") as work:
+        for rnd in range(repeats + 1):  # round 0 warms the kernel and file caches; dropped
+            for k, extra in modes.items():
+                cmd = [sys.executable, "-m", "safeform", "plan", str(scenario_path), "--quiet", "--force",
+                       "--out", str(Path(work) / f"{k}-{rnd}"), *extra]
+                t0 = time.perf_counter()
+                proc = subprocess.run(cmd, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+                times[k].append(time.perf_counter() - t0)
+                codes[k].append(proc.returncode)
+    med = {k: float(np.median(v[1:])) for k, v in times.items()}
+    ratio = _ratio(med["all_artifacts"], med["no_artifacts"])
+    return {
+        "scenario": Path(scenario_path).name,
+        "repeats": repeats,
+        "median_s": med,
+        "samples_s": {k: v[1:] for k, v in times.items()},
+        "exit_codes": codes,
+        "artifacts_over_core": ratio,
+        "targets": {
+            "artifacts_over_core": {"target": f"plan with every artefact <= {TARGET_ARTIFACTS_OVER_CORE:g}x --no-artifacts",
+                                    "measured": ratio, "met": bool(ratio <= TARGET_ARTIFACTS_OVER_CORE)
+                                    if np.isfinite(ratio) else None},
+        },
+    }
+
+
+def render_artifacts_markdown(g: dict) -> list[str]:
+    """The section g lines of bench.md."""
+    m = g["median_s"]
+    L = ["## g. What the artefacts cost: `safeform plan` with and without them", ""]
+    L.append(f"`safeform plan {g['scenario']} --quiet` (the paper planner, the qp filter) in a fresh Python "
+             f"subprocess per run, with every artefact (figures, report.html, playback.html) and with "
+             f"`--no-artifacts`; median of {g['repeats']} interleaved rounds after one warm-up round of each, which "
+             "fills the compiled-kernel cache. The figures render in worker processes started before the flight.")
+    L.append("")
+    L.append("| command | median (s) | samples (s) | / --no-artifacts |")
+    L.append("|---|---:|---|---:|")
+    for k, label in (("no_artifacts", "`--no-artifacts`"), ("all_artifacts", "every artefact")):
+        L.append(f"| {label} | {_f(m[k])} | {', '.join(_f(x) for x in g['samples_s'][k])} "
+                 f"| {_f(_ratio(m[k], m['no_artifacts']))} |")
     L.append("")
     return L
 
@@ -1169,6 +1222,22 @@ def _meaning(a: dict, b: dict, c: dict) -> str:
     return " ".join(parts)
 
 
+def _in_short(data: dict) -> list[str]:
+    """Three or four plain lines: how many targets are met, and the headline numbers."""
+    ts = data["targets"]
+    met = sum(1 for t in ts.values() if t["met"])
+    missed = [k for k, t in ts.items() if t["met"] is False]
+    a, b = data["a"], data["b"]
+    L = [f"- {met} of {len(ts)} targets met" + (f"; not met: {', '.join(missed)}." if missed else "."),
+         f"- The QP filter's median step on {a['scenario']}: {_f(a['osqp_direct']['whole_step']['median_us'])} us; "
+         f"the whole loop with it runs at {_f(b['runs']['qp']['real_time_factor'])}x real time."]
+    if "g" in data:
+        g = data["g"]
+        L.append(f"- `safeform plan {g['scenario']}` takes {_f(g['median_s']['all_artifacts'])} s with every artefact, "
+                 f"{_f(g['median_s']['no_artifacts'])} s without ({_f(g['artifacts_over_core'])}x).")
+    return L
+
+
 def render_markdown(data: dict) -> str:
     """bench.md from the bench.json data."""
     h, a, b, c = data["machine"], data["a"], data["b"], data["c"]
@@ -1186,6 +1255,23 @@ def render_markdown(data: dict) -> str:
     L.append(f"- bench wall time: {data['bench_wall_seconds']:.1f} s")
     L.append("")
     L.append("All numbers below were measured in this run; ratios are against baselines measured in this run.")
+    L.append("")
+    L.append("## In short")
+    L.append("")
+    L.extend(_in_short(data))
+    L.append("")
+    L.append("## What the numbers mean")
+    L.append("")
+    L.append(_meaning(a, b, c))
+    L.append("")
+    L.append("## Targets")
+    L.append("")
+    L.append("Every target of every section, once; the sections below give the measurements behind each.")
+    L.append("")
+    L.append("| target | measured | result |")
+    L.append("|---|---:|---|")
+    for name, t in data["targets"].items():
+        L.append(f"| {name}: {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
     L.append("")
 
     # a
@@ -1232,17 +1318,6 @@ def render_markdown(data: dict) -> str:
              f"cvxpy rebuilt {_f(rb['max_abs_diff_from_osqp_m_s'])} m/s ({rb['failures']} failures; cvxpy's default "
              f"OSQP tolerances).")
     L.append("")
-    L.append("| target | measured | result |")
-    L.append("|---|---:|---|")
-    ta = a["targets"]
-    L.append(f"| OSQP direct median {ta['osqp_median_us']['target']} | {_f(ta['osqp_median_us']['measured'])} us "
-             f"| {_met(ta['osqp_median_us']['met'])} |")
-    L.append(f"| OSQP direct p99 {ta['osqp_p99_us']['target']} | {_f(ta['osqp_p99_us']['measured'])} us "
-             f"| {_met(ta['osqp_p99_us']['met'])} |")
-    L.append(f"| speed-up over cvxpy with parameters {ta['speedup_vs_cvxpy_parametric']['target']} "
-             f"| {_f(ta['speedup_vs_cvxpy_parametric']['measured'])}x | {_met(ta['speedup_vs_cvxpy_parametric']['met'])} |")
-    L.append("")
-
     # b
     L.append(f"## b. Real-time factor of the whole loop ({b['scenario']})")
     L.append("")
@@ -1256,9 +1331,6 @@ def render_markdown(data: dict) -> str:
                  f"| {r['steps']} | {_f(r['arrival_time_s'])} | {_f(r['filter_step']['median_us'])} / "
                  f"{_f(r['filter_step']['p99_us'])} | {_f(r['planner_step']['median_us'])} "
                  f"| {_f(100 * r['filter_share_of_wall'], 2)} % | {_f(r.get('qp_rtf_over_this', 1.0))} |")
-    tb = b["targets"]["qp_real_time_factor"]
-    L.append("")
-    L.append(f"Target: qp real-time factor {tb['target']}: measured {_f(tb['measured'])}, **{_met(tb['met'])}**.")
     L.append("")
 
     # c
@@ -1292,13 +1364,10 @@ def render_markdown(data: dict) -> str:
                  f"| {_f(r['filter_median_ratio_to_first'])} / {_f(r['filter_osqp_median_ratio_to_first'])} "
                  f"| {r['uncertified_steps']} |")
     tc = c["targets"]["n100_filter_median_us"]
-    L.append("")
-    if tc["met"] is None:
-        L.append(f"Target: {tc['target']}: **not measured** ({tc['note']}).")
-    else:
-        L.append(f"Target: {tc['target']}: measured {_f(tc['measured'])} us over all steps, **{_met(tc['met'])}**; "
-                 f"on the steps that called OSQP {_f(tc['median_us_on_osqp_steps'])} us, "
-                 f"{_met(tc['met_on_osqp_steps'])}.")
+    if tc["met"] is not None:  # the all-steps figure is in the targets table; the OSQP-steps one only here
+        L.append("")
+        L.append(f"At n = 100 on the steps that called OSQP: {_f(tc['median_us_on_osqp_steps'])} us "
+                 f"({_met(tc['met_on_osqp_steps'])} against the same target).")
     L.append("")
 
     if "d" in data:
@@ -1316,18 +1385,9 @@ def render_markdown(data: dict) -> str:
     if "f" in data:
         L.extend(render_plans_markdown(data["f"], h["mode"]))
 
-    # summary
-    L.append("## Targets")
-    L.append("")
-    L.append("| target | measured | result |")
-    L.append("|---|---:|---|")
-    for name, t in data["targets"].items():
-        L.append(f"| {name}: {t['target']} | {_f(t['measured'])} | {_met(t['met'])} |")
-    L.append("")
-    L.append("## What the numbers mean")
-    L.append("")
-    L.append(_meaning(a, b, c))
-    L.append("")
+    if "g" in data:
+        L.extend(render_artifacts_markdown(data["g"]))
+
     return "\n".join(L)
 
 
@@ -1360,8 +1420,9 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
 
     with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
         f = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "f")
+    g = bench_plan_artifacts(scenario_path or SCENARIO_PATH, repeats=1 if quick else 3)
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()):
+    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()) + (("g", g),):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
     data: dict[str, Any] = {
@@ -1375,6 +1436,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         **({"d": d_sec} if d_sec is not None else {}),
         "e": e,
         **({"f": f} if f is not None else {}),
+        "g": g,
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }
