@@ -439,7 +439,8 @@ def run_one(run: RunSpec) -> dict:
     peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
     plus violating steps between samples, per hard class), audit_passed, hard_violations
     (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
-    whole run with the audit), rtf (simulated s per wall s of the loop), worker.
+    whole run with the audit), rtf (simulated s per wall s of the loop), worker,
+    arrival_lower_bound (s, the earliest arrival the limits allow, ``bounds.arrival_pass``).
     """
     from safeform.analysis.audit import audit_trajectory
     from safeform.analysis.metrics import summarize
@@ -454,6 +455,9 @@ def run_one(run: RunSpec) -> dict:
         row.update(scenario=sc.name, filter=sc.filter.kind, protocol=sc.planner.protocol, tau=sc.planner.tau,
                    seed=sc.planner.seed, agents=sc.n, obstacles=len(sc.obstacles), t_max=sc.simulation.t_max,
                    record_every=int(getattr(sc.simulation, "record_every", 1)))
+        from safeform.analysis.bounds import lower_bounds
+
+        row["arrival_lower_bound"] = float(lower_bounds(sc).arrival_pass)  # s: no flight within the limits arrives before
         res = simulate(sc)
         summary = summarize(res.trajectory, sc)
         rep = audit_trajectory(res.trajectory, sc, run.run_id)
@@ -690,26 +694,16 @@ def summarize_rows(rows: list[dict]) -> dict:
     def rate(num: int, den: int) -> float | None:
         return num / den if den else None
 
-    per_filter = {}
-    for kind in sorted({r.get("filter") for r in rows if r.get("filter")}):
-        rs = [r for r in ok if r.get("filter") == kind]
-        allk = [r for r in rows if r.get("filter") == kind]
-        viol = [r for r in rs if r.get("audit_passed") is False]
-        per_filter[kind] = {
-            "runs": len(allk),
-            "completed": len(rs),
-            "failed": len(allk) - len(rs),
-            "violated": len(viol),
-            "violation_rate": rate(len(viol), len(rs)),
-            "violation_rate_per_class": {c: rate(sum((r.get(f"viol_{c}") or 0) > 0 for r in rs), len(rs))
-                                         for c in HARD_CLASSES},
-            "arrival_rate": rate(sum(r.get("arrival_time") is not None for r in rs), len(rs)),
-            "assembly_time": distribution([r.get("assembly_time") for r in rs]),
-            "arrival_time": distribution([r.get("arrival_time") for r in rs]),
-            "min_obstacle_clearance": distribution([r.get("min_obstacle_clearance") for r in rs]),
-            "min_pair_distance": distribution([r.get("min_pair_distance") for r in rs]),
-            "uncertified_steps_total": int(sum(r.get("uncertified_steps") or 0 for r in rs)),
-        }
+    per_filter = {kind: _group_summary([r for r in rows if r.get("filter") == kind])
+                  for kind in sorted({r.get("filter") for r in rows if r.get("filter")})}
+    split = {}
+    for key in SPLIT_KEYS:
+        values = sorted({r.get(key) for r in rows if r.get(key) is not None})
+        if len(values) > 1:
+            split[key] = {str(v): {kind: _group_summary([r for r in rows if r.get(key) == v and r.get("filter") == kind])
+                                   for kind in per_filter} for v in values}
+    t_max = sorted({r.get("t_max") for r in ok if r.get("t_max") is not None})
+    bounds = [r.get("arrival_lower_bound") for r in ok if r.get("arrival_lower_bound") is not None]
     success = [r for r in ok if r.get("audit_passed") is True]
     return {
         "runs": n,
@@ -720,6 +714,9 @@ def summarize_rows(rows: list[dict]) -> dict:
         "completion_rate": rate(len(ok), n),
         "violation_rate": rate(sum(r.get("audit_passed") is False for r in ok), len(ok)),
         "per_filter": per_filter,
+        "split": split,
+        "t_max_values": t_max,
+        "arrival_lower_bound": {"min": min(bounds), "max": max(bounds)} if bounds else None,
         "assembly_time": distribution([r.get("assembly_time") for r in ok]),
         "arrival_time": distribution([r.get("arrival_time") for r in ok]),
         "wall_time_total_s": float(sum(r.get("wall_time") or 0.0 for r in rows)),
@@ -732,7 +729,43 @@ def summarize_rows(rows: list[dict]) -> dict:
             "success": "completed and not violated",
             "violation_rate": "violated / completed (per filter kind in per_filter)",
             "times": "s; 'never' counts completed runs where the event did not happen within t_max",
+            "uncertified steps": "control steps on which the filter could not certify every safety row at once "
+                                 "(it used slack or fell back to braking); a note on the filter, not a violation: "
+                                 "the audit judges the trajectory",
         },
+    }
+
+
+#: Swept parameters the summary splits its per-filter table by (when a sweep varies them).
+SPLIT_KEYS = ("density", "agents", "formation", "tau", "t_max")
+
+
+def _group_summary(allk: list[dict]) -> dict:
+    """The per-filter numbers of summary.json over the rows ``allk`` (one filter kind)."""
+
+    def rate(num: int, den: int) -> float | None:
+        return num / den if den else None
+
+    rs = [r for r in allk if r["status"] == "ok"]
+    viol = [r for r in rs if r.get("audit_passed") is False]
+    return {
+        "runs": len(allk),
+        "completed": len(rs),
+        "failed": len(allk) - len(rs),
+        "violated": len(viol),
+        "violation_rate": rate(len(viol), len(rs)),
+        "violation_rate_per_class": {c: rate(sum((r.get(f"viol_{c}") or 0) > 0 for r in rs), len(rs))
+                                     for c in HARD_CLASSES},
+        "arrival_rate": rate(sum(r.get("arrival_time") is not None for r in rs), len(rs)),
+        "assembly_time": distribution([r.get("assembly_time") for r in rs]),
+        "arrival_time": distribution([r.get("arrival_time") for r in rs]),
+        "min_obstacle_clearance": distribution([r.get("min_obstacle_clearance") for r in rs]),
+        "min_pair_distance": distribution([r.get("min_pair_distance") for r in rs]),
+        "uncertified_steps_total": int(sum(r.get("uncertified_steps") or 0 for r in rs)),
+        "runs_with_uncertified_steps": int(sum((r.get("uncertified_steps") or 0) > 0 for r in rs)),
+        "violated_among_uncertified_runs": int(sum((r.get("uncertified_steps") or 0) > 0
+                                                   and r.get("audit_passed") is False for r in rs)),
+        "arrived": int(sum(r.get("arrival_time") is not None for r in rs)),
     }
 
 
@@ -740,23 +773,80 @@ def _fmt(x, digits: int = 3) -> str:
     return fmt_number(x, digits, none="n/a", nan="nan")  # the one formatter
 
 
+def _filter_table(per_filter: dict, first: str | None = None) -> list[str]:
+    """The per-filter table rows (``first``: a leading column value, e.g. the density)."""
+    head = ([first] if first else []) + ["filter", "runs", "completed", "violated", "violation rate"]
+    L = ["| " + " | ".join(head + list(HARD_CLASSES) + ["arrived", "uncertified steps (runs)"]) + " |",
+         "|" + "---|" * (1 if first else 0) + "---|" + "---:|" * (len(head) - 1 - (1 if first else 0))
+         + "---:|" * len(HARD_CLASSES) + "---:|---:|"]
+    return L
+
+
+def _filter_row(kind: str, f: dict, first: str | None = None) -> str:
+    cells = ([first] if first is not None else []) + [kind, str(f["runs"]), str(f["completed"]), str(f["violated"]),
+                                                     _fmt(f["violation_rate"])]
+    cells += [_fmt(f["violation_rate_per_class"][c]) for c in HARD_CLASSES]
+    cells += [f"{f.get('arrived', '-')} of {f['completed']}",
+              f"{f['uncertified_steps_total']} ({f.get('runs_with_uncertified_steps', '-')})"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _explanations(s: dict) -> list[str]:
+    """Why the table reads as it does, from the measured numbers: the flights' length against
+    the earliest arrival the limits allow, and what the uncertified steps are and cost."""
+    L = []
+    t_max, lb = s.get("t_max_values") or [], s.get("arrival_lower_bound")
+    pf = s["per_filter"]
+    arrived = {k: f.get("arrived") for k, f in pf.items()}
+    if t_max:
+        text = f"Every run flies t_max = {', '.join(f'{t:g}' for t in t_max)} s."
+        if lb and lb["min"] > max(t_max):
+            text += (f" No flight within the limits can arrive that soon: the earliest arrival they allow is "
+                     f"{_fmt(lb['min'])} s (`safeform.analysis.bounds`, passing the goal at v_max after "
+                     "accelerating at a_max), so an arrival rate of 0 for a filter that keeps the limits measures "
+                     "the flight's length, not a failure; the sweep measures safety.")
+        elif lb:
+            text += f" The earliest arrival the limits allow is {_fmt(lb['min'])}-{_fmt(lb['max'])} s."
+        if any(arrived.values()):
+            text += " Arrived: " + ", ".join(f"{k} {v} of {pf[k]['completed']}" for k, v in arrived.items()) + "."
+            if lb and lb["min"] > max(t_max):
+                text += " Runs that arrive anyway break a limit on the way (see their violation rates)."
+        L += [text, ""]
+    unc = {k: f for k, f in pf.items() if f["uncertified_steps_total"]}
+    for k, f in unc.items():
+        L += [f"Uncertified steps (`{k}`): {f['uncertified_steps_total']} control steps in "
+              f"{f['runs_with_uncertified_steps']} of {f['completed']} runs on which the filter could not satisfy "
+              "every safety row at once and used slack or braked; the audit, which judges the trajectory and not "
+              f"the filter, finds a hard violation in {f['violated_among_uncertified_runs']} of those runs.", ""]
+    return L
+
+
 def summary_markdown(name: str, s: dict) -> str:
-    """summary.md from the summary dict."""
+    """summary.md from the summary dict: the headline, why it reads so, the per-filter table
+    (and per value of each swept parameter in ``s["split"]``), the times, links to the plots."""
     L = [f"# Sweep `{name}`", ""]
     L.append(f"{s['runs']} runs: {s['completed']} completed, {s['failed']} failed (raised), "
              f"{s['success']} successful (completed, audit passed): success rate {_fmt(s['success_rate'])}, "
              f"violation rate {_fmt(s['violation_rate'])} over completed runs.")
     L.append("")
+    L += _explanations(s)
+    L.append("Plots: [violation_rate.png](violation_rate.png) (violation rate per filter and class), "
+             "[times.png](times.png) (assembly and arrival times).")
+    L.append("")
     L.append("## Per filter kind")
     L.append("")
-    L.append("| filter | runs | completed | violated | violation rate | " + " | ".join(HARD_CLASSES)
-             + " | arrival rate | uncertified steps |")
-    L.append("|---|---:|---:|---:|---:|" + "---:|" * len(HARD_CLASSES) + "---:|---:|")
+    L += _filter_table(s["per_filter"])
     for kind, f in s["per_filter"].items():
-        L.append(f"| {kind} | {f['runs']} | {f['completed']} | {f['violated']} | {_fmt(f['violation_rate'])} | "
-                 + " | ".join(_fmt(f["violation_rate_per_class"][c]) for c in HARD_CLASSES)
-                 + f" | {_fmt(f['arrival_rate'])} | {f['uncertified_steps_total']} |")
+        L.append(_filter_row(kind, f))
     L.append("")
+    for key, groups in (s.get("split") or {}).items():
+        L.append(f"## Per {key} and filter kind")
+        L.append("")
+        L += _filter_table(s["per_filter"], key)
+        for value, per in groups.items():
+            for kind, f in per.items():
+                L.append(_filter_row(kind, f, value))
+        L.append("")
     L.append("## Times (s)")
     L.append("")
     qs = [f"q{int(q * 100):02d}" for q in QUANTILES]
