@@ -25,8 +25,6 @@ from typing import TYPE_CHECKING, Any
 from safeform.world.scenario import Scenario, load_scenario, scenario_from_dict
 
 if TYPE_CHECKING:  # the heavy modules are imported by plan() and the methods that need them
-    from concurrent.futures import Executor
-
     from matplotlib.figure import Figure
 
     from safeform.analysis.audit import AuditReport
@@ -220,15 +218,16 @@ class PlanResult:
         return render_playback_html(self.finite_trajectory, self.scenario)
 
     def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True, *,
-                   pool: "Executor | None" = None, on_stage: Callable[[str], None] | None = None) -> None:
+                   parallel: bool = False, on_stage: Callable[[str], None] | None = None) -> None:
         """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
 
         ``name`` is the run folder's final path, which audit and report show (default
         ``folder``). Use :meth:`save` unless you manage the folder yourself.
 
-        With ``pool`` (a process pool, see :func:`safeform.present.figure_jobs.start_pool`)
-        the figures render in its workers while this process writes the playback page;
-        without one, here, one after the other. The files are the same either way.
+        With ``parallel`` the figures are drawn on two cores, part of them in a forked child
+        process (:func:`safeform.present.figure_jobs.write_figures_parallel`), while this
+        process draws the rest and writes the playback page; otherwise here, one after the
+        other. The files are the same either way.
         ``on_stage`` is called with ``"writing figures"`` before the artefacts.
         """
         from safeform.analysis.audit import write_audit
@@ -243,34 +242,17 @@ class PlanResult:
             return
         if on_stage is not None:
             on_stage("writing figures")
-        from safeform.present.figures import FIGURE_FILES, write_figures
+        from safeform.present.figures import write_figures
         from safeform.present.playback import write_playback_html
         from safeform.present.report import write_report_html
-        from safeform.sim.trajectory import atomic_write
 
         shown = self.finite_trajectory
         figs: list[Path] = []
-        rendered: dict[str, bytes] | None = None
-        if shown.T and pool is not None:
-            from concurrent.futures.process import BrokenProcessPool
+        if shown.T and parallel:
+            from safeform.present.figure_jobs import write_figures_parallel
 
-            from safeform.present.figure_jobs import submit_figures
-
-            try:
-                jobs = submit_figures(pool, shown, self.scenario)
-            except (BrokenProcessPool, RuntimeError):  # no worker could start: draw them here instead
-                jobs = None
-            write_playback_html(shown, self.scenario, folder / "playback.html")
-            try:
-                rendered = None if jobs is None else {f: jobs[f].result() for f in FIGURE_FILES}
-            except BrokenProcessPool:
-                rendered = None
-            if rendered is None:
-                figs = write_figures(shown, self.scenario, folder)
-            else:
-                for fname in FIGURE_FILES:
-                    atomic_write(folder / fname, lambda fh, data=rendered[fname]: fh.write(data))
-                    figs.append(folder / fname)
+            figs = write_figures_parallel(shown, self.scenario, folder,
+                                          also=lambda: write_playback_html(shown, self.scenario, folder / "playback.html"))
         elif shown.T:
             figs = write_figures(shown, self.scenario, folder)
             write_playback_html(shown, self.scenario, folder / "playback.html")

@@ -370,11 +370,7 @@ def cmd_plan(args) -> int:
     """``safeform plan``: the whole pipeline on one scenario: :func:`safeform.api.plan`, then the run
     folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``).
 
-    With artefacts, a pool of figure workers starts warming up before the flight
-    (:func:`safeform.present.figure_jobs.start_pool`), so that the figures render in
-    parallel after it."""
-    from contextlib import ExitStack
-
+    The figures are drawn on two cores (:func:`safeform.present.figure_jobs.figure_workers`)."""
     from rich.console import Console
 
     from safeform.api import plan, prepare_scenario
@@ -387,23 +383,19 @@ def cmd_plan(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
-    with ExitStack() as stack:
-        pool = None
-        if not args.no_artifacts:
-            from safeform.present.figure_jobs import start_pool
+    from safeform.present.figure_jobs import figure_workers
 
-            pool = start_pool()
-            stack.callback(pool.shutdown, cancel_futures=True)
-        folder = stack.enter_context(staging)
+    parallel = not args.no_artifacts and figure_workers() > 1
+    with staging as folder:
         if args.quiet:
             res = plan(sc, source=args.scenario)
-            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, pool=pool)
+            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
         else:
             with _PlanProgress(console, sc) as bar:
                 res = plan(sc, source=args.scenario, progress=bar.flown, on_stage=bar.stage)
                 bar.audited(res.audit)
                 bar.stage("writing run folder" if args.no_artifacts else "writing figures")
-                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, pool=pool)
+                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
     _print_summary(console, res.scenario, res.summary, res.bounds, res.result, res.audit)
     if res.diverged_at is not None:
         console.print(f"[red]the state diverged (NaN, infinity or beyond 1e100) at t = {res.diverged_at:g} s[/red]")

@@ -1,64 +1,85 @@
-"""The run's figures rendered in worker processes, in parallel with the rest of ``plan``.
+"""The run's figures drawn on two cores: half in a forked child process, half here.
 
-``safeform plan`` starts a small process pool before it flies (:func:`start_pool`): each
-worker imports matplotlib and loads its fonts (:func:`warm`) while the parent simulates,
-so that after the flight the six figures render on every core at once
-(:func:`submit_figures`), the parent meanwhile writing the playback page. The figures are
-the ones :func:`safeform.present.figures.render_figures` draws, byte for byte; only where
-they are drawn changes.
+``safeform plan`` spends most of its artefact time drawing the six figures (matplotlib's
+axes and ticks, in Python). :func:`write_figures_parallel` forks one child after the
+figure code is imported: the child inherits the trajectory and the imports for free
+(copy-on-write; nothing is pickled, no interpreter starts), draws its share and writes
+those PNG files atomically into the run folder, while this process draws the rest and
+calls ``also`` (e.g. writing the playback page). A child that fails, or a platform
+without ``fork``, costs nothing but time: its figures are then drawn here. The files are
+those of :func:`safeform.present.figures.write_figures`, byte for byte.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ProcessPoolExecutor
+import os
+from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from safeform.sim.trajectory import Trajectory
     from safeform.world.scenario import Scenario
 
-#: Figures in the order they are handed out: the slowest first, so the load balances.
-RENDER_ORDER = ("flight_3d.png", "velocity.png", "obstacle_distance.png", "formation_error.png",
-                "positions.png", "pair_distance.png")
+#: The child's share of the figures (about half of the drawing time on eleven_spheres);
+#: this process draws the others and the ``also`` work.
+CHILD_FIGURES = ("flight_3d.png", "velocity.png")
 
 
-def warm() -> bool:
-    """Import the figure code and load matplotlib's fonts (the first drawing's fixed cost); True."""
-    import io
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    import safeform.present.figures  # noqa: F401 - imported for its cost, here rather than later
-
-    fig = Figure(figsize=(1, 1), dpi=20)
-    FigureCanvasAgg(fig)
-    fig.text(0.5, 0.5, "warm 0.5 m/s^2")
-    fig.savefig(io.BytesIO(), format="png")
-    return True
+def figure_workers() -> int:
+    """Processes ``safeform plan`` draws its figures with: ``$SAFEFORM_FIGURE_WORKERS`` if
+    set (1: all in the main process), else 2 on a machine with 2 cores or more, else 1."""
+    text = os.environ.get("SAFEFORM_FIGURE_WORKERS", "").strip()
+    if text.isdigit():
+        return max(1, int(text))
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
 
 
-def render_one(name: str, traj: "Trajectory", scenario: "Scenario") -> bytes:
-    """PNG bytes of the figure ``name`` (one of ``FIGURE_FILES``) of ``traj`` flown in ``scenario``."""
-    from safeform.present.figures import render_figures
+def _write(folder: Path, rendered: dict[str, bytes]) -> None:
+    from safeform.sim.trajectory import atomic_write
 
-    return render_figures(traj, scenario, names=[name])[name]
+    for name, data in rendered.items():
+        atomic_write(folder / name, lambda fh, data=data: fh.write(data))
 
 
-def start_pool(workers: int = 2) -> ProcessPoolExecutor:
-    """A pool of ``workers`` fresh (spawned) processes, each already warming up (:func:`warm`).
-
-    Spawned, not forked: the parent may hold threads (a progress bar) and compiled kernels
-    that a forked child must not inherit half-way. Close it with ``shutdown()``.
-    """
+def write_figures_parallel(traj: "Trajectory", scenario: "Scenario", folder: str | Path,
+                           also: Callable[[], None] | None = None) -> list[Path]:
+    """Write every figure of ``traj`` into ``folder``, :data:`CHILD_FIGURES` in a forked child;
+    run ``also()`` here meanwhile. Return the paths in ``FIGURE_FILES`` order."""
     import multiprocessing
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm)
-    for _ in range(workers):  # a pool starts its processes on demand: ask for all of them now
-        pool.submit(int)
-    return pool
+    from safeform.analysis.limits import limits_of
+    from safeform.present.figures import FIGURE_FILES, render_figures
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    chk = limits_of(traj, scenario)  # once, before the fork: both processes read it
+    child_names = [n for n in FIGURE_FILES if n in CHILD_FIGURES]
+    here_names = [n for n in FIGURE_FILES if n not in CHILD_FIGURES]
+    child = None
+    if "fork" in multiprocessing.get_all_start_methods():
+        child = multiprocessing.get_context("fork").Process(
+            target=_child, args=(traj, scenario, folder, child_names, chk), daemon=True)
+        try:
+            child.start()
+        except OSError:  # no process left to fork: draw everything here
+            child = None
+    _write(folder, render_figures(traj, scenario, limits=chk, names=here_names))
+    if also is not None:
+        also()
+    if child is not None:
+        child.join()
+    if child is None or child.exitcode != 0 or not all((folder / n).is_file() for n in child_names):
+        _write(folder, render_figures(traj, scenario, limits=chk, names=child_names))
+    return [folder / n for n in FIGURE_FILES]
 
 
-def submit_figures(pool: ProcessPoolExecutor, traj: "Trajectory", scenario: "Scenario") -> dict[str, Future]:
-    """Hand every figure to ``pool``; file name -> future of its PNG bytes."""
-    return {name: pool.submit(render_one, name, traj, scenario) for name in RENDER_ORDER}
+def _child(traj, scenario, folder: Path, names: list[str], chk) -> None:  # pragma: no cover - runs in the fork
+    """The forked child's work; any failure is its exit code 1 (the parent then draws its
+    figures), never a traceback on the terminal."""
+    try:
+        from safeform.present.figures import render_figures
+
+        _write(folder, render_figures(traj, scenario, limits=chk, names=names))
+    except BaseException:  # noqa: BLE001 - reported by the exit code alone
+        raise SystemExit(1) from None
