@@ -176,3 +176,25 @@ def test_sensitivity_past_the_bound_and_rejected_values():
     assert np.isfinite(ok.late_formation_error_max)
     # consensus at tau = 0.01 s shrinks the errors; far past the bound it does not
     assert ok.final_formation_error_max < 0.05 < past.final_formation_error_max
+
+
+@pytest.mark.slow
+def test_report_opens_with_key_findings_and_puts_the_audit_beside_each_claim(small_report):
+    text = (small_report / "REPORT.md").read_text()
+    rep = json.loads((small_report / "reproduction.json").read_text())
+    # 3-5 key findings first, the variants defined before the big table
+    head = text.index("## Key findings")
+    block = text[head:text.index("##", head + 3)]
+    assert 3 <= sum(ln.startswith("- ") for ln in block.splitlines()) <= 5
+    assert head < text.index("## The variants") < text.index("## The paper's claims") < text.index("## Every variant")
+    # every claim's row shows the audit of the run it was measured on
+    assert "| audit of that run |" in text
+    audits = {v["variant"]: v["audit_passed"] for v in rep["comparison"]["variants"]}
+    for c in rep["claims"]:
+        if c["variant"] in audits:
+            row = next(ln for ln in text.splitlines() if ln.startswith(f"| {c['source']} | `{c['variant']}`"))
+            assert ("| passed |" in row) == audits[c["variant"]], row
+    # no sentence twice outside the tables
+    prose = [ln for ln in text.splitlines() if ln and not ln.startswith("|")]
+    sentences = [s.strip() for ln in prose for s in ln.split(". ") if len(s.strip()) > 30]
+    assert len(sentences) == len(set(sentences)), [s for s in sentences if sentences.count(s) > 1][:3]
