@@ -251,8 +251,10 @@ class PlanResult:
         if shown.T and parallel:
             from safeform.present.figure_jobs import write_figures_parallel
 
-            figs = write_figures_parallel(shown, self.scenario, folder,
-                                          also=lambda: write_playback_html(shown, self.scenario, folder / "playback.html"))
+            def playback() -> None:
+                write_playback_html(shown, self.scenario, folder / "playback.html")
+
+            figs = write_figures_parallel(shown, self.scenario, folder, also=playback)
         elif shown.T:
             figs = write_figures(shown, self.scenario, folder)
             write_playback_html(shown, self.scenario, folder / "playback.html")

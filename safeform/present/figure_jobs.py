@@ -43,7 +43,7 @@ def _write(folder: Path, rendered: dict[str, bytes]) -> None:
 
 
 def write_figures_parallel(traj: "Trajectory", scenario: "Scenario", folder: str | Path,
-                           also: Callable[[], None] | None = None) -> list[Path]:
+                           also: Callable[[], object] | None = None) -> list[Path]:
     """Write every figure of ``traj`` into ``folder``, :data:`CHILD_FIGURES` in a forked child;
     run ``also()`` here meanwhile. Return the paths in ``FIGURE_FILES`` order."""
     import multiprocessing
