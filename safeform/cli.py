@@ -184,12 +184,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fmt(x, unit: str = "", digits: int = 3, none: str = "never") -> str:
-    from safeform.formatting import fmt_number  # the one number formatter
-
-    return fmt_number(x, digits, none=none, unit=unit, nan="nan")
-
-
 def _fixed(x, decimals: int, unit: str, none: str = "n/a") -> str:
     """``x`` with a fixed number of decimals and its unit, so that a column's digits line up."""
     if x is None:
