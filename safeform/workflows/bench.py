@@ -1123,7 +1123,9 @@ def render_artifacts_markdown(g: dict) -> list[str]:
     L.append(f"`safeform plan {g['scenario']} --quiet` (the paper planner, the qp filter) in a fresh Python "
              f"subprocess per run, with every artefact (figures, report.html, playback.html) and with "
              f"`--no-artifacts`; median of {g['repeats']} interleaved rounds after one warm-up round of each, which "
-             "fills the compiled-kernel cache. The figures render in worker processes started before the flight.")
+             "fills the compiled-kernel cache. The figures are drawn on two cores (part in a forked child, "
+             "`safeform.present.figure_jobs`), so the ratio also depends on how busy the other core is: compare the "
+             "load averages in the header.")
     L.append("")
     L.append("| command | median (s) | samples (s) | / --no-artifacts |")
     L.append("|---|---:|---|---:|")
