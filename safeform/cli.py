@@ -67,12 +67,33 @@ def _port(text: str) -> int:
     return port
 
 
+#: The end of ``safeform --help``: examples and the exit codes.
+HELP_EPILOG = """examples:
+  safeform validate scenarios/eleven_spheres.yaml      check a scenario file, fly nothing
+  safeform plan scenarios/eleven_spheres.yaml          fly it; run folder runs/eleven_spheres/
+  safeform plan scenarios/eleven_spheres.yaml --filter clamp --no-artifacts
+  safeform audit runs/eleven_spheres                   judge a run folder from its files alone
+  safeform play runs/eleven_spheres --open             replay it in a browser
+  safeform reproduce scenarios/eleven_spheres.yaml     the paper's claims; runs/eleven_spheres-reproduction/
+
+exit codes:
+  0    clean: no hard limit violated (or the command has no verdict)
+  1    the audit found a violation of a hard limit (a diverged run is one)
+  2    bad input or usage: one line naming the file and the field; nothing written
+  3    internal error (a bug): one line, the traceback saved to a log file whose path is printed
+  130  interrupted (Ctrl-C)
+"""
+
 _FORCE_HELP = "replace DIR even if it is not a run folder safeform wrote (a file, or a folder of other things)"
 _MESH_HELP = "let mesh files lie outside the scenario's folder (only for scenario files you trust)"
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.")
+    from safeform import __version__
+
+    p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.",
+                epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"safeform {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     plan = sub.add_parser("plan", help="plan, filter, simulate, audit and record a scenario")
@@ -87,16 +108,17 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     val = sub.add_parser("validate", help="check a scenario file without running it")
-    val.add_argument("scenario")
+    val.add_argument("scenario", help="scenario YAML file")
     val.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     aud = sub.add_parser("audit", help="audit a run folder (exit 1 on a violation)")
-    aud.add_argument("run_dir")
+    aud.add_argument("run_dir", help="a run folder written by safeform plan (trajectory.npz, scenario.yaml)")
     aud.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     play = sub.add_parser("play", help="replay a run in a live meshcat viewer on 127.0.0.1")
-    play.add_argument("run_dir")
-    play.add_argument("--port", type=_port, default=None, help="TCP port 1-65535 (default: a free one)")
+    play.add_argument("run_dir", help="a run folder written by safeform plan")
+    play.add_argument("--port", type=_port, default=None,
+                      help="TCP port 1-65535 the viewer listens on, on 127.0.0.1 only (default: a free one, printed)")
     play.add_argument("--open", action="store_true", help="open a browser")
     play.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
@@ -135,7 +157,7 @@ def _parser() -> argparse.ArgumentParser:
 
     variants_help = "comma-separated variants (default all): " + ", ".join(VARIANTS)
     cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")
-    cmp_.add_argument("scenario")
+    cmp_.add_argument("scenario", help="scenario YAML file")
     cmp_.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
     cmp_.add_argument("--out", help="comparison folder (default runs/<scenario name>-compare/)")
     cmp_.add_argument("--t-max", type=float, help="override simulation.t_max, s")
@@ -144,8 +166,8 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
 
     rep = sub.add_parser("reproduce", help="the paper reproduced: variants, the paper's claims, sensitivity, REPORT.md")
-    rep.add_argument("scenario")
-    rep.add_argument("--out", help="report folder (default reports/<scenario name>/)")
+    rep.add_argument("scenario", help="scenario YAML file")
+    rep.add_argument("--out", help="report folder (default runs/<scenario name>-reproduction/)")
     rep.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
     rep.add_argument("--t-max", type=float, help="override simulation.t_max, s")
     rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of pi/(2 lambda_n))")
@@ -178,36 +200,123 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fmt(x, unit: str = "", digits: int = 3, none: str = "never") -> str:
-    from safeform.formatting import fmt_number  # the one number formatter
+def _fixed(x, decimals: int, unit: str, none: str = "n/a") -> str:
+    """``x`` with a fixed number of decimals and its unit, so that a column's digits line up."""
+    if x is None:
+        return none
+    x = float(x)
+    if not math.isfinite(x):
+        return f"{x} {unit}".strip()
+    return f"{x:.{decimals}f} {unit}".strip()
 
-    return fmt_number(x, digits, none=none, unit=unit, nan="nan")
+
+def _axis_limit(values, decimals: int, unit: str) -> str:
+    """One per-axis limit (all axes equal) or the three of them, e.g. ``3.00 m/s`` / ``(3, 3, 1) m/s``."""
+    vals = [float(v) for v in values]
+    if len(set(vals)) == 1:
+        return _fixed(vals[0], decimals, unit)
+    return "(" + ", ".join(f"{v:g}" for v in vals) + f") {unit}"
 
 
-def _print_summary(console, sc, summary, bounds, result) -> None:
+#: Verdict cells of the summary table: a symbol and a word, in colour (the word alone
+#: carries it without colour).
+_OK, _FAIL, _NOTE = "[green]\u2713 ok[/green]", "[bold red]\u2717 FAIL[/bold red]", "[yellow]! note[/yellow]"
+
+
+def _verdict(audit, name: str) -> str:
+    """The verdict cell of the audit's class ``name`` ('' when the audit has no such class)."""
+    try:
+        return _OK if audit.constraint(name).ok else _FAIL
+    except KeyError:
+        return ""
+
+
+def result_line(audit) -> str:
+    """The one-line verdict, e.g. ``FAILED: obstacle_clearance (F3 in O6 at 6.42 s), communication_range
+    (F1-F2 at 3.10 s)``: each violated hard class with who and when it was first violated."""
+    if audit.passed:
+        return "PASSED: no hard limit violated"
+    parts = []
+    for c in audit.constraints:
+        if not c.hard or c.ok:
+            continue
+        fv = c.first_violation or {}
+        who = "-".join(fv.get("agents") or c.worst_agents or [])
+        obstacle = fv.get("obstacle") or c.worst_obstacle
+        when = c.first_violation_time
+        if when is None:
+            when = c.worst_time
+        where = " ".join(x for x in (who, f"in {obstacle}" if obstacle else "",
+                                     f"at {when:.2f} s" if when is not None else "") if x)
+        parts.append(f"{c.name} ({where})" if where else c.name)
+    if not parts:  # the classes hold but the record is inconsistent or a violation is proven between rows
+        if not audit.consistency.get("ok", True):
+            parts.append("record_consistency")
+        if audit.coverage.get("proven_violations"):
+            parts.append("between_rows")
+    return "FAILED: " + ", ".join(parts)
+
+
+def _sphere_limit(sc) -> str | None:
+    """The centre-distance limit ``R_O + R_S`` of the scenario's spheres, with its value(s); None without spheres."""
+    radii = sorted({float(o.radius) for o in sc.obstacles if getattr(o, "type", "") == "sphere"})
+    if not radii:
+        return None
+    R_S = float(sc.limits.R_S)
+    if len(radii) == 1:
+        return f"> R_O + R_S = {radii[0] + R_S:.3f} m"
+    return f"> R_O + R_S = {radii[0] + R_S:.3f}-{radii[-1] + R_S:.3f} m"
+
+
+def summary_table(sc, summary, bounds, result, audit):
+    """The table ``safeform plan`` prints: quantity, measured, bound or limit with its value, verdict.
+
+    Times in s with 2 decimals, distances in m with 3, speeds and accelerations with 2.
+    The verdict of a limit row is its audit class's (``ok`` / ``FAIL``); rows that do not
+    apply are left out: the centre distance without sphere obstacles, the uncertified
+    steps for a filter that certifies nothing (``clamp``, ``none``).
+    """
     from rich.table import Table
 
     lim = sc.limits
-    t = Table(title=f"{sc.name}: filter {result.trajectory.filter}, seed {sc.planner.seed}")
+    t = Table(title=f"{sc.name}: planner {sc.planner.kind}, filter {result.trajectory.filter}, seed {sc.planner.seed}")
     t.add_column("quantity")
     t.add_column("measured", justify="right")
-    t.add_column("bound / limit", justify="right")
-    t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fmt(summary.assembly_time, "s"),
-              f">= {bounds.assembly_leader_steady:.2f} s (leader steady), >= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)")
-    t.add_row("leader arrival (within goal tolerance)", _fmt(summary.arrival_time, "s"),
-              f">= {bounds.arrival_pass:.2f} s (passing)")
-    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)", _fmt(summary.settled_time, "s"),
-              f">= {bounds.arrival_stop:.2f} s (stopping)")
-    t.add_row("min QUAV-obstacle centre distance", _fmt(summary.min_obstacle_centre_distance, "m", 6, "n/a"),
-              "> R_O + R_S")
-    t.add_row("min obstacle clearance (distance to the surface - R_S)", _fmt(summary.min_obstacle_clearance, "m", none="n/a"), "> 0")
-    t.add_row("min pair distance", _fmt(summary.min_pair_distance, "m", 6, "n/a"), f">= 2 R_S = {2 * lim.R_S:g} m")
-    t.add_row("max pair distance", _fmt(summary.max_pair_distance, "m", 6, "n/a"), f"<= R_C = {lim.R_C:g} m")
-    t.add_row("peak speed per axis", _fmt(summary.peak_axis_speed, "m/s"), f"<= {max(lim.v_max):g} m/s")
-    t.add_row("peak acceleration per axis", _fmt(summary.peak_axis_acceleration, "m/s^2"), f"<= {max(lim.a_max):g} m/s^2")
-    t.add_row("steps the filter could not certify", str(summary.uncertified_steps), "0")
-    t.add_row("real-time factor", f"{result.real_time_factor:.2f}", "")
-    console.print(t)
+    t.add_column("bound / limit")
+    t.add_column("verdict")
+    t.add_row("formation assembled (max e_i <= 0.05 m for 0.5 s)", _fixed(summary.assembly_time, 2, "s", "never"),
+              f">= {bounds.assembly_leader_steady:.2f} s (leader steady), "
+              f">= {bounds.assembly_leader_cooperating:.2f} s (leader cooperating)", "")
+    t.add_row("leader arrival (within goal tolerance)", _fixed(summary.arrival_time, 2, "s", "never"),
+              f">= {bounds.arrival_pass:.2f} s (passing)", "")
+    t.add_row("leader settled (within the tolerance at <= 0.1 m/s per axis)",
+              _fixed(summary.settled_time, 2, "s", "never"), f">= {bounds.arrival_stop:.2f} s (stopping)", "")
+    centre = _sphere_limit(sc)
+    if centre is not None and summary.min_obstacle_centre_distance is not None:
+        t.add_row("min QUAV-sphere centre distance", _fixed(summary.min_obstacle_centre_distance, 3, "m"), centre,
+                  _verdict(audit, "obstacle_clearance"))
+    if sc.obstacles:
+        t.add_row("min obstacle clearance (distance to the surface - R_S)",
+                  _fixed(summary.min_obstacle_clearance, 3, "m"), "> 0 m", _verdict(audit, "obstacle_clearance"))
+    if sc.n > 1:
+        t.add_row("min pair distance", _fixed(summary.min_pair_distance, 3, "m"),
+                  f">= 2 R_S = {2 * lim.R_S:.3f} m", _verdict(audit, "pair_separation"))
+        t.add_row("max pair distance", _fixed(summary.max_pair_distance, 3, "m"),
+                  f"<= R_C = {lim.R_C:.3f} m", _verdict(audit, "communication_range"))
+    t.add_row("peak speed per axis", _fixed(summary.peak_axis_speed, 2, "m/s"),
+              f"<= v_max = {_axis_limit(lim.v_max, 2, 'm/s')}", _verdict(audit, "velocity"))
+    t.add_row("peak acceleration per axis", _fixed(summary.peak_axis_acceleration, 2, "m/s^2"),
+              f"<= a_max = {_axis_limit(lim.a_max, 2, 'm/s^2')}", _verdict(audit, "acceleration"))
+    if audit.filter_record.get("certifies", True):
+        n_unc = summary.uncertified_steps
+        t.add_row("steps the filter could not certify", str(n_unc), "0 (a note, not a hard limit)",
+                  _OK if n_unc == 0 else _NOTE)
+    t.add_row("real-time factor (simulated s per wall s)", f"{result.real_time_factor:.2f}", "", "")
+    return t
+
+
+def _print_summary(console, sc, summary, bounds, result, audit) -> None:
+    console.print(summary_table(sc, summary, bounds, result, audit))
 
 
 def _print_delay_warning(sc) -> None:
@@ -219,11 +328,60 @@ def _print_delay_warning(sc) -> None:
         print(line, file=sys.stderr)
 
 
+class _PlanProgress:
+    """The progress line of ``safeform plan``: the stage (planning, flying, auditing, writing
+    figures), the simulated time against the run's end (``t_max``, or "arrived at" once the
+    loop stops early) and, from the audit on, the hard limits found violated. Neutral
+    colours; red is kept for violations."""
+
+    def __init__(self, console, sc):
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.sc = sc
+        self.bar = Progress(SpinnerColumn(style="cyan"), TextColumn("[bold]{task.fields[stage]:<16}"),
+                            BarColumn(complete_style="cyan", finished_style="cyan", pulse_style="grey50"),
+                            TextColumn("{task.fields[detail]}"), TimeElapsedColumn(),
+                            console=console, transient=True)
+        self.task = self.bar.add_task(sc.name, total=None, stage="planning", detail=f"{sc.name} ({sc.filter.kind})")
+        self.t = 0.0
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def stage(self, name: str) -> None:
+        """Enter the stage ``name`` (``flying``, ``auditing``, ``writing figures``, ...)."""
+        t_max = self.sc.simulation.t_max
+        if name == "flying":  # the planner and filter load first; the bar starts at the loop's first step
+            self.bar.update(self.task, stage="planning", detail="loading the planner and the filter")
+        elif name == "auditing":
+            ended = "arrived, stopped" if self.t < t_max - 1e-9 else "ran to t_max"
+            self.bar.update(self.task, stage="auditing", total=self.t or 1.0, completed=self.t or 1.0,
+                            detail=f"{ended} at {self.t:.2f} s; checking every sample")
+        else:
+            self.bar.update(self.task, stage=name, total=None, completed=0)
+
+    def flown(self, t: float, t_max: float) -> None:
+        """The loop's progress callback: simulated time ``t`` of ``t_max`` (s)."""
+        self.t = t
+        self.bar.update(self.task, stage="flying", total=t_max, completed=t, detail=f"t = {t:.2f} of {t_max:g} s")
+
+    def audited(self, audit) -> None:
+        """Show the audit's verdict so far (the hard classes violated), for the stages after it."""
+        bad = audit.hard_violations
+        self.found = "[red]" + f"{len(bad)} violated: " + ", ".join(bad) + "[/red]" if bad else "no violation"
+        self.bar.update(self.task, detail=f"audit: {self.found}")
+
+
 def cmd_plan(args) -> int:
     """``safeform plan``: the whole pipeline on one scenario: :func:`safeform.api.plan`, then the run
-    folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``)."""
+    folder, staged before flying so that an unwritable ``--out`` fails first (as ``PlanResult.save``).
+
+    The figures are drawn on two cores (:func:`safeform.present.figure_jobs.figure_workers`)."""
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from safeform.api import plan, prepare_scenario
     from safeform.sim.runfolder import RunFolder
@@ -235,24 +393,30 @@ def cmd_plan(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
+    from safeform.present.figure_jobs import figure_workers
+
+    parallel = not args.no_artifacts and figure_workers() > 1
     with staging as folder:
         if args.quiet:
             res = plan(sc, source=args.scenario)
+            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
         else:
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("t = {task.completed:.2f} s"),
-                          TimeRemainingColumn(), console=console, transient=True) as bar:
-                task = bar.add_task(f"{sc.name} ({sc.filter.kind})", total=sc.simulation.t_max)
-                res = plan(sc, source=args.scenario, progress=lambda t, tmax: bar.update(task, completed=t))
-        res.write_into(folder.path, str(out), artifacts=not args.no_artifacts)
-    _print_summary(console, res.scenario, res.summary, res.bounds, res.result)
+            with _PlanProgress(console, sc) as bar:
+                res = plan(sc, source=args.scenario, progress=bar.flown, on_stage=bar.stage)
+                bar.audited(res.audit)
+                bar.stage("writing run folder" if args.no_artifacts else "writing figures")
+                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
+    _print_summary(console, res.scenario, res.summary, res.bounds, res.result, res.audit)
     if res.result.planner_fallback:
         console.print(f"[bold red]planner {res.scenario.planner.kind} fell back to the paper planner:[/bold red] "
                       f"{res.result.planner_fallback}")
     if res.diverged_at is not None:
         console.print(f"[red]the state diverged (NaN, infinity or beyond 1e100) at t = {res.diverged_at:g} s[/red]")
-    verdict = "[green]audit passed[/green]" if res.audit.passed else "[red]audit found violations[/red]"
-    console.print(f"{verdict}: {out}/audit.md")
-    console.print(f"run folder: {out}")
+    line = result_line(res.audit)
+    console.print(f"[bold green]{line}[/bold green]" if res.audit.passed else f"[bold red]{line}[/bold red]",
+                  highlight=False, soft_wrap=True)
+    console.print(f"audit: {out}/audit.md", highlight=False)
+    console.print(f"run folder: {out}", highlight=False)
     return EXIT_OK if res.audit.passed else EXIT_VIOLATION
 
 
@@ -442,7 +606,7 @@ def cmd_reproduce(args) -> int:
     gammas = list(GAMMA_VALUES) if gammas is None else gammas
     braking = _floats(args.braking_fractions, "--braking-fractions")
     braking = list(BRAKING_FRACTIONS) if braking is None else braking
-    out = Path(args.out) if args.out else Path("reports") / sc.name
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-reproduction"  # never over the committed reports/
     command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:
