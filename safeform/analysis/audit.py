@@ -432,25 +432,9 @@ def audit_run(run_dir: str | Path, allow_outside_meshes: bool = False) -> AuditR
         RunDirError: the folder, the trajectory or the scenario is missing or corrupt, or
             they do not match; the message names the file and what is wrong.
     """
-    folder = Path(run_dir)
-    if not folder.exists():
-        raise RunDirError(f"{folder}: no such run folder (create one with 'safeform plan SCENARIO --out {folder}')")
-    if not folder.is_dir():
-        raise RunDirError(f"{folder}: not a folder (give the run folder that holds trajectory.npz and scenario.yaml)")
-    tpath = folder / "trajectory.npz"
-    spath = folder / "scenario.yaml"
-    try:
-        traj = Trajectory.load(tpath)
-    except RunDirError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure to decode the file means a corrupt record
-        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__})") from None
-    if not spath.is_file():
-        raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
-    try:
-        scenario = load_scenario(spath, resources=False, allow_outside_meshes=allow_outside_meshes)
-    except ScenarioError as exc:
-        raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
+    from safeform.sim.runfolder import read_run_folder
+
+    traj, scenario = read_run_folder(run_dir, allow_outside_meshes)
     return audit_trajectory(traj, scenario, str(run_dir))
 
 

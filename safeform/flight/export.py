@@ -50,25 +50,11 @@ def load_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
             (its velocity and acceleration between rows are unknown).
     """
     from safeform.analysis.audit import _check_record
-    from safeform.errors import ScenarioError
-    from safeform.world.scenario import load_scenario
 
-    folder = Path(run_dir)
-    if not folder.is_dir():
-        raise RunDirError(f"{folder}: no such run folder (create one with 'safeform plan SCENARIO --out {folder}')")
-    tpath, spath = folder / "trajectory.npz", folder / "scenario.yaml"
-    try:
-        traj = Trajectory.load(tpath)
-    except RunDirError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure to decode the file is a corrupt record
-        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__}: {exc})") from None
-    if not spath.is_file():
-        raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
-    try:
-        sc = load_scenario(spath)
-    except ScenarioError as exc:
-        raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
+    from safeform.sim.runfolder import read_run_folder
+
+    traj, sc = read_run_folder(run_dir)
+    tpath = Path(run_dir) / "trajectory.npz"
     try:
         _check_record(traj, sc)
     except RunDirError as exc:

@@ -29,14 +29,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from safeform.errors import RunDirError, ScenarioError, UsageError
+from safeform.errors import RunDirError, UsageError
 from safeform.flight import fly as F
 from safeform.flight.vehicles import VEHICLES
 from safeform.formatting import fmt_number as fmt
 from safeform.formatting import jsonable
 from safeform.formatting import markdown_table as table
+from safeform.sim.runfolder import read_run_folder
 from safeform.sim.trajectory import Trajectory, atomic_write_text
-from safeform.world.scenario import Scenario, load_scenario
+from safeform.world.scenario import Scenario
 
 if TYPE_CHECKING:
     from safeform.analysis.audit import AuditReport
@@ -56,24 +57,8 @@ def load_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
         RunDirError: the folder, trajectory.npz or scenario.yaml is missing or corrupt, they
             do not match, or the record cannot be flown (``record_every`` > 1, diverged).
     """
-    folder = Path(run_dir)
-    if not folder.exists():
-        raise RunDirError(f"{folder}: no such run folder (create one with 'safeform plan SCENARIO --out {folder}')")
-    if not folder.is_dir():
-        raise RunDirError(f"{folder}: not a folder (give the run folder that holds trajectory.npz and scenario.yaml)")
-    tpath, spath = folder / "trajectory.npz", folder / "scenario.yaml"
-    try:
-        traj = Trajectory.load(tpath)
-    except RunDirError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure to decode the file means a corrupt record
-        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__}: {exc})") from None
-    if not spath.is_file():
-        raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
-    try:
-        sc = load_scenario(spath)
-    except ScenarioError as exc:
-        raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
+    traj, sc = read_run_folder(run_dir)
+    tpath = Path(run_dir) / "trajectory.npz"
     names = [str(x) for x in np.asarray(traj.names).reshape(-1)]
     if traj.p.ndim != 3 or names != list(sc.names):
         raise RunDirError(f"{tpath}: names: the trajectory's agents {names} are not the scenario's {sc.names}")

@@ -40,11 +40,11 @@ from pathlib import Path
 
 import yaml
 
-from safeform.errors import OutputError
+from safeform.errors import OutputError, RunDirError, ScenarioError
 from safeform.world.obstacles import MeshObstacle
-from safeform.world.scenario import Scenario
+from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.loop import SimulationResult
-from safeform.sim.trajectory import atomic_write_text
+from safeform.sim.trajectory import Trajectory, atomic_write_text
 
 #: The file safeform writes into every run folder it makes; only such a folder (or an
 #: empty one) is ever replaced without ``--force``.
@@ -323,3 +323,37 @@ def write_core(folder: Path, result: SimulationResult, summary: dict, source: st
             shutil.copyfile(o.file, folder / MESH_DIR / _mesh_name(k, o.file))
     atomic_write_text(folder / "scenario.yaml", scenario_yaml(result.scenario, source))
     atomic_write_text(folder / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def read_run_folder(run_dir: str | Path, allow_outside_meshes: bool = False) -> tuple[Trajectory, Scenario]:
+    """The recorded trajectory and the scenario that ran, read from a run folder.
+
+    Every reader of run folders (``safeform audit``, ``fly``, ``export``) starts here, so
+    that a damaged folder gets the same one-line message whatever the command. The
+    scenario is loaded without the record-memory check (``resources=False``): a run that
+    was flown is read whatever this machine's memory; its meshes must lie inside the run
+    folder (runs copy them to ``meshes/``) unless ``allow_outside_meshes``.
+
+    Raises:
+        RunDirError: the folder, ``trajectory.npz`` or ``scenario.yaml`` is missing or
+            cannot be read; the message names the file.
+    """
+    folder = Path(run_dir)
+    if not folder.exists():
+        raise RunDirError(f"{folder}: no such run folder (create one with 'safeform plan SCENARIO --out {folder}')")
+    if not folder.is_dir():
+        raise RunDirError(f"{folder}: not a folder (give the run folder that holds trajectory.npz and scenario.yaml)")
+    tpath, spath = folder / "trajectory.npz", folder / "scenario.yaml"
+    try:
+        traj = Trajectory.load(tpath)
+    except RunDirError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure to decode the file means a corrupt record
+        raise RunDirError(f"{tpath}: not a readable trajectory file ({exc.__class__.__name__})") from None
+    if not spath.is_file():
+        raise RunDirError(f"{spath}: no such file (a run folder holds the scenario that ran, scenario.yaml)")
+    try:
+        scenario = load_scenario(spath, resources=False, allow_outside_meshes=allow_outside_meshes)
+    except ScenarioError as exc:
+        raise RunDirError(f"{spath}: the run's scenario cannot be used: {exc}") from None
+    return traj, scenario
