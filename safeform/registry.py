@@ -120,10 +120,11 @@ PLANNERS = Registry("safeform.planners", {
     "mpc": "planners.mpc:MPCPlanner",
 })
 
-#: The safety filters: ``qp`` (OSQP), ``clamp`` (the paper's (20)-(21)) and ``none``, and
+#: The safety filters: ``qp`` (OSQP), ``qp-distributed`` (one QP per agent), ``clamp`` (the paper's (20)-(21)) and ``none``, and
 #: any that another package registers under the ``safeform.filters`` entry-point group.
 FILTERS = Registry("safeform.filters", {
     "qp": "safeform.filter.qp:QPFilter",
+    "qp-distributed": "safeform.filter.distributed:DistributedFilter",
     "clamp": "safeform.filter.clamp:ClampFilter",
     "none": "safeform.filter.clamp:NoFilter",
 })

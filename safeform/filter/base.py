@@ -34,9 +34,12 @@ REASON_NON_FINITE = 3  #: OSQP returned a non-finite iterate
 REASON_UNFINISHED = 4  #: OSQP stopped early and the exact re-check did not certify its iterate
 REASON_NOMINAL = 5  #: the nominal velocity was not finite
 REASON_OVERSPEED = 6  #: |v_prev| > v_max on some axis: braking back towards the box at a_max
+REASON_INFEASIBLE = 7  #: qp-distributed: an agent's local QP had no solution even with its hard rows alone
+REASON_STALE = 8  #: qp-distributed: a pair heard nothing for longer than the filter keeps history
 REASON_NAMES = {REASON_NONE: "", REASON_SOLVER_STATUS: "solver_status", REASON_SOLVER_ERROR: "solver_error",
                 REASON_NON_FINITE: "non_finite_solution", REASON_UNFINISHED: "unfinished_solve",
-                REASON_NOMINAL: "non_finite_nominal", REASON_OVERSPEED: "overspeed"}
+                REASON_NOMINAL: "non_finite_nominal", REASON_OVERSPEED: "overspeed",
+                REASON_INFEASIBLE: "local_qp_infeasible", REASON_STALE: "stale_messages"}
 
 
 class FilterInputError(RuntimeError):

@@ -1,0 +1,372 @@
+"""The distributed safety filter (``filter: qp-distributed``): one tiny QP per agent and step.
+
+Each agent decides from its *local view* only (:class:`~safeform.filter.distributed.rows.LocalView`):
+its own position and previous velocity, its own history, and the last message it received
+from each neighbour, tau old (``planner.tau``, ``Scenario.delay_steps`` control periods).
+The filter simulates the network: it keeps every agent's history in a ring buffer, and a
+pair's message exchange of a step is lost with probability ``drop_probability`` (both
+directions together: the pair then keeps its last exchange, which ages). ``step(p, v, v_nom)``
+builds the views from that buffer and solves each agent's QP
+
+    minimise ||v_i - v_nom,i||^2  over its velocity and acceleration boxes and its rows:
+    its obstacles (the centralised filter's rows and braking rule, safeform.filter.qp),
+    and one separation half and one range half per neighbour (rows.py; README,
+    "The distributed filter", has the argument that the halves keep every pair).
+
+Neighbours: the comm graph's links, the range pairs, and every agent within the sensing
+radius (:meth:`DistributedFilter.sensing_radius`, at least the braking reach plus
+2 ||v_max|| tau), decided on the stamped positions, so both sides agree.
+
+Per agent: the nominal clipped into its box is used unsolved when it meets every soft
+row; else the soft QP is solved (daqp, or OSQP for comparison); if it is infeasible the
+hard rows alone (they carry the guarantee) are solved; if those are infeasible too the
+agent brakes at a_max and the step is marked (``STATUS_FALLBACK``, reason
+``local_qp_infeasible``). A step is certified (``STATUS_OK``) when every agent's output
+keeps its hard rows, re-checked in m/s.
+
+Deadlock is reported, not hidden: an agent whose applied velocity stays far from its
+(box-clipped) nominal for ``deadlock_time`` seconds is counted as stuck; ``deadlocks``
+lists the episodes and :meth:`DistributedFilter.summary` the totals.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from safeform.filter.base import (REASON_INFEASIBLE, REASON_NOMINAL, REASON_NONE, REASON_OVERSPEED, REASON_STALE,
+                                  STATUS_FALLBACK, STATUS_OK, FilterInputError, FilterStep)
+from safeform.filter.distributed import rows as R
+from safeform.filter.distributed.solvers import SOLVED, SOLVERS
+from safeform.filter.qp.filter import (OVERSPEED_TOL, Z_CAP, FilterLimits, RowLayout, obstacle_candidates,
+                                       safety_rows)
+from safeform.world.geometry import ObstacleSet
+from safeform.world.scenario import Scenario
+
+#: Margin added to every row of a local QP, in units of a_min dt.
+MARGIN_Z = 1e-7
+#: An agent counts as stuck on a step when its applied velocity is further than this
+#: share of its box-clipped nominal's speed from it (and that speed exceeds STUCK_SPEED).
+STUCK_SHARE = 0.5
+#: Nominal speeds (m/s) below this never count as stuck (an agent asked to hover).
+STUCK_SPEED = 0.1
+
+
+class DistributedParams(BaseModel):
+    """``filter.qp-distributed:`` settings.
+
+    drop_probability: chance that a pair's exchange of a step is lost (0 <= p < 1).
+    seed: the seed of the drops. solver: ``daqp`` (default) or ``osqp``.
+    deadlock_time: seconds an agent may stay stuck before it is reported (s).
+    max_silence: steps beyond tau a pair may go unheard (the history kept); longer, and
+    both agents brake, marked ``stale_messages``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    drop_probability: float = Field(0.0, ge=0.0, lt=1.0)
+    seed: int = Field(0, ge=0)
+    solver: Literal["daqp", "osqp"] = "daqp"
+    deadlock_time: float = Field(2.0, gt=0.0, le=1e6)
+    max_silence: int = Field(500, ge=1, le=100_000)
+
+
+class DistributedFilter:
+    """``filter: qp-distributed``: every agent filters its own velocity from its local view.
+
+    After a run: ``counts`` (dict: steps, agent_steps, skipped, solved, hard_only,
+    infeasible, stale, overspeed, dropped, exchanges), ``deadlocks`` (episodes: agent,
+    start s, duration s, ongoing), ``agent_times`` (per agent-step wall time, s, when
+    ``keep_times``) and, with ``record_qps``, the local QPs that needed a solve.
+    """
+
+    name = "qp-distributed"
+    Params = DistributedParams
+
+    def __init__(self, params: DistributedParams | None = None, record_qps: bool = False, keep_times: bool = False):
+        self._params = params
+        self.record_qps = record_qps
+        self.keep_times = keep_times
+
+    # ---- set-up -----------------------------------------------------------------------
+
+    def reset(self, scenario: Scenario) -> None:
+        """Read limits, parameters and the graph of ``scenario``; empty the history."""
+        sc = scenario
+        self.scenario = sc
+        prm = self._params or sc.filter.params(self.name) or DistributedParams()
+        self.params = prm
+        self.limits = FilterLimits.from_scenario(sc)
+        self.obstacles = ObstacleSet.from_scenario(sc)
+        self.n = sc.n
+        self.D = sc.delay_steps
+        self.H = self.D + prm.max_silence + 1
+        self._solve = SOLVERS[prm.solver]
+        self._rng = np.random.default_rng(prm.seed)
+        self._hist_p = np.zeros((self.H, self.n, 3))
+        self._hist_v = np.zeros((self.H, self.n, 3))
+        self.k = -1
+        self._stamp = np.zeros((self.n, self.n), dtype=np.int64)
+        self._was_neighbour = np.zeros((self.n, self.n), dtype=bool)
+        fixed = sc.range_pair_mask | (sc.adjacency > 0)
+        iu, ju = np.triu_indices(self.n, 1)
+        keep = fixed[iu, ju]
+        self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2)
+        self._ranged = sc.range_pair_mask
+        self._stuck = np.zeros(self.n, dtype=np.int64)
+        self._stuck_steps = max(1, int(round(prm.deadlock_time / self.limits.dt)))
+        self.deadlocks: list[dict] = []
+        self._open: dict[int, dict] = {}
+        self.counts = dict(steps=0, agent_steps=0, skipped=0, solved=0, hard_only=0, infeasible=0, stale=0,
+                           overspeed=0, dropped=0, exchanges=0, certified_steps=0)
+        self.agent_times: list[float] = []
+        self.qps: list[tuple] = []
+        lim = self.limits
+        self._scale = lim.a_max * lim.dt
+        self._s_ref = lim.a_min * lim.dt
+        self._w = (self._scale / self._s_ref) ** 2 / (1.0 + Z_CAP)
+
+    def sensing_radius(self) -> float:
+        """Distance (m) within which two agents are neighbours: 2 R_S plus the braking
+        reach of the largest closing speed 2 ||v_max|| at a_brake (each half brakes at
+        a_brake towards its plane, so the pair at 2 a_brake), plus 2 ||v_max|| tau (the
+        most the stamped positions are off), plus 2 ||v_max|| dt and 1 m."""
+        lim = self.limits
+        V = float(np.linalg.norm(lim.v_max))
+        s = 2.0 * V
+        tau = self.D * lim.dt
+        reach = s * s / (2.0 * 2.0 * lim.a_brake) + 1.5 * s * lim.dt
+        return 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
+
+    # ---- the network ------------------------------------------------------------------
+
+    def _exchange(self, k: int) -> np.ndarray:
+        """Neighbour pairs (P, 2), i < j, after this step's (lossy) exchange."""
+        fresh = max(k - self.D, 0)
+        P_s = self._hist_p[fresh % self.H]
+        from scipy.spatial import cKDTree
+
+        near = cKDTree(P_s).query_pairs(self.sensing_radius(), output_type="ndarray").reshape(-1, 2)
+        pairs = np.unique(np.concatenate([self._fixed_pairs, np.sort(near, axis=1)]), axis=0).astype(np.int64)
+        if not len(pairs):
+            return pairs.reshape(0, 2)
+        I, J = pairs[:, 0], pairs[:, 1]
+        entering = ~self._was_neighbour[I, J]
+        got = self._rng.random(len(pairs)) >= self.params.drop_probability
+        # a pair that comes into range starts from the state at which it was sensed
+        upd = got | entering | (k <= self.D)
+        self._stamp[I[upd], J[upd]] = fresh
+        self._stamp[J[upd], I[upd]] = fresh
+        self.counts["exchanges"] += len(pairs)
+        self.counts["dropped"] += int((~upd).sum())
+        self._was_neighbour[:] = False
+        self._was_neighbour[I, J] = True
+        return pairs
+
+    def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray) -> R.LocalView:
+        """The local views of this step: two halves per neighbour pair, from the history."""
+        I, J = pairs[:, 0], pairs[:, 1]
+        s = self._stamp[I, J]
+        agent = np.concatenate([I, J])
+        other = np.concatenate([J, I])
+        stamp = np.concatenate([s, s])
+        row = stamp % self.H
+        return R.LocalView(
+            p=p, v=v, agent=agent, other=other,
+            sigma=np.where(agent < other, 1.0, -1.0), age=self.k - stamp,
+            own_p=self._hist_p[row, agent], own_v=self._hist_v[row, agent],
+            msg_p=self._hist_p[row, other], msg_v=self._hist_v[row, other],
+            ranged=self._ranged[agent, other])
+
+    def _obstacle_rows(self, p: np.ndarray, v: np.ndarray) -> R.HalfRows:
+        """Each agent's obstacle rows, from its own state and the map: the centralised
+        filter's rows (CBF and braking in one bound) for every obstacle within its reach.
+        Hard bound: n . v >= -h / dt (the convex lower bound of the next clearance)."""
+        K = len(self.obstacles)
+        if not K:
+            z = np.zeros(0)
+            return R.HalfRows(np.zeros(0, int), np.zeros((0, 3)), z, z, np.zeros(0, np.int8))
+        lim = self.limits
+        cand = obstacle_candidates(p, v, K, self.obstacles, lim, lim.dt)
+        lay = RowLayout.build(self.n, K, np.zeros((0, 2), int), np.zeros(0, bool))
+        rows = safety_rows(p, v, lay, lim, self.obstacles, candidates=cand)
+        a = np.flatnonzero(rows.active)
+        hard = -rows.h[a] / lim.dt
+        return R.HalfRows(lay.i[a], rows.Ji[a], np.maximum(rows.b[a], hard), hard,
+                          np.full(len(a), R.OBSTACLE, np.int8))
+
+    # ---- one step -----------------------------------------------------------------------
+
+    def step(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> FilterStep:
+        """Every agent's own QP from its local view; see the module docstring.
+
+        p (n, 3) m, v (n, 3) previous applied velocity, v_nom (n, 3) m/s.
+
+        Raises:
+            FilterInputError: p or v is not finite.
+        """
+        t0 = time.perf_counter()
+        p = np.array(p, dtype=float)
+        v = np.array(v, dtype=float)
+        v_nom = np.asarray(v_nom, dtype=float)
+        for what, x in (("position p", p), ("previous velocity v", v)):
+            bad = ~np.isfinite(x).all(axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise FilterInputError(f"qp-distributed filter, step {self.k + 1}: the {what} of agent {i} is not "
+                                       f"finite ({x[i].tolist()})")
+        self.k += 1
+        k, lim, n = self.k, self.limits, self.n
+        if k == 0:  # before the start the agents were where they are now
+            self._hist_p[:] = p
+            self._hist_v[:] = v
+        self._hist_p[k % self.H] = p
+        self._hist_v[k % self.H] = v
+        pairs = self._exchange(k)
+        view = self.views(p, v, pairs)
+        stale_agents = np.unique(view.agent[view.age > self.D + self.params.max_silence])
+        parts = [self._obstacle_rows(p, v),
+                 R.separation_rows(view, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt),
+                 R.range_rows(view, lim.R_C, lim.a_max, lim.a_brake, lim.kappa, lim.dt)]
+        agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
+        G = np.concatenate([x.G for x in parts])
+        b_soft = np.concatenate([x.b_soft for x in parts])
+        b_hard = np.concatenate([x.b_hard for x in parts])
+        order = np.argsort(agent, kind="stable")
+        starts = np.searchsorted(agent[order], np.arange(n + 1))
+        shared = (time.perf_counter() - t0) / max(n, 1)
+
+        out = np.empty((n, 3))
+        reason = np.zeros(n, dtype=np.int64)
+        active = iters = 0
+        overspeed = (np.abs(v) > lim.v_max * (1 + OVERSPEED_TOL)).any(axis=1)
+        dv = lim.a_max * lim.dt
+        for i in range(n):
+            ta = time.perf_counter()
+            sel = order[starts[i]:starts[i + 1]]
+            if overspeed[i] or i in stale_agents or not np.isfinite(v_nom[i]).all():
+                out[i] = v[i] - np.clip(v[i], -dv, dv)
+                reason[i] = (REASON_OVERSPEED if overspeed[i] else REASON_STALE if i in stale_agents
+                             else REASON_NOMINAL)
+            else:
+                out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel])
+                active += a_i
+                iters += it
+            if self.keep_times:
+                self.agent_times.append(shared + time.perf_counter() - ta)
+        self.counts["steps"] += 1
+        self.counts["agent_steps"] += n
+        self.counts["overspeed"] += int(overspeed.sum())
+        self.counts["stale"] += int(len(stale_agents))
+        self._track_deadlock(out, v, v_nom)
+        failed = reason != REASON_NONE
+        if failed.any():
+            return FilterStep(v=out, status=STATUS_FALLBACK, active=int(active), iterations=int(iters),
+                              solve_time=time.perf_counter() - t0, reason=int(reason[np.flatnonzero(failed)[0]]))
+        self.counts["certified_steps"] += 1
+        return FilterStep(v=out, status=STATUS_OK, active=int(active), iterations=int(iters),
+                          solve_time=time.perf_counter() - t0)
+
+    def _agent_step(self, v: np.ndarray, v_nom: np.ndarray, G: np.ndarray, b_soft: np.ndarray,
+                    b_hard: np.ndarray) -> tuple[np.ndarray, int, int, int]:
+        """One agent's QP: (velocity (3,), reason, binding rows, iterations).
+
+        Rows G v >= b (m/s) become, in z = (v - v_prev) / (a_max dt), unit rows in z-space
+        with bounds in units of a_min dt; the box is the velocity box within the
+        acceleration box. A hard row with no coefficient that requires more than nothing
+        cannot be met by any velocity: infeasible."""
+        lim, sc = self.limits, self._scale
+        lo = np.maximum(-lim.v_max, v - lim.a_max * lim.dt)
+        hi = np.minimum(lim.v_max, v + lim.a_max * lim.dt)
+        z_lo, z_hi = (lo - v) / sc, (hi - v) / sc
+        z_nom = np.clip((v_nom - v) / sc, -Z_CAP, Z_CAP)
+        z_box = np.clip(z_nom, z_lo, z_hi)
+        A = G * sc
+        nrm = np.sqrt(np.einsum("mc,mc->m", A, A))
+        Gv = G @ v
+        ok = nrm > 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            l_soft = np.where(ok, (b_soft - Gv) / np.where(ok, nrm, 1.0), -np.inf)
+            l_hard = np.where(ok, (b_hard - Gv) / np.where(ok, nrm, 1.0), -np.inf)
+        degenerate_hard = (~ok) & (b_hard - Gv > 0)
+        A = A / np.where(ok, nrm, 1.0)[:, None]
+        margin = MARGIN_Z
+        if not degenerate_hard.any() and (A @ z_box >= l_soft + margin).all():
+            self.counts["skipped"] += 1
+            return v + sc * z_box, REASON_NONE, 0, 0
+        z = None
+        iters = 0
+        # first every soft row; if that is infeasible, the hard rows with the soft ones as
+        # least-violated soft constraints (daqp; OSQP drops them)
+        fin_s, fin_h = np.isfinite(l_soft), np.isfinite(l_hard)
+        loose = np.concatenate([fin_h, fin_s & (l_soft > l_hard)])
+        levels = ((A[fin_s], l_soft[fin_s] + margin, None),
+                  (np.vstack([A, A])[loose], np.concatenate([l_hard, l_soft])[loose] + margin,
+                   np.concatenate([np.zeros(len(l_hard), bool), np.ones(len(l_soft), bool)])[loose]))
+        for level, (Ak, lk, soft) in enumerate(levels):
+            if degenerate_hard.any():
+                break
+            if self.record_qps:
+                self.qps.append((self._w.copy(), z_nom.copy(), z_lo.copy(), z_hi.copy(), Ak.copy(), lk.copy(), soft))
+            x, status, it = self._solve(self._w, z_nom, z_lo, z_hi, Ak, lk, soft)
+            iters += it
+            if status == SOLVED and x is not None and np.isfinite(x).all():
+                zc = np.clip(x, z_lo, z_hi)
+                if (A[fin_h] @ zc >= l_hard[fin_h]).all():
+                    z = zc
+                    self.counts["solved"] += 1
+                    if level == 1:
+                        self.counts["hard_only"] += 1
+                    break
+        if z is None:
+            self.counts["infeasible"] += 1
+            dv = lim.a_max * lim.dt
+            return v - np.clip(v, -dv, dv), REASON_INFEASIBLE, 0, iters
+        fin = np.isfinite(l_soft)
+        binding = int((A[fin] @ z - l_soft[fin] <= 1e-6).sum())
+        return v + sc * z, REASON_NONE, binding, iters
+
+    # ---- deadlock -----------------------------------------------------------------------
+
+    def _track_deadlock(self, out: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> None:
+        """Count, per agent, the steps on which its rows hold it near standstill although its
+        nominal asks to move: applied speed below STUCK_SPEED, nominal speed above 2
+        STUCK_SPEED, and the output further than STUCK_SHARE of that speed from the nominal
+        clipped into its boxes (what it would fly without rows: an agent that is only
+        accelerating from rest is not stuck)."""
+        lim = self.limits
+        dv = lim.a_max * lim.dt
+        nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
+        boxed = np.clip(np.clip(nom, v - dv, v + dv), -lim.v_max, lim.v_max)
+        speed = np.linalg.norm(np.clip(nom, -lim.v_max, lim.v_max), axis=1)
+        stuck = ((speed > 2 * STUCK_SPEED) & (np.linalg.norm(out, axis=1) < STUCK_SPEED)
+                 & (np.linalg.norm(out - boxed, axis=1) > STUCK_SHARE * np.minimum(speed, np.linalg.norm(dv))))
+        self._stuck = np.where(stuck, self._stuck + 1, 0)
+        t = self.k * lim.dt
+        for i in np.flatnonzero(stuck | np.isin(np.arange(self.n), list(self._open))):
+            i = int(i)
+            ep = self._open.get(i)
+            if self._stuck[i] >= self._stuck_steps:
+                if ep is None:
+                    ep = self._open[i] = dict(agent=i, name=self.scenario.names[i],
+                                              start=float(t - (self._stuck[i] - 1) * lim.dt), duration=0.0,
+                                              ongoing=True)
+                    self.deadlocks.append(ep)
+                ep["duration"] = float(t - ep["start"] + lim.dt)
+            elif ep is not None and not stuck[i]:
+                ep["ongoing"] = False
+                del self._open[i]
+
+    @property
+    def deadlocked(self) -> list[int]:
+        """Agents stuck right now (for at least ``deadlock_time``)."""
+        return sorted(self._open)
+
+    def summary(self) -> dict:
+        """Counts of the run so far and the deadlock episodes (JSON-ready)."""
+        return {**self.counts, "deadlocks": [dict(d) for d in self.deadlocks], "deadlocked_now": self.deadlocked,
+                "solver": self.params.solver, "drop_probability": self.params.drop_probability,
+                "delay_steps": int(self.D), "sensing_radius": float(self.sensing_radius())}
