@@ -77,7 +77,8 @@ class DistributedParams(BaseModel):
 class DistributedFilter:
     """``filter: qp-distributed``: every agent filters its own velocity from its local view.
 
-    After a run: ``counts`` (dict: steps, agent_steps, skipped, solved, hard_only,
+    After a run: ``counts`` (dict: steps, agent_steps, skipped, solved, relaxed (solved with
+    some soft rows relaxed),
     infeasible, stale, overspeed, dropped, exchanges), ``deadlocks`` (episodes: agent,
     start s, duration s, ongoing), ``agent_times`` (per agent-step wall time, s, when
     ``keep_times``) and, with ``record_qps``, the local QPs that needed a solve.
@@ -120,7 +121,7 @@ class DistributedFilter:
         self._stuck_steps = max(1, int(round(prm.deadlock_time / self.limits.dt)))
         self.deadlocks: list[dict] = []
         self._open: dict[int, dict] = {}
-        self.counts = dict(steps=0, agent_steps=0, skipped=0, solved=0, hard_only=0, infeasible=0, stale=0,
+        self.counts = dict(steps=0, agent_steps=0, skipped=0, solved=0, relaxed=0, infeasible=0, stale=0,
                            overspeed=0, dropped=0, exchanges=0, certified_steps=0)
         self.agent_times: list[float] = []
         self.qps: list[tuple] = []
@@ -235,6 +236,7 @@ class DistributedFilter:
         G = np.concatenate([x.G for x in parts])
         b_soft = np.concatenate([x.b_soft for x in parts])
         b_hard = np.concatenate([x.b_hard for x in parts])
+        firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
         order = np.argsort(agent, kind="stable")
         starts = np.searchsorted(agent[order], np.arange(n + 1))
         shared = (time.perf_counter() - t0) / max(n, 1)
@@ -252,7 +254,8 @@ class DistributedFilter:
                 reason[i] = (REASON_OVERSPEED if overspeed[i] else REASON_STALE if i in stale_agents
                              else REASON_NOMINAL)
             else:
-                out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel])
+                out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel],
+                                                                 firm[sel])
                 active += a_i
                 iters += it
             if self.keep_times:
@@ -271,13 +274,15 @@ class DistributedFilter:
                           solve_time=time.perf_counter() - t0)
 
     def _agent_step(self, v: np.ndarray, v_nom: np.ndarray, G: np.ndarray, b_soft: np.ndarray,
-                    b_hard: np.ndarray) -> tuple[np.ndarray, int, int, int]:
+                    b_hard: np.ndarray, firm: np.ndarray | None = None) -> tuple[np.ndarray, int, int, int]:
         """One agent's QP: (velocity (3,), reason, binding rows, iterations).
 
         Rows G v >= b (m/s) become, in z = (v - v_prev) / (a_max dt), unit rows in z-space
         with bounds in units of a_min dt; the box is the velocity box within the
         acceleration box. A hard row with no coefficient that requires more than nothing
-        cannot be met by any velocity: infeasible."""
+        cannot be met by any velocity: infeasible. ``firm`` (default: none) marks rows whose
+        soft bound stays hard on the second level (the obstacles' CBF and braking rows)."""
+        firm = np.zeros(len(b_soft), bool) if firm is None else firm
         lim, sc = self.limits, self._scale
         lo = np.maximum(-lim.v_max, v - lim.a_max * lim.dt)
         hi = np.minimum(lim.v_max, v + lim.a_max * lim.dt)
@@ -299,13 +304,17 @@ class DistributedFilter:
             return v + sc * z_box, REASON_NONE, 0, 0
         z = None
         iters = 0
-        # first every soft row; if that is infeasible, the hard rows with the soft ones as
-        # least-violated soft constraints (daqp; OSQP drops them)
+        # first every soft row; if that is infeasible, the obstacles' soft rows and every
+        # hard row, the pairs' soft rows as least-violated soft constraints (daqp; OSQP drops
+        # them); then the hard rows alone, every soft row soft
         fin_s, fin_h = np.isfinite(l_soft), np.isfinite(l_hard)
-        loose = np.concatenate([fin_h, fin_s & (l_soft > l_hard)])
-        levels = ((A[fin_s], l_soft[fin_s] + margin, None),
-                  (np.vstack([A, A])[loose], np.concatenate([l_hard, l_soft])[loose] + margin,
-                   np.concatenate([np.zeros(len(l_hard), bool), np.ones(len(l_soft), bool)])[loose]))
+        l_firm = np.where(firm, l_soft, l_hard)
+        fin_f = np.isfinite(l_firm)
+        levels = [(A[fin_s], l_soft[fin_s] + margin, None)]
+        for l_base, fin_b in ((l_firm, fin_f), (l_hard, fin_h)):
+            loose = np.concatenate([fin_b, fin_s & (l_soft > l_base)])
+            levels.append((np.vstack([A, A])[loose], np.concatenate([l_base, l_soft])[loose] + margin,
+                           np.concatenate([np.zeros(len(l_base), bool), np.ones(len(l_soft), bool)])[loose]))
         for level, (Ak, lk, soft) in enumerate(levels):
             if degenerate_hard.any():
                 break
@@ -318,8 +327,8 @@ class DistributedFilter:
                 if (A[fin_h] @ zc >= l_hard[fin_h]).all():
                     z = zc
                     self.counts["solved"] += 1
-                    if level == 1:
-                        self.counts["hard_only"] += 1
+                    if level:
+                        self.counts["relaxed"] += 1
                     break
         if z is None:
             self.counts["infeasible"] += 1
