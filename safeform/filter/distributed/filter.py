@@ -48,9 +48,10 @@ from safeform.world.scenario import Scenario
 
 #: Margin added to every row of a local QP, in units of a_min dt.
 MARGIN_Z = 1e-7
-#: An agent counts as stuck on a step when its applied velocity is further than this
-#: share of its box-clipped nominal's speed from it (and that speed exceeds STUCK_SPEED).
-STUCK_SHARE = 0.5
+#: An agent counts as stuck on a step when it stands (applied speed below STUCK_SPEED),
+#: its nominal asks for more than 2 STUCK_SPEED, and its rows move its output further than
+#: this share of a_min dt from the nominal clipped into its boxes.
+STUCK_SHARE = 0.1
 #: Nominal speeds (m/s) below this never count as stuck (an agent asked to hover).
 STUCK_SPEED = 0.1
 
@@ -342,18 +343,20 @@ class DistributedFilter:
 
     def _track_deadlock(self, out: np.ndarray, v: np.ndarray, v_nom: np.ndarray) -> None:
         """Count, per agent, the steps on which its rows hold it near standstill although its
-        nominal asks to move: applied speed below STUCK_SPEED, nominal speed above 2
-        STUCK_SPEED, and the output further than STUCK_SHARE of that speed from the nominal
-        clipped into its boxes (what it would fly without rows: an agent that is only
-        accelerating from rest is not stuck)."""
+        nominal asks to move (see STUCK_SHARE; the nominal clipped into the boxes is what it
+        would fly without rows, so an agent only accelerating from rest is not stuck). An
+        episode opens after ``deadlock_time`` and closes when the agent moves again or its
+        nominal no longer asks it to."""
         lim = self.limits
         dv = lim.a_max * lim.dt
         nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
         boxed = np.clip(np.clip(nom, v - dv, v + dv), -lim.v_max, lim.v_max)
         speed = np.linalg.norm(np.clip(nom, -lim.v_max, lim.v_max), axis=1)
-        stuck = ((speed > 2 * STUCK_SPEED) & (np.linalg.norm(out, axis=1) < STUCK_SPEED)
-                 & (np.linalg.norm(out - boxed, axis=1) > STUCK_SHARE * np.minimum(speed, np.linalg.norm(dv))))
-        self._stuck = np.where(stuck, self._stuck + 1, 0)
+        core = (speed > 2 * STUCK_SPEED) & (np.linalg.norm(out, axis=1) < STUCK_SPEED)
+        held = np.linalg.norm(out - boxed, axis=1) > STUCK_SHARE * lim.a_min * lim.dt
+        # a standing agent whose rows let it creep by less than the box for a step is still stuck
+        self._stuck = np.where(core, self._stuck + held, 0)
+        stuck = core
         t = self.k * lim.dt
         for i in np.flatnonzero(stuck | np.isin(np.arange(self.n), list(self._open))):
             i = int(i)
