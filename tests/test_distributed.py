@@ -264,3 +264,20 @@ def test_daqp_and_osqp_solve_the_same_local_qps_and_both_are_timed():
     assert b["max_abs_diff"] < 1e-4  # the same problems, the same answers
     for key in ("agent_step_us", "central_step_per_agent_us", "daqp_us", "osqp_us"):
         assert np.isfinite(b[key]) and b[key] > 0, (key, b)
+
+
+def test_the_nominal_cap_is_the_centralised_filters_and_validation_imports_no_solver():
+    import subprocess
+    import sys
+
+    from safeform.filter.distributed import filter as dist
+    from safeform.filter.qp import filter as qp
+
+    assert dist.Z_CAP == qp.Z_CAP
+    code = ("import sys; from safeform.world import load_scenario; "
+            "sc = load_scenario('scenarios/six_formation.yaml').with_overrides("
+            "filter={'kind': 'qp-distributed', 'qp-distributed': {'drop_probability': 0.1}}); "
+            "assert sc.filter.params().drop_probability == 0.1; "
+            "print(sorted(m for m in ('daqp', 'osqp', 'numba') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -38,8 +38,8 @@ def test_import_contracts_are_kept():
     res = _lint(ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "0 broken" in res.stdout
-    # every contract of pyproject.toml was run: the layers, the world's order, six rooms
-    assert "8 kept" in res.stdout, res.stdout
+    # every contract of pyproject.toml was run: the layers, the world's order, seven rooms
+    assert "9 kept" in res.stdout, res.stdout
 
 
 @pytest.fixture(scope="module")

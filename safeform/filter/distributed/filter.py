@@ -41,10 +41,13 @@ from safeform.filter.base import (REASON_INFEASIBLE, REASON_NOMINAL, REASON_NONE
                                   STATUS_FALLBACK, STATUS_OK, FilterInputError, FilterStep)
 from safeform.filter.distributed import rows as R
 from safeform.filter.distributed.solvers import SOLVED, SOLVERS
-from safeform.filter.qp.filter import (OVERSPEED_TOL, Z_CAP, FilterLimits, RowLayout, obstacle_candidates,
-                                       safety_rows)
 from safeform.world.geometry import ObstacleSet
 from safeform.world.scenario import Scenario
+
+#: The nominal cap of the centralised filter (safeform.filter.qp.filter.Z_CAP), in boxes:
+#: the centralised filter's module (osqp, numba) is imported in ``reset``, so that a
+#: scenario naming this filter validates without it.
+Z_CAP = 10.0
 
 #: Margin added to every row of a local QP, in units of a_min dt.
 MARGIN_Z = 1e-7
@@ -97,11 +100,14 @@ class DistributedFilter:
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, parameters and the graph of ``scenario``; empty the history."""
+        from safeform.filter.qp import filter as qp
+
+        self._qp = qp
         sc = scenario
         self.scenario = sc
         prm = self._params or sc.filter.params(self.name) or DistributedParams()
         self.params = prm
-        self.limits = FilterLimits.from_scenario(sc)
+        self.limits = qp.FilterLimits.from_scenario(sc)
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
         self.D = sc.delay_steps
@@ -191,10 +197,10 @@ class DistributedFilter:
         if not K:
             z = np.zeros(0)
             return R.HalfRows(np.zeros(0, int), np.zeros((0, 3)), z, z, np.zeros(0, np.int8))
-        lim = self.limits
-        cand = obstacle_candidates(p, v, K, self.obstacles, lim, lim.dt)
-        lay = RowLayout.build(self.n, K, np.zeros((0, 2), int), np.zeros(0, bool))
-        rows = safety_rows(p, v, lay, lim, self.obstacles, candidates=cand)
+        lim, qp = self.limits, self._qp
+        cand = qp.obstacle_candidates(p, v, K, self.obstacles, lim, lim.dt)
+        lay = qp.RowLayout.build(self.n, K, np.zeros((0, 2), int), np.zeros(0, bool))
+        rows = qp.safety_rows(p, v, lay, lim, self.obstacles, candidates=cand)
         a = np.flatnonzero(rows.active)
         hard = -rows.h[a] / lim.dt
         return R.HalfRows(lay.i[a], rows.Ji[a], np.maximum(rows.b[a], hard), hard,
@@ -245,7 +251,7 @@ class DistributedFilter:
         out = np.empty((n, 3))
         reason = np.zeros(n, dtype=np.int64)
         active = iters = 0
-        overspeed = (np.abs(v) > lim.v_max * (1 + OVERSPEED_TOL)).any(axis=1)
+        overspeed = (np.abs(v) > lim.v_max * (1 + self._qp.OVERSPEED_TOL)).any(axis=1)
         dv = lim.a_max * lim.dt
         for i in range(n):
             ta = time.perf_counter()
