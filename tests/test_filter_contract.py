@@ -19,7 +19,8 @@ from safeform.testing import check_filter
 from safeform.world.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-KINDS = [("none", "physical"), ("clamp", "physical"), ("clamp", "literal"), ("qp", "physical")]
+KINDS = [("none", "physical"), ("clamp", "physical"), ("clamp", "literal"), ("qp", "physical"),
+         ("qp-distributed", "physical")]
 
 
 def test_every_registered_filter_is_checked():
