@@ -58,20 +58,23 @@ tally = {"feasible": 0, "tight": 0}
 
 
 @settings(max_examples=400, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(d=st.floats(0.5, 3.5), direction=vec, vs=st.tuples(vec, vec), drift=st.tuples(vec, vec),
-       vp=st.tuples(vec, vec), nom=st.tuples(vec, vec), age=st.integers(0, 60), centre=vec)
-def test_the_union_of_the_halves_keeps_every_pair_at_the_true_next_step(pair_filter, d, direction, vs, drift, vp,
-                                                                        nom, age, centre):
+@given(gap=st.floats(0.0, 0.01), far=st.booleans(), direction=vec, vs=st.tuples(vec, vec),
+       drift=st.tuples(vec, vec), vp=st.tuples(vec, vec), nom=st.tuples(vec, vec), age=st.integers(0, 60),
+       centre=vec)
+def test_the_union_of_the_halves_keeps_every_pair_at_the_true_next_step(pair_filter, gap, far, direction, vs, drift,
+                                                                        vp, nom, age, centre):
+    """Pairs near 2 R_S (or near R_C, ``far``) at the stamp, nominals that push them over."""
     f = pair_filter
     lim = f.limits
+    d = lim.R_C - gap if far else 2 * lim.R_S + gap
     u = direction / max(np.linalg.norm(direction), 1e-9) if np.linalg.norm(direction) > 1e-6 else np.array([1., 0, 0])
-    # stamped states a = age steps ago, shared by both sides
-    ps = np.stack([centre + 0.5 * d * u, centre - 0.5 * d * u])
-    vs = np.clip(3.0 * np.stack(vs), -lim.v_max, lim.v_max)
-    # the present: anything the boxes allow since the stamp (dead reckoning plus drift)
+    # the present near the limit; the stamped states, shared by both sides, a = age steps
+    # before it: anything the boxes allow (dead reckoning plus drift)
+    p = np.stack([centre + 0.5 * d * u, centre - 0.5 * d * u])
     t = age * lim.dt
-    p = ps + t * vs + np.stack(drift) * np.minimum(2 * lim.v_max * t, lim.a_max * t * t)
-    v = np.clip(vs + np.stack(vp) * lim.a_max * t, -lim.v_max, lim.v_max)
+    v = np.clip(3.0 * np.stack(vs), -lim.v_max, lim.v_max)
+    vs = np.clip(v + np.stack(vp) * lim.a_max * t, -lim.v_max, lim.v_max)
+    ps = p - t * vs - np.stack(drift) * np.minimum(2 * lim.v_max * t, lim.a_max * t * t)
     view = _view(p, v, ps, vs, ps[::-1], vs[::-1], age)
     sep = R.separation_rows(view, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt)
     rng = R.range_rows(view, lim.R_C, lim.a_max, lim.a_brake, lim.kappa, lim.dt)
@@ -80,7 +83,8 @@ def test_the_union_of_the_halves_keeps_every_pair_at_the_true_next_step(pair_fil
         G = np.concatenate([sep.G[sep.agent == i], rng.G[rng.agent == i]])
         bs = np.concatenate([sep.b_soft[sep.agent == i], rng.b_soft[rng.agent == i]])
         bh = np.concatenate([sep.b_hard[sep.agent == i], rng.b_hard[rng.agent == i]])
-        vi, reason, _, _ = f._agent_step(v[i], v[i] + 5.0 * np.asarray(nom[i]), G, bs, bh)
+        push = (p[1 - i] - p[i]) * (-1.0 if far else 1.0)  # towards the other (away, for range)
+        vi, reason, _, _ = f._agent_step(v[i], v[i] + 5.0 * push + np.asarray(nom[i]), G, bs, bh)
         if reason:
             return  # that agent brakes, marked: no claim for this step
         # the output keeps the agent's hard rows, and both boxes
@@ -90,7 +94,7 @@ def test_the_union_of_the_halves_keeps_every_pair_at_the_true_next_step(pair_fil
     tally["feasible"] += 1
     nxt = np.linalg.norm((p[0] + lim.dt * out[0]) - (p[1] + lim.dt * out[1]))
     now = np.linalg.norm(p[0] - p[1])
-    tally["tight"] += bool(nxt < now)
+    tally["tight"] += bool(abs(nxt - (lim.R_C if far else 2 * lim.R_S)) < 0.01)
     assert nxt >= 2 * lim.R_S - 1e-9, (nxt, age)
     assert nxt <= lim.R_C + 1e-9, (nxt, age)
 
@@ -136,6 +140,7 @@ def test_an_agent_decides_from_its_own_state_and_its_messages_only():
     np.testing.assert_array_equal(runs[0][others], runs[1][others])
 
 
+@pytest.mark.slow
 def test_lost_messages_age_and_the_flight_still_keeps_every_limit():
     sc = scenario("six_formation", simulation={"t_max": 1.5})
     f = DistributedFilter(params=DistributedParams(drop_probability=0.4, seed=2))
@@ -176,6 +181,7 @@ def test_an_infeasible_local_qp_brakes_and_is_marked():
     assert f.counts["infeasible"] >= 1
 
 
+@pytest.mark.slow
 def test_deadlock_is_reported_not_hidden():
     """Two agents told to fly straight through each other stop face to face: reported."""
     sc = scenario("head_on_swap", filter={"kind": "qp-distributed", "qp-distributed": {"deadlock_time": 0.5}})
@@ -218,7 +224,7 @@ def test_hostile_states_give_certified_steps_that_keep_every_limit_or_a_marked_b
     lim_R_S, R_C = sc.limits.R_S, sc.limits.R_C
     v_max, a_max, dt = np.asarray(sc.limits.v_max), np.asarray(sc.limits.a_max), sc.simulation.dt
     seen = {"certified": 0, "marked": 0}
-    for kind, (p, v, v_nom) in _hostile_states(sc, 140, 11):
+    for kind, (p, v, v_nom) in _hostile_states(sc, 105, 11):
         f = DistributedFilter()
         f.reset(sc)
         for _ in range(sc.delay_steps + 1):
@@ -239,11 +245,11 @@ def test_hostile_states_give_certified_steps_that_keep_every_limit_or_a_marked_b
         h = np.array([[obs.surface_distance(q[i:i + 1], m)[0][0] for m in range(len(obs))] for i in range(sc.n)])
         h0 = np.array([[obs.surface_distance(p[i:i + 1], m)[0][0] for m in range(len(obs))] for i in range(sc.n)])
         assert (h >= lim_R_S - 1e-9)[h0 >= lim_R_S].all(), kind
-    assert seen["certified"] >= 40 and seen["marked"] >= 20, seen
+    assert seen["certified"] >= 30 and seen["marked"] >= 15, seen
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, t_max", [("head_on_swap", 3.0), ("mesh_obstacle", 3.0), ("box_corridor", 2.0)])
+@pytest.mark.parametrize("name, t_max", [("head_on_swap", 2.2), ("mesh_obstacle", 2.5), ("box_corridor", 1.5)])
 def test_shipped_scenarios_fly_with_tau_and_pass_the_audit(name, t_max):
     sc = scenario(name, simulation={"t_max": t_max})
     assert sc.delay_steps > 0

@@ -71,7 +71,7 @@ def bench_distributed(scenario: Scenario, max_qps: int = 400) -> dict:
     c = dist.counts
     return {
         "n": sc.n,
-        "steps": int(res_d.steps),
+        "steps": int(res_d.steps or 0),
         "agent_step_us": float(np.median(dist.agent_times) * 1e6),
         "distributed_step_us": float(np.median(timed_d.times) * 1e6),
         "central_step_us": float(np.median(timed_c.times) * 1e6),

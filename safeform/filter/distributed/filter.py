@@ -71,11 +71,11 @@ class DistributedParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    drop_probability: float = Field(0.0, ge=0.0, lt=1.0)
-    seed: int = Field(0, ge=0)
+    drop_probability: float = Field(default=0.0, ge=0.0, lt=1.0)
+    seed: int = Field(default=0, ge=0)
     solver: Literal["daqp", "osqp"] = "daqp"
-    deadlock_time: float = Field(2.0, gt=0.0, le=1e6)
-    max_silence: int = Field(500, ge=1, le=100_000)
+    deadlock_time: float = Field(default=2.0, gt=0.0, le=1e6)
+    max_silence: int = Field(default=500, ge=1, le=100_000)
 
 
 class DistributedFilter:
@@ -105,7 +105,8 @@ class DistributedFilter:
         self._qp = qp
         sc = scenario
         self.scenario = sc
-        prm = self._params or sc.filter.params(self.name) or DistributedParams()
+        given = self._params or sc.filter.params(self.name)
+        prm = given if isinstance(given, DistributedParams) else DistributedParams()
         self.params = prm
         self.limits = qp.FilterLimits.from_scenario(sc)
         self.obstacles = ObstacleSet.from_scenario(sc)
@@ -122,7 +123,8 @@ class DistributedFilter:
         fixed = sc.range_pair_mask | (sc.adjacency > 0)
         iu, ju = np.triu_indices(self.n, 1)
         keep = fixed[iu, ju]
-        self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2)
+        self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2).astype(np.int64)
+        self._all_fixed = bool(keep.all())
         self._ranged = sc.range_pair_mask
         self._stuck = np.zeros(self.n, dtype=np.int64)
         self._stuck_steps = max(1, int(round(prm.deadlock_time / self.limits.dt)))
@@ -154,11 +156,14 @@ class DistributedFilter:
     def _exchange(self, k: int) -> np.ndarray:
         """Neighbour pairs (P, 2), i < j, after this step's (lossy) exchange."""
         fresh = max(k - self.D, 0)
-        P_s = self._hist_p[fresh % self.H]
-        from scipy.spatial import cKDTree
+        if self._all_fixed:  # every pair is a range pair or a link: no search
+            pairs = self._fixed_pairs
+        else:
+            from scipy.spatial import cKDTree
 
-        near = cKDTree(P_s).query_pairs(self.sensing_radius(), output_type="ndarray").reshape(-1, 2)
-        pairs = np.unique(np.concatenate([self._fixed_pairs, np.sort(near, axis=1)]), axis=0).astype(np.int64)
+            near = cKDTree(self._hist_p[fresh % self.H]).query_pairs(self.sensing_radius(), output_type="ndarray")
+            pairs = np.unique(np.concatenate([self._fixed_pairs, np.sort(near.reshape(-1, 2), axis=1)]),
+                              axis=0).astype(np.int64)
         if not len(pairs):
             return pairs.reshape(0, 2)
         I, J = pairs[:, 0], pairs[:, 1]
@@ -364,8 +369,8 @@ class DistributedFilter:
         self._stuck = np.where(core, self._stuck + held, 0)
         stuck = core
         t = self.k * lim.dt
-        for i in np.flatnonzero(stuck | np.isin(np.arange(self.n), list(self._open))):
-            i = int(i)
+        for ii in np.flatnonzero(stuck | np.isin(np.arange(self.n), list(self._open))):
+            i = int(ii)
             ep = self._open.get(i)
             if self._stuck[i] >= self._stuck_steps:
                 if ep is None:
