@@ -39,8 +39,9 @@ def test_import_contracts_are_kept():
     res = _lint(ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "0 broken" in res.stdout
-    # every contract of pyproject.toml was run: the layers, the world's order, eight rooms (rotorpy; cflib, mcap: flight)
-    assert "10 kept" in res.stdout, res.stdout
+    # every contract of pyproject.toml was run: the layers, the world's order, nine rooms (rotorpy; cflib, mcap:
+    # flight; daqp: the distributed filter)
+    assert "11 kept" in res.stdout, res.stdout
 
 
 @pytest.fixture(scope="module")
