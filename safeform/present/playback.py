@@ -170,7 +170,14 @@ class SceneInfo:
         frames: number of animation frames; fps: their rate (frames per simulated second).
         frame_times: (frames,) simulated time of each frame, s.
         center: (3,) world point placed at meshcat's origin, m.
-        violations: human-readable list of the violations coloured red.
+        violations: human-readable list of the violations coloured red (the texts of
+            ``entries``).
+        entries: one dict per violation: ``text`` (who, which limit, when), ``limit``
+            (the limit's name), ``who`` (agent, pair or obstacle) and ``t`` (s, the start
+            of its first span, where the page's entry jumps to).
+        radius: radius of the sphere (centred at meshcat's origin) that holds the whole
+            scene, goal, obstacles and paths included, m.
+        view: (3,) unit vector, world frame, from the scene centre towards the camera.
     """
 
     objects: list[str] = field(default_factory=list)
@@ -179,6 +186,9 @@ class SceneInfo:
     frame_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))
     violations: list[str] = field(default_factory=list)
+    entries: list[dict] = field(default_factory=list)
+    radius: float = 1.0
+    view: np.ndarray = field(default_factory=lambda: np.array([1.0, -1.0, 0.7]) / math.sqrt(2.49))
 
 
 def _frame_rows(t: np.ndarray, fps: float, max_frames: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -298,6 +308,12 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     center = (lo + hi) / 2
     info.center = center
     diag = float(np.linalg.norm(hi - lo)) or 1.0
+    info.radius = diag / 2
+
+    def entry(who: str, limit: str, text: str, flags: np.ndarray) -> None:
+        first = int(np.argmax(flags))
+        info.entries.append({"who": who, "limit": limit, "t": float(ftimes[first]),
+                             "text": f"{text} at t = {_times(ftimes, flags)}"})
 
     root = vis[ROOT]
 
@@ -333,17 +349,20 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                   g.MeshLambertMaterial(color=0xB0B4B8, opacity=_SAFETY_OPACITY, transparent=True, depthWrite=False))
         inf.set_transform(tf)
         if obst_bad[:, k].any():
-            info.violations.append(f"a QUAV inside {nm} (R_O + R_S) at t = {_times(ftimes, obst_bad[:, k])}")
+            what = ("R_O + R_S" if shape_kind(obstacles, k) == SPHERE else "R_S of its surface")
+            entry(nm, "obstacle clearance", f"{nm}: obstacle clearance, a QUAV inside {what}", obst_bad[:, k])
 
     # goal and sub-goals
-    mark = max(0.1, 0.6 * lim.R_S)
+    # markers and bodies are drawn at scene scale (at least ~1/100 of the scene's size),
+    # the safety spheres stay true to R_S
+    mark = max(0.1, 0.6 * lim.R_S, diag / 120)
     put("goal", g.Sphere(mark), g.MeshLambertMaterial(color=0xFFC400)).set_transform(_translation(goal))
     for k, s in enumerate(sg):
         put(f"subgoals/S{k + 1}", g.Box([0.7 * mark] * 3), g.MeshLambertMaterial(color=0x202124)).set_transform(_translation(s))
 
     # QUAVs and their trails
     agent_bad = _window_any(chk.agent_bad, rows)
-    body_r = max(0.03, 0.35 * lim.R_S)
+    body_r = max(0.03, 0.35 * lim.R_S, diag / 160)
     fp = p[rows]  # (F, n, 3) positions shown at each frame
     n_chunks = min(TRAIL_CHUNKS, max(4, TRAIL_OBJECTS // max(n, 1)))  # a swarm: fewer, longer pieces
     edges = np.unique(np.linspace(0, F - 1, min(n_chunks, max(F - 1, 1)) + 1).round().astype(int))
@@ -364,8 +383,10 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
             put(f"trails/{nm}/c{c:03d}", g.Line(g.PointsGeometry(fp[a : b + 1, i, :].astype(np.float32).T, color=vcol[a : b + 1].T),
                                                 g.LineBasicMaterial(vertexColors=True, linewidth=2)))
             root[f"trails/{nm}/c{c:03d}"].set_property("visible", False)
-        if agent_bad[:, i].any():
-            info.violations.append(f"{nm} breaks a limit at t = {_times(ftimes, agent_bad[:, i])}")
+        for limit, text, mask in _agent_limits(chk, i, obst_names):
+            flags = _window_any(mask, rows)
+            if flags.any():
+                entry(nm, limit, f"{nm}: {text}", flags)
 
     # pair links, only for pairs that ever break the separation or range limit
     bad_pairs = chk.violating_pairs()  # (Q, 2): only these can get a link
@@ -378,10 +399,11 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                                                    g.LineBasicMaterial(color=_RED, linewidth=3)))
         what = []
         if close_bad[:, q].any():
-            what.append("closer than 2 R_S")
+            what.append(f"pair separation (closer than 2 R_S = {2 * lim.R_S:g} m)")
         if range_bad[:, q].any():
-            what.append("beyond R_C")
-        info.violations.append(f"pair {names[i]}-{names[j]} {' and '.join(what)} at t = {_times(ftimes, pair_bad[:, q])}")
+            what.append(f"communication range (beyond R_C = {lim.R_C:g} m)")
+        entry(f"{names[i]}-{names[j]}", " and ".join(what), f"pair {names[i]}-{names[j]}: {' and '.join(what)}",
+              pair_bad[:, q])
 
     # the animation
     anim = Animation(default_framerate=clip_fps)
@@ -436,12 +458,48 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
     if camera:
         cam = g.PerspectiveCamera(fov=50, aspect=1, near=0.05, far=max(200.0, 20.0 * diag))
         vis["/Cameras/default/rotated"].set_object(cam)
-        w = np.array([1.0, -1.0, 0.7])
-        w = w / np.linalg.norm(w) * 0.8 * diag
+        w = info.view * camera_distance(info.radius, 50.0, 1.0)
         # the camera's parent frame is y-up: world (X, Y, Z) is (X, Z, -Y) there
         vis["/Cameras/default/rotated/<object>"].set_property("position", [float(w[0]), float(w[2]), float(-w[1])])
     vis.set_animation(anim, play=True, repetitions=1)
+    info.violations = [e["text"] for e in info.entries]
     return info
+
+
+#: Room left around the scene's bounding sphere when it is framed (a factor on the distance).
+FRAME_MARGIN = 1.12
+
+
+def camera_distance(radius: float, fov_deg: float, aspect: float) -> float:
+    """Distance (m) from the scene centre at which a perspective camera with vertical field
+    of view ``fov_deg`` and ``aspect`` (width / height) sees the whole sphere of ``radius``
+    (with :data:`FRAME_MARGIN`). The page recomputes it for the window's aspect."""
+    half = math.radians(fov_deg) / 2
+    half = min(half, math.atan(math.tan(half) * aspect))
+    return FRAME_MARGIN * radius / math.sin(half)
+
+
+def shape_kind(obstacles: ObstacleSet, k: int) -> str:
+    """The kind (``SPHERE``, ``BOX``, ...) of obstacle ``k``."""
+    return obstacles.shapes[k].kind
+
+
+def _agent_limits(chk: Limits, i: int, obst_names: list[str]):
+    """(limit name, text, (T,) flags) of each hard limit drawn red for agent ``i`` (the
+    acceleration has no colour in the scene; the audit reports it)."""
+    out = []
+    ob = chk.obstacle_bad[:, i]
+    if ob.any():
+        near = np.unique(chk.obstacle_nearest[ob, i])
+        which = ", ".join(obst_names[k] for k in near[:4] if 0 <= k < len(obst_names))
+        out.append(("obstacle clearance", f"obstacle clearance (inside {which} + R_S)", ob))
+    out.append(("pair separation", f"pair separation (closer than 2 R_S = {2 * chk.R_S:g} m)", chk.close_bad[:, i]))
+    out.append(("communication range", f"communication range (beyond R_C = {chk.R_C:g} m)", chk.range_bad[:, i]))
+    for c in range(3):
+        out.append(("velocity", f"velocity |v_{'xyz'[c]}| > {chk.v_max[c]:g} m/s", chk.v_bad[:, i, c]))
+    out.append(("speed", f"speed ||v|| > {chk.speed_max:.4g} m/s", chk.speed_bad[:, i]))
+    out.append(("finite state", "non-finite position or velocity (a diverged run)", chk.nonfinite[:, i]))
+    return out
 
 
 _RED_RGB = [0.878, 0.0, 0.0]
@@ -528,15 +586,22 @@ _PAGE = """<!DOCTYPE html>
 <meta charset="utf-8">
 <title>{title}</title>
 <style>
-body {{ margin: 0; background: #202124; }}
+body {{ margin: 0; background: #202124; overflow: hidden; }}
 #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
-#safeform-info {{ position: absolute; left: 8px; top: 8px; max-width: 36em; padding: 6px 10px; border-radius: 4px;
-  background: rgba(255, 255, 255, 0.85); font: 12px/1.35 -apple-system, "Segoe UI", Helvetica, Arial, sans-serif;
-  color: #202124; }}
+#safeform-info {{ position: absolute; left: 8px; top: 8px; max-width: 30em; max-height: calc(100vh - 80px);
+  overflow-y: auto; padding: 6px 10px; border-radius: 4px; background: rgba(255, 255, 255, 0.85);
+  font: 12px/1.35 -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #202124; }}
 #safeform-info h1 {{ font-size: 14px; margin: 0 0 4px 0; }}
 #safeform-info .sw {{ display: inline-block; width: 10px; height: 10px; border-radius: 5px; margin: 0 3px 0 8px; }}
 #safeform-info .bad {{ color: #c00000; font-weight: bold; }}
 #safeform-info ul {{ margin: 2px 0 0 0; padding-left: 18px; }}
+#safeform-info a.sf-jump {{ color: #c00000; }}
+#sf-controls {{ position: absolute; left: 0; right: 0; bottom: 0; height: 44px; display: flex; align-items: center;
+  gap: 12px; padding: 0 14px; background: rgba(32, 33, 36, 0.85); color: #fff;
+  font: 14px -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; }}
+#sf-play {{ width: 5.5em; font-size: 14px; padding: 4px 0; }}
+#sf-slider {{ flex: 1; }}
+#sf-clock {{ font-variant-numeric: tabular-nums; min-width: 12em; text-align: right; font-size: 16px; }}
 </style>
 </head>
 <body>
@@ -548,37 +613,96 @@ body {{ margin: 0; background: #202124; }}
 {violations}
 <div id="safeform-status" data-loaded="0">loading the scene&hellip;</div>
 </div>
+<div id="sf-controls">
+<button id="sf-play" type="button">Play</button>
+<input id="sf-slider" type="range" min="0" max="{duration}" step="{step}" value="0" aria-label="time">
+<span id="sf-clock">t = {t0_text} s</span>
+</div>
 <script type="application/json" id="safeform-scene">{scene_json}</script>
 <script type="application/json" id="safeform-commands">{commands_json}</script>
-<script>
-{viewer_js}
-</script>
+{viewer_script}
 <script>
 (function () {{
   var status = document.getElementById("safeform-status");
+  var scene = JSON.parse(document.getElementById("safeform-scene").textContent);
+  var t0 = scene.t0, duration = scene.duration;
+  var slider = document.getElementById("sf-slider"), clock = document.getElementById("sf-clock");
+  var button = document.getElementById("sf-play");
   function bytes(b64) {{
     var s = atob(b64), a = new Uint8Array(s.length);
     for (var i = 0; i < s.length; i++) a[i] = s.charCodeAt(i);
     return a;
+  }}
+  function animator() {{ return window.viewer && window.viewer.animator; }}
+  function show(tc) {{
+    tc = Math.max(0, Math.min(duration, tc));
+    slider.value = String(tc);
+    clock.textContent = "t = " + (t0 + tc).toFixed(2) + " s / " + (t0 + duration).toFixed(2) + " s";
+  }}
+  // seek to clip time tc (s after the first sample), paused
+  function seek(tc) {{
+    var a = animator();
+    if (!a) return;
+    tc = Math.max(0, Math.min(duration, tc));
+    a.pause();
+    a.seek(tc);
+    a.display_progress(tc);
+    button.textContent = "Play";
+    show(tc);
+  }}
+  function toggle() {{
+    var a = animator();
+    if (!a) return;
+    if (a.playing) {{ a.pause(); button.textContent = "Play"; return; }}
+    var tc = parseFloat(slider.value);
+    if (tc >= duration - 1e-9) tc = 0;
+    a.seek(tc);
+    a.play();
+    button.textContent = "Pause";
+  }}
+  // put the camera where it sees the scene's bounding sphere whole, for this window's aspect
+  function frame() {{
+    var v = window.viewer;
+    if (!v || !v.camera || !v.camera.isPerspectiveCamera) return;
+    var half = v.camera.fov * Math.PI / 360;
+    half = Math.min(half, Math.atan(Math.tan(half) * v.camera.aspect));
+    var d = scene.frame_margin * scene.radius / Math.sin(half), w = scene.view;
+    // the camera's parent frame is y-up: world (X, Y, Z) is (X, Z, -Y) there
+    v.camera.position.set(d * w[0], d * w[2], -d * w[1]);
+    if (v.controls) {{ v.controls.target.set(0, 0, 0); v.controls.update(); }}
+    v.set_dirty();
+  }}
+  window.safeform = {{ seek: seek, toggle: toggle, frame: frame, scene: scene }};
+  slider.addEventListener("input", function () {{ seek(parseFloat(slider.value)); }});
+  button.addEventListener("click", toggle);
+  document.querySelectorAll("a.sf-jump").forEach(function (el) {{
+    el.addEventListener("click", function (ev) {{ ev.preventDefault(); seek(parseFloat(el.dataset.t) - t0); }});
+  }});
+  window.addEventListener("resize", function () {{ setTimeout(frame, 0); }});
+  function tick() {{
+    var a = animator();
+    if (a && a.playing) {{ show(a.time); button.textContent = "Pause"; }}
+    else if (a && button.textContent === "Pause") {{ button.textContent = "Play"; show(duration); }}
+    requestAnimationFrame(tick);
   }}
   try {{
     var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
     window.viewer = viewer;
     var cmds = JSON.parse(document.getElementById("safeform-commands").textContent);
     for (var i = 0; i < cmds.length; i++) viewer.handle_command_bytearray(bytes(cmds[i]));
+    {connect}
+    frame();
     status.setAttribute("data-loaded", String(cmds.length));
-    status.textContent = cmds.length + " scene commands loaded; open Controls (top right) > Animations to play, pause or scrub.";
+    status.setAttribute("data-load-ms", String(Math.round(performance.now())));
+    status.textContent = scene.frames + " frames of " + duration.toFixed(2) + " s; drag the slider or press Play."
+      + " Click a violation to see it.";
     // "#info=0" in the address hides this panel (for clean screenshots)
     if (/[#&]info=0/.test(window.location.hash)) document.getElementById("safeform-info").style.display = "none";
     // "#t=4.2" in the address shows the run paused at t = 4.2 s (simulated time)
     var m = /[#&]t=(-?[0-9.]+)/.exec(window.location.hash);
-    if (m && viewer.animator) {{
-      var t0 = {t0};
-      viewer.animator.pause();
-      viewer.animator.seek(parseFloat(m[1]) - t0);
-      viewer.animator.display_progress(parseFloat(m[1]) - t0);
-      status.textContent += " Paused at t = " + m[1] + " s.";
-    }}
+    if (m) seek(parseFloat(m[1]) - t0);
+    else if (cmds.length) {{ button.textContent = "Pause"; }}
+    requestAnimationFrame(tick);
   }} catch (e) {{
     status.setAttribute("data-error", String(e));
     status.textContent = "error loading the scene: " + e;
@@ -591,47 +715,87 @@ body {{ margin: 0; background: #202124; }}
 """
 
 
-def render_playback_html(traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
-                         title: str | None = None) -> str:
-    """The standalone playback page as a string (see :func:`write_playback_html`)."""
-    packed, commands, info = playback_commands(traj, scenario, fps=fps, max_frames=max_frames)
-    names = [str(s) for s in traj.names]
-    title = title or f"safeform playback: {scenario.name}"
+def _panel(names: list[str], scenario: Scenario, info: SceneInfo, steps_text: str) -> dict:
+    """The info panel's pieces (legend, facts, violation list) as HTML."""
     legend = "".join(
         f'<span class="sw" style="background:{agent_color(i)}"></span>{escape(nm)}' for i, nm in enumerate(names)
-    ) + '<span class="sw" style="background:#e00000"></span>violation'
-    duration = float(traj.t[-1] - traj.t[0]) if traj.T > 1 else 0.0
+    ) if len(names) <= 24 else escape(f"{len(names)} QUAVs, one colour each")
+    legend += '<span class="sw" style="background:#e00000"></span>violation'
     facts = escape(
-        f"{traj.T} steps of {traj.dt:g} s ({duration:.2f} s) shown as {info.frames} frames; "
-        f"translucent spheres: R_S = {scenario.limits.R_S:g} m around each QUAV, R_O + R_S around each obstacle; "
-        f"scene centre ({', '.join(f'{c:.2f}' for c in info.center)}) m is at the viewer origin."
+        f"{steps_text}; translucent spheres: R_S = {scenario.limits.R_S:g} m around each QUAV, "
+        f"R_O + R_S around each sphere obstacle; QUAV bodies and goal drawn at scene scale."
     )
-    if info.violations:
-        viol = '<div class="bad">Violations (red):</div><ul>' + "".join(
-            f'<li class="bad">{escape(v)}</li>' for v in info.violations) + "</ul>"
+    if info.entries:
+        viol = ('<div class="bad">Violations (red); click one to jump to it:</div><ul id="sf-violations">' + "".join(
+            f'<li class="bad"><a class="sf-jump" href="#t={e["t"]:.3f}" data-t="{e["t"]!r}" '
+            f'data-limit="{escape(e["limit"])}">{escape(e["text"])}</a></li>' for e in info.entries[:MAX_ENTRIES])
+            + (f"<li>\u2026 and {len(info.entries) - MAX_ENTRIES} more</li>" if len(info.entries) > MAX_ENTRIES else "")
+            + "</ul>")
     else:
         viol = "<div>No sample breaks a hard limit.</div>"
-    scene = {
+    return {"legend": legend, "facts": facts, "violations": viol}
+
+
+#: Most violation entries listed on the page (a swarm can have hundreds).
+MAX_ENTRIES = 60
+
+
+def _scene_index(scenario: Scenario, names: list[str], info: SceneInfo, t0: float, commands: list[dict]) -> dict:
+    duration = float(info.frame_times[-1] - info.frame_times[0]) if len(info.frame_times) > 1 else 0.0
+    return {
         "scenario": scenario.name,
         "agents": names,
         "obstacles": [o.name or f"O{k + 1}" for k, o in enumerate(scenario.obstacles)],
         "objects": info.objects,
         "frames": info.frames,
         "fps": info.fps,
+        "t0": t0,
+        "duration": duration,
         "center": [float(c) for c in info.center],
+        "radius": float(info.radius),
+        "view": [float(c) for c in info.view],
+        "frame_margin": FRAME_MARGIN,
         "violations": info.violations,
+        "entries": info.entries,
         "commands": [c["type"] + " " + c.get("path", "") for c in commands],
     }
+
+
+def _fill_page(title: str, panel: dict, scene: dict, commands_b64: list[str], viewer_script: str, connect: str) -> str:
     return _PAGE.format(
-        title=escape(title),
-        legend=legend,
-        facts=facts,
-        violations=viol,
-        scene_json=_json_for_script(scene),
-        commands_json=_json_for_script([base64.b64encode(b).decode("ascii") for b in packed]),
-        viewer_js=_viewer_js(),
-        t0=repr(float(traj.t[0])),
+        title=escape(title), **panel,
+        duration=repr(scene["duration"]), step=repr(max(scene["duration"] / max(scene["frames"] - 1, 1), 1e-6)),
+        t0_text=f"{scene['t0']:.2f}",
+        scene_json=_json_for_script(scene), commands_json=_json_for_script(commands_b64),
+        viewer_script=viewer_script, connect=connect,
     )
+
+
+def render_playback_html(traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
+                         title: str | None = None) -> str:
+    """The standalone playback page as a string (see :func:`write_playback_html`)."""
+    packed, commands, info = playback_commands(traj, scenario, fps=fps, max_frames=max_frames)
+    names = [str(s) for s in traj.names]
+    title = title or f"safeform playback: {scenario.name}"
+    duration = float(traj.t[-1] - traj.t[0]) if traj.T > 1 else 0.0
+    panel = _panel(names, scenario, info, f"{traj.T} steps of {traj.dt:g} s ({duration:.2f} s) shown as "
+                                          f"{info.frames} frames")
+    scene = _scene_index(scenario, names, info, float(traj.t[0]), commands)
+    return _fill_page(title, panel, scene, [base64.b64encode(b).decode("ascii") for b in packed],
+                      f"<script>\n{_viewer_js()}\n</script>", "")
+
+
+def render_live_html(traj: Trajectory, scenario: Scenario, info: SceneInfo, title: str | None = None) -> str:
+    """The page ``safeform play`` serves: the offline page's panel, controls and framing,
+    with meshcat's viewer bundle from the server (``main.min.js``) and the scene from its
+    websocket instead of inline commands."""
+    names = [str(s) for s in traj.names]
+    title = title or f"safeform play: {scenario.name}"
+    panel = _panel(names, scenario, info, f"{traj.T} steps of {traj.dt:g} s shown as {info.frames} frames (live)")
+    scene = _scene_index(scenario, names, info, float(traj.t[0]), [])
+    # the scene arrives over the websocket; frame again once the camera object has come
+    connect = "viewer.connect(); setTimeout(frame, 300); setTimeout(frame, 1500);"
+    return _fill_page(title, panel, scene, [], '<script src="main.min.js"></script>', connect)
 
 
 def write_playback_html(traj: Trajectory, scenario: Scenario, path: str | Path, fps: float = 30,
@@ -742,13 +906,43 @@ def _make_bridge_class():
             self.bound_port = sockets[0].getsockname()[1]
             return server
 
+    class QuietWebSocketHandler(WebSocketHandler):
+        """meshcat's handler without its "opened:"/"closed:" lines on stderr."""
+
+        def open(self):
+            self.bridge.websocket_pool.add(self)
+            self.bridge.send_scene(self)
+
+        def on_close(self):
+            self.bridge.websocket_pool.discard(self)
+
+    class PageHandler(tornado.web.RequestHandler):
+        """The safeform page (panel, controls, framing) once a scene is loaded, else
+        meshcat's own index page."""
+
+        def initialize(self, bridge):
+            self.bridge = bridge
+
+        def get(self):
+            self.set_header("Cache-Control", "no-store")
+            page = self.bridge.safeform_page
+            if page is None:
+                page = (Path(VIEWER_ROOT) / VIEWER_HTML).read_text(encoding="utf-8")
+            self.write(page)
+
+        def log_exception(self, *args):  # noqa: D102 - nothing on the terminal
+            pass
+
     class LoopbackBridge(ZMQWebSocketBridge):
         """meshcat's bridge, listening on loopback, replaying animations after objects."""
 
+        safeform_page: str | None = None  # the page served at /static/ once the scene is loaded
+
         def make_app(self):
             return LoopbackApplication([
+                (r"/static/?", PageHandler, {"bridge": self}),
                 (r"/static/(.*)", StaticFileHandlerNoCache, {"path": VIEWER_ROOT, "default_filename": VIEWER_HTML}),
-                (r"/", WebSocketHandler, {"bridge": self}),
+                (r"/", QuietWebSocketHandler, {"bridge": self}),
             ])
 
         def send_scene(self, websocket):
@@ -782,6 +976,11 @@ def start_viewer(host: str = _LOOPBACK, port: int | None = None) -> PlaybackServ
     """
     if host not in (_LOOPBACK, "localhost"):
         raise ValueError(f"the playback viewer binds to 127.0.0.1 only (got host {host!r})")
+    import logging
+
+    # a browser's favicon request or a dropped websocket would print tornado warnings
+    for name in ("tornado.access", "tornado.application", "tornado.general"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     Bridge = _make_bridge_class()
     tmpdir = tempfile.mkdtemp(prefix="safeform-meshcat-")
     zmq_url = f"ipc://{tmpdir}/zmq"
@@ -859,6 +1058,7 @@ def serve_playback(run_dir: str | Path, host: str = _LOOPBACK, port: int | None 
     server = start_viewer(host=host, port=port)
     try:
         server.info = build_scene(server.visualizer, traj, scenario, fps=fps, max_frames=max_frames)
+        server._bridge.safeform_page = render_live_html(traj, scenario, server.info)
     except BaseException:
         server.close()
         raise
