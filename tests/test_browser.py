@@ -7,6 +7,7 @@ an outside resource would fail and show in the console log. Skipped without Chro
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -22,23 +23,13 @@ from safeform.present.report import write_report_html
 from safeform.world.scenario import load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cdp import CHROMIUM, FLAGS, Browser  # noqa: E402
 from test_playback import make_traj  # noqa: E402  (the same short test run)
 
-CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} not installed (apt-get install chromium)")]
-
-FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    # WebGL on the CPU (SwiftShader): newer Chromium wants this opt-in without a GPU
-    "--enable-unsafe-swiftshader",
-    # offline: no host name resolves, so any outside fetch fails and is logged
-    "--host-resolver-rules=MAP * ~NOTFOUND",
-    "--enable-logging=stderr", "--v=0",
-]
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +86,7 @@ def test_playback_page_draws_violations_red(scenario, profile, tmp_path):
     shots = {}
     for name, page in (("bad", bad), ("clean", clean)):
         shot = tmp_path / f"{name}.png"
-        _, console = chromium(profile, page.as_uri() + "#t=1.5&info=0", f"--screenshot={shot}", "--window-size=900,650")
+        _, console = chromium(profile, page.as_uri() + "#t=1.5&info=0", f"--screenshot={shot}", "--window-size=1400,1000")
         assert_clean_console(console)
         assert shot.exists()
         shots[name] = shot
@@ -114,3 +105,148 @@ def test_report_renders(scenario, profile, tmp_path):
     assert_clean_console(console)
     assert distinct_colors(shot) > 20
     assert red_pixels(shot) > 0  # the FAIL verdict and the figures' red samples
+
+
+# ---- driving the playback page (DevTools protocol) ----------------------------------------
+
+LOADED = ("(function () { var s = document.getElementById('safeform-status');"
+          " return s && (s.dataset.error ? 'error: ' + s.dataset.error : (s.dataset.loaded !== '0' && s.dataset.loaded)); })()")
+
+
+def open_page(profile: Path, page: Path, width: int = 1400, height: int = 1000) -> Browser:
+    b = Browser(profile, page.as_uri(), width, height)
+    loaded = b.wait_for(LOADED)
+    assert not str(loaded).startswith("error"), loaded
+    return b
+
+
+#: JS: the scene node at a meshcat path (a list of names), without creating one (meshcat's
+#: own ``find`` creates missing nodes).
+NODE = ("(function (path) { var n = viewer.scene_tree; for (var i = 0; i < path.length; i++) {"
+        " n = n.children[path[i]]; if (!n) throw new Error('no scene node ' + path.join('/')); } return n; })")
+
+
+def quav_position(b: Browser, name: str) -> np.ndarray:
+    """The QUAV group's position in the scene root's frame (= world coordinates, m)."""
+    return np.array(b.js(f"(function () {{ var o = {NODE}(['meshcat', 'safeform', 'quavs', {json.dumps(name)}]).object;"
+                         " return [o.position.x, o.position.y, o.position.z]; })()"))
+
+
+def expected_position(traj, t: float, name: str) -> np.ndarray:
+    i = [str(s) for s in traj.names].index(name)
+    return np.array([np.interp(t, traj.t, traj.p[:, i, c]) for c in range(3)])
+
+
+def ndc(b: Browser, path: list[str]) -> tuple[np.ndarray, float]:
+    """Normalised device coordinates (x, y in [-1, 1] on screen) of a scene node's origin,
+    by the camera's own matrices, and its clip-space w (> 0: in front of the camera)."""
+    m = b.js(f"(function () {{ var o = {NODE}({json.dumps(['meshcat'] + path)}).object;"
+             " o.updateMatrixWorld(true);"
+             " var c = viewer.camera; c.updateMatrixWorld(true);"
+             " return [Array.from(o.matrixWorld.elements), Array.from(c.matrixWorldInverse.elements),"
+             " Array.from(c.projectionMatrix.elements)]; })()")
+    world, view, proj = (np.array(e).reshape(4, 4).T for e in m)  # three.js stores column-major
+    clip = proj @ view @ world @ np.array([0.0, 0.0, 0.0, 1.0])
+    return clip[:3] / clip[3], float(clip[3])
+
+
+@pytest.fixture(scope="module")
+def bad_run(scenario):
+    return make_traj(scenario, violate=True)
+
+
+@pytest.fixture(scope="module")
+def bad_page(scenario, bad_run, tmp_path_factory):
+    return write_playback_html(bad_run, scenario, tmp_path_factory.mktemp("page") / "playback.html", max_frames=60)
+
+
+def test_slider_moves_the_scene(profile, bad_page, bad_run):
+    with open_page(profile, bad_page) as b:
+        assert b.js("document.getElementById('sf-slider').type") == "range"
+        assert b.js("document.getElementById('sf-play').textContent") in ("Play", "Pause")
+        scene = b.js("window.safeform.scene")
+        t0 = scene["t0"]
+        positions = {}
+        for frac in (0.25, 0.75):
+            tc = frac * scene["duration"]
+            b.js(f"(function () {{ var s = document.getElementById('sf-slider'); s.value = '{tc!r}';"
+                 " s.dispatchEvent(new Event('input')); })()")
+            assert b.js("viewer.animator.playing") is False  # scrubbing pauses
+            # the QUAVs sit where the run had them at that time
+            for name in ("L", "F1"):
+                tc_shown = float(b.js("document.getElementById('sf-slider').value"))
+                want = expected_position(bad_run, t0 + tc_shown, name)
+                assert np.allclose(quav_position(b, name), want, atol=0.02), (name, frac)
+            positions[frac] = quav_position(b, "L")
+            clock = b.js("document.getElementById('sf-clock').textContent")
+            assert f"t = {t0 + tc_shown:.2f} s" in clock, clock
+        assert np.linalg.norm(positions[0.75] - positions[0.25]) > 0.5
+        # play resumes from the slider's time and the clock runs
+        b.js("document.getElementById('sf-play').click()")
+        assert b.js("viewer.animator.playing") is True
+        b.wait_for("document.getElementById('sf-clock').textContent.indexOf('t = ' + "
+                   f"({t0} + 0.75 * {scene['duration']}).toFixed(2)) < 0")
+        assert_clean_console(b.log())
+
+
+def test_violation_entry_names_the_limit_and_jumps_to_its_time(profile, bad_page, bad_run):
+    with open_page(profile, bad_page) as b:
+        entries = b.js("Array.from(document.querySelectorAll('a.sf-jump')).map(function (a) {"
+                       " return [a.textContent, a.dataset.limit, parseFloat(a.dataset.t)]; })")
+        assert entries
+        for text, limit, _ in entries:
+            assert limit and limit in text, text  # e.g. "F1: pair separation (closer than 2 R_S = 0.5 m) at ..."
+        k = next(q for q, e in enumerate(entries) if e[1] == "pair separation" and e[0].startswith("F1:"))
+        t_entry = entries[k][2]
+        assert 1.4 < t_entry < 1.55  # the crafted overlap, rows 150-152 (t = 1.50-1.52 s)
+        b.js(f"document.querySelectorAll('a.sf-jump')[{k}].click()")
+        t0 = b.js("window.safeform.scene.t0")
+        assert b.js("viewer.animator.playing") is False
+        assert abs(b.js("viewer.animator.time") + t0 - t_entry) < 1e-6
+        assert f"t = {t_entry:.2f} s" in b.js("document.getElementById('sf-clock').textContent")
+        assert np.allclose(quav_position(b, "F1"), expected_position(bad_run, t_entry, "F1"), atol=0.02)
+
+
+@pytest.mark.parametrize("size", [(1400, 1000), (700, 1000)])
+def test_goal_inside_the_first_frame(profile, scenario, bad_page, size):
+    with open_page(profile, bad_page, *size) as b:
+        targets = {"goal": ["safeform", "goal"]}
+        targets |= {f"start {nm}": ["safeform", "quavs", nm] for nm in scenario.names}
+        targets |= {f"obstacle O{k + 1}": ["safeform", "obstacles", f"O{k + 1}", "core"]
+                    for k in range(len(scenario.obstacles))}
+        b.js("viewer.animator.pause(); viewer.animator.seek(0);")
+        panel = b.js("(function () { var r = document.getElementById('safeform-info').getBoundingClientRect();"
+                     " var c = document.getElementById('sf-controls').getBoundingClientRect();"
+                     " return [r.right, r.bottom, c.top]; })()")
+        W, H = size
+        for what, path in targets.items():
+            p, w = ndc(b, path)
+            assert w > 0, what  # in front of the camera
+            assert np.all(np.abs(p[:2]) < 0.97), (what, p)  # on screen, off its very edge
+        # the goal is not hidden under the info panel or the control bar
+        p, _ = ndc(b, targets["goal"])
+        x, y = (p[0] + 1) / 2 * W, (1 - p[1]) / 2 * H
+        assert not (x < panel[0] and y < panel[1]), (x, y, panel)
+        assert y < panel[2], (y, panel)
+
+
+def test_playback_usable_at_a_hundred_agents(profile, tmp_path):
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="spheres", seed=3, agents=100, formation="grid",
+                                                             density=5)))
+    traj = make_traj(sc, T=1500, dt=0.01)
+    page = write_playback_html(traj, sc, tmp_path / "playback.html")
+    size = page.stat().st_size
+    with open_page(profile, page) as b:
+        load_ms = float(b.js("document.getElementById('safeform-status').dataset.loadMs"))
+        n_quavs = b.js("Object.keys(" + NODE + "(['meshcat', 'safeform', 'quavs']).children).length")
+        b.js("(function () { var s = document.getElementById('sf-slider'); s.value = String(window.safeform.scene.duration / 2);"
+             " s.dispatchEvent(new Event('input')); })()")
+        mid = quav_position(b, str(traj.names[50]))
+        assert np.allclose(mid, expected_position(traj, float(b.js("document.getElementById('sf-slider').value")),
+                                                  str(traj.names[50])), atol=0.05)
+    print(f"\nplayback at n = 100, 1500 rows: page {size / 1e6:.2f} MB, scene loaded {load_ms:.0f} ms after navigation")
+    assert n_quavs == 100
+    assert size < 12_000_000  # measured 
