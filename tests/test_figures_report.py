@@ -127,7 +127,9 @@ def test_report_self_contained(tmp_path, figures_bad):
     html = path.read_text(encoding="utf-8")
     # every resource is inline: no URL in src/href other than data URIs, no scripts
     refs = re.findall(r"""(?:src|href)\s*=\s*["']?([^"'\s>]+)""", html, flags=re.I)
-    assert refs and all(r.startswith("data:") for r in refs), [r[:40] for r in refs if not r.startswith("data:")]
+    local = {"playback.html", "audit.md", "audit.json"}  # files of the same run folder
+    assert refs and all(r.startswith("data:") or r in local for r in refs), [r[:40] for r in refs if not r.startswith("data:")]
+    assert {r for r in refs if not r.startswith("data:")} == local
     assert "http://" not in html and "https://" not in html
     assert "<script" not in html.lower() and "<link" not in html.lower()
     # each figure embedded as a PNG data URI, decoding to the file's bytes
@@ -177,3 +179,42 @@ def test_report_accepts_the_report_object(tmp_path, figures_clean):
     assert audit_as_dict('{"passed": false}') == {"passed": False}
     html = _report(tmp_path, [], audit=WithJson()).read_text(encoding="utf-8")
     assert "fallback_steps" in html
+
+
+CLAMP_AUDIT = {
+    "passed": False,
+    "constraints": [
+        {"name": "velocity", "hard": True, "ok": True, "limit": 3.0, "unit": "m/s", "worst_margin": 0.0,
+         "worst_time": 5.567, "worst_agents": ["F2"], "worst_obstacle": None},
+        {"name": "obstacle_clearance", "hard": True, "ok": False, "limit": 0.25, "unit": "m", "worst_margin": -0.3672,
+         "worst_time": 6.555, "worst_agents": ["F3"], "worst_obstacle": "O6", "first_violation_time": 6.424},
+        {"name": "communication_range", "hard": True, "ok": False, "limit": 3.5, "unit": "m", "worst_margin": -1.774,
+         "worst_time": 2.403, "worst_agents": ["F1", "F3"], "worst_obstacle": None, "first_violation_time": 1.281},
+        {"name": "formation_error", "hard": False, "ok": False, "limit": 0.05, "unit": "m", "worst_margin": -1.5,
+         "metrics": {"max_error_overall": 1.6, "final_max_error": 0.2, "assembly_tolerance": 0.05, "assembly_hold": 0.5}},
+    ],
+    "filter_record": {"slack_steps": 0, "intervention_max": 5564.0},
+    "run_dir": "runs/clamp",
+}
+
+
+def test_report_reads_top_down(tmp_path, figures_bad):
+    summary = {"formation assembled (s)": None, "leader arrival (s)": 10.2,
+               "assembly lower bound, leader steady (s)": 1.949, "arrival lower bound, passing / stopping (s)": "7.47 / 8.97"}
+    html = _report(tmp_path, figures_bad, audit=CLAMP_AUDIT, summary=summary).read_text(encoding="utf-8")
+    # badge and one-line result first, then the key numbers, the figures, the constraint table, the detail
+    order = [html.index(x) for x in ('class="verdict fail"', "<h2>Key numbers", "<h2>Figures", "data:image/png",
+                                     "<h2>Audit: constraints", "<h2>Detail")]
+    assert order == sorted(order)
+    line = re.search(r'id="verdict-line">([^<]*)<', html).group(1)
+    assert line == "FAILED: obstacle_clearance (F3 in O6 at 6.424 s), communication_range (F1, F3 at 1.281 s)"
+    # every bound has its number; the worst value is measured = limit +/- margin
+    key = html[html.index("<h2>Key numbers"):html.index("<h2>Figures")]
+    assert "\u2265 R_S = 0.25 m" in key and "\u2264 R_C = 3.5 m" in key and "\u2264 v_max = 3 m/s" in key
+    assert "-0.1172 m (F3 / O6 at 6.555 s)" in key and "5.274 m (F1, F3" in key
+    assert "never: max error 1.6 m" in key and "lower bound leader steady: 1.949 s" in key
+    assert key.count(">FAIL<") == 2 and key.count(">PASS<") == 1
+    # the detail is collapsed: no section open, the filter record is inside one
+    assert "<details open" not in html
+    detail = html[html.index("<h2>Detail"):]
+    assert "intervention_max" in detail and "intervention_max" not in html[:html.index("<h2>Detail")]

@@ -1,9 +1,13 @@
 """The run report: one self-contained ``report.html``.
 
-The page holds the run summary, the audit's per-constraint table and the filter's own
-record, then the figures, embedded as base64 PNG ``data:`` URIs. Styling is inline CSS;
-there are no scripts and no external URLs, so the file opens offline and can be mailed
-or archived on its own. Every piece of text is escaped with :func:`html.escape`.
+The page reads top down as a user needs it: the verdict badge and a one-line result, links
+to the run folder's playback.html and audit.md, the key numbers with their bounds, the
+figures (embedded as base64 PNG ``data:`` URIs), the audit's per-constraint table, and
+then the detail (every summary number, each constraint's definition and structured
+fields, the filter's own record, the rest of the audit) collapsed. Styling is inline CSS;
+there are no scripts and no external URLs (the only links are relative ones to files of
+the same run folder), so the page opens offline. Every piece of text is escaped with
+:func:`html.escape`.
 
 The audit comes from ``safeform.analysis.audit`` (an ``AuditReport``); this module reads it loosely,
 from the object or from its ``to_json()`` form, so it renders whatever fields are present.
@@ -44,7 +48,8 @@ FIGURE_CAPTIONS = {
                              "surface of any other shape (limit R_S) (paper Fig. 9)",
     "pair_distance.png": "Distance between every pair of QUAVs, with 2 R_S and R_C (paper Fig. 11)",
     "positions.png": "Positions x, y, z of every QUAV (paper Fig. 12)",
-    "formation_error.png": "Formation error of every follower, with the 0.05 m assembly threshold (paper Fig. 13)",
+    "formation_error.png": "Formation error of every follower as the norm ||e_i|| (the paper's Fig. 13 plots the "
+                           "signed per-axis errors; the lower panels here do too), with the 0.05 m assembly threshold",
     "velocity.png": "Velocity components and speed, with their limits (paper Fig. 15)",
 }
 
@@ -68,6 +73,8 @@ td table { margin: 0; font-size: 0.95em; }
 details { margin: 0.4em 0; } summary { cursor: pointer; font-weight: bold; }
 figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { color: #444; font-size: 0.9em; margin-top: 0.3em; }
+.line { margin-left: 0.6em; font-weight: bold; } .links a { margin-right: 0.3em; }
+table.key td:nth-child(2) { font-variant-numeric: tabular-nums; }
 pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto; font-size: 0.85em; }
 """
 
@@ -246,8 +253,8 @@ def _constraints_table(constraints: list) -> str:
 
 
 def _constraint_details(constraints: list) -> str:
-    """One collapsible section per constraint with its definition and structured fields
-    (open for the failed ones). ``<details>`` needs no script."""
+    """One collapsed section per constraint with its definition and structured fields.
+    ``<details>`` needs no script."""
     out = []
     for c in (_constraint_as_dict(x) for x in constraints):
         extra = [(k, v) for k, v in c.items() if not _is_scalar(v) and k not in ("worst_agents", "limit")]
@@ -256,7 +263,7 @@ def _constraint_details(constraints: list) -> str:
             continue
         ok, hard = c.get("ok"), c.get("hard", True)
         verdict = "\u2014" if ok is None else "PASS" if ok else "FAIL" if hard else "WARN"
-        parts = [f"<details{' open' if ok is False else ''}><summary>{escape(str(c.get('name', '?')))}: {verdict}</summary>"]
+        parts = [f"<details><summary>{escape(str(c.get('name', '?')))}: {verdict}</summary>"]
         if detail:
             parts.append(f'<p class="meta">{escape(str(detail))}</p>')
         if extra:
@@ -282,6 +289,111 @@ def _figure_html(path: Path, run_dir: Path) -> str:
             f"<figcaption>{escape(p.name)}: {escape(caption)}</figcaption></figure>")
 
 
+#: How the key-numbers table reads a hard constraint of the audit: the quantity measured,
+#: which side of the limit is safe, and the limit's symbol. ``value = limit + margin`` for
+#: a lower limit, ``limit - margin`` for an upper one (margin > 0 is inside the limit).
+KEY_CONSTRAINTS = {
+    "obstacle_clearance": ("least distance to an obstacle's surface", "\u2265", "R_S"),
+    "pair_separation": ("least distance between two QUAVs", "\u2265", "2 R_S"),
+    "communication_range": ("largest distance of a range pair", "\u2264", "R_C"),
+    "velocity": ("peak speed on one axis", "\u2264", "v_max"),
+    "acceleration": ("peak acceleration on one axis", "\u2264", "a_max"),
+    "finite_state": ("every state finite", "", ""),
+}
+
+
+def _constraint_value(c: dict) -> float | None:
+    """The measured worst value of a constraint (see :data:`KEY_CONSTRAINTS`)."""
+    how = KEY_CONSTRAINTS.get(str(c.get("name")))
+    lim, margin = c.get("limit"), c.get("worst_margin")
+    if how is None or not how[1] or not _is_num(lim) or not _is_num(margin):
+        return None
+    return float(lim) + float(margin) if how[1] == "\u2265" else float(lim) - float(margin)
+
+
+def verdict_line(audit: dict) -> str:
+    """One line: ``PASSED`` or ``FAILED: obstacle_clearance (F3 in O6 at 6.42 s), ...``
+    (plain text, not escaped), from the audit's hard constraints."""
+    if audit.get("passed") is None:
+        return "NO AUDIT VERDICT"
+    bad = []
+    for c in (_constraint_as_dict(x) for x in audit.get("constraints") or []):
+        if c.get("ok") is False and c.get("hard", True):
+            who = ", ".join(str(a) for a in (c.get("worst_agents") or []))
+            where = f" in {c['worst_obstacle']}" if c.get("worst_obstacle") else ""
+            when = c.get("first_violation_time", c.get("worst_time"))
+            at = f" at {format_value(when)} s" if _is_num(when) else ""
+            bad.append(f"{c.get('name')} ({who}{where}{at})" if who or at else str(c.get("name")))
+    if audit.get("passed"):
+        return "PASSED: every hard limit holds at every sample and between samples"
+    return "FAILED: " + (", ".join(bad) if bad else "see the constraint table")
+
+
+def _assembly_note(audit: dict) -> str | None:
+    """Why 'formation assembled' is empty, from the audit's formation_error metrics."""
+    for c in (_constraint_as_dict(x) for x in audit.get("constraints") or []):
+        if c.get("name") == "formation_error":
+            m = c.get("metrics") or {}
+            mx, final, tol = m.get("max_error_overall"), m.get("final_max_error"), m.get("assembly_tolerance", 0.05)
+            hold = m.get("assembly_hold", 0.5)
+            if _is_num(mx):
+                tail = f", {format_value(final)} m at the end" if _is_num(final) else ""
+                return (f"never: max error {format_value(mx)} m{tail} (assembled means every e_i <= "
+                        f"{format_value(tol)} m held for {format_value(hold)} s)")
+    return None
+
+
+def _key_numbers(summary: dict, audit: dict) -> str:
+    """The key numbers with their bounds: timings against their lower bounds, then every
+    hard limit's worst measured value against the limit, with a verdict."""
+    rows = []
+    summary = dict(summary or {})
+
+    def pick(word: str):
+        for k in list(summary):
+            if word in k:
+                return k, summary[k]
+        return None, None
+
+    k_asm, asm = pick("formation assembled")
+    bounds = [f"{k.split('bound, ')[-1].replace(' (s)', '')}: {format_value(v)} s" for k, v in summary.items()
+              if "assembly lower bound" in k]
+    if k_asm is not None:
+        shown = f"{format_value(asm)} s" if _is_num(asm) else (_assembly_note(audit) or "never")
+        rows.append(("formation assembled", shown, "lower bound " + "; ".join(bounds) if bounds else "", None))
+    k_arr, arr = pick("leader arrival")
+    _, arr_b = pick("arrival lower bound")
+    if k_arr is not None:
+        rows.append(("leader arrival", f"{format_value(arr)} s" if _is_num(arr) else "never (not within t_max)",
+                     f"lower bound (passing / stopping) {arr_b} s" if arr_b is not None else "", None))
+    for c in (_constraint_as_dict(x) for x in audit.get("constraints") or []):
+        name = str(c.get("name"))
+        if name not in KEY_CONSTRAINTS or not c.get("hard", True):
+            continue
+        what, side, sym = KEY_CONSTRAINTS[name]
+        unit = str(c.get("unit") or "")
+        val = _constraint_value(c)
+        value = f"{format_value(val)} {unit}".strip() if val is not None else format_value(c.get("worst_margin"))
+        who = ", ".join(str(a) for a in (c.get("worst_agents") or []))
+        if who and val is not None:
+            value += f" ({who}{' / ' + str(c['worst_obstacle']) if c.get('worst_obstacle') else ''}" \
+                     f" at {format_value(c.get('worst_time'))} s)"
+        bound = f"{side} {sym} = {format_value(c.get('limit'))} {unit}".strip() if side else ""
+        rows.append((f"{name.replace('_', ' ')}: {what}", value, bound, c.get("ok")))
+    if not rows:
+        return '<p class="meta">No key numbers.</p>'
+    body = "".join(
+        f"<tr><th>{escape(a)}</th><td>{escape(v)}</td><td>{escape(b)}</td>"
+        + (_verdict_cell(ok, True) if ok is not None else "<td></td>") + "</tr>"
+        for a, v, b, ok in rows)
+    return ('<table class="key"><thead><tr><th>measured</th><th>value</th><th>bound</th><th>verdict</th></tr></thead>'
+            f"<tbody>{body}</tbody></table>")
+
+
+#: Files of the run folder the report links to (relative links, in the same folder).
+LINKS = (("playback.html", "3-D playback"), ("audit.md", "audit (text)"), ("audit.json", "audit (JSON)"))
+
+
 def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: str | Path = ".",
                        title: str | None = None) -> str:
     """The report page as a string (see :func:`write_report_html`)."""
@@ -293,6 +405,7 @@ def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: 
     verdict = ("pass", "AUDIT PASSED") if passed is True else ("fail", "AUDIT FAILED") if passed is False else ("unknown", "NO AUDIT VERDICT")
     shown = Path(a.get("run_dir") or run_dir)  # the audit names the final run folder
     title = title or f"safeform run report: {shown.name or shown.resolve().name}"
+    links = " \u00b7 ".join(f'<a href="{escape(f)}">{escape(label)}</a>' for f, label in LINKS)
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
@@ -301,27 +414,36 @@ def render_report_html(summary: dict, audit: Any, figures: list[Path], run_dir: 
         f"<h1>{escape(title)}</h1>",
         f'<p class="meta">Run folder: {escape(str(shown))} \u00b7 written '
         f"{escape(_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M:%S %Z'))}</p>",
-        f'<p><span class="verdict {verdict[0]}">{escape(verdict[1])}</span></p>',
-        "<h2>Summary</h2>",
-        _kv_table((summary or {}).items()),
-        "<h2>Audit: constraints</h2>",
-        '<p class="meta">Margin is the distance to the limit (negative = violated); '
-        "a hard constraint with a violating sample fails the run.</p>",
-        _constraints_table(constraints),
-        _constraint_details(constraints),
-        "<h2>Filter record</h2>",
-        '<p class="meta">What the safety filter reported about itself (the audit above judges the trajectory alone).</p>',
-        _kv_table((a.get("filter_record") or {}).items()) if isinstance(a.get("filter_record"), dict)
-        else f"<p>{_value_html(a.get('filter_record'))}</p>",
+        f'<p><span class="verdict {verdict[0]}">{escape(verdict[1])}</span> '
+        f'<span class="line" id="verdict-line">{escape(verdict_line(a))}</span></p>',
+        f'<p class="links">{links}</p>',
+        "<h2>Key numbers</h2>",
+        _key_numbers(summary, a),
+        "<h2>Figures</h2>",
     ]
-    other = {k: v for k, v in a.items() if k not in ("passed", "constraints", "filter_record")}
-    if other:
-        parts += ["<h2>Audit: other fields</h2>", _kv_table(other.items())]
-    parts.append("<h2>Figures</h2>")
     if figures:
         parts += [_figure_html(Path(f), run_dir) for f in figures]
     else:
         parts.append('<p class="meta">No figures.</p>')
+    parts += [
+        "<h2>Audit: constraints</h2>",
+        '<p class="meta">Margin is the distance to the limit (negative = violated); '
+        "a hard constraint with a violating sample fails the run.</p>",
+        _constraints_table(constraints),
+        "<h2>Detail</h2>",
+        "<details><summary>Every summary number</summary>",
+        _kv_table((summary or {}).items()),
+        "</details>",
+        _constraint_details(constraints),
+        "<details><summary>Filter record</summary>",
+        '<p class="meta">What the safety filter reported about itself (the audit above judges the trajectory alone).</p>',
+        _kv_table((a.get("filter_record") or {}).items()) if isinstance(a.get("filter_record"), dict)
+        else f"<p>{_value_html(a.get('filter_record'))}</p>",
+        "</details>",
+    ]
+    other = {k: v for k, v in a.items() if k not in ("passed", "constraints", "filter_record")}
+    if other:
+        parts += ["<details><summary>Audit: other fields</summary>", _kv_table(other.items()), "</details>"]
     parts.append("</body></html>\n")
     return "\n".join(parts)
 
