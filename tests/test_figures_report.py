@@ -218,3 +218,146 @@ def test_report_reads_top_down(tmp_path, figures_bad):
     assert "<details open" not in html
     detail = html[html.index("<h2>Detail"):]
     assert "intervention_max" in detail and "intervention_max" not in html[:html.index("<h2>Detail")]
+
+
+# ---- the figures' object tree ---------------------------------------------------------------
+
+from matplotlib.lines import Line2D  # noqa: E402
+
+from safeform.present.figures import AGENT_COLORS, LIMIT_STYLE, RED, build_figures  # noqa: E402
+
+
+def _texts(fig):
+    """Every text ``fig`` draws (titles, axis and tick labels, annotations, legend
+    entries), once each, with its box in pixels."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    texts = [fig._suptitle] + list(fig.texts)
+    for ax in fig.axes:
+        axes = [ax.xaxis, ax.yaxis] + ([ax.zaxis] if hasattr(ax, "zaxis") else [])
+        texts += [ax.title, ax._left_title, ax._right_title] + list(ax.texts)
+        for axis in axes:
+            texts.append(axis.label)
+            lo, hi = sorted(axis.get_view_interval())
+            for tick in axis.get_major_ticks():  # only the ticks drawn, inside the view
+                if lo - 1e-9 <= tick.get_loc() <= hi + 1e-9 and tick.label1.get_visible():
+                    texts.append(tick.label1)
+        if ax.get_legend() is not None:
+            texts += list(ax.get_legend().get_texts())
+    out, seen = [], set()
+    for t in texts:
+        if t is None or id(t) in seen or not t.get_visible() or not str(t.get_text()).strip():
+            continue
+        seen.add(id(t))
+        bb = t.get_window_extent(r)
+        if bb.width > 0 and bb.height > 0:
+            out.append((t, bb))
+    return out
+
+
+def overlapping_labels(fig) -> list[tuple[str, str]]:
+    """Pairs of text boxes that overlap by more than a pixel each way."""
+    boxes = _texts(fig)
+    bad = []
+    for k in range(len(boxes)):
+        for q in range(k + 1, len(boxes)):
+            (ta, a), (tb, b) = boxes[k], boxes[q]
+            w = min(a.x1, b.x1) - max(a.x0, b.x0)
+            h = min(a.y1, b.y1) - max(a.y0, b.y0)
+            if w > 1 and h > 1:
+                bad.append((ta.get_text(), tb.get_text()))
+    return bad
+
+
+@pytest.fixture(scope="module")
+def long_world():
+    sc = load_scenario(ROOT / "scenarios" / "cylinder_forest.yaml")
+    return sc, make_traj(sc, violate=True)
+
+
+@pytest.mark.slow
+def test_no_two_labels_overlap(scenario, long_world):
+    worlds = {"eleven_spheres": (scenario, make_traj(scenario, violate=True)), "cylinder_forest": long_world}
+    for world, (sc, traj) in worlds.items():
+        for name, fig in build_figures(traj, sc).items():
+            assert overlapping_labels(fig) == [], (world, name)
+
+
+def test_the_long_world_title_names_its_shapes(long_world):
+    sc, traj = long_world
+    fig = build_figures(make_traj(sc), sc)["flight_3d.png"]
+    title = fig._suptitle.get_text()
+    assert "spheres" not in title and "exact" in title
+
+
+def test_limit_lines_in_one_style_with_their_values(scenario):
+    figs = build_figures(make_traj(scenario), scenario)
+    R_S, R_C = scenario.limits.R_S, scenario.limits.R_C
+    expected = {"pair_distance.png": {2 * R_S: "2 R_S = 0.5 m", R_C: "R_C = 3.5 m"},
+                "obstacle_distance.png": {R_S + scenario.obstacles[0].radius: "R = R_O + R_S = 0.5 m"},
+                "velocity.png": {3.0: "+v_max = 3 m/s", -3.0: "-v_max = -3 m/s"},
+                "formation_error.png": {0.05: "0.05 m (assembled)"}}
+    for name, fig in figs.items():
+        for ax in fig.axes:
+            labels = {round(float(t.xy[1]), 9): t.get_text() for t in ax.texts if t.get_gid() == "limit-label"}
+            limits = []
+            for line in ax.get_lines():
+                black_dashed = line.get_linestyle() == "--" and line.get_color() in ("black", "k", "#000000")
+                y = np.asarray(line.get_ydata(), dtype=float)
+                if black_dashed:
+                    # a limit line is horizontal and labelled with its value; no data curve looks like one
+                    assert np.ptp(y) == 0, (name, line.get_label())
+                    assert round(float(y[0]), 9) in labels, (name, y[0])
+                    limits.append(float(y[0]))
+                elif line.get_linestyle() == "--":
+                    assert line.get_color() != RED
+            for y, text in expected.get(name, {}).items():
+                if any(abs(y - v) < 1e-9 for v in limits):
+                    assert text in labels[round(y, 9)], (name, labels)
+        found = {round(float(t.xy[1]), 9) for ax in fig.axes for t in ax.texts if t.get_gid() == "limit-label"}
+        for y in expected.get(name, {}):
+            assert round(y, 9) in found, (name, y)
+    assert LIMIT_STYLE["color"] == "black" and LIMIT_STYLE["linestyle"] == "--"
+
+
+def test_decimated_plot_still_shows_a_one_sample_violation(scenario):
+    # 20000 rows, plotted with at most 200 points per curve: the one violating row survives
+    traj = make_traj(scenario, T=20000, dt=0.001)
+    k = 13_337
+    traj.p[k, 0] = traj.p[k, 1] + np.array([0.1, 0.0, 0.0])
+    traj.v[:-1] = np.diff(traj.p, axis=0) / traj.dt
+    fig = build_figures(traj, scenario, max_points=200)["pair_distance.png"]
+    d = float(np.linalg.norm(traj.p[k, 0] - traj.p[k, 1]))
+    red = [ln for ln in fig.axes[0].get_lines() if ln.get_color() == RED]
+    pts = [(x, y) for ln in red for x, y in zip(np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
+           if np.isfinite(y)]
+    assert any(abs(x - traj.t[k]) < 1e-12 and abs(y - d) < 1e-9 for x, y in pts)
+    data = [ln for ln in fig.axes[0].get_lines() if ln.get_color() != RED and ln.get_linestyle() == "-"]
+    assert all(len(ln.get_xdata()) < 1000 for ln in data)  # it was decimated
+
+
+def _cvd(hex_colors: list[str]) -> float:
+    """Smallest distance (sRGB, 0-1) between any two colours under simulated protanopia,
+    deuteranopia and tritanopia (Machado et al. 2009, severity 1)."""
+    import itertools
+
+    M = [np.array([[0.152286, 1.052583, -0.204868], [0.114503, 0.786281, 0.099216], [-0.003882, -0.048116, 1.051998]]),
+         np.array([[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413], [-0.011820, 0.042940, 0.968881]]),
+         np.array([[1.255528, -0.076749, -0.178779], [-0.078411, 0.930809, 0.147602], [0.004733, 0.691367, 0.303900]])]
+
+    def lin(c):
+        return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+    def srgb(c):
+        c = np.clip(c, 0, 1)
+        return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
+
+    rgb = [np.array([int(h.lstrip("#")[i:i + 2], 16) / 255 for i in (0, 2, 4)]) for h in hex_colors]
+    return min(float(np.linalg.norm(srgb(m @ lin(a)) - srgb(m @ lin(b))))
+               for m in M for a, b in itertools.combinations(rgb, 2))
+
+
+def test_palette_is_colour_blind_safe():
+    assert _cvd(AGENT_COLORS + [RED]) > 0.1
+    # the matplotlib default cycle it replaced does not pass
+    assert _cvd(["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22"]) < 0.1

@@ -43,8 +43,13 @@ MANY_CURVES = 24
 COLLECTION_VERTICES = 100_000
 
 RED = "#e00000"
+#: The one style of a limit line (never used for data); each carries its value in a label
+#: (:func:`_limit_line`).
 LIMIT_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
-AGENT_COLORS = ["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22"]
+#: Colour-blind-safe agent colours (Okabe & Ito's palette without its vermillion and
+#: yellow, plus Tol's indigo and olive): every two of them, and each against RED, stay
+#: apart under simulated protanopia, deuteranopia and tritanopia (tests/test_figures_report.py).
+AGENT_COLORS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#332288", "#999933"]
 
 FIGURE_FILES = (
     "flight_3d.png",
@@ -209,6 +214,14 @@ def _limit_view(ax, t: np.ndarray, Y: np.ndarray, lo: float, hi: float, floor: f
                     xytext=(4, -10 if side == "max" else 4), textcoords="offset points", annotation_clip=False)
 
 
+def _limit_line(ax, y: float, text: str, t0: float | None = None, va: str = "bottom") -> None:
+    """A horizontal limit line in :data:`LIMIT_STYLE` at ``y``, labelled ``text`` (which
+    names its value, e.g. ``2 R_S = 0.5 m``) at the left end of the axis."""
+    ax.axhline(y, **LIMIT_STYLE)
+    ax.annotate(f" {text}", xy=(0.0, y), xycoords=("axes fraction", "data"), va=va, fontsize=8,
+                gid="limit-label", annotation_clip=False)
+
+
 def _legend(ax, **kw) -> None:
     """A legend, if anything on ``ax`` has a label (matplotlib warns otherwise)."""
     if ax.get_legend_handles_labels()[0]:
@@ -256,6 +269,12 @@ def shape_points(shape: Shape, segments: int = 24) -> np.ndarray:
     return np.concatenate(shape_faces(shape, segments)) if shape.kind != SPHERE else shape.center[None]
 
 
+#: Most violation markers per agent in flight_3d.png (every violating span keeps its first).
+MAX_VIOLATION_MARKS = 80
+#: A side view whose axes' extents differ by more than this is drawn not to scale.
+MAX_ASPECT = 3.0
+
+
 def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int) -> Figure:
     """Fig. 8: one 3-D view and the three projections.
 
@@ -271,7 +290,7 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
     T, n = p.shape[:2]
     names = [str(s) for s in traj.names]
     fig = _new_figure((12, 10))
-    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.93, hspace=0.2, wspace=0.15)
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.93, hspace=0.25, wspace=0.28)
     pts = [p.reshape(-1, 3), np.array([sc.goal])]
     obstacles = ObstacleSet.from_scenario(sc)
     C = obstacles.centers
@@ -294,8 +313,10 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
     bad_rows = []
     for i in range(n):
         bad = np.flatnonzero(chk.agent_bad[:, i])
-        if len(bad) > max_points:
-            bad = bad[:: int(np.ceil(len(bad) / max_points))]
+        if len(bad) > MAX_VIOLATION_MARKS:
+            # thin out long runs of violating samples, but keep the first of every span
+            starts = bad[np.r_[True, np.diff(bad) > 1]]
+            bad = np.union1d(bad[:: int(np.ceil(len(bad) / MAX_VIOLATION_MARKS))], starts[:MAX_VIOLATION_MARKS])
         bad_rows.append(bad)
     sg = np.asarray(traj.subgoals, dtype=float).reshape(-1, 3)
     goal = np.asarray(sc.goal, dtype=float)
@@ -330,20 +351,28 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
         ax.scatter(*p[0, i], color=c, marker="o", s=25)
         ax.scatter(*p[-1, i], color=c, marker="s", s=25)
         b = bad_rows[i]
-        if len(b):
-            ax.scatter(p[b, i, 0], p[b, i, 1], p[b, i, 2], color=RED, s=8, depthshade=False)
+        if len(b):  # thin red rings filled with the QUAV's colour: whose path it is stays visible
+            ax.scatter(p[b, i, 0], p[b, i, 1], p[b, i, 2], facecolors=c, edgecolors=RED, linewidths=0.6, s=7,
+                       depthshade=False)
     if len(sg):
         ax.scatter(sg[:, 0], sg[:, 1], sg[:, 2], color="black", marker="x", s=30, label="sub-goals")
     ax.scatter(*goal, color="gold", edgecolor="black", marker="*", s=180, label="goal")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(tuple(hi - lo), zoom=1.1)  # equal scale on every axis
+    ext = hi - lo
+    # equal scale on every axis, unless a long world would flatten the box to a strip
+    ax.set_box_aspect(tuple(np.maximum(ext, ext.max() / MAX_ASPECT)), zoom=1.0)
     ax.view_init(elev=25, azim=-60)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
-    ax.set_title("3-D view", fontsize=10)
+    from matplotlib.ticker import MaxNLocator
+
+    for axis, e in zip((ax.xaxis, ax.yaxis, ax.zaxis), ext):
+        # few ticks on short axes: a 3-D axis seen at a slant has little room for labels
+        axis.set_major_locator(MaxNLocator(max(2, min(5, int(round(4 * e / ext.max())) + 1)), steps=[1, 2, 5, 10]))
+    ax.set_xlabel("x (m)", labelpad=8)
+    ax.set_ylabel("y (m)", labelpad=8)
+    ax.set_zlabel("z (m)", labelpad=4)
+    ax.set_title("3-D view" + ("" if (ext.max() / ext.min() <= MAX_ASPECT) else " (not to scale)"), fontsize=10)
     _legend(ax, loc="upper left", fontsize=7)
 
     for k, (a, b_, title) in enumerate([(0, 1, "top view (x-y)"), (0, 2, "side view (x-z)"), (1, 2, "side view (y-z)")]):
@@ -375,13 +404,17 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
             ax.plot(p[-1, i, a], p[-1, i, b_], "s", color=c, ms=5)
             b = bad_rows[i]
             if len(b):
-                ax.plot(p[b, i, a], p[b, i, b_], linestyle="none", marker="o", ms=3, color=RED)
+                ax.plot(p[b, i, a], p[b, i, b_], linestyle="none", marker="o", ms=3, mfc=c, mec=RED, mew=0.6)
         if len(sg):
             ax.plot(sg[:, a], sg[:, b_], linestyle="none", marker="x", color="black", ms=6)
         ax.plot(goal[a], goal[b_], marker="*", color="gold", mec="black", ms=14)
         ax.set_xlim(lo[a], hi[a])
         ax.set_ylim(lo[b_], hi[b_])
-        ax.set_aspect("equal", adjustable="box")
+        ratio = max(ext[a], ext[b_]) / max(min(ext[a], ext[b_]), 1e-9)
+        if ratio <= MAX_ASPECT:
+            ax.set_aspect("equal", adjustable="box")
+        else:
+            title += f" (not to scale: {'xyz'[b_]} stretched)"
         ax.set_xlabel(f"{'xyz'[a]} (m)")
         ax.set_ylabel(f"{'xyz'[b_]} (m)")
         ax.set_title(title, fontsize=10)
@@ -394,14 +427,30 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
     if lines:
         _banner(fig, lines)
     else:
-        fig.suptitle("Flight (paper Fig. 8): spheres drawn with radius R_O + R_S, other shapes exact (keep-out R_S); "
-                     "o start, square end, x sub-goals", fontsize=10)
+        kinds = set(obstacles.kind.tolist()) if len(C) else set()
+        drawn = ("spheres drawn with radius R_O + R_S" if kinds == {SPHERE} else
+                 "obstacles drawn exact (keep-out R_S around them)" if SPHERE not in kinds else
+                 "spheres drawn with radius R_O + R_S, other shapes exact (keep-out R_S)")
+        fig.suptitle(f"Flight (paper Fig. 8): {drawn if kinds else 'no obstacles'}; o start, square end, x sub-goals",
+                     fontsize=10)
     return fig
 
 
 def _obstacle_names(sc: Scenario) -> list[str]:
     # "$" would start matplotlib mathtext
     return [(o.name or f"O{k + 1}").replace("$", r"\$") for k, o in enumerate(sc.obstacles)]
+
+
+def _obstacle_limit_texts(chk: Limits, obstacles: ObstacleSet) -> list[tuple[float, str]]:
+    """(limit, label with its value) of each distinct obstacle-distance limit: R_O + R_S
+    for spheres (centre distance), R_S for the other shapes (surface distance)."""
+    out = []
+    sph = obstacles.kind == SPHERE
+    for R in np.unique(chk.obstacle_R[sph]):
+        out.append((float(R), f"R = R_O + R_S = {R:.4g} m (centre distance)"))
+    if (~sph).any():
+        out.append((float(chk.R_S), f"R_S = {chk.R_S:.4g} m (surface distance)"))
+    return out
 
 
 def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
@@ -419,8 +468,8 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
     for j in sorted(_worst_per_entity(v, v.a * max(K, 1) + v.b).values(), key=lambda j: v.margin[j])[:6]:
         lines.append(f"{names[v.a[j]]} in {onames[v.b[j]]} by {-v.margin[j]:.3g} m at t={t[v.rows[j]]:.3f} s")
     spheres = np.array([o.type == "sphere" for o in sc.obstacles], dtype=bool)
-    limit_label = "  R = R_O + R_S" if spheres.all() else ("  R_S (distance to the surface)" if not spheres.any()
-                                                           else "  R = R_O + R_S (spheres), R_S (other shapes)")
+    obstacles_all = ObstacleSet.from_scenario(sc) if K else None
+    limit_texts = _obstacle_limit_texts(chk, obstacles_all) if K else []
     if K and n * K <= MAX_OBSTACLE_CURVES:
         obstacles = ObstacleSet.from_scenario(sc)
         agents, ks = np.divmod(np.arange(n * K), K)
@@ -430,10 +479,9 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
         per_curve = max(150, max_points // max(1, K))
         for m, (i, k) in enumerate(zip(agents, ks)):
             _plot_curve(ax1, t, D[:, m], bad[:, m], agent_color(i), names[i] if k == 0 else None, per_curve, lw=0.8)
-        for R in np.unique(chk.obstacle_R):
-            ax1.axhline(R, **LIMIT_STYLE)
-        ax1.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
-        ax1.set_ylabel("centre distance (m)" if spheres.all() else "distance (m)")
+        for R, text in limit_texts:
+            _limit_line(ax1, R, text)
+        ax1.set_ylabel("centre distance (m)" if spheres.all() else "centre or surface distance (m)")
         ax1.set_title("Distance of each QUAV centre to each obstacle centre (paper Fig. 9)" if spheres.all() else
                       "Distance of each QUAV centre to each obstacle: to a sphere's centre, to the surface of any "
                       "other shape (paper Fig. 9)", fontsize=10)
@@ -443,7 +491,7 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
         hit = chk.obstacle_rows_bad.any(axis=0)
         ax1.plot(np.arange(K), chk.obstacle_worst, linestyle="none", marker="o", ms=3, color="#5F6368")
         ax1.plot(np.flatnonzero(hit), chk.obstacle_worst[hit], linestyle="none", marker="o", ms=5, color=RED)
-        ax1.axhline(0.0, **LIMIT_STYLE)
+        _limit_line(ax1, 0.0, "clearance 0 m (surface distance = R_S)")
         ax1.set_xlabel("obstacle (index in the scenario)")
         ax1.set_ylabel("least clearance (m)")
         ax1.set_title(f"Closest approach of any QUAV to each obstacle, surface distance - R_S (paper Fig. 9; "
@@ -454,13 +502,13 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
     if K:
         # nearest obstacle per agent, zoomed on the limit
         _plot_curves(ax2, t, chk.obstacle_dist, chk.obstacle_bad, [agent_color(i) for i in range(n)], names, max_points)
-        for R in np.unique(chk.obstacle_R):
-            ax2.axhline(R, **LIMIT_STYLE)
+        for R, text in limit_texts:
+            _limit_line(ax2, R, text)
         top = float(chk.obstacle_R.max()) * 4 + 0.5
         lowest = float(np.min(chk.obstacle_dist)) if chk.obstacle_dist.size else 0.0
         ax2.set_ylim(min(0.0, lowest - 0.05), top)
-        ax2.text(t[0], float(chk.obstacle_R.max()), limit_label, va="bottom", fontsize=8)
-    ax2.set_ylabel("nearest obstacle (m)")
+    ax2.set_ylabel("nearest obstacle, centre distance (m)" if spheres.all() else
+                   "nearest obstacle, centre or surface distance (m)", fontsize=9)
     ax2.set_xlabel("t (s)")
     ax2.set_title("Nearest obstacle, zoomed on the limit", fontsize=10)
     for ax in (ax1, ax2):
@@ -504,10 +552,8 @@ def _fig_pair_distance(traj, sc, chk: Limits, max_points) -> Figure:
         ax.set_title(f"Each QUAV's nearest neighbour; largest distance of a pair that must keep R_C "
                      f"(paper Fig. 11; {len(iu)} pairs)", fontsize=10)
         hi_data = max(float(chk.range_max.max()) if len(chk.range_pairs) else 0.0, float(chk.pair_nn.max()))
-    ax.axhline(2 * lim.R_S, **LIMIT_STYLE)
-    ax.axhline(lim.R_C, **LIMIT_STYLE)
-    ax.text(t[0], 2 * lim.R_S, f"  2 R_S = {2 * lim.R_S:g} m", va="bottom", fontsize=8)
-    ax.text(t[0], lim.R_C, f"  R_C = {lim.R_C:g} m", va="bottom", fontsize=8)
+    _limit_line(ax, 2 * lim.R_S, f"2 R_S = {2 * lim.R_S:g} m")
+    _limit_line(ax, lim.R_C, f"R_C = {lim.R_C:g} m")
     ax.set_ylim(0, max(lim.R_C * 1.1, hi_data * 1.05))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("pair distance (m)")
@@ -537,35 +583,49 @@ def _fig_positions(traj, sc, chk, max_points) -> Figure:
 
 
 def _fig_formation_error(traj, sc, chk, max_points) -> Figure:
+    """Fig. 13: the formation error of every follower, as the norm ||e_i|| (linear and
+    log, with the assembly threshold) and, as the paper plots it, signed per axis
+    (e_i = p_i - p_leader - offset_i, x, y, z)."""
     t = traj.t
     fe = formation_errors(traj)
     names = [str(s) for s in traj.names]
-    fig = _new_figure((10, 7.5))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    fig = _new_figure((12, 9))
+    gs = fig.add_gridspec(3, 3, hspace=0.38, wspace=0.25)
+    ax1 = fig.add_subplot(gs[0, :])
+    ax2 = fig.add_subplot(gs[1, :], sharex=ax1)
     lead = int(traj.leader)
     foll = [i for i in range(traj.n) if i != lead]
     cols = [agent_color(i) for i in foll]
     _plot_curves(ax1, t, fe[:, foll], None, cols, [names[i] for i in foll], max_points)
-    _plot_curves(ax2, t, np.maximum(fe[:, foll], 1e-6), None, cols, [names[i] for i in foll], max_points)
+    _plot_curves(ax2, t, np.maximum(fe[:, foll], 1e-6), None, cols, None, max_points)
     for ax in (ax1, ax2):
-        ax.axhline(ASSEMBLY_THRESHOLD, **LIMIT_STYLE)
+        _limit_line(ax, ASSEMBLY_THRESHOLD, f"{ASSEMBLY_THRESHOLD:g} m (assembled)")
         ax.grid(alpha=0.3)
     ax2.set_yscale("log")
     # plain tick labels: mathtext labels ("10^-2") cost a parser run each
     ax2.yaxis.set_major_formatter(FormatStrFormatter("%g"))
     ax2.yaxis.set_minor_formatter(NullFormatter())
-    ax2.text(t[0], ASSEMBLY_THRESHOLD, f"  {ASSEMBLY_THRESHOLD:g} m (assembled)", va="bottom", fontsize=8)
     # the project's one definition (safeform.analysis.metrics): max_i e_i <= 0.05 m held for 0.5 s
     ta = first_sustained(fe.max(axis=1) <= ASSEMBLY_TOL, t, ASSEMBLY_HOLD)
     if ta is not None:
         for ax in (ax1, ax2):
             ax.axvline(ta, color="green", linestyle="-.", linewidth=1.0)
         ax1.text(ta, ax1.get_ylim()[1], f" assembled t={ta:.2f} s", va="top", fontsize=8, color="green")
-    ax1.set_ylabel("e_i (m)")
-    ax2.set_ylabel("e_i (m, log)")
-    ax2.set_xlabel("t (s)")
-    ax1.set_title("Formation error e_i = ||p_i - p_leader - offset_i|| (paper Fig. 13)", fontsize=10)
+    ax1.set_ylabel("||e_i|| (m)")
+    ax2.set_ylabel("||e_i|| (m, log)")
+    ax1.set_title("Formation error, the norm ||e_i|| = ||p_i - p_leader - offset_i|| (paper Fig. 13 plots it "
+                  "signed per axis: below)", fontsize=10)
     _legend(ax1, fontsize=8, loc="upper right")
+    E = traj.p[:, foll, :] - traj.p[:, lead : lead + 1, :] - np.asarray(traj.offsets)[foll][None]
+    for c in range(3):
+        ax = fig.add_subplot(gs[2, c], sharex=ax1)
+        _plot_curves(ax, t, E[:, :, c], None, cols, None, max_points, lw=1.0)
+        ax.axhline(0.0, color="#999999", linewidth=0.8)
+        ax.set_title(f"signed e_{'xyz'[c]} (paper Fig. 13)", fontsize=9)
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+        if c == 0:
+            ax.set_ylabel("e (m)")
     return fig
 
 
@@ -583,8 +643,8 @@ def _fig_velocity(traj, sc, chk: Limits, max_points) -> Figure:
         for i in np.flatnonzero(chk.v_bad[:, :, c].any(axis=0)):
             r = int(np.argmax(np.abs(v[:, i, c])))
             lines.append(f"{names[i]} |v{'xyz'[c]}| = {abs(v[r, i, c]):.4g} > {vm:g} m/s at t={t[r]:.3f} s")
-        ax.axhline(vm, **LIMIT_STYLE)
-        ax.axhline(-vm, **LIMIT_STYLE)
+        _limit_line(ax, vm, f"+v_max = {vm:g} m/s", va="top")
+        _limit_line(ax, -vm, f"-v_max = {-vm:g} m/s")
         ax.set_ylabel(f"v{'xyz'[c]} (m/s)")
         ax.set_title(f"({'abc'[c]}) v{'xyz'[c]}, limit ±{vm:g} m/s", fontsize=10)
         _limit_view(ax, t, v[:, :, c], -vm, vm)
@@ -593,7 +653,7 @@ def _fig_velocity(traj, sc, chk: Limits, max_points) -> Figure:
     for i in np.flatnonzero(chk.speed_bad.any(axis=0)):
         r = int(np.argmax(chk.speed[:, i]))
         lines.append(f"{names[i]} speed {chk.speed[r, i]:.4g} > {chk.speed_max:.4g} m/s at t={t[r]:.3f} s")
-    ax.axhline(chk.speed_max, **LIMIT_STYLE)
+    _limit_line(ax, chk.speed_max, f"||v_max|| = {chk.speed_max:.4g} m/s", va="top")
     _limit_view(ax, t, chk.speed, 0.0, chk.speed_max, floor=0.0)
     ax.set_ylabel("||v|| (m/s)")
     ax.set_title(f"(d) speed, limit ||v_max|| = {chk.speed_max:.4g} m/s", fontsize=10)
