@@ -361,3 +361,101 @@ def test_palette_is_colour_blind_safe():
     assert _cvd(AGENT_COLORS + [RED]) > 0.1
     # the matplotlib default cycle it replaced does not pass
     assert _cvd(["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22"]) < 0.1
+
+
+# ---- comparison, sensitivity and sweep plots ------------------------------------------------
+
+from types import SimpleNamespace  # noqa: E402
+
+import matplotlib.pyplot as plt  # noqa: E402
+
+from safeform.present import overlay  # noqa: E402
+from safeform.present.sweep_plots import times_axes  # noqa: E402
+
+
+def _comparison(scenario, names=("paper", "protocol4", "traditional", "paper-qp")):
+    outcomes = []
+    for k, nm in enumerate(names):
+        tr = make_traj(scenario, violate=(k == 0))
+        outcomes.append(SimpleNamespace(variant=SimpleNamespace(name=nm), result=SimpleNamespace(trajectory=tr)))
+    return SimpleNamespace(scenario=scenario, outcomes=outcomes)
+
+
+def _limit_lines(ax):
+    return [ln for ln in ax.get_lines() if ln.get_linestyle() == "--" and ln.get_color() in ("black", "k")]
+
+
+def test_compare_distances_limits_labels_and_one_legend(scenario):
+    fig = overlay.distances_figure(_comparison(scenario))
+    R_S, R_C = scenario.limits.R_S, scenario.limits.R_C
+    for ax, (y, text) in zip(fig.axes, [(0.0, "0 m"), (2 * R_S, "2 R_S = 0.5 m"), (R_C, "R_C = 3.5 m")]):
+        lines = _limit_lines(ax)
+        assert len(lines) == 1 and np.allclose(lines[0].get_ydata(), y)
+        assert any(text in t.get_text() and t.get_gid() == "limit-label" for t in ax.texts), ax.get_title()
+        assert ax.get_ylabel()
+        # no red line: red is not a limit colour here
+        assert not [ln for ln in ax.get_lines() if ln.get_color() in ("r", "red", "#e00000")]
+        assert ax.get_legend() is None
+    assert len(fig.legends) == 1 and len(fig.legends[0].get_texts()) == 4
+    assert overlapping_labels(fig) == []
+    plt.close(fig)
+
+
+def test_compare_z_error_is_the_papers_two_curves(scenario):
+    fig = overlay.z_error_figure(_comparison(scenario))
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["with segmentation (paper)", "without segmentation (protocol (4))"]
+    assert len([ln for ln in ax.get_lines() if not ln.get_label().startswith("_")]) == 2
+    assert "protocol4" not in " ".join(labels).replace("protocol (4)", "")
+    plt.close(fig)
+
+
+def _study(variant, values, times):
+    pts = [SimpleNamespace(value=v, assembly_time=a, arrival_time=b, late_formation_error_max=e)
+           for v, (a, b, e) in zip(values, times)]
+    return SimpleNamespace(variant=variant, points=pts)
+
+
+def test_sensitivity_never_is_a_marker_and_ticks_read(scenario):
+    gamma = [0.01, 0.1, 1.0, 10.0, 100.0]
+    studies = [_study("paper", gamma, [(None, 20.0, 0.5), (3.0, 18.0, 0.1), (2.0, 15.0, 0.01), (1.8, 14.6, 0.003),
+                                       (None, None, 1.2)])]
+    fig = overlay.sensitivity_figure(studies, None, "gamma")
+    ax_asm = fig.axes[0]
+    data = [ln for ln in ax_asm.get_lines() if ln.get_gid() != "never"]
+    never = [ln for ln in ax_asm.get_lines() if ln.get_gid() == "never"]
+    # the measured times only; "never" is not a value on the time axis
+    assert np.nanmax(np.asarray(data[0].get_ydata(), float)) == 3.0
+    assert len(never) == 1 and list(never[0].get_xdata()) == [0.01, 100.0]
+    assert ax_asm.get_ylim()[1] < 4.0
+    fig.canvas.draw()
+    for ax in fig.axes:
+        assert ax.get_xscale() == "log"
+        ticks = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+        assert ticks and all("$" not in t and "^" not in t for t in ticks), ticks
+        assert ax.get_title()
+    assert fig._suptitle is not None and "gamma" in fig._suptitle.get_text()
+    # every run "never" (sensitivity_braking): a note, not a fake time axis
+    fig2 = overlay.sensitivity_figure([_study("paper-qp", [0.5, 0.8, 1.0], [(None, None, 0.2)] * 3)], None,
+                                      "filter.braking_fraction")
+    assert any("never, in every run" in t.get_text() for t in fig2.axes[0].texts)
+    assert list(fig2.axes[0].get_yticks()) == []
+    plt.close(fig)
+    plt.close(fig2)
+
+
+def test_sweep_times_integer_counts_and_zero_arrival_groups():
+    rows = [{"status": "ok", "filter": "qp", "assembly_time": 1.0 + 0.1 * k, "arrival_time": None} for k in range(3)]
+    rows += [{"status": "ok", "filter": "clamp", "assembly_time": 2.0, "arrival_time": 9.0 + k} for k in range(2)]
+    fig, axes = plt.subplots(1, 2)
+    times_axes(axes, ["qp", "clamp"], rows)
+    fig.canvas.draw()
+    arrival = axes[1]
+    labels = [t.get_text() for t in arrival.get_legend().get_texts()]
+    assert "qp (0 of 3)" in labels and "clamp (2 of 2)" in labels
+    assert any(t.get_gid() == "zero-group" and "qp: never in 3 runs" in t.get_text() for t in arrival.texts)
+    for ax in axes:
+        locs = [v for v in ax.get_yticks() if ax.get_ylim()[0] <= v <= ax.get_ylim()[1]]
+        assert locs and all(float(v).is_integer() for v in locs), locs
+    plt.close(fig)
