@@ -26,8 +26,8 @@ FLAGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
     # WebGL on the CPU (SwiftShader): newer Chromium wants this opt-in without a GPU
     "--enable-unsafe-swiftshader",
-    # offline: no host name resolves, so any outside fetch fails and is logged
-    "--host-resolver-rules=MAP * ~NOTFOUND",
+    # offline: no host name resolves (but loopback, for the live viewer), so any outside fetch fails and is logged
+    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "--no-proxy-server",
     "--enable-logging=stderr", "--v=0",
 ]
 

@@ -128,7 +128,7 @@ def _listening_addresses(port: int) -> list[str]:
     return out
 
 
-def test_serve_playback_on_loopback(scenario, tmp_path):
+def test_serve_playback_on_loopback(scenario, tmp_path, capfd):
     run = tmp_path / "run"
     run.mkdir()
     make_traj(scenario, violate=True).save(run / "trajectory.npz")
@@ -141,14 +141,25 @@ def test_serve_playback_on_loopback(scenario, tmp_path):
         assert server.zmq_url.startswith("ipc://")
         body = urllib.request.urlopen(server.url, timeout=5).read().decode("utf-8")
         assert "MeshCat" in body and "main.min.js" in body
+        # the same panel, controls and framing as the saved page, the scene from the websocket
+        for part in ('id="safeform-info"', 'id="sf-slider"', 'id="sf-play"', 'id="sf-clock"', "viewer.connect()",
+                     'class="sf-jump"', "pair separation"):
+            assert part in body, part
+        live_scene = json.loads(re.search(r'id="safeform-scene">(.*?)</script>', body, re.S).group(1))
+        assert live_scene["radius"] > 0 and live_scene["violations"] == server.info.violations
+        assert urllib.request.urlopen(server.url.rstrip("/"), timeout=5).read().decode("utf-8") == body
         if Path("/proc/net/tcp").exists():
             assert _listening_addresses(server.port) == ["0100007F"]  # 127.0.0.1 only
         # a browser connecting gets the objects first and the animation last
         messages = asyncio.run(_websocket_messages(f"ws://127.0.0.1:{server.port}/"))
         types = [umsgpack.unpackb(m)["type"] for m in messages]
         assert "set_object" in types and types[-1] == "set_animation"
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(server.url + "favicon.ico", timeout=5)  # a 404, which tornado would log
     finally:
         server.close()
+    out, err = capfd.readouterr()
+    assert "opened:" not in err and "closed:" not in err and "404" not in err and "tornado" not in err, err
     assert not server._thread.is_alive()
     with pytest.raises((urllib.error.URLError, ConnectionError, OSError)):
         urllib.request.urlopen(server.url, timeout=2)
