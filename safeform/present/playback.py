@@ -695,7 +695,7 @@ body {{ margin: 0; background: #202124; overflow: hidden; }}
     status.setAttribute("data-loaded", String(cmds.length));
     status.setAttribute("data-load-ms", String(Math.round(performance.now())));
     status.textContent = scene.frames + " frames of " + duration.toFixed(2) + " s; drag the slider or press Play."
-      + " Click a violation to see it.";
+      + (scene.entries.length ? " Click a violation to see it." : "");
     // "#info=0" in the address hides this panel (for clean screenshots)
     if (/[#&]info=0/.test(window.location.hash)) document.getElementById("safeform-info").style.display = "none";
     // "#t=4.2" in the address shows the run paused at t = 4.2 s (simulated time)
