@@ -350,7 +350,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
         inf.set_transform(tf)
         if obst_bad[:, k].any():
             what = ("R_O + R_S" if shape_kind(obstacles, k) == SPHERE else "R_S of its surface")
-            entry(nm, "obstacle clearance", f"{nm}: obstacle clearance, a QUAV inside {what}", obst_bad[:, k])
+            entry(nm, "obstacle clearance", f"a QUAV inside {nm} ({what}): obstacle clearance", obst_bad[:, k])
 
     # goal and sub-goals
     # markers and bodies are drawn at scene scale (at least ~1/100 of the scene's size),
@@ -402,7 +402,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
             what.append(f"pair separation (closer than 2 R_S = {2 * lim.R_S:g} m)")
         if range_bad[:, q].any():
             what.append(f"communication range (beyond R_C = {lim.R_C:g} m)")
-        entry(f"{names[i]}-{names[j]}", " and ".join(what), f"pair {names[i]}-{names[j]}: {' and '.join(what)}",
+        entry(f"{names[i]}-{names[j]}", " and ".join(what), f"pair {names[i]}-{names[j]} breaks {' and '.join(what)}",
               pair_bad[:, q])
 
     # the animation
