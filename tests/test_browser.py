@@ -207,27 +207,31 @@ def test_violation_entry_names_the_limit_and_jumps_to_its_time(profile, bad_page
         assert np.allclose(quav_position(b, "F1"), expected_position(bad_run, t_entry, "F1"), atol=0.02)
 
 
-@pytest.mark.parametrize("size", [(1400, 1000), (700, 1000)])
-def test_goal_inside_the_first_frame(profile, scenario, bad_page, size):
-    with open_page(profile, bad_page, *size) as b:
+def test_goal_inside_the_first_frame(profile, scenario, bad_page):
+    with open_page(profile, bad_page, 1400, 1000) as b:
         targets = {"goal": ["safeform", "goal"]}
         targets |= {f"start {nm}": ["safeform", "quavs", nm] for nm in scenario.names}
         targets |= {f"obstacle O{k + 1}": ["safeform", "obstacles", f"O{k + 1}", "core"]
                     for k in range(len(scenario.obstacles))}
         b.js("viewer.animator.pause(); viewer.animator.seek(0);")
-        panel = b.js("(function () { var r = document.getElementById('safeform-info').getBoundingClientRect();"
-                     " var c = document.getElementById('sf-controls').getBoundingClientRect();"
-                     " return [r.right, r.bottom, c.top]; })()")
-        W, H = size
-        for what, path in targets.items():
-            p, w = ndc(b, path)
-            assert w > 0, what  # in front of the camera
-            assert np.all(np.abs(p[:2]) < 0.97), (what, p)  # on screen, off its very edge
-        # the goal is not hidden under the info panel or the control bar
-        p, _ = ndc(b, targets["goal"])
-        x, y = (p[0] + 1) / 2 * W, (1 - p[1]) / 2 * H
-        assert not (x < panel[0] and y < panel[1]), (x, y, panel)
-        assert y < panel[2], (y, panel)
+        for W, H in ((1400, 1000), (700, 1000)):  # a wide and a tall window: the page reframes on resize
+            if W != 1400:
+                b.call("Emulation.setDeviceMetricsOverride", {"width": W, "height": H, "deviceScaleFactor": 1,
+                                                              "mobile": False})
+                b.wait_for(f"window.innerWidth === {W} && Math.abs(viewer.camera.aspect - {W / H}) < 1e-6")
+                b.js("window.safeform.frame()")
+            panel = b.js("(function () { var r = document.getElementById('safeform-info').getBoundingClientRect();"
+                         " var c = document.getElementById('sf-controls').getBoundingClientRect();"
+                         " return [r.right, r.bottom, c.top]; })()")
+            for what, path in targets.items():
+                p, w = ndc(b, path)
+                assert w > 0, what  # in front of the camera
+                assert np.all(np.abs(p[:2]) < 0.97), (W, what, p)  # on screen, off its very edge
+            # the goal is not hidden under the info panel or the control bar
+            p, _ = ndc(b, targets["goal"])
+            x, y = (p[0] + 1) / 2 * W, (1 - p[1]) / 2 * H
+            assert not (x < panel[0] and y < panel[1]), (W, x, y, panel)
+            assert y < panel[2], (W, y, panel)
 
 
 def test_playback_usable_at_a_hundred_agents(profile, tmp_path):
@@ -236,17 +240,18 @@ def test_playback_usable_at_a_hundred_agents(profile, tmp_path):
 
     sc = scenario_from_dict(generate_scenario(GenerateParams(kind="spheres", seed=3, agents=100, formation="grid",
                                                              density=5)))
-    traj = make_traj(sc, T=1500, dt=0.01)
+    traj = make_traj(sc, T=600, dt=0.02)  # 12 s at 30 fps: 361 frames of 100 QUAVs
     page = write_playback_html(traj, sc, tmp_path / "playback.html")
     size = page.stat().st_size
     with open_page(profile, page) as b:
         load_ms = float(b.js("document.getElementById('safeform-status').dataset.loadMs"))
+        b_frames = b.js("window.safeform.scene.frames")
         n_quavs = b.js("Object.keys(" + NODE + "(['meshcat', 'safeform', 'quavs']).children).length")
         b.js("(function () { var s = document.getElementById('sf-slider'); s.value = String(window.safeform.scene.duration / 2);"
              " s.dispatchEvent(new Event('input')); })()")
         mid = quav_position(b, str(traj.names[50]))
         assert np.allclose(mid, expected_position(traj, float(b.js("document.getElementById('sf-slider').value")),
                                                   str(traj.names[50])), atol=0.05)
-    print(f"\nplayback at n = 100, 1500 rows: page {size / 1e6:.2f} MB, scene loaded {load_ms:.0f} ms after navigation")
+    print(f"\nplayback at n = 100, 600 rows, {b_frames} frames: page {size / 1e6:.2f} MB, scene loaded {load_ms:.0f} ms after navigation")
     assert n_quavs == 100
-    assert size < 12_000_000  # measured 
+    assert size < 9_000_000  # measured 6.3 MB (meshcat bundle 0.85 MB, animation 1.7 MB, trails 1.4 MB)

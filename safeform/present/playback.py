@@ -70,7 +70,7 @@ MAX_FRAMES = 900
 #: The flown trail of each QUAV appears in this many pieces ...
 TRAIL_CHUNKS = 60
 #: ... or fewer, so that the trail pieces of all QUAVs are at most about this many objects.
-TRAIL_OBJECTS = 3000
+TRAIL_OBJECTS = 1200
 #: Root of the scene in meshcat's tree.
 ROOT = "safeform"
 
@@ -380,8 +380,13 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
                                   g.LineBasicMaterial(color=col, opacity=0.25, transparent=True)))
         vcol = np.where(agent_bad[:, i, None], np.array(_RED_RGB), np.array(_rgb(agent_color(i)))).astype(np.float32)
         for c, (a, b) in enumerate(chunks):
-            put(f"trails/{nm}/c{c:03d}", g.Line(g.PointsGeometry(fp[a : b + 1, i, :].astype(np.float32).T, color=vcol[a : b + 1].T),
-                                                g.LineBasicMaterial(vertexColors=True, linewidth=2)))
+            if agent_bad[a : b + 1, i].any():  # per-vertex colour only where a piece has red in it
+                geom = g.PointsGeometry(fp[a : b + 1, i, :].astype(np.float32).T, color=vcol[a : b + 1].T)
+                mat = g.LineBasicMaterial(vertexColors=True, linewidth=2)
+            else:
+                geom = g.PointsGeometry(fp[a : b + 1, i, :].astype(np.float32).T)
+                mat = g.LineBasicMaterial(color=col, linewidth=2)
+            put(f"trails/{nm}/c{c:03d}", g.Line(geom, mat))
             root[f"trails/{nm}/c{c:03d}"].set_property("visible", False)
         for limit, text, mask in _agent_limits(chk, i, obst_names):
             flags = _window_any(mask, rows)
