@@ -65,6 +65,8 @@ def test_page_holds_the_scene(page_bad, scenario):
     assert geo["/meshcat/safeform/obstacles/O1/core"]["radius"] == pytest.approx(scenario.obstacles[0].radius)
     assert geo["/meshcat/safeform/obstacles/O1/inflated"]["radius"] == pytest.approx(scenario.obstacles[0].radius + R_S)
     assert geo["/meshcat/safeform/quavs/L/safety"]["radius"] == pytest.approx(R_S)
+    # the bodies are drawn at scene scale: at least 1/160 of the scene's diameter
+    assert geo["/meshcat/safeform/quavs/L/body"]["radius"] >= 2 * scene["radius"] / 160 - 1e-9
     # the animation comes last (after every object it animates), capped at max_frames
     assert cmds[-1]["type"] == "set_animation"
     assert sum(c["type"] == "set_animation" for c in cmds) == 1

@@ -9,8 +9,9 @@ The scene (paths under ``/meshcat/safeform``):
   as an outline of the keep-out region that is not exact (FCL and meshcat have no
   Minkowski sum): the box grown by R_S on every side, the cylinder grown by R_S in radius
   and at both caps, the mesh itself (translucent, to turn red).
-* ``quavs/<name>``: a group moved by the animation, holding ``body`` (a small sphere) and
-  ``safety`` (a translucent sphere of radius R_S).
+* ``quavs/<name>``: a group moved by the animation, holding ``body`` (a sphere drawn at
+  scene scale, at least 1/160 of the scene's diagonal, so that a QUAV is visible in a
+  30 m world) and ``safety`` (a translucent sphere of radius R_S, true to scale).
 * ``paths/<name>``: the whole path, faint; ``trails/<name>/cNNN``: the path flown so far,
   in pieces that appear as the animation passes them (red where a limit was broken).
 * ``goal`` and ``subgoals/S<k>``: markers; ``ground``: a grid under the scene.
@@ -30,14 +31,20 @@ commands are recorded through ``meshcat.Visualizer(window=...)`` with a recordin
 written into one HTML file together with meshcat's own viewer bundle
 (``meshcat/viewer/dist/main.min.js``, three.js included) inline. The page decodes the
 base64 commands and hands them to ``viewer.handle_command_bytearray`` in order, objects
-first and the animation last. The page holds no ``http(s)`` resource; the only URLs in
+first and the animation last. The page carries its own controls over the canvas
+(play/pause, a time slider, a clock in simulated seconds), frames the scene's bounding
+sphere for the window's aspect (again on resize), and lists each violation by the limit
+it breaks, a click seeking the animation to its first time. The page holds no ``http(s)`` resource; the only URLs in
 the bundle are the XHTML namespace string and the websocket code the page never calls.
 
 **Live viewer.** :func:`serve_playback` runs meshcat's ``ZMQWebSocketBridge`` in a
 background thread with its web server bound to 127.0.0.1 only (meshcat's own server
 listens on every interface, so the application's ``listen`` is overridden) and its
 command socket on a private ``ipc://`` path (no TCP port), pushes the same scene through
-a ``meshcat.Visualizer`` and returns a :class:`PlaybackServer`.
+a ``meshcat.Visualizer`` and returns a :class:`PlaybackServer`. Its ``/static/`` page is the
+offline page's panel, controls and framing around meshcat's websocket client
+(:func:`render_live_html`); meshcat's "opened:"/"closed:" lines and tornado's access log
+are silenced.
 """
 
 from __future__ import annotations

@@ -325,7 +325,7 @@ def verdict_line(audit: dict) -> str:
             at = f" at {format_value(when)} s" if _is_num(when) else ""
             bad.append(f"{c.get('name')} ({who}{where}{at})" if who or at else str(c.get("name")))
     if audit.get("passed"):
-        return "PASSED: every hard limit holds at every sample and between samples"
+        return "PASSED: the audit found no hard limit broken"
     return "FAILED: " + (", ".join(bad) if bad else "see the constraint table")
 
 
