@@ -31,7 +31,12 @@ def scenario(request) -> Scenario:
     return load_scenario(SCENARIOS[request.param])
 
 
-@pytest.mark.parametrize("planner_name", sorted(PLANNERS))
+#: Planners whose reset is a whole-flight solve (~20 s cold on these scenarios, six of them
+#: per check): tests/test_optimal.py runs the same checker on a small world instead.
+HEAVY_RESET = {"optimal"}
+
+
+@pytest.mark.parametrize("planner_name", sorted(set(PLANNERS) - HEAVY_RESET))
 def test_planner_contract(planner_name, scenario):
     run = check_planner(PLANNERS[planner_name], scenario)
     # the loop actually moved something (the checker is not vacuous)
@@ -53,7 +58,7 @@ def test_seed_changes_only_the_perturbation(planner_name):
     assert diff[:, followers].max() == 0
 
 
-@pytest.mark.parametrize("planner_name", sorted(PLANNERS))
+@pytest.mark.parametrize("planner_name", sorted(set(PLANNERS) - HEAVY_RESET))
 def test_make_planner_matches_registry(planner_name):
     from planners import make_planner
 
