@@ -70,6 +70,11 @@ _FORCE_HELP = "replace DIR even if it is not a run folder safeform wrote (a file
 _MESH_HELP = "let mesh files lie outside the scenario's folder (only for scenario files you trust)"
 
 
+_PLANNER_SELECT_HELP = ("fly only the variants of --variants whose planner is NAME (paper: every paper variant; "
+                        "a planner no variant flies: one variant NAME, behind the qp filter); the studies of "
+                        "reproduce keep their own variants")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safeform", description="Formation planning with a certified safety filter.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -131,6 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_ = sub.add_parser("compare", help="fly several variants of one scenario and compare them side by side")
     cmp_.add_argument("scenario")
     cmp_.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
+    cmp_.add_argument("--planner", choices=_Names(PLANNERS), help=_PLANNER_SELECT_HELP)
     cmp_.add_argument("--out", help="comparison folder (default runs/<scenario name>-compare/)")
     cmp_.add_argument("--t-max", type=float, help="override simulation.t_max, s")
     cmp_.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
@@ -141,6 +147,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("scenario")
     rep.add_argument("--out", help="report folder (default reports/<scenario name>/)")
     rep.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
+    rep.add_argument("--planner", choices=_Names(PLANNERS), help=_PLANNER_SELECT_HELP)
     rep.add_argument("--t-max", type=float, help="override simulation.t_max, s")
     rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of pi/(2 lambda_n))")
     rep.add_argument("--gammas", help="comma-separated gains for the gamma study (default 0.5,1,2,4,8)")
@@ -148,6 +155,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="variants the studies fly (default paper-literal,paper); empty for none")
     rep.add_argument("--braking-fractions", help="comma-separated filter.braking_fraction values flown with paper-qp "
                      "(default 0.3,0.5,0.8,1); empty for none")
+    rep.add_argument("--tradeoff-eps-f", help="comma-separated formation tubes eps_f (m) flown with the optimal variant "
+                     "for tradeoff_eps_f.png (default 0.015,0.03,0.045,0.08,0.15 when optimal is among the variants; "
+                     "'none' skips it)")
     rep.add_argument("--no-figures", action="store_true", help="no per-variant figures (overlays only)")
     rep.add_argument("--force", action="store_true", help=_FORCE_HELP)
     rep.add_argument("--allow-outside-meshes", action="store_true", help=_MESH_HELP)
@@ -378,17 +388,24 @@ def _load_for_compare(args):
     return sc
 
 
+def _selected_variants(args):
+    from safeform.workflows.variants import get_variants, variants_for_planner
+
+    variants = get_variants(_names(args.variants))
+    return variants if args.planner is None else variants_for_planner(variants, args.planner)
+
+
 def cmd_compare(args) -> int:
     """``safeform compare``: the variants of one scenario, side by side."""
     from rich.console import Console
 
-    from safeform.workflows.compare import compare, get_variants
+    from safeform.workflows.compare import compare
     from safeform.workflows.reproduction import write_comparison
     from safeform.sim.runfolder import RunFolder
 
     console = Console(stderr=True)
     sc = _load_for_compare(args)
-    variants = get_variants(_names(args.variants))
+    variants = _selected_variants(args)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-compare"
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:
@@ -396,6 +413,22 @@ def cmd_compare(args) -> int:
         write_comparison(comp, folder.path, per_run_figures=not args.no_figures)
     print((out / "compare.md").read_text())
     return EXIT_OK
+
+
+def _tradeoff_values(text: str | None, variants) -> list[float]:
+    """``--tradeoff-eps-f``: the eps_f values (m) of the trade-off study; by default
+    ``EPS_F_VALUES`` when the optimal variant flies, none otherwise; ``none``: none."""
+    from safeform.errors import UsageError
+    from safeform.workflows.tradeoff import EPS_F_VALUES
+
+    if text is None:
+        return list(EPS_F_VALUES) if any(v.name == "optimal" for v in variants) else []
+    if text.strip().lower() == "none":
+        return []
+    vals = _floats(text, "--tradeoff-eps-f")
+    if not all(x > 0 for x in vals):
+        raise UsageError("--tradeoff-eps-f: every eps_f must be > 0 m")
+    return vals
 
 
 def cmd_reproduce(args) -> int:
@@ -408,7 +441,7 @@ def cmd_reproduce(args) -> int:
 
     console = Console(stderr=True)
     sc = _load_for_compare(args)
-    variants = get_variants(_names(args.variants))
+    variants = _selected_variants(args)
     sens = get_variants(_names(args.sensitivity_variants))
     taus = _floats(args.taus, "--taus")
     gammas = _floats(args.gammas, "--gammas")
@@ -416,11 +449,12 @@ def cmd_reproduce(args) -> int:
     gammas = list(GAMMA_VALUES) if gammas is None else gammas
     braking = _floats(args.braking_fractions, "--braking-fractions")
     braking = list(BRAKING_FRACTIONS) if braking is None else braking
+    tradeoff = _tradeoff_values(args.tradeoff_eps_f, variants)
     out = Path(args.out) if args.out else Path("reports") / sc.name
     command = "safeform " + " ".join(shlex.quote(a) for a in args.argv)
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
     with staging as folder:
-        rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s))
+        rep = reproduce(sc, variants, taus, gammas, sens, braking, say=lambda s: console.print(s), tradeoff_eps_f=tradeoff)
         write_reproduction(rep, folder.path, command, per_run_figures=not args.no_figures)
     held = sum(1 for v in rep.verdicts if v.holds)
     console.print(f"{held} of {len(rep.verdicts)} paper claims hold; report: {out}/REPORT.md")

@@ -66,3 +66,24 @@ def get_variants(names: list[str] | tuple[str, ...]) -> list[Variant]:
     if len(set(names)) != len(names):
         raise UsageError("--variants: a variant is named twice")
     return out
+
+
+def variants_for_planner(variants: list[Variant], planner: str) -> list[Variant]:
+    """``--planner NAME`` of compare and reproduce: the variants of ``variants`` that fly
+    planner ``NAME`` (``overrides["planner"]["kind"]``), in their order.
+
+    ``--planner`` selects, it does not rewrite: a variant is a planner *and* its settings
+    (the paper's protocol, its APF, limit_aware...), so ``--planner paper`` keeps every
+    paper variant and drops ``optimal`` and ``mpc``. A registered planner that no named
+    variant flies (one another package registers) is flown as one variant called ``NAME``:
+    the scenario's planner section with ``kind: NAME``, behind the QP filter. An empty
+    selection (``--variants optimal --planner mpc``) is a UsageError.
+    """
+    chosen = [v for v in variants if v.overrides.get("planner", {}).get("kind") == planner]
+    if chosen:
+        return chosen
+    if any(v.overrides.get("planner", {}).get("kind") == planner for v in VARIANTS.values()):
+        raise UsageError(f"--planner {planner}: none of the selected variants flies it; "
+                         f"variants that do: {', '.join(v.name for v in VARIANTS.values() if v.overrides.get('planner', {}).get('kind') == planner)}")
+    return [Variant(planner, f"the scenario's planner section with kind {planner}, behind the QP safety filter",
+                    {"planner": {"kind": planner}, "filter": {"kind": "qp"}})]
