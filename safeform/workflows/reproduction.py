@@ -26,6 +26,7 @@ from safeform.workflows.compare import (VARIANTS, ClaimVerdict, Comparison, Sens
 from safeform.formatting import fmt_number, jsonable, markdown_table
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import atomic_write_text
+from safeform.workflows.tradeoff import TradeoffStudy, optimal_tradeoff
 
 #: Sensitivity of the delay: these fractions of pi / (2 lambda_n), on the dt grid.
 TAU_FRACTIONS = (0.0, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 1.25)
@@ -46,6 +47,7 @@ class Reproduction:
     tau: list[SensitivityStudy] = field(default_factory=list)
     gamma: list[SensitivityStudy] = field(default_factory=list)
     braking: list[SensitivityStudy] = field(default_factory=list)
+    tradeoff: TradeoffStudy | None = None
 
     def to_json(self) -> dict:
         """JSON-ready: comparison, verdicts, bounds, studies."""
@@ -59,6 +61,7 @@ class Reproduction:
             "sensitivity_tau": [s.to_json() for s in self.tau],
             "sensitivity_gamma": [s.to_json() for s in self.gamma],
             "sensitivity_braking_fraction": [s.to_json() for s in self.braking],
+            "tradeoff_eps_f": self.tradeoff.to_json() if self.tradeoff is not None else None,
         }
 
 
@@ -72,11 +75,13 @@ def tau_values(sc: Scenario, fractions=TAU_FRACTIONS) -> list[float]:
 
 def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: list[float],
               sensitivity_variants: list[Variant], braking_fractions: list[float] = (),
-              say: Callable[[str], Any] = lambda s: None) -> Reproduction:
+              say: Callable[[str], Any] = lambda s: None, tradeoff_eps_f: list[float] = ()) -> Reproduction:
     """Run everything ``REPORT.md`` shows for ``sc`` (no I/O; ``say`` reports progress).
 
     The braking-fraction study flies ``BRAKING_VARIANT`` (the paper's planner behind the
     QP filter) with ``filter.braking_fraction`` set to each of ``braking_fractions``.
+    The trade-off study flies the ``optimal`` variant with ``planner.optimal.eps_f`` set to
+    each of ``tradeoff_eps_f`` (m; :func:`safeform.workflows.tradeoff.optimal_tradeoff`).
     """
     comp = compare(sc, variants, on_start=lambda v: say(f"variant {v.name}"))
     verdicts = check_claims(sc, comp)
@@ -90,6 +95,8 @@ def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: 
         v = VARIANTS[BRAKING_VARIANT]
         rep.braking.append(sensitivity(sc, v, "filter", "braking_fraction", list(braking_fractions),
                                        on_point=lambda x: say(f"{v.name}: braking_fraction = {x:g}")))
+    if tradeoff_eps_f:
+        rep.tradeoff = optimal_tradeoff(sc, "eps_f", list(tradeoff_eps_f), on_point=lambda x: say(f"optimal: eps_f = {x:g} m"))
     return rep
 
 
@@ -364,7 +371,34 @@ def report_markdown(rep: Reproduction, command: str) -> str:
                   "each value costs.",
                   "", "![braking](sensitivity_braking.png)", ""]
         lines += _study_table(rep.braking, "braking_fraction", "")
+    lines += _tradeoff_section(rep)
     return "\n".join(lines) + "\n"
+
+
+def _tradeoff_section(rep: Reproduction) -> list[str]:
+    """The optimal planner's formation-tightness/arrival trade-off (issue #13): its table."""
+    st = rep.tradeoff
+    if st is None:
+        return []
+    b = st.stopping_bound
+    lines = ["## Formation tightness against arrival (the optimal planner)", "",
+             f"Each row is one run of `{st.variant}` (a cold IPOPT solve, the tracking law, the QP filter, the audit) "
+             f"with `planner.optimal.eps_f` set to the tube radius; the stopping bound (`safeform.bounds`, arrival at "
+             f"rest) is {_n(b, 4)} s. \"filter acts\": the share of control steps on which the filter changed some "
+             "agent's nominal velocity by more than 0.01 m/s.", "", "![trade-off](tradeoff_eps_f.png)", ""]
+    rows = []
+    for p in st.points:
+        rows.append([f"{p.value:g}", _n(p.assembly_time), _n(p.settled_time),
+                     _n(None if p.settled_time is None or b <= 0 else p.settled_time / b),
+                     f"{_n(p.formation_error_after_assembly_max)} / {_n(p.formation_error_after_assembly_rms)}",
+                     f"{100 * p.acting_share:.2f} %", str(p.uncertified_steps), "passes" if p.audit_passed else "FAILS",
+                     f"{_n(p.plan_t_a)} / {_n(p.plan_T)}",
+                     f"{_n(p.build_time, 2)} / {_n(p.solve_time, 2)}",
+                     f"fell back: {p.fallback}" if p.fallback else (p.ipopt_status or "")])
+    lines += markdown_table(["eps_f (m)", "assembled (s)", "settled (s)", "settled / bound",
+                             "e after assembly max / RMS (m)", "filter acts", "uncertified", "audit",
+                             "plan t_a / T (s)", "build / IPOPT (s)", "solve"], rows)
+    return lines + [""]
 
 
 def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_run_figures: bool = True) -> None:
@@ -381,6 +415,11 @@ def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_
         if studies:
             data = sensitivity_png(studies, bound, label)
             atomic_write(folder / name, lambda fh, data=data: fh.write(data))
+    if rep.tradeoff is not None:
+        from safeform.present.tradeoff import tradeoff_png
+
+        data = tradeoff_png(rep.tradeoff)
+        atomic_write(folder / "tradeoff_eps_f.png", lambda fh, data=data: fh.write(data))
     atomic_write_text(folder / "reproduction.json", json.dumps(jsonable(rep.to_json()), indent=1) + "\n")
     atomic_write_text(folder / "REPORT.md", report_markdown(rep, command))
 
