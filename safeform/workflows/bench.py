@@ -35,6 +35,11 @@ f. Whole plans at scale (``bench_plans``), each ``safeform plan`` with every art
    post-processing <= 2x the loop's time) and the long flight of d with record_every 10
    (peak RSS <= 2 GiB); quick mode: 40 agents for 0.3 s, 10 agents for 0.5 s. Like d, it
    runs only with ``scaling`` (otherwise an existing bench.json's section f is kept).
+g. The optimal planner's cold solve (``bench_optimal_solves``): ``planners.optimal``'s
+   whole-flight problem built and solved once, cold, in its own subprocess per point, for
+   eleven_spheres (n = 4; target <= 10 s) and generated sphere worlds with n = 4, 10, 30
+   agents in a grid: build time, IPOPT time, iterations, status, T, rows after pruning.
+   Runs only with ``scaling``, like d and f.
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -1315,6 +1320,8 @@ def render_markdown(data: dict) -> str:
 
     if "f" in data:
         L.extend(render_plans_markdown(data["f"], h["mode"]))
+    if "g" in data:
+        L.extend(render_optimal_markdown(data["g"]))
 
     # summary
     L.append("## Targets")
@@ -1329,6 +1336,108 @@ def render_markdown(data: dict) -> str:
     L.append(_meaning(a, b, c))
     L.append("")
     return "\n".join(L)
+
+
+# ---- g: the optimal planner's cold solve, one subprocess per point -------------------------
+
+#: Section g's points: eleven_spheres itself (n = 4, issue #13's target: <= 10 s cold), then
+#: generated sphere worlds (density 20 per 1000 m^3, 20 m, seed 0) with n agents in a grid.
+OPTIMAL_N = (4, 10, 30)
+OPTIMAL_TARGET_S = 10.0
+
+
+def optimal_point_scenario(n: int | None) -> Scenario:
+    """Section g's scenario: ``eleven_spheres`` (n None) or a generated sphere world, 20 m,
+    density 20 per 1000 m^3, seed 0, n agents in a grid 1 m apart."""
+    if n is None:
+        return load_scenario(SCENARIO_PATH)
+    from safeform.world.generate import GenerateParams, generate_scenario
+
+    gp = GenerateParams(kind="spheres", seed=0, density=20.0, agents=n, formation="grid", spacing=1.0, length=20.0)
+    return scenario_from_dict(generate_scenario(gp))
+
+
+def measure_optimal_solve(n: int | None) -> dict[str, Any]:
+    """One cold solve of ``planners.optimal.plan_flight`` with the default ``OptimalParams``
+    on :func:`optimal_point_scenario` in *this* process (no flight): casadi build and set-up
+    time, IPOPT time (s), iterations, status, the plan's t_a and T (s), the rows by kind
+    (after ``prune_distance`` pruning and the active-set rounds) and the candidate pairs
+    and (agent, obstacle) couples they were pruned from. Meant for a fresh subprocess."""
+    from planners.optimal import OptimalParams, World, plan_flight
+
+    sc = optimal_point_scenario(n)
+    prm = OptimalParams()
+    world = World.of(sc)
+    t0 = time.perf_counter()
+    sol = plan_flight(world, prm)
+    wall = time.perf_counter() - t0
+    nn = len(sc.agents)
+    return {"scenario": sc.name, "n": nn, "obstacles": len(sc.obstacles), "success": bool(sol.success),
+            "status": sol.status, "iterations": int(sol.iterations), "build_seconds": float(sol.build_time),
+            "ipopt_seconds": float(sol.solve_time), "wall_seconds": wall, "t_a": float(sol.t_a), "T": float(sol.T),
+            "rounds": int(sol.rounds), "rows": {k: int(v) for k, v in sol.rows.items()},
+            "candidate_pairs": nn * (nn - 1) // 2, "candidate_agent_obstacle": nn * len(sc.obstacles),
+            "knots": int(len(sol.plan.t)), "violated_distance_rows": sol.dense_check.get("violated_distance_rows"),
+            "max_cpu_time": float(prm.max_cpu_time), "prune_distance": float(prm.prune_distance)}
+
+
+def _optimal_main() -> None:  # pragma: no cover - the body of run_optimal_point's subprocess
+    n = json.loads(sys.argv[1])["n"]
+    print("SAFEFORM-POINT " + json.dumps(_jsonable(measure_optimal_solve(n))), flush=True)
+
+
+def run_optimal_point(n: int | None, timeout: float | None = None) -> dict[str, Any]:
+    """:func:`measure_optimal_solve` in a fresh Python subprocess (imports and casadi's
+    start-up outside the timed part, a cold solve for each point); on failure ``error``."""
+    code = "from safeform.workflows.bench import _optimal_main; _optimal_main()"
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, json.dumps({"n": n})], capture_output=True, text=True,
+                              timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"n": n, "error": f"timed out after {timeout} s"}
+    wall = time.perf_counter() - t0
+    for line in proc.stdout.splitlines():
+        if line.startswith("SAFEFORM-POINT "):
+            out = json.loads(line[len("SAFEFORM-POINT "):])
+            out["process_wall_seconds"] = wall
+            return out
+    err = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+    return {"n": n, "error": err, "process_wall_seconds": wall}
+
+
+def bench_optimal_solves(ns: tuple[int, ...] = OPTIMAL_N, timeout: float = 900.0) -> dict[str, Any]:
+    """Section g: the cold solve of eleven_spheres (target <= OPTIMAL_TARGET_S of IPOPT +
+    build) and of generated sphere worlds with ``ns`` agents, one subprocess each."""
+    points = [run_optimal_point(None, timeout)] + [run_optimal_point(n, timeout) for n in ns]
+    ref = points[0]
+    measured = None if "error" in ref else ref["build_seconds"] + ref["ipopt_seconds"]
+    return {"points": points, "targets": {"eleven_spheres_cold_solve_s": {
+        "target": f"cold solve of eleven_spheres (build + IPOPT) <= {OPTIMAL_TARGET_S:g} s", "measured": measured,
+        "met": None if measured is None else bool(measured <= OPTIMAL_TARGET_S and ref["success"])}}}
+
+
+def render_optimal_markdown(g: dict) -> list[str]:
+    """The section g lines of bench.md."""
+    L = ["## g. The optimal planner's cold solve", "",
+         "`planners.optimal.plan_flight` with the default `OptimalParams`, one fresh Python subprocess per row (no "
+         "flight, no cache): build = casadi's graph, derivatives and IPOPT set-up; IPOPT = the solves (the "
+         "active-set rounds included). Rows after pruning: distance rows only where the initial guess comes within "
+         "`prune_distance` of the constraint, braking rows at every knot of every pair and (agent, obstacle).", "",
+         "| world | n | obstacles | build (s) | IPOPT (s) | iterations | status | plan ok | t_a / T (s) "
+         "| pairs | separation / braking rows | obstacle / braking rows |", "|---|---:|---:|---:|---:|---:|---|---|---|---:|---|---|"]
+    for p in g["points"]:
+        if "error" in p:
+            L.append(f"| n = {p.get('n')} | | | | | | error: {p['error']} | | | | | |")
+            continue
+        r = p["rows"]
+        L.append(f"| {p['scenario']} | {p['n']} | {p['obstacles']} | {_f(p['build_seconds'])} | {_f(p['ipopt_seconds'])} "
+                 f"| {p['iterations']} | {p['status']} | {'yes' if p['success'] else 'no'} | {_f(p['t_a'])} / {_f(p['T'])} "
+                 f"| {p['candidate_pairs']} | {r.get('separation', 0)} / {r.get('separation_braking', 0)} "
+                 f"| {r.get('obstacle', 0)} / {r.get('obstacle_braking', 0)} |")
+    t = g["targets"]["eleven_spheres_cold_solve_s"]
+    L += ["", f"Target: {t['target']}: measured {_f(t['measured'])} s, **{_met(t['met'])}**.", ""]
+    return L
 
 
 def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None,
@@ -1360,8 +1469,10 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
 
     with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
         f = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "f")
+    g = bench_optimal_solves() if scaling else _kept_section(out_dir / "bench.json", "g")
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()):
+    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()) + (
+            (("g", g),) if g is not None else ()):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
     data: dict[str, Any] = {
@@ -1375,6 +1486,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         **({"d": d_sec} if d_sec is not None else {}),
         "e": e,
         **({"f": f} if f is not None else {}),
+        **({"g": g} if g is not None else {}),
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
     }
