@@ -68,7 +68,7 @@ def _study():
     def pt(x, settled, fb=None):
         return TradeoffPoint(value=x, assembly_time=2.0, settled_time=settled, formation_error_after_assembly_max=x,
                              formation_error_after_assembly_rms=x / 2, acting_share=0.0125, intervention_max=0.02,
-                             uncertified_steps=0, audit_passed=True, plan_t_a=1.9, plan_T=9.7, solve_time=5.0,
+                             uncertified_steps=0, audit_passed=True, plan_t_a=1.9, error_after_plan_max=x, error_after_plan_rms=x / 3, plan_T=9.7, solve_time=5.0,
                              build_time=3.0, ipopt_status="Solve_Succeeded", fallback=fb)
 
     return TradeoffStudy("eps_f", "optimal", 8.97, [pt(0.015, 9.9), pt(0.08, 9.61), pt(0.15, None, "IPOPT timed out")])

@@ -26,7 +26,7 @@ SETTLED_FACTOR = 1.1
 
 
 def tradeoff_png(study: TradeoffStudy, xlabel: str = "formation tube eps_f (m)") -> bytes:
-    """PNG bytes: settled_time (s) and the formation error after assembly (m) against the
+    """PNG bytes: settled_time (s) and the formation error after the plan's t_a (m) against the
     swept value; runs that never settled or fell back are marked and say so in the legend."""
     pts = sorted(study.points, key=lambda p: p.value)
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -47,15 +47,16 @@ def tradeoff_png(study: TradeoffStudy, xlabel: str = "formation tube eps_f (m)")
     ax.set_title(f"{study.variant}: arrival at rest against {study.parameter}")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    mx = [p for p in pts if p.formation_error_after_assembly_max is not None]
-    ax2.plot([p.value for p in mx], [p.formation_error_after_assembly_max for p in mx], "o-", color="C2",
-             label="max after assembly")
-    ax2.plot([p.value for p in mx], [p.formation_error_after_assembly_rms for p in mx], "s-", color="C3", ms=4,
-             label="RMS after assembly")
+    mx = [p for p in pts if p.error_after_plan_max is not None]
+    ax2.plot([p.value for p in mx], [p.error_after_plan_max for p in mx], "o-", color="C2", label="max after the plan's t_a")
+    ax2.plot([p.value for p in mx], [p.error_after_plan_rms for p in mx], "s-", color="C3", ms=4,
+             label="RMS after the plan's t_a")
+    xs = [p.value for p in pts]
+    ax2.plot(xs, xs, color="0.5", lw=0.8, label="eps_f (the tube)")
     ax2.axhline(ERROR_TARGET, color="k", ls="--", lw=0.9, label=f"target max {ERROR_TARGET:g} m")
     ax2.set_xlabel(xlabel)
     ax2.set_ylabel("formation error (m)")
-    ax2.set_title("formation error after assembly")
+    ax2.set_title("formation error (max over followers) after the plan's t_a")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     fig.tight_layout()

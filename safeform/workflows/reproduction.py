@@ -385,18 +385,21 @@ def _tradeoff_section(rep: Reproduction) -> list[str]:
              f"Each row is one run of `{st.variant}` (a cold IPOPT solve, the tracking law, the QP filter, the audit) "
              f"with `planner.optimal.eps_f` set to the tube radius; the stopping bound (`safeform.bounds`, arrival at "
              f"rest) is {_n(b, 4)} s. \"filter acts\": the share of control steps on which the filter changed some "
-             "agent's nominal velocity by more than 0.01 m/s.", "", "![trade-off](tradeoff_eps_f.png)", ""]
+             "agent's nominal velocity by more than 0.01 m/s. The error after assembly is below the 0.05 m assembly "
+             "tolerance by definition (assembly is the time from which the error stays within it); the error after the "
+             "plan's own t_a shows what each tube lets the formation do.", "", "![trade-off](tradeoff_eps_f.png)", ""]
     rows = []
     for p in st.points:
         rows.append([f"{p.value:g}", _n(p.assembly_time), _n(p.settled_time),
-                     _n(None if p.settled_time is None or b <= 0 else p.settled_time / b),
+                     _n(None if p.settled_time is None or b <= 0 else p.settled_time / b, 4),
                      f"{_n(p.formation_error_after_assembly_max)} / {_n(p.formation_error_after_assembly_rms)}",
+                     f"{_n(p.error_after_plan_max)} / {_n(p.error_after_plan_rms)}",
                      f"{100 * p.acting_share:.2f} %", str(p.uncertified_steps), "passes" if p.audit_passed else "FAILS",
                      f"{_n(p.plan_t_a)} / {_n(p.plan_T)}",
                      f"{_n(p.build_time, 2)} / {_n(p.solve_time, 2)}",
                      f"fell back: {p.fallback}" if p.fallback else (p.ipopt_status or "")])
     lines += markdown_table(["eps_f (m)", "assembled (s)", "settled (s)", "settled / bound",
-                             "e after assembly max / RMS (m)", "filter acts", "uncertified", "audit",
+                             "e after assembly max / RMS (m)", "e after plan t_a max / RMS (m)", "filter acts", "uncertified", "audit",
                              "plan t_a / T (s)", "build / IPOPT (s)", "solve"], rows)
     return lines + [""]
 

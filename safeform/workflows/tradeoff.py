@@ -16,6 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from safeform.analysis.bounds import lower_bounds
+from safeform.analysis.metrics import formation_errors
 from safeform.workflows.compare import VARIANTS, Variant, apply_variant, measure
 from safeform.world.scenario import Scenario
 from safeform.sim.loop import simulate
@@ -31,6 +32,11 @@ class TradeoffPoint:
     """One flown value (times in s from the start, errors in m, None = never / no plan).
 
     ``plan_t_a``/``plan_T`` are the initial plan's assembly and arrival times;
+    ``error_after_plan_max``/``_rms`` the formation error (max over followers) from
+    ``plan_t_a`` on, m: the metrics' assembly time is the first time from which that error
+    stays within 0.05 m, so the error "after assembly" is below 0.05 m by definition and a
+    tube wider than that never "assembles"; the error after the plan's t_a is the figure
+    that shows what the tube allows;
     ``solve_time``/``build_time`` its IPOPT and casadi set-up wall times, s;
     ``acting_share`` the fraction of control steps on which the filter changed some
     agent's nominal velocity by more than ``ACTING``; ``fallback`` why the planner fell
@@ -47,6 +53,8 @@ class TradeoffPoint:
     uncertified_steps: int
     audit_passed: bool
     plan_t_a: float | None
+    error_after_plan_max: float | None
+    error_after_plan_rms: float | None
     plan_T: float | None
     solve_time: float | None
     build_time: float | None
@@ -92,13 +100,18 @@ def optimal_tradeoff(sc: Scenario, parameter: str, values: list[float] | tuple[f
         tr, summ = o.result.trajectory, o.summary
         info = o.result.planner_info or {}
         init = info.get("initial") or {}
+        e = formation_errors(tr).max(axis=1)
+        after = e[tr.t >= init["t_a"]] if init.get("t_a") is not None else e[:0]
         study.points.append(TradeoffPoint(
             value=float(x), assembly_time=summ.assembly_time, settled_time=summ.settled_time,
             formation_error_after_assembly_max=summ.formation_error_after_assembly_max,
             formation_error_after_assembly_rms=summ.formation_error_after_assembly_rms,
             acting_share=float(np.mean(tr.intervention > ACTING)), intervention_max=float(tr.intervention.max()),
             uncertified_steps=int(summ.uncertified_steps), audit_passed=bool(o.audit.passed),
-            plan_t_a=init.get("t_a"), plan_T=init.get("T"), solve_time=init.get("solve_time"),
+            plan_t_a=init.get("t_a"),
+            error_after_plan_max=float(after.max()) if after.size else None,
+            error_after_plan_rms=float(np.sqrt(np.mean(after ** 2))) if after.size else None,
+            plan_T=init.get("T"), solve_time=init.get("solve_time"),
             build_time=init.get("build_time"), ipopt_status=init.get("status"),
             fallback=info.get("fallback_reason") or o.result.planner_fallback))
     return study
