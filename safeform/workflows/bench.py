@@ -39,7 +39,7 @@ g. The optimal planner's cold solve (``bench_optimal_solves``): ``planners.optim
    whole-flight problem built and solved once, cold, in its own subprocess per point, for
    eleven_spheres (n = 4; target <= 10 s) and generated sphere worlds with n = 4, 10, 30
    agents in a grid: build time, IPOPT time, iterations, status, T, rows after pruning.
-   Runs only with ``scaling``, like d and f.
+   Runs only with ``scaling``, like d and f, and not in quick mode.
 
 The first step of each replay (OSQP setup, cvxpy compilation) is reported on its own and
 left out of the per-step statistics. Times are wall-clock (``time.perf_counter``) with
@@ -1469,7 +1469,8 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
 
     with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
         f = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "f")
-    g = bench_optimal_solves() if scaling else _kept_section(out_dir / "bench.json", "g")
+    # g is four cold IPOPT solves (minutes); a quick smoke run keeps a measured one instead
+    g = bench_optimal_solves() if scaling and not quick else _kept_section(out_dir / "bench.json", "g")
     targets = {}
     for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()) + (
             (("g", g),) if g is not None else ()):
