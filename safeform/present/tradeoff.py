@@ -40,7 +40,7 @@ def tradeoff_png(study: TradeoffStudy, xlabel: str = "formation tube eps_f (m)")
         ax.plot([p.value for p in bad], [top] * len(bad), "x", color="r", label="never settled / fell back")
     b = study.stopping_bound
     ax.axhline(b, color="k", ls="--", lw=0.9, label=f"stopping bound {b:.3g} s")
-    ax.axhline(SETTLED_FACTOR * b, color="k", ls="--", lw=0.6, alpha=0.6,
+    ax.axhline(SETTLED_FACTOR * b, color="k", ls="--", lw=0.6,
                label=f"{SETTLED_FACTOR:g} x bound = {SETTLED_FACTOR * b:.3g} s")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("leader settled_time (s)")
