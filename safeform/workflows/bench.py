@@ -1366,7 +1366,7 @@ def measure_optimal_solve(n: int | None) -> dict[str, Any]:
     from planners.optimal import OptimalParams, World, plan_flight
 
     sc = optimal_point_scenario(n)
-    prm = OptimalParams()
+    prm = OptimalParams.model_validate({})  # the defaults (mypy does not read pydantic Field defaults)
     world = World.of(sc)
     t0 = time.perf_counter()
     sol = plan_flight(world, prm)
