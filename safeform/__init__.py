@@ -14,17 +14,12 @@ contract checkers for your own planners and filters.
 
 from __future__ import annotations
 
-from importlib import metadata as _metadata
 from typing import Any
 
 from safeform import _compat
 
 _compat.install()
 
-try:
-    __version__ = _metadata.version("safeform")
-except _metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
 
 #: public name -> module that defines it
 _EXPORTS = {
@@ -49,7 +44,20 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
+def _version() -> str:
+    # importlib.metadata costs ~30 ms to import (email, zipfile, ...): only when asked
+    from importlib import metadata
+
+    try:
+        return metadata.version("safeform")
+    except metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        value = globals()["__version__"] = _version()
+        return value
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'safeform' has no attribute {name!r}")

@@ -24,7 +24,6 @@ the schema in :mod:`safeform.world` can name planners and filters without import
 from __future__ import annotations
 
 import importlib
-from importlib import metadata
 from typing import Any
 
 
@@ -42,6 +41,8 @@ class Registry:
         if self._scanned:
             return
         self._scanned = True
+        from importlib import metadata  # ~30 ms to import: only when an entry point is looked up
+
         for ep in metadata.entry_points(group=self.group):
             self._targets.setdefault(ep.name, ep)
 
@@ -81,11 +82,13 @@ class Registry:
         Raises:
             KeyError: no such name (the message lists the known ones).
         """
-        self._scan()
+        if name not in self._targets:  # built-in and registered names need no scan
+            self._scan()
         if name not in self._targets:
             raise KeyError(f"unknown {self.group.rsplit('.', 1)[-1][:-1]} {name!r}; known: {', '.join(self.names())}")
         target = self._targets[name]
-        if isinstance(target, metadata.EntryPoint):
+        if not isinstance(target, (str, type)) and hasattr(target, "load") and hasattr(target, "group"):
+            # an importlib.metadata.EntryPoint (not imported here for its cost)
             target = target.load()
         elif isinstance(target, str):
             module, _, attr = target.partition(":")
