@@ -136,7 +136,7 @@ from safeform.formatting import fmt_number as _num
 from safeform.formatting import jsonable as _jsonable
 from safeform.formatting import markdown_table as _table
 from safeform.world.geometry import POINT_RADIUS, SPHERE, ObstacleSet, fcl_signed_distance
-from safeform.analysis.limits import REL_TOL, Limits, limits_of, obstacle_boxes, obstacle_margins
+from safeform.analysis.limits import REL_TOL, Limits, _flatten, limits_of, obstacle_boxes, obstacle_margins
 from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, exact_step_counts, first_sustained_index
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import DIVERGED_ABOVE, Trajectory, atomic_write_text
@@ -820,15 +820,6 @@ def _bounding_spheres(obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
         C, R = get()
         return np.asarray(C, dtype=float).reshape(-1, 3), np.asarray(R, dtype=float).reshape(-1)
     return obs.centers, obs.radii
-
-
-def _flatten(lists, n_lists: int) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenate query_ball_point lists: (item indices, list indices)."""
-    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=n_lists)
-    if lens.sum() == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    items = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
-    return items, np.repeat(np.arange(n_lists), lens)
 
 
 # ---- obstacle clearance ----------------------------------------------------------------

@@ -903,12 +903,14 @@ def bench_validate_weight(scenario_path: Path, repeats: int) -> dict[str, Any]:
         "validate_over_floor": ratio,
         "validate_over_floor_with_a_model": _ratio(med["validate"], med["floor_with_a_model"]),
         "heavy_modules_loaded_by_validate": heavy,
-        "targets": {
-            "validate_over_floor": {"target": f"<= {TARGET_VALIDATE_OVER_FLOOR:g}x the import floor",
-                                    "measured": ratio, "met": bool(ratio <= TARGET_VALIDATE_OVER_FLOOR)
-                                    if np.isfinite(ratio) else None},
-        },
+        "targets": {"validate_over_floor": _ratio_target(f"<= {TARGET_VALIDATE_OVER_FLOOR:g}x the import floor",
+                                                         ratio, TARGET_VALIDATE_OVER_FLOOR)},
     }
+
+
+def _ratio_target(text: str, ratio: float, limit: float) -> dict[str, Any]:
+    """A target of the form ``ratio <= limit`` (met None when the ratio could not be measured)."""
+    return {"target": text, "measured": ratio, "met": bool(ratio <= limit) if np.isfinite(ratio) else None}
 
 
 def render_validate_markdown(e: dict) -> list[str]:
@@ -1113,11 +1115,8 @@ def bench_plan_artifacts(scenario_path: Path, repeats: int) -> dict[str, Any]:
         "samples_s": {k: v[1:] for k, v in times.items()},
         "exit_codes": codes,
         "artifacts_over_core": ratio,
-        "targets": {
-            "artifacts_over_core": {"target": f"plan with every artefact <= {TARGET_ARTIFACTS_OVER_CORE:g}x --no-artifacts",
-                                    "measured": ratio, "met": bool(ratio <= TARGET_ARTIFACTS_OVER_CORE)
-                                    if np.isfinite(ratio) else None},
-        },
+        "targets": {"artifacts_over_core": _ratio_target(
+            f"plan with every artefact <= {TARGET_ARTIFACTS_OVER_CORE:g}x --no-artifacts", ratio, TARGET_ARTIFACTS_OVER_CORE)},
     }
 
 
