@@ -177,7 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=variants_help)
     rep.add_argument("--planner", choices=_Names(PLANNERS), help=_PLANNER_SELECT_HELP)
     rep.add_argument("--t-max", type=float, help="override simulation.t_max, s")
-    rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of pi/(2 lambda_n))")
+    rep.add_argument("--taus", help="comma-separated delays for the tau study, s (default: fractions of the delay bound validate checks, up to 10x)")
     rep.add_argument("--gammas", help="comma-separated gains for the gamma study (default 0.5,1,2,4,8)")
     rep.add_argument("--sensitivity-variants", default=",".join(("paper-literal", "paper")),
                      help="variants the studies fly (default paper-literal,paper); empty for none")

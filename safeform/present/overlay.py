@@ -222,7 +222,7 @@ def sensitivity_figure(studies: list[SensitivityStudy], bound: float | None = No
                                         ("leader arrival", "time (s); \u25bd never"),
                                         ("max formation error in the last second", "error (m, log)"))):
         if bound is not None:
-            ax.axvline(bound, **LIMIT_STYLE, label=f"pi / (2 lambda_n) = {bound:.3g}")
+            ax.axvline(bound, **LIMIT_STYLE, label=f"delay bound = {bound:.3g}")
         if logx:
             ax.set_xscale("log")
             ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))

@@ -28,8 +28,11 @@ from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import atomic_write_text
 from safeform.workflows.tradeoff import TradeoffStudy, optimal_tradeoff
 
-#: Sensitivity of the delay: these fractions of pi / (2 lambda_n), on the dt grid.
-TAU_FRACTIONS = (0.0, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 1.25)
+#: Sensitivity of the delay: these fractions of the delay bound of the protocol that flies
+#: (``world.validate.delay_bound``: pi/(2 lambda_max(gamma W L)) for (26)), on the dt
+#: grid. Up to 10x, so that protocol (2)'s pi/(2 lambda_n), which the study used before
+#: (~10x larger on eleven_spheres), is covered too.
+TAU_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 0.9, 1.0, 1.1, 1.5, 2.0, 5.0, 10.0)
 GAMMA_VALUES = (0.5, 1.0, 2.0, 4.0, 8.0)
 SENSITIVITY_VARIANTS = ("paper-literal", "paper")
 #: The QP filter's braking fraction (ours): the share of a_max its braking rows plan with.
@@ -57,7 +60,9 @@ class Reproduction:
                         "claim": v.claim.model_dump(exclude_none=True), "measured": v.measured,
                         "holds": v.holds, "reason": v.reason} for v in self.verdicts],
             "lower_bounds": self.bounds.to_dict(),
-            "tau_bound": self.comparison.scenario.tau_bound,
+            "tau_bound": study_bound(self.comparison.scenario).value,
+            "tau_bound_formula": study_bound(self.comparison.scenario).formula,
+            "tau_bound_protocol2": self.comparison.scenario.tau_bound,
             "sensitivity_tau": [s.to_json() for s in self.tau],
             "sensitivity_gamma": [s.to_json() for s in self.gamma],
             "sensitivity_braking_fraction": [s.to_json() for s in self.braking],
@@ -65,11 +70,19 @@ class Reproduction:
         }
 
 
+def study_bound(sc: Scenario):
+    """The delay bound the tau study is measured against: the one validate checks for the
+    scenario's planner and protocol (:func:`safeform.world.validate.delay_bound`)."""
+    from safeform.world.validate import delay_bound
+
+    return delay_bound(sc)
+
+
 def tau_values(sc: Scenario, fractions=TAU_FRACTIONS) -> list[float]:
     """The delays of the tau study: ``fractions`` of the bound and the scenario's own tau,
     rounded to whole control periods, sorted, without repeats (s)."""
     dt = sc.simulation.dt
-    raw = [f * sc.tau_bound for f in fractions] + [sc.planner.tau]
+    raw = [f * study_bound(sc).value for f in fractions] + [sc.planner.tau]
     return sorted({round(round(x / dt) * dt, 9) for x in raw})
 
 
@@ -357,7 +370,7 @@ def _study_table(studies: list[SensitivityStudy], label: str, unit: str, bound: 
         if broken:
             where = f"consensus breaks (errors grow past 2 m) from {label} = {_n(broken[0].value, 4)} {unit}".strip()
             if bound:
-                where += f" ({broken[0].value / bound:.2g} of pi/(2 lambda_n))"
+                where += f" ({broken[0].value / bound:.2g} of the delay bound)"
             note.append(where)
         failed = [p for p in s.points if not p.audit_passed and not p.error]
         if failed and len(failed) < len(s.points):
@@ -399,9 +412,10 @@ def key_findings(rep: Reproduction) -> list[str]:
                    f"{b.assembly_leader_cooperating:.2f} s).")
     for st in rep.tau[:1]:
         broken = [p for p in st.points if p.diverged]
-        if broken and comp.scenario.tau_bound:
+        db = study_bound(comp.scenario)
+        if broken and db.value:
             out.append(f"- Delay: `{st.variant}` breaks consensus from tau = {_n(broken[0].value, 4)} s "
-                       f"({broken[0].value / comp.scenario.tau_bound:.2g} of the bound pi/(2 lambda_n)).")
+                       f"({broken[0].value / db.value:.2g} of the bound {db.formula}).")
         elif st.points:
             out.append(f"- Delay: `{st.variant}` keeps consensus at every tau studied (up to "
                        f"{_n(max(p.value for p in st.points), 4)} s).")
@@ -444,10 +458,13 @@ def report_markdown(rep: Reproduction, command: str) -> str:
     if rep.tau or rep.gamma:
         lines += ["## Sensitivity", ""]
     if rep.tau:
-        lines += [f"### Delay tau (bound pi/(2 lambda_n) = {sc.tau_bound:.4g} s, lambda_n = {sc.lambda_n:.4g})", "",
-                  "The bound is protocol (2)'s; the planner's delay check is switched off for this study so tau can "
-                  "pass it.", "", "![tau](sensitivity_tau.png)", ""]
-        lines += _study_table(rep.tau, "tau", "s", sc.tau_bound)
+        db = study_bound(sc)
+        lines += [f"### Delay tau (bound {db.describe()})", "",
+                  f"The bound is the one validate checks ({db.protocol}); protocol (2)'s pi/(2 lambda_n) = "
+                  f"{sc.tau_bound:.4g} s (lambda_n = {sc.lambda_n:.4g}) is shown for comparison. The planner's delay "
+                  "check is switched off for this study so tau can pass the bound.", "",
+                  "![tau](sensitivity_tau.png)", ""]
+        lines += _study_table(rep.tau, "tau", "s", db.value)
     if rep.gamma:
         lines += [f"### Gain gamma of protocol (26) (the paper: {sc.planner.gamma:g})", "", "![gamma](sensitivity_gamma.png)", ""]
         lines += _study_table(rep.gamma, "gamma", "")
@@ -501,7 +518,7 @@ def write_reproduction(rep: Reproduction, folder: str | Path, command: str, per_
     folder = Path(folder)
     write_comparison(rep.comparison, folder, per_run_figures)
     sc = rep.comparison.scenario
-    for name, studies, bound, label in (("sensitivity_tau.png", rep.tau, sc.tau_bound, "tau (s)"),
+    for name, studies, bound, label in (("sensitivity_tau.png", rep.tau, study_bound(sc).value, "tau (s)"),
                                         ("sensitivity_gamma.png", rep.gamma, None, "gamma"),
                                         ("sensitivity_braking.png", rep.braking, None, "filter.braking_fraction")):
         if studies:
