@@ -366,6 +366,12 @@ def _key_numbers(summary: dict, audit: dict) -> str:
     if k_arr is not None:
         rows.append(("leader arrival", f"{format_value(arr)} s" if _is_num(arr) else "never (not within t_max)",
                      f"lower bound (passing / stopping) {arr_b} s" if arr_b is not None else "", None))
+    k_set, settled = pick("leader settled")
+    if k_set is not None:
+        stop = str(arr_b).split("/")[-1].strip() if arr_b is not None else None
+        rows.append(("leader settled (within the tolerance, <= 0.1 m/s per axis, to the end)",
+                     f"{format_value(settled)} s" if _is_num(settled) else "never (not within t_max)",
+                     f"lower bound (stopping) {stop} s" if stop else "", None))
     for c in (_constraint_as_dict(x) for x in audit.get("constraints") or []):
         name = str(c.get("name"))
         if name not in KEY_CONSTRAINTS or not c.get("hard", True):
