@@ -30,6 +30,7 @@ if TYPE_CHECKING:  # the heavy modules are imported by plan() and the methods th
     from safeform.analysis.audit import AuditReport
     from safeform.analysis.bounds import LowerBounds
     from safeform.analysis.metrics import RunSummary
+    from safeform.present.figure_jobs import FigureWorker
     from safeform.sim.loop import SimulationResult
     from safeform.sim.trajectory import Trajectory
 
@@ -73,7 +74,8 @@ def prepare_scenario(scenario_or_path: Scenario | str | os.PathLike | Mapping[st
 def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, planner: str | None = None,
          filter: str | None = None, seed: int | None = None,  # noqa: A002 - the CLI's word
          progress: Callable[[float, float], None] | None = None, source: str | None = None,
-         on_stage: Callable[[str], None] | None = None) -> "PlanResult":
+         on_stage: Callable[[str], None] | None = None,
+         on_measured: Callable[["Trajectory", Scenario], None] | None = None) -> "PlanResult":
     """Fly a scenario through planner, filter and dynamics, then summarise and audit it.
 
     Args:
@@ -85,6 +87,10 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
         source: the file named in the run folder's ``scenario.yaml`` header (default: the
             path given, if one was).
         on_stage: called with ``"flying"`` before the loop and ``"auditing"`` after it.
+        on_measured: called as ``on_measured(trajectory, scenario)`` once the summary has
+            measured the record (its limit checks are cached on ``trajectory``, the part
+            before any divergence), before the audit: e.g. to start drawing the figures on
+            another core (:class:`safeform.present.figure_jobs.FigureWorker`).
 
     Returns:
         The :class:`PlanResult`. ``result.audit.passed`` is the verdict on the recorded
@@ -112,9 +118,12 @@ def plan(scenario_or_path: Scenario | str | os.PathLike | Mapping[str, Any], *, 
         on_stage("auditing")
     traj = result.trajectory
     row = traj.first_non_finite_row()
-    measured = traj if row is None or row == 0 else traj.head(row)
+    shown = traj if row is None else traj.head(row)  # as PlanResult.finite_trajectory
+    measured = shown if shown.T else traj
     with np.errstate(all="ignore"):  # a diverged run at row 0 has nothing finite to measure
         summary = summarize(measured, result.scenario)
+    if on_measured is not None:
+        on_measured(shown, result.scenario)
     return PlanResult(scenario=result.scenario, result=result, summary=summary, bounds=lower_bounds(result.scenario),
                       audit=audit_trajectory(traj, result.scenario), source=source)
 
@@ -243,7 +252,8 @@ class PlanResult:
         return render_playback_html(self.finite_trajectory, self.scenario)
 
     def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True, *,
-                   parallel: bool = False, on_stage: Callable[[str], None] | None = None) -> None:
+                   parallel: bool = False, on_stage: Callable[[str], None] | None = None,
+                   figures: "FigureWorker | None" = None) -> None:
         """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
 
         ``name`` is the run folder's final path, which audit and report show (default
@@ -252,7 +262,10 @@ class PlanResult:
         With ``parallel`` the figures are drawn on two cores, part of them in a forked child
         process (:func:`safeform.present.figure_jobs.write_figures_parallel`), while this
         process draws the rest and writes the playback page; otherwise here, one after the
-        other. The files are the same either way.
+        other. With ``figures``, a :class:`~safeform.present.figure_jobs.FigureWorker` that
+        was already sent this run's trajectory (``plan(on_measured=...)``), its child draws
+        them while this process writes the playback page, and matplotlib is never imported
+        here. The files are the same either way.
         ``on_stage`` is called with ``"writing figures"`` before the artefacts.
         """
         from safeform.analysis.audit import write_audit
@@ -267,13 +280,15 @@ class PlanResult:
             return
         if on_stage is not None:
             on_stage("writing figures")
-        from safeform.present.figures import write_figures
         from safeform.present.playback import write_playback_html
         from safeform.present.report import write_report_html
 
         shown = self.finite_trajectory
         figs: list[Path] = []
-        if shown.T and parallel:
+        if shown.T and figures is not None and figures.submitted:
+            write_playback_html(shown, self.scenario, folder / "playback.html")
+            figs = figures.collect()
+        elif shown.T and parallel:
             from safeform.present.figure_jobs import write_figures_parallel
 
             def playback() -> None:
@@ -281,6 +296,8 @@ class PlanResult:
 
             figs = write_figures_parallel(shown, self.scenario, folder, also=playback)
         elif shown.T:
+            from safeform.present.figures import write_figures
+
             figs = write_figures(shown, self.scenario, folder)
             write_playback_html(shown, self.scenario, folder / "playback.html")
         write_report_html(folder, self.report_table(), report.to_json(), figs,

@@ -24,6 +24,7 @@ field; no traceback. ``--planner`` and ``--filter`` take any registered name
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import shlex
 import sys
@@ -403,19 +404,26 @@ def cmd_plan(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
-    from safeform.present.figure_jobs import figure_workers
+    from safeform.present.figure_jobs import FigureWorker, figure_workers
 
     parallel = not args.no_artifacts and figure_workers() > 1
-    with staging as folder:
+    with staging as folder, (FigureWorker(folder.path) if parallel else contextlib.nullcontext()) as worker:
+        # the worker was forked before the flight (and before the progress bar's thread):
+        # it imports matplotlib on the other core while the loop runs, and draws the
+        # figures once the summary has measured the trajectory, while this process audits
+        def measured(traj, scenario) -> None:
+            if worker is not None and traj.T:
+                worker.submit(traj, scenario)
+
         if args.quiet:
-            res = plan(sc, source=args.scenario)
-            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
+            res = plan(sc, source=args.scenario, on_measured=measured)
+            res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, figures=worker)
         else:
             with _PlanProgress(console, sc) as bar:
-                res = plan(sc, source=args.scenario, progress=bar.flown, on_stage=bar.stage)
+                res = plan(sc, source=args.scenario, progress=bar.flown, on_stage=bar.stage, on_measured=measured)
                 bar.audited(res.audit)
                 bar.stage("writing run folder" if args.no_artifacts else "writing figures")
-                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, parallel=parallel)
+                res.write_into(folder.path, str(out), artifacts=not args.no_artifacts, figures=worker)
     _print_summary(console, res.scenario, res.summary, res.bounds, res.result, res.audit)
     if res.result.planner_fallback:
         console.print(f"[bold red]planner {res.scenario.planner.kind} fell back to the paper planner:[/bold red] "

@@ -205,3 +205,74 @@ def test_bench_markdown_puts_the_summary_first_and_the_targets_table_once():
     assert md.index("## In short") < md.index("## Targets") < md.index("## a.")
     assert "5 s with every artefact, 4 s without (1.25x)" in md
     assert "## g. What the artefacts cost" in md
+
+
+@pytest.mark.slow
+def test_a_worker_forked_before_the_flight_draws_the_same_files(tmp_path, qp_run):
+    from safeform.present.figure_jobs import FigureWorker
+    from safeform.present.figures import write_figures
+
+    ser = write_figures(qp_run.trajectory, qp_run.scenario, tmp_path / "ser")
+    (tmp_path / "pre").mkdir()
+    with FigureWorker(tmp_path / "pre") as worker:
+        assert worker.started
+        worker.submit(qp_run.trajectory, qp_run.scenario)
+        pre = worker.collect()
+    assert [p.name for p in pre] == [p.name for p in ser]
+    for a, b in zip(pre, ser):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_a_worker_whose_child_died_draws_here(tmp_path, qp_run):
+    import os
+    import signal
+
+    from safeform.present.figure_jobs import FigureWorker
+
+    (tmp_path / "w").mkdir()
+    with FigureWorker(tmp_path / "w", preload=False) as worker:
+        assert worker.started
+        os.kill(worker._proc.pid, signal.SIGKILL)
+        worker._proc.join()
+        worker.submit(qp_run.trajectory, qp_run.scenario, names=["positions.png"])
+        paths = worker.collect()
+    assert [p.name for p in paths] == ["positions.png"] and paths[0].stat().st_size > 0
+    assert sorted(p.name for p in (tmp_path / "w").iterdir()) == ["positions.png"]
+
+
+def test_a_worker_stops_its_child_when_nothing_was_sent(tmp_path):
+    from safeform.present.figure_jobs import FigureWorker
+
+    with FigureWorker(tmp_path) as worker:
+        proc = worker._proc
+    assert proc is not None and not proc.is_alive() and worker._proc is None
+    with pytest.raises(RuntimeError, match="before submit"):
+        worker.collect()
+
+
+@pytest.mark.slow
+def test_plan_draws_the_figures_in_the_child_and_never_imports_matplotlib_itself(tmp_path):
+    """The overlap the bench's section g measures: with two figure workers, `safeform plan`
+    forks before the flight, and the parent writes the playback page, the report and the
+    audit without ever importing matplotlib; every figure is still there."""
+    import json
+    import subprocess
+    import sys
+
+    scenario = _short_scenario(tmp_path, 1.0)
+    out = tmp_path / "run"
+    code = ("import sys, json\n"
+            "from safeform.cli import main\n"
+            f"rc = main(['plan', {str(scenario)!r}, '--out', {str(out)!r}, '--quiet'])\n"
+            "print('RESULT ' + json.dumps([rc, 'matplotlib' in sys.modules]))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False,
+                          env={**__import__("os").environ, "SAFEFORM_FIGURE_WORKERS": "2"}, timeout=300)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert line, proc.stdout + proc.stderr
+    rc, imported = json.loads(line[0][len("RESULT "):])
+    assert rc == 0 and imported is False
+    from safeform.present.common import FIGURE_FILES
+
+    for name in FIGURE_FILES:
+        assert (out / name).stat().st_size > 0, name
+    assert "flight_3d.png" in (out / "report.html").read_text()

@@ -1,28 +1,35 @@
-"""The run's figures drawn on two cores: half in a forked child process, half here.
+"""The run's figures drawn on a second core, by a forked child process.
 
 ``safeform plan`` spends most of its artefact time drawing the six figures (matplotlib's
-axes and ticks, in Python). :func:`write_figures_parallel` forks one child after the
-figure code is imported: the child inherits the trajectory and the imports for free
-(copy-on-write; nothing is pickled, no interpreter starts), draws its share and writes
-those PNG files atomically into the run folder, while this process draws the rest and
-calls ``also`` (e.g. writing the playback page). A child that fails, or a platform
-without ``fork``, costs nothing but time: its figures are then drawn here. The files are
+axes and ticks, in Python) and importing matplotlib. A :class:`FigureWorker` forks one
+child early, before the flight: the child imports the figure code on the other core while
+the loop runs, then waits. Once the trajectory is measured, :meth:`FigureWorker.submit`
+sends it (with its limit checks, computed once by the summary) through a pipe; the child
+draws its figures and writes the PNG files atomically into the run folder, while this
+process audits, writes the core files and the playback page. :meth:`FigureWorker.collect`
+waits for the child and draws here whatever it did not write. A child that fails, a
+platform without ``fork``, or no process left to fork cost nothing but time. The files are
 those of :func:`safeform.present.figures.write_figures`, byte for byte.
+
+:func:`write_figures_parallel` is the same, for a worker forked on the spot (library use:
+``PlanResult.write_into(parallel=True)``): the child draws :data:`CHILD_FIGURES` while this
+process draws the rest.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from safeform.analysis.limits import Limits
     from safeform.sim.trajectory import Trajectory
     from safeform.world.scenario import Scenario
 
-#: The child's share of the figures (about half of the drawing time on eleven_spheres);
-#: this process draws the others and the ``also`` work.
+#: The child's share of the figures when it is forked on the spot (about half of the
+#: drawing time on eleven_spheres); this process draws the others and the ``also`` work.
 CHILD_FIGURES = ("flight_3d.png", "velocity.png")
 
 
@@ -42,44 +49,173 @@ def _write(folder: Path, rendered: dict[str, bytes]) -> None:
         atomic_write(folder / name, lambda fh, data=data: fh.write(data))
 
 
+class FigureWorker:
+    """A forked child that draws figures into ``folder`` once it is sent a trajectory.
+
+    Use as a context manager (leaving it stops a child that was never collected)::
+
+        with FigureWorker(folder) as worker:       # fork now: the child imports matplotlib
+            ...fly...
+            worker.submit(traj, scenario, limits)  # the child starts drawing
+            ...audit, write other files...
+            paths = worker.collect()               # wait; draw here what the child did not
+
+    ``started`` is False where no child could be forked; :meth:`collect` then draws
+    everything in this process.
+    """
+
+    def __init__(self, folder: str | Path, preload: bool = True):
+        import multiprocessing
+
+        self.folder = Path(folder)
+        self._job: tuple[Any, Any, Any, list[str]] | None = None
+        self._proc = None
+        self._conn = None
+        self._sender: Any = None
+        if "fork" not in multiprocessing.get_all_start_methods():
+            return
+        ctx = multiprocessing.get_context("fork")
+        here, there = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_child_main, args=(here, self.folder, preload), daemon=True)
+        try:
+            proc.start()
+        except OSError:  # no process left to fork: everything is drawn here
+            here.close()
+            there.close()
+            return
+        here.close()
+        self._proc, self._conn = proc, there
+
+    @property
+    def started(self) -> bool:
+        """Whether a child process runs (or ran) for this worker."""
+        return self._proc is not None
+
+    @property
+    def submitted(self) -> bool:
+        """Whether :meth:`submit` was called (and :meth:`collect` may be)."""
+        return self._job is not None
+
+    def submit(self, traj: "Trajectory", scenario: "Scenario", limits: "Limits | None" = None,
+               names: Iterable[str] | None = None) -> None:
+        """Send the child the figures ``names`` (default: all) of ``traj`` to draw, with the
+        limit checks ``limits`` (computed here when None, once: the child reuses them)."""
+        from safeform.analysis.limits import limits_of
+        from safeform.present.common import FIGURE_FILES
+
+        chk = limits if limits is not None else limits_of(traj, scenario)
+        wanted = list(FIGURE_FILES if names is None else names)
+        self._job = (traj, scenario, chk, wanted)
+        if self._conn is None:
+            return
+        import pickle
+        import threading
+
+        payload = pickle.dumps(self._job, protocol=pickle.HIGHEST_PROTOCOL)
+        conn, self._conn = self._conn, None
+
+        def send() -> None:  # the pipe takes the bytes as fast as the child reads them
+            try:
+                conn.send_bytes(payload)
+            except (OSError, EOFError, ValueError):  # the child is gone: collect draws here
+                pass
+            finally:
+                conn.close()
+
+        self._sender = threading.Thread(target=send, name="safeform-figure-job", daemon=True)
+        self._sender.start()
+
+    def collect(self) -> list[Path]:
+        """Wait for the child; draw in this process every figure it did not write. Return
+        the paths of the submitted figures, in ``FIGURE_FILES`` order."""
+        from safeform.present.common import FIGURE_FILES
+
+        if self._job is None:
+            raise RuntimeError("FigureWorker.collect() before submit()")
+        traj, scenario, chk, wanted = self._job
+        ok = False
+        if self._sender is not None:
+            self._sender.join()
+            self._sender = None
+        if self._proc is not None:
+            self._proc.join()
+            ok = self._proc.exitcode == 0
+            self._proc = None
+        missing = [n for n in wanted if not ok or not (self.folder / n).is_file()]
+        if missing:
+            from safeform.present.figures import render_figures
+
+            _write(self.folder, render_figures(traj, scenario, limits=chk, names=missing))
+        return [self.folder / n for n in FIGURE_FILES if n in wanted]
+
+    def _stop(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None:
+            if self._proc.is_alive():
+                self._proc.terminate()
+            self._proc.join()
+            self._proc = None
+        if self._sender is not None:  # its pipe is broken now, so it ends
+            self._sender.join()
+            self._sender = None
+
+    def __enter__(self) -> "FigureWorker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop()
+
+
 def write_figures_parallel(traj: "Trajectory", scenario: "Scenario", folder: str | Path,
                            also: Callable[[], object] | None = None) -> list[Path]:
-    """Write every figure of ``traj`` into ``folder``, :data:`CHILD_FIGURES` in a forked child;
-    run ``also()`` here meanwhile. Return the paths in ``FIGURE_FILES`` order."""
-    import multiprocessing
-
+    """Write every figure of ``traj`` into ``folder``, :data:`CHILD_FIGURES` in a child forked
+    now; draw the others and run ``also()`` here meanwhile. Return the paths in
+    ``FIGURE_FILES`` order."""
     from safeform.analysis.limits import limits_of
     from safeform.present.figures import FIGURE_FILES, render_figures
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     chk = limits_of(traj, scenario)  # once, before the fork: both processes read it
-    child_names = [n for n in FIGURE_FILES if n in CHILD_FIGURES]
     here_names = [n for n in FIGURE_FILES if n not in CHILD_FIGURES]
-    child = None
-    if "fork" in multiprocessing.get_all_start_methods():
-        child = multiprocessing.get_context("fork").Process(
-            target=_child, args=(traj, scenario, folder, child_names, chk), daemon=True)
-        try:
-            child.start()
-        except OSError:  # no process left to fork: draw everything here
-            child = None
-    _write(folder, render_figures(traj, scenario, limits=chk, names=here_names))
-    if also is not None:
-        also()
-    if child is not None:
-        child.join()
-    if child is None or child.exitcode != 0 or not all((folder / n).is_file() for n in child_names):
-        _write(folder, render_figures(traj, scenario, limits=chk, names=child_names))
+    with FigureWorker(folder, preload=False) as worker:
+        worker.submit(traj, scenario, chk, names=CHILD_FIGURES)
+        _write(folder, render_figures(traj, scenario, limits=chk, names=here_names))
+        if also is not None:
+            also()
+        worker.collect()
     return [folder / n for n in FIGURE_FILES]
 
 
-def _child(traj, scenario, folder: Path, names: list[str], chk) -> None:  # pragma: no cover - runs in the fork
-    """The forked child's work; any failure is its exit code 1 (the parent then draws its
-    figures), never a traceback on the terminal."""
-    try:
-        from safeform.present.figures import render_figures
+def _child_main(conn, folder: Path, preload: bool) -> None:  # pragma: no cover - runs in the fork
+    """The forked child: import the figure code (``preload``), wait for one job, draw it.
 
-        _write(folder, render_figures(traj, scenario, limits=chk, names=names))
+    Ctrl-C and SIGTERM belong to the parent, which stops this child itself; the parent's
+    handlers (which clean its staging folder) must not run here. Any failure is exit code
+    1 (the parent then draws the figures), never a traceback on the terminal; a parent
+    that closes the pipe without a job is exit code 0."""
+    import signal
+
+    code = 1
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if preload:
+            import safeform.present.figures  # noqa: F401 - matplotlib, while the parent flies
+        try:
+            import pickle
+
+            traj, scenario, chk, names = pickle.loads(conn.recv_bytes())
+        except EOFError:
+            code = 0
+        else:
+            from safeform.present.figures import render_figures
+
+            _write(folder, render_figures(traj, scenario, limits=chk, names=names))
+            code = 0
     except BaseException:  # noqa: BLE001 - reported by the exit code alone
-        raise SystemExit(1) from None
+        code = 1
+    finally:
+        os._exit(code)

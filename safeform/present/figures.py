@@ -33,6 +33,7 @@ from safeform.analysis.limits import (Limits, Violations, limits_of, obstacle_di
 from safeform.analysis.metrics import ASSEMBLY_HOLD, ASSEMBLY_TOL, first_sustained, formation_errors
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import Trajectory, atomic_write
+from safeform.present.common import AGENT_COLORS, FIGURE_FILES, RED, agent_color  # noqa: F401 - re-exported
 
 #: Formation error below which the formation counts as assembled (m).
 ASSEMBLY_THRESHOLD = ASSEMBLY_TOL
@@ -43,28 +44,9 @@ MANY_CURVES = 24
 #: ... of about this many vertices in all.
 COLLECTION_VERTICES = 100_000
 
-RED = "#e00000"
 #: The one style of a limit line (never used for data); each carries its value in a label
 #: (:func:`_limit_line`).
 LIMIT_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
-#: Colour-blind-safe agent colours (Okabe & Ito's palette without its vermillion and
-#: yellow, plus Tol's indigo and olive): every two of them, and each against RED, stay
-#: apart under simulated protanopia, deuteranopia and tritanopia (tests/test_figures_report.py).
-AGENT_COLORS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#332288", "#999933"]
-
-FIGURE_FILES = (
-    "flight_3d.png",
-    "obstacle_distance.png",
-    "pair_distance.png",
-    "positions.png",
-    "formation_error.png",
-    "velocity.png",
-)
-
-
-def agent_color(i: int) -> str:
-    """Colour of agent ``i`` (no agent is ever red: red means violation)."""
-    return AGENT_COLORS[i % len(AGENT_COLORS)]
 
 
 # ---- what the figures draw from the one limit checker ------------------------------------

@@ -67,7 +67,7 @@ import numpy as np
 
 from safeform.errors import RunDirError
 from safeform.analysis.limits import Limits, limits_of
-from safeform.present.figures import agent_color
+from safeform.present.common import agent_color
 from safeform.world.geometry import BOX, CYLINDER, SPHERE, ObstacleSet, Shape
 from safeform.world.scenario import Scenario, load_scenario
 from safeform.sim.trajectory import Trajectory, atomic_write_text
