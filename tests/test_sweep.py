@@ -189,3 +189,79 @@ def test_a_case_key_that_is_also_an_axis_is_refused(tmp_path):
     with pytest.raises(Exception) as exc:
         load_sweep(path)
     assert "grid.cases[0].density" in str(exc.value) and "also an axis" in str(exc.value)
+
+
+CAMPAIGN = """
+name: camp
+generator: {kind: forest, density: 5, agents: 4, formation: wedge, length: 12}
+random:
+  count: 6
+  seed: 3
+  over:
+    worlds: {low: 0, high: 99999}
+    agents: {low: 4, high: 12}
+    kind: [forest, urban, spheres]
+    filter: [qp, qp-distributed, clamp, none]
+    tau_fraction: {low: 0.0, high: 0.99}
+t_max_over_bound: 2.0
+"""
+
+
+def test_campaign_axes_are_relative_to_each_runs_own_bounds(tmp_path):
+    """tau as a fraction of the delay bound validate checks, t_max as a multiple of the
+    stopping bound, integer ranges and any registered filter: what the campaign of issue 16
+    needs, each measured against the run's own scenario."""
+    from safeform.analysis.bounds import lower_bounds
+    from safeform.world.validate import delay_bound
+
+    path = tmp_path / "camp.yaml"
+    path.write_text(CAMPAIGN)
+    runs = load_sweep(path).runs
+    assert len(runs) == 6 and [r.params for r in runs] == [r.params for r in load_sweep(path).runs]
+    assert all(4 <= r.params["agents"] <= 12 and isinstance(r.params["agents"], int) for r in runs)
+    assert all(0 <= r.params["world"] <= 99999 for r in runs)
+    for run in runs[:3]:
+        sc = build_scenario(run)
+        bound = delay_bound(sc).value
+        assert sc.n == run.params["agents"] and sc.filter.kind == run.params["filter"]
+        dt = sc.simulation.dt
+        # whole control periods, rounded down
+        assert sc.planner.tau <= run.params["tau_fraction"] * bound + 1e-12
+        assert sc.planner.tau > run.params["tau_fraction"] * bound - dt - 1e-12
+        assert abs(sc.planner.tau / dt - round(sc.planner.tau / dt)) < 1e-9 and sc.planner.tau < bound
+        assert sc.simulation.t_max == pytest.approx(2.0 * lower_bounds(sc).arrival_stop, rel=1e-12)
+
+
+@pytest.mark.parametrize("extra,field", [
+    ("t_max: 5\n", "t_max_over_bound"),
+    ("", "random.over.tau_fraction"),
+])
+def test_campaign_axes_refuse_what_cannot_hold(tmp_path, capsys, extra, field):
+    body = CAMPAIGN + extra
+    if not extra:
+        body = body.replace("tau_fraction: {low: 0.0, high: 0.99}", "tau_fraction: {low: 0.5, high: 1.0}")
+    path = tmp_path / "bad.yaml"
+    path.write_text(body)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{path}: {field}:" in err[0], err
+
+
+def test_summary_keeps_settled_rates_and_the_worst_margins_per_filter():
+    from safeform.workflows.sweep import summarize_rows, summary_markdown
+
+    def row(i, filt, settled, pair_margin):
+        return {"run_id": f"r{i}", "status": "ok", "error": "", "filter": filt, "arrival_time": 5.0,
+                "settled_time": settled, "settled_over_bound": None if settled is None else settled / 4.0,
+                "audit_passed": pair_margin >= 0, "uncertified_steps": 0, "wall_time": 1.0, "rtf": 1.0,
+                "margin_pair_separation": pair_margin, "margin_velocity": 0.01, "margin_communication_range": None}
+
+    s = summarize_rows([row(0, "qp", 6.0, 0.02), row(1, "qp", None, 0.05), row(2, "none", 5.0, -0.3)])
+    qp = s["per_filter"]["qp"]
+    assert qp["settled"] == 1 and qp["settled_rate"] == 0.5
+    assert qp["worst_margin"]["pair_separation"] == {"min": 0.02, "runs": 2}
+    assert qp["worst_margin"]["communication_range"] is None
+    assert s["per_filter"]["none"]["worst_margin"]["pair_separation"]["min"] == -0.3
+    md = summary_markdown("t", s)
+    assert "## Worst margins" in md and "| none | 0.01 | n/a | n/a | -0.3 | n/a |" in md
+    assert "| settled_over_bound | qp | 1 | 1 |" in md

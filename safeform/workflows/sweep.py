@@ -79,8 +79,8 @@ HARD_CLASSES = ("velocity", "acceleration", "obstacle_clearance", "pair_separati
 QUANTILES = (0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
 GENERATOR_AXES = ("worlds", "agents", "density", "formation", "kind")
 #: Axes of a grid or a random sample, in the order of a run's parameters.
-AXIS_NAMES = ("seeds", "worlds", "filter", "planner", "protocol", "tau", "agents", "density", "formation", "kind",
-              "t_max")
+AXIS_NAMES = ("seeds", "worlds", "filter", "planner", "protocol", "tau", "tau_fraction", "agents", "density",
+              "formation", "kind", "t_max")
 NonNegative = Annotated[float, Field(ge=0)]
 Positive = Annotated[float, Field(gt=0)]
 
@@ -122,6 +122,23 @@ class Range(_Strict):
         return self
 
 
+class IntRange(_Strict):
+    """A range of integers to draw from, both ends included (random sweeps: seeds, worlds, agents)."""
+
+    low: int
+    high: int
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not self.high >= self.low:
+            raise ValueError(f"high ({self.high}) must be >= low ({self.low})")
+        return self
+
+
+#: A fraction of the delay bound: validate refuses tau at or beyond it.
+Fraction = Annotated[float, Field(ge=0, lt=1)]
+
+
 def _nonempty(t):
     return Annotated[list[t], Field(min_length=1)]
 
@@ -140,9 +157,10 @@ class Axes(_Strict):
 
     seeds: _nonempty(int) | None = None
     worlds: _nonempty(int) | None = None
-    filter: _nonempty(Literal["qp", "clamp", "none"]) | None = None
+    filter: _nonempty(str) | None = None
     protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
     tau: _nonempty(NonNegative) | None = None
+    tau_fraction: _nonempty(Fraction) | None = None
     gains: dict[GainName, _nonempty(float)] | None = None
     agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
     density: _nonempty(NonNegative) | None = None
@@ -159,13 +177,14 @@ FloatAxis = Union[_nonempty(float), Range]
 class RandomAxes(_Strict):
     """The axes of a random sample: a list to choose from, or (floats) a Range."""
 
-    seeds: _nonempty(int) | None = None
-    worlds: _nonempty(int) | None = None
-    filter: _nonempty(Literal["qp", "clamp", "none"]) | None = None
+    seeds: _nonempty(int) | IntRange | None = None
+    worlds: _nonempty(int) | IntRange | None = None
+    filter: _nonempty(str) | None = None
     protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
     tau: FloatAxis | None = None
+    tau_fraction: _nonempty(Fraction) | Range | None = None
     gains: dict[GainName, FloatAxis] | None = None
-    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
+    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | IntRange | None = None
     density: FloatAxis | None = None
     formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
     kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
@@ -191,6 +210,7 @@ class SweepSpec(_Strict):
     grid: Axes | None = None
     random: RandomSpec | None = None
     t_max: Positive | None = None
+    t_max_over_bound: Positive | None = None
     overrides: dict[Literal["limits", "planner", "simulation", "filter"], dict[str, Any]] = {}
 
 
@@ -210,6 +230,8 @@ class RunSpec:
         generator_base: sections the generator copies (dict), or None for the paper's.
         overrides: sections merged into the scenario before the axes.
         t_max: the sweep's t_max (an axis t_max wins), or None.
+        t_max_over_bound: t_max as a multiple of the run's own stopping bound
+            (``analysis.bounds``' arrival_stop), or None.
     """
 
     run_id: str
@@ -220,6 +242,7 @@ class RunSpec:
     generator_base: dict | None
     overrides: dict
     t_max: float | None
+    t_max_over_bound: float | None = None
 
 
 @dataclass
@@ -282,6 +305,8 @@ def _grid_points(axes: Axes) -> list[dict]:
 
 
 def _draw(rng: np.random.Generator, axis) -> Any:
+    if isinstance(axis, IntRange):
+        return int(rng.integers(axis.low, axis.high + 1))
     if isinstance(axis, Range):
         if axis.log:
             return float(math.exp(rng.uniform(math.log(axis.low), math.log(axis.high))))
@@ -373,6 +398,22 @@ def load_sweep(path: str | Path) -> Sweep:
     for section, values in spec.overrides.items():
         if section == "simulation" and "t_max" in values and spec.t_max is not None:
             raise SweepError("overrides.simulation.t_max", "t_max is given twice (also at the top level)", where)
+    if spec.t_max is not None and spec.t_max_over_bound is not None:
+        raise SweepError("t_max_over_bound", "give t_max or t_max_over_bound, not both", where)
+    if spec.t_max_over_bound is not None and getattr(axes, "t_max", None) is not None:
+        raise SweepError(f"{axes_name}.t_max", "t_max is an axis and t_max_over_bound is set: which one wins?", where)
+    if axes.filter is not None:
+        from safeform.registry import FILTERS
+
+        for k, name in enumerate(axes.filter):
+            if name not in FILTERS:
+                raise SweepError(f"{axes_name}.filter[{k}]", f"unknown filter {name!r}; registered: "
+                                 f"{', '.join(FILTERS.names())}", where)
+    if axes.tau is not None and axes.tau_fraction is not None:
+        raise SweepError(f"{axes_name}.tau_fraction", "give tau or tau_fraction (of the delay bound), not both", where)
+    if isinstance(axes.tau_fraction, Range) and not (axes.tau_fraction.low >= 0 and axes.tau_fraction.high < 1):
+        raise SweepError(f"{axes_name}.tau_fraction", "a fraction of the delay bound lies in [0, 1): validate refuses "
+                         "tau at or beyond the bound", where)
 
     if spec.grid is not None and spec.grid.cases:
         for k, case in enumerate(spec.grid.cases):
@@ -381,7 +422,8 @@ def load_sweep(path: str | Path) -> Sweep:
                     raise SweepError(f"grid.cases[{k}].{key}", f"{key} is also an axis of the grid; give it in one "
                                      "place", where)
     points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)
-    fixed = (base, gen, gen_base, spec.overrides, spec.t_max)
+    fixed = (base, gen, gen_base, spec.overrides, spec.t_max) + (
+        (spec.t_max_over_bound,) if spec.t_max_over_bound is not None else ())  # ids of older sweeps unchanged
     runs = []
     seen: dict[str, int] = {}
     for i, pt in enumerate(points):
@@ -390,7 +432,8 @@ def load_sweep(path: str | Path) -> Sweep:
         if rid in seen:  # a random sample may draw the same point twice: run it once
             continue
         seen[rid] = i
-        runs.append(RunSpec(rid, len(runs), params, base, gen, gen_base, copy.deepcopy(spec.overrides), spec.t_max))
+        runs.append(RunSpec(rid, len(runs), params, base, gen, gen_base, copy.deepcopy(spec.overrides), spec.t_max,
+                            spec.t_max_over_bound))
     return Sweep(p, spec, runs, text)
 
 
@@ -434,7 +477,23 @@ def build_scenario(run: RunSpec):
     if t_max is not None:
         over.setdefault("simulation", {})["t_max"] = float(t_max)
     over = {k: v for k, v in over.items() if v}
-    return sc.with_overrides(**over) if over else sc
+    sc = sc.with_overrides(**over) if over else sc
+    # the axes defined relative to the run's own scenario: tau as a fraction of the delay
+    # bound validate checks (of the gains, graph and planner above), t_max as a multiple
+    # of the stopping bound (of its limits, start and goal)
+    late: dict[str, dict] = {}
+    if "tau_fraction" in p:
+        from safeform.world.validate import delay_bound
+
+        bound, dt = delay_bound(sc).value, float(sc.simulation.dt)
+        # rounded down to whole control periods (the delay is a whole number of steps)
+        steps = math.floor(float(p["tau_fraction"]) * bound / dt + 1e-9) if math.isfinite(bound) else 0
+        late["planner"] = {"tau": steps * dt}
+    if run.t_max_over_bound is not None:
+        from safeform.analysis.bounds import lower_bounds
+
+        late["simulation"] = {"t_max": float(run.t_max_over_bound) * float(lower_bounds(sc).arrival_stop)}
+    return sc.with_overrides(**late) if late else sc
 
 
 def _audited_clearance(rep, n_obstacles: int) -> float | None:
@@ -475,7 +534,10 @@ def run_one(run: RunSpec) -> dict:
     duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
     between samples), min_pair_distance, max_pair_distance (m, at the samples),
     peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
-    plus violating steps between samples, per hard class), audit_passed, hard_violations
+    plus violating steps between samples, per hard class), margin_<class> (the audit's worst
+    margin to that limit, at the samples and between them; negative = violated; None where
+    the class has nothing to check), tau_bound (s, validate's delay bound of the protocol
+    that flies), tau_over_bound, audit_passed, hard_violations
     (``;``-joined), uncertified_steps, fallback_steps, sim_wall_time, wall_time (s, the
     whole run with the audit), rtf (simulated s per wall s of the loop), worker,
     arrival_lower_bound (s, the earliest arrival the limits allow, ``bounds.arrival_pass``).
@@ -497,6 +559,11 @@ def run_one(run: RunSpec) -> dict:
                    seed=sc.planner.seed, agents=sc.n, obstacles=len(sc.obstacles), t_max=sc.simulation.t_max,
                    record_every=int(getattr(sc.simulation, "record_every", 1)))
         row["arrival_lower_bound"] = float(lower_bounds(sc).arrival_pass)  # s: no flight within the limits arrives before
+        from safeform.world.validate import delay_bound
+
+        tb = float(delay_bound(sc).value)
+        row.update(tau_bound=tb if math.isfinite(tb) else None,
+                   tau_over_bound=sc.planner.tau / tb if math.isfinite(tb) and tb > 0 else None)
         planner = make_planner(sc)
         res = simulate(sc, planner=planner)
         summary = summarize(res.trajectory, sc)
@@ -520,6 +587,9 @@ def run_one(run: RunSpec) -> dict:
         for c in rep.constraints:
             if c.hard:
                 row[f"viol_{c.name}"] = int(c.violating_samples) + int(c.between_samples.get("steps_violating", 0))
+                between = c.between_samples.get("worst_margin")
+                worst = min(c.worst_margin, between) if between is not None else c.worst_margin
+                row[f"margin_{c.name}"] = float(worst) if math.isfinite(worst) else None
         row.update(
             audit_passed=bool(rep.passed),
             hard_violations=";".join(rep.hard_violations),
@@ -765,6 +835,8 @@ def summarize_rows(rows: list[dict]) -> dict:
         "arrival_lower_bound": {"min": min(bounds), "max": max(bounds)} if bounds else None,
         "assembly_time": distribution([r.get("assembly_time") for r in ok]),
         "arrival_time": distribution([r.get("arrival_time") for r in ok]),
+        "settled_time": distribution([r.get("settled_time") for r in ok]),
+        "settled_over_bound": distribution([r.get("settled_over_bound") for r in ok]),
         "wall_time_total_s": float(sum(r.get("wall_time") or 0.0 for r in rows)),
         "wall_time_per_run_s": distribution([r.get("wall_time") for r in rows]),
         "rtf": distribution([r.get("rtf") for r in ok]),
@@ -803,6 +875,11 @@ def _group_summary(allk: list[dict]) -> dict:
         "violation_rate_per_class": {c: rate(sum((r.get(f"viol_{c}") or 0) > 0 for r in rs), len(rs))
                                      for c in HARD_CLASSES},
         "arrival_rate": rate(sum(r.get("arrival_time") is not None for r in rs), len(rs)),
+        "settled": int(sum(r.get("settled_time") is not None for r in rs)),
+        "settled_rate": rate(sum(r.get("settled_time") is not None for r in rs), len(rs)),
+        "settled_time": distribution([r.get("settled_time") for r in rs]),
+        "settled_over_bound": distribution([r.get("settled_over_bound") for r in rs]),
+        "worst_margin": {c: _least([r.get(f"margin_{c}") for r in rs]) for c in HARD_CLASSES},
         "assembly_time": distribution([r.get("assembly_time") for r in rs]),
         "arrival_time": distribution([r.get("arrival_time") for r in rs]),
         "min_obstacle_clearance": distribution([r.get("min_obstacle_clearance") for r in rs]),
@@ -815,6 +892,12 @@ def _group_summary(allk: list[dict]) -> dict:
     }
 
 
+def _least(values) -> dict | None:
+    """The least of the defined values and how many there were (None: none defined)."""
+    got = [float(v) for v in values if v is not None]
+    return {"min": min(got), "runs": len(got)} if got else None
+
+
 def _fmt(x, digits: int = 3) -> str:
     return fmt_number(x, digits, none="n/a", nan="nan")  # the one formatter
 
@@ -822,9 +905,9 @@ def _fmt(x, digits: int = 3) -> str:
 def _filter_table(per_filter: dict, first: str | None = None) -> list[str]:
     """The per-filter table rows (``first``: a leading column value, e.g. the density)."""
     head = ([first] if first else []) + ["filter", "runs", "completed", "violated", "violation rate"]
-    L = ["| " + " | ".join(head + list(HARD_CLASSES) + ["arrived", "uncertified steps (runs)"]) + " |",
+    L = ["| " + " | ".join(head + list(HARD_CLASSES) + ["arrived", "settled", "uncertified steps (runs)"]) + " |",
          "|" + "---|" * (1 if first else 0) + "---|" + "---:|" * (len(head) - 1 - (1 if first else 0))
-         + "---:|" * len(HARD_CLASSES) + "---:|---:|"]
+         + "---:|" * len(HARD_CLASSES) + "---:|---:|---:|"]
     return L
 
 
@@ -832,7 +915,7 @@ def _filter_row(kind: str, f: dict, first: str | None = None) -> str:
     cells = ([first] if first is not None else []) + [kind, str(f["runs"]), str(f["completed"]), str(f["violated"]),
                                                      _fmt(f["violation_rate"])]
     cells += [_fmt(f["violation_rate_per_class"][c]) for c in HARD_CLASSES]
-    cells += [f"{f.get('arrived', '-')} of {f['completed']}",
+    cells += [f"{f.get('arrived', '-')} of {f['completed']}", f"{f.get('settled', '-')} of {f['completed']}",
               f"{f['uncertified_steps_total']} ({f.get('runs_with_uncertified_steps', '-')})"]
     return "| " + " | ".join(cells) + " |"
 
@@ -898,12 +981,24 @@ def summary_markdown(name: str, s: dict) -> str:
     qs = [f"q{int(q * 100):02d}" for q in QUANTILES]
     L.append("| quantity | filter | count | never | mean | " + " | ".join(qs) + " |")
     L.append("|---|---|---:|---:|---:|" + "---:|" * len(qs))
-    for key in ("assembly_time", "arrival_time"):
-        groups = [("all", s[key])] + [(k, f[key]) for k, f in s["per_filter"].items()]
+    for key in ("assembly_time", "arrival_time", "settled_time", "settled_over_bound"):
+        if key not in s:  # a summary written before settled times were kept
+            continue
+        groups = [("all", s[key])] + [(k, f[key]) for k, f in s["per_filter"].items() if key in f]
         for kind, d in groups:
             L.append(f"| {key} | {kind} | {d['count']} | {d['never']} | {_fmt(d['mean'])} | "
                      + " | ".join(_fmt(d["quantiles"][q]) for q in qs) + " |")
     L.append("")
+    if any("worst_margin" in f for f in s["per_filter"].values()):
+        L.append("## Worst margins to the limits (the audit's, samples and between them; negative = violated)")
+        L.append("")
+        L.append("| filter | " + " | ".join(HARD_CLASSES) + " |")
+        L.append("|---|" + "---:|" * len(HARD_CLASSES))
+        for kind, f in s["per_filter"].items():
+            wm = f.get("worst_margin") or {}
+            L.append(f"| {kind} | " + " | ".join("n/a" if wm.get(c) is None else _fmt(wm[c]["min"]) for c in HARD_CLASSES)
+                     + " |")
+        L.append("")
     w = s["wall_time_per_run_s"]
     L.append(f"Wall time: {_fmt(s['wall_time_total_s'])} s of worker time in all, median "
              f"{_fmt(w['quantiles']['q50'])} s per run; real-time factor median {_fmt(s['rtf']['quantiles']['q50'])}.")
