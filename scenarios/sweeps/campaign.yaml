@@ -3,8 +3,14 @@
 # Worlds: generated forest, urban and spheres worlds (safeform.world.generate), a new world
 # seed per run, density 3-15 (obstacles per 100 m^2 of ground for forest and urban, per
 # 1000 m^3 for spheres), 20 m from start to goal; 4-50 QUAVs in a line, wedge, grid or
-# ring; the paper's planner (its default gains and protocol (26)) behind each of the four
-# filters qp, qp-distributed, clamp and none.
+# ring; the paper-aware variant (planner.limit_aware: true, equations (A1)-(A7)
+# of planners/paper.py, sub-goal spheres R + 1 m, as safeform compare flies it; the
+# paper's gains and protocol (26)) behind each of the four
+# filters qp, qp-distributed, clamp and none. Limit-aware, because the paper's planner as
+# written never settles at the goal (it circles it: eleven_spheres behind qp enters the
+# goal tolerance at 14.65 s and never settles), so a settled rate of the reference
+# planner would measure the planner, not the filters; the optimal planner's cold IPOPT
+# solve at 50 agents would make 1000 flights days.
 #
 # Delay: tau_fraction draws tau as a fraction in [0, 0.99] of the delay bound validate
 # checks for that run's own formation and graph (safeform.world.validate.delay_bound:
@@ -39,3 +45,5 @@ random:
     tau_fraction: {low: 0.0, high: 0.99}
     filter: [qp, qp-distributed, clamp, none]
 t_max_over_bound: 2.0
+overrides:
+  planner: {limit_aware: true, subgoal_clearance: 1.0}
