@@ -43,7 +43,7 @@ meant for formations of up to a few tens of agents.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -142,6 +142,7 @@ class MPCPlanner:
         """Build the parametric QP for ``scenario`` (the planner draws no random numbers)."""
         sc = scenario
         m = sc.planner.params(self.name)
+        assert isinstance(m, MPCParams)  # the registry's schema of this class
         self.sc, self.m = sc, m
         self.n, self.N, self.h = sc.n, m.horizon, m.step
         self.dt = sc.simulation.dt
@@ -199,8 +200,10 @@ class MPCPlanner:
         O = self.offsets
         L = self.L
         index = {tuple(pq): q for q, pq in enumerate(self.pairs.tolist())}
-        cost = 0
-        g, lbg, ubg = [], [], []
+        cost: Any = 0  # a casadi SX expression once the first term is added
+        g: list = []
+        lbg: list = []  # bounds, arrays or lists of floats; concatenated below
+        ubg: list = []
         prev_v, prev_p = v0, p0
         for t in range(N):
             vt, pt = V[:, t], X[:, t]
@@ -240,6 +243,7 @@ class MPCPlanner:
         x = ca.vertcat(ca.vec(V), ca.vec(X), ca.vec(s_obs), ca.vec(s_pair))
         par = ca.vertcat(p0, v0, goal, ca.vec(obs_u), obs_b, obs_c, ca.vec(sep_u), sep_b, ca.vec(rng_u), rng_b)
         qp = {"x": x, "p": par, "f": cost, "g": ca.vertcat(*g)}
+        opts: dict[str, Any]
         if m.solver == "osqp":
             opts = {"osqp": {"verbose": False, "eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 10000, "polishing": True},
                     "warm_start_primal": True}
@@ -332,8 +336,8 @@ class MPCPlanner:
             self.solver_failures += 1
             if self._plan_V is None:
                 # nothing to play on: brake to rest at a_max, per axis
-                t = self.h * np.arange(N + 1)[:, None, None]
-                self._plan_V = np.sign(v_now) * np.maximum(np.abs(v_now) - self.a_max * t, 0.0)
+                ts = self.h * np.arange(N + 1)[:, None, None]
+                self._plan_V = np.sign(v_now) * np.maximum(np.abs(v_now) - self.a_max * ts, 0.0)
                 self._plan_P = p_now + np.concatenate([np.zeros((1, self.n, 3)), np.cumsum(
                     0.5 * self.h * (self._plan_V[1:] + self._plan_V[:-1]), axis=0)])
                 self._plan_k = self._k_now
@@ -360,6 +364,7 @@ class MPCPlanner:
             self._solve_k = obs.k   # after a failed solve, the next try is a period later
             p_now = obs.p_delayed + self.tau * obs.v
             self._solve(p_now, obs.v.copy())
+        assert self._plan_V is not None  # _solve always leaves a plan (a braking one when it fails)
         s = (obs.k - self._plan_k + 1) * self.dt / self.h
         if s >= self.N:
             # The plan has run out (every solve since has failed): brake to rest from its

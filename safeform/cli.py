@@ -28,6 +28,7 @@ import contextlib
 import math
 import shlex
 import sys
+from typing import NoReturn
 from pathlib import Path
 
 from safeform.errors import SafeformError
@@ -37,7 +38,7 @@ EXIT_OK, EXIT_VIOLATION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse's own exit code 2, our wording
+    def error(self, message: str) -> NoReturn:  # argparse's own exit code 2, our wording
         self.print_usage(sys.stderr)
         print(f"safeform: error: {message}", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT)
@@ -623,7 +624,7 @@ def _tradeoff_values(text: str | None, variants) -> list[float]:
         return list(EPS_F_VALUES) if any(v.name == "optimal" for v in variants) else []
     if text.strip().lower() == "none":
         return []
-    vals = _floats(text, "--tradeoff-eps-f")
+    vals = _floats(text, "--tradeoff-eps-f") or []
     if not all(x > 0 for x in vals):
         raise UsageError("--tradeoff-eps-f: every eps_f must be > 0 m")
     return vals

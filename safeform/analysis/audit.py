@@ -646,8 +646,9 @@ def _per_axis_result(name: str, X: np.ndarray, lim: np.ndarray, t: np.ndarray, n
     tr = _Tracker(T, 3 * n, groups)
     tr.dense(0, M.reshape(T, 3 * n), V.reshape(T, 3 * n), A.reshape(T, 3 * n))
     w = tr.worst()
+    assert w is not None  # 3 n >= 3 columns, each with a margin at every row
     first = tr.first()
-    fv = None
+    fv: dict[str, Any] | None = None
     if first is not None:
         k = int(tr.first_row[first])
         fv = {"time": float(t[k]), "row": k, "between_samples": False, "sample_time": float(t[k]),
@@ -1064,8 +1065,8 @@ def _positional_result(name, limit, t, dt, names, samp: _Tracker, swept: _Tracke
 
     fs = samp.first()
     fb = clean.first() if clean is not None else None
-    fv = None
-    if fb is not None and (fs is None or clean.first_row[fb] < samp.first_row[fs]):
+    fv: dict[str, Any] | None = None
+    if fb is not None and clean is not None and (fs is None or clean.first_row[fb] < samp.first_row[fs]):
         fv = event(fb, int(clean.first_row[fb]), clean, True)
         if fs is not None:
             fv["first_violating_sample_time"] = float(t[samp.first_row[fs]])
@@ -1073,6 +1074,7 @@ def _positional_result(name, limit, t, dt, names, samp: _Tracker, swept: _Tracke
         fv = event(fs, int(samp.first_row[fs]), samp, False)
 
     if swept is not None:
+        assert clean is not None  # the between-samples check keeps both trackers
         ws = swept.worst()
         fbe = event(fb, int(clean.first_row[fb]), clean, True) if fb is not None else None
         between = {
@@ -1274,7 +1276,7 @@ def _check_formation(P, t, names, leader: int, offsets: np.ndarray) -> Constrain
     Ef = Ew[:, followers] if followers else np.zeros((len(Ew), 0))
     rms = float(np.sqrt(np.mean(Ef ** 2))) if Ef.size else 0.0
     viol = ew > lim * (1.0 + REL_TOL)
-    fv = None
+    fv: dict[str, Any] | None = None
     if viol.any():
         k = start + int(np.argmax(viol))
         a = int(np.argmax(E[k]))

@@ -19,7 +19,7 @@ Units: SI (m, s, m/s). Shapes: T rows (time), n agents, K obstacles, P pairs.
 from __future__ import annotations
 
 import io
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +141,7 @@ def _plot_curve(ax, t: np.ndarray, y: np.ndarray, bad: np.ndarray | None, color:
 
 
 def _plot_curves(ax, t: np.ndarray, Y: np.ndarray, bad: np.ndarray | None, colors: list[str],
-                 labels: list[str | None] | None, max_points: int, lw: float = 1.2) -> None:
+                 labels: "Sequence[str | None] | None", max_points: int, lw: float = 1.2) -> None:
     """Plot the curves Y (T, m), the samples flagged in ``bad`` (T, m) in red.
 
     Up to MANY_CURVES curves one by one (:func:`_plot_curve`, each decimated on its
@@ -244,6 +244,7 @@ def shape_faces(shape: Shape, segments: int = 24) -> list[np.ndarray]:
         lo, hi = ring - [0, 0, hz], ring + [0, 0, hz]
         side = [np.array([lo[j], lo[j + 1], hi[j + 1], hi[j]]) for j in range(segments)]
         return side + [lo[:-1], hi[:-1]]
+    assert shape.vertices is not None and shape.faces is not None  # a mesh keeps both
     return list(shape.vertices[shape.faces])
 
 
@@ -292,7 +293,7 @@ def _fig_flight_3d(traj: Trajectory, sc: Scenario, chk: Limits, max_points: int)
     if chk.K:
         idx = np.union1d(idx, decimate_indices(chk.obstacle_margin, max_points))
     idx = np.union1d(idx, [T - 1])
-    obst_hit = chk.obstacle_rows_bad.any(axis=0)
+    obst_hit = np.asarray(chk.obstacle_rows_bad.any(axis=0))  # (K,) bool
     bad_rows = []
     for i in range(n):
         bad = np.flatnonzero(chk.agent_bad[:, i])
@@ -445,14 +446,14 @@ def _fig_obstacle_distance(traj, sc, chk: Limits, max_points) -> Figure:
     names = [str(s) for s in traj.names]
     onames = _obstacle_names(sc)
     fig = _new_figure((10, 7.5))
-    ax1, ax2 = fig.subplots(2, 1, sharex=K and n * K <= MAX_OBSTACLE_CURVES)
+    ax1, ax2 = fig.subplots(2, 1, sharex=bool(K and n * K <= MAX_OBSTACLE_CURVES))
     lines = []
     v = chk.obstacles
     for j in sorted(_worst_per_entity(v, v.a * max(K, 1) + v.b).values(), key=lambda j: v.margin[j])[:6]:
         lines.append(f"{names[v.a[j]]} in {onames[v.b[j]]} by {-v.margin[j]:.3g} m at t={t[v.rows[j]]:.3f} s")
     spheres = np.array([o.type == "sphere" for o in sc.obstacles], dtype=bool)
     obstacles_all = ObstacleSet.from_scenario(sc) if K else None
-    limit_texts = _obstacle_limit_texts(chk, obstacles_all) if K else []
+    limit_texts = _obstacle_limit_texts(chk, obstacles_all) if obstacles_all is not None else []
     if K and n * K <= MAX_OBSTACLE_CURVES:
         obstacles = ObstacleSet.from_scenario(sc)
         agents, ks = np.divmod(np.arange(n * K), K)

@@ -409,12 +409,12 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
         i, j = bad_pairs[q]
         put(f"links/{names[i]}-{names[j]}", g.Line(g.PointsGeometry(np.array([[0, 0, 0], [1, 0, 0]], dtype=np.float32).T),
                                                    g.LineBasicMaterial(color=_RED, linewidth=3)))
-        what = []
+        broken: list[str] = []
         if close_bad[:, q].any():
-            what.append(f"pair separation (closer than 2 R_S = {2 * lim.R_S:g} m)")
+            broken.append(f"pair separation (closer than 2 R_S = {2 * lim.R_S:g} m)")
         if range_bad[:, q].any():
-            what.append(f"communication range (beyond R_C = {lim.R_C:g} m)")
-        entry(f"{names[i]}-{names[j]}", " and ".join(what), f"pair {names[i]}-{names[j]} breaks {' and '.join(what)}",
+            broken.append(f"communication range (beyond R_C = {lim.R_C:g} m)")
+        entry(f"{names[i]}-{names[j]}", " and ".join(broken), f"pair {names[i]}-{names[j]} breaks {' and '.join(broken)}",
               pair_bad[:, q])
 
     # the animation
@@ -428,7 +428,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
 
     for i in range(n):
         nm = names[i]
-        col = _rgb(agent_color(i))
+        rgb = _rgb(agent_color(i))
         clip(f"quavs/{nm}").tracks["position"] = _Track("position", "vector3", frames, fp[:, i, :].tolist())
         for c, (a, b) in enumerate(chunks):
             clip(f"trails/{nm}/c{c:03d}").tracks["visible"] = _Track(
@@ -437,7 +437,7 @@ def build_scene(vis, traj: Trajectory, scenario: Scenario, fps: float = 30, max_
             keys = _switch_keys(agent_bad[:, i])
             c = clip(f"quavs/{nm}/safety/<object>")
             c.tracks["color"] = _Track(
-                "material.color", "color", keys, [_RED_RGB if agent_bad[k, i] else col for k in keys], _INTERPOLATE_DISCRETE)
+                "material.color", "color", keys, [_RED_RGB if agent_bad[k, i] else rgb for k in keys], _INTERPOLATE_DISCRETE)
             c.tracks["opacity"] = _Track(
                 "material.opacity", "number", keys, [_BAD_OPACITY if agent_bad[k, i] else _SAFETY_OPACITY for k in keys],
                 _INTERPOLATE_DISCRETE)
@@ -491,7 +491,7 @@ def camera_distance(radius: float, fov_deg: float, aspect: float) -> float:
     return FRAME_MARGIN * radius / math.sin(half)
 
 
-def shape_kind(obstacles: ObstacleSet, k: int) -> str:
+def shape_kind(obstacles: ObstacleSet, k: int) -> int:
     """The kind (``SPHERE``, ``BOX``, ...) of obstacle ``k``."""
     return obstacles.shapes[k].kind
 

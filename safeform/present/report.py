@@ -87,8 +87,8 @@ def audit_as_dict(audit: Any) -> dict:
     if isinstance(audit, dict):
         return audit
     if isinstance(audit, (str, bytes)):
-        out = json.loads(audit)
-        return out if isinstance(out, dict) else {"value": out}
+        parsed = json.loads(audit)
+        return parsed if isinstance(parsed, dict) else {"value": parsed}
     to_json = getattr(audit, "to_json", None)
     if callable(to_json):
         return audit_as_dict(to_json())
@@ -308,7 +308,8 @@ def _constraint_value(c: dict) -> float | None:
     lim, margin = c.get("limit"), c.get("worst_margin")
     if how is None or not how[1] or not _is_num(lim) or not _is_num(margin):
         return None
-    return float(lim) + float(margin) if how[1] == "\u2265" else float(lim) - float(margin)
+    lim_f, margin_f = float(lim), float(margin)  # type: ignore[arg-type]  # _is_num checked both
+    return lim_f + margin_f if how[1] == "\u2265" else lim_f - margin_f
 
 
 def verdict_line(audit: dict) -> str:

@@ -36,6 +36,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -114,7 +115,8 @@ class Trajectory:
 
     def head(self, rows: int) -> "Trajectory":
         """The record of the first ``rows`` rows (views of the arrays, not copies)."""
-        return replace(self, **{name: np.asarray(getattr(self, name))[:rows] for name in ROW_ARRAYS})
+        heads: dict[str, Any] = {name: np.asarray(getattr(self, name))[:rows] for name in ROW_ARRAYS}
+        return replace(self, **heads)
 
     def save(self, path: str | Path) -> None:
         """Write ``trajectory.npz`` atomically (a temporary file, then a rename)."""

@@ -223,6 +223,9 @@ def judge(claim: Claim, comparison: Comparison) -> ClaimVerdict:
     if claim.equals is not None:
         ok = x == claim.equals
         return ClaimVerdict(claim, x, ok, f"paper {_fmt(claim.equals)}, here {_fmt(x)}")
+    if claim.earlier_than is None:
+        raise ValueError(f"claim on {claim.variant}.{claim.quantity} states no test (about, above, below, equals or "
+                         "earlier_than)")
     other = comparison.outcome(claim.earlier_than)
     if other is None:
         return ClaimVerdict(claim, x, None, f"variant {claim.earlier_than} did not run")

@@ -18,7 +18,7 @@ import platform
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from safeform.analysis.bounds import LowerBounds, lower_bounds
 from safeform.workflows.compare import (VARIANTS, ClaimVerdict, Comparison, SensitivityStudy, Variant, check_claims, compare,
@@ -86,9 +86,14 @@ def tau_values(sc: Scenario, fractions=TAU_FRACTIONS) -> list[float]:
     return sorted({round(round(x / dt) * dt, 9) for x in raw})
 
 
+def _progress(say: Callable[[str], Any], template: str) -> Callable[[float], Any]:
+    """``say(template.format(x))`` for each point x of a sensitivity study."""
+    return lambda x: say(template.format(x))
+
+
 def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: list[float],
-              sensitivity_variants: list[Variant], braking_fractions: list[float] = (),
-              say: Callable[[str], Any] = lambda s: None, tradeoff_eps_f: list[float] = ()) -> Reproduction:
+              sensitivity_variants: list[Variant], braking_fractions: Sequence[float] = (),
+              say: Callable[[str], Any] = lambda s: None, tradeoff_eps_f: Sequence[float] = ()) -> Reproduction:
     """Run everything ``REPORT.md`` shows for ``sc`` (no I/O; ``say`` reports progress).
 
     The braking-fraction study flies ``BRAKING_VARIANT`` (the paper's planner behind the
@@ -101,9 +106,9 @@ def reproduce(sc: Scenario, variants: list[Variant], taus: list[float], gammas: 
     rep = Reproduction(comp, verdicts, lower_bounds(sc))
     for v in sensitivity_variants:
         if taus:
-            rep.tau.append(sensitivity(sc, v, "planner", "tau", taus, on_point=lambda x, v=v: say(f"{v.name}: tau = {x:g} s")))
+            rep.tau.append(sensitivity(sc, v, "planner", "tau", taus, on_point=_progress(say, f"{v.name}: tau = {{:g}} s")))
         if gammas:
-            rep.gamma.append(sensitivity(sc, v, "planner", "gamma", gammas, on_point=lambda x, v=v: say(f"{v.name}: gamma = {x:g}")))
+            rep.gamma.append(sensitivity(sc, v, "planner", "gamma", gammas, on_point=_progress(say, f"{v.name}: gamma = {{:g}}")))
     if braking_fractions:
         v = VARIANTS[BRAKING_VARIANT]
         rep.braking.append(sensitivity(sc, v, "filter", "braking_fraction", list(braking_fractions),
@@ -272,6 +277,8 @@ def _causes(rep: Reproduction) -> list[str]:
         if v.holds is not False:
             continue
         o = comp.outcome(v.claim.variant)
+        if o is None:  # a claim is judged false only when its variant ran
+            continue
         lit = comp.outcome(v.claim.variant + "-literal") if not v.claim.variant.endswith("-literal") else None
         q = v.claim.quantity
         why = [f"- **{v.claim.source.split(':')[0]}, {q} (`{v.claim.variant}`)**: {v.reason}."]
@@ -401,7 +408,7 @@ def key_findings(rep: Reproduction) -> list[str]:
                   if len(passed) < len(comp.outcomes) else "."))
     safe_assembled = [o for o in passed if o.summary.assembly_time is not None]
     if safe_assembled:
-        best = min(safe_assembled, key=lambda o: o.summary.assembly_time)
+        best = min(safe_assembled, key=lambda o: float(o.summary.assembly_time))  # type: ignore[arg-type]  # filtered above
         out.append(f"- Fastest assembly that keeps every limit: `{best.variant.name}` at "
                    f"{_n(best.summary.assembly_time)} s (arrival {_arrival(comp, best.summary.arrival_time)}"
                    f"{' s' if best.summary.arrival_time not in (None, 0) else ''}); no flight within the limits "

@@ -63,7 +63,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, TypeVar, Union
 
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
@@ -139,8 +139,9 @@ class IntRange(_Strict):
 Fraction = Annotated[float, Field(ge=0, lt=1)]
 
 
-def _nonempty(t):
-    return Annotated[list[t], Field(min_length=1)]
+_T = TypeVar("_T")
+#: A list with at least one value (an axis).
+NonEmpty = Annotated[list[_T], Field(min_length=1)]
 
 
 class Case(_Strict):
@@ -155,40 +156,40 @@ class Case(_Strict):
 class Axes(_Strict):
     """The axes of a grid: each a non-empty list of values."""
 
-    seeds: _nonempty(int) | None = None
-    worlds: _nonempty(int) | None = None
-    filter: _nonempty(str) | None = None
-    protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
-    tau: _nonempty(NonNegative) | None = None
-    tau_fraction: _nonempty(Fraction) | None = None
-    gains: dict[GainName, _nonempty(float)] | None = None
-    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | None = None
-    density: _nonempty(NonNegative) | None = None
-    formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
-    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
-    planner: _nonempty(str) | None = None
-    t_max: _nonempty(Positive) | None = None
-    cases: _nonempty(Case) | None = None
+    seeds: NonEmpty[int] | None = None
+    worlds: NonEmpty[int] | None = None
+    filter: NonEmpty[str] | None = None
+    protocol: NonEmpty[Literal[2, 3, 4, 5, 26]] | None = None
+    tau: NonEmpty[NonNegative] | None = None
+    tau_fraction: NonEmpty[Fraction] | None = None
+    gains: dict[GainName, NonEmpty[float]] | None = None
+    agents: NonEmpty[Annotated[int, Field(ge=1, le=1000)]] | None = None
+    density: NonEmpty[NonNegative] | None = None
+    formation: NonEmpty[Literal["line", "wedge", "grid", "ring"]] | None = None
+    kind: NonEmpty[Literal["forest", "urban", "spheres"]] | None = None
+    planner: NonEmpty[str] | None = None
+    t_max: NonEmpty[Positive] | None = None
+    cases: NonEmpty[Case] | None = None
 
 
-FloatAxis = Union[_nonempty(float), Range]
+FloatAxis = Union[NonEmpty[float], Range]
 
 
 class RandomAxes(_Strict):
     """The axes of a random sample: a list to choose from, or (floats) a Range."""
 
-    seeds: _nonempty(int) | IntRange | None = None
-    worlds: _nonempty(int) | IntRange | None = None
-    filter: _nonempty(str) | None = None
-    protocol: _nonempty(Literal[2, 3, 4, 5, 26]) | None = None
+    seeds: NonEmpty[int] | IntRange | None = None
+    worlds: NonEmpty[int] | IntRange | None = None
+    filter: NonEmpty[str] | None = None
+    protocol: NonEmpty[Literal[2, 3, 4, 5, 26]] | None = None
     tau: FloatAxis | None = None
-    tau_fraction: _nonempty(Fraction) | Range | None = None
+    tau_fraction: NonEmpty[Fraction] | Range | None = None
     gains: dict[GainName, FloatAxis] | None = None
-    agents: _nonempty(Annotated[int, Field(ge=1, le=1000)]) | IntRange | None = None
+    agents: NonEmpty[Annotated[int, Field(ge=1, le=1000)]] | IntRange | None = None
     density: FloatAxis | None = None
-    formation: _nonempty(Literal["line", "wedge", "grid", "ring"]) | None = None
-    kind: _nonempty(Literal["forest", "urban", "spheres"]) | None = None
-    planner: _nonempty(str) | None = None
+    formation: NonEmpty[Literal["line", "wedge", "grid", "ring"]] | None = None
+    kind: NonEmpty[Literal["forest", "urban", "spheres"]] | None = None
+    planner: NonEmpty[str] | None = None
     t_max: FloatAxis | None = None
 
 
@@ -373,7 +374,12 @@ def load_sweep(path: str | Path) -> Sweep:
         raise SweepError("random" if spec.grid else "grid", "give exactly one of 'grid' (a cartesian product) and "
                          "'random' (a sample)", where)
     axes_name = "grid" if spec.grid is not None else "random.over"
-    axes = spec.grid if spec.grid is not None else spec.random.over
+    axes: Axes | RandomAxes
+    if spec.grid is not None:
+        axes = spec.grid
+    else:
+        assert spec.random is not None  # exactly one of grid and random, checked above
+        axes = spec.random.over
     if spec.base is not None:
         for a in GENERATOR_AXES + ("cases",):
             if getattr(axes, a, None) is not None:
@@ -421,10 +427,10 @@ def load_sweep(path: str | Path) -> Sweep:
                 if getattr(spec.grid, key) is not None:
                     raise SweepError(f"grid.cases[{k}].{key}", f"{key} is also an axis of the grid; give it in one "
                                      "place", where)
-    points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)
+    points = _grid_points(spec.grid) if spec.grid is not None else _random_points(spec.random)  # type: ignore[arg-type]
     fixed = (base, gen, gen_base, spec.overrides, spec.t_max) + (
         (spec.t_max_over_bound,) if spec.t_max_over_bound is not None else ())  # ids of older sweeps unchanged
-    runs = []
+    runs: list[RunSpec] = []
     seen: dict[str, int] = {}
     for i, pt in enumerate(points):
         params = _params(pt)
@@ -811,15 +817,15 @@ def summarize_rows(rows: list[dict]) -> dict:
         return num / den if den else None
 
     per_filter = {kind: _group_summary([r for r in rows if r.get("filter") == kind])
-                  for kind in sorted({r.get("filter") for r in rows if r.get("filter")})}
+                  for kind in sorted({f for f in (r.get("filter") for r in rows) if f})}
     split = {}
     for key in SPLIT_KEYS:
-        values = sorted({r.get(key) for r in rows if r.get(key) is not None})
+        values = sorted({v for v in (r.get(key) for r in rows) if v is not None})
         if len(values) > 1:
             split[key] = {str(v): {kind: _group_summary([r for r in rows if r.get(key) == v and r.get("filter") == kind])
                                    for kind in per_filter} for v in values}
-    t_max = sorted({r.get("t_max") for r in ok if r.get("t_max") is not None})
-    bounds = [r.get("arrival_lower_bound") for r in ok if r.get("arrival_lower_bound") is not None]
+    t_max = sorted({v for v in (r.get("t_max") for r in ok) if v is not None})
+    bounds = [v for v in (r.get("arrival_lower_bound") for r in ok) if v is not None]
     success = [r for r in ok if r.get("audit_passed") is True]
     return {
         "runs": n,
