@@ -21,10 +21,11 @@ reading, under which position-only consensus must lag a moving leader (at 2.6 m/
 axis the steady lag of (26) is about 0.15 m).
 
 Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
-bit-identical). The paper's laws stay; seven departures keep the command inside the
-per-axis limits a = a_max, v_max and the safety filter's braking rows, so that the filter
-has little left to do. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its
-slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
+bit-identical). The paper's laws stay; eight departures: (A1)-(A7) keep the command
+inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
+the filter has little left to do, and (A8) keeps the sub-goals reachable around tall
+obstacles. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
+t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
 
     (A1)  u_i^c <- sat(u_i^c, sqrt(2 rho_r a^c |e_i^c|))
           the relative velocity that consensus commands follows the braking curve of a
@@ -54,6 +55,11 @@ slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the p
           the leader drops a sub-goal once the goal is in sight (checked every
           ``AWARE_SIGHT_EVERY`` steps) instead of flying on to within
           ``subgoal_tolerance`` of a point on an inflated sphere.
+    (A8)  a cylinder or upright box that spans the flight band is a column: section 5.4's
+          construction (22)-(23) runs in the horizontal plane on its footprint circle,
+          E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint
+          (planners/segmentation.py); the enclosing sphere of a tall obstacle puts E and F
+          underground or far above, and the leader stops in front of it.
 
 The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
 """
@@ -69,7 +75,7 @@ from safeform.world.scenario import Scenario
 from . import apf, consensus, kernels
 from .base import Observation
 from .perturbation import perturbation
-from .segmentation import Sphere, merge_overlapping, next_subgoal
+from .segmentation import Sphere, next_subgoal, segmentation_obstacles
 
 
 #: (A7): every this many steps the leader looks for a free segment to the goal.
@@ -114,12 +120,13 @@ class PaperPlanner:
         self.R_S = sc.limits.R_S
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.improved = self.prm.apf == "improved"
+        self.aware = bool(getattr(self.prm, "limit_aware", False))
         self.spheres: list[Sphere] = []
         if self.prm.segmentation and len(self.obstacles):
-            self.spheres = merge_overlapping(
-                self.obstacles.centers, self.obstacles.radii + self.R_S + self.prm.subgoal_clearance
-            )
-        self.aware = bool(getattr(self.prm, "limit_aware", False))
+            # (A8): limit-aware, obstacles that span the flight band are columns
+            z = np.concatenate([np.asarray(sc.p0, float)[:, 2], np.asarray(sc.goal, float)[None, 2]])
+            self.spheres = segmentation_obstacles(self.obstacles, self.R_S + self.prm.subgoal_clearance,
+                                                  (float(z.min()), float(z.max())) if self.aware else None)
         self.dt = sc.simulation.dt
         self.a_max = np.asarray(sc.limits.a_max, dtype=float)
         self.v_max = np.asarray(sc.limits.v_max, dtype=float)

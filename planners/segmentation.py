@@ -23,6 +23,22 @@ Decisions (also stated in the scenario files):
   at a surface the sub-goals were meant to keep it away from. Only the planner's
   sub-goals are approximate: the repulsion, the safety filter and the audit use the
   exact shapes.
+* Limit-aware planner only, departure (A8) (``columns_between``): a cylinder or an upright
+  box that spans the whole flight band (from below the lowest start or goal altitude to
+  above the highest, by the safe radius) is a *column*: the construction runs in the
+  horizontal plane, on its footprint circle (cylinder radius r, box half diagonal
+  sqrt(h_x^2 + h_y^2)) grown by the same safe radius:
+
+      (A8)  for a column C:  (22)-(23) on the circle |x_xy - C_xy| = r_c, and
+            E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint M
+
+  The enclosing sphere of a tall building or tree is many metres wide and centred at
+  half its height, so for a formation flying below that centre its E and F lie
+  underground or high above, and the leader stops in front of the obstacle, where the
+  repulsion balances the attraction (a generated urban world: the leader held at 1.2 m
+  from a 1.9 x 1.4 x 7.9 m box for 13 s, never arriving). A column is passed at the
+  side, as a pilot would. Columns that overlap merge among themselves (in the plane),
+  as spheres do.
 """
 
 from __future__ import annotations
@@ -37,10 +53,58 @@ from safeform.world.geometry import fcl_intersects, fcl_segment
 
 @dataclass(frozen=True)
 class Sphere:
-    """A segmentation obstacle: centre (3,) and safe radius r_c, m."""
+    """A segmentation obstacle: centre (3,) and safe radius r_c, m. A ``column`` (A8) is
+    infinite in z: only its centre's x, y count, and r_c is its footprint's radius."""
 
     center: np.ndarray
     radius: float
+    column: bool = False
+
+
+def _rel(sphere: Sphere, x: np.ndarray) -> np.ndarray:
+    """x - centre, with z dropped (zero) for a column."""
+    r = np.asarray(x, dtype=float) - sphere.center
+    if sphere.column:
+        r = r.copy()
+        r[..., 2] = 0.0
+    return r
+
+
+def _flat(d: np.ndarray, column: bool) -> np.ndarray:
+    return np.array([d[0], d[1], 0.0]) if column else d
+
+
+def segmentation_obstacles(obstacles, inflate: float, columns_between: tuple[float, float] | None = None
+                           ) -> list[Sphere]:
+    """Section 5.4's obstacles for an :class:`~safeform.world.geometry.ObstacleSet`: each
+    obstacle's enclosing sphere grown by ``inflate`` (m), merged where they overlap.
+
+    ``columns_between = (z_lo, z_hi)`` (the limit-aware planner, (A8)): cylinders and
+    upright boxes whose vertical extent covers [z_lo - inflate, z_hi + inflate] become
+    columns on their footprint circles instead; columns merge among themselves.
+    """
+    from safeform.world.geometry import BOX, CYLINDER
+
+    centers = np.asarray(obstacles.centers, dtype=float)
+    radii = np.asarray(obstacles.radii, dtype=float) + inflate
+    is_col = np.zeros(len(centers), dtype=bool)
+    foot = np.zeros(len(centers))
+    if columns_between is not None:
+        z_lo, z_hi = float(min(columns_between)), float(max(columns_between))
+        for k, sh in enumerate(obstacles.shapes):
+            upright = sh.kind == CYLINDER or (sh.kind == BOX and abs(abs(float(sh.rotation[2, 2])) - 1.0) < 1e-9)
+            if not upright:
+                continue
+            extent = float(sh.half[2]) if sh.kind == CYLINDER else float(np.abs(sh.rotation[2]) @ sh.half)
+            if sh.center[2] - extent <= z_lo - inflate and sh.center[2] + extent >= z_hi + inflate:
+                is_col[k] = True
+                foot[k] = float(sh.half[0]) if sh.kind == CYLINDER else float(np.hypot(sh.half[0], sh.half[1]))
+    spheres = merge_overlapping(centers[~is_col], radii[~is_col])
+    if is_col.any():
+        flat = centers[is_col].copy()
+        flat[:, 2] = 0.0
+        spheres += [Sphere(m.center, m.radius, column=True) for m in merge_overlapping(flat, foot[is_col] + inflate)]
+    return spheres
 
 
 def merge_overlapping(centers: np.ndarray, radii: np.ndarray) -> list[Sphere]:
@@ -88,8 +152,10 @@ def _merge_once(spheres: list[Sphere]) -> list[Sphere]:
 
 
 def line_sphere_parameters(S: np.ndarray, d: np.ndarray, sphere: Sphere) -> tuple[float, float] | None:
-    """Parameters t_A <= t_B where S + t d meets the sphere ((22) in (23)); None if it misses."""
-    f = S - sphere.center
+    """Parameters t_A <= t_B where S + t d meets the sphere ((22) in (23)); None if it misses.
+    For a column, where the line's horizontal projection meets its footprint circle."""
+    f = _rel(sphere, S)
+    d = _flat(np.asarray(d, dtype=float), sphere.column)
     a = float(d @ d)
     b = 2.0 * float(f @ d)
     c = float(f @ f) - sphere.radius**2
@@ -101,7 +167,14 @@ def line_sphere_parameters(S: np.ndarray, d: np.ndarray, sphere: Sphere) -> tupl
 
 
 def segment_meets(S: np.ndarray, G: np.ndarray, sphere: Sphere) -> bool:
-    """Does the segment S-G meet the sphere? Asked of python-fcl."""
+    """Does the segment S-G meet the sphere? Asked of python-fcl; for a column, the closed
+    form distance in the plane from its centre to the segment's projection."""
+    if sphere.column:
+        a, b = _rel(sphere, S), _rel(sphere, G)
+        d = b - a
+        dd = float(d @ d)
+        s = 0.0 if dd <= 0 else min(1.0, max(0.0, -float(a @ d) / dd))
+        return bool(np.linalg.norm(a + s * d) <= sphere.radius)
     seg = fcl_segment(S, G)
     ball = fcl.CollisionObject(fcl.Sphere(float(sphere.radius)), fcl.Transform(np.asarray(sphere.center, float)))
     return fcl_intersects(seg, ball)
@@ -118,7 +191,7 @@ def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[n
     d = G - S
     best: tuple[float, int] | None = None
     for k, sp in enumerate(spheres):
-        if np.linalg.norm(S - sp.center) <= sp.radius:
+        if np.linalg.norm(_rel(sp, S)) <= sp.radius:
             continue
         if not segment_meets(S, G, sp):
             continue
@@ -134,7 +207,14 @@ def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[n
     tA, tB = line_sphere_parameters(S, d, sp)
     A, B = S + tA * d, S + tB * d
     M = 0.5 * (A + B)
-    u = M - sp.center
+    u = _rel(sp, M)
+    if sp.column:  # (A8): around it in the plane, at the altitude of M
+        if np.linalg.norm(u) < 1e-9:
+            u = np.array([-d[1], d[0], 0.0])
+        u = u / np.linalg.norm(u)
+        base = np.array([sp.center[0], sp.center[1], M[2]])
+        E, F = base + sp.radius * u, base - sp.radius * u
+        return (E if np.linalg.norm(E - S) <= np.linalg.norm(F - S) else F), k
     if np.linalg.norm(u) < 1e-9:
         # The line passes through the centre: any perpendicular is as good; take the one
         # closest to "up" for determinism.

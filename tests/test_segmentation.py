@@ -339,3 +339,91 @@ def test_planner_without_segmentation_targets_the_goal(eleven):
     pl.reset(sc, np.random.default_rng(0))
     assert pl.spheres == []
     np.testing.assert_array_equal(pl.target, sc.goal)
+
+
+# ---- (A8): columns for the limit-aware planner ---------------------------------------------
+
+
+def _tall_box_world():
+    """The generated urban world that stopped the limit-aware leader: three tall boxes on
+    the line from (0, 0, 3) to (20, 0, 3)."""
+    from safeform.world.geometry import ObstacleSet, Shape
+
+    shapes = [Shape.box((5.2, -0.15, 3.96), (1.876, 1.438, 7.919)), Shape.box((9.29, -0.12, 4.78), (1.61, 1.33, 9.57)),
+              Shape.box((13.11, -0.16, 3.09), (1.64, 1.36, 6.18))]
+    bounds = [s.bounding_sphere() for s in shapes]
+    return ObstacleSet(np.array([c for c, _ in bounds]), np.array([r for _, r in bounds]), None, shapes)
+
+
+def test_a_column_is_passed_at_the_side_at_the_flight_altitude():
+    from planners.segmentation import segmentation_obstacles
+
+    obs = _tall_box_world()
+    cols = segmentation_obstacles(obs, 0.5, (3.0, 3.0))
+    assert [c.column for c in cols] == [True, True, True]
+    S, G = np.array([0.0, 0.0, 3.0]), np.array([20.0, 0.0, 3.0])
+    target, k = next_subgoal(S, G, cols)
+    c = cols[k]
+    assert k == int(np.argmin([c.center[0] for c in cols]))  # the first met from S
+    assert target[2] == pytest.approx(3.0)  # at the segment's altitude, not underground
+    assert math.hypot(*(target - c.center)[:2]) == pytest.approx(c.radius)
+    r_foot = math.hypot(1.876 / 2, 1.438 / 2)
+    assert c.radius == pytest.approx(r_foot + 0.5)
+    assert abs(target[1]) > r_foot  # beside the box, not over it
+    # with the paper-aware clearance (R_S + 1 m) the footprints overlap: one column
+    # encloses the three, in the plane
+    (merged,) = segmentation_obstacles(obs, 1.25, (3.0, 3.0))
+    assert merged.column and merged.center[2] == 0.0
+    for sh in obs.shapes:
+        assert math.hypot(*(sh.center - merged.center)[:2]) + math.hypot(*sh.half[:2]) + 1.25 <= merged.radius + 1e-9
+    # the paper's enclosing spheres (the reference): the same box yields a sub-goal far
+    # below the flight altitude
+    ref = segmentation_obstacles(obs, 1.25, None)
+    assert not any(s.column for s in ref)
+    t_ref, _ = next_subgoal(S, G, segmentation_obstacles(obs, 0.5, None))
+    assert t_ref[2] < 0.0
+
+
+def test_only_what_spans_the_flight_band_is_a_column_and_the_reference_is_unchanged():
+    from planners.segmentation import segmentation_obstacles
+    from safeform.world.geometry import ObstacleSet
+
+    obs = _tall_box_world()
+    low = segmentation_obstacles(obs, 0.25, (3.0, 6.0))  # 6 + 0.25 m is above the third box's top (6.18 m)
+    assert sorted(s.column for s in low) == [False, True, True]
+    ref = segmentation_obstacles(obs, 0.5, None)
+    want = merge_overlapping(obs.centers, obs.radii + 0.5)
+    assert len(ref) == len(want)
+    for a, b in zip(ref, want):
+        assert np.array_equal(a.center, b.center) and a.radius == b.radius and not a.column
+    sc = load_scenario(ROOT / "scenarios" / "cylinder_forest.yaml")
+    trees = segmentation_obstacles(ObstacleSet.from_scenario(sc), 0.25, (1.0, 1.0))
+    assert all(s.column for s in trees)
+
+
+def test_a_column_beside_the_segment_is_not_met():
+    from planners.segmentation import Sphere, segment_meets
+
+    col = Sphere(np.array([5.0, 2.0, 0.0]), 1.5, column=True)
+    assert not segment_meets(np.array([0.0, 0.0, 3.0]), np.array([10.0, 0.0, 40.0]), col)
+    assert segment_meets(np.array([0.0, 1.0, 3.0]), np.array([10.0, 1.0, 40.0]), col)
+    assert next_subgoal(np.array([0.0, 0.0, 3.0]), np.array([10.0, 0.0, 3.0]), [col])[1] is None
+
+
+@pytest.mark.slow
+def test_the_limit_aware_leader_passes_tall_buildings_and_settles():
+    """The generated urban world where the limit-aware leader stopped in front of a 7.9 m
+    box (enclosing-sphere sub-goals underground): with (A8) it goes round and settles
+    within 1.3x its stopping bound (without it the leader never arrived in 19 s)."""
+    import safeform
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
+
+    gp = GenerateParams(kind="urban", seed=11, density=6.0, agents=6, formation="wedge", spacing=1.0, length=20.0,
+                        yaw_max=0.0, min_gap=1.0)
+    sc = scenario_from_dict(generate_scenario(gp, None)).with_overrides(simulation={"t_max": 19.0})
+    assert any(o.type == "box" and o.size[2] > 7 for o in sc.obstacles)
+    aware = safeform.plan(sc.with_overrides(planner={"limit_aware": True, "subgoal_clearance": 1.0}))
+    assert aware.audit.passed
+    assert aware.summary.settled_time is not None
+    assert aware.summary.settled_time <= 1.3 * aware.bounds.arrival_stop
