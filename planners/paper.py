@@ -21,9 +21,9 @@ reading, under which position-only consensus must lag a moving leader (at 2.6 m/
 axis the steady lag of (26) is about 0.15 m).
 
 Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
-bit-identical). The paper's laws stay; eight departures: (A1)-(A7) keep the command
+bit-identical). The paper's laws stay; departures: (A1)-(A7) keep the command
 inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
-the filter has little left to do, and (A8) keeps the sub-goals reachable around tall
+the filter has little left to do, and (A9) keeps the sub-goals reachable around tall
 obstacles. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
 t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
 
@@ -55,7 +55,7 @@ t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
           the leader drops a sub-goal once the goal is in sight (checked every
           ``AWARE_SIGHT_EVERY`` steps) instead of flying on to within
           ``subgoal_tolerance`` of a point on an inflated sphere.
-    (A8)  a cylinder or upright box that spans the flight band is a column: section 5.4's
+    (A9)  a cylinder or upright box that spans the flight band is a column: section 5.4's
           construction (22)-(23) runs in the horizontal plane on its footprint circle,
           E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint
           (planners/segmentation.py); the enclosing sphere of a tall obstacle puts E and F
@@ -123,7 +123,7 @@ class PaperPlanner:
         self.aware = bool(getattr(self.prm, "limit_aware", False))
         self.spheres: list[Sphere] = []
         if self.prm.segmentation and len(self.obstacles):
-            # (A8): limit-aware, obstacles that span the flight band are columns
+            # (A9): limit-aware, obstacles that span the flight band are columns
             z = np.concatenate([np.asarray(sc.p0, float)[:, 2], np.asarray(sc.goal, float)[None, 2]])
             self.spheres = segmentation_obstacles(self.obstacles, self.R_S + self.prm.subgoal_clearance,
                                                   (float(z.min()), float(z.max())) if self.aware else None)

@@ -23,13 +23,13 @@ Decisions (also stated in the scenario files):
   at a surface the sub-goals were meant to keep it away from. Only the planner's
   sub-goals are approximate: the repulsion, the safety filter and the audit use the
   exact shapes.
-* Limit-aware planner only, departure (A8) (``columns_between``): a cylinder or an upright
+* Limit-aware planner only, departure (A9) (``columns_between``): a cylinder or an upright
   box that spans the whole flight band (from below the lowest start or goal altitude to
   above the highest, by the safe radius) is a *column*: the construction runs in the
   horizontal plane, on its footprint circle (cylinder radius r, box half diagonal
   sqrt(h_x^2 + h_y^2)) grown by the same safe radius:
 
-      (A8)  for a column C:  (22)-(23) on the circle |x_xy - C_xy| = r_c, and
+      (A9)  for a column C:  (22)-(23) on the circle |x_xy - C_xy| = r_c, and
             E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint M
 
   The enclosing sphere of a tall building or tree is many metres wide and centred at
@@ -53,7 +53,7 @@ from safeform.world.geometry import fcl_intersects, fcl_segment
 
 @dataclass(frozen=True)
 class Sphere:
-    """A segmentation obstacle: centre (3,) and safe radius r_c, m. A ``column`` (A8) is
+    """A segmentation obstacle: centre (3,) and safe radius r_c, m. A ``column`` (A9) is
     infinite in z: only its centre's x, y count, and r_c is its footprint's radius."""
 
     center: np.ndarray
@@ -79,7 +79,7 @@ def segmentation_obstacles(obstacles, inflate: float, columns_between: tuple[flo
     """Section 5.4's obstacles for an :class:`~safeform.world.geometry.ObstacleSet`: each
     obstacle's enclosing sphere grown by ``inflate`` (m), merged where they overlap.
 
-    ``columns_between = (z_lo, z_hi)`` (the limit-aware planner, (A8)): cylinders and
+    ``columns_between = (z_lo, z_hi)`` (the limit-aware planner, (A9)): cylinders and
     upright boxes whose vertical extent covers [z_lo - inflate, z_hi + inflate] become
     columns on their footprint circles instead; columns merge among themselves.
     """
@@ -208,7 +208,7 @@ def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[n
     A, B = S + tA * d, S + tB * d
     M = 0.5 * (A + B)
     u = _rel(sp, M)
-    if sp.column:  # (A8): around it in the plane, at the altitude of M
+    if sp.column:  # (A9): around it in the plane, at the altitude of M
         if np.linalg.norm(u) < 1e-9:
             u = np.array([-d[1], d[0], 0.0])
         u = u / np.linalg.norm(u)

@@ -341,7 +341,7 @@ def test_planner_without_segmentation_targets_the_goal(eleven):
     np.testing.assert_array_equal(pl.target, sc.goal)
 
 
-# ---- (A8): columns for the limit-aware planner ---------------------------------------------
+# ---- (A9): columns for the limit-aware planner ---------------------------------------------
 
 
 def _tall_box_world():
@@ -413,7 +413,7 @@ def test_a_column_beside_the_segment_is_not_met():
 @pytest.mark.slow
 def test_the_limit_aware_leader_passes_tall_buildings_and_settles():
     """The generated urban world where the limit-aware leader stopped in front of a 7.9 m
-    box (enclosing-sphere sub-goals underground): with (A8) it goes round and settles
+    box (enclosing-sphere sub-goals underground): with (A9) it goes round and settles
     within 1.3x its stopping bound (without it the leader never arrived in 19 s)."""
     import safeform
     from safeform.world.generate import GenerateParams, generate_scenario
