@@ -143,7 +143,10 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--keep-memory", action="store_true",
                        help="with --scaling: re-measure the curve only, keep the long-flight memory as measured")
     bench.add_argument("--no-scaling", action="store_true",
-                       help="sections a-c only; section d is kept from an existing bench.json as it was measured")
+                       help="sections a-c, e and g; d, f and h are kept from an existing bench.json as they were measured")
+    bench.add_argument("--only", metavar="SECTIONS",
+                       help="measure only these sections (e.g. fg); the others are kept from an existing bench.json, "
+                            "each with the date it was measured")
 
     gen = sub.add_parser("generate", help="write a random world and formation as a scenario file")
     gen.add_argument("kind", choices=["forest", "urban", "spheres"], help="vertical cylinders, a grid of boxes, or a sphere cloud")
@@ -485,12 +488,15 @@ def cmd_play(args) -> int:
 
 def cmd_bench(args) -> int:
     """``safeform bench``: the benchmarks, written to reports/bench.md and bench.json."""
-    from safeform.workflows.bench import run_benchmarks, run_scaling_only
+    from safeform.errors import UsageError
+    from safeform.workflows.bench import SECTIONS, run_benchmarks, run_scaling_only
 
     if getattr(args, "scaling", False):
         path = run_scaling_only(Path(args.out), quick=args.quick, keep_memory=args.keep_memory)
     else:
-        path = run_benchmarks(Path(args.out), quick=args.quick, scaling=not args.no_scaling)
+        if args.only is not None and not set(args.only.replace(",", "")) <= set(SECTIONS):
+            raise UsageError(f"--only: sections are letters of {SECTIONS!r}, got {args.only!r}")
+        path = run_benchmarks(Path(args.out), quick=args.quick, scaling=not args.no_scaling, only=args.only)
     print(f"wrote {path}")
     return EXIT_OK
 

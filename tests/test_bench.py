@@ -84,6 +84,22 @@ def test_quick_bench_writes_both_files(tmp_path):
         assert target in md, target
     assert "NOT met" in md or "| met |" in md
 
+    # --only: one section measured again, every other kept as it was, with its date
+    import time
+
+    time.sleep(1.1)  # the dates are to the second
+    run_benchmarks(tmp_path, quick=True, only="e")
+    again = json.loads(json_path.read_text(encoding="utf-8"))
+    first = data["machine"]["date"]
+    assert again["e"]["measured_at"] == again["machine"]["date"] != first
+    for key in "abcdfg":
+        assert key in again and again[key]["measured_at"] == first, key
+        assert {k: v for k, v in again[key].items() if k != "measured_at"} == \
+            {k: v for k, v in data[key].items() if k != "measured_at"}, key
+    assert set(again["targets"]) == set(data["targets"])
+    md2 = md_path.read_text(encoding="utf-8")
+    assert "Sections e were measured in this run" in md2 and f"a on {first}" in md2
+
 
 @pytest.mark.slow
 def test_validate_weight_section():
@@ -96,3 +112,12 @@ def test_validate_weight_section():
     assert e["targets"]["validate_over_floor"]["met"] in (True, False)
     md = "\n".join(render_validate_markdown(e))
     assert "## e. Start-up weight of `safeform validate`" in md and "import numpy, yaml, pydantic" in md
+
+
+def test_bench_only_refuses_an_unknown_section(tmp_path, capsys):
+    from safeform.cli import main
+
+    assert main(["bench", "--quick", "--out", str(tmp_path), "--only", "fz"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--only" in err[0]
+    assert not list(tmp_path.iterdir())

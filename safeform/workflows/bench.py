@@ -1205,7 +1205,7 @@ def _meaning(a: dict, b: dict, c: dict) -> str:
                 f"at n = {first['n']} to {_f(last['filter_step']['median_us'])} us at n = {last['n']} "
                 f"({_f(last['filter_median_ratio_to_first'])}x for {_f(growth)}x the agents)")
         fo, lo = first["filter_step_solver_called"]["median_us"], last["filter_step_solver_called"]["median_us"]
-        if np.isfinite(fo) and np.isfinite(lo):
+        if fo is not None and lo is not None and np.isfinite(fo) and np.isfinite(lo):
             text += (f", and on the steps that called OSQP from {_f(fo)} us to {_f(lo)} us "
                      f"({_f(last['filter_osqp_median_ratio_to_first'])}x)")
         else:
@@ -1260,7 +1260,15 @@ def render_markdown(data: dict) -> str:
              f"cvxpy {h['cvxpy']}, numba {h.get('numba', 'n/a')}; safeform {h['safeform_revision']}")
     L.append(f"- bench wall time: {data['bench_wall_seconds']:.1f} s")
     L.append("")
-    L.append("All numbers below were measured in this run; ratios are against baselines measured in this run.")
+    dates = {k: data[k].get("measured_at") for k in SECTIONS if isinstance(data.get(k), dict)}
+    kept = {k: v for k, v in dates.items() if v and v != h["date"]}
+    if kept:
+        L.append("Sections " + ", ".join(k for k in dates if k not in kept) + " were measured in this run; "
+                 + "; ".join(f"{k} on {v}" for k, v in kept.items()) + " (kept from earlier runs, on the "
+                 "same machine unless their own header says otherwise). Ratios are against baselines measured "
+                 "in the same run as their section.")
+    else:
+        L.append("All numbers below were measured in this run; ratios are against baselines measured in this run.")
     L.append("")
     L.append("## In short")
     L.append("")
@@ -1501,17 +1509,49 @@ def render_optimal_markdown(g: dict) -> list[str]:
     return L
 
 
+#: The sections of bench.md, in order.
+SECTIONS = "abcdefgh"
+
+
+def _measure_section(key: str, cfg: BenchConfig, sc: Scenario, scenario_path: Path) -> dict[str, Any]:
+    """Measure section ``key`` (one of :data:`SECTIONS`) now."""
+    quick = cfg.mode == "quick"
+    if key == "a":
+        return bench_filter_latency(sc, cfg)
+    if key == "b":
+        return bench_real_time(sc, cfg)
+    if key == "c":
+        return bench_scaling(sc, cfg)
+    if key == "d":
+        return bench_scaling_curve(cfg)
+    if key == "e":
+        return bench_validate_weight(scenario_path, repeats=3 if quick else 11)
+    if key == "f":
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
+            return bench_plans(cfg, Path(work))
+    if key == "g":
+        return bench_plan_artifacts(scenario_path, repeats=1 if quick else 3)
+    if key == "h":
+        return bench_optimal_solves()
+    raise ValueError(f"no bench section {key!r}; the sections are {', '.join(SECTIONS)}")
+
+
 def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None,
-                   scaling: bool = True) -> Path:
-    """Run sections a, b, c and d; write ``out_dir/bench.md`` and ``out_dir/bench.json``.
+                   scaling: bool = True, only: str | None = None) -> Path:
+    """Run the benchmarks; write ``out_dir/bench.md`` and ``out_dir/bench.json``.
 
     Args:
         out_dir: folder for the two files (created if missing).
         quick: fewer steps and only n = 4, 10 in section c (a smoke run).
         scenario_path: the reference scenario (default ``scenarios/eleven_spheres.yaml``).
-        scaling: run section d (the scaling curve and the long-flight memory, the slow
-            part); False keeps the section d of an existing ``bench.json`` as it was
-            measured (its own date and machine are in it), or leaves it out.
+        scaling: run sections d, f and h (the slow ones; h not in a quick run); False keeps
+            them from an existing ``bench.json`` as they were measured.
+        only: the sections to measure (e.g. ``"fg"``); every other section is kept from
+            an existing ``bench.json`` as it was measured (a, b and c are measured when
+            there is none to keep). Each section records the date it was measured
+            (``measured_at``), and bench.md says which were kept.
 
     Returns:
         The path of ``bench.md``.
@@ -1520,23 +1560,34 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     cfg = BenchConfig.make(quick)
     start = time.perf_counter()
     info = machine_info(cfg.mode)
-    sc = load_scenario(scenario_path or SCENARIO_PATH)
-    a = bench_filter_latency(sc, cfg)
-    b = bench_real_time(sc, cfg)
-    c = bench_scaling(sc, cfg)
-    d_sec = bench_scaling_curve(cfg) if scaling else _kept_section(out_dir / "bench.json", "d")
-    e = bench_validate_weight(scenario_path or SCENARIO_PATH, repeats=3 if quick else 11)
-    import tempfile
-
-    with tempfile.TemporaryDirectory(prefix="safeform-bench-f-") as work:
-        f = bench_plans(cfg, Path(work)) if scaling else _kept_section(out_dir / "bench.json", "f")
-    g = bench_plan_artifacts(scenario_path or SCENARIO_PATH, repeats=1 if quick else 3)
-    # h is four cold IPOPT solves (minutes); a quick smoke run keeps a measured one instead
-    h = bench_optimal_solves() if scaling and not quick else _kept_section(out_dir / "bench.json", "h")
+    path = scenario_path or SCENARIO_PATH
+    sc = load_scenario(path)
+    if only is not None:
+        wanted = {k for k in only.replace(",", "") if k.strip()}
+        unknown = sorted(wanted - set(SECTIONS))
+        if unknown:
+            raise ValueError(f"no bench section {', '.join(unknown)}; the sections are {', '.join(SECTIONS)}")
+    else:
+        wanted = set("abceg") | (set("df") | (set() if quick else {"h"}) if scaling else set())
+    prev: dict[str, Any] = {}
+    try:
+        prev = json.loads((out_dir / "bench.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        prev = {}
+    sections: dict[str, Any] = {}
+    for key in SECTIONS:
+        kept = prev.get(key) if isinstance(prev.get(key), dict) else None
+        if key in wanted or (kept is None and key in "abc"):
+            sections[key] = _measure_section(key, cfg, sc, path)
+            sections[key]["measured_at"] = info["date"]
+        elif kept is not None:
+            kept.setdefault("measured_at", kept.get("machine", {}).get("date") or prev.get("machine", {}).get("date"))
+            sections[key] = kept
+    a, b, c = sections["a"], sections["b"], sections["c"]
+    d_sec, e, f, g, h = (sections.get(k) for k in "defgh")
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()) + (("g", g),) + (
-            (("h", h),) if h is not None else ()):
-        for k, t in d["targets"].items():
+    for sec in "abcefgh":
+        for k, t in (sections.get(sec) or {}).get("targets", {}).items():
             targets[f"{sec}.{k}"] = t
     data: dict[str, Any] = {
         "machine": info,
@@ -1547,9 +1598,9 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         "b": b,
         "c": c,
         **({"d": d_sec} if d_sec is not None else {}),
-        "e": e,
+        **({"e": e} if e is not None else {}),
         **({"f": f} if f is not None else {}),
-        "g": g,
+        **({"g": g} if g is not None else {}),
         **({"h": h} if h is not None else {}),
         "targets": targets,
         "bench_wall_seconds": time.perf_counter() - start,
@@ -1558,6 +1609,8 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         data["machine"]["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
     except OSError:
         data["machine"]["load_average_at_end"] = []
+    # rendered from what bench.json holds, so that a section kept later renders alike
+    data = json.loads(json.dumps(_jsonable(data), allow_nan=True))
     md = render_markdown(data)
     json_path, md_path = out_dir / "bench.json", out_dir / "bench.md"
     atomic_write_text(json_path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
