@@ -21,10 +21,11 @@ reading, under which position-only consensus must lag a moving leader (at 2.6 m/
 axis the steady lag of (26) is about 0.15 m).
 
 Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
-bit-identical). The paper's laws stay; seven departures keep the command inside the
+bit-identical). The paper's laws stay; eight departures keep the command inside the
 per-axis limits a = a_max, v_max and the safety filter's braking rows, so that the filter
 has little left to do. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its
-slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the period:
+slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the
+follower's velocity relative to the leader's (from positions at t - tau) and dt the period:
 
     (A1)  u_i^c <- sat(u_i^c, sqrt(2 rho_r a^c |e_i^c|))
           the relative velocity that consensus commands follows the braking curve of a
@@ -45,15 +46,31 @@ slot (at t - tau, as (26) sees it), u_i^c the consensus sum of (26) and dt the p
     (A5)  v_i <- sat(v_i(t - dt) + sat(v_i - v_i(t - dt), a dt), v_max)
           the paper's own clamp (20)-(21), read physically, on the command: the planner
           asks for no more than the acceleration box gives;
-    (A6)  a_0^c = a^c (1 - rho_r min(1, max_i |e_i|_inf / e_ref))  in (A5) for the
-          leader's axes that speed up: while the followers are off their slots the leader
-          speeds up at most at (1 - rho_r) a, so that (A1)'s relative acceleration rho_r a
-          is there on top of the fed-forward (A2); assembled, it has the whole box, and it
-          always brakes with the whole box (which (A3) and (A4) count on).
+    (A6)  a_0^c = a^c (1 - rho_r sigma^c)  in (A5) for the leader's axes that speed up, in
+          the direction s^c = sgn(v_0^c - v_0^c(t - dt)) of its command v_0, with
+              sigma^c = min(1, max_{i in G^c} max(|e_i^c|, (w_i^c)^2 / (2 rho_r a^c)) / e_ref),
+              G^c = { followers i : s^c (u_i^c - w_i^c) > 0 }:
+          only a follower whose consensus asks to gain on the leader along s^c (to catch
+          up, or to brake a motion back towards its slot) needs acceleration beyond the
+          leader's, and it needs it while its error or its relative stopping distance is
+          above e_ref; for it the leader speeds up at most at (1 - rho_r) a, so that
+          (A1)'s relative acceleration rho_r a is there on top of the fed-forward (A2).
+          A follower that falls back leaves the leader the whole box, and the leader
+          always brakes with the whole box (which (A3) and (A4) count on);
     (A7)  target <- g  as soon as the segment x_0 -> g meets none of section 5.4's spheres
           the leader drops a sub-goal once the goal is in sight (checked every
           ``AWARE_SIGHT_EVERY`` steps) instead of flying on to within
-          ``subgoal_tolerance`` of a point on an inflated sphere.
+          ``subgoal_tolerance`` of a point on an inflated sphere;
+    (A8)  F_att,0^c = sgn(q^c - x_0^c) min(v_max^c, sqrt(2 rho_g a^c |q^c - x_0^c|)),
+              q^c = g^c  if the target T is g or (T^c - S^c)(g^c - T^c) >= 0, else T^c
+          the leader's attraction in (24) is the speed of its braking curve, up to the
+          velocity box on each axis, instead of (13)'s k_att min(d, d0) (at most
+          k_att d0 = 4 m/s in norm, 2.6 m/s per axis along eleven_spheres' start-goal
+          line, where the box gives 3 m/s per axis); S is the point the sub-goal T was built from. On an axis where
+          the route S -> T -> g does not turn, the leader flies on towards the goal's
+          coordinate instead of slowing for the sub-goal's; on an axis where it turns, it
+          brakes to the sub-goal's coordinate. The sub-goal thus steers the axes it turns
+          (below the sphere cluster of eleven_spheres: z), and (A7) releases it.
 
 The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
 """
@@ -76,9 +93,10 @@ from .segmentation import Sphere, merge_overlapping, next_subgoal
 AWARE_SIGHT_EVERY = 100
 #: rho_r of (A1): share of a_max the consensus' relative motion brakes with.
 AWARE_RELATIVE_SHARE = 0.6
-#: e_ref of (A6), m: from this formation error on, the leader leaves rho_r of a_max to the followers.
+#: e_ref of (A6), m: from this error (or relative stopping distance) of a follower that must gain on
+#: the leader, the leader leaves it rho_r of a_max.
 AWARE_ASSEMBLED_ERROR = 0.05
-#: rho_g of (A3): share of a_max the leader brakes for the goal with.
+#: rho_g of (A3) and (A8): share of a_max the leader brakes for the goal (and a turning sub-goal) with.
 AWARE_GOAL_SHARE = 0.9
 #: rho_o of (A4): share of the filter's obstacle deceleration the planner brakes with.
 AWARE_OBSTACLE_SHARE = 1.0
@@ -124,7 +142,7 @@ class PaperPlanner:
         self.a_max = np.asarray(sc.limits.a_max, dtype=float)
         self.v_max = np.asarray(sc.limits.v_max, dtype=float)
         self.braking_fraction = sc.filter.braking_fraction
-        self._leader_delayed_prev: np.ndarray | None = None
+        self._delayed_prev: np.ndarray | None = None
         self._target = self.goal
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
@@ -157,6 +175,7 @@ class PaperPlanner:
         return self._target.copy()
 
     def _replan(self, t: float, start: np.ndarray) -> None:
+        self._segment_start = np.array(start, dtype=float)
         if self.spheres:
             # Each sphere yields at most one sub-goal: from a sub-goal E on a sphere the
             # segment to G enters that same sphere again, and step (6) taken literally
@@ -231,11 +250,11 @@ class PaperPlanner:
                 self.subgoals.append((obs.t, self.goal.copy()))
         u = self._consensus(obs)
         goals = self._target + self.offsets
+        if self.aware:
+            return self._limit_aware(obs, u, self._repulsion(obs.p, goals))
         F_att = kernels.attraction(obs.p, goals, prm.k_att, prm.d0, self.improved)  # apf's (13) or traditional
         F = self._repulsion(obs.p, goals)
         F_lead = F_att[L] + F[L]
-        if self.aware:
-            return self._limit_aware(obs, u, F, F_lead)
         if prm.follower_attraction:
             F += F_att
         u += F
@@ -246,9 +265,24 @@ class PaperPlanner:
         u[L] = u0
         return u
 
-    def _limit_aware(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray, F_lead: np.ndarray) -> np.ndarray:
-        """(A1)-(A6) of the module docstring on the paper's terms: u the consensus of (26)
-        (n, 3), F_rep the repulsion (n, 3), F_lead the leader's F_att + F_rep (3,); m/s."""
+    def _leader_attraction(self, p_lead: np.ndarray) -> np.ndarray:
+        """(A8): the leader's attraction, (3,) m/s: per axis the braking curve to the aim q of
+        the module docstring, at most v_max (the paper's (13) is at most k_att d0 in norm)."""
+        T, g = self._target, self.goal
+        q = T if T is g else np.where((T - self._segment_start) * (g - T) >= 0.0, g, T)
+        r = q - p_lead
+        return np.sign(r) * np.minimum(self.v_max, np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(r)))
+
+    def _limit_aware(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
+        """(A1)-(A8) of the module docstring on the paper's terms: u the consensus of (26)
+        (n, 3), F_rep the repulsion (n, 3); m/s."""
+        command, step = self._aware_command(obs, u, F_rep)
+        # (A5) the clamp (20)-(21), with (A6)'s step for the leader
+        return np.clip(obs.v + np.clip(command - obs.v, -step, step), -self.v_max, self.v_max)
+
+    def _aware_command(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The command of (A1)-(A4) and (A8) before the clamp (A5), (n, 3) m/s, and the clamp's
+        largest velocity change per step with (A6) on the leader, (n, 3) m/s."""
         prm, L, dt = self.prm, self.leader, self.dt
         pd = obs.p_delayed
         # (A1) the braking curve on the consensus' relative velocity
@@ -256,26 +290,33 @@ class PaperPlanner:
         cap = np.sqrt(2.0 * AWARE_RELATIVE_SHARE * self.a_max * np.abs(e))
         u = np.clip(u, -cap, cap)
         # (A2) the leader's delayed velocity fed forward: x_0(t - tau) - x_0(t - tau - dt) = dt v_0
-        prev = self._leader_delayed_prev
-        v0 = np.zeros(3) if prev is None else (pd[L] - prev) / dt
-        self._leader_delayed_prev = pd[L].copy()
+        prev = self._delayed_prev
+        vd = np.zeros_like(pd) if prev is None else (pd - prev) / dt
+        self._delayed_prev = pd.copy()
+        v0 = vd[L]
+        u_rel = u
         u = u + v0 + F_rep
         # the leader: (24) with the perturbation (19), then (A3)
-        u0 = consensus.leader_feedback(pd, self.offsets, self.A, L) + F_lead
         p_lead = obs.p[L]
+        u0 = consensus.leader_feedback(pd, self.offsets, self.A, L) + self._leader_attraction(p_lead) + F_rep[L]
         dg = self.goal - p_lead
         if dg @ dg > self.sc.simulation.goal_tolerance**2:
             u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
         cap_g = np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(dg))
         u0 = np.where(u0 * dg > 0, np.clip(u0, -cap_g, cap_g), u0)
         u[L] = u0
-        # (A4) obstacle braking, then (A5) the clamp (20)-(21); (A6) the leader's share
+        # (A4) obstacle braking
         u = self._obstacle_braking(obs.p, u)
+        # (A6) the leader's share of the box, on the axes it speeds up on
         step = np.repeat(self.a_max[None] * dt, self.sc.n, axis=0)
-        sigma = min(1.0, float(np.abs(np.delete(e, L, axis=0)).max(initial=0.0)) / AWARE_ASSEMBLED_ERROR)
         speeding_up = np.abs(u[L]) > np.abs(obs.v[L])
+        w = vd - v0  # the followers' velocities relative to the leader's, at t - tau
+        gains = np.sign(u[L] - obs.v[L])[None] * (u_rel - w) > 0.0  # G^c of (A6)
+        gains[L] = False
+        need = np.maximum(np.abs(e), w * w / (2.0 * AWARE_RELATIVE_SHARE * self.a_max))
+        sigma = np.minimum(1.0, np.where(gains, need, 0.0).max(axis=0) / AWARE_ASSEMBLED_ERROR)
         step[L] = np.where(speeding_up, step[L] * (1.0 - AWARE_RELATIVE_SHARE * sigma), step[L])
-        return np.clip(obs.v + np.clip(u - obs.v, -step, step), -self.v_max, self.v_max)
+        return u, step
 
     def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the

@@ -1,6 +1,8 @@
-"""planner.limit_aware: the paper's planner inside the limits by itself ((A1)-(A7), planners/paper.py).
+"""planner.limit_aware: the paper's planner inside the limits by itself ((A1)-(A8), planners/paper.py).
 
 The paper as written stays the default (its trajectory is pinned in test_architecture).
+Each equation has a test below that fails without it: the crafted-state tests read the
+command before the clamp (A5) and the clamp's step from ``PaperPlanner._aware_command``.
 """
 
 from __future__ import annotations
@@ -9,7 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
+import pytest
+
+from planners import paper as paper_module
+from planners.base import Observation
+from planners.paper import PaperPlanner
 from safeform.analysis.audit import audit_trajectory
+from safeform.barriers import braking_speed
 from safeform.analysis.metrics import summarize
 from safeform.sim.loop import simulate
 from safeform.workflows.compare import VARIANTS, apply_variant
@@ -17,6 +25,47 @@ from safeform.world import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 ELEVEN = ROOT / "scenarios" / "eleven_spheres.yaml"
+SIX = ROOT / "scenarios" / "six_formation.yaml"
+X0 = np.array([2.0, 2.0, 0.0])  # eleven_spheres' leader start; the goal is (20, 20, 10)
+
+
+def _aware_planner(sc=None, **planner):
+    """A limit-aware paper planner on eleven_spheres without obstacles (unless ``sc`` is
+    given) and without agent repulsion, so that only the equation under test acts."""
+    if sc is None:
+        sc = load_scenario(ELEVEN).with_overrides(
+            obstacles=[], planner={"limit_aware": True, "repel_agents": False, **planner})
+    pl = PaperPlanner()
+    pl.reset(sc, np.random.default_rng(0))
+    return pl, sc
+
+
+def _slots(sc, x0, shift=None):
+    """Every agent at its slot about a leader at x0, follower rows moved by ``shift``."""
+    p = np.asarray(x0, float) + sc.offsets
+    if shift is not None:
+        p = p + shift
+    return p
+
+
+def _command(pl, p, p_before=None, v=None, k=1):
+    """Step ``pl`` at positions p (one step at p_before first, for delayed velocities);
+    returns (command before the clamp, the clamp's step, the nominal)."""
+    seen = {}
+    inner = pl._aware_command
+
+    def spy(*args):
+        seen["out"] = inner(*args)
+        return seen["out"]
+
+    pl._aware_command = spy
+    dt = pl.dt
+    v = np.zeros_like(p) if v is None else v
+    if p_before is not None:
+        pl.step(Observation(k=k - 1, t=(k - 1) * dt, p=p_before, p_delayed=p_before, v=v))
+    nominal = pl.step(Observation(k=k, t=k * dt, p=p, p_delayed=p, v=v))
+    command, step = seen["out"]
+    return command, step, nominal
 
 
 def test_limit_aware_is_off_by_default():
@@ -52,7 +101,8 @@ def test_paper_aware_on_eleven_spheres_assembles_keeps_formation_and_the_filter_
     assert r.uncertified_steps == 0
     assert s.assembly_time is not None and s.assembly_time <= 3.0
     assert s.formation_error_after_assembly_max <= 0.3
-    assert s.settled_time is not None
+    # the paper's own claim for its planner: the leader at the goal at about 11.3 s
+    assert s.settled_time is not None and s.settled_time <= 11.3
     assert np.mean(r.trajectory.intervention > 0.01) <= 0.02
 
 
@@ -64,3 +114,111 @@ def test_the_limit_aware_planner_keeps_the_planner_contract():
         sc = load_scenario(ELEVEN).with_overrides(planner={"limit_aware": True, "segmentation": segmentation})
         run = check_planner(PaperPlanner, sc)
         assert np.abs(run.outputs).max() > 0
+
+
+def test_A1_consensus_follows_the_braking_curve_to_the_slot():
+    pl, sc = _aware_planner()
+    e = 0.02  # F1 (row 0) 2 cm behind its slot along x: (26) alone asks for ~0.44 m/s
+    shift = np.zeros((sc.n, 3))
+    shift[0, 0] = -e
+    command, _, _ = _command(pl, _slots(sc, X0, shift))
+    assert command[0, 0] == pytest.approx(np.sqrt(2 * paper_module.AWARE_RELATIVE_SHARE * sc.limits.a_max[0] * e))
+
+
+def test_A2_the_leader_velocity_is_fed_forward_to_the_followers():
+    pl, sc = _aware_planner()
+    v0 = np.array([1.0, -0.5, 0.25])
+    before = _slots(sc, X0)
+    command, _, _ = _command(pl, before + v0 * pl.dt, p_before=before)  # everyone at its slot, moving with v0
+    followers = [i for i in range(sc.n) if i != sc.leader]
+    assert np.allclose(command[followers], v0, atol=1e-9)
+
+
+def test_A3_the_leader_command_is_held_to_its_braking_curve_to_the_goal():
+    pl, sc = _aware_planner()
+    d = 0.5
+    x0 = np.asarray(sc.goal) - d
+    shift = np.zeros((sc.n, 3))
+    shift[:, 0] = 1.0  # every follower 1 m ahead along x: (24)'s feedback pulls the leader at 3 m/s
+    shift[sc.leader] = 0.0
+    command, _, _ = _command(pl, _slots(sc, x0, shift))
+    cap = np.sqrt(2 * paper_module.AWARE_GOAL_SHARE * np.asarray(sc.limits.a_max) * d)
+    assert np.all(command[sc.leader] <= cap + 1e-12)
+    assert command[sc.leader, 0] == pytest.approx(cap[0])
+
+
+def test_A4_closing_speed_on_an_obstacle_stays_within_the_filter_braking_curve():
+    R_O = 0.25
+    sc = load_scenario(ELEVEN).with_overrides(
+        obstacles=[{"type": "sphere", "center": (X0 + [3.0, 0.0, 0.0]).tolist(), "radius": R_O}],
+        planner={"limit_aware": True, "repel_agents": False, "segmentation": False})
+    pl, _ = _aware_planner(sc)
+    command, _, _ = _command(pl, _slots(sc, X0))
+    h = 3.0 - R_O - sc.limits.R_S
+    a = paper_module.AWARE_OBSTACLE_SHARE * sc.filter.braking_fraction * sc.limits.a_max[0]
+    c = braking_speed(h - paper_module.AWARE_OBSTACLE_MARGIN, a, pl.dt)
+    L = sc.leader
+    assert command[L, 0] == pytest.approx(float(c))  # the closing part, along the normal -x
+    assert command[L, 1] == pytest.approx(sc.limits.v_max[1])  # the tangent is kept
+
+
+def test_A6_only_a_follower_that_must_gain_on_the_leader_holds_back_its_acceleration():
+    a_dt = 1.0 * 0.001
+    share = paper_module.AWARE_RELATIVE_SHARE
+    # F1 0.1 m behind its slot along x, at rest: it must gain on the leader speeding up along +x
+    pl, sc = _aware_planner()
+    shift = np.zeros((sc.n, 3))
+    shift[0, 0] = -0.1
+    _, step, nominal = _command(pl, _slots(sc, X0, shift))
+    assert step[sc.leader, 0] == pytest.approx(a_dt * (1 - share))
+    assert nominal[sc.leader, 0] == pytest.approx(a_dt * (1 - share))
+    # F1 0.1 m ahead of its slot: it falls back, the leader keeps the whole box
+    pl, sc = _aware_planner()
+    shift[0, 0] = 0.1
+    _, step, _ = _command(pl, _slots(sc, X0, shift))
+    assert step[sc.leader, 0] == pytest.approx(a_dt)
+    # F1 on its slot but moving back at 0.3 m/s relative: its stopping distance counts
+    pl, sc = _aware_planner()
+    before = _slots(sc, X0)
+    now = before.copy()
+    now[0, 0] -= 0.3 * pl.dt
+    _, step, _ = _command(pl, now, p_before=before)
+    assert step[sc.leader, 0] == pytest.approx(a_dt * (1 - share))
+
+
+def test_A7_the_leader_drops_its_sub_goal_once_the_goal_is_in_sight():
+    sc = apply_variant(load_scenario(ELEVEN), VARIANTS["paper-aware"])
+    pl, _ = _aware_planner(sc)
+    goal = np.asarray(sc.goal, float)
+    assert not np.allclose(pl.target, goal)  # the cluster is in the way from the start
+    x0 = np.array([20.0, 20.0, 0.0])  # from below the goal the segment meets no sphere
+    _command(pl, _slots(sc, x0), k=paper_module.AWARE_SIGHT_EVERY)
+    assert np.allclose(pl.target, goal)
+
+
+def test_A8_the_leader_is_attracted_at_the_speed_of_the_box_not_at_k_att_d0():
+    pl, sc = _aware_planner()
+    command, _, _ = _command(pl, _slots(sc, X0))
+    # (13) would give k_att d0 = 4 m/s along (18, 18, 10): (2.64, 2.64, 1.47) m/s
+    assert np.allclose(command[sc.leader], sc.limits.v_max)
+
+
+def test_A8_on_a_sub_goal_the_leader_brakes_only_on_the_axes_where_the_route_turns():
+    sc = apply_variant(load_scenario(ELEVEN), VARIANTS["paper-aware"])
+    pl, _ = _aware_planner(sc)
+    T, S, g = pl.target, sc.p0[sc.leader], np.asarray(sc.goal, float)
+    turns = (T - S) * (g - T) < 0
+    assert turns.tolist() == [False, False, True]  # below the cluster: x and y go on, z turns back up
+    x = T - 0.02 * np.sign(T - S)  # 2 cm short of the sub-goal on every axis
+    att = pl._leader_attraction(x)
+    assert att[0] == pytest.approx(sc.limits.v_max[0]) and att[1] == pytest.approx(sc.limits.v_max[1])
+    assert att[2] == pytest.approx(np.sign(T[2] - S[2]) * np.sqrt(2 * paper_module.AWARE_GOAL_SHARE * 0.02))
+
+
+def test_paper_aware_on_six_formation_assembles_without_violations():
+    sc = apply_variant(load_scenario(SIX), VARIANTS["paper-aware"])
+    r = simulate(sc)
+    s = summarize(r.trajectory, sc)
+    assert audit_trajectory(r.trajectory, sc, "paper-aware").passed
+    assert r.uncertified_steps == 0
+    assert s.assembly_time is not None and s.formation_error_after_assembly_max <= 0.1
