@@ -70,7 +70,9 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           the route S -> T -> g does not turn, the leader flies on towards the goal's
           coordinate instead of slowing for the sub-goal's; on an axis where it turns, it
           brakes to the sub-goal's coordinate. The sub-goal thus steers the axes it turns
-          (below the sphere cluster of eleven_spheres: z), and (A7) releases it.
+          (below the sphere cluster of eleven_spheres: z), and (A7) releases it. A
+          sub-goal on which the route turns on no axis steers only through the
+          repulsion's n2 (which points at the target) until it is reached or released.
 
 The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
 """
