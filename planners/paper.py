@@ -145,7 +145,7 @@ class PaperPlanner:
         if self.prm.segmentation and len(self.obstacles):
             # (A9): limit-aware, obstacles that span the flight band are columns
             z = np.concatenate([np.asarray(sc.p0, float)[:, 2], np.asarray(sc.goal, float)[None, 2]])
-            self.spheres = segmentation_obstacles(self.obstacles, self.R_S + self.prm.subgoal_clearance,
+            self.spheres = segmentation_obstacles(self.obstacles, self.R_S, self.prm.subgoal_clearance,
                                                   (float(z.min()), float(z.max())) if self.aware else None)
         self.dt = sc.simulation.dt
         self.a_max = np.asarray(sc.limits.a_max, dtype=float)

@@ -74,10 +74,11 @@ def _flat(d: np.ndarray, column: bool) -> np.ndarray:
     return np.array([d[0], d[1], 0.0]) if column else d
 
 
-def segmentation_obstacles(obstacles, inflate: float, columns_between: tuple[float, float] | None = None
-                           ) -> list[Sphere]:
+def segmentation_obstacles(obstacles, R_S: float, clearance: float = 0.0,
+                           columns_between: tuple[float, float] | None = None) -> list[Sphere]:
     """Section 5.4's obstacles for an :class:`~safeform.world.geometry.ObstacleSet`: each
-    obstacle's enclosing sphere grown by ``inflate`` (m), merged where they overlap.
+    obstacle's enclosing sphere grown by the safe radius R_S and the sub-goal
+    ``clearance`` (m; radius + R_S + clearance, in that order), merged where they overlap.
 
     ``columns_between = (z_lo, z_hi)`` (the limit-aware planner, (A9)): cylinders and
     upright boxes whose vertical extent covers [z_lo - inflate, z_hi + inflate] become
@@ -85,8 +86,9 @@ def segmentation_obstacles(obstacles, inflate: float, columns_between: tuple[flo
     """
     from safeform.world.geometry import BOX, CYLINDER
 
+    inflate = R_S + clearance
     centers = np.asarray(obstacles.centers, dtype=float)
-    radii = np.asarray(obstacles.radii, dtype=float) + inflate
+    radii = np.asarray(obstacles.radii, dtype=float) + R_S + clearance
     is_col = np.zeros(len(centers), dtype=bool)
     foot = np.zeros(len(centers))
     if columns_between is not None:
@@ -103,7 +105,8 @@ def segmentation_obstacles(obstacles, inflate: float, columns_between: tuple[flo
     if is_col.any():
         flat = centers[is_col].copy()
         flat[:, 2] = 0.0
-        spheres += [Sphere(m.center, m.radius, column=True) for m in merge_overlapping(flat, foot[is_col] + inflate)]
+        spheres += [Sphere(m.center, m.radius, column=True)
+                    for m in merge_overlapping(flat, foot[is_col] + R_S + clearance)]
     return spheres
 
 

@@ -492,10 +492,14 @@ def cmd_bench(args) -> int:
     from safeform.workflows.bench import SECTIONS, run_benchmarks, run_scaling_only
 
     if getattr(args, "scaling", False):
+        if args.only is not None:
+            raise UsageError("--only and --scaling: give one (--scaling is --only d with its own options)")
         path = run_scaling_only(Path(args.out), quick=args.quick, keep_memory=args.keep_memory)
     else:
-        if args.only is not None and not set(args.only.replace(",", "")) <= set(SECTIONS):
-            raise UsageError(f"--only: sections are letters of {SECTIONS!r}, got {args.only!r}")
+        if args.only is not None and (args.no_scaling or not args.only.replace(",", "").strip()
+                                      or not set(args.only.replace(",", "")) <= set(SECTIONS)):
+            raise UsageError(f"--only: one or more letters of {SECTIONS!r} (e.g. fg), without --no-scaling; "
+                             f"got {args.only!r}")
         path = run_benchmarks(Path(args.out), quick=args.quick, scaling=not args.no_scaling, only=args.only)
     print(f"wrote {path}")
     return EXIT_OK

@@ -121,3 +121,21 @@ def test_bench_only_refuses_an_unknown_section(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--only" in err[0]
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("args", [["--only", ""], ["--only", "g", "--no-scaling"], ["--only", "g", "--scaling"]])
+def test_bench_only_refuses_what_it_would_ignore(tmp_path, capsys, args):
+    from safeform.cli import main
+
+    assert main(["bench", "--quick", "--out", str(tmp_path), *args]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
+
+
+def test_bench_only_refuses_to_keep_sections_of_another_mode(tmp_path):
+    from safeform.errors import UsageError
+
+    (tmp_path / "bench.json").write_text(json.dumps({"machine": {"mode": "full", "platform": "x", "cpu_model": "y",
+                                                                 "cpu_count": 2}, "a": {}}))
+    with pytest.raises(UsageError, match="same mode and machine"):
+        run_benchmarks(tmp_path, quick=True, only="e")

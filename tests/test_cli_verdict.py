@@ -276,3 +276,58 @@ def test_plan_draws_the_figures_in_the_child_and_never_imports_matplotlib_itself
     for name in FIGURE_FILES:
         assert (out / name).stat().st_size > 0, name
     assert "flight_3d.png" in (out / "report.html").read_text()
+
+
+def test_a_worker_ends_by_itself_when_the_parent_closes_its_end(tmp_path):
+    from safeform.present.figure_jobs import FigureWorker
+
+    with FigureWorker(tmp_path, preload=False) as worker:
+        proc = worker._proc
+        worker._conn.close()  # as a parent that dies before submit() would
+        worker._conn = None
+        proc.join(20)
+        assert not proc.is_alive() and proc.exitcode == 0
+
+
+def _exited(pid: int) -> bool:
+    import os
+
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in fh)
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc")
+def test_a_worker_neither_holds_the_staging_lock_nor_outlives_a_killed_parent(tmp_path):
+    """plan killed hard mid-flight (SIGKILL, the OOM killer): its figure child must not
+    keep the staging folder locked, and must end with it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import sys, time\n"
+            "from safeform.sim.runfolder import RunFolder\n"
+            "from safeform.present.figure_jobs import FigureWorker\n"
+            f"rf = RunFolder({str(tmp_path / 'out')!r})\n"
+            "w = FigureWorker(rf.path, preload=False)\n"
+            "print(w._proc.pid, rf.lock, flush=True)\n"
+            "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        child_pid, lock = parent.stdout.readline().split()
+        child_pid = int(child_pid)
+        held = {os.path.realpath(f"/proc/{child_pid}/fd/{fd}") for fd in os.listdir(f"/proc/{child_pid}/fd")}
+        assert os.path.realpath(lock) not in held
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 15
+        while not _exited(child_pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _exited(child_pid)
+    finally:
+        if parent.poll() is None:
+            parent.kill()

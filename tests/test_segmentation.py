@@ -359,7 +359,7 @@ def test_a_column_is_passed_at_the_side_at_the_flight_altitude():
     from planners.segmentation import segmentation_obstacles
 
     obs = _tall_box_world()
-    cols = segmentation_obstacles(obs, 0.5, (3.0, 3.0))
+    cols = segmentation_obstacles(obs, 0.5, 0.0, (3.0, 3.0))
     assert [c.column for c in cols] == [True, True, True]
     S, G = np.array([0.0, 0.0, 3.0]), np.array([20.0, 0.0, 3.0])
     target, k = next_subgoal(S, G, cols)
@@ -372,15 +372,15 @@ def test_a_column_is_passed_at_the_side_at_the_flight_altitude():
     assert abs(target[1]) > r_foot  # beside the box, not over it
     # with the paper-aware clearance (R_S + 1 m) the footprints overlap: one column
     # encloses the three, in the plane
-    (merged,) = segmentation_obstacles(obs, 1.25, (3.0, 3.0))
+    (merged,) = segmentation_obstacles(obs, 0.25, 1.0, (3.0, 3.0))
     assert merged.column and merged.center[2] == 0.0
     for sh in obs.shapes:
         assert math.hypot(*(sh.center - merged.center)[:2]) + math.hypot(*sh.half[:2]) + 1.25 <= merged.radius + 1e-9
     # the paper's enclosing spheres (the reference): the same box yields a sub-goal far
     # below the flight altitude
-    ref = segmentation_obstacles(obs, 1.25, None)
+    ref = segmentation_obstacles(obs, 0.25, 1.0, None)
     assert not any(s.column for s in ref)
-    t_ref, _ = next_subgoal(S, G, segmentation_obstacles(obs, 0.5, None))
+    t_ref, _ = next_subgoal(S, G, segmentation_obstacles(obs, 0.5, 0.0, None))
     assert t_ref[2] < 0.0
 
 
@@ -389,15 +389,15 @@ def test_only_what_spans_the_flight_band_is_a_column_and_the_reference_is_unchan
     from safeform.world.geometry import ObstacleSet
 
     obs = _tall_box_world()
-    low = segmentation_obstacles(obs, 0.25, (3.0, 6.0))  # 6 + 0.25 m is above the third box's top (6.18 m)
+    low = segmentation_obstacles(obs, 0.25, 0.0, (3.0, 6.0))  # 6 + 0.25 m is above the third box's top (6.18 m)
     assert sorted(s.column for s in low) == [False, True, True]
-    ref = segmentation_obstacles(obs, 0.5, None)
-    want = merge_overlapping(obs.centers, obs.radii + 0.5)
+    ref = segmentation_obstacles(obs, 0.25, 0.3, None)
+    want = merge_overlapping(obs.centers, obs.radii + 0.25 + 0.3)  # the reference's sum, in its order
     assert len(ref) == len(want)
     for a, b in zip(ref, want):
         assert np.array_equal(a.center, b.center) and a.radius == b.radius and not a.column
     sc = load_scenario(ROOT / "scenarios" / "cylinder_forest.yaml")
-    trees = segmentation_obstacles(ObstacleSet.from_scenario(sc), 0.25, (1.0, 1.0))
+    trees = segmentation_obstacles(ObstacleSet.from_scenario(sc), 0.25, 0.0, (1.0, 1.0))
     assert all(s.column for s in trees)
 
 

@@ -265,3 +265,47 @@ def test_summary_keeps_settled_rates_and_the_worst_margins_per_filter():
     md = summary_markdown("t", s)
     assert "## Worst margins" in md and "| none | 0.01 | n/a | n/a | -0.3 | n/a |" in md
     assert "| settled_over_bound | qp | 1 | 1 |" in md
+
+
+@pytest.mark.parametrize("change,field", [
+    ({"overrides": {"simulation": {"t_max": 3.0}}}, "overrides.simulation.t_max"),
+    ({"overrides": {"planner": {"tau": 0.05}}}, "overrides.planner.tau"),
+    ({"agents": {"low": -5, "high": 0}}, "random.over.agents"),
+])
+def test_campaign_axes_refuse_settings_they_would_silently_override(tmp_path, change, field):
+    import yaml
+
+    from safeform.workflows.sweep import SweepError
+
+    data = yaml.safe_load(CAMPAIGN)
+    if "overrides" in change:
+        data["overrides"] = change["overrides"]
+    else:
+        data["random"]["over"].update(change)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(SweepError, match=field.replace(".", r"\.")):
+        load_sweep(path)
+
+
+def test_summary_does_not_split_a_random_axis_into_a_group_per_run():
+    from safeform.workflows.sweep import summarize_rows, summary_markdown
+
+    rows = [{"run_id": f"r{i}", "status": "ok", "error": "", "filter": "qp", "density": 3 + i * 0.01,
+             "kind": ["forest", "urban"][i % 2], "audit_passed": True, "uncertified_steps": 0, "wall_time": 1.0,
+             "rtf": 1.0} for i in range(40)]
+    s = summarize_rows(rows)
+    assert "density" not in s["split"] and set(s["split"]["kind"]) == {"forest", "urban"}
+    assert len(summary_markdown("t", s).splitlines()) < 120
+
+
+def test_a_diverged_run_is_the_worst_margin_not_a_missing_one():
+    from safeform.workflows.sweep import summarize_rows, summary_markdown
+
+    rows = [{"run_id": "r0", "status": "ok", "error": "", "filter": "none", "audit_passed": False, "diverged": True,
+             "uncertified_steps": 0, "wall_time": 1.0, "rtf": 1.0, "margin_velocity": None},
+            {"run_id": "r1", "status": "ok", "error": "", "filter": "none", "audit_passed": True, "diverged": False,
+             "uncertified_steps": 0, "wall_time": 1.0, "rtf": 1.0, "margin_velocity": 0.2}]
+    s = summarize_rows(rows)
+    assert s["per_filter"]["none"]["diverged"] == 1
+    assert "-inf (1 diverged)" in summary_markdown("t", s)

@@ -28,6 +28,10 @@ if TYPE_CHECKING:
     from safeform.sim.trajectory import Trajectory
     from safeform.world.scenario import Scenario
 
+#: Longest wait (s) for the child's figures before :meth:`FigureWorker.collect` stops it and
+#: draws them here (a 1000-agent flight's figures take ~10 s).
+COLLECT_TIMEOUT = 600.0
+
 #: The child's share of the figures when it is forked on the spot (about half of the
 #: drawing time on eleven_spheres); this process draws the others and the ``also`` work.
 CHILD_FIGURES = ("flight_3d.png", "velocity.png")
@@ -74,15 +78,23 @@ class FigureWorker:
         self._sender: Any = None
         if "fork" not in multiprocessing.get_all_start_methods():
             return
+        import signal
+
         ctx = multiprocessing.get_context("fork")
         here, there = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_child_main, args=(here, self.folder, preload), daemon=True)
+        proc = ctx.Process(target=_child_main, args=(here, there, self.folder, preload), daemon=True)
+        # Ctrl-C and SIGTERM wait until the child has its own handlers (it unblocks them)
+        blocked = {signal.SIGINT, signal.SIGTERM}
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if hasattr(signal, "pthread_sigmask") else None
         try:
             proc.start()
         except OSError:  # no process left to fork: everything is drawn here
             here.close()
             there.close()
             return
+        finally:
+            if old is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
         here.close()
         self._proc, self._conn = proc, there
 
@@ -111,7 +123,11 @@ class FigureWorker:
         import pickle
         import threading
 
-        payload = pickle.dumps(self._job, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            payload = pickle.dumps(self._job, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - e.g. MemoryError: collect() draws everything here
+            self._stop()
+            return
         conn, self._conn = self._conn, None
 
         def send() -> None:  # the pipe takes the bytes as fast as the child reads them
@@ -134,13 +150,16 @@ class FigureWorker:
             raise RuntimeError("FigureWorker.collect() before submit()")
         traj, scenario, chk, wanted = self._job
         ok = False
-        if self._sender is not None:
-            self._sender.join()
-            self._sender = None
         if self._proc is not None:
-            self._proc.join()
+            self._proc.join(COLLECT_TIMEOUT)
+            if self._proc.is_alive():  # hung: stop it, draw here
+                self._proc.terminate()
+                self._proc.join()
             ok = self._proc.exitcode == 0
             self._proc = None
+        if self._sender is not None:  # its pipe is closed or drained now
+            self._sender.join()
+            self._sender = None
         missing = [n for n in wanted if not ok or not (self.folder / n).is_file()]
         if missing:
             from safeform.present.figures import render_figures
@@ -189,22 +208,50 @@ def write_figures_parallel(traj: "Trajectory", scenario: "Scenario", folder: str
     return [folder / n for n in FIGURE_FILES]
 
 
-def _child_main(conn, folder: Path, preload: bool) -> None:  # pragma: no cover - runs in the fork
+def _die_with_parent() -> None:  # pragma: no cover - runs in the fork
+    """Linux: SIGTERM to this process when its parent dies (prctl PR_SET_PDEATHSIG)."""
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))
+    except (OSError, AttributeError):
+        pass
+
+
+def _child_main(conn, parents_end, folder: Path, preload: bool) -> None:  # pragma: no cover - runs in the fork
     """The forked child: import the figure code (``preload``), wait for one job, draw it.
 
     Ctrl-C and SIGTERM belong to the parent, which stops this child itself; the parent's
-    handlers (which clean its staging folder) must not run here. Any failure is exit code
-    1 (the parent then draws the figures), never a traceback on the terminal; a parent
-    that closes the pipe without a job is exit code 0."""
+    handlers (which clean its staging folder) must not run here, so they are replaced
+    before the signals the parent blocked around the fork are let in. The child ends with
+    its parent: it closes its copy of the parent's end of the pipe (a parent that closes
+    its own without a job is end-of-file, exit 0), waits on the parent's sentinel too,
+    and on Linux is sent SIGTERM when the parent dies. Any failure is exit code 1 (the
+    parent then draws the figures), never a traceback on the terminal."""
     import signal
 
     code = 1
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if hasattr(signal, "pthread_sigmask"):
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        parents_end.close()
+        _die_with_parent()
+        import multiprocessing
+        from multiprocessing.connection import wait
+
+        parent = multiprocessing.parent_process()
         if preload:
             import safeform.present.figures  # noqa: F401 - matplotlib, while the parent flies
+        ready = wait([conn] + ([parent.sentinel] if parent is not None else []))
         try:
+            if conn not in ready:  # the parent is gone
+                raise EOFError
             import pickle
 
             traj, scenario, chk, names = pickle.loads(conn.recv_bytes())

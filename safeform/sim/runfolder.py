@@ -135,6 +135,25 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(b))
 
 
+#: The staging locks this process holds. A forked child (safeform plan's figure worker)
+#: closes its copies at once: the lock belongs to the process that staged, and a child
+#: that outlived it must not keep the folder locked from the next run's clean-up.
+_HELD_LOCKS: set[int] = set()
+
+
+def _forget_locks_in_child() -> None:
+    for fd in list(_HELD_LOCKS):
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD_LOCKS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_locks_in_child)
+
+
 def _try_lock(path: Path) -> int | None:
     """An fd holding an exclusive flock on ``path``, or None if another holds it."""
     try:
@@ -241,6 +260,7 @@ class RunFolder:
             # locked under another name first, so that no one can see the lock unlocked
             making = Path(str(self.path) + ".making")
             self._lock_fd = os.open(making, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            _HELD_LOCKS.add(self._lock_fd)
             try:
                 fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:  # a file system without locks: run unlocked; no one can then clean it up
@@ -269,6 +289,7 @@ class RunFolder:
                 os.unlink(self.lock)
             except OSError:
                 pass
+            _HELD_LOCKS.discard(self._lock_fd)
             os.close(self._lock_fd)
             self._lock_fd = None
         self._term.restore()

@@ -65,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from safeform.errors import UsageError
 from safeform.filter import STATUS_OK, make_filter
 from safeform.formatting import fmt_number
 from safeform.formatting import jsonable as _jsonable
@@ -825,6 +826,7 @@ def run_scaling_only(out_dir: Path, quick: bool = False, keep_memory: bool = Fal
             kept.setdefault("measured_on", prev.get("machine", {}).get("date", "an earlier run"))
     d = bench_scaling_curve(cfg, kept)
     d["machine"] = info
+    d["measured_at"] = info["date"]
     d["wall_seconds"] = time.perf_counter() - start
     json_path, md_path = out_dir / "bench.json", out_dir / "bench.md"
     data: dict[str, Any] = {}
@@ -1535,7 +1537,7 @@ def _measure_section(key: str, cfg: BenchConfig, sc: Scenario, scenario_path: Pa
         return bench_plan_artifacts(scenario_path, repeats=1 if quick else 3)
     if key == "h":
         return bench_optimal_solves()
-    raise ValueError(f"no bench section {key!r}; the sections are {', '.join(SECTIONS)}")
+    raise UsageError(f"no bench section {key!r}; the sections are {', '.join(SECTIONS)}")
 
 
 def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | None = None,
@@ -1566,7 +1568,7 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         wanted = {k for k in only.replace(",", "") if k.strip()}
         unknown = sorted(wanted - set(SECTIONS))
         if unknown:
-            raise ValueError(f"no bench section {', '.join(unknown)}; the sections are {', '.join(SECTIONS)}")
+            raise UsageError(f"--only: no bench section {', '.join(unknown)}; the sections are {', '.join(SECTIONS)}")
     else:
         wanted = set("abceg") | (set("df") | (set() if quick else {"h"}) if scaling else set())
     prev: dict[str, Any] = {}
@@ -1574,6 +1576,14 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
         prev = json.loads((out_dir / "bench.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         prev = {}
+    was = prev.get("machine", {}) if isinstance(prev.get("machine"), dict) else {}
+    if was and any(was.get(k) != info.get(k) for k in ("mode", "platform", "cpu_model", "cpu_count")):
+        # a kept section would be shown under this run's mode and machine
+        if only is not None:
+            raise UsageError(f"{out_dir / 'bench.json'} was measured in {was.get('mode')} mode on "
+                             f"{was.get('cpu_model')} ({was.get('cpu_count')} cores); --only keeps its other "
+                             "sections, so it needs the same mode and machine")
+        prev = {}  # a whole run keeps nothing from another mode or machine
     sections: dict[str, Any] = {}
     for key in SECTIONS:
         kept = prev.get(key) if isinstance(prev.get(key), dict) else None

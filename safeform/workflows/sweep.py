@@ -415,6 +415,16 @@ def load_sweep(path: str | Path) -> Sweep:
             if name not in FILTERS:
                 raise SweepError(f"{axes_name}.filter[{k}]", f"unknown filter {name!r}; registered: "
                                  f"{', '.join(FILTERS.names())}", where)
+    if spec.t_max_over_bound is not None and "t_max" in spec.overrides.get("simulation", {}):
+        raise SweepError("overrides.simulation.t_max", "t_max_over_bound sets every run's t_max: give one of them",
+                         where)
+    if axes.tau_fraction is not None and "tau" in spec.overrides.get("planner", {}):
+        raise SweepError("overrides.planner.tau", f"{axes_name}.tau_fraction sets every run's tau: give one of them",
+                         where)
+    for name, lo, hi in (("agents", 1, 1000), ("seeds", None, None), ("worlds", None, None)):
+        r = getattr(axes, name, None)
+        if isinstance(r, IntRange) and lo is not None and not (lo <= r.low and r.high <= hi):
+            raise SweepError(f"{axes_name}.{name}", f"a range of {name} lies within [{lo}, {hi}]", where)
     if axes.tau is not None and axes.tau_fraction is not None:
         raise SweepError(f"{axes_name}.tau_fraction", "give tau or tau_fraction (of the delay bound), not both", where)
     if isinstance(axes.tau_fraction, Range) and not (axes.tau_fraction.low >= 0 and axes.tau_fraction.high < 1):
@@ -593,9 +603,12 @@ def run_one(run: RunSpec) -> dict:
         for c in rep.constraints:
             if c.hard:
                 row[f"viol_{c.name}"] = int(c.violating_samples) + int(c.between_samples.get("steps_violating", 0))
-                between = c.between_samples.get("worst_margin")
-                worst = min(c.worst_margin, between) if between is not None else c.worst_margin
-                row[f"margin_{c.name}"] = float(worst) if math.isfinite(worst) else None
+                margins = [float(m) for m in (c.worst_margin, c.between_samples.get("worst_margin")) if m is not None]
+                worst = -math.inf if any(math.isnan(m) for m in margins) else min(margins)
+                # +inf: nothing to check (no obstacle, no pair): None. -inf (a diverged
+                # state) cannot be written as a number: the row's `diverged` says it
+                row[f"margin_{c.name}"] = worst if math.isfinite(worst) else None
+        row["diverged"] = "finite_state" in rep.hard_violations
         row.update(
             audit_passed=bool(rep.passed),
             hard_violations=";".join(rep.hard_violations),
@@ -821,7 +834,7 @@ def summarize_rows(rows: list[dict]) -> dict:
     split = {}
     for key in SPLIT_KEYS:
         values = sorted({v for v in (r.get(key) for r in rows) if v is not None})
-        if len(values) > 1:
+        if 1 < len(values) <= MAX_SPLIT_VALUES:  # a random axis: every run its own value
             split[key] = {str(v): {kind: _group_summary([r for r in rows if r.get(key) == v and r.get("filter") == kind])
                                    for kind in per_filter} for v in values}
     t_max = sorted({v for v in (r.get("t_max") for r in ok) if v is not None})
@@ -860,8 +873,10 @@ def summarize_rows(rows: list[dict]) -> dict:
     }
 
 
-#: Swept parameters the summary splits its per-filter table by (when a sweep varies them).
-SPLIT_KEYS = ("density", "agents", "formation", "tau", "t_max")
+#: Swept parameters the summary splits its per-filter table by (when a sweep varies them
+#: over at most MAX_SPLIT_VALUES values: a random sample's continuous axes are not split).
+SPLIT_KEYS = ("density", "agents", "formation", "tau", "t_max", "kind")
+MAX_SPLIT_VALUES = 12
 
 
 def _group_summary(allk: list[dict]) -> dict:
@@ -886,6 +901,7 @@ def _group_summary(allk: list[dict]) -> dict:
         "settled_time": distribution([r.get("settled_time") for r in rs]),
         "settled_over_bound": distribution([r.get("settled_over_bound") for r in rs]),
         "worst_margin": {c: _least([r.get(f"margin_{c}") for r in rs]) for c in HARD_CLASSES},
+        "diverged": int(sum(bool(r.get("diverged")) for r in rs)),
         "assembly_time": distribution([r.get("assembly_time") for r in rs]),
         "arrival_time": distribution([r.get("arrival_time") for r in rs]),
         "min_obstacle_clearance": distribution([r.get("min_obstacle_clearance") for r in rs]),
@@ -1002,6 +1018,9 @@ def summary_markdown(name: str, s: dict) -> str:
         L.append("|---|" + "---:|" * len(HARD_CLASSES))
         for kind, f in s["per_filter"].items():
             wm = f.get("worst_margin") or {}
+            if f.get("diverged"):  # a diverged state breaks every limit without bound
+                L.append(f"| {kind} | " + " | ".join(f"-inf ({f['diverged']} diverged)" for _ in HARD_CLASSES) + " |")
+                continue
             L.append(f"| {kind} | " + " | ".join("n/a" if wm.get(c) is None else _fmt(wm[c]["min"]) for c in HARD_CLASSES)
                      + " |")
         L.append("")
