@@ -421,10 +421,9 @@ def load_sweep(path: str | Path) -> Sweep:
     if axes.tau_fraction is not None and "tau" in spec.overrides.get("planner", {}):
         raise SweepError("overrides.planner.tau", f"{axes_name}.tau_fraction sets every run's tau: give one of them",
                          where)
-    for name, lo, hi in (("agents", 1, 1000), ("seeds", None, None), ("worlds", None, None)):
-        r = getattr(axes, name, None)
-        if isinstance(r, IntRange) and lo is not None and not (lo <= r.low and r.high <= hi):
-            raise SweepError(f"{axes_name}.{name}", f"a range of {name} lies within [{lo}, {hi}]", where)
+    agents = getattr(axes, "agents", None)
+    if isinstance(agents, IntRange) and not (1 <= agents.low and agents.high <= 1000):
+        raise SweepError(f"{axes_name}.agents", "a range of agents lies within [1, 1000]", where)
     if axes.tau is not None and axes.tau_fraction is not None:
         raise SweepError(f"{axes_name}.tau_fraction", "give tau or tau_fraction (of the delay bound), not both", where)
     if isinstance(axes.tau_fraction, Range) and not (axes.tau_fraction.low >= 0 and axes.tau_fraction.high < 1):
