@@ -45,6 +45,57 @@ def consensus(E, edge_i, edge_j, a, alpha, sig_coef, lin_coef, adaptive):
 
 
 @njit(cache=True)
+def reverse_links(edge_i, edge_j, n):
+    """For each link e = (i, j), the index of the link (j, i), or -1 if there is none (m,)."""
+    m = edge_i.shape[0]
+    key = edge_i * n + edge_j
+    order = np.argsort(key)
+    sorted_key = key[order]
+    rev = np.full(m, -1, dtype=np.int64)
+    for e in range(m):
+        want = edge_j[e] * n + edge_i[e]
+        k = np.searchsorted(sorted_key, want)
+        if k < m and sorted_key[k] == want:
+            rev[e] = order[k]
+    return rev
+
+
+@njit(cache=True)
+def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adaptive):
+    """:func:`consensus` with each link's term computed once per pair of opposite links.
+
+    The term of (j, i) is the negative of the term of (i, j): D changes sign, sig^alpha and
+    the linear part are odd and the weight 2 - exp(-D^2) is even, and IEEE arithmetic
+    keeps these identities exactly. So the term of a link whose opposite ``rev[e]`` came
+    earlier is that one's, negated; the sums run over the links in the same order as
+    :func:`consensus`, and the two agree to the bit with half the powers and exponentials.
+    ``rev`` from :func:`reverse_links`. Returns (n, 3), m/s.
+    """
+    n = E.shape[0]
+    m = edge_i.shape[0]
+    u = np.zeros((n, 3))
+    T = np.empty((m, 3))
+    for e in range(m):
+        i = edge_i[e]
+        j = edge_j[e]
+        r = rev[e]
+        for c in range(3):
+            if 0 <= r < e:
+                term = -T[r, c]
+            else:
+                D = E[j, c] - E[i, c]
+                term = lin_coef * D
+                if sig_coef != 0.0:
+                    s = abs(D) ** alpha
+                    term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
+                if adaptive:
+                    term *= 2.0 - math.exp(-(D * D))
+            T[e, c] = term
+            u[i, c] += a[e] * term
+    return u
+
+
+@njit(cache=True)
 def sphere_repulsion(p, goals, centers, radii, k_rep, d_max, improved, d_floor):
     """APF repulsion on every agent from spheres: ``apf.repulsion_force`` on the table
     d_obs[i, k] = ||p_i - centers[k]|| - radii[i, k], n1 = the unit vector centre -> p_i.
@@ -108,3 +159,182 @@ def attraction(q, goals, k_att, d0, improved):
         F[i, 1] = c * x1
         F[i, 2] = c * x2
     return F
+
+
+# ---- O(neighbours): the agents' repulsion through a cell list ---------------------------------
+
+
+@njit(cache=True)
+def _cell_hash(cx, cy, cz, mask):
+    return ((cx * 73856093) ^ (cy * 19349663) ^ (cz * 83492791)) & mask
+
+
+@njit(cache=True)
+def cell_list(p, h):
+    """Agents binned into cubes of side ``h`` (m) under a hash of the cube's integer coordinates.
+
+    Returns (cells (n, 3) int64, the cube of each agent; order (n,) agents grouped by hash
+    bucket, ascending within a bucket; starts (B + 1,) each bucket's range in ``order``;
+    mask = B - 1, B a power of two >= 2 n). Two agents within ``h`` of each other sit in
+    cubes whose coordinates differ by at most 1 per axis, so the 27 cubes around an
+    agent's own hold every agent within ``h``; a bucket may also hold other cubes' agents
+    (hash collisions), which the exact cube comparison of :func:`_near_agents` leaves out.
+    """
+    n = p.shape[0]
+    B = 2
+    while B < 2 * n:
+        B *= 2
+    mask = B - 1
+    cells = np.empty((n, 3), dtype=np.int64)
+    bucket = np.empty(n, dtype=np.int64)
+    starts = np.zeros(B + 1, dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            x = p[i, c] / h
+            # non-finite coordinates get a cube of their own; the distance test rejects them
+            cells[i, c] = np.int64(math.floor(x)) if math.isfinite(x) and abs(x) < 4e18 else np.int64(-(2**62))
+        b = _cell_hash(cells[i, 0], cells[i, 1], cells[i, 2], mask)
+        bucket[i] = b
+        starts[b + 1] += 1
+    for b in range(B):
+        starts[b + 1] += starts[b]
+    fill = starts[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):  # ascending i: each bucket's agents in index order
+        b = bucket[i]
+        order[fill[b]] = i
+        fill[b] += 1
+    return cells, order, starts, mask
+
+
+@njit(cache=True)
+def _near_agents(i, cells, order, starts, mask, out):
+    """The agents j != i in the 27 cubes around agent i's, ascending, into ``out``; returns their count."""
+    m = 0
+    ci0, ci1, ci2 = cells[i, 0], cells[i, 1], cells[i, 2]
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                c0, c1, c2 = ci0 + dx, ci1 + dy, ci2 + dz
+                b = _cell_hash(c0, c1, c2, mask)
+                for s in range(starts[b], starts[b + 1]):
+                    j = order[s]
+                    if j != i and cells[j, 0] == c0 and cells[j, 1] == c1 and cells[j, 2] == c2:
+                        out[m] = j
+                        m += 1
+    # insertion sort: the lists are short, and the sum must run in index order
+    for a in range(1, m):
+        x = out[a]
+        k = a - 1
+        while k >= 0 and out[k] > x:
+            out[k + 1] = out[k]
+            k -= 1
+        out[k + 1] = x
+    return m
+
+
+@njit(cache=True)
+def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor):
+    """:func:`sphere_repulsion` on the table [obstacles | agents] without its (n, n) half.
+
+    The same field, term for term in the same order, as ``sphere_repulsion(p, goals,
+    [centers; p], [radii | R_agents])`` with R_agents[i, j] = ``r_agent`` (2 R_S) off the
+    diagonal and -inf on it: the obstacle columns first, then the other agents in index
+    order. An agent j enters agent i's sum only where d_obs = ||p_i - p_j|| - r_agent <=
+    d_max, so only agents within d_max + r_agent matter, and those are found through a
+    :func:`cell_list` with cubes of side 1.001 (d_max + r_agent): O(n) per call for a
+    bounded density instead of O(n^2). The agents left out contribute exactly nothing in
+    the dense kernel (its ``continue``), so the two agree to the bit.
+
+    p, goals (n, 3); centers (K, 3); radii (n, K) (-inf leaves an entry out). Returns (n, 3), m/s.
+    """
+    n = p.shape[0]
+    K = centers.shape[0]
+    F = np.zeros((n, 3))
+    cutoff = d_max + r_agent
+    use_agents = cutoff >= 0.0 and n > 1
+    if use_agents:
+        cells, order, starts, mask = cell_list(p, max(1.001 * cutoff, 1e-9))
+    else:
+        cells = np.zeros((0, 3), dtype=np.int64)
+        order = np.zeros(0, dtype=np.int64)
+        starts = np.zeros(1, dtype=np.int64)
+        mask = 0
+    near = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        tg0 = goals[i, 0] - p[i, 0]
+        tg1 = goals[i, 1] - p[i, 1]
+        tg2 = goals[i, 2] - p[i, 2]
+        d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
+        g2 = 0.0
+        m = _near_agents(i, cells, order, starts, mask, near) if use_agents else 0
+        for kk in range(K + m):
+            if kk < K:
+                x0 = p[i, 0] - centers[kk, 0]
+                x1 = p[i, 1] - centers[kk, 1]
+                x2 = p[i, 2] - centers[kk, 2]
+                rad = radii[i, kk]
+            else:
+                j = near[kk - K]
+                x0 = p[i, 0] - p[j, 0]
+                x1 = p[i, 1] - p[j, 1]
+                x2 = p[i, 2] - p[j, 2]
+                rad = r_agent
+            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            d_obs = dist - rad
+            if not d_obs <= d_max:
+                continue
+            d = max(d_obs, d_floor)
+            g = 1.0 / d - 1.0 / d_max
+            if improved:
+                f1 = k_rep * d_goal * d_goal * g / (d * d)
+                g2 += g * g
+            else:
+                f1 = k_rep * g / (d * d)
+            inv = 1.0 / max(dist, 1e-12)
+            F[i, 0] += f1 * x0 * inv
+            F[i, 1] += f1 * x1 * inv
+            F[i, 2] += f1 * x2 * inv
+        if improved and g2 != 0.0:
+            f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
+            F[i, 0] += f2 * tg0
+            F[i, 1] += f2 * tg1
+            F[i, 2] += f2 * tg2
+    return F
+
+
+
+@njit(cache=True)
+def bounding_pairs(p, centers, radii, vertical, d_max):
+    """(agent, column) pairs, row-major, whose lower bound of d_obs is within ``d_max``.
+
+    The bound is ||p_i - centers[k]|| - radii[k] (a bounding sphere, radius + R_S), or for a
+    ``vertical[k]`` column (a vertical cylinder: ``centers`` its axis point, ``radii`` its
+    radius + R_S) the horizontal distance to the axis less radii[k], which the signed
+    distance never undercuts and which, unlike a tall cylinder's bounding sphere, is
+    tight. A hair is added to ``d_max``, so the set holds every entry the exact table
+    has within d_max. p (n, 3), centers (K, 3), radii (K,). Returns (ii, kk) int64.
+    """
+    n = p.shape[0]
+    K = centers.shape[0]
+    bound = d_max + 1e-9 * (1.0 + abs(d_max))
+    near = np.zeros(n * K, dtype=np.bool_)
+    m = 0
+    for i in range(n):
+        for k in range(K):
+            x0 = p[i, 0] - centers[k, 0]
+            x1 = p[i, 1] - centers[k, 1]
+            x2 = 0.0 if vertical[k] else p[i, 2] - centers[k, 2]
+            lower = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - radii[k]
+            if lower <= bound or not math.isfinite(lower):
+                near[i * K + k] = True
+                m += 1
+    ii = np.empty(m, dtype=np.int64)
+    kk = np.empty(m, dtype=np.int64)
+    m = 0
+    for e in range(n * K):
+        if near[e]:
+            ii[m] = e // K
+            kk[m] = e % K
+            m += 1
+    return ii, kk

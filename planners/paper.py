@@ -63,7 +63,7 @@ from __future__ import annotations
 import numpy as np
 
 from safeform.barriers import braking_speed
-from safeform.world.geometry import ObstacleSet
+from safeform.world.geometry import CYLINDER, ObstacleSet
 from safeform.world.scenario import Scenario
 
 from . import apf, consensus, kernels
@@ -129,21 +129,27 @@ class PaperPlanner:
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
         self._replan(0.0, sc.p0[sc.leader])
-        # Surface radii for the repulsion table: obstacles grown by R_S, then (if the
-        # QUAVs repel each other) one column per agent with radius 2 R_S, and -inf on the
-        # agent's own column (d_obs = +inf) so that it never repels itself.
+        # Surface radii for the repulsion table: obstacles grown by R_S; (if the QUAVs
+        # repel each other) every other agent has radius 2 R_S, found through the
+        # kernel's cell list (kernels.sphere_repulsion_cells), never itself.
         self._obs_centers = self.obstacles.centers
         R = np.broadcast_to(self.obstacles.radii + self.R_S, (sc.n, len(self.obstacles)))
-        if self.prm.repel_agents:
-            own = np.where(np.eye(sc.n, dtype=bool), -np.inf, 2 * self.R_S)
-            R = np.concatenate([R, own], axis=1)
         # Boxes, cylinders and meshes are measured to their exact surface (_exact_repulsion),
         # so the sphere kernel leaves their columns out.
         R = np.array(R, dtype=float)
         R[:, self.obstacles.non_spheres] = -np.inf
         self._sphere_radii = np.ascontiguousarray(R)
+        # lower bounds of the non-spheres' d_obs (kernels.bounding_pairs): a vertical
+        # cylinder by its distance to the axis, the other shapes by their bounding sphere
+        ns = self.obstacles.non_spheres
+        vertical = np.array([self.obstacles.shapes[k].kind == CYLINDER for k in ns], dtype=bool)
+        axis = np.array([self.obstacles.shapes[k].center for k in ns], dtype=float).reshape(-1, 3)
+        radius = np.array([self.obstacles.shapes[k].half[0] for k in ns], dtype=float)
+        self._shape_bounds = (np.where(vertical[:, None], axis, self._obs_centers[ns]),
+                              np.where(vertical, radius, self.obstacles.radii[ns]) + self.R_S, vertical)
         ii, jj = np.nonzero(self.A)
-        self._links = (ii.astype(np.int64), jj.astype(np.int64), np.ascontiguousarray(self.A[ii, jj], dtype=float))
+        ei, ej = ii.astype(np.int64), jj.astype(np.int64)
+        self._links = (ei, ej, kernels.reverse_links(ei, ej, sc.n), np.ascontiguousarray(self.A[ii, jj], dtype=float))
         # The kernels are pure: one call here compiles them (or loads numba's cache) before
         # the loop, so the first control step is not timed with the JIT.
         p0 = np.ascontiguousarray(sc.p0, dtype=float)
@@ -181,8 +187,8 @@ class PaperPlanner:
         sig_coef, lin_coef, adaptive = {
             2: (0.0, 1.0, False), 3: (1.0, 0.0, False), 4: (1.0, 0.0, False), 5: (1.0, prm.beta, False),
         }.get(prm.protocol, (1.0, prm.gamma, True))
-        ei, ej, a = self._links
-        return kernels.consensus(X - self.offsets, ei, ej, a, prm.alpha, sig_coef, lin_coef, adaptive)
+        ei, ej, rev, a = self._links
+        return kernels.consensus_paired(X - self.offsets, ei, ej, rev, a, prm.alpha, sig_coef, lin_coef, adaptive)
 
     def _repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
@@ -191,9 +197,10 @@ class PaperPlanner:
         sphere obstacles and agents go through one compiled table (planners.kernels),
         other shapes through their exact surface distance.
         """
-        C = np.concatenate([self._obs_centers, p]) if self.prm.repel_agents else self._obs_centers
-        F = kernels.sphere_repulsion(p, goals, C, self._sphere_radii, self.prm.k_rep, self.prm.d_max, self.improved,
-                                     apf.D_OBS_FLOOR)
+        # r_agent = -inf: no agent column (d_obs = +inf), as with repel_agents off
+        r_agent = 2 * self.R_S if self.prm.repel_agents else -np.inf
+        F = kernels.sphere_repulsion_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
+                                           self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
         if len(self.obstacles.non_spheres):
             F += self._exact_repulsion(p, goals)
         return F
@@ -206,16 +213,19 @@ class PaperPlanner:
         within d_max need the exact query; the others are +inf (no repulsion).
         """
         ns = self.obstacles.non_spheres
-        diff = p[:, None, :] - self._obs_centers[ns][None]
-        lower = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff)) - (self.obstacles.radii[ns] + self.R_S)
-        d_obs = np.full(lower.shape, np.inf)
-        n1 = np.zeros((*lower.shape, 3))
-        ii, jj = np.nonzero(lower <= self.prm.d_max)
-        if len(ii):
-            sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
-            d_obs[ii, jj] = sd - self.R_S
-            n1[ii, jj] = normal
-        return apf.repulsion_force(p, goals, d_obs, n1, self.prm.k_rep, self.prm.d_max, self.improved)
+        ii, jj = kernels.bounding_pairs(p, *self._shape_bounds, self.prm.d_max)
+        F = np.zeros_like(p)
+        if not len(ii):
+            return F  # every entry +inf: no repulsion
+        # only the agents with an entry: the others' rows of the table are all +inf
+        near, row = np.unique(ii, return_inverse=True)
+        d_obs = np.full((len(near), len(ns)), np.inf)
+        n1 = np.zeros((len(near), len(ns), 3))
+        sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
+        d_obs[row, jj] = sd - self.R_S
+        n1[row, jj] = normal
+        F[near] = apf.repulsion_force(p[near], goals[near], d_obs, n1, self.prm.k_rep, self.prm.d_max, self.improved)
+        return F
 
     def step(self, obs: Observation) -> np.ndarray:
         """Nominal velocities (n, 3) at this step."""

@@ -1,0 +1,154 @@
+"""The O(neighbours) kernels equal their O(n^2) definitions, to the bit, on random swarms and on
+agents placed exactly at the cell list's cube borders (issue 16, item 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planners import apf, kernels
+
+
+def dense(p, goals, centers, radii, r_agent, k_rep, d_max, improved):
+    """The (n, K + n) table of the dense kernel: obstacles, then every agent (-inf on the diagonal)."""
+    n = len(p)
+    own = np.where(np.eye(n, dtype=bool), -np.inf, r_agent)
+    R = np.ascontiguousarray(np.concatenate([radii, own], axis=1))
+    C = np.ascontiguousarray(np.concatenate([centers, p]))
+    return kernels.sphere_repulsion(p, goals, C, R, k_rep, d_max, improved, apf.D_OBS_FLOOR)
+
+
+def swarms(rng):
+    """Random states: a loose cloud, a tight cluster, a lattice, coincident agents."""
+    yield rng.uniform(-20, 20, (300, 3))
+    yield rng.normal(size=(200, 3)) * 0.7
+    g = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(3), indexing="ij"), -1).reshape(-1, 3) * 1.0
+    yield g + rng.normal(size=g.shape) * 0.05
+    same = rng.normal(size=(40, 3))
+    same[10:20] = same[0]
+    yield same
+    yield rng.uniform(-1e4, 1e4, (50, 3))  # far apart: no pair within reach
+
+
+def borders(cutoff):
+    """Pairs straddling cube faces, edges and corners at just inside, at and just beyond the
+    cut-off; the cube side is 1.001 cutoff, so multiples of it are the cube borders."""
+    h = 1.001 * cutoff
+    pts = []
+    for m in (-3, -1, 0, 1, 2, 7):
+        base = np.array([m * h, m * h, 0.0])
+        for scale in (1 - 1e-12, 1 - 1e-9, 1.0, 1 + 1e-9, 0.5):
+            for axis in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([1.0, 1.0, 1.0]) / np.sqrt(3)):
+                pts.append(base - 0.5 * scale * cutoff * axis)
+                pts.append(base + 0.5 * scale * cutoff * axis)
+    pts = np.array(pts)
+    pts = np.concatenate([pts, pts[:20] + np.array([0, 0, h])])  # a second layer one cube up
+    return pts
+
+
+@pytest.mark.parametrize("improved", [True, False])
+def test_cell_list_repulsion_equals_the_dense_kernel(improved):
+    rng = np.random.default_rng(16)
+    k_rep, d_max, r_agent = 2e-4, 1.0, 0.5
+    states = list(swarms(rng)) + [borders(d_max + r_agent)]
+    touched = 0
+    for p in states:
+        p = np.ascontiguousarray(p, dtype=float)
+        n = len(p)
+        K = 6
+        centers = rng.uniform(p.min(0) - 1, p.max(0) + 1, (K, 3))
+        radii = np.ascontiguousarray(np.broadcast_to(rng.uniform(0.2, 1.0, K), (n, K)).copy())
+        radii[:, 1] = -np.inf  # a column left out (a non-sphere shape)
+        goals = p + rng.uniform(-10, 10, (n, 3))
+        goals[0] = p[0]  # one agent at its goal: d_goal = 0
+        want = dense(p, goals, centers, radii, r_agent, k_rep, d_max, improved)
+        got = kernels.sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, apf.D_OBS_FLOOR)
+        np.testing.assert_array_equal(got, want)
+        no_obstacles = kernels.sphere_repulsion_cells(p, goals, np.zeros((0, 3)), np.zeros((n, 0)), r_agent, k_rep,
+                                                      d_max, improved, apf.D_OBS_FLOOR)
+        np.testing.assert_array_equal(no_obstacles, dense(p, goals, np.zeros((0, 3)), np.zeros((n, 0)), r_agent,
+                                                          k_rep, d_max, improved))
+        touched += int(np.count_nonzero(np.abs(no_obstacles).sum(axis=1)))
+    assert touched > 300  # the states must put many agents in each other's field
+
+
+def test_border_pairs_are_the_ones_the_field_sees():
+    # the border state is built so that some pairs are just inside the cut-off across a cube
+    # border: without them in the sum the kernels would differ
+    cutoff = 1.5
+    p = borders(cutoff)
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    inside = (d > 0.999 * cutoff) & (d <= cutoff)
+    cube = np.floor(p / (1.001 * cutoff)).astype(int)
+    crossing = inside & (cube[:, None] != cube[None]).any(axis=2)
+    assert crossing.sum() >= 10
+
+
+def test_no_agent_field_without_repel_agents():
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(30, 3)) * 0.5
+    goals = p + 1.0
+    centers = np.array([[0.0, 0.0, 0.0]])
+    radii = np.full((30, 1), 0.6)
+    got = kernels.sphere_repulsion_cells(p, goals, centers, radii, -np.inf, 2e-4, 1.0, True, apf.D_OBS_FLOOR)
+    want = kernels.sphere_repulsion(p, goals, centers, radii, 2e-4, 1.0, True, apf.D_OBS_FLOOR)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_non_finite_positions_do_not_break_the_cell_list():
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(20, 3))
+    p[3] = np.nan
+    p[4, 0] = np.inf
+    goals = p + 1.0
+    empty_c, empty_r = np.zeros((0, 3)), np.zeros((20, 0))
+    got = kernels.sphere_repulsion_cells(p, goals, empty_c, empty_r, 0.5, 2e-4, 1.0, False, apf.D_OBS_FLOOR)
+    want = dense(p, goals, empty_c, empty_r, 0.5, 2e-4, 1.0, False)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("protocol", [(0.0, 1.0, False), (1.0, 0.0, False), (1.0, 4.0, False), (1.0, 4.0, True)])
+def test_paired_consensus_equals_the_per_link_kernel(protocol):
+    sig, lin, adaptive = protocol
+    rng = np.random.default_rng(5)
+    for n, density, symmetric in ((50, 0.1, True), (50, 0.1, False), (200, 0.03, True), (7, 1.0, True)):
+        A = (rng.random((n, n)) < density) * rng.uniform(0.5, 2.0, (n, n))
+        np.fill_diagonal(A, 0.0)
+        if symmetric:
+            A = np.triu(A) + np.triu(A).T
+        ii, jj = np.nonzero(A)
+        ei, ej = ii.astype(np.int64), jj.astype(np.int64)
+        a = np.ascontiguousarray(A[ii, jj])
+        rev = kernels.reverse_links(ei, ej, n)
+        assert np.all(rev[rev >= 0] < len(ei)) and np.all(ei[rev[rev >= 0]] == ej[rev >= 0])
+        assert symmetric == bool(np.all(rev >= 0))
+        E = rng.normal(size=(n, 3)) * rng.choice([1e-6, 1.0, 30.0], size=(n, 1))
+        E[1] = E[0]  # D = 0 on their link
+        want = kernels.consensus(E, ei, ej, a, 0.5, sig, lin, adaptive)
+        got = kernels.consensus_paired(E, ei, ej, rev, a, 0.5, sig, lin, adaptive)
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("name", ["cylinder_forest", "box_corridor", "mesh_obstacle"])
+def test_shape_prefilter_keeps_every_entry_within_d_max(name):
+    # the lower bounds of kernels.bounding_pairs never exceed the exact d_obs: every pair
+    # the dense table has within d_max is in the sparse set
+    from planners.paper import PaperPlanner
+    from safeform.world.scenario import load_scenario
+
+    sc = load_scenario(f"scenarios/{name}.yaml")
+    pl = PaperPlanner()
+    pl.reset(sc, np.random.default_rng(0))
+    obs, ns, d_max = pl.obstacles, pl.obstacles.non_spheres, pl.prm.d_max
+    rng = np.random.default_rng(4)
+    k = rng.choice(ns, size=400)
+    p = obs.centers[k] + rng.normal(size=(400, 3)) * (obs.radii[k, None] * 0.7 + 0.5)
+    p[:5] = obs.centers[k[:5]]  # inside: negative signed distance
+    ii, jj = kernels.bounding_pairs(np.ascontiguousarray(p), *pl._shape_bounds, d_max)
+    got = set(zip(ii.tolist(), jj.tolist()))
+    want = set()
+    for col, kk in enumerate(ns):
+        sd = obs.surface_distance(p, np.full(len(p), kk))[0] - pl.R_S
+        want |= {(int(i), col) for i in np.flatnonzero(sd <= d_max)}
+    assert want and want <= got
+    assert len(got) < len(p) * len(ns)  # and it is a filter
