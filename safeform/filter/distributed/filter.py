@@ -57,6 +57,9 @@ MARGIN_Z = 1e-7
 STUCK_SHARE = 0.1
 #: Nominal speeds (m/s) below this never count as stuck (an agent asked to hover).
 STUCK_SPEED = 0.1
+#: The pairs that may become neighbours, and the obstacles that may come within reach,
+#: are searched every this many steps, for the whole period (see ``_candidate_pairs``).
+REFRESH = 20
 
 
 class DistributedParams(BaseModel):
@@ -100,9 +103,11 @@ class DistributedFilter:
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, parameters and the graph of ``scenario``; empty the history."""
+        from safeform.filter.distributed import kernels
         from safeform.filter.qp import filter as qp
 
         self._qp = qp
+        self._kernels = kernels
         sc = scenario
         self.scenario = sc
         given = self._params or sc.filter.params(self.name)
@@ -120,6 +125,11 @@ class DistributedFilter:
         self.k = -1
         self._stamp = np.zeros((self.n, self.n), dtype=np.int64)
         self._was_neighbour = np.zeros((self.n, self.n), dtype=bool)
+        self._last_pairs = np.zeros((0, 2), dtype=np.int64)
+        self._candidates = np.zeros((0, 2), dtype=np.int64)
+        self._next_search = 0
+        self._obstacle_cache: tuple | None = None
+        self._next_obstacle_search = 0
         fixed = sc.range_pair_mask | (sc.adjacency > 0)
         iu, ju = np.triu_indices(self.n, 1)
         keep = fixed[iu, ju]
@@ -138,18 +148,76 @@ class DistributedFilter:
         self._scale = lim.a_max * lim.dt
         self._s_ref = lim.a_min * lim.dt
         self._w = (self._scale / self._s_ref) ** 2 / (1.0 + Z_CAP)
+        # compile (or load numba's cache) before the loop, so that the first step is not timed with the JIT
+        one = np.zeros((1, 3))
+        kernels.local_shortcut(one, one, one, np.zeros(1), np.zeros(1), np.zeros(1, np.int64), np.array([0, 1]),
+                               lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
 
-    def sensing_radius(self) -> float:
-        """Distance (m) within which two agents are neighbours: 2 R_S plus the braking
-        reach of the largest closing speed 2 ||v_max|| at a_brake (each half brakes at
-        a_brake towards its plane, so the pair at 2 a_brake), plus 2 ||v_max|| tau (the
-        most the stamped positions are off), plus 2 ||v_max|| dt and 1 m."""
+    def sensing_radius(self, closing: float | np.ndarray | None = None) -> float | np.ndarray:
+        """Distance (m) within which two agents are neighbours, for a closing speed bound s:
+
+            r(s) = 2 R_S + s^2 / (2 (2 a_brake)) + 1.5 s dt + 2 ||v_max|| tau + 2 ||v_max|| dt + 1 m,
+
+        2 R_S plus the braking reach of s at a_brake per half (each half brakes at a_brake
+        towards its plane, so the pair at 2 a_brake), plus 2 ||v_max|| tau (the most the
+        stamped positions are off), plus 2 ||v_max|| dt and 1 m. Without ``closing`` it is
+        r(2 ||v_max||), the radius for any two velocities of the box (an upper bound of
+        every pair's radius). The filter uses each pair's own bound (``_neighbour_pairs``).
+        """
         lim = self.limits
         V = float(np.linalg.norm(lim.v_max))
-        s = 2.0 * V
+        s = 2.0 * V if closing is None else closing
         tau = self.D * lim.dt
         reach = s * s / (2.0 * 2.0 * lim.a_brake) + 1.5 * s * lim.dt
-        return 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
+        r = 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
+        return float(r) if np.ndim(r) == 0 else r
+
+    def _closing_bound(self, w: np.ndarray) -> np.ndarray:
+        """Bound of a pair's closing speed now, from its stamped relative velocity w (m/s):
+        ||w|| + 2 ||a_max|| (D + 1) dt (each velocity changes by at most ||a_max|| dt a step)."""
+        lim = self.limits
+        return w + 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1) * lim.dt
+
+    def _candidate_pairs(self, P: np.ndarray, Vel: np.ndarray) -> np.ndarray:
+        """Pairs (i < j) that may be neighbours within the next REFRESH steps, from the
+        stamped states P, Vel (n, 3): with S = 2 max_i ||v_i - vbar|| + 2 ||a_max|| (D + 1 +
+        REFRESH) dt, a bound of every pair's closing speed during the period, a pair
+        further apart than r(S) + S REFRESH dt cannot come within its own r(s) <= r(S)
+        before the next search."""
+        from scipy.spatial import cKDTree
+
+        lim = self.limits
+        dev = Vel - Vel.mean(axis=0)
+        S = 2.0 * float(np.sqrt(np.einsum("ic,ic->i", dev, dev)).max(initial=0.0))
+        S += 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1 + REFRESH) * lim.dt
+        radius = float(self.sensing_radius(S)) + S * REFRESH * lim.dt
+        near = cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        return np.sort(near, axis=1).astype(np.int64)
+
+    def _neighbour_pairs(self, k: int, fresh: int) -> np.ndarray:
+        """The fixed pairs and every candidate pair within its own sensing radius,
+        r(closing bound of its stamped relative velocity), on the states stamped ``fresh``
+        (the same numbers on both sides: sensing is symmetric). Sorted (i, j), i < j.
+
+        Departure from a constant radius r(2 ||v_max||): a pair's radius follows its own
+        relative speed, re-evaluated every step, so that a formation flying together is
+        not all-to-all (r(2 ||v_max||) is 56 m at the paper's limits). A pair enters
+        before it can no longer brake: between two steps its distance shrinks by at most
+        s dt and its r(s) grows by at most r'(s) 2 ||a_max|| dt, both far below the 1 m of r.
+        """
+        if k >= self._next_search:
+            self._next_search = k + REFRESH
+            self._candidates = self._candidate_pairs(self._hist_p[fresh % self.H], self._hist_v[fresh % self.H])
+        C = self._candidates
+        if len(C):
+            P, Vel = self._hist_p[fresh % self.H], self._hist_v[fresh % self.H]
+            d = P[C[:, 0]] - P[C[:, 1]]
+            w = Vel[C[:, 0]] - Vel[C[:, 1]]
+            dist = np.sqrt(np.einsum("pc,pc->p", d, d))
+            s = self._closing_bound(np.sqrt(np.einsum("pc,pc->p", w, w)))
+            C = C[dist <= self.sensing_radius(s)]
+        keys = np.union1d(self._fixed_pairs[:, 0] * self.n + self._fixed_pairs[:, 1], C[:, 0] * self.n + C[:, 1])
+        return np.column_stack([keys // self.n, keys % self.n]).astype(np.int64).reshape(-1, 2)
 
     # ---- the network ------------------------------------------------------------------
 
@@ -159,12 +227,10 @@ class DistributedFilter:
         if self._all_fixed:  # every pair is a range pair or a link: no search
             pairs = self._fixed_pairs
         else:
-            from scipy.spatial import cKDTree
-
-            near = cKDTree(self._hist_p[fresh % self.H]).query_pairs(self.sensing_radius(), output_type="ndarray")
-            pairs = np.unique(np.concatenate([self._fixed_pairs, np.sort(near.reshape(-1, 2), axis=1)]),
-                              axis=0).astype(np.int64)
+            pairs = self._neighbour_pairs(k, fresh)
         if not len(pairs):
+            self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
+            self._last_pairs = pairs.reshape(0, 2)
             return pairs.reshape(0, 2)
         I, J = pairs[:, 0], pairs[:, 1]
         entering = ~self._was_neighbour[I, J]
@@ -175,8 +241,9 @@ class DistributedFilter:
         self._stamp[J[upd], I[upd]] = fresh
         self.counts["exchanges"] += len(pairs)
         self.counts["dropped"] += int((~upd).sum())
-        self._was_neighbour[:] = False
+        self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
         self._was_neighbour[I, J] = True
+        self._last_pairs = pairs
         return pairs
 
     def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray) -> R.LocalView:
@@ -203,9 +270,20 @@ class DistributedFilter:
             z = np.zeros(0)
             return R.HalfRows(np.zeros(0, int), np.zeros((0, 3)), z, z, np.zeros(0, np.int8))
         lim, qp = self.limits, self._qp
-        cand = qp.obstacle_candidates(p, v, K, self.obstacles, lim, lim.dt)
-        lay = qp.RowLayout.build(self.n, K, np.zeros((0, 2), int), np.zeros(0, bool))
-        rows = qp.safety_rows(p, v, lay, lim, self.obstacles, candidates=cand)
+        if self._obstacle_cache is None or self.k >= self._next_obstacle_search:
+            # every obstacle within reach for the next REFRESH steps (the broad phase's
+            # horizon covers them, and with K slots per agent none is dropped), in as many
+            # columns as the busiest agent needs; the layout is kept while that count is
+            cand = qp.obstacle_candidates(p, v, K, self.obstacles, lim, REFRESH * lim.dt)
+            used = int((cand >= 0).sum(axis=1).max(initial=0))
+            cand = np.ascontiguousarray(-np.sort(-cand, axis=1)[:, :max(used, 1)])
+            lay = self._obstacle_cache[0] if self._obstacle_cache is not None else None
+            if lay is None or lay.K_obs != cand.shape[1]:
+                lay = qp.RowLayout.build(self.n, cand.shape[1], np.zeros((0, 2), int), np.zeros(0, bool))
+            self._obstacle_cache = (lay, qp.slot_table(lay, cand, self.obstacles, lim))
+            self._next_obstacle_search = self.k + REFRESH
+        lay, table = self._obstacle_cache
+        rows = qp.safety_rows(p, v, lay, lim, self.obstacles, table=table)
         a = np.flatnonzero(rows.active)
         hard = -rows.h[a] / lim.dt
         return R.HalfRows(lay.i[a], rows.Ji[a], np.maximum(rows.b[a], hard), hard,
@@ -253,25 +331,36 @@ class DistributedFilter:
         starts = np.searchsorted(agent[order], np.arange(n + 1))
         shared = (time.perf_counter() - t0) / max(n, 1)
 
-        out = np.empty((n, 3))
         reason = np.zeros(n, dtype=np.int64)
         active = iters = 0
         overspeed = (np.abs(v) > lim.v_max * (1 + self._qp.OVERSPEED_TOL)).any(axis=1)
+        stale = np.zeros(n, dtype=bool)
+        stale[stale_agents] = True
         dv = lim.a_max * lim.dt
-        for i in range(n):
+        # _agent_step's shortcut for every agent in one compiled call; the others go through it
+        ta = time.perf_counter()
+        out, done = self._kernels.local_shortcut(v, v_nom, np.ascontiguousarray(G), b_soft, b_hard, order.astype(np.int64),
+                                      starts.astype(np.int64), lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
+        special = overspeed | stale | ~np.isfinite(v_nom).all(axis=1)
+        done &= ~special
+        self.counts["skipped"] += int(done.sum())
+        shortcut = (time.perf_counter() - ta) / max(n, 1)
+        for ii in np.flatnonzero(~done):
+            i = int(ii)
             ta = time.perf_counter()
             sel = order[starts[i]:starts[i + 1]]
-            if overspeed[i] or i in stale_agents or not np.isfinite(v_nom[i]).all():
+            if special[i]:
                 out[i] = v[i] - np.clip(v[i], -dv, dv)
-                reason[i] = (REASON_OVERSPEED if overspeed[i] else REASON_STALE if i in stale_agents
-                             else REASON_NOMINAL)
+                reason[i] = (REASON_OVERSPEED if overspeed[i] else REASON_STALE if stale[i] else REASON_NOMINAL)
             else:
                 out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel],
                                                                  firm[sel])
                 active += a_i
                 iters += it
             if self.keep_times:
-                self.agent_times.append(shared + time.perf_counter() - ta)
+                self.agent_times.append(shared + shortcut + time.perf_counter() - ta)
+        if self.keep_times:
+            self.agent_times.extend([shared + shortcut] * int(done.sum()))
         self.counts["steps"] += 1
         self.counts["agent_steps"] += n
         self.counts["overspeed"] += int(overspeed.sum())

@@ -1,0 +1,97 @@
+"""qp-distributed at scale (issue 16, item 2): the compiled shortcut is _agent_step's first
+branch, and the per-pair sensing radius never misses a pair that a brute-force search over
+all pairs finds within its radius."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safeform.filter.distributed import DistributedFilter
+from safeform.filter.distributed import kernels as DK
+from safeform.filter.distributed.filter import MARGIN_Z, REFRESH, Z_CAP
+from safeform.world.generate import GenerateParams, generate_scenario
+from safeform.world.scenario import load_scenario, scenario_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def head_on():
+    f = DistributedFilter()
+    f.reset(load_scenario(ROOT / "scenarios" / "head_on_swap.yaml").with_overrides(filter={"kind": "qp-distributed"}))
+    return f
+
+
+def test_the_compiled_shortcut_is_the_agent_steps_first_branch(head_on):
+    f, lim = head_on, head_on.limits
+    rng = np.random.default_rng(7)
+    n, rows_per = 300, 4
+    v = rng.uniform(-1, 1, (n, 3)) * lim.v_max * rng.choice([0.2, 1.0], size=(n, 1))
+    v_nom = v + rng.normal(size=(n, 3)) * rng.choice([1e-4, 1e-2, 1.0], size=(n, 1))
+    v_nom[5] = np.nan
+    agent = np.repeat(np.arange(n), rows_per)
+    G = rng.normal(size=(len(agent), 3))
+    G[::17] = 0.0  # degenerate rows
+    b_soft = np.einsum("mc,mc->m", G, v[agent]) + rng.normal(size=len(agent)) * 0.02
+    b_hard = b_soft - np.abs(rng.normal(size=len(agent))) * 0.01
+    b_hard[::34] = 1.0  # a degenerate hard row asking for more than nothing
+    order = np.argsort(agent, kind="stable")
+    starts = np.searchsorted(agent[order], np.arange(n + 1))
+    out, done = DK.local_shortcut(v, v_nom, G, b_soft, b_hard, order, starts, lim.v_max, lim.a_max, lim.dt, Z_CAP,
+                                  MARGIN_Z)
+    assert 0 < done.sum() < n - 1 and not done[5]
+    for i in range(n):
+        if i == 5:
+            continue
+        sel = order[starts[i]:starts[i + 1]]
+        before = f.counts["skipped"]
+        vi, reason, _, iters = f._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel])
+        took_shortcut = f.counts["skipped"] == before + 1
+        assert took_shortcut == done[i], i
+        if done[i]:
+            np.testing.assert_array_equal(out[i], vi)
+
+
+def _brute_force(f, P, Vel):
+    """Every pair within its own sensing radius, over all n (n - 1) / 2 pairs."""
+    I, J = np.triu_indices(len(P), 1)
+    dist = np.linalg.norm(P[I] - P[J], axis=1)
+    s = f._closing_bound(np.linalg.norm(Vel[I] - Vel[J], axis=1))
+    keep = dist <= f.sensing_radius(s)
+    return set(zip(I[keep].tolist(), J[keep].tolist()))
+
+
+def test_the_neighbour_search_finds_every_pair_within_its_radius():
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="spheres", seed=3, agents=120, formation="grid",
+                                                             density=0.0)))
+    sc = sc.with_overrides(filter={"kind": "qp-distributed"})
+    f = DistributedFilter()
+    f.reset(sc)
+    rng = np.random.default_rng(11)
+    lim = f.limits
+    # a swarm that spreads apart at various speeds, some agents much faster: pairs enter and
+    # leave their radii during a search period
+    P = rng.uniform(-40, 40, (sc.n, 3))
+    Vel = rng.normal(size=(sc.n, 3)) * rng.choice([0.05, 0.5, 2.5], size=(sc.n, 1))
+    Vel = np.clip(Vel, -lim.v_max, lim.v_max)
+    acc = rng.uniform(-1, 1, (sc.n, 3)) * lim.a_max
+    found = 0
+    f._hist_p[:] = P
+    f._hist_v[:] = Vel
+    for k in range(3 * REFRESH):
+        f._hist_p[k % f.H] = P
+        f._hist_v[k % f.H] = Vel
+        got = f._neighbour_pairs(k, k)
+        want = _brute_force(f, P, Vel)
+        fixed = set(map(tuple, f._fixed_pairs.tolist()))
+        assert want <= set(map(tuple, got.tolist()))
+        assert set(map(tuple, got.tolist())) <= want | fixed
+        found += len(want - fixed)
+        Vel = np.clip(Vel + acc * lim.dt, -lim.v_max, lim.v_max)
+        P = P + Vel * lim.dt
+    assert found > 100
+    # far fewer than all pairs at the constant radius r(2 ||v_max||)
+    assert len(got) < sc.n * (sc.n - 1) / 2 / 3
