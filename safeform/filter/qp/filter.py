@@ -71,6 +71,13 @@ Formulation choices (improvements on SPEC.md, also in README "Design"):
   so with no safety row active the QP still returns exactly the paper's clamp.
 * Shortcut. When the nominal clipped into the box keeps every row (margin included),
   it is the QP's exact solution; the solver is then not called (iterations recorded as 0).
+* Split (n > ``SPLIT_ABOVE``). The reduced QP falls apart into parts that share no agent
+  (the connected components of the agents joined by their finite pair and range rows):
+  its cost is a sum over agents and each row involves one part only, so its solution is
+  the union of the parts' solutions. Each part is its own small OSQP problem, set up and
+  warm-started while its row set lasts (one new row no longer sets up the whole swarm's
+  problem again), and a part whose rows the clipped nominal keeps is the shortcut itself.
+  The step's iteration count is the largest part's.
 * The per-step arithmetic runs in compiled kernels (``safeform.filter.qp.kernels``); the NumPy
   functions here (``safety_rows``, ``build_safety_qp``) build the same rows and QP for
   inspection and tests.
@@ -772,8 +779,12 @@ class _Reduced:
 
 
 #: Reduced problems kept per filter (by finite-row set): flickering between a few sets
-#: reuses their OSQP setups.
+#: reuses their OSQP setups. With the QP split into parts, at least two per part.
 REDUCED_CACHE = 8
+#: Above this many agents the reduced QP is split into its independent parts
+#: (``kernels.row_components``), one OSQP problem each; up to it one problem is cheaper
+#: than several calls, and the reference runs (n = 4) keep their numbers to the bit.
+SPLIT_ABOVE = 30
 
 
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
@@ -822,6 +833,7 @@ class QPFilter:
         self.n = sc.n
         self.range_mask = sc.range_pair_mask
         self._reduced: OrderedDict[bytes, _Reduced] = OrderedDict()
+        self._cache_size = REDUCED_CACHE
         self.layout: RowLayout | None = None
         self.setups = 0
         #: safety rows in the problem OSQP solved on the last step (0: no solve)
@@ -852,7 +864,7 @@ class QPFilter:
         in this process.
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
-                    kernels.dropped_violations)
+                    kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
         if all(k.signatures for k in compiled):
             return
         f = QPFilter()
@@ -866,6 +878,10 @@ class QPFilter:
         slots = np.full((1, 2), -1, dtype=np.int64)
         kernels.keep_slots(slots, slots)
         kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
+        one = np.zeros(1, dtype=np.int64)
+        order, bounds = kernels.row_components(one, one, -np.ones(1, dtype=np.int64), 1)
+        kernels.parts_hold(np.zeros(3), 0, one, -np.ones(1, dtype=np.int64), np.zeros(3), np.zeros(1), 0.0, order,
+                           bounds)
         kernels.dropped_violations(np.zeros((1, 3)), np.zeros((1, 3)), slots, np.zeros((1, 3)), np.ones(1),
                                    np.ones(1, dtype=bool), np.zeros((1, 2)), np.zeros((1, 2, 3)), 0.1,
                                    np.ones(3), 0.5, 0.1, 1e-3)
@@ -930,7 +946,7 @@ class QPFilter:
             self._reduced.move_to_end(key)
             return red
         red = self._reduced[key] = _Reduced(self.layout, F, self._ws, self.limits, self._solver_cls)
-        if len(self._reduced) > REDUCED_CACHE:
+        while len(self._reduced) > self._cache_size:
             self._reduced.popitem(last=False)
         self.setups += 1
         return red
@@ -1041,19 +1057,36 @@ class QPFilter:
         self.solved_rows = F
         if F == 0:
             return self._certify(v0, z, 0, time.perf_counter() - t0)
-        try:
-            red = self._reduced_for(ws.finite[:F])
-            x, status, iters = red.solve(ws)
-        except osqp.OSQPException:
-            return self._fallback(v, 0, time.perf_counter() - t0, REASON_SOLVER_ERROR)
+        finite = ws.finite[:F]
+        if self.n > SPLIT_ABOVE:
+            # the independent parts (no row shares an agent with another part's): each
+            # is its own small OSQP problem, and a part whose rows z_box already keeps is
+            # solved by z_box itself (the shortcut above, per part)
+            lay = self.layout
+            order, bounds = kernels.row_components(finite, lay.i, lay.j, self.n)
+            held = kernels.parts_hold(ws.A_values, ws.a0, lay.i, lay.j, z, ws.rhs, MARGIN_Z, order, bounds)
+            parts = [order[bounds[c]:bounds[c + 1]] for c in np.flatnonzero(~held)]
+            self._cache_size = max(REDUCED_CACHE, 2 * len(parts))
+        else:
+            parts = [finite]
+        self.solved_rows = int(sum(len(part) for part in parts))
+        iters, unfinished = 0, False
+        for part in parts:
+            try:
+                red = self._reduced_for(part)
+                x, status, it = red.solve(ws)
+            except osqp.OSQPException:
+                return self._fallback(v, iters, time.perf_counter() - t0, REASON_SOLVER_ERROR)
+            iters = max(iters, it)
+            if status not in _USABLE:
+                return self._fallback(v, iters, time.perf_counter() - t0, REASON_SOLVER_STATUS)
+            # agents no finite row involves keep their clipped nominal
+            if x is None or not kernels.place(x, red.coords, ws.z_lo, ws.z_hi, z):
+                return self._fallback(v, iters, time.perf_counter() - t0, REASON_NON_FINITE)
+            unfinished |= status != osqp.SolverStatus.OSQP_SOLVED
         solve_time = time.perf_counter() - t0
-        if status not in _USABLE:
-            return self._fallback(v, iters, solve_time, REASON_SOLVER_STATUS)
-        # agents no finite row involves keep their clipped nominal
-        if x is None or not kernels.place(x, red.coords, ws.z_lo, ws.z_hi, z):
-            return self._fallback(v, iters, solve_time, REASON_NON_FINITE)
         out = self._certify(v0, z, iters, solve_time)
-        if status != osqp.SolverStatus.OSQP_SOLVED and out.status != STATUS_OK:
+        if unfinished and out.status != STATUS_OK:
             # An unfinished solve is used only if the rows themselves certify it.
             return self._fallback(v, iters, solve_time, REASON_UNFINISHED)
         return out

@@ -482,3 +482,67 @@ def dropped_violations(p, v, dropped, centers, radii, sphere, ex_dist, ex_nrm, R
             if not rate >= b:  # a NaN breaks the row too
                 bad[i] += 1
     return bad
+
+
+@njit(cache=True)
+def _root(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True)
+def row_components(rows, row_i, row_j, n):
+    """The independent parts of a QP over the rows ``rows`` (F,): two rows are in one part
+    when they share an agent (pair rows join their two agents). Returns (order (F,), the
+    rows grouped by part, each group ascending; bounds (C + 1,), part c is
+    ``order[bounds[c]:bounds[c + 1]]``), parts ordered by their first row."""
+    F = rows.shape[0]
+    parent = np.arange(n)
+    for m in range(F):
+        r = rows[m]
+        j = row_j[r]
+        if j >= 0:
+            a = _root(parent, row_i[r])
+            b = _root(parent, j)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    label = np.full(n, -1, dtype=np.int64)
+    comp = np.empty(F, dtype=np.int64)
+    C = 0
+    for m in range(F):
+        a = _root(parent, row_i[rows[m]])
+        if label[a] < 0:
+            label[a] = C
+            C += 1
+        comp[m] = label[a]
+    bounds = np.zeros(C + 1, dtype=np.int64)
+    for m in range(F):
+        bounds[comp[m] + 1] += 1
+    for c in range(C):
+        bounds[c + 1] += bounds[c]
+    fill = bounds[:-1].copy()
+    order = np.empty(F, dtype=np.int64)
+    for m in range(F):  # ascending m: each part's rows in their order in ``rows``
+        c = comp[m]
+        order[fill[c]] = rows[m]
+        fill[c] += 1
+    return order, bounds
+
+
+@njit(cache=True)
+def parts_hold(A_values, a0, row_i, row_j, z, rhs, margin, order, bounds):
+    """Per part of :func:`row_components`, does z (N,) keep every one of its rows (finite,
+    margin included; see :func:`rows_hold`)? Returns (C,) bool."""
+    M = rhs.shape[0]
+    C = A_values[a0 : a0 + 3 * M].reshape((M, 3))
+    P = bounds.shape[0] - 1
+    out = np.ones(P, dtype=np.bool_)
+    for c in range(P):
+        for m in range(bounds[c], bounds[c + 1]):
+            r = order[m]
+            if math.isfinite(rhs[r]) and _row_lhs(C, r, z, row_i[r], row_j[r]) < rhs[r] + margin:
+                out[c] = False
+                break
+    return out
