@@ -101,6 +101,31 @@ def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 4096) -> np.ndarra
     return out
 
 
+def _max_change(v: np.ndarray, v_nom: np.ndarray) -> float:
+    """max_i ||v_i - v_nom,i||, m/s."""
+    return float(np.linalg.norm(v - v_nom, axis=1).max())
+
+
+def _rows_of_steps(steps: int, ke: int, status, reason, slack, active, iters, stime, interv):
+    """The record's filter columns from the per-step ones: row j aggregates steps j ke ..
+    j ke + ke - 1 (of the first ``steps``): worst status, first non-zero reason, max of the
+    others (see the module docstring)."""
+    starts = np.arange(0, steps, ke)
+    worst = np.maximum.reduceat(status[:steps], starts)
+    rs = reason[:steps]
+    nz = np.flatnonzero(rs)  # the first non-zero reason at or after each row's first step
+    at = np.searchsorted(nz, starts)
+    ends = np.minimum(starts + ke, steps)
+    first = np.zeros(len(starts), dtype=rs.dtype)
+    ok = at < len(nz)
+    inside = ok.copy()
+    inside[ok] = nz[at[ok]] < ends[ok]  # and before the row's last step
+    first[inside] = rs[nz[at[inside]]]
+    agg = [np.maximum.reduceat(x[:steps], starts) for x in (slack, active, iters, stime)]
+    change = np.maximum.reduceat(interv[:steps], starts) if ke > 1 else None
+    return (worst, first, *agg, change)
+
+
 def simulate(
     scenario: Scenario,
     planner: NominalPlanner | None = None,
@@ -131,15 +156,15 @@ def simulate(
     P = np.empty((R, n, 3))
     V = np.empty((R, n, 3))
     VN = np.empty((R, n, 3))
-    status = np.zeros(R, dtype=np.int8)
-    reason = np.zeros(R, dtype=np.int8)
-    slack = np.zeros(R)
-    active = np.zeros(R, dtype=np.int32)
-    iters = np.zeros(R, dtype=np.int32)
-    stime = np.zeros(R)
+    # the filter's per-step scalars, one entry per control step; rows aggregate them after the loop
+    step_status = np.zeros(K, dtype=np.int8)
+    step_reason = np.zeros(K, dtype=np.int8)
+    step_slack = np.zeros(K)
+    step_active = np.zeros(K, dtype=np.int32)
+    step_iters = np.zeros(K, dtype=np.int32)
+    step_time = np.zeros(K)
+    step_interv = np.zeros(K) if ke > 1 else np.zeros(0)
     target = np.empty((R, 3))
-    interv = np.zeros(R)  # filled in the loop when ke > 1
-    n_uncertified = n_fallback = 0
 
     D = sc.delay_steps
     ring = np.empty((D + 1, n, 3))
@@ -170,21 +195,11 @@ def simulate(
         j, phase = divmod(k, ke)
         if phase == 0:
             P[j], V[j], VN[j] = p, out.v, v_nom
-            status[j], slack[j], active[j], reason[j] = out.status, out.slack, out.active, out.reason
-            iters[j], stime[j] = out.iterations, out.solve_time
             target[j] = planner.target
-            if ke > 1:
-                interv[j] = np.linalg.norm(out.v - v_nom, axis=1).max()
-        else:  # aggregate into the row this step follows
-            status[j] = max(status[j], out.status)
-            reason[j] = reason[j] or out.reason
-            slack[j] = max(slack[j], out.slack)
-            active[j] = max(active[j], out.active)
-            iters[j] = max(iters[j], out.iterations)
-            stime[j] = max(stime[j], out.solve_time)
-            interv[j] = max(interv[j], np.linalg.norm(out.v - v_nom, axis=1).max())
-        n_uncertified += out.status != STATUS_OK
-        n_fallback += out.status == STATUS_FALLBACK
+        step_status[k], step_slack[k], step_active[k], step_reason[k] = out.status, out.slack, out.active, out.reason
+        step_iters[k], step_time[k] = out.iterations, out.solve_time
+        if ke > 1:
+            step_interv[k] = _max_change(out.v, v_nom)
         if settled is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
             if arrival is None:
                 arrival = tk
@@ -202,6 +217,10 @@ def simulate(
             progress(tk, sc.simulation.t_max)
     wall = time.perf_counter() - start
     T = last + 1
+    status, reason, slack, active, iters, stime, interv = _rows_of_steps(
+        steps, ke, step_status, step_reason, step_slack, step_active, step_iters, step_time, step_interv)
+    n_uncertified = int(np.count_nonzero(step_status[:steps] != STATUS_OK))
+    n_fallback = int(np.count_nonzero(step_status[:steps] == STATUS_FALLBACK))
     if progress is not None:
         progress(t[last], sc.simulation.t_max)
     sub = getattr(planner, "subgoals", [])
@@ -215,17 +234,17 @@ def simulate(
         offsets=sc.offsets,
         dt=dt,
         filter=flt.name,
-        filter_status=status[:T],
-        slack=slack[:T],
-        active_rows=active[:T],
-        intervention=_intervention(V[:T], VN[:T]) if ke == 1 else interv[:T],
-        solver_iterations=iters[:T],
-        solve_time=stime[:T],
+        filter_status=status,
+        slack=slack,
+        active_rows=active,
+        intervention=_intervention(V[:T], VN[:T]) if ke == 1 else interv,
+        solver_iterations=iters,
+        solve_time=stime,
         target=target[:T],
         subgoal_t=np.array([s[0] for s in sub], dtype=float),
         subgoals=np.array([s[1] for s in sub], dtype=float).reshape(-1, 3),
         record_every=ke,
-        filter_reason=reason[:T],
+        filter_reason=reason,
         steps=int(steps),
         step_uncertified=int(n_uncertified),
         step_fallbacks=int(n_fallback),
