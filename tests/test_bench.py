@@ -58,6 +58,12 @@ def test_quick_bench_writes_both_files(tmp_path):
         assert "error" not in p, p.get("error")
         assert _positive(p["filter_step"]["median_us"]) and _positive(p["real_time_factor"])
         assert p["peak_rss_mib"] >= p["peak_rss_mib_before_flight"] > 0
+    assert set(d["curves"]) == {"qp", "qp-distributed"} and d["curves"]["qp"] == d["curve"]
+    for cv in d["curves"].values():  # issue 16's forest, both filters
+        assert [p["n"] for p in cv["points"]] == [4, 10] and "generate forest --seed 5" in cv["world"]
+        assert all("error" not in p and p["world"] == "forest" and p["uncertified_steps"] == 0 for p in cv["points"])
+        assert all(_positive(p["wall_per_simulated_second"]) for p in cv["points"])
+    assert {"d.qp_rtf_n10", "d.qp-distributed_rtf_n10"} <= set(data["targets"])
     runs = {r["record_every"]: r for r in d["memory"]["runs"]}
     assert set(runs) == {1, 10} and all("error" not in r for r in runs.values())
     assert runs[1]["steps"] == runs[10]["steps"] == round(d["memory"]["seconds"] / 0.001) + 1

@@ -18,11 +18,15 @@ b. Real-time factor of the closed loop (``simulate``: planner, filter, dynamics,
    baselines.
 c. Filter cost per step as the formation grows: n agents on a grid among 100 random
    sphere obstacles, generated in code.
-d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200 among 200 random
-   spheres (``scaling_scenario``), each point in its own Python subprocess so that its
+d. Scaling curve (``bench_scaling_curve``): n = 4, 10, 30, 100, 200, 500, 1000 in the
+   generated forest of issue 16 (``safeform generate forest --seed 5 --agents n
+   --formation grid --t-max 1``, ``forest_scenario``), flown 1 s with the qp filter and
+   with qp-distributed, each point in its own Python subprocess so that its
    peak resident memory (``peak_rss_mib``: VmHWM read in the child
    after the run) belongs to that run alone: filter cost per step, whole-loop real-time
-   factor, peak RSS. Then the memory of a long flight: 100 agents, 60 s at dt = 1 ms,
+   factor, peak RSS; targets: real-time factor >= 1 at the largest n and growth of the
+   wall time per simulated second <= 12x from n = 100 to it, for both filters. Then the
+   memory of a long flight: 100 agents among 200 random spheres, 60 s at dt = 1 ms,
    with record_every 1 and 10 (quick mode: 10 agents, 0.5 s), flown with the qp filter,
    and the qp filter's own memory measured on short flights against none; the report
    says exactly which filter flew it and for how long. ``safeform bench --scaling`` runs only d and merges it into
@@ -112,9 +116,10 @@ class BenchConfig:
     rtf_t_max: float | None  # b: None = the scenario's own t_max
     scaling_n: tuple[int, ...]  # c
     scaling_seconds: float  # c
-    curve_n: tuple[int, ...] = (4, 10, 30, 100, 200)  # d
+    curve_n: tuple[int, ...] = (4, 10, 30, 100, 200, 500, 1000)  # d
     curve_seconds: float = 1.0  # d, simulated per point
-    curve_obstacles: int = 200  # d
+    curve_obstacles: int = 200  # d: the spheres of the long flight's world
+    curve_filters: tuple[str, ...] = ("qp", "qp-distributed")  # d: one curve each
     memory_n: int = 100  # d, the long flight
     memory_seconds: float = 60.0  # d
     memory_filter: str = "qp"  # d: the filter of the long flight
@@ -649,16 +654,34 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+#: Section d's world: ``safeform generate forest --seed FOREST_SEED --agents n --formation grid``.
+FOREST_SEED = 5
+#: Section d's targets (issue 16): real-time factor at the largest n, and growth of the wall
+#: time per simulated second from n = GROWTH_FROM to the largest n.
+TARGET_CURVE_RTF = 1.0
+TARGET_CURVE_GROWTH = 12.0
+GROWTH_FROM = 100
+
+
+def forest_scenario(n: int, seconds: float) -> Scenario:
+    """The world of ``safeform generate forest --seed 5 --agents n --formation grid --t-max seconds``."""
+    from safeform.world.generate import GenerateParams, generate_scenario
+
+    return scenario_from_dict(generate_scenario(GenerateParams(kind="forest", seed=FOREST_SEED, agents=n,
+                                                               formation="grid", t_max=seconds)))
+
+
 def measure_point(n: int, seconds: float, n_obstacles: int, record_every: int = 1,
-                  filter_kind: str = "qp", stop_at_arrival: bool = True) -> dict[str, Any]:
-    """Fly ``scaling_scenario(n)`` for ``seconds`` with ``n_obstacles`` spheres in *this*
-    process and measure it: filter and planner cost per step (us), real-time factor, and
-    this process's peak RSS (MiB) before and after; ``stop_at_arrival=False`` flies the
-    whole ``seconds`` even after the leader reaches the goal. Meant to run in a fresh subprocess
-    (:func:`run_point`), where the peak belongs to this run alone."""
+                  filter_kind: str = "qp", stop_at_arrival: bool = True, world: str = "spheres") -> dict[str, Any]:
+    """Fly ``scaling_scenario(n)`` (``n_obstacles`` spheres) or, with ``world="forest"``,
+    :func:`forest_scenario` for ``seconds`` in *this* process and measure it: filter and
+    planner cost per step (us), real-time factor, and this process's peak RSS (MiB)
+    before and after; ``stop_at_arrival=False`` flies the whole ``seconds`` even after the
+    leader reaches the goal. Meant to run in a fresh subprocess (:func:`run_point`), where
+    the peak belongs to this run alone."""
     base = load_scenario(SCENARIO_PATH)
     rss_start = peak_rss_mib()
-    s = scaling_scenario(n, base, seconds, n_obstacles=n_obstacles)
+    s = forest_scenario(n, seconds) if world == "forest" else scaling_scenario(n, base, seconds, n_obstacles=n_obstacles)
     s = s.with_overrides(filter={"kind": filter_kind},
                          simulation={"record_every": int(record_every), "stop_at_arrival": bool(stop_at_arrival)})
     rss_before = peak_rss_mib()
@@ -671,7 +694,7 @@ def measure_point(n: int, seconds: float, n_obstacles: int, record_every: int = 
     inner = getattr(flt, "inner", None)
     layout = getattr(inner, "layout", None)
     return {
-        "n": n, "obstacles": len(s.obstacles), "filter": filter_kind, "record_every": int(record_every),
+        "n": n, "obstacles": len(s.obstacles), "filter": filter_kind, "record_every": int(record_every), "world": world,
         "simulated_seconds": float(res.steps * traj.dt) if res.steps else float(traj.t[-1] + traj.dt),
         "steps": int(res.steps or traj.T), "rows": int(traj.T),
         "safety_rows": int(layout.M) if layout is not None else None,
@@ -718,14 +741,11 @@ def bench_scaling_curve(cfg: BenchConfig, kept_memory: dict | None = None) -> di
     ``kept_memory``: a memory part measured earlier (``d["memory"]`` of a bench.json) to
     keep instead of flying the long flights again (they take most of section d's time).
     """
-    points = [run_point(n=n, seconds=cfg.curve_seconds, n_obstacles=cfg.curve_obstacles) for n in cfg.curve_n]
-    ok = [p for p in points if "error" not in p]
-    for p in ok:
-        p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], ok[0]["filter_step"]["median_us"])
+    curves = {kind: _curve(cfg, kind) for kind in cfg.curve_filters}
+    first = curves[cfg.curve_filters[0]]
+    extra = {"curves": curves, "targets": _curve_targets(curves)}
     if kept_memory is not None:
-        return {"curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp",
-                          "points": points},
-                "memory": kept_memory}
+        return {"curve": first, **extra, "memory": kept_memory}
     memory = [run_point(n=cfg.memory_n, seconds=cfg.memory_seconds, n_obstacles=cfg.curve_obstacles,
                         record_every=k, filter_kind=cfg.memory_filter, stop_at_arrival=False)
               for k in cfg.memory_record_every]
@@ -737,33 +757,54 @@ def bench_scaling_curve(cfg: BenchConfig, kept_memory: dict | None = None) -> di
     if all("error" not in v for v in short.values()):
         qp_extra = short["qp"]["peak_rss_mib"] - short["none"]["peak_rss_mib"]
     return {
-        "curve": {"seconds": cfg.curve_seconds, "obstacles": cfg.curve_obstacles, "filter": "qp", "points": points},
+        "curve": first, **extra,
         "memory": {"n": cfg.memory_n, "seconds": cfg.memory_seconds, "filter": cfg.memory_filter,
                    "runs": memory, "short_runs": short, "qp_extra_peak_rss_mib": qp_extra},
     }
 
 
+def _curve(cfg: BenchConfig, kind: str) -> dict[str, Any]:
+    """One filter's points of the scaling curve in the forest world, each in its own subprocess."""
+    points = [run_point(n=n, seconds=cfg.curve_seconds, n_obstacles=0, filter_kind=kind, world="forest")
+              for n in cfg.curve_n]
+    ok = [p for p in points if "error" not in p]
+    for p in ok:
+        p["filter_median_ratio_to_first"] = _ratio(p["filter_step"]["median_us"], ok[0]["filter_step"]["median_us"])
+        p["wall_per_simulated_second"] = _ratio(p["wall_seconds"], p["simulated_seconds"])
+    return {"seconds": cfg.curve_seconds, "world": f"safeform generate forest --seed {FOREST_SEED} --agents n "
+            f"--formation grid --t-max {cfg.curve_seconds:g}", "filter": kind, "points": points}
+
+
+def _curve_targets(curves: dict[str, dict]) -> dict[str, dict[str, Any]]:
+    """Per filter: real-time factor at the largest n (>= 1) and the growth of the wall time per
+    simulated second from n = GROWTH_FROM to it (<= 12x); met None where a point is missing."""
+    out: dict[str, dict[str, Any]] = {}
+    for kind, cv in curves.items():
+        pts = {p["n"]: p for p in cv["points"]}
+        big = max(pts)
+        top = pts[big]
+        rtf = top.get("real_time_factor")
+        out[f"{kind}_rtf_n{big}"] = {"target": f">= {TARGET_CURVE_RTF:g} at n = {big}, {kind}", "measured": rtf,
+                                     "met": None if rtf is None else bool(rtf >= TARGET_CURVE_RTF)}
+        base = pts.get(GROWTH_FROM)
+        growth = (float("nan") if base is None or "error" in base or "error" in top
+                  else _ratio(top["wall_per_simulated_second"], base["wall_per_simulated_second"]))
+        out[f"{kind}_growth_{GROWTH_FROM}_to_{big}"] = _ratio_target(
+            f"<= {TARGET_CURVE_GROWTH:g}x wall per simulated second, n = {GROWTH_FROM} -> {big}, {kind}", growth,
+            TARGET_CURVE_GROWTH)
+    return out
+
+
 def render_scaling_markdown(d: dict, mode: str) -> list[str]:
     """The section d lines of bench.md."""
-    cv, mem = d["curve"], d["memory"]
+    mem = d["memory"]
     L = ["## d. Scaling curve: filter cost, real-time factor and peak memory against n", ""]
-    L.append(f"n agents on a grid (as in c) among {cv['obstacles']} random spheres, {cv['seconds']:g} s simulated "
-             f"with the {cv['filter']} filter, every point in its own Python subprocess; peak RSS is that "
-             "process's own peak (VmHWM) after the flight (the interpreter and imports included; the value before the "
-             "flight is shown beside it).")
-    L.append("")
-    L.append("| n | obstacles | safety rows | filter step median / p99 (us) | planner step median (us) "
-             "| real-time factor | peak RSS before / after flight (MiB) | uncertified | process wall (s) |")
-    L.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for p in cv["points"]:
-        if "error" in p:
-            L.append(f"| {p['n']} | | | failed: {p['error']} | | | | | |")
-            continue
-        L.append(f"| {p['n']} | {p['obstacles']} | {_f(p['safety_rows'])} | {_f(p['filter_step']['median_us'])} / "
-                 f"{_f(p['filter_step']['p99_us'])} | {_f(p['planner_step']['median_us'])} | "
-                 f"{_f(p['real_time_factor'])} | {_f(p['peak_rss_mib_before_flight'])} / {_f(p['peak_rss_mib'])} | "
-                 f"{p['uncertified_steps']} | {_f(p['process_wall_seconds'])} |")
-    L.append("")
+    for cv in d.get("curves", {"qp": d["curve"]}).values():
+        L.extend(_render_curve(cv))
+    for name, t in d.get("targets", {}).items():
+        L.append(f"- {name}: {t['target']}: measured {_f(t['measured'])}, {_met(t['met'])}")
+    if d.get("targets"):
+        L.append("")
     L.append(f"### Memory of a long flight: {mem['n']} agents, {mem['seconds']:g} s at dt = 1 ms")
     L.append("")
     L.append(f"Measured, not estimated: each row below flew the whole {mem['seconds']:g} s (the leader does not "
@@ -795,6 +836,32 @@ def render_scaling_markdown(d: dict, mode: str) -> list[str]:
     if mode == "quick":
         L.append("")
         L.append("(quick mode: small n and short flights, a smoke run, not for the record.)")
+    L.append("")
+    return L
+
+
+def _render_curve(cv: dict) -> list[str]:
+    """One filter's scaling table of section d."""
+    world = cv.get("world") or f"n agents on a grid (as in c) among {cv.get('obstacles')} random spheres"
+    L = [f"### {cv['filter']}", ""]
+    L.append(f"World: {world}; {cv['seconds']:g} s simulated with the {cv['filter']} filter, every point in its "
+             "own Python subprocess; peak RSS is that process's own peak (VmHWM) after the flight (the interpreter "
+             "and imports included; the value before the flight is shown beside it). Wall per simulated second: "
+             "planner, filter, dynamics and record.")
+    L.append("")
+    L.append("| n | obstacles | safety rows | filter step median / p99 (us) | planner step median (us) "
+             "| real-time factor | wall per simulated s | peak RSS before / after flight (MiB) | uncertified "
+             "| process wall (s) |")
+    L.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for p in cv["points"]:
+        if "error" in p:
+            L.append(f"| {p['n']} | | | failed: {p['error']} | | | | | | |")
+            continue
+        L.append(f"| {p['n']} | {p['obstacles']} | {_f(p['safety_rows'])} | {_f(p['filter_step']['median_us'])} / "
+                 f"{_f(p['filter_step']['p99_us'])} | {_f(p['planner_step']['median_us'])} | "
+                 f"{_f(p['real_time_factor'])} | {_f(p.get('wall_per_simulated_second'))} | "
+                 f"{_f(p['peak_rss_mib_before_flight'])} / {_f(p['peak_rss_mib'])} | "
+                 f"{p['uncertified_steps']} | {_f(p['process_wall_seconds'])} |")
     L.append("")
     return L
 
@@ -834,6 +901,9 @@ def run_scaling_only(out_dir: Path, quick: bool = False, keep_memory: bool = Fal
         except (OSError, ValueError):
             data = {}
     data["d"] = _jsonable(d)
+    if isinstance(data.get("targets"), dict):
+        data["targets"] = {k: t for k, t in data["targets"].items() if not k.startswith("d.")}
+        data["targets"].update({f"d.{k}": t for k, t in d["targets"].items()})
     if all(k in data for k in ("a", "b", "c", "machine")):
         md = render_markdown(data)
     else:
@@ -1534,8 +1604,9 @@ def run_benchmarks(out_dir: Path, quick: bool = False, scenario_path: Path | Non
     # h is four cold IPOPT solves (minutes); a quick smoke run keeps a measured one instead
     h = bench_optimal_solves() if scaling and not quick else _kept_section(out_dir / "bench.json", "h")
     targets = {}
-    for sec, d in (("a", a), ("b", b), ("c", c), ("e", e)) + ((("f", f),) if f is not None else ()) + (("g", g),) + (
-            (("h", h),) if h is not None else ()):
+    d_targets = (("d", d_sec),) if d_sec is not None and "targets" in d_sec else ()
+    for sec, d in (("a", a), ("b", b), ("c", c)) + d_targets + (("e", e),) + ((("f", f),) if f is not None else ()) + (
+            ("g", g),) + ((("h", h),) if h is not None else ()):
         for k, t in d["targets"].items():
             targets[f"{sec}.{k}"] = t
     data: dict[str, Any] = {
