@@ -95,3 +95,47 @@ def test_the_neighbour_search_finds_every_pair_within_its_radius():
     assert found > 100
     # far fewer than all pairs at the constant radius r(2 ||v_max||)
     assert len(got) < sc.n * (sc.n - 1) / 2 / 3
+
+
+def test_the_compiled_pair_rows_are_the_rows_of_rows_py():
+    from safeform.filter.distributed import rows as R
+
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="spheres", seed=2, agents=60, formation="grid",
+                                                             density=0.0)))
+    f = DistributedFilter()
+    f.reset(sc.with_overrides(filter={"kind": "qp-distributed"}))
+    lim = f.limits
+    rng = np.random.default_rng(5)
+    n = sc.n
+    f._hist_p[:] = rng.normal(size=f._hist_p.shape) * 3
+    f._hist_v[:] = rng.uniform(-1, 1, f._hist_v.shape) * lim.v_max
+    f._hist_p[7, 3] = f._hist_p[7, 4]  # a coincident stamped pair
+    f._hist_v[7, 3] = f._hist_v[7, 4]
+    f.k = 60
+    I, J = np.triu_indices(n, 1)
+    pairs = np.column_stack([I, J])[rng.random(len(I)) < 0.2].astype(np.int64)
+    pairs = np.concatenate([np.array([[3, 4]]), pairs[~((pairs[:, 0] == 3) & (pairs[:, 1] == 4))]])
+    stamps = rng.integers(0, 61, len(pairs))
+    stamps[0] = 7
+    f._stamp[pairs[:, 0], pairs[:, 1]] = stamps
+    f._stamp[pairs[:, 1], pairs[:, 0]] = stamps
+    ranged = rng.random(len(pairs)) < 0.5
+    f._ranged = np.zeros((n, n), bool)
+    f._ranged[pairs[ranged, 0], pairs[ranged, 1]] = True
+    f._ranged[pairs[ranged, 1], pairs[ranged, 0]] = True
+    p = rng.normal(size=(n, 3)) * 3
+    v = rng.uniform(-1, 1, (n, 3)) * lim.v_max
+    view = f.views(p, v, pairs)
+    sep = R.separation_rows(view, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt)
+    rng_rows = R.range_rows(view, lim.R_C, lim.a_max, lim.a_brake, lim.kappa, lim.dt)
+    want = [np.concatenate([getattr(sep, a), getattr(rng_rows, a)]) for a in ("agent", "G", "b_soft", "b_hard", "kind")]
+    got = DK.pair_rows(p, v, pairs, stamps.astype(np.int64), ranged, f.k, f._hist_p, f._hist_v, lim.R_S, lim.a_max,
+                       lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 40)
+    assert rng_rows.agent.size and ranged.sum() >= 10
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[4], want[4])
+    for g, w in zip(got[1:4], want[1:4]):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+    stale = np.zeros(n, bool)
+    stale[np.unique(view.agent[view.age > 40])] = True
+    np.testing.assert_array_equal(got[5], stale)

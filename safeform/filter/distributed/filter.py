@@ -135,6 +135,7 @@ class DistributedFilter:
         keep = fixed[iu, ju]
         self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2).astype(np.int64)
         self._all_fixed = bool(keep.all())
+        self._fixed_keys = np.ascontiguousarray(self._fixed_pairs[:, 0] * self.n + self._fixed_pairs[:, 1])
         self._ranged = sc.range_pair_mask
         self._stuck = np.zeros(self.n, dtype=np.int64)
         self._stuck_steps = max(1, int(round(prm.deadlock_time / self.limits.dt)))
@@ -152,6 +153,11 @@ class DistributedFilter:
         one = np.zeros((1, 3))
         kernels.local_shortcut(one, one, one, np.zeros(1), np.zeros(1), np.zeros(1, np.int64), np.array([0, 1]),
                                lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
+        kernels.pair_rows(np.zeros((2, 3)), np.zeros((2, 3)), np.array([[0, 1]]), np.zeros(1, np.int64),
+                          np.ones(1, bool), 0, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), lim.R_S, lim.a_max,
+                          lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
+        kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
+                                1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
     def sensing_radius(self, closing: float | np.ndarray | None = None) -> float | np.ndarray:
         """Distance (m) within which two agents are neighbours, for a closing speed bound s:
@@ -191,8 +197,8 @@ class DistributedFilter:
         S = 2.0 * float(np.sqrt(np.einsum("ic,ic->i", dev, dev)).max(initial=0.0))
         S += 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1 + REFRESH) * lim.dt
         radius = float(self.sensing_radius(S)) + S * REFRESH * lim.dt
-        near = cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
-        return np.sort(near, axis=1).astype(np.int64)
+        near = np.sort(cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2), axis=1).astype(np.int64)
+        return np.ascontiguousarray(near[np.argsort(near[:, 0] * self.n + near[:, 1], kind="stable")])
 
     def _neighbour_pairs(self, k: int, fresh: int) -> np.ndarray:
         """The fixed pairs and every candidate pair within its own sensing radius,
@@ -208,16 +214,11 @@ class DistributedFilter:
         if k >= self._next_search:
             self._next_search = k + REFRESH
             self._candidates = self._candidate_pairs(self._hist_p[fresh % self.H], self._hist_v[fresh % self.H])
-        C = self._candidates
-        if len(C):
-            P, Vel = self._hist_p[fresh % self.H], self._hist_v[fresh % self.H]
-            d = P[C[:, 0]] - P[C[:, 1]]
-            w = Vel[C[:, 0]] - Vel[C[:, 1]]
-            dist = np.sqrt(np.einsum("pc,pc->p", d, d))
-            s = self._closing_bound(np.sqrt(np.einsum("pc,pc->p", w, w)))
-            C = C[dist <= self.sensing_radius(s)]
-        keys = np.union1d(self._fixed_pairs[:, 0] * self.n + self._fixed_pairs[:, 1], C[:, 0] * self.n + C[:, 1])
-        return np.column_stack([keys // self.n, keys % self.n]).astype(np.int64).reshape(-1, 2)
+        lim = self.limits
+        return self._kernels.neighbour_pairs(
+            self._candidates, self._hist_p[fresh % self.H], self._hist_v[fresh % self.H], self._fixed_keys, self.n,
+            lim.R_S, float(np.linalg.norm(lim.v_max)), self.D * lim.dt, lim.dt, lim.a_brake,
+            float(self._closing_bound(0.0)))
 
     # ---- the network ------------------------------------------------------------------
 
@@ -317,11 +318,14 @@ class DistributedFilter:
         self._hist_p[k % self.H] = p
         self._hist_v[k % self.H] = v
         pairs = self._exchange(k)
-        view = self.views(p, v, pairs)
-        stale_agents = np.unique(view.agent[view.age > self.D + self.params.max_silence])
-        parts = [self._obstacle_rows(p, v),
-                 R.separation_rows(view, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt),
-                 R.range_rows(view, lim.R_C, lim.a_max, lim.a_brake, lim.kappa, lim.dt)]
+        # the halves' rows of rows.separation_rows and rows.range_rows on self.views(p, v, pairs),
+        # in one compiled call from the history (tests/test_distributed_scale.py compares them)
+        I, J = pairs[:, 0], pairs[:, 1]
+        *pair_part, stale = self._kernels.pair_rows(
+            p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S, lim.a_max,
+            lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, self.D + self.params.max_silence)
+        stale_agents = np.flatnonzero(stale)
+        parts = [self._obstacle_rows(p, v), R.HalfRows(*pair_part)]
         agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
         G = np.concatenate([x.G for x in parts])
         b_soft = np.concatenate([x.b_soft for x in parts])
@@ -334,8 +338,6 @@ class DistributedFilter:
         reason = np.zeros(n, dtype=np.int64)
         active = iters = 0
         overspeed = (np.abs(v) > lim.v_max * (1 + self._qp.OVERSPEED_TOL)).any(axis=1)
-        stale = np.zeros(n, dtype=bool)
-        stale[stale_agents] = True
         dv = lim.a_max * lim.dt
         # _agent_step's shortcut for every agent in one compiled call; the others go through it
         ta = time.perf_counter()

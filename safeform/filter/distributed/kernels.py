@@ -75,3 +75,205 @@ def local_shortcut(v, v_nom, G, b_soft, b_hard, order, starts, v_max, a_max, dt,
             for c in range(3):
                 out[i, c] = v[i, c] + sc[c] * zb[c]
     return out, done
+
+
+@njit(cache=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True)
+def _braking_speed(h, a, dt):
+    k = 1.5 * a * dt
+    return -k + math.sqrt(k * k + 2.0 * a * max(h, 0.0))
+
+
+@njit(cache=True)
+def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake,
+              stale_age):
+    """Every half's separation and range rows in one call: the same rows, in the same order,
+    as ``rows.separation_rows`` and then ``rows.range_rows`` on the views of
+    ``DistributedFilter.views`` (halves: the pairs' lower agents first, then their upper
+    agents), built from the history instead of gathered views.
+
+    pairs (P, 2) i < j with their message stamps ``stamp`` (P,) and ``ranged`` (P,) bool;
+    hist_p, hist_v (H, n, 3) the recorded states (stamp s in row s % H). Returns (agent
+    (M,), G (M, 3), b_soft (M,), b_hard (M,), kind (M,) int8, stale (n,) bool: the agent
+    holds a message older than ``stale_age`` steps). Formulas: rows.py.
+    """
+    n = p.shape[0]
+    P = pairs.shape[0]
+    H = hist_p.shape[0]
+    Rn = 0
+    for q in range(P):
+        if ranged[q]:
+            Rn += 1
+    M = 2 * P + 4 * Rn
+    agent = np.empty(M, dtype=np.int64)
+    G = np.empty((M, 3))
+    b_soft = np.empty(M)
+    b_hard = np.empty(M)
+    kind = np.empty(M, dtype=np.int8)
+    stale = np.zeros(n, dtype=np.bool_)
+    # per pair: normal n (from j to i), plane point pi, frame velocity vbar, age
+    nrm = np.empty((P, 3))
+    pi = np.empty((P, 3))
+    vbar = np.empty((P, 3))
+    ages = np.empty(P, dtype=np.int64)
+    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    d = np.empty(3)
+    for q in range(P):
+        i = pairs[q, 0]
+        j = pairs[q, 1]
+        s = stamp[q]
+        age = k - s
+        ages[q] = age
+        if age > stale_age:
+            stale[i] = True
+            stale[j] = True
+        row = s % H
+        a = age * dt
+        acc = 0.0
+        for c in range(3):
+            d[c] = (hist_p[row, i, c] - hist_p[row, j, c]) + a * (hist_v[row, i, c] - hist_v[row, j, c])
+            acc += d[c] * d[c]
+        dist = math.sqrt(acc)
+        for c in range(3):
+            nrm[q, c] = d[c] / max(dist, 1e-12)
+            vbar[q, c] = 0.5 * (hist_v[row, i, c] + hist_v[row, j, c])
+            pi[q, c] = 0.5 * (hist_p[row, i, c] + hist_p[row, j, c]) + a * vbar[q, c]
+        if dist <= 1e-12:  # coincident: any common normal keeps the argument
+            nrm[q, 0] = 0.0
+            nrm[q, 1] = 0.0
+            nrm[q, 2] = 1.0
+    # separation: one row per half
+    x = np.empty(3)
+    for h in range(2 * P):
+        q = h % P
+        me = pairs[q, 0] if h < P else pairs[q, 1]
+        sg = 1.0 if h < P else -1.0
+        g = 0.0
+        nv = 0.0
+        a_n = 0.0
+        for c in range(3):
+            G[h, c] = sg * nrm[q, c]
+        for c in range(3):
+            x[c] = p[me, c] - pi[q, c]
+        g = _dot(G[h], x) - R_S
+        nv = _dot(G[h], vbar[q])
+        for c in range(3):
+            a_n += abs(G[h, c]) * a_max[c]
+        a_n *= 0.5 * braking_fraction
+        mu = 3.0 * a_norm * ((ages[q] + 1.0) * dt) ** 2
+        g_mu = max(g - mu, 0.0)
+        hard = nv - g / dt
+        agent[h] = me
+        b_hard[h] = hard
+        b_soft[h] = max(max(hard, nv - kappa * g_mu / dt), nv - _braking_speed(g_mu, a_n, dt))
+        kind[h] = 0
+    # range: the ranged halves in half order, a range row each, then a braking row each
+    r = 0.5 * R_C
+    eps2 = (a_norm * dt * dt) ** 2
+    ab = 0.5 * a_brake
+    m = 2 * Rn
+    t = 2 * P
+    x0 = np.empty(3)
+    w0 = np.empty(3)
+    x1 = np.empty(3)
+    sv = np.empty(3)
+    s_hat = np.empty(3)
+    w_hat = np.empty(3)
+    grad = np.empty(3)
+    vw = np.empty(3)
+    for h in range(2 * P):
+        q = h % P
+        if not ranged[q]:
+            continue
+        me = pairs[q, 0] if h < P else pairs[q, 1]
+        mu = 3.0 * a_norm * ((ages[q] + 1.0) * dt) ** 2
+        r_mu = max(r - mu, 0.0)
+        for c in range(3):
+            x0[c] = p[me, c] - pi[q, c]
+            w0[c] = v[me, c] - vbar[q, c]
+            x1[c] = x0[c] + dt * w0[c]
+        xx0 = _dot(x0, x0)
+        xx1 = _dot(x1, x1)
+        base = xx1 + eps2 - 2.0 * dt * _dot(x1, v[me])
+        hard = base - r * r
+        agent[t] = me
+        for c in range(3):
+            G[t, c] = -2.0 * dt * x1[c]
+        b_hard[t] = hard
+        b_soft[t] = max(hard, base - (xx0 + kappa * (r_mu * r_mu - xx0)))
+        kind[t] = 1
+        speed = math.sqrt(_dot(w0, w0))
+        for c in range(3):
+            sv[c] = x0[c] + 1.5 * dt * w0[c] + w0[c] * speed / (2 * ab)
+        gs = math.sqrt(_dot(sv, sv))
+        for c in range(3):
+            s_hat[c] = sv[c] / max(gs, 1e-12)
+            w_hat[c] = w0[c] / max(speed, 1e-12)
+        lead = 1.5 * dt + speed / (2 * ab)
+        ws = _dot(w0, s_hat) / (2 * ab)
+        for c in range(3):
+            grad[c] = lead * s_hat[c] + ws * w_hat[c]
+            vw[c] = vbar[q, c] + w0[c]
+        tb = t + m
+        agent[tb] = me
+        for c in range(3):
+            G[tb, c] = -grad[c]
+        b_soft[tb] = gs - r_mu - _dot(grad, vw)
+        b_hard[tb] = -np.inf
+        kind[tb] = 2
+        t += 1
+    return agent, G, b_soft, b_hard, kind, stale
+
+
+@njit(cache=True)
+def neighbour_pairs(cand, P, Vel, fixed_keys, n, R_S, V, tau, dt, a_brake, closing_extra):
+    """The sorted union of the fixed pairs (keys i n + j, sorted, unique) and the candidate
+    pairs ``cand`` (C, 2), i < j, sorted by key, that are within their own sensing radius
+
+        dist <= 2 R_S + s^2 / (2 (2 a_brake)) + 1.5 s dt + 2 V tau + 2 V dt + 1,
+        s = ||Vel_i - Vel_j|| + closing_extra
+
+    on the stamped states P, Vel (n, 3) (``DistributedFilter.sensing_radius`` and
+    ``_closing_bound``, term for term). Returns (pairs (m, 2) int64)."""
+    C = cand.shape[0]
+    F = fixed_keys.shape[0]
+    keep = np.empty(C, dtype=np.int64)
+    m = 0
+    for q in range(C):
+        i = cand[q, 0]
+        j = cand[q, 1]
+        dd = 0.0
+        ww = 0.0
+        for c in range(3):
+            d = P[i, c] - P[j, c]
+            w = Vel[i, c] - Vel[j, c]
+            dd += d * d
+            ww += w * w
+        s = math.sqrt(ww) + closing_extra
+        reach = s * s / (2.0 * 2.0 * a_brake) + 1.5 * s * dt
+        r = 2 * R_S + reach + 2 * V * tau + 2 * V * dt + 1.0
+        if math.sqrt(dd) <= r:
+            keep[m] = i * n + j
+            m += 1
+    out = np.empty((m + F, 2), dtype=np.int64)
+    a = 0
+    b = 0
+    t = 0
+    last = -1
+    while a < F or b < m:
+        if b >= m or (a < F and fixed_keys[a] <= keep[b]):
+            key = fixed_keys[a]
+            a += 1
+        else:
+            key = keep[b]
+            b += 1
+        if key != last:
+            out[t, 0] = key // n
+            out[t, 1] = key % n
+            t += 1
+            last = key
+    return out[:t].copy()
