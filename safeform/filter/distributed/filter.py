@@ -178,7 +178,7 @@ class DistributedFilter:
         r = 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
         return float(r) if np.ndim(r) == 0 else r
 
-    def _closing_bound(self, w: np.ndarray) -> np.ndarray:
+    def _closing_bound(self, w: float | np.ndarray) -> float | np.ndarray:
         """Bound of a pair's closing speed now, from its stamped relative velocity w (m/s):
         ||w|| + 2 ||a_max|| (D + 1) dt (each velocity changes by at most ||a_max|| dt a step)."""
         lim = self.limits
