@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 
 @njit(cache=True)
@@ -61,44 +61,36 @@ def reverse_links(edge_i, edge_j, n):
 
 
 @njit(cache=True)
-def _link_term(D, alpha, sig_coef, lin_coef, adaptive):
-    term = lin_coef * D
-    if sig_coef != 0.0:
-        s = abs(D) ** alpha
-        term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
-    if adaptive:
-        term *= 2.0 - math.exp(-(D * D))
-    return term
-
-
-@njit(cache=True, parallel=True)
 def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adaptive):
     """:func:`consensus` with each link's term computed once per pair of opposite links.
 
     The term of (j, i) is the negative of the term of (i, j): D changes sign, sig^alpha and
     the linear part are odd and the weight 2 - exp(-D^2) is even, and IEEE arithmetic
     keeps these identities exactly. So the term of a link whose opposite ``rev[e]`` came
-    earlier is that one's, negated. The terms (the powers and exponentials) are computed
-    in parallel (numba ``prange``); the sums then run over the links in the same order as
-    :func:`consensus`, and the two agree to the bit. ``rev`` from :func:`reverse_links`.
-    Returns (n, 3), m/s.
+    earlier is that one's, negated; the sums run over the links in the same order as
+    :func:`consensus`, and the two agree to the bit with half the powers and exponentials.
+    ``rev`` from :func:`reverse_links`. Returns (n, 3), m/s.
     """
     n = E.shape[0]
     m = edge_i.shape[0]
-    T = np.empty((m, 3))
-    for e in prange(m):
-        r = rev[e]
-        if not 0 <= r < e:
-            i = edge_i[e]
-            j = edge_j[e]
-            for c in range(3):
-                T[e, c] = _link_term(E[j, c] - E[i, c], alpha, sig_coef, lin_coef, adaptive)
     u = np.zeros((n, 3))
+    T = np.empty((m, 3))
     for e in range(m):
-        r = rev[e]
         i = edge_i[e]
+        j = edge_j[e]
+        r = rev[e]
         for c in range(3):
-            term = -T[r, c] if 0 <= r < e else T[e, c]
+            if 0 <= r < e:
+                term = -T[r, c]
+            else:
+                D = E[j, c] - E[i, c]
+                term = lin_coef * D
+                if sig_coef != 0.0:
+                    s = abs(D) ** alpha
+                    term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
+                if adaptive:
+                    term *= 2.0 - math.exp(-(D * D))
+            T[e, c] = term
             u[i, c] += a[e] * term
     return u
 
@@ -242,56 +234,6 @@ def _near_agents(i, cells, order, starts, mask, out):
 
 
 @njit(cache=True)
-def _repulsion_on(i, p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor, near, m, F):
-    """Agent i's row of :func:`sphere_repulsion_cells`: the obstacle columns, then the agents
-    ``near[:m]`` (ascending), into F[i]."""
-    K = centers.shape[0]
-    tg0 = goals[i, 0] - p[i, 0]
-    tg1 = goals[i, 1] - p[i, 1]
-    tg2 = goals[i, 2] - p[i, 2]
-    d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
-    g2 = 0.0
-    f0 = 0.0
-    f1_ = 0.0
-    f2_ = 0.0
-    for kk in range(K + m):
-        if kk < K:
-            x0 = p[i, 0] - centers[kk, 0]
-            x1 = p[i, 1] - centers[kk, 1]
-            x2 = p[i, 2] - centers[kk, 2]
-            rad = radii[i, kk]
-        else:
-            j = near[kk - K]
-            x0 = p[i, 0] - p[j, 0]
-            x1 = p[i, 1] - p[j, 1]
-            x2 = p[i, 2] - p[j, 2]
-            rad = r_agent
-        dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-        d_obs = dist - rad
-        if not d_obs <= d_max:
-            continue
-        d = max(d_obs, d_floor)
-        g = 1.0 / d - 1.0 / d_max
-        if improved:
-            f1 = k_rep * d_goal * d_goal * g / (d * d)
-            g2 += g * g
-        else:
-            f1 = k_rep * g / (d * d)
-        inv = 1.0 / max(dist, 1e-12)
-        f0 += f1 * x0 * inv
-        f1_ += f1 * x1 * inv
-        f2_ += f1 * x2 * inv
-    if improved and g2 != 0.0:
-        f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
-        f0 += f2 * tg0
-        f1_ += f2 * tg1
-        f2_ += f2 * tg2
-    F[i, 0] = f0
-    F[i, 1] = f1_
-    F[i, 2] = f2_
-
-
-@njit(cache=True, parallel=True)
 def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor):
     """:func:`sphere_repulsion` on the table [obstacles | agents] without its (n, n) half.
 
@@ -302,12 +244,12 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
     d_max, so only agents within d_max + r_agent matter, and those are found through a
     :func:`cell_list` with cubes of side 1.001 (d_max + r_agent): O(n) per call for a
     bounded density instead of O(n^2). The agents left out contribute exactly nothing in
-    the dense kernel (its ``continue``), so the two agree to the bit. Agents are split
-    into chunks that run in parallel (numba ``prange``); each agent's sum is its own.
+    the dense kernel (its ``continue``), so the two agree to the bit.
 
     p, goals (n, 3); centers (K, 3); radii (n, K) (-inf leaves an entry out). Returns (n, 3), m/s.
     """
     n = p.shape[0]
+    K = centers.shape[0]
     F = np.zeros((n, 3))
     cutoff = d_max + r_agent
     use_agents = cutoff >= 0.0 and n > 1
@@ -318,13 +260,48 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         order = np.zeros(0, dtype=np.int64)
         starts = np.zeros(1, dtype=np.int64)
         mask = 0
-    chunks = min(n, 32)
-    for ch in prange(chunks):
-        near = np.empty(n, dtype=np.int64)
-        for i in range(ch * n // chunks, (ch + 1) * n // chunks):
-            m = _near_agents(i, cells, order, starts, mask, near) if use_agents else 0
-            _repulsion_on(i, p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor, near, m, F)
+    near = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        tg0 = goals[i, 0] - p[i, 0]
+        tg1 = goals[i, 1] - p[i, 1]
+        tg2 = goals[i, 2] - p[i, 2]
+        d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
+        g2 = 0.0
+        m = _near_agents(i, cells, order, starts, mask, near) if use_agents else 0
+        for kk in range(K + m):
+            if kk < K:
+                x0 = p[i, 0] - centers[kk, 0]
+                x1 = p[i, 1] - centers[kk, 1]
+                x2 = p[i, 2] - centers[kk, 2]
+                rad = radii[i, kk]
+            else:
+                j = near[kk - K]
+                x0 = p[i, 0] - p[j, 0]
+                x1 = p[i, 1] - p[j, 1]
+                x2 = p[i, 2] - p[j, 2]
+                rad = r_agent
+            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            d_obs = dist - rad
+            if not d_obs <= d_max:
+                continue
+            d = max(d_obs, d_floor)
+            g = 1.0 / d - 1.0 / d_max
+            if improved:
+                f1 = k_rep * d_goal * d_goal * g / (d * d)
+                g2 += g * g
+            else:
+                f1 = k_rep * g / (d * d)
+            inv = 1.0 / max(dist, 1e-12)
+            F[i, 0] += f1 * x0 * inv
+            F[i, 1] += f1 * x1 * inv
+            F[i, 2] += f1 * x2 * inv
+        if improved and g2 != 0.0:
+            f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
+            F[i, 0] += f2 * tg0
+            F[i, 1] += f2 * tg1
+            F[i, 2] += f2 * tg2
     return F
+
 
 
 @njit(cache=True)
