@@ -209,8 +209,10 @@ class PaperPlanner:
         """Repulsion from boxes, cylinders and meshes, d_obs measured to their exact surface
         inflated by R_S, along its outward normal at the nearest point.
 
-        The bounding sphere gives a lower bound of d_obs, so only entries where it is
-        within d_max need the exact query; the others are +inf (no repulsion).
+        A lower bound of d_obs (a vertical cylinder's distance to its axis, another shape's
+        bounding sphere; kernels.bounding_pairs) decides which entries need the exact
+        query: only those within d_max; the others are +inf (no repulsion), and so are
+        the rows of agents without any such entry.
         """
         ns = self.obstacles.non_spheres
         ii, jj = kernels.bounding_pairs(p, *self._shape_bounds, self.prm.d_max)
