@@ -139,3 +139,13 @@ def test_the_compiled_pair_rows_are_the_rows_of_rows_py():
     stale = np.zeros(n, bool)
     stale[np.unique(view.agent[view.age > 40])] = True
     np.testing.assert_array_equal(got[5], stale)
+
+
+def test_group_rows_is_a_stable_argsort():
+    rng = np.random.default_rng(3)
+    for n, M in ((1, 0), (5, 40), (200, 3000)):
+        agent = rng.integers(0, n, M).astype(np.int64)
+        order, starts = DK.group_rows(agent, n)
+        want = np.argsort(agent, kind="stable")
+        np.testing.assert_array_equal(order, want)
+        np.testing.assert_array_equal(starts, np.searchsorted(agent[want], np.arange(n + 1)))

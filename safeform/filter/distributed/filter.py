@@ -156,6 +156,7 @@ class DistributedFilter:
         kernels.pair_rows(np.zeros((2, 3)), np.zeros((2, 3)), np.array([[0, 1]]), np.zeros(1, np.int64),
                           np.ones(1, bool), 0, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), lim.R_S, lim.a_max,
                           lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
+        kernels.group_rows(np.zeros(1, np.int64), 1)
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
@@ -331,8 +332,7 @@ class DistributedFilter:
         b_soft = np.concatenate([x.b_soft for x in parts])
         b_hard = np.concatenate([x.b_hard for x in parts])
         firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
-        order = np.argsort(agent, kind="stable")
-        starts = np.searchsorted(agent[order], np.arange(n + 1))
+        order, starts = self._kernels.group_rows(agent, n)  # a stable argsort of agent, O(rows)
         shared = (time.perf_counter() - t0) / max(n, 1)
 
         reason = np.zeros(n, dtype=np.int64)
@@ -341,8 +341,8 @@ class DistributedFilter:
         dv = lim.a_max * lim.dt
         # _agent_step's shortcut for every agent in one compiled call; the others go through it
         ta = time.perf_counter()
-        out, done = self._kernels.local_shortcut(v, v_nom, np.ascontiguousarray(G), b_soft, b_hard, order.astype(np.int64),
-                                      starts.astype(np.int64), lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
+        out, done = self._kernels.local_shortcut(v, v_nom, np.ascontiguousarray(G), b_soft, b_hard, order, starts,
+                                                 lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
         special = overspeed | stale | ~np.isfinite(v_nom).all(axis=1)
         done &= ~special
         self.counts["skipped"] += int(done.sum())

@@ -277,3 +277,23 @@ def neighbour_pairs(cand, P, Vel, fixed_keys, n, R_S, V, tau, dt, a_brake, closi
             t += 1
             last = key
     return out[:t].copy()
+
+
+@njit(cache=True)
+def group_rows(agent, n):
+    """Rows grouped by agent: (order (M,), starts (n + 1,)), the rows of agent i are
+    ``order[starts[i]:starts[i + 1]]`` in their original order (a counting sort: the same
+    as a stable argsort of ``agent``, in O(M + n))."""
+    M = agent.shape[0]
+    starts = np.zeros(n + 1, dtype=np.int64)
+    for r in range(M):
+        starts[agent[r] + 1] += 1
+    for i in range(n):
+        starts[i + 1] += starts[i]
+    fill = starts[:-1].copy()
+    order = np.empty(M, dtype=np.int64)
+    for r in range(M):
+        a = agent[r]
+        order[fill[a]] = r
+        fill[a] += 1
+    return order, starts
