@@ -309,3 +309,25 @@ def test_a_diverged_run_is_the_worst_margin_not_a_missing_one():
     s = summarize_rows(rows)
     assert s["per_filter"]["none"]["diverged"] == 1
     assert "-inf (1 diverged)" in summary_markdown("t", s)
+
+
+def test_an_interrupted_sweep_writes_the_table_of_its_finished_runs(tmp_path, monkeypatch):
+    import safeform.workflows.sweep as sw
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(SWEEP.replace("gains: {alpha: [0.5, 1.5]}   # alpha = 1.5 is outside (0, 1): that run must fail",
+                                  "gains: {alpha: [0.5]}").replace("t_max: 1.0", "t_max: 0.05"))
+
+    def one_then_ctrl_c(client, todo, runs_dir, done, progress, name):
+        row = sw.run_one(todo[0])
+        (runs_dir / f"{todo[0].run_id}.json").write_text(json.dumps(row))
+        done[todo[0].run_id] = row
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sw, "_execute", one_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(path, tmp_path / "out", client=object(), progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv", newline="")))
+    assert len(rows) == 1
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "**Partial**: 1 of the 2 planned runs are done" in md

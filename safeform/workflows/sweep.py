@@ -720,6 +720,10 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
                 own = client = Client(cluster)
         try:
             _execute(client, todo, runs_dir, done, progress, sweep.spec.name)
+        except KeyboardInterrupt:
+            # the table and summary of the runs finished so far, marked partial
+            write_outputs(out, sweep, [done[r.run_id] for r in sweep.runs if r.run_id in done])
+            raise
         finally:
             if own is not None:
                 cluster = getattr(own, "cluster", None)
@@ -979,6 +983,10 @@ def summary_markdown(name: str, s: dict) -> str:
              f"{s['success']} successful (completed, audit passed): success rate {_fmt(s['success_rate'])}, "
              f"violation rate {_fmt(s['violation_rate'])} over completed runs.")
     L.append("")
+    if s.get("planned", s["runs"]) > s["runs"]:
+        L.append(f"**Partial**: {s['runs']} of the {s['planned']} planned runs are done (the campaign was "
+                 "interrupted); rerunning the same command resumes it.")
+        L.append("")
     L += _explanations(s)
     L.append("Plots: [violation_rate.png](violation_rate.png) (violation rate per filter and class), "
              "[times.png](times.png) (assembly and arrival times).")
