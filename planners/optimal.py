@@ -115,9 +115,13 @@ class OptimalParams(BaseModel):
             filter's braking rows as a rigid body, so t_a costs T. Measured on
             eleven_spheres (t_a, T in s; guess_buffer 0.3): w_a 0.2 -> (2.86, 9.79),
             0.3 -> (2.45, 9.85), 0.4 -> (1.89, 10.01), 0.5 -> (1.73, 10.09), 1.0 ->
-            (1.54, 10.22). 0.4 is the smallest of these that assembles within the
-            issue's 2.2 s (with guess_buffer 1.0: (2.05, 9.95)). eps_f barely matters:
-            at w_a 0.5, eps_f 0.015 / 0.03 / 0.045 gave T = 10.06 / 10.08 / 10.06.
+            (1.54, 10.22). With guess_buffer 1.0: 0.4 -> (2.11, 9.93) but on
+            eleven_spheres_moved (1.90, 10.01), settled 9.91 s = 1.105 x its bound;
+            0.35 -> (2.12, 9.92) and moved (2.12, 9.93), settled 9.82 s on both, assembled
+            at 2.08 s (0.3 -> (2.40, 9.86): too late). A hard cap t_a <= 2.15 s with
+            w_a 0.05 gave T = 9.92 on both but twice the IPOPT iterations, and w_a 0.15
+            with it a T = 32 s local optimum on moved: the weight is kept. eps_f barely
+            matters: at w_a 0.5, eps_f 0.015 / 0.03 / 0.045 gave T = 10.06 / 10.08 / 10.06.
         w_reg: weight of the acceleration regulariser w_reg sum_k h_k ||a_k||^2 / a_max^2
             (s); it makes the singular arcs of a min-time problem (non-critical axes,
             followers inside the tube) unique and smooth, at a cost of about w_reg T.
@@ -130,6 +134,15 @@ class OptimalParams(BaseModel):
         clearance_margin: added to every clearance and separation row and subtracted
             from R_C, m.
         brake_margin: subtracted from the barrier h of the braking rows, m.
+        braking_scale: the plan's obstacle and separation braking rows assume this
+            multiple g of the filter's deceleration a_n (c^2 + 3 g a_n dt c <= 2 g a_n h;
+            g = 1 is the filter's own row). Only for measuring the trade-off the issue asks
+            about (settled_time <= 9.5 s against the filter acting on <= 2 % of the steps):
+            on eleven_spheres g = 1 gives plan T = 9.92 s, settled 9.82 s, filter acting
+            on 0 % of the steps; g = 1.15: plan T = 9.78 s, but the filter acts on 32 % (by
+            up to 0.58 m/s), the formation error reaches 0.76 m and re-plans follow:
+            settled 12.73 s; g = 1.3: T = 9.72 s, 30 %, settled 13.78 s. A plan outside
+            the filter's safe set loses more than it gains.
         prune_distance: rows are built only where the guess comes this close, m.
         braking_rows: plan inside the filter's braking rows (True). False drops them,
             for comparison only: on eleven_spheres that plan has T = 9.38 s (solved in
@@ -159,13 +172,14 @@ class OptimalParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     eps_f: float = Field(0.03, gt=0)
-    w_a: float = Field(0.4, ge=0)
+    w_a: float = Field(0.35, ge=0)
     w_reg: float = Field(1e-3, ge=0)
     knots_assembly: int = Field(8, ge=2)
     knots_flight: int = Field(40, ge=2)
     box_margin: float = Field(0.98, gt=0, le=1)
     clearance_margin: float = Field(0.02, ge=0)
     brake_margin: float = Field(0.15, ge=0)
+    braking_scale: float = Field(1.0, ge=1)
     prune_distance: float = Field(1.5, gt=0)
     braking_rows: bool = True
     active_set_rounds: int = Field(1, ge=0)
@@ -739,7 +753,7 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
                 continue
             nvec = D / ca.repmat(dist, 3, 1)
             cp = _smax0(-ca.sum1(nvec * W))
-            a_n = a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
+            a_n = prm.braking_scale * a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
             add(kind, cp * cp + 3.0 * a_n * dt * cp - 2 * a_n * (dist - radius - prm.brake_margin), -np.inf, 0.0)
     # the formation tube on the flight phase: knots N_a..K and midpoints N_a..K-1
     flight = list(range(N_a, K + 1)) + [K + 1 + m for m in range(N_a, K)]

@@ -109,9 +109,9 @@ def test_moved_world_with_optimal_meets_the_targets():
     """eleven_spheres with sphere (11, 9, 5) moved to (10, 10, 5), optimal + qp, measured
     through the trade-off function at the default eps_f (one cold solve, one flight).
 
-    What holds is asserted. The issue's settled_time <= 1.1 x its own stopping bound does
-    not: measured 9.909 s against 1.1 x 8.967 = 9.863 s (1.105 x), so only the bound
-    itself (a lower bound: a settled_time below it would be a bug) is asserted."""
+    Every target of the issue is asserted, settled_time <= 1.1 x its own stopping bound
+    included (measured 9.823 s against 1.1 x 8.967 = 9.863 s, 1.096 x, with w_a = 0.35),
+    and the bound itself from below (a settled_time under it would be a bug)."""
     from safeform.world.scenario import load_scenario
     from safeform.workflows.tradeoff import optimal_tradeoff
 
@@ -123,4 +123,4 @@ def test_moved_world_with_optimal_meets_the_targets():
     assert p.formation_error_after_assembly_max <= 0.10 and p.formation_error_after_assembly_rms <= 0.05
     assert p.acting_share <= 0.02
     assert p.error_after_plan_max is not None and p.error_after_plan_max <= 0.10
-    assert p.settled_time is not None and st.stopping_bound <= p.settled_time <= p.plan_T + 0.5
+    assert p.settled_time is not None and st.stopping_bound <= p.settled_time <= 1.1 * st.stopping_bound
