@@ -47,9 +47,14 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
     ``brake_margin`` (0.15 m) covers the rows between knots, the smoothing and the
     tracking error: with 0.01 m the filter acted on 10 % of the steps of eleven_spheres
     (by up to 0.026 m/s), with 0.15 m on none.
-    Departures: boxes and cylinders get no braking row (the filter's is about their
-    exact surface, which the superellipsoid only encloses), meshes one about their
-    enclosing sphere; the filter may act near them.
+    Boxes and cylinders get the filter's own row about their exact surface: h =
+    ||r|| - R_S with r = p - q(p) the offset from the nearest surface point, n = r / ||r||
+    (``_surface_offset``: each clamp smoothed as smax0(x - b) - smax0(-x - b), within
+    e/2 of the exact one). Departure: meshes get the row about their enclosing sphere
+    (the filter's is about the exact mesh); the filter may act near them.
+    A re-plan drops every row at its knot 0: that is the present state, fixed, which
+    the filter has certified; the margins could only make it infeasible there (a state
+    braking on the filter's own row sits inside brake_margin).
   - range braking: the stopping point of the relative motion stays in the ball,
     ||d + (1.5 dt + |w| / (2 a_b)) w|| <= R_C - margin, a_b = braking_fraction a_min,
     |w| smoothed from above (a longer stopping distance).
@@ -164,6 +169,8 @@ class OptimalParams(BaseModel):
             construction is part of the build) or limited-memory (L-BFGS).
         k_p: the tracking law's position gain, 1/s (stable for k_p tau < pi/2 even
             without the delay compensation, see ``tracking.delay_bound``).
+        feedback_brake: the tracking feedback is capped by the braking curve
+            sqrt(2 feedback_brake a_max |e|) per axis (``tracking`` (T1)); dimensionless.
         replan_threshold: a predicted tracking error beyond this re-plans, m.
         replan_max_cpu_time: IPOPT's CPU limit for a re-plan, s (a failed re-plan keeps
             the old plan).
@@ -192,6 +199,7 @@ class OptimalParams(BaseModel):
     tol: float = Field(1e-4, gt=0)
     hessian: Literal["exact", "limited-memory"] = "exact"
     k_p: float = Field(5.0, ge=0)
+    feedback_brake: float = Field(0.5, gt=0)
     replan_threshold: float = Field(0.15, gt=0)
     replan_max_cpu_time: float = Field(20.0, gt=0)
 
@@ -634,6 +642,32 @@ def _superellipsoid(world: World, k: int, Q: ca.SX, r: ca.SX) -> ca.SX | None:
     return None
 
 
+def _surface_offset(world: World, k: int, Q: ca.SX) -> ca.SX | None:
+    """r = p - q(p) (3, m) for box or cylinder k at points Q (3, m): the vector from the
+    nearest point q of the exact surface to p, outside the shape, in world axes (its
+    norm is the filter's signed distance, r / ||r|| its normal n). Smooth: each clamp
+    p_c - clip(p_c, -b_c, b_c) is written smax0(p_c - b_c) - smax0(-p_c - b_c) (local
+    axes; the cylinder's radial part with rho = sqrt(x^2 + y^2 + e^2)), which is within
+    e/2 of the exact clamp. None for other shapes."""
+    import casadi as ca
+    sh = world.obstacles.shapes[k]
+    local = Q - ca.repmat(ca.DM(np.asarray(sh.center, float)), 1, Q.shape[1])
+
+    def clamp_off(x, b):
+        return _smax0(x - b) - _smax0(-x - b)
+
+    if sh.kind == BOX:
+        Rm = np.asarray(sh.rotation, float)
+        local = ca.mtimes(ca.DM(Rm.T), local)
+        off = ca.vertcat(*[clamp_off(local[c, :], float(sh.half[c])) for c in range(3)])
+        return ca.mtimes(ca.DM(Rm), off)
+    if sh.kind == CYLINDER:
+        rho = ca.sqrt(local[0, :] ** 2 + local[1, :] ** 2 + _EPS**2)
+        e_r = _smax0(rho - float(sh.half[0]))
+        return ca.vertcat(e_r * local[0, :] / rho, e_r * local[1, :] / rho, clamp_off(local[2, :], float(sh.half[2])))
+    return None
+
+
 def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Guess,
                   start: tuple[np.ndarray, np.ndarray] | None = None,
                   selection: dict[tuple[str, int, int], np.ndarray] | None = None) -> OptimalProblem:
@@ -716,7 +750,9 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
     dt = world.dt
     a_b = a_bf * float(world.a_max.min())
     for (kind, i, j), mask in selection.items():
-        idx = [int(c) for c in np.flatnonzero(mask)]
+        # a re-plan starts at the present state (the filter certified it): rows on the
+        # fixed knot 0 cannot be helped, only made infeasible by the margins
+        idx = [int(c) for c in np.flatnonzero(mask) if start is None or c != 0]
         if not idx:
             continue
         qq = q[:, idx]
@@ -748,9 +784,10 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
             add("range_braking", ca.sum1(stop * stop), -np.inf, (world.R_C - prm.clearance_margin) ** 2)
         else:  # obstacle_braking, separation_braking: the filter's row (module docstring)
             if base == "obstacle" and boxy:
-                # departure: no braking row for boxes and cylinders (the filter's row is
-                # about the exact surface, which the superellipsoid only encloses)
-                continue
+                # the filter's row is about the exact surface: its normal and distance
+                D = _surface_offset(world, j, Q)
+                dist = ca.sqrt(ca.sum1(D * D) + 1e-9)
+                radius = world.R_S
             nvec = D / ca.repmat(dist, 3, 1)
             cp = _smax0(-ca.sum1(nvec * W))
             a_n = prm.braking_scale * a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
@@ -850,35 +887,41 @@ def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
 def row_margins(world: World, P: np.ndarray, V: np.ndarray, brake_margin: float = 0.0) -> dict:
     """Margins of every candidate row at samples P, V (m, n, 3), no inflation or margin.
 
-    Returns {(kind, a, b): (distance margin (m,) m, braking margin (m,) m^2/s^2)}:
-    ``obstacle`` (agent a, obstacle b): clearance (exact surface for non-spheres) and
-    2 a_n h - c+^2 - 3 a_n dt c+ (the filter's braking row, >= 0 kept; +inf for boxes
-    and cylinders); ``separation`` (a < b): ||d|| - 2 R_S and its braking margin;
-    ``range`` (a < b, range pairs): R_C - ||d|| and R_C^2 - ||stopping point||^2.
+    Returns {(kind, a, b): (distance margin (m,) m, braking margin (m,))}:
+    ``obstacle`` (agent a, obstacle b): clearance h (exact surface for non-spheres) and
+    the filter's braking row braking_speed(h, a_n, dt) - c in m/s (>= 0 kept), with
+    ``safeform.barriers.braking_speed``, c = max(-n . v, 0) and a_n = braking_fraction
+    sum_c a_max,c |n_c|, n the filter's normal: from the centre for spheres, the
+    outward normal at the nearest point of the exact surface for boxes, cylinders and
+    meshes (``ObstacleSet.surface_distance``, as ``QPFilter`` builds the row);
+    ``separation`` (a < b): ||d|| - 2 R_S and its braking margin (m/s);
+    ``range`` (a < b, range pairs): R_C - ||d|| and R_C^2 - ||stopping point||^2 (m^2).
     ``brake_margin`` (m) is taken off h in the braking margins.
     """
+    from safeform.barriers import braking_speed
+
     obs = world.obstacles
     out = {}
     a_bf, dt = world.braking_fraction, world.dt
 
-    def brake(D, W, h):
-        dist = np.maximum(np.linalg.norm(D, axis=-1), 1e-12)
-        nvec = D / dist[..., None]
+    def brake(nvec, W, h):
         c = np.maximum(-np.einsum("...c,...c->...", nvec, W), 0.0)
         a_n = a_bf * np.abs(nvec) @ world.a_max
-        return 2 * a_n * np.maximum(h, 0.0) - c * c - 3.0 * a_n * dt * c
+        return braking_speed(h, a_n, dt) - c
+
+    def unit(D):
+        return D / np.maximum(np.linalg.norm(D, axis=-1), 1e-12)[..., None]
 
     for k in range(len(obs)):
         D = P - obs.centers[k]
-        dist = np.linalg.norm(D, axis=-1)
         if obs.kind[k] == SPHERE:
-            cl = dist - obs.radii[k] - world.R_S
+            cl = np.linalg.norm(D, axis=-1) - obs.radii[k] - world.R_S
+            nvec = unit(D)
         else:
-            cl = (obs.surface_distance(P.reshape(-1, 3), k)[0] - world.R_S).reshape(P.shape[:2])
-        if obs.kind[k] in (BOX, CYLINDER):
-            bm = np.full_like(cl, np.inf)
-        else:
-            bm = brake(D, V, dist - obs.radii[k] - world.R_S - brake_margin)
+            sd, nrm, _ = obs.surface_distance(P.reshape(-1, 3), k)
+            cl = (sd - world.R_S).reshape(P.shape[:2])
+            nvec = nrm.reshape(P.shape)
+        bm = brake(nvec, V, cl - brake_margin)
         for i in range(world.n):
             out[("obstacle", i, k)] = (cl[:, i], bm[:, i])
     a_b = a_bf * float(world.a_max.min())
@@ -886,7 +929,7 @@ def row_margins(world: World, P: np.ndarray, V: np.ndarray, brake_margin: float 
         i, j = int(i), int(j)
         D, W = P[:, i] - P[:, j], V[:, i] - V[:, j]
         dist = np.linalg.norm(D, axis=-1)
-        out[("separation", i, j)] = (dist - 2 * world.R_S, brake(D, W, dist - 2 * world.R_S - brake_margin))
+        out[("separation", i, j)] = (dist - 2 * world.R_S, brake(unit(D), W, dist - 2 * world.R_S - brake_margin))
         if world.range_mask[i, j]:
             w = np.linalg.norm(W, axis=-1)
             stop = D + (1.5 * dt + w / (2 * a_b))[:, None] * W
@@ -927,8 +970,8 @@ def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | Non
     in its exact form (no inflation, no margins; see :func:`row_margins`).
 
     Returns the worst distance margin of each kind (``obstacle``, ``separation``,
-    ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``,
-    m^2/s^2), and ``violated``: {(kind, a, b): sorted interval indices} where a
+    ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``:
+    m/s for obstacles and separation, m^2 for range), and ``violated``: {(kind, a, b): sorted interval indices} where a
     distance margin (kind) or braking margin (kind + ``_braking``) is negative.
     """
     dt = dt or params.check_dt
@@ -1084,7 +1127,7 @@ class OptimalPlanner:
             self.subgoals = self._fallback.subgoals
             return
         self.law = TrackingLaw(self.world.v_max, self.world.a_max, self.world.dt, scenario.delay_steps,
-                               self.params.k_p, self.world.n)
+                               self.params.k_p, self.world.n, self.params.feedback_brake)
         self._t_a_abs, self._T_abs = sol.t_a, sol.T
         self._next_replan = 0.0
 

@@ -3,17 +3,27 @@
 The law, per agent and axis, at step k (t = k dt):
 
     p_hat = p(t - tau) + dt * (u_{k-D} + ... + u_{k-1})         prediction, D = tau / dt
-    u_k   = v_ff(t) + k_p (p_ref(t) - p_hat)                     feed-forward + feedback
+    e     = p_ref(t) - p_hat
+    u_k   = v_ff(t) + sign(e) min(k_p |e|, sqrt(2 a_fb |e|))     feed-forward + feedback (T1)
     u_k   <- clip(u_k, u_{k-1} - a_max dt, u_{k-1} + a_max dt)   acceleration box
     u_k   <- clip(u_k, -v_max, v_max)                            velocity box
 
 with v_ff(t) = (p_ref(t + dt) - p_ref(t)) / dt, the step-average velocity that flies the
-plan exactly on the sampled plant p_{k+1} = p_k + dt u_k. It reads only the delayed
+plan exactly on the sampled plant p_{k+1} = p_k + dt u_k.
+
+(T1), a departure from the plain linear law: the feedback is capped, per axis, by the
+braking curve sqrt(2 a_fb |e|), a_fb = ``feedback_brake`` a_max (the finite-time law of
+a double integrator with acceleration a_fb): an agent far off its plan (after a push,
+or held back by the filter) closes the gap no faster than it can stop at the plan's
+point. Uncapped, k_p |e| for e = 2 m asks for 10 m/s, the box gives 3 m/s, and the rate
+limit then needs 4.5 m to take it back: the agent overshoots and oscillates about a
+goal the plan holds still (measured +-2 m in generated forests). Below
+|e| = 2 a_fb / k_p^2 (0.02 m at the defaults) the law is the linear one. It reads only the delayed
 positions (``Observation.p_delayed``, tau old) and its own past commands: the
 prediction is exact while the safety filter passes the commands unchanged, because
 the plant integrates exactly those commands.
 
-Delay bound (uncompensated law): for v = v_ref + k_p (p_ref - p(t - tau)) the error
+Delay bound (uncompensated law, its linear part): for v = v_ref + k_p (p_ref - p(t - tau)) the error
 e = p_ref - p obeys e'(t) = -k_p e(t - tau), stable iff k_p tau < pi / 2 (the
 characteristic equation s + k_p e^{-s tau} = 0 has its first root on the imaginary
 axis at s = i k_p with k_p tau = pi / 2). :func:`delay_bound` returns that tau.
@@ -43,10 +53,13 @@ class TrackingLaw:
         v_max, a_max: per-axis limits (3,), m/s, m/s^2.
         dt: control period, s. D: delay in steps (tau = D dt). k_p: position gain, 1/s.
         n: agents.
+        feedback_brake: a_fb / a_max of the feedback's braking-curve cap (T1), > 0
+            (a large value gives back the linear law).
     """
 
-    def __init__(self, v_max, a_max, dt: float, D: int, k_p: float, n: int):
+    def __init__(self, v_max, a_max, dt: float, D: int, k_p: float, n: int, feedback_brake: float = 0.5):
         self.v_max = np.asarray(v_max, float)
+        self.a_fb = float(feedback_brake) * np.asarray(a_max, float)
         self.dv = np.asarray(a_max, float) * dt
         self.dt, self.D, self.k_p, self.n = float(dt), int(D), float(k_p), int(n)
         self._hist = np.zeros((max(self.D, 1), n, 3))  # the last D commands, ring
@@ -69,7 +82,9 @@ class TrackingLaw:
         record it for the next predictions."""
         p_hat = self.predict(p_delayed)
         P, _ = plan.sample(np.array([t, t + self.dt]))
-        u = (P[1] - P[0]) / self.dt + self.k_p * (P[0] - p_hat)
+        e = P[0] - p_hat
+        fb = np.sign(e) * np.minimum(self.k_p * np.abs(e), np.sqrt(2.0 * self.a_fb * np.abs(e)))
+        u = (P[1] - P[0]) / self.dt + fb
         u = np.clip(u, self._prev - self.dv, self._prev + self.dv)
         u = np.clip(u, -self.v_max, self.v_max)
         self._prev = u

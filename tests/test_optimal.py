@@ -126,6 +126,108 @@ def test_the_sampled_plan_passes_the_audit_and_the_filters_own_rows(small):
     assert worst <= 1e-3, worst
 
 
+def shapes_world():
+    """The small world with a rotated box and a cylinder beside the leader's line instead
+    of the sphere (their braking rows are about the exact surface, as the filter's)."""
+    data = small_world().model_dump(by_alias=True)
+    data["name"] = "small_shapes"
+    data["obstacles"] = [
+        {"type": "box", "center": [1.6, 1.2, 0.4], "size": [0.6, 0.4, 1.2], "rpy": [0.1, 0.0, 0.6]},
+        {"type": "cylinder", "center": [3.0, -0.3, 0.0], "radius": 0.2, "height": 2.0},
+    ]
+    return scenario_from_dict(data)
+
+
+def test_box_and_cylinder_offsets_are_the_filters_distance_and_normal():
+    import casadi as ca
+    from planners.optimal import _surface_offset
+
+    w = World.of(shapes_world())
+    rng = np.random.default_rng(3)
+    for k in range(2):
+        P = w.obstacles.centers[k] + rng.uniform(-2.0, 2.0, (400, 3))
+        sd, nrm, _ = w.obstacles.surface_distance(P, k)
+        P, sd, nrm = P[sd > 0.05], sd[sd > 0.05], nrm[sd > 0.05]
+        Q = ca.SX.sym("Q", 3, len(P))
+        r = np.asarray(ca.Function("r", [Q], [_surface_offset(w, k, Q)])(P.T), float).T
+        dist = np.linalg.norm(r, axis=1)
+        np.testing.assert_allclose(dist, sd, atol=2e-3)
+        np.testing.assert_allclose(r / dist[:, None], nrm, atol=2e-2)
+
+
+def test_row_margins_are_the_filters_braking_rows():
+    """row_margins' braking margin is braking_speed(h, a_n, dt) - c with the filter's
+    barrier (h, n from ObstacleBarriers / SeparationBarriers), and its sign says whether a
+    fresh QP filter changes that velocity."""
+    from planners.optimal import row_margins
+    from safeform.barriers import ObstacleBarriers, SeparationBarriers, braking_speed
+
+    sc = shapes_world()
+    w = World.of(sc)
+    rng = np.random.default_rng(5)
+    M = 600
+    P0 = w.obstacles.centers[rng.integers(0, 2, M)] + rng.uniform(-2.5, 2.5, (M, 3))
+    u = rng.normal(size=(M, 3))
+    P = np.stack([P0, P0 + 1.5 * u / np.linalg.norm(u, axis=1, keepdims=True)], axis=1)  # a pair 1.5 m apart
+    V0 = rng.uniform(-3.0, 3.0, (M, 3))
+    V = np.clip(np.stack([V0, V0 + rng.uniform(-0.3, 0.3, (M, 3))], axis=1), -2.9, 2.9)
+    m = row_margins(w, P, V)
+    ob = ObstacleBarriers(w.obstacles, w.R_S)
+    a_bf = w.braking_fraction
+    for k in range(2):
+        for i in range(2):
+            bv = ob.evaluate(P[:, i], np.arange(len(P)), np.full(len(P), k))
+            c = np.maximum(-np.einsum("mc,mc->m", bv.n, V[:, i]), 0.0)
+            want = braking_speed(bv.h, a_bf * np.abs(bv.n) @ w.a_max, w.dt) - c
+            np.testing.assert_allclose(m[("obstacle", i, k)][1], want, atol=1e-9)
+            np.testing.assert_allclose(m[("obstacle", i, k)][0], bv.h, atol=1e-9)
+    W = V[:, 0] - V[:, 1]
+    sb = SeparationBarriers(w.R_S)
+    for r in range(0, len(P), 37):
+        b = sb.evaluate(P[r], np.array([0]), np.array([1]))
+        c = max(-float(b.n[0] @ W[r]), 0.0)
+        want = float(braking_speed(b.h, a_bf * np.abs(b.n[0]) @ w.a_max, w.dt)[0]) - c
+        assert m[("separation", 0, 1)][1][r] == pytest.approx(want, abs=1e-9)
+    # the filter agrees: where every row keeps a clear margin the nominal passes, where a
+    # braking row is broken by a clear margin the filter changes it (or takes slack)
+    flt = QPFilter()
+    checked = {True: 0, False: 0}
+    for r in range(len(P)):
+        cl = min(m[("obstacle", i, k)][0][r] for i in range(2) for k in range(2))
+        if cl < 0.05 or m[("separation", 0, 1)][0][r] < 0.05 or m[("range", 0, 1)][0][r] < 0.05:
+            continue
+        worst = min(min(m[("obstacle", i, k)][1][r] for i in range(2) for k in range(2)), m[("separation", 0, 1)][1][r])
+        if abs(worst) < 0.05 or m[("range", 0, 1)][1][r] < 0.5:
+            continue
+        flt.reset(sc)  # a fresh broad phase for every state
+        out = flt.step(P[r], V[r], V[r])  # one step's change is at most a_max dt: broken rows take slack
+        changed = out.status != STATUS_OK or float(np.abs(out.v - V[r]).max()) > 1e-9
+        assert changed == (worst < 0), (r, worst, out)
+        checked[worst < 0] += 1
+    assert checked[True] >= 5 and checked[False] >= 5, checked
+
+
+def test_a_plan_past_a_box_and_a_cylinder_passes_the_filter_unchanged():
+    sc = shapes_world()
+    params = OptimalParams(**FAST)
+    sol = plan_flight(World.of(sc), params)
+    assert sol.success, sol.to_dict()
+    assert sol.rows["obstacle_braking"] > 0 and sol.dense_check["violated_braking_rows"] == 0
+    tr = sampled_trajectory(sc, sol.plan, sol.T + 0.5)
+    report = audit_trajectory(tr, sc)
+    assert report.passed, report.hard_violations()
+    flt = QPFilter()
+    flt.reset(sc)
+    v_prev = np.zeros((2, 3))
+    worst = 0.0
+    for k in range(tr.T):
+        out = flt.step(tr.p[k], v_prev, tr.v[k])
+        assert out.status == STATUS_OK, (k, out)
+        worst = max(worst, float(np.abs(out.v - tr.v[k]).max()))
+        v_prev = out.v
+    assert worst <= 1e-3, worst
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
@@ -182,6 +284,31 @@ def test_tracking_law_keeps_the_boxes_even_far_off_the_plan(small):
         assert np.all(np.abs(u) <= v_max)
         prev = u
         p = p + dt * u
+
+
+@pytest.mark.parametrize("feedback_brake, overshoots", [(0.5, False), (1e9, True)])
+def test_tracking_feedback_on_the_braking_curve_closes_a_gap_without_overshoot(small, feedback_brake, overshoots):
+    # The plan holds still at its end; the agents start 2 m beyond it along x, with the
+    # scenario's delay. Capped (T1) they stop at the plan; with the cap out of reach the
+    # linear law asks for 10 m/s, gets 3 m/s and overshoots by metres.
+    sc, params, sol = small
+    dt, D = sc.simulation.dt, sc.delay_steps
+    end = sol.plan.P[-1]
+    law = TrackingLaw(sc.limits.v_max, sc.limits.a_max, dt, D, params.k_p, 2, feedback_brake)
+    p = end + np.array([2.0, 0.0, 0.0])
+    ring = [p.copy()] * (D + 1)
+    xs = []
+    t0 = sol.T + 1.0
+    for k in range(8000):
+        u = law.command(sol.plan, t0 + k * dt, ring[0])
+        p = p + dt * u
+        ring = ring[1:] + [p.copy()]
+        xs.append(p[:, 0] - end[:, 0])
+    xs = np.array(xs)
+    if overshoots:
+        assert xs.min() < -0.5
+    else:
+        assert xs.min() > -0.02 and np.abs(xs[-1]).max() < 1e-3
 
 
 def test_tracking_reads_only_delayed_positions_and_its_own_commands(small):
