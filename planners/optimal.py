@@ -149,6 +149,9 @@ class OptimalParams(BaseModel):
             settled 12.73 s; g = 1.3: T = 9.72 s, 30 %, settled 13.78 s. A plan outside
             the filter's safe set loses more than it gains.
         prune_distance: rows are built only where the guess comes this close, m.
+        prune_speed: after assembly a pair's separation braking row is built only where
+            the guess's braking margin braking_speed(h) - c is below this, m/s (or it
+            comes within prune_distance; see :func:`select_rows`).
         braking_rows: plan inside the filter's braking rows (True). False drops them,
             for comparison only: on eleven_spheres that plan has T = 9.38 s (solved in
             1.9 s), but the filter then changes the nominal on 79 % of the steps (by up
@@ -162,11 +165,17 @@ class OptimalParams(BaseModel):
         tube_widen: tube widening near obstacles, m (0: off): eps_f + tube_widen
             max(0, 1 - d / widen_distance), d the guess formation's clearance at the knot.
         widen_distance: see tube_widen, m.
-        max_cpu_time: IPOPT's CPU time limit per solve, s; beyond it: fallback.
+        max_cpu_time: IPOPT's CPU time limit per solve (all active-set rounds), s;
+            beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop).
         max_iter: IPOPT's iteration limit.
         tol: IPOPT's tolerance.
         hessian: IPOPT's Hessian: exact (casadi's symbolic second derivatives; their
-            construction is part of the build) or limited-memory (L-BFGS).
+            construction is part of the build), limited-memory (L-BFGS), or auto: exact
+            when every obstacle is a sphere and n <= 6, else limited-memory. Measured
+            (CPU s / iterations): eleven_spheres exact 3.6 / 126, L-BFGS 16.7 / 491 (same
+            T); a generated urban world (8 boxes, 4 agents) exact 47.9 / 222, L-BFGS
+            13.3 / 442 (T 10.56 / 10.61 s); a forest with 10 agents exact 217 / 74 (not
+            converged; 3 s per iteration), L-BFGS 68 / 428.
         k_p: the tracking law's position gain, 1/s (stable for k_p tau < pi/2 even
             without the delay compensation, see ``tracking.delay_bound``).
         feedback_brake: the tracking feedback is capped by the braking curve
@@ -188,16 +197,17 @@ class OptimalParams(BaseModel):
     brake_margin: float = Field(0.15, ge=0)
     braking_scale: float = Field(1.0, ge=1)
     prune_distance: float = Field(1.5, gt=0)
+    prune_speed: float = Field(1.0, gt=0)
     braking_rows: bool = True
     active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
     guess_buffer: float = Field(1.0, ge=0)
     tube_widen: float = Field(0.0, ge=0)
     widen_distance: float = Field(1.0, gt=0)
-    max_cpu_time: float = Field(60.0, gt=0)
+    max_cpu_time: float = Field(120.0, gt=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
-    hessian: Literal["exact", "limited-memory"] = "exact"
+    hessian: Literal["auto", "exact", "limited-memory"] = "auto"
     k_p: float = Field(5.0, ge=0)
     feedback_brake: float = Field(0.5, gt=0)
     replan_threshold: float = Field(0.15, gt=0)
@@ -261,6 +271,7 @@ class PlanSolution:
         plan: the knot arrays (see :class:`Plan`), t from 0 (or the re-plan's start).
         rounds: solves done (1 + active-set rounds used).
         rows: rows by kind in the last problem.
+        solve_cpu_time: this process's CPU time in the solves, s (what the limit counts).
         dense_check: worst margins of the dense check (m; < 0 is a violation), by kind.
     """
 
@@ -275,6 +286,7 @@ class PlanSolution:
     plan: Plan
     rounds: int = 1
     rows: dict[str, int] = field(default_factory=dict)
+    solve_cpu_time: float = 0.0
     dense_check: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -282,6 +294,7 @@ class PlanSolution:
         return {
             "success": bool(self.success), "status": self.status, "iterations": int(self.iterations),
             "constraint_violation": float(self.constraint_violation), "solve_time": float(self.solve_time),
+            "solve_cpu_time": float(self.solve_cpu_time),
             "build_time": float(self.build_time), "t_a": float(self.t_a), "T": float(self.T),
             "rounds": int(self.rounds), "knots": int(len(self.plan.t)), "rows": dict(self.rows),
             "dense_check": {k: float(v) for k, v in self.dense_check.items()},
@@ -349,40 +362,88 @@ def knot_times(t_a: float, T: float, N_a: int, N_f: int) -> np.ndarray:
     return np.concatenate([np.linspace(0.0, t_a, N_a + 1), np.linspace(t_a, T, N_f + 1)[1:]])
 
 
-def _segment_sphere_clear(a: np.ndarray, b: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """For segments a[m] -> b[m] (m, 3): True where no sphere (C (K, 3), R (K,)) is hit."""
-    d = b - a
-    L2 = np.maximum(np.einsum("mc,mc->m", d, d), 1e-12)
+def _segment_sphere_clear(a: np.ndarray, b: np.ndarray, C: np.ndarray, R: np.ndarray,
+                          planar: np.ndarray | None = None) -> np.ndarray:
+    """For segments a[m] -> b[m] (m, 3): True where no sphere (C (K, 3), R (K,)) is hit.
+    ``planar`` (K,) bool marks vertical columns instead: infinite in z, of radius R about
+    the vertical line through C (the distance is taken in x, y only)."""
     out = np.ones(len(a), bool)
-    for c, r in zip(C, R):
-        s = np.clip(np.einsum("mc,mc->m", c - a, d) / L2, 0.0, 1.0)
-        q = a + s[:, None] * d
-        out &= np.einsum("mc,mc->m", q - c, q - c) > r * r
+    flat = np.array([1.0, 1.0, 0.0])
+    for k, (c, r) in enumerate(zip(C, R)):
+        w = flat if planar is not None and planar[k] else np.ones(3)
+        aa, bb, cc = a * w, b * w, c * w
+        d = bb - aa
+        L2 = np.maximum(np.einsum("mc,mc->m", d, d), 1e-12)
+        t = np.clip(np.einsum("mc,mc->m", cc - aa, d) / L2, 0.0, 1.0)
+        q = aa + t[:, None] * d
+        out &= np.einsum("mc,mc->m", q - cc, q - cc) > r * r
     return out
+
+
+def guess_obstacles(world: World, z_band: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacles as the guess sees them: centres (K, 3), radii (K,), planar (K,).
+
+    A box or cylinder that spans the whole height band ``z_band`` (m) of the flight is a
+    vertical column (planar) of its horizontal enclosing radius: a tree or a building,
+    whose enclosing sphere (radius about half its height) would wall off the forest. Any
+    other obstacle is its enclosing sphere.
+    """
+    obs = world.obstacles
+    C, R = obs.centers.astype(float).copy(), obs.radii.astype(float).copy()
+    planar = np.zeros(len(obs), bool)
+    signs = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    for k, sh in enumerate(obs.shapes):
+        if sh.kind not in (BOX, CYLINDER):
+            continue
+        half = np.asarray(sh.half, float)
+        if sh.kind == BOX:
+            corners = (signs * half) @ np.asarray(sh.rotation, float).T
+            r_xy = float(np.linalg.norm(corners[:, :2], axis=1).max())
+            z_lo, z_hi = corners[:, 2].min(), corners[:, 2].max()
+        else:
+            r_xy, z_lo, z_hi = float(half[0]), -float(half[2]), float(half[2])
+        c = np.asarray(sh.center, float)
+        if c[2] + z_lo <= z_band[0] and c[2] + z_hi >= z_band[1]:
+            C[k], R[k], planar[k] = c, r_xy, True
+    return C, R, planar
 
 
 def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) -> np.ndarray:
     """A collision-free polyline for the leader such that every slot start + o_i clears
-    every obstacle's enclosing sphere by ``grow``: waypoints (W, 3), m.
+    every obstacle (as :func:`guess_obstacles` sees it) by ``grow``: waypoints (W, 3), m.
 
-    Configuration space: obstacle k seen from slot i is the sphere at c_k - o_i of radius
-    R_k + R_S + grow. The straight line if it is clear; else the shortest path on a
-    visibility graph of 26 points around each sphere (at 1.15 its radius), shortcut.
-    Returns the straight line if no path is found (the solver then has to find one).
+    Configuration space: obstacle k seen from slot i is the sphere (or vertical column)
+    at c_k - o_i of radius R_k + R_S + grow. The straight line if it is clear; else the
+    shortest path on a visibility graph of 26 points around each sphere (at 1.15 its
+    radius) and 16 around each column (in the planes of the start and the goal),
+    shortcut. Returns the straight line if no path is found (the solver then has to
+    find one).
     """
     obs = world.obstacles
     if not len(obs) or np.linalg.norm(goal - start) < 1e-9:
         return np.array([start, goal])
     O = world.rel_offsets
-    C = (obs.centers[None] - O[:, None]).reshape(-1, 3)
-    R = np.tile(obs.radii + world.R_S + grow, world.n)
-    if _segment_sphere_clear(start[None], goal[None], C, R)[0]:
+    zs = np.concatenate([start[2] + O[:, 2], goal[2] + O[:, 2]])
+    C0, R0, planar0 = guess_obstacles(world, (float(zs.min()) - 1.0, float(zs.max()) + 1.0))
+    C = (C0[None] - O[:, None]).reshape(-1, 3)
+    R = np.tile(R0 + world.R_S + grow, world.n)
+    planar = np.tile(planar0, world.n)
+    if _segment_sphere_clear(start[None], goal[None], C, R, planar)[0]:
         return np.array([start, goal])
     dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
                     float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    nodes = (C[:, None] + 1.15 * R[:, None, None] * dirs[None]).reshape(-1, 3)
-    inside = (np.linalg.norm(nodes[:, None] - C[None], axis=2) <= R).any(axis=1)
+    ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    ring = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(16)])
+    parts = [(C[~planar, None] + 1.15 * R[~planar, None, None] * dirs[None]).reshape(-1, 3)]
+    for z in sorted({float(start[2]), float(goal[2])}):
+        cz = C[planar].copy()
+        cz[:, 2] = z
+        parts.append((cz[:, None] + 1.15 * R[planar, None, None] * ring[None]).reshape(-1, 3))
+    nodes = np.concatenate(parts)
+    D = nodes[:, None] - C[None]
+    D[:, planar, 2] = 0.0
+    inside = (np.linalg.norm(D, axis=2) <= R).any(axis=1)
     nodes = np.concatenate([[start], [goal], nodes[~inside]])
     m = len(nodes)
     iu, ju = np.triu_indices(m, 1)
@@ -391,7 +452,7 @@ def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) 
     ok = np.zeros(len(iu), bool)
     for s in range(0, len(iu), 20000):
         sl = slice(s, s + 20000)
-        ok[sl] = _segment_sphere_clear(nodes[iu[sl]], nodes[ju[sl]], C, R)
+        ok[sl] = _segment_sphere_clear(nodes[iu[sl]], nodes[ju[sl]], C, R, planar)
     w = np.linalg.norm(nodes[iu[ok]] - nodes[ju[ok]], axis=1)
     G = csr_matrix((w, (iu[ok], ju[ok])), shape=(m, m))
     dist, pred = dijkstra(G, directed=False, indices=0, return_predecessors=True)
@@ -406,7 +467,7 @@ def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) 
     i = 0
     while i < len(pts) - 1:
         j = len(pts) - 1
-        while j > i + 1 and not _segment_sphere_clear(pts[i][None], pts[j][None], C, R)[0]:
+        while j > i + 1 and not _segment_sphere_clear(pts[i][None], pts[j][None], C, R, planar)[0]:
             j -= 1
         out.append(pts[j])
         i = j
@@ -546,6 +607,7 @@ class OptimalProblem:
         K, N_a, N_f, n: intervals, phase intervals, agents.
         selection: the samples that have rows (see :func:`select_rows`); sample s < K+1
             is knot s, sample K+1+m the midpoint of interval m.
+        hessian: IPOPT's hessian_approximation for it (``OptimalParams.hessian`` resolved).
     """
 
     x: ca.SX
@@ -559,6 +621,7 @@ class OptimalProblem:
     N_f: int
     n: int
     selection: dict[tuple[str, int, int], np.ndarray]
+    hessian: str = "exact"
 
     @property
     def g(self) -> ca.SX:
@@ -828,7 +891,10 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
         if parts:
             merged[kind] = (ca.vertcat(*[g for g, _, _ in parts]), np.concatenate([lb for _, lb, _ in parts]),
                             np.concatenate([ub for _, _, ub in parts]))
-    prob = OptimalProblem(x, f, merged, lbx, ubx, np.zeros(x.numel()), K, N_a, N_f, n, selection)
+    hess = prm.hessian
+    if hess == "auto":
+        hess = "exact" if bool(np.all(obs.kind == SPHERE)) and n <= 6 else "limited-memory"
+    prob = OptimalProblem(x, f, merged, lbx, ubx, np.zeros(x.numel()), K, N_a, N_f, n, selection, hess)
     gp = Plan(guess.plan.t, guess.plan.P.copy(), guess.plan.V.copy(), guess.plan.A.copy())
     gp.V = np.clip(gp.V, -vb, vb)
     gp.A = np.clip(gp.A, -ab, ab)
@@ -839,31 +905,39 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
 # ---- solving ----------------------------------------------------------------------------
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+#: IPOPT's wall-time backstop as a multiple of its CPU-time limit (see solve_problem).
+WALL_FACTOR = 4.0
 
 
 def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: float | None = None,
                   x0: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
-    info: status, iterations, solve_time (s, IPOPT's run), setup_time (s, casadi's
-    nlpsol set-up: derivatives and sparsity), constraint_violation, success."""
+    info: status, iterations, solve_time (s, IPOPT's run, wall), cpu_time (s, this
+    process's CPU time in it), setup_time (s, casadi's nlpsol set-up: derivatives and
+    sparsity), constraint_violation, success.
+
+    The limit is IPOPT's CPU time, ``max_cpu_time``; its wall time may run to
+    ``WALL_FACTOR`` times that (only a backstop): on a shared machine the wall clock of
+    the same solve varied 3x with the load, and a fallback must not depend on the load."""
     import casadi as ca
     nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
     opts = {
         "ipopt": {"max_cpu_time": float(max_cpu_time or params.max_cpu_time),
-                  "max_wall_time": float(max_cpu_time or params.max_cpu_time), "max_iter": params.max_iter,
+                  "max_wall_time": WALL_FACTOR * float(max_cpu_time or params.max_cpu_time),
+                  "max_iter": params.max_iter,
                   "tol": params.tol, "acceptable_tol": 1e-4, "acceptable_iter": 10, "print_level": 0,
                   "mu_strategy": "adaptive", "constr_viol_tol": 1e-7, "acceptable_constr_viol_tol": 1e-6,
                   "nlp_scaling_method": "gradient-based", "sb": "yes",
-                  "hessian_approximation": params.hessian},
+                  "hessian_approximation": prob.hessian},
         "print_time": False, "error_on_fail": False,
     }
     t_setup = time.perf_counter()
     solver = ca.nlpsol("optimal", "ipopt", nlp, opts)
     setup = time.perf_counter() - t_setup
     lbg, ubg = prob.lbg, prob.ubg
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sol = solver(x0=prob.x0 if x0 is None else x0, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=ubg)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     st = solver.stats()
     x = np.asarray(sol["x"], float).ravel()
     g = np.asarray(sol["g"], float).ravel()
@@ -871,7 +945,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
                float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
                float(np.max(np.maximum(prob.lbx - x, 0.0))), float(np.max(np.maximum(x - prob.ubx, 0.0))))
     status = str(st.get("return_status", "unknown"))
-    return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "setup_time": setup,
+    return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "cpu_time": cpu,
+               "setup_time": setup,
                "constraint_violation": viol, "success": status in _SUCCESS and np.all(np.isfinite(x))}
 
 
@@ -942,26 +1017,44 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
 
     Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
     (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
-    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Braking rows
-    (``*_braking``): every knot, for every obstacle and pair: the filter's braking rows
-    bind at any distance when the closing speed is high (at 4 m/s it brakes from ~9 m
-    away), so no distance prunes them; midpoints are left to the dense check. The
-    active-set loop adds any sample the solution violates.
+    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Obstacle braking
+    rows: every knot, for every obstacle: the filter's braking rows bind at any distance
+    when the closing speed is high (at 4 m/s it brakes from ~9 m away), so no distance
+    prunes them. Pair braking rows (``separation_braking``, ``range_braking``), pairs that
+    can come close: every knot of the assembly phase (the plan assembles faster than the
+    guess, relative speeds are its own there), and after it only the knots where the
+    guess pair is within ``prune_distance`` of the constraint or its braking margin is
+    below ``prune_speed`` (separation), or its stopping point is within
+    ``prune_distance`` of R_C (range): a formation flying in its tube (relative
+    positions within 2 eps_f of the slots') keeps the rest far from binding. Midpoints
+    are left to the dense check, and the active-set loop adds any sample the solution
+    violates, of any pair.
     """
     P, V = plan_samples(plan)
     K = len(plan.A)
     sel = {}
     knots = np.zeros(2 * K + 1, bool)
     knots[:K + 1] = True
-    for key, (dm, _) in row_margins(world, P, V).items():
+    assembly = np.zeros(2 * K + 1, bool)
+    assembly[:params.knots_assembly + 2] = True  # knots 0 .. N_a + 1 (the guess has the problem's grid)
+    for key, (dm, bm) in row_margins(world, P, V).items():
         mask = dm < params.prune_distance
         if key[0] == "range":
             w = np.linalg.norm(V[:, key[1]] - V[:, key[2]], axis=-1)
             mask |= w > 0.3
         if mask.any():
             sel[key] = mask
-        if params.braking_rows:
-            sel[(key[0] + "_braking",) + key[1:]] = knots.copy()
+        if not params.braking_rows:
+            continue
+        if key[0] == "obstacle":
+            brake = knots.copy()
+        elif key[0] == "separation":
+            brake = knots & (assembly | mask | (bm < params.prune_speed))
+        else:  # range: bm = R_C^2 - ||stop||^2 < R_C^2 - (R_C - prune_distance)^2
+            near = bm < world.R_C**2 - max(world.R_C - params.prune_distance, 0.0) ** 2
+            brake = knots & (assembly | near)
+        if brake.any():
+            sel[(key[0] + "_braking",) + key[1:]] = brake
     return sel
 
 
@@ -1019,14 +1112,15 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     build = time.perf_counter() - tb
     x0 = None
     iters = 0
-    solve_time = 0.0
+    solve_time = cpu_time = 0.0
     rounds = 0
     budget = float(max_cpu_time or params.max_cpu_time)
     while True:
         rounds += 1
-        x, info = solve_problem(prob, params, max_cpu_time=max(budget - solve_time, 1.0), x0=x0)
+        x, info = solve_problem(prob, params, max_cpu_time=max(budget - cpu_time, 1.0), x0=x0)
         iters += info["iterations"]
         solve_time += info["solve_time"]
+        cpu_time += info["cpu_time"]
         build += info["setup_time"]
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
@@ -1049,7 +1143,8 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     dense["violated_distance_rows"] = float(sum(k[0] in ("obstacle", "separation", "range") for k in check["violated"]))
     dense["violated_braking_rows"] = float(sum(k[0].endswith("_braking") for k in check["violated"]))
     return PlanSolution(success=bool(info["success"] and clean), status=info["status"], iterations=iters,
-                        constraint_violation=info["constraint_violation"], solve_time=solve_time, build_time=build,
+                        constraint_violation=info["constraint_violation"], solve_time=solve_time,
+                        solve_cpu_time=cpu_time, build_time=build,
                         t_a=t_a, T=T, plan=plan, rounds=rounds, rows=prob.rows(), dense_check=dense)
 
 
