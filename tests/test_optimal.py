@@ -228,6 +228,28 @@ def test_a_plan_past_a_box_and_a_cylinder_passes_the_filter_unchanged():
     assert worst <= 1e-3, worst
 
 
+def test_pair_braking_rows_are_pruned_to_pairs_that_can_come_close():
+    from planners.optimal import select_rows
+
+    data = small_world().model_dump(by_alias=True)
+    data["agents"].append({"name": "F2", "role": "follower", "initial_position": [0.0, -2.5, 0.0],
+                           "offset": [0.0, -2.5, 0.0]})
+    data["topology"] = {"edges": [["F1", "L"], ["F2", "L"]]}
+    sc = scenario_from_dict(data)
+    params = OptimalParams(**FAST)
+    w = World.of(sc)
+    sel = select_rows(w, params, initial_guess(w, params).plan)
+    N_a, K = params.knots_assembly, params.knots_assembly + params.knots_flight
+    near = sel[("separation_braking", 0, 1)]  # F1 - L: 1 m apart in the formation, h = 0.5 m
+    far = sel[("separation_braking", 1, 2)]  # L - F2: 2.5 m apart, h = 2 m, no relative motion
+    assert near[:K + 1].all()
+    assert far[:N_a + 1].all() and not far[N_a + 2:].any()
+    assert sel[("obstacle_braking", 2, 0)][:K + 1].all()  # obstacles: every knot
+    # a plan solved with the pruned rows still keeps every pair's braking row at 5 ms
+    sol = plan_flight(w, params)
+    assert sol.success and sol.dense_check["separation_braking"] >= 0, sol.to_dict()
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot

@@ -1484,7 +1484,9 @@ def render_optimal_markdown(g: dict) -> list[str]:
          "`planners.optimal.plan_flight` with the default `OptimalParams`, one fresh Python subprocess per row (no "
          "flight, no cache): build = casadi's graph, derivatives and IPOPT set-up; IPOPT = the solves (the "
          "active-set rounds included). Rows after pruning: distance rows only where the initial guess comes within "
-         "`prune_distance` of the constraint, braking rows at every knot of every pair and (agent, obstacle).", "",
+         "`prune_distance` of the constraint, obstacle braking rows at every knot of every (agent, obstacle), pair "
+         "braking rows only for pairs that can come close (every knot of assembly, then where the guess pair is "
+         "within `prune_distance` or `prune_speed` of its row; `planners.optimal.select_rows`).", "",
          "| world | n | obstacles | build (s) | IPOPT (s) | iterations | status | plan ok | t_a / T (s) "
          "| pairs | separation / braking rows | obstacle / braking rows |", "|---|---:|---:|---:|---:|---:|---|---|---|---:|---|---|"]
     for p in g["points"]:
