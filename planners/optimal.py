@@ -64,8 +64,10 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
 
 Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
-``prune_distance`` of the constraint; braking rows at every knot of every (agent,
-obstacle) and pair, since they bind at any distance. After each solve the plan is
+``prune_distance`` of the constraint; obstacle braking rows at every knot of every
+(agent, obstacle), since they bind at any distance; pair braking rows at every knot of
+assembly and then only where the guess pair can come close (``select_rows``: n = 10 in a
+grid keeps 1,310 of 2,205 separation braking rows). After each solve the plan is
 checked every ``check_dt`` against every row in its exact form (``dense_check``); the
 samples around any violation join the problem, re-solved warm-started, for up to
 ``active_set_rounds`` rounds. A plan that still violates a distance row is a failure;
@@ -73,12 +75,14 @@ one that violates only a braking row between samples is accepted and the count i
 reported (``PlanSolution.dense_check``).
 
 Initial guess: a collision-free leader path in configuration space (each obstacle
-mirrored through every formation slot, grown by R_S + margin + a buffer), the straight
-line if clear, else a shortest path on a visibility graph of points around those
-spheres; time-scaled with toppra at the plan's boxes. Followers go from their starts to
+mirrored through every formation slot, grown by R_S + margin + a buffer; spheres and
+meshes as their enclosing spheres, a box or cylinder spanning the flight's height band
+as a vertical column, ``guess_obstacles``), the straight line if clear, else a shortest
+path on a visibility graph of points around them; time-scaled with toppra at the plan's
+boxes. Followers go from their starts to
 their slots with ruckig (arriving at the leader's state at t_a), then ride the slots.
 
-If IPOPT does not converge (infeasible, time limit ``max_cpu_time``, any other failure)
+If IPOPT does not converge (infeasible, CPU-time limit ``max_cpu_time``, any other failure)
 the planner says so (``fallback_reason``) and flies ``planners.paper.PaperPlanner``.
 Nothing is cached: every reset solves cold.
 """

@@ -228,6 +228,26 @@ def test_a_plan_past_a_box_and_a_cylinder_passes_the_filter_unchanged():
     assert worst <= 1e-3, worst
 
 
+def test_the_guess_sees_a_tall_tree_as_a_column_not_as_its_enclosing_sphere():
+    from planners.optimal import _segment_sphere_clear, guess_obstacles, leader_path
+
+    data = small_world(goal=(8.0, 0.0, 0.0)).model_dump(by_alias=True)
+    # a 10 m tree 0.6 m beside the line: its enclosing sphere (radius ~5 m) would send
+    # the guess metres around it, or over it
+    data["obstacles"] = [{"type": "cylinder", "center": [4.0, 0.6, 3.0], "radius": 0.2, "height": 10.0}]
+    w = World.of(scenario_from_dict(data))
+    C, R, planar = guess_obstacles(w, (-1.0, 1.0))
+    assert planar[0] and R[0] == pytest.approx(0.2) and w.obstacles.radii[0] > 4.9
+    way = leader_path(w, w.p0[w.leader], w.goal, 0.3)
+    assert len(way) > 2  # the straight line is not clear: the path goes round the trunk
+    O = w.rel_offsets
+    for i in range(w.n):  # every slot clears the column by the growth
+        slot = way + O[i]
+        ok = _segment_sphere_clear(slot[:-1], slot[1:], C, R + w.R_S + 0.3 - 1e-6, planar)
+        assert ok.all()
+    assert np.abs(way[:, 2]).max() < 1e-9 and np.abs(way[:, 1]).max() < 2.0  # round it, in the plane
+
+
 def test_pair_braking_rows_are_pruned_to_pairs_that_can_come_close():
     from planners.optimal import select_rows
 
