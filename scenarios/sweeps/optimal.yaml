@@ -13,12 +13,11 @@
 # paper planner counts as a failure). t_max = 24 s is 2.5 x that bound; runs stop once
 # the leader has settled (stop_at_arrival), so t_max only caps the ones that do not.
 #
-# Cost: one cold IPOPT solve per run (no cache) plus the flight, its re-plans and the
-# audit. Measured on the shared 2-core machine (load average ~8): the first 6 runs (4
-# agents, forests) took 73-588 s each, most of it re-plans (up to 20 s of IPOPT each); a
-# 10-agent cold solve took 166 s to build and then hit IPOPT's 60 s limit (bench.md
-# section g), so the whole campaign is hours at --workers 1 on that machine. Run it on
-# one worker, nice'd (the machine is shared):
+# Cost: one cold IPOPT solve per run (no cache; limited to 120 s of CPU time, see
+# planners/optimal.py OptimalParams.max_cpu_time) plus the flight, its re-plans and the
+# audit. Measured on the shared 2-core machine (load average 2.5-3.5), one worker:
+# the 20 four-agent runs took 7-61 s each (about 8 minutes in all), the ten-agent runs
+# 50-160 s each. Run it on one worker, nice'd (the machine is shared):
 #   nice -n 10 safeform sweep scenarios/sweeps/optimal.yaml --workers 1 --out /tmp/sweep_optimal
 name: optimal
 description: planner optimal + qp filter through 20 generated worlds, 4 QUAVs (wedge) and 10 (grid)
