@@ -47,9 +47,14 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
     ``brake_margin`` (0.15 m) covers the rows between knots, the smoothing and the
     tracking error: with 0.01 m the filter acted on 10 % of the steps of eleven_spheres
     (by up to 0.026 m/s), with 0.15 m on none.
-    Departures: boxes and cylinders get no braking row (the filter's is about their
-    exact surface, which the superellipsoid only encloses), meshes one about their
-    enclosing sphere; the filter may act near them.
+    Boxes and cylinders get the filter's own row about their exact surface: h =
+    ||r|| - R_S with r = p - q(p) the offset from the nearest surface point, n = r / ||r||
+    (``_surface_offset``: each clamp smoothed as smax0(x - b) - smax0(-x - b), within
+    e/2 of the exact one). Departure: meshes get the row about their enclosing sphere
+    (the filter's is about the exact mesh); the filter may act near them.
+    A re-plan drops every row at its knot 0: that is the present state, fixed, which
+    the filter has certified; the margins could only make it infeasible there (a state
+    braking on the filter's own row sits inside brake_margin).
   - range braking: the stopping point of the relative motion stays in the ball,
     ||d + (1.5 dt + |w| / (2 a_b)) w|| <= R_C - margin, a_b = braking_fraction a_min,
     |w| smoothed from above (a longer stopping distance).
@@ -59,8 +64,10 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
 
 Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
-``prune_distance`` of the constraint; braking rows at every knot of every (agent,
-obstacle) and pair, since they bind at any distance. After each solve the plan is
+``prune_distance`` of the constraint; obstacle braking rows at every knot of every
+(agent, obstacle), since they bind at any distance; pair braking rows at every knot of
+assembly and then only where the guess pair can come close (``select_rows``: n = 10 in a
+grid keeps 1,310 of 2,205 separation braking rows). After each solve the plan is
 checked every ``check_dt`` against every row in its exact form (``dense_check``); the
 samples around any violation join the problem, re-solved warm-started, for up to
 ``active_set_rounds`` rounds. A plan that still violates a distance row is a failure;
@@ -68,12 +75,14 @@ one that violates only a braking row between samples is accepted and the count i
 reported (``PlanSolution.dense_check``).
 
 Initial guess: a collision-free leader path in configuration space (each obstacle
-mirrored through every formation slot, grown by R_S + margin + a buffer), the straight
-line if clear, else a shortest path on a visibility graph of points around those
-spheres; time-scaled with toppra at the plan's boxes. Followers go from their starts to
+mirrored through every formation slot, grown by R_S + margin + a buffer; spheres and
+meshes as their enclosing spheres, a box or cylinder spanning the flight's height band
+as a vertical column, ``guess_obstacles``), the straight line if clear, else a shortest
+path on a visibility graph of points around them; time-scaled with toppra at the plan's
+boxes. Followers go from their starts to
 their slots with ruckig (arriving at the leader's state at t_a), then ride the slots.
 
-If IPOPT does not converge (infeasible, time limit ``max_cpu_time``, any other failure)
+If IPOPT does not converge (infeasible, CPU-time limit ``max_cpu_time``, any other failure)
 the planner says so (``fallback_reason``) and flies ``planners.paper.PaperPlanner``.
 Nothing is cached: every reset solves cold.
 """
@@ -115,9 +124,13 @@ class OptimalParams(BaseModel):
             filter's braking rows as a rigid body, so t_a costs T. Measured on
             eleven_spheres (t_a, T in s; guess_buffer 0.3): w_a 0.2 -> (2.86, 9.79),
             0.3 -> (2.45, 9.85), 0.4 -> (1.89, 10.01), 0.5 -> (1.73, 10.09), 1.0 ->
-            (1.54, 10.22). 0.4 is the smallest of these that assembles within the
-            issue's 2.2 s (with guess_buffer 1.0: (2.05, 9.95)). eps_f barely matters:
-            at w_a 0.5, eps_f 0.015 / 0.03 / 0.045 gave T = 10.06 / 10.08 / 10.06.
+            (1.54, 10.22). With guess_buffer 1.0: 0.4 -> (2.11, 9.93) but on
+            eleven_spheres_moved (1.90, 10.01), settled 9.91 s = 1.105 x its bound;
+            0.35 -> (2.12, 9.92) and moved (2.12, 9.93), settled 9.82 s on both, assembled
+            at 2.08 s (0.3 -> (2.40, 9.86): too late). A hard cap t_a <= 2.15 s with
+            w_a 0.05 gave T = 9.92 on both but twice the IPOPT iterations, and w_a 0.15
+            with it a T = 32 s local optimum on moved: the weight is kept. eps_f barely
+            matters: at w_a 0.5, eps_f 0.015 / 0.03 / 0.045 gave T = 10.06 / 10.08 / 10.06.
         w_reg: weight of the acceleration regulariser w_reg sum_k h_k ||a_k||^2 / a_max^2
             (s); it makes the singular arcs of a min-time problem (non-critical axes,
             followers inside the tube) unique and smooth, at a cost of about w_reg T.
@@ -130,7 +143,19 @@ class OptimalParams(BaseModel):
         clearance_margin: added to every clearance and separation row and subtracted
             from R_C, m.
         brake_margin: subtracted from the barrier h of the braking rows, m.
+        braking_scale: the plan's obstacle and separation braking rows assume this
+            multiple g of the filter's deceleration a_n (c^2 + 3 g a_n dt c <= 2 g a_n h;
+            g = 1 is the filter's own row). Only for measuring the trade-off the issue asks
+            about (settled_time <= 9.5 s against the filter acting on <= 2 % of the steps):
+            on eleven_spheres g = 1 gives plan T = 9.92 s, settled 9.82 s, filter acting
+            on 0 % of the steps; g = 1.15: plan T = 9.78 s, but the filter acts on 32 % (by
+            up to 0.58 m/s), the formation error reaches 0.76 m and re-plans follow:
+            settled 12.73 s; g = 1.3: T = 9.72 s, 30 %, settled 13.78 s. A plan outside
+            the filter's safe set loses more than it gains.
         prune_distance: rows are built only where the guess comes this close, m.
+        prune_speed: after assembly a pair's separation braking row is built only where
+            the guess's braking margin braking_speed(h) - c is below this, m/s (or it
+            comes within prune_distance; see :func:`select_rows`).
         braking_rows: plan inside the filter's braking rows (True). False drops them,
             for comparison only: on eleven_spheres that plan has T = 9.38 s (solved in
             1.9 s), but the filter then changes the nominal on 79 % of the steps (by up
@@ -144,13 +169,21 @@ class OptimalParams(BaseModel):
         tube_widen: tube widening near obstacles, m (0: off): eps_f + tube_widen
             max(0, 1 - d / widen_distance), d the guess formation's clearance at the knot.
         widen_distance: see tube_widen, m.
-        max_cpu_time: IPOPT's CPU time limit per solve, s; beyond it: fallback.
+        max_cpu_time: IPOPT's CPU time limit per solve (all active-set rounds), s;
+            beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop).
         max_iter: IPOPT's iteration limit.
         tol: IPOPT's tolerance.
         hessian: IPOPT's Hessian: exact (casadi's symbolic second derivatives; their
-            construction is part of the build) or limited-memory (L-BFGS).
+            construction is part of the build), limited-memory (L-BFGS), or auto: exact
+            when every obstacle is a sphere and n <= 6, else limited-memory. Measured
+            (CPU s / iterations): eleven_spheres exact 3.6 / 126, L-BFGS 16.7 / 491 (same
+            T); a generated urban world (8 boxes, 4 agents) exact 47.9 / 222, L-BFGS
+            13.3 / 442 (T 10.56 / 10.61 s); a forest with 10 agents exact 217 / 74 (not
+            converged; 3 s per iteration), L-BFGS 68 / 428.
         k_p: the tracking law's position gain, 1/s (stable for k_p tau < pi/2 even
             without the delay compensation, see ``tracking.delay_bound``).
+        feedback_brake: the tracking feedback is capped by the braking curve
+            sqrt(2 feedback_brake a_max |e|) per axis (``tracking`` (T1)); dimensionless.
         replan_threshold: a predicted tracking error beyond this re-plans, m.
         replan_max_cpu_time: IPOPT's CPU limit for a re-plan, s (a failed re-plan keeps
             the old plan).
@@ -159,25 +192,28 @@ class OptimalParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     eps_f: float = Field(0.03, gt=0)
-    w_a: float = Field(0.4, ge=0)
+    w_a: float = Field(0.35, ge=0)
     w_reg: float = Field(1e-3, ge=0)
     knots_assembly: int = Field(8, ge=2)
     knots_flight: int = Field(40, ge=2)
     box_margin: float = Field(0.98, gt=0, le=1)
     clearance_margin: float = Field(0.02, ge=0)
     brake_margin: float = Field(0.15, ge=0)
+    braking_scale: float = Field(1.0, ge=1)
     prune_distance: float = Field(1.5, gt=0)
+    prune_speed: float = Field(1.0, gt=0)
     braking_rows: bool = True
     active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
     guess_buffer: float = Field(1.0, ge=0)
     tube_widen: float = Field(0.0, ge=0)
     widen_distance: float = Field(1.0, gt=0)
-    max_cpu_time: float = Field(60.0, gt=0)
+    max_cpu_time: float = Field(120.0, gt=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
-    hessian: Literal["exact", "limited-memory"] = "exact"
+    hessian: Literal["auto", "exact", "limited-memory"] = "auto"
     k_p: float = Field(5.0, ge=0)
+    feedback_brake: float = Field(0.5, gt=0)
     replan_threshold: float = Field(0.15, gt=0)
     replan_max_cpu_time: float = Field(20.0, gt=0)
 
@@ -239,6 +275,7 @@ class PlanSolution:
         plan: the knot arrays (see :class:`Plan`), t from 0 (or the re-plan's start).
         rounds: solves done (1 + active-set rounds used).
         rows: rows by kind in the last problem.
+        solve_cpu_time: this process's CPU time in the solves, s (what the limit counts).
         dense_check: worst margins of the dense check (m; < 0 is a violation), by kind.
     """
 
@@ -253,6 +290,7 @@ class PlanSolution:
     plan: Plan
     rounds: int = 1
     rows: dict[str, int] = field(default_factory=dict)
+    solve_cpu_time: float = 0.0
     dense_check: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -260,6 +298,7 @@ class PlanSolution:
         return {
             "success": bool(self.success), "status": self.status, "iterations": int(self.iterations),
             "constraint_violation": float(self.constraint_violation), "solve_time": float(self.solve_time),
+            "solve_cpu_time": float(self.solve_cpu_time),
             "build_time": float(self.build_time), "t_a": float(self.t_a), "T": float(self.T),
             "rounds": int(self.rounds), "knots": int(len(self.plan.t)), "rows": dict(self.rows),
             "dense_check": {k: float(v) for k, v in self.dense_check.items()},
@@ -327,40 +366,88 @@ def knot_times(t_a: float, T: float, N_a: int, N_f: int) -> np.ndarray:
     return np.concatenate([np.linspace(0.0, t_a, N_a + 1), np.linspace(t_a, T, N_f + 1)[1:]])
 
 
-def _segment_sphere_clear(a: np.ndarray, b: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """For segments a[m] -> b[m] (m, 3): True where no sphere (C (K, 3), R (K,)) is hit."""
-    d = b - a
-    L2 = np.maximum(np.einsum("mc,mc->m", d, d), 1e-12)
+def _segment_sphere_clear(a: np.ndarray, b: np.ndarray, C: np.ndarray, R: np.ndarray,
+                          planar: np.ndarray | None = None) -> np.ndarray:
+    """For segments a[m] -> b[m] (m, 3): True where no sphere (C (K, 3), R (K,)) is hit.
+    ``planar`` (K,) bool marks vertical columns instead: infinite in z, of radius R about
+    the vertical line through C (the distance is taken in x, y only)."""
     out = np.ones(len(a), bool)
-    for c, r in zip(C, R):
-        s = np.clip(np.einsum("mc,mc->m", c - a, d) / L2, 0.0, 1.0)
-        q = a + s[:, None] * d
-        out &= np.einsum("mc,mc->m", q - c, q - c) > r * r
+    flat = np.array([1.0, 1.0, 0.0])
+    for k, (c, r) in enumerate(zip(C, R)):
+        w = flat if planar is not None and planar[k] else np.ones(3)
+        aa, bb, cc = a * w, b * w, c * w
+        d = bb - aa
+        L2 = np.maximum(np.einsum("mc,mc->m", d, d), 1e-12)
+        t = np.clip(np.einsum("mc,mc->m", cc - aa, d) / L2, 0.0, 1.0)
+        q = aa + t[:, None] * d
+        out &= np.einsum("mc,mc->m", q - cc, q - cc) > r * r
     return out
+
+
+def guess_obstacles(world: World, z_band: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacles as the guess sees them: centres (K, 3), radii (K,), planar (K,).
+
+    A box or cylinder that spans the whole height band ``z_band`` (m) of the flight is a
+    vertical column (planar) of its horizontal enclosing radius: a tree or a building,
+    whose enclosing sphere (radius about half its height) would wall off the forest. Any
+    other obstacle is its enclosing sphere.
+    """
+    obs = world.obstacles
+    C, R = obs.centers.astype(float).copy(), obs.radii.astype(float).copy()
+    planar = np.zeros(len(obs), bool)
+    signs = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    for k, sh in enumerate(obs.shapes):
+        if sh.kind not in (BOX, CYLINDER):
+            continue
+        half = np.asarray(sh.half, float)
+        if sh.kind == BOX:
+            corners = (signs * half) @ np.asarray(sh.rotation, float).T
+            r_xy = float(np.linalg.norm(corners[:, :2], axis=1).max())
+            z_lo, z_hi = corners[:, 2].min(), corners[:, 2].max()
+        else:
+            r_xy, z_lo, z_hi = float(half[0]), -float(half[2]), float(half[2])
+        c = np.asarray(sh.center, float)
+        if c[2] + z_lo <= z_band[0] and c[2] + z_hi >= z_band[1]:
+            C[k], R[k], planar[k] = c, r_xy, True
+    return C, R, planar
 
 
 def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) -> np.ndarray:
     """A collision-free polyline for the leader such that every slot start + o_i clears
-    every obstacle's enclosing sphere by ``grow``: waypoints (W, 3), m.
+    every obstacle (as :func:`guess_obstacles` sees it) by ``grow``: waypoints (W, 3), m.
 
-    Configuration space: obstacle k seen from slot i is the sphere at c_k - o_i of radius
-    R_k + R_S + grow. The straight line if it is clear; else the shortest path on a
-    visibility graph of 26 points around each sphere (at 1.15 its radius), shortcut.
-    Returns the straight line if no path is found (the solver then has to find one).
+    Configuration space: obstacle k seen from slot i is the sphere (or vertical column)
+    at c_k - o_i of radius R_k + R_S + grow. The straight line if it is clear; else the
+    shortest path on a visibility graph of 26 points around each sphere (at 1.15 its
+    radius) and 16 around each column (in the planes of the start and the goal),
+    shortcut. Returns the straight line if no path is found (the solver then has to
+    find one).
     """
     obs = world.obstacles
     if not len(obs) or np.linalg.norm(goal - start) < 1e-9:
         return np.array([start, goal])
     O = world.rel_offsets
-    C = (obs.centers[None] - O[:, None]).reshape(-1, 3)
-    R = np.tile(obs.radii + world.R_S + grow, world.n)
-    if _segment_sphere_clear(start[None], goal[None], C, R)[0]:
+    zs = np.concatenate([start[2] + O[:, 2], goal[2] + O[:, 2]])
+    C0, R0, planar0 = guess_obstacles(world, (float(zs.min()) - 1.0, float(zs.max()) + 1.0))
+    C = (C0[None] - O[:, None]).reshape(-1, 3)
+    R = np.tile(R0 + world.R_S + grow, world.n)
+    planar = np.tile(planar0, world.n)
+    if _segment_sphere_clear(start[None], goal[None], C, R, planar)[0]:
         return np.array([start, goal])
     dirs = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
                     float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    nodes = (C[:, None] + 1.15 * R[:, None, None] * dirs[None]).reshape(-1, 3)
-    inside = (np.linalg.norm(nodes[:, None] - C[None], axis=2) <= R).any(axis=1)
+    ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    ring = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(16)])
+    parts = [(C[~planar, None] + 1.15 * R[~planar, None, None] * dirs[None]).reshape(-1, 3)]
+    for z in sorted({float(start[2]), float(goal[2])}):
+        cz = C[planar].copy()
+        cz[:, 2] = z
+        parts.append((cz[:, None] + 1.15 * R[planar, None, None] * ring[None]).reshape(-1, 3))
+    nodes = np.concatenate(parts)
+    D = nodes[:, None] - C[None]
+    D[:, planar, 2] = 0.0
+    inside = (np.linalg.norm(D, axis=2) <= R).any(axis=1)
     nodes = np.concatenate([[start], [goal], nodes[~inside]])
     m = len(nodes)
     iu, ju = np.triu_indices(m, 1)
@@ -369,7 +456,7 @@ def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) 
     ok = np.zeros(len(iu), bool)
     for s in range(0, len(iu), 20000):
         sl = slice(s, s + 20000)
-        ok[sl] = _segment_sphere_clear(nodes[iu[sl]], nodes[ju[sl]], C, R)
+        ok[sl] = _segment_sphere_clear(nodes[iu[sl]], nodes[ju[sl]], C, R, planar)
     w = np.linalg.norm(nodes[iu[ok]] - nodes[ju[ok]], axis=1)
     G = csr_matrix((w, (iu[ok], ju[ok])), shape=(m, m))
     dist, pred = dijkstra(G, directed=False, indices=0, return_predecessors=True)
@@ -384,7 +471,7 @@ def leader_path(world: World, start: np.ndarray, goal: np.ndarray, grow: float) 
     i = 0
     while i < len(pts) - 1:
         j = len(pts) - 1
-        while j > i + 1 and not _segment_sphere_clear(pts[i][None], pts[j][None], C, R)[0]:
+        while j > i + 1 and not _segment_sphere_clear(pts[i][None], pts[j][None], C, R, planar)[0]:
             j -= 1
         out.append(pts[j])
         i = j
@@ -524,6 +611,7 @@ class OptimalProblem:
         K, N_a, N_f, n: intervals, phase intervals, agents.
         selection: the samples that have rows (see :func:`select_rows`); sample s < K+1
             is knot s, sample K+1+m the midpoint of interval m.
+        hessian: IPOPT's hessian_approximation for it (``OptimalParams.hessian`` resolved).
     """
 
     x: ca.SX
@@ -537,6 +625,7 @@ class OptimalProblem:
     N_f: int
     n: int
     selection: dict[tuple[str, int, int], np.ndarray]
+    hessian: str = "exact"
 
     @property
     def g(self) -> ca.SX:
@@ -617,6 +706,32 @@ def _superellipsoid(world: World, k: int, Q: ca.SX, r: ca.SX) -> ca.SX | None:
         s = 2.0 ** (1.0 / (2 * m))
         rad = (local[0, :] ** 2 + local[1, :] ** 2) / (s * (float(sh.half[0]) + r)) ** 2
         return rad**m + (local[2, :] / (s * (float(sh.half[2]) + r))) ** (2 * m)
+    return None
+
+
+def _surface_offset(world: World, k: int, Q: ca.SX) -> ca.SX | None:
+    """r = p - q(p) (3, m) for box or cylinder k at points Q (3, m): the vector from the
+    nearest point q of the exact surface to p, outside the shape, in world axes (its
+    norm is the filter's signed distance, r / ||r|| its normal n). Smooth: each clamp
+    p_c - clip(p_c, -b_c, b_c) is written smax0(p_c - b_c) - smax0(-p_c - b_c) (local
+    axes; the cylinder's radial part with rho = sqrt(x^2 + y^2 + e^2)), which is within
+    e/2 of the exact clamp. None for other shapes."""
+    import casadi as ca
+    sh = world.obstacles.shapes[k]
+    local = Q - ca.repmat(ca.DM(np.asarray(sh.center, float)), 1, Q.shape[1])
+
+    def clamp_off(x, b):
+        return _smax0(x - b) - _smax0(-x - b)
+
+    if sh.kind == BOX:
+        Rm = np.asarray(sh.rotation, float)
+        local = ca.mtimes(ca.DM(Rm.T), local)
+        off = ca.vertcat(*[clamp_off(local[c, :], float(sh.half[c])) for c in range(3)])
+        return ca.mtimes(ca.DM(Rm), off)
+    if sh.kind == CYLINDER:
+        rho = ca.sqrt(local[0, :] ** 2 + local[1, :] ** 2 + _EPS**2)
+        e_r = _smax0(rho - float(sh.half[0]))
+        return ca.vertcat(e_r * local[0, :] / rho, e_r * local[1, :] / rho, clamp_off(local[2, :], float(sh.half[2])))
     return None
 
 
@@ -702,7 +817,9 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
     dt = world.dt
     a_b = a_bf * float(world.a_max.min())
     for (kind, i, j), mask in selection.items():
-        idx = [int(c) for c in np.flatnonzero(mask)]
+        # a re-plan starts at the present state (the filter certified it): rows on the
+        # fixed knot 0 cannot be helped, only made infeasible by the margins
+        idx = [int(c) for c in np.flatnonzero(mask) if start is None or c != 0]
         if not idx:
             continue
         qq = q[:, idx]
@@ -734,12 +851,13 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
             add("range_braking", ca.sum1(stop * stop), -np.inf, (world.R_C - prm.clearance_margin) ** 2)
         else:  # obstacle_braking, separation_braking: the filter's row (module docstring)
             if base == "obstacle" and boxy:
-                # departure: no braking row for boxes and cylinders (the filter's row is
-                # about the exact surface, which the superellipsoid only encloses)
-                continue
+                # the filter's row is about the exact surface: its normal and distance
+                D = _surface_offset(world, j, Q)
+                dist = ca.sqrt(ca.sum1(D * D) + 1e-9)
+                radius = world.R_S
             nvec = D / ca.repmat(dist, 3, 1)
             cp = _smax0(-ca.sum1(nvec * W))
-            a_n = a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
+            a_n = prm.braking_scale * a_bf * sum(float(world.a_max[cc]) * _sabs_below(nvec[cc, :]) for cc in range(3))
             add(kind, cp * cp + 3.0 * a_n * dt * cp - 2 * a_n * (dist - radius - prm.brake_margin), -np.inf, 0.0)
     # the formation tube on the flight phase: knots N_a..K and midpoints N_a..K-1
     flight = list(range(N_a, K + 1)) + [K + 1 + m for m in range(N_a, K)]
@@ -777,7 +895,10 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
         if parts:
             merged[kind] = (ca.vertcat(*[g for g, _, _ in parts]), np.concatenate([lb for _, lb, _ in parts]),
                             np.concatenate([ub for _, _, ub in parts]))
-    prob = OptimalProblem(x, f, merged, lbx, ubx, np.zeros(x.numel()), K, N_a, N_f, n, selection)
+    hess = prm.hessian
+    if hess == "auto":
+        hess = "exact" if bool(np.all(obs.kind == SPHERE)) and n <= 6 else "limited-memory"
+    prob = OptimalProblem(x, f, merged, lbx, ubx, np.zeros(x.numel()), K, N_a, N_f, n, selection, hess)
     gp = Plan(guess.plan.t, guess.plan.P.copy(), guess.plan.V.copy(), guess.plan.A.copy())
     gp.V = np.clip(gp.V, -vb, vb)
     gp.A = np.clip(gp.A, -ab, ab)
@@ -788,31 +909,39 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
 # ---- solving ----------------------------------------------------------------------------
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+#: IPOPT's wall-time backstop as a multiple of its CPU-time limit (see solve_problem).
+WALL_FACTOR = 4.0
 
 
 def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: float | None = None,
                   x0: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
-    info: status, iterations, solve_time (s, IPOPT's run), setup_time (s, casadi's
-    nlpsol set-up: derivatives and sparsity), constraint_violation, success."""
+    info: status, iterations, solve_time (s, IPOPT's run, wall), cpu_time (s, this
+    process's CPU time in it), setup_time (s, casadi's nlpsol set-up: derivatives and
+    sparsity), constraint_violation, success.
+
+    The limit is IPOPT's CPU time, ``max_cpu_time``; its wall time may run to
+    ``WALL_FACTOR`` times that (only a backstop): on a shared machine the wall clock of
+    the same solve varied 3x with the load, and a fallback must not depend on the load."""
     import casadi as ca
     nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
     opts = {
         "ipopt": {"max_cpu_time": float(max_cpu_time or params.max_cpu_time),
-                  "max_wall_time": float(max_cpu_time or params.max_cpu_time), "max_iter": params.max_iter,
+                  "max_wall_time": WALL_FACTOR * float(max_cpu_time or params.max_cpu_time),
+                  "max_iter": params.max_iter,
                   "tol": params.tol, "acceptable_tol": 1e-4, "acceptable_iter": 10, "print_level": 0,
                   "mu_strategy": "adaptive", "constr_viol_tol": 1e-7, "acceptable_constr_viol_tol": 1e-6,
                   "nlp_scaling_method": "gradient-based", "sb": "yes",
-                  "hessian_approximation": params.hessian},
+                  "hessian_approximation": prob.hessian},
         "print_time": False, "error_on_fail": False,
     }
     t_setup = time.perf_counter()
     solver = ca.nlpsol("optimal", "ipopt", nlp, opts)
     setup = time.perf_counter() - t_setup
     lbg, ubg = prob.lbg, prob.ubg
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sol = solver(x0=prob.x0 if x0 is None else x0, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=ubg)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     st = solver.stats()
     x = np.asarray(sol["x"], float).ravel()
     g = np.asarray(sol["g"], float).ravel()
@@ -820,7 +949,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
                float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
                float(np.max(np.maximum(prob.lbx - x, 0.0))), float(np.max(np.maximum(x - prob.ubx, 0.0))))
     status = str(st.get("return_status", "unknown"))
-    return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "setup_time": setup,
+    return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "cpu_time": cpu,
+               "setup_time": setup,
                "constraint_violation": viol, "success": status in _SUCCESS and np.all(np.isfinite(x))}
 
 
@@ -836,35 +966,41 @@ def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
 def row_margins(world: World, P: np.ndarray, V: np.ndarray, brake_margin: float = 0.0) -> dict:
     """Margins of every candidate row at samples P, V (m, n, 3), no inflation or margin.
 
-    Returns {(kind, a, b): (distance margin (m,) m, braking margin (m,) m^2/s^2)}:
-    ``obstacle`` (agent a, obstacle b): clearance (exact surface for non-spheres) and
-    2 a_n h - c+^2 - 3 a_n dt c+ (the filter's braking row, >= 0 kept; +inf for boxes
-    and cylinders); ``separation`` (a < b): ||d|| - 2 R_S and its braking margin;
-    ``range`` (a < b, range pairs): R_C - ||d|| and R_C^2 - ||stopping point||^2.
+    Returns {(kind, a, b): (distance margin (m,) m, braking margin (m,))}:
+    ``obstacle`` (agent a, obstacle b): clearance h (exact surface for non-spheres) and
+    the filter's braking row braking_speed(h, a_n, dt) - c in m/s (>= 0 kept), with
+    ``safeform.barriers.braking_speed``, c = max(-n . v, 0) and a_n = braking_fraction
+    sum_c a_max,c |n_c|, n the filter's normal: from the centre for spheres, the
+    outward normal at the nearest point of the exact surface for boxes, cylinders and
+    meshes (``ObstacleSet.surface_distance``, as ``QPFilter`` builds the row);
+    ``separation`` (a < b): ||d|| - 2 R_S and its braking margin (m/s);
+    ``range`` (a < b, range pairs): R_C - ||d|| and R_C^2 - ||stopping point||^2 (m^2).
     ``brake_margin`` (m) is taken off h in the braking margins.
     """
+    from safeform.barriers import braking_speed
+
     obs = world.obstacles
     out = {}
     a_bf, dt = world.braking_fraction, world.dt
 
-    def brake(D, W, h):
-        dist = np.maximum(np.linalg.norm(D, axis=-1), 1e-12)
-        nvec = D / dist[..., None]
+    def brake(nvec, W, h):
         c = np.maximum(-np.einsum("...c,...c->...", nvec, W), 0.0)
         a_n = a_bf * np.abs(nvec) @ world.a_max
-        return 2 * a_n * np.maximum(h, 0.0) - c * c - 3.0 * a_n * dt * c
+        return braking_speed(h, a_n, dt) - c
+
+    def unit(D):
+        return D / np.maximum(np.linalg.norm(D, axis=-1), 1e-12)[..., None]
 
     for k in range(len(obs)):
         D = P - obs.centers[k]
-        dist = np.linalg.norm(D, axis=-1)
         if obs.kind[k] == SPHERE:
-            cl = dist - obs.radii[k] - world.R_S
+            cl = np.linalg.norm(D, axis=-1) - obs.radii[k] - world.R_S
+            nvec = unit(D)
         else:
-            cl = (obs.surface_distance(P.reshape(-1, 3), k)[0] - world.R_S).reshape(P.shape[:2])
-        if obs.kind[k] in (BOX, CYLINDER):
-            bm = np.full_like(cl, np.inf)
-        else:
-            bm = brake(D, V, dist - obs.radii[k] - world.R_S - brake_margin)
+            sd, nrm, _ = obs.surface_distance(P.reshape(-1, 3), k)
+            cl = (sd - world.R_S).reshape(P.shape[:2])
+            nvec = nrm.reshape(P.shape)
+        bm = brake(nvec, V, cl - brake_margin)
         for i in range(world.n):
             out[("obstacle", i, k)] = (cl[:, i], bm[:, i])
     a_b = a_bf * float(world.a_max.min())
@@ -872,7 +1008,7 @@ def row_margins(world: World, P: np.ndarray, V: np.ndarray, brake_margin: float 
         i, j = int(i), int(j)
         D, W = P[:, i] - P[:, j], V[:, i] - V[:, j]
         dist = np.linalg.norm(D, axis=-1)
-        out[("separation", i, j)] = (dist - 2 * world.R_S, brake(D, W, dist - 2 * world.R_S - brake_margin))
+        out[("separation", i, j)] = (dist - 2 * world.R_S, brake(unit(D), W, dist - 2 * world.R_S - brake_margin))
         if world.range_mask[i, j]:
             w = np.linalg.norm(W, axis=-1)
             stop = D + (1.5 * dt + w / (2 * a_b))[:, None] * W
@@ -885,26 +1021,44 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
 
     Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
     (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
-    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Braking rows
-    (``*_braking``): every knot, for every obstacle and pair: the filter's braking rows
-    bind at any distance when the closing speed is high (at 4 m/s it brakes from ~9 m
-    away), so no distance prunes them; midpoints are left to the dense check. The
-    active-set loop adds any sample the solution violates.
+    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Obstacle braking
+    rows: every knot, for every obstacle: the filter's braking rows bind at any distance
+    when the closing speed is high (at 4 m/s it brakes from ~9 m away), so no distance
+    prunes them. Pair braking rows (``separation_braking``, ``range_braking``), pairs that
+    can come close: every knot of the assembly phase (the plan assembles faster than the
+    guess, relative speeds are its own there), and after it only the knots where the
+    guess pair is within ``prune_distance`` of the constraint or its braking margin is
+    below ``prune_speed`` (separation), or its stopping point is within
+    ``prune_distance`` of R_C (range): a formation flying in its tube (relative
+    positions within 2 eps_f of the slots') keeps the rest far from binding. Midpoints
+    are left to the dense check, and the active-set loop adds any sample the solution
+    violates, of any pair.
     """
     P, V = plan_samples(plan)
     K = len(plan.A)
     sel = {}
     knots = np.zeros(2 * K + 1, bool)
     knots[:K + 1] = True
-    for key, (dm, _) in row_margins(world, P, V).items():
+    assembly = np.zeros(2 * K + 1, bool)
+    assembly[:params.knots_assembly + 2] = True  # knots 0 .. N_a + 1 (the guess has the problem's grid)
+    for key, (dm, bm) in row_margins(world, P, V).items():
         mask = dm < params.prune_distance
         if key[0] == "range":
             w = np.linalg.norm(V[:, key[1]] - V[:, key[2]], axis=-1)
             mask |= w > 0.3
         if mask.any():
             sel[key] = mask
-        if params.braking_rows:
-            sel[(key[0] + "_braking",) + key[1:]] = knots.copy()
+        if not params.braking_rows:
+            continue
+        if key[0] == "obstacle":
+            brake = knots.copy()
+        elif key[0] == "separation":
+            brake = knots & (assembly | mask | (bm < params.prune_speed))
+        else:  # range: bm = R_C^2 - ||stop||^2 < R_C^2 - (R_C - prune_distance)^2
+            near = bm < world.R_C**2 - max(world.R_C - params.prune_distance, 0.0) ** 2
+            brake = knots & (assembly | near)
+        if brake.any():
+            sel[(key[0] + "_braking",) + key[1:]] = brake
     return sel
 
 
@@ -913,8 +1067,8 @@ def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | Non
     in its exact form (no inflation, no margins; see :func:`row_margins`).
 
     Returns the worst distance margin of each kind (``obstacle``, ``separation``,
-    ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``,
-    m^2/s^2), and ``violated``: {(kind, a, b): sorted interval indices} where a
+    ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``:
+    m/s for obstacles and separation, m^2 for range), and ``violated``: {(kind, a, b): sorted interval indices} where a
     distance margin (kind) or braking margin (kind + ``_braking``) is negative.
     """
     dt = dt or params.check_dt
@@ -962,14 +1116,15 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     build = time.perf_counter() - tb
     x0 = None
     iters = 0
-    solve_time = 0.0
+    solve_time = cpu_time = 0.0
     rounds = 0
     budget = float(max_cpu_time or params.max_cpu_time)
     while True:
         rounds += 1
-        x, info = solve_problem(prob, params, max_cpu_time=max(budget - solve_time, 1.0), x0=x0)
+        x, info = solve_problem(prob, params, max_cpu_time=max(budget - cpu_time, 1.0), x0=x0)
         iters += info["iterations"]
         solve_time += info["solve_time"]
+        cpu_time += info["cpu_time"]
         build += info["setup_time"]
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
@@ -992,7 +1147,8 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     dense["violated_distance_rows"] = float(sum(k[0] in ("obstacle", "separation", "range") for k in check["violated"]))
     dense["violated_braking_rows"] = float(sum(k[0].endswith("_braking") for k in check["violated"]))
     return PlanSolution(success=bool(info["success"] and clean), status=info["status"], iterations=iters,
-                        constraint_violation=info["constraint_violation"], solve_time=solve_time, build_time=build,
+                        constraint_violation=info["constraint_violation"], solve_time=solve_time,
+                        solve_cpu_time=cpu_time, build_time=build,
                         t_a=t_a, T=T, plan=plan, rounds=rounds, rows=prob.rows(), dense_check=dense)
 
 
@@ -1070,7 +1226,7 @@ class OptimalPlanner:
             self.subgoals = self._fallback.subgoals
             return
         self.law = TrackingLaw(self.world.v_max, self.world.a_max, self.world.dt, scenario.delay_steps,
-                               self.params.k_p, self.world.n)
+                               self.params.k_p, self.world.n, self.params.feedback_brake)
         self._t_a_abs, self._T_abs = sol.t_a, sol.T
         self._next_replan = 0.0
 
