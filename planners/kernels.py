@@ -96,6 +96,39 @@ def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adapt
 
 
 @njit(cache=True)
+def _surface_push(F, i, x0, x1, x2, rad, k_rep, d_max, d_floor, d_goal, improved):
+    """One surface's n1 term of ``apf.repulsion_force`` on agent i, added into F[i]; x = p_i
+    minus the surface's centre, rad its radius. Returns its g^2 (0 out of reach) for the
+    improved APF's n2 term (:func:`_goal_push`)."""
+    dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    d_obs = dist - rad
+    if not d_obs <= d_max:
+        return 0.0
+    d = max(d_obs, d_floor)
+    g = 1.0 / d - 1.0 / d_max
+    if improved:
+        f1 = k_rep * d_goal * d_goal * g / (d * d)
+    else:
+        f1 = k_rep * g / (d * d)
+    inv = 1.0 / max(dist, 1e-12)
+    F[i, 0] += f1 * x0 * inv
+    F[i, 1] += f1 * x1 * inv
+    F[i, 2] += f1 * x2 * inv
+    return g * g if improved else 0.0
+
+
+@njit(cache=True)
+def _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved):
+    """The improved APF's n2 term on agent i (towards its goal, tg = goal - p_i), from the
+    summed g^2 of its surfaces, added into F[i]."""
+    if improved and g2 != 0.0:
+        f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
+        F[i, 0] += f2 * tg0
+        F[i, 1] += f2 * tg1
+        F[i, 2] += f2 * tg2
+
+
+@njit(cache=True)
 def sphere_repulsion(p, goals, centers, radii, k_rep, d_max, improved, d_floor):
     """APF repulsion on every agent from spheres: ``apf.repulsion_force`` on the table
     d_obs[i, k] = ||p_i - centers[k]|| - radii[i, k], n1 = the unit vector centre -> p_i.
@@ -116,26 +149,8 @@ def sphere_repulsion(p, goals, centers, radii, k_rep, d_max, improved, d_floor):
             x0 = p[i, 0] - centers[k, 0]
             x1 = p[i, 1] - centers[k, 1]
             x2 = p[i, 2] - centers[k, 2]
-            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            d_obs = dist - radii[i, k]
-            if not d_obs <= d_max:
-                continue
-            d = max(d_obs, d_floor)
-            g = 1.0 / d - 1.0 / d_max
-            if improved:
-                f1 = k_rep * d_goal * d_goal * g / (d * d)
-                g2 += g * g
-            else:
-                f1 = k_rep * g / (d * d)
-            inv = 1.0 / max(dist, 1e-12)
-            F[i, 0] += f1 * x0 * inv
-            F[i, 1] += f1 * x1 * inv
-            F[i, 2] += f1 * x2 * inv
-        if improved and g2 != 0.0:
-            f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
-            F[i, 0] += f2 * tg0
-            F[i, 1] += f2 * tg1
-            F[i, 2] += f2 * tg2
+            g2 += _surface_push(F, i, x0, x1, x2, radii[i, k], k_rep, d_max, d_floor, d_goal, improved)
+        _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
     return F
 
 
@@ -280,26 +295,8 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
                 x1 = p[i, 1] - p[j, 1]
                 x2 = p[i, 2] - p[j, 2]
                 rad = r_agent
-            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            d_obs = dist - rad
-            if not d_obs <= d_max:
-                continue
-            d = max(d_obs, d_floor)
-            g = 1.0 / d - 1.0 / d_max
-            if improved:
-                f1 = k_rep * d_goal * d_goal * g / (d * d)
-                g2 += g * g
-            else:
-                f1 = k_rep * g / (d * d)
-            inv = 1.0 / max(dist, 1e-12)
-            F[i, 0] += f1 * x0 * inv
-            F[i, 1] += f1 * x1 * inv
-            F[i, 2] += f1 * x2 * inv
-        if improved and g2 != 0.0:
-            f2 = k_rep * d_goal * g2 / max(d_goal, 1e-12)
-            F[i, 0] += f2 * tg0
-            F[i, 1] += f2 * tg1
-            F[i, 2] += f2 * tg2
+            g2 += _surface_push(F, i, x0, x1, x2, rad, k_rep, d_max, d_floor, d_goal, improved)
+        _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
     return F
 
 
