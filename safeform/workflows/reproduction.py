@@ -422,7 +422,7 @@ def key_findings(rep: Reproduction) -> list[str]:
         db = study_bound(comp.scenario)
         if broken and db.value:
             out.append(f"- Delay: `{st.variant}` breaks consensus from tau = {_n(broken[0].value, 4)} s "
-                       f"({broken[0].value / db.value:.2g} of the bound {db.formula}).")
+                       f"({broken[0].value / db.value:.2g}x the bound {db.formula}).")
         elif st.points:
             out.append(f"- Delay: `{st.variant}` keeps consensus at every tau studied (up to "
                        f"{_n(max(p.value for p in st.points), 4)} s).")
