@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # the heavy modules are imported by plan() and the methods th
     from safeform.analysis.audit import AuditReport
     from safeform.analysis.bounds import LowerBounds
     from safeform.analysis.metrics import RunSummary
-    from safeform.present.figure_jobs import FigureWorker
+    from safeform.present.figure_jobs import FigureWorker, FigureWorkers
     from safeform.sim.loop import SimulationResult
     from safeform.sim.trajectory import Trajectory
 
@@ -253,7 +253,7 @@ class PlanResult:
 
     def write_into(self, folder: str | Path, name: str | None = None, artifacts: bool = True, *,
                    parallel: bool = False, on_stage: Callable[[str], None] | None = None,
-                   figures: "FigureWorker | None" = None) -> None:
+                   figures: "FigureWorker | FigureWorkers | None" = None) -> None:
         """Write the run folder's files into the existing folder ``folder`` (not atomic as a whole).
 
         ``name`` is the run folder's final path, which audit and report show (default
@@ -262,7 +262,8 @@ class PlanResult:
         With ``parallel`` the figures are drawn on two cores, part of them in a forked child
         process (:func:`safeform.present.figure_jobs.write_figures_parallel`), while this
         process draws the rest and writes the playback page; otherwise here, one after the
-        other. With ``figures``, a :class:`~safeform.present.figure_jobs.FigureWorker` that
+        other. With ``figures``, a :class:`~safeform.present.figure_jobs.FigureWorker` (or
+        ``FigureWorkers``) that
         was already sent this run's trajectory (``plan(on_measured=...)``), its child draws
         them while this process writes the playback page, and matplotlib is never imported
         here. The files are the same either way.

@@ -408,13 +408,14 @@ def cmd_plan(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.name
     staging = RunFolder(out, force=args.force)  # fail on an unwritable or foreign --out before flying, not after
 
-    from safeform.present.figure_jobs import FigureWorker, figure_workers
+    from safeform.present.figure_jobs import FigureWorkers, figure_workers
 
     parallel = not args.no_artifacts and figure_workers() > 1
-    with staging as folder, (FigureWorker(folder.path) if parallel else contextlib.nullcontext()) as worker:
-        # the worker was forked before the flight (and before the progress bar's thread):
-        # it imports matplotlib on the other core while the loop runs, and draws the
-        # figures once the summary has measured the trajectory, while this process audits
+    with staging as folder, (FigureWorkers(folder.path) if parallel else contextlib.nullcontext()) as worker:
+        # the two figure children were forked before the flight (and before the progress
+        # bar's thread): they import matplotlib on the other core while the loop runs, and
+        # draw the figures once the summary has measured the trajectory, while this
+        # process audits and writes the playback page
         def measured(traj, scenario) -> None:
             if worker is not None and traj.T:
                 worker.submit(traj, scenario)

@@ -331,3 +331,22 @@ def test_a_worker_neither_holds_the_staging_lock_nor_outlives_a_killed_parent(tm
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+@pytest.mark.slow
+def test_two_workers_share_the_figures_and_draw_the_same_files(tmp_path, qp_run):
+    from safeform.present.common import FIGURE_FILES
+    from safeform.present.figure_jobs import PLAN_SPLIT, FigureWorkers
+    from safeform.present.figures import write_figures
+
+    assert sorted(n for part in PLAN_SPLIT for n in part) == sorted(FIGURE_FILES)
+    ser = write_figures(qp_run.trajectory, qp_run.scenario, tmp_path / "ser")
+    (tmp_path / "two").mkdir()
+    with FigureWorkers(tmp_path / "two") as group:
+        assert len(group.workers) == 2 and all(w.started for w in group.workers)
+        group.submit(qp_run.trajectory, qp_run.scenario)
+        two = group.collect()
+        assert all(w._proc is None for w in group.workers)  # collected: both children ended
+    assert [p.name for p in two] == [p.name for p in ser]
+    for a, b in zip(two, ser):
+        assert a.read_bytes() == b.read_bytes(), a.name

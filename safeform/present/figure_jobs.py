@@ -1,10 +1,12 @@
-"""The run's figures drawn on a second core, by a forked child process.
+"""The run's figures drawn by forked child processes, on the other core.
 
 ``safeform plan`` spends most of its artefact time drawing the six figures (matplotlib's
 axes and ticks, in Python) and importing matplotlib. A :class:`FigureWorker` forks one
 child early, before the flight: the child imports the figure code on the other core while
-the loop runs, then waits. Once the trajectory is measured, :meth:`FigureWorker.submit`
-sends it (with its limit checks, computed once by the summary) through a pipe; the child
+the loop runs, then waits (``safeform plan`` forks two, :class:`FigureWorkers`, each
+drawing about half of the figures: one child alone drew for ~1.7 s on eleven_spheres
+while the parent sat idle after 0.4 s of audit and playback). Once the trajectory is
+measured, :meth:`FigureWorker.submit` sends it (with its limit checks, computed once by the summary) through a pipe; the child
 draws its figures and writes the PNG files atomically into the run folder, while this
 process audits, writes the core files and the playback page. :meth:`FigureWorker.collect`
 waits for the child and draws here whatever it did not write. A child that fails, a
@@ -109,9 +111,10 @@ class FigureWorker:
         return self._job is not None
 
     def submit(self, traj: "Trajectory", scenario: "Scenario", limits: "Limits | None" = None,
-               names: Iterable[str] | None = None) -> None:
+               names: Iterable[str] | None = None, payload: bytes | None = None) -> None:
         """Send the child the figures ``names`` (default: all) of ``traj`` to draw, with the
-        limit checks ``limits`` (computed here when None, once: the child reuses them)."""
+        limit checks ``limits`` (computed here when None, once: the child reuses them).
+        ``payload``: :func:`job_payload` of the same three, pickled once for several workers."""
         from safeform.analysis.limits import limits_of
         from safeform.present.common import FIGURE_FILES
 
@@ -124,7 +127,8 @@ class FigureWorker:
         import threading
 
         try:
-            payload = pickle.dumps(self._job, protocol=pickle.HIGHEST_PROTOCOL)
+            data = payload if payload is not None else job_payload(traj, scenario, chk)
+            header = pickle.dumps(wanted)
         except Exception:  # noqa: BLE001 - e.g. MemoryError: collect() draws everything here
             self._stop()
             return
@@ -132,7 +136,8 @@ class FigureWorker:
 
         def send() -> None:  # the pipe takes the bytes as fast as the child reads them
             try:
-                conn.send_bytes(payload)
+                conn.send_bytes(header)
+                conn.send_bytes(data)
             except (OSError, EOFError, ValueError):  # the child is gone: collect draws here
                 pass
             finally:
@@ -185,6 +190,64 @@ class FigureWorker:
 
     def __exit__(self, *exc) -> None:
         self._stop()
+
+
+def job_payload(traj: "Trajectory", scenario: "Scenario", limits: "Limits") -> bytes:
+    """The trajectory, scenario and limit checks a worker draws from, pickled."""
+    import pickle
+
+    return pickle.dumps((traj, scenario, limits), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+#: How ``safeform plan`` shares the figures between its two children: about equal drawing
+#: times (eleven_spheres 0.61 / 0.66 s, a 400-agent forest 1.31 / 1.01 s).
+PLAN_SPLIT = (("flight_3d.png", "formation_error.png"),
+              ("obstacle_distance.png", "pair_distance.png", "positions.png", "velocity.png"))
+
+
+class FigureWorkers:
+    """Several :class:`FigureWorker` children forked at once, each drawing its part of the
+    figures (``parts``, default :data:`PLAN_SPLIT`); the same interface as one worker."""
+
+    def __init__(self, folder: str | Path, parts: "tuple[tuple[str, ...], ...]" = PLAN_SPLIT, preload: bool = True):
+        self.folder = Path(folder)
+        self.parts = parts
+        self.workers: list[FigureWorker] = []
+        for _ in parts:
+            self.workers.append(FigureWorker(folder, preload=preload))
+
+    @property
+    def submitted(self) -> bool:
+        """Whether :meth:`submit` was called."""
+        return bool(self.workers) and all(w.submitted for w in self.workers)
+
+    def submit(self, traj: "Trajectory", scenario: "Scenario", limits: "Limits | None" = None) -> None:
+        """Send every child its part of the figures of ``traj`` (one pickle for all)."""
+        from safeform.analysis.limits import limits_of
+
+        chk = limits if limits is not None else limits_of(traj, scenario)
+        try:
+            payload: bytes | None = job_payload(traj, scenario, chk)
+        except Exception:  # noqa: BLE001 - each worker then draws its part here, in collect()
+            payload = None
+        for w, names in zip(self.workers, self.parts):
+            if payload is None:
+                w._stop()
+            w.submit(traj, scenario, chk, names=names, payload=payload)
+
+    def collect(self) -> list[Path]:
+        """Wait for every child (drawing here what one did not); the paths in ``FIGURE_FILES`` order."""
+        from safeform.present.common import FIGURE_FILES
+
+        done = {p.name for w in self.workers for p in w.collect()}
+        return [self.folder / n for n in FIGURE_FILES if n in done]
+
+    def __enter__(self) -> "FigureWorkers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for w in self.workers:
+            w._stop()
 
 
 def write_figures_parallel(traj: "Trajectory", scenario: "Scenario", folder: str | Path,
@@ -254,7 +317,8 @@ def _child_main(conn, parents_end, folder: Path, preload: bool) -> None:  # prag
                 raise EOFError
             import pickle
 
-            traj, scenario, chk, names = pickle.loads(conn.recv_bytes())
+            names = pickle.loads(conn.recv_bytes())
+            traj, scenario, chk = pickle.loads(conn.recv_bytes())
         except EOFError:
             code = 0
         else:
