@@ -19,6 +19,18 @@ from numba import njit
 
 
 @njit(cache=True)
+def _link_term(D, alpha, sig_coef, lin_coef, adaptive):
+    """One link's term on one axis: w(D) [sig_coef sig^alpha(D) + lin_coef D], D = e_j - e_i."""
+    term = lin_coef * D
+    if sig_coef != 0.0:
+        s = abs(D) ** alpha
+        term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
+    if adaptive:
+        term *= 2.0 - math.exp(-(D * D))
+    return term
+
+
+@njit(cache=True)
 def consensus(E, edge_i, edge_j, a, alpha, sig_coef, lin_coef, adaptive):
     """u_i = sum over links (i, j) of a_ij w_ij [sig_coef sig^alpha(D) + lin_coef D], per axis.
 
@@ -33,14 +45,7 @@ def consensus(E, edge_i, edge_j, a, alpha, sig_coef, lin_coef, adaptive):
         i = edge_i[e]
         j = edge_j[e]
         for c in range(3):
-            D = E[j, c] - E[i, c]
-            term = lin_coef * D
-            if sig_coef != 0.0:
-                s = abs(D) ** alpha
-                term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
-            if adaptive:
-                term *= 2.0 - math.exp(-(D * D))
-            u[i, c] += a[e] * term
+            u[i, c] += a[e] * _link_term(E[j, c] - E[i, c], alpha, sig_coef, lin_coef, adaptive)
     return u
 
 
@@ -80,16 +85,7 @@ def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adapt
         j = edge_j[e]
         r = rev[e]
         for c in range(3):
-            if 0 <= r < e:
-                term = -T[r, c]
-            else:
-                D = E[j, c] - E[i, c]
-                term = lin_coef * D
-                if sig_coef != 0.0:
-                    s = abs(D) ** alpha
-                    term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
-                if adaptive:
-                    term *= 2.0 - math.exp(-(D * D))
+            term = -T[r, c] if 0 <= r < e else _link_term(E[j, c] - E[i, c], alpha, sig_coef, lin_coef, adaptive)
             T[e, c] = term
             u[i, c] += a[e] * term
     return u

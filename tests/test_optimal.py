@@ -77,6 +77,21 @@ class _FastOptimal(OptimalPlanner):
         super().__init__(OptimalParams(**FAST))
 
 
+
+def _largest_filter_change(sc, tr) -> float:
+    """A fresh QP filter stepped through the sampled plan ``tr``: every step certified
+    (asserted), and the largest change it makes to the plan's velocity, m/s."""
+    flt = QPFilter()
+    flt.reset(sc)
+    v_prev = np.zeros((tr.n, 3))
+    worst = 0.0
+    for k in range(tr.T):
+        out = flt.step(tr.p[k], v_prev, tr.v[k])
+        assert out.status == STATUS_OK, (k, out)
+        worst = max(worst, float(np.abs(out.v - tr.v[k]).max()))
+        v_prev = out.v
+    return worst
+
 def test_the_planner_keeps_the_nominal_planner_contract():
     from test_planner_contract import check_planner  # the checker every planner passes
 
@@ -114,16 +129,7 @@ def test_the_sampled_plan_passes_the_audit_and_the_filters_own_rows(small):
     # at rest at the goal
     assert np.linalg.norm(tr.p[-1, sc.leader] - np.asarray(sc.goal)) < 1e-3
     # the filter's own rows: a fresh QP filter passes every step of the plan unchanged
-    flt = QPFilter()
-    flt.reset(sc)
-    v_prev = np.zeros((2, 3))
-    worst = 0.0
-    for k in range(tr.T):
-        out = flt.step(tr.p[k], v_prev, tr.v[k])
-        assert out.status == STATUS_OK, (k, out)
-        worst = max(worst, float(np.abs(out.v - tr.v[k]).max()))
-        v_prev = out.v
-    assert worst <= 1e-3, worst
+    assert _largest_filter_change(sc, tr) <= 1e-3
 
 
 def shapes_world():
@@ -216,16 +222,7 @@ def test_a_plan_past_a_box_and_a_cylinder_passes_the_filter_unchanged():
     tr = sampled_trajectory(sc, sol.plan, sol.T + 0.5)
     report = audit_trajectory(tr, sc)
     assert report.passed, report.hard_violations()
-    flt = QPFilter()
-    flt.reset(sc)
-    v_prev = np.zeros((2, 3))
-    worst = 0.0
-    for k in range(tr.T):
-        out = flt.step(tr.p[k], v_prev, tr.v[k])
-        assert out.status == STATUS_OK, (k, out)
-        worst = max(worst, float(np.abs(out.v - tr.v[k]).max()))
-        v_prev = out.v
-    assert worst <= 1e-3, worst
+    assert _largest_filter_change(sc, tr) <= 1e-3
 
 
 def test_the_guess_sees_a_tall_tree_as_a_column_not_as_its_enclosing_sphere():
