@@ -41,6 +41,25 @@ def _brute(traj: Trajectory, sc):
     return obs, cl, pd, np.array(pairs)
 
 
+def test_the_distance_only_closed_forms_match_surface_distance():
+    """ObstacleSet.signed_distance and signed_distance_rows (what the checker measures
+    with) against surface_distance, inside, outside and on every face, edge and cap."""
+    rng = np.random.default_rng(7)
+    for name in ("box_corridor", "cylinder_forest", "eleven_spheres", "mesh_obstacle"):
+        obs = ObstacleSet.from_scenario(load_scenario(ROOT / "scenarios" / f"{name}.yaml"))
+        K = len(obs)
+        ks = rng.integers(0, K, 400)
+        # points around each obstacle: inside, near the surface and far out
+        P = obs.centers[ks] + rng.normal(size=(400, 3)) * obs.radii[ks, None] * rng.choice([0.3, 1.0, 2.0], (400, 1))
+        ref = obs.surface_distance(P, ks)[0]
+        np.testing.assert_allclose(obs.signed_distance(P, ks), ref, rtol=0, atol=1e-12)
+        rows = obs.centers[ks][None] + rng.normal(size=(3, 400, 3))
+        grid = obs.signed_distance_rows(rows, ks)
+        for r in range(3):
+            np.testing.assert_allclose(grid[r], obs.surface_distance(rows[r], ks)[0], rtol=0, atol=1e-12)
+        assert (ref < 0).any() and (ref > 0).any()
+
+
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_checker_matches_a_dense_brute_force(name):
     traj, sc = _bad_traj(name)
@@ -49,7 +68,9 @@ def test_checker_matches_a_dense_brute_force(name):
     R_S, R_C = sc.limits.R_S, sc.limits.R_C
     # obstacles: the nearest clearance per sample, every violating sample, each obstacle's worst
     if len(obs):
-        np.testing.assert_array_equal(chk.obstacle_margin, cl.min(axis=2))
+        # the checker measures boxes and cylinders by the distance-only closed forms
+        # (ObstacleSet.signed_distance), the reference by surface_distance: equal to rounding
+        np.testing.assert_allclose(chk.obstacle_margin, cl.min(axis=2), rtol=0, atol=1e-12)
         bad = cl < -REL_TOL * R_S
         assert bad.any()
         got = set(zip(chk.obstacles.rows.tolist(), chk.obstacles.a.tolist(), chk.obstacles.b.tolist()))

@@ -249,7 +249,7 @@ def obstacle_margins(obstacles: ObstacleSet, points: np.ndarray, ks: np.ndarray,
         out[sph] = np.linalg.norm(X[sph] - c, axis=1) - obstacles.radii[ks[sph]] - R_S
     if not sph.all():
         rest = ~sph
-        out[rest] = obstacles.surface_distance(X[rest], ks[rest])[0] - R_S
+        out[rest] = obstacles.signed_distance(X[rest], ks[rest]) - R_S
     return out
 
 
@@ -448,8 +448,7 @@ def _obstacle_chunk(obs: ObstacleSet, Pc: np.ndarray, R_S: float):
     per = max(1, CHUNK_POINTS // max(R, 1))
     for c0 in range(0, len(ai), per):
         a_, k_ = ai[c0:c0 + per], ks[c0:c0 + per]
-        X = Pc[:, a_].reshape(-1, 3)
-        M[:, c0:c0 + per] = obstacle_margins(obs, X, np.tile(k_, R), R_S).reshape(R, len(a_))
+        M[:, c0:c0 + per] = obs.signed_distance_rows(Pc[:, a_], k_) - R_S
     return ai, ks, M
 
 
@@ -464,7 +463,11 @@ def _extreme_per_agent(D: np.ndarray, ic: np.ndarray, jc: np.ndarray, n: int, la
                        one_sided: bool = False):
     """Per row and agent, the min (or max) of D (R, C) over the candidate pairs (ic, jc)
     touching the agent: values (R, n) (+inf / -inf where none) and the partner (R, n).
-    ``one_sided``: only ic are agents (jc are obstacles, say)."""
+    ``one_sided``: only ic are agents (jc are obstacles, say).
+
+    The columns are grouped by agent once and reduced with ``reduceat`` (no scattered
+    ``ufunc.at``); on a tie the lowest partner index wins, as an argmin over a dense
+    table would."""
     R = D.shape[0]
     fill = -np.inf if largest else np.inf
     val = np.full((R, n), fill)
@@ -472,20 +475,25 @@ def _extreme_per_agent(D: np.ndarray, ic: np.ndarray, jc: np.ndarray, n: int, la
     if not D.size:
         return val, who
     if one_sided:
-        agents, partners, DD = ic, jc, D
+        agents, partners = ic, jc
+        cols = np.arange(D.shape[1])
     else:
         agents = np.concatenate([ic, jc])
         partners = np.concatenate([jc, ic])
-        DD = np.concatenate([D, D], axis=1)  # (R, 2C)
-    flat = (np.arange(R)[:, None] * n + agents[None, :]).ravel()
-    v = DD.ravel()
-    (np.maximum if largest else np.minimum).at(val.reshape(-1), flat, v)
-    hit = v == val.reshape(-1)[flat]
-    # on a tie, the lowest partner index (as an argmin over a dense table would)
-    low = np.full(R * n, np.iinfo(np.int64).max)
-    np.minimum.at(low, flat[hit], np.broadcast_to(partners, DD.shape).ravel()[hit])
-    got = low < np.iinfo(np.int64).max
-    who.reshape(-1)[got] = low[got]
+        cols = np.concatenate([np.arange(D.shape[1])] * 2)
+    order = np.argsort(agents, kind="stable")
+    agents, partners, cols = agents[order], partners[order], cols[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(agents)) + 1]
+    present = agents[starts]
+    DD = D[:, cols]  # (R, C') grouped by agent
+    red = np.maximum if largest else np.minimum
+    ext = red.reduceat(DD, starts, axis=1)  # (R, groups)
+    val[:, present] = ext
+    group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(agents)]))
+    big = np.iinfo(np.int64).max
+    cand = np.where(DD == ext[:, group], partners[None, :], big)
+    low = np.minimum.reduceat(cand, starts, axis=1)
+    who[:, present] = np.where(low < big, low, -1)
     return val, who
 
 

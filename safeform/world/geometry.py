@@ -315,6 +315,29 @@ def cylinder_distance(P: np.ndarray, c: np.ndarray, r: np.ndarray, hz: np.ndarra
     return d, n, c + q
 
 
+def box_signed_distance(P: np.ndarray, c: np.ndarray, R: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """The distance of :func:`box_distance` alone, (...) m: no normal, no nearest point.
+
+    P (..., m, 3) against boxes c (m, 3), R (m, 3, 3), half (m, 3): leading axes of P
+    (rows of a trajectory, say) broadcast over the same m boxes.
+    """
+    g = np.abs(np.einsum("mji,...mj->...mi", R, P - c)) - half  # > 0 beyond a face pair
+    out = np.maximum(g, 0.0)
+    return np.where((g > 0).any(axis=-1), np.sqrt(np.einsum("...c,...c->...", out, out)), g.max(axis=-1))
+
+
+def cylinder_signed_distance(P: np.ndarray, c: np.ndarray, r: np.ndarray, hz: np.ndarray) -> np.ndarray:
+    """The distance of :func:`cylinder_distance` alone, (...) m: no normal, no nearest point.
+
+    Outside, sqrt(max(rho - r, 0)^2 + max(|z| - h, 0)^2); inside, max(rho - r, |z| - h).
+    P (..., m, 3) against cylinders c (m, 3), r (m,), hz (m,), as :func:`box_signed_distance`.
+    """
+    x = P - c
+    dr = np.hypot(x[..., 0], x[..., 1]) - r
+    dz = np.abs(x[..., 2]) - hz
+    return np.where((dr > 0) | (dz > 0), np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)), np.maximum(dr, dz))
+
+
 def closest_on_triangles(P: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Nearest point of triangle (A, B, C)[m] to P[m] (Ericson, Real-Time Collision Detection 5.1.5), (m, 3)."""
     ab, ac, ap = B - A, C - A, P - A
@@ -503,6 +526,59 @@ class ObstacleSet:
                 out = self._mesh_distance(P[m], k)
             d[m], n[m], q[m] = out
         return d, n, q
+
+    def signed_distance(self, points: np.ndarray, index) -> np.ndarray:
+        """The distance of :meth:`surface_distance` alone, (P,) m (negative inside).
+
+        The same closed forms without the normal and the nearest point, which the limit
+        checks do not need (about a third of the work for boxes and cylinders).
+        """
+        P = np.asarray(points, dtype=float).reshape(-1, 3)
+        idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
+        d = np.empty(len(P))
+        kind = self.kind[idx]
+        for code in (SPHERE, BOX, CYLINDER, MESH):
+            m = kind == code
+            if not m.any():
+                continue
+            k = idx[m]
+            if code == SPHERE:
+                d[m] = np.linalg.norm(P[m] - self._origin[k], axis=1) - self._half[k, 0]
+            elif code == BOX:
+                d[m] = box_signed_distance(P[m], self._origin[k], self._rot[k], self._half[k])
+            elif code == CYLINDER:
+                d[m] = cylinder_signed_distance(P[m], self._origin[k], self._half[k, 0], self._half[k, 2])
+            else:
+                d[m] = self._mesh_distance(P[m], k)[0]
+        return d
+
+    def signed_distance_rows(self, points: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """:meth:`signed_distance` of points (R, C, 3) to obstacles index (C,), (R, C) m.
+
+        Column c holds R positions measured against the one obstacle index[c] (an agent's
+        rows against an obstacle): the obstacle's parameters are gathered once per column,
+        not once per point.
+        """
+        P = np.asarray(points, dtype=float)
+        idx = np.asarray(index, dtype=np.int64).reshape(-1)
+        R = P.shape[0]
+        d = np.empty((R, len(idx)))
+        kind = self.kind[idx]
+        for code in (SPHERE, BOX, CYLINDER, MESH):
+            m = np.flatnonzero(kind == code)
+            if not len(m):
+                continue
+            k = idx[m]
+            X = P[:, m]
+            if code == SPHERE:
+                d[:, m] = np.linalg.norm(X - self._origin[k], axis=2) - self._half[k, 0]
+            elif code == BOX:
+                d[:, m] = box_signed_distance(X, self._origin[k], self._rot[k], self._half[k])
+            elif code == CYLINDER:
+                d[:, m] = cylinder_signed_distance(X, self._origin[k], self._half[k, 0], self._half[k, 2])
+            else:
+                d[:, m] = self._mesh_distance(X.reshape(-1, 3), np.tile(k, R))[0].reshape(R, len(m))
+        return d
 
     def clearance(self, points: np.ndarray, R_S: float) -> np.ndarray:
         """Distance from each point to each obstacle surface inflated by R_S, (P, K), m."""
