@@ -459,3 +459,39 @@ def test_sweep_times_integer_counts_and_zero_arrival_groups():
         locs = [v for v in ax.get_yticks() if ax.get_ylim()[0] <= v <= ax.get_ylim()[1]]
         assert locs and all(float(v).is_integer() for v in locs), locs
     plt.close(fig)
+
+
+def test_a_swarm_is_drawn_as_bands_that_hold_every_curve_and_its_red_samples():
+    """Beyond BAND_CURVES agents the time-series panels draw the min-max and 10-90 % bands
+    and the median over the agents (band_series), not one line each; the bands are the
+    true quantiles, hold every curve, and a violating sample is still drawn red."""
+    import warnings
+
+    from matplotlib.collections import PolyCollection
+
+    from safeform.present.common import RED
+    from safeform.present.figures import BAND_CURVES, band_series, build_figures
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
+
+    n = BAND_CURVES + 20
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="spheres", seed=3, agents=n, t_max=1.0)))
+    traj = make_traj(sc, T=300)
+    k = 211
+    traj.v[k, 7, 0] = 1.5 * sc.limits.v_max[0]  # one sample beyond the box
+    rng = np.random.default_rng(2)
+    Y = rng.normal(size=(300, n))
+    Y[5, :3] = np.nan
+    idx, Q = band_series(Y, max_points=100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        np.testing.assert_allclose(Q, np.nanpercentile(Y[idx], [0, 10, 50, 90, 100], axis=1), atol=1e-12)
+    assert Q[0].min() == np.nanmin(Y) and Q[4].max() == np.nanmax(Y)  # the extremes survive decimation
+    ax = build_figures(traj, sc, names=["velocity.png"])["velocity.png"].axes[0]
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 2  # min-max and 10-90 %
+    assert len([ln for ln in ax.get_lines() if ln.get_color() != RED and ln.get_linestyle() == "-"]) == 1  # median
+    lo, hi = bands[0].get_paths()[0].vertices[:, 1].min(), bands[0].get_paths()[0].vertices[:, 1].max()
+    assert lo <= traj.v[:, :, 0].min() + 1e-12 and hi >= traj.v[:, :, 0].max() - 1e-12
+    red = [ln for ln in ax.get_lines() if ln.get_color() == RED]
+    assert any(np.any(np.isclose(np.asarray(ln.get_ydata(), float), traj.v[k, 7, 0])) for ln in red)

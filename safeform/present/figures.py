@@ -19,6 +19,7 @@ Units: SI (m, s, m/s). Shapes: T rows (time), n agents, K obstacles, P pairs.
 from __future__ import annotations
 
 import io
+import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -43,6 +44,11 @@ MAX_POINTS = 2000
 MANY_CURVES = 24
 #: ... of about this many vertices in all.
 COLLECTION_VERTICES = 100_000
+#: Beyond this many curves a panel draws the swarm as bands over the curves (the min-max
+#: envelope, the 10-90 % band and the median, per sample), not one line per curve.
+BAND_CURVES = 100
+#: Colour of those bands (the first agent colour: never red).
+BAND_COLOR = AGENT_COLORS[0]
 
 #: The one style of a limit line (never used for data); each carries its value in a label
 #: (:func:`_limit_line`).
@@ -145,9 +151,10 @@ def _plot_curves(ax, t: np.ndarray, Y: np.ndarray, bad: np.ndarray | None, color
     """Plot the curves Y (T, m), the samples flagged in ``bad`` (T, m) in red.
 
     Up to MANY_CURVES curves one by one (:func:`_plot_curve`, each decimated on its
-    own); beyond that as one LineCollection on rows decimated over all curves together,
-    the red samples as one scatter, no legend entries (a swarm's hundreds of lines are
-    read as a band, not one by one).
+    own); up to BAND_CURVES as one LineCollection on rows decimated over all curves
+    together, no legend entries; beyond that as bands over the curves
+    (:func:`band_series`: a swarm's hundreds of lines are read as a band, not one by
+    one). Either way beyond MANY_CURVES the red samples are one scatter.
     """
     T, m = Y.shape
     if m <= MANY_CURVES:
@@ -155,20 +162,59 @@ def _plot_curves(ax, t: np.ndarray, Y: np.ndarray, bad: np.ndarray | None, color
             _plot_curve(ax, t, Y[:, q], None if bad is None else bad[:, q], colors[q],
                         None if labels is None else labels[q], max_points, lw=lw)
         return
-    from matplotlib.collections import LineCollection
+    if m > BAND_CURVES:
+        _plot_band(ax, t, Y, max_points, lw)
+    else:
+        from matplotlib.collections import LineCollection
 
-    # about COLLECTION_VERTICES vertices in all: each bin keeps the rows of the extremes
-    # over every curve, and the red samples are drawn on their own below
-    idx = decimate_indices(Y, max(64, min(max_points, COLLECTION_VERTICES // m)))
-    seg = np.stack([np.broadcast_to(t[idx, None], (len(idx), m)), Y[idx]], axis=2).transpose(1, 0, 2)
-    ax.add_collection(LineCollection(seg, colors=colors, linewidths=0.6 * lw, antialiaseds=False))
-    ax.autoscale_view()
+        # about COLLECTION_VERTICES vertices in all: each bin keeps the rows of the extremes
+        # over every curve, and the red samples are drawn on their own below
+        idx = decimate_indices(Y, max(64, min(max_points, COLLECTION_VERTICES // m)))
+        seg = np.stack([np.broadcast_to(t[idx, None], (len(idx), m)), Y[idx]], axis=2).transpose(1, 0, 2)
+        ax.add_collection(LineCollection(seg, colors=colors, linewidths=0.6 * lw, antialiaseds=False))
+        ax.autoscale_view()
     if bad is not None and bad.any():
         rr, qq = np.nonzero(bad)
         if len(rr) > 20 * max_points:
             keep = np.linspace(0, len(rr) - 1, 20 * max_points).astype(int)
             rr, qq = rr[keep], qq[keep]
         ax.plot(t[rr], Y[rr, qq], linestyle="none", marker="o", markersize=3, color=RED)
+
+
+def band_series(Y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The rows and the bands a swarm panel draws from Y (T, m): (rows (R,), Q (5, R)),
+    Q holding the min, 10 %, median, 90 % and max over the m curves at each row.
+
+    The rows are those of :func:`decimate_indices` applied to the per-row min and max, so
+    the extremes over every curve and every bin survive; non-finite values are left out
+    (a row with none finite is NaN).
+    """
+    Y = np.asarray(Y, dtype=float)
+    F = np.where(np.isfinite(Y), Y, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows stay NaN
+        envelope = np.column_stack([np.nanmin(F, axis=1), np.nanmax(F, axis=1)])
+        idx = decimate_indices(envelope, max_points)
+    S = np.sort(F[idx], axis=1)  # NaN sorts last
+    k = np.isfinite(S).sum(axis=1)  # finite values per row
+    pos = np.array([0.0, 0.1, 0.5, 0.9, 1.0])[:, None] * np.maximum(k - 1, 0)[None, :]  # linear interpolation
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, np.maximum(k - 1, 0)[None, :])
+    r = np.arange(len(idx))[None, :]
+    w = pos - lo
+    Q = S[r, lo] * (1.0 - w) + S[r, hi] * w
+    Q[:, k == 0] = np.nan
+    return idx, Q
+
+
+def _plot_band(ax, t: np.ndarray, Y: np.ndarray, max_points: int, lw: float) -> None:
+    """A swarm's curves Y (T, m) as bands: min-max, 10-90 % and the median (see BAND_CURVES)."""
+    idx, Q = band_series(Y, max_points)
+    ts = t[idx]
+    m = Y.shape[1]
+    ax.fill_between(ts, Q[0], Q[4], color=BAND_COLOR, alpha=0.22, linewidth=0, label=f"min-max over {m} QUAVs")
+    ax.fill_between(ts, Q[1], Q[3], color=BAND_COLOR, alpha=0.45, linewidth=0, label="10-90 %")
+    ax.plot(ts, Q[2], color=BAND_COLOR, lw=lw, label="median")
 
 
 def _limit_view(ax, t: np.ndarray, Y: np.ndarray, lo: float, hi: float, floor: float | None = None) -> None:
