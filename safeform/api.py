@@ -265,8 +265,9 @@ class PlanResult:
         other. With ``figures``, a :class:`~safeform.present.figure_jobs.FigureWorker` (or
         ``FigureWorkers``) that
         was already sent this run's trajectory (``plan(on_measured=...)``), its child draws
-        them while this process writes the playback page, and matplotlib is never imported
-        here. The files are the same either way.
+        them (and writes the playback page when its job holds
+        :data:`~safeform.present.figure_jobs.PLAYBACK`; otherwise this process writes it
+        meanwhile), and matplotlib is never imported here. The files are the same either way.
         ``on_stage`` is called with ``"writing figures"`` before the artefacts.
         """
         from safeform.analysis.audit import write_audit
@@ -287,7 +288,8 @@ class PlanResult:
         shown = self.finite_trajectory
         figs: list[Path] = []
         if shown.T and figures is not None and figures.submitted:
-            write_playback_html(shown, self.scenario, folder / "playback.html")
+            if not figures.playback:
+                write_playback_html(shown, self.scenario, folder / "playback.html")
             figs = figures.collect()
         elif shown.T and parallel:
             from safeform.present.figure_jobs import write_figures_parallel

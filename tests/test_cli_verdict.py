@@ -253,8 +253,9 @@ def test_a_worker_stops_its_child_when_nothing_was_sent(tmp_path):
 @pytest.mark.slow
 def test_plan_draws_the_figures_in_the_child_and_never_imports_matplotlib_itself(tmp_path):
     """The overlap the bench's section g measures: with two figure workers, `safeform plan`
-    forks before the flight, and the parent writes the playback page, the report and the
-    audit without ever importing matplotlib; every figure is still there."""
+    forks before the flight, a child writes the playback page, and the parent writes the
+    report and the audit without ever importing matplotlib or meshcat; every figure is
+    still there."""
     import json
     import subprocess
     import sys
@@ -264,13 +265,14 @@ def test_plan_draws_the_figures_in_the_child_and_never_imports_matplotlib_itself
     code = ("import sys, json\n"
             "from safeform.cli import main\n"
             f"rc = main(['plan', {str(scenario)!r}, '--out', {str(out)!r}, '--quiet'])\n"
-            "print('RESULT ' + json.dumps([rc, 'matplotlib' in sys.modules]))\n")
+            "print('RESULT ' + json.dumps([rc, 'matplotlib' in sys.modules, 'meshcat' in sys.modules]))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False,
                           env={**__import__("os").environ, "SAFEFORM_FIGURE_WORKERS": "2"}, timeout=300)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert line, proc.stdout + proc.stderr
-    rc, imported = json.loads(line[0][len("RESULT "):])
-    assert rc == 0 and imported is False
+    rc, imported, meshcat = json.loads(line[0][len("RESULT "):])
+    assert rc == 0 and imported is False and meshcat is False  # a child wrote the playback page too
+    assert (out / "playback.html").stat().st_size > 0
     from safeform.present.common import FIGURE_FILES
 
     for name in FIGURE_FILES:
@@ -336,17 +338,38 @@ def test_a_worker_neither_holds_the_staging_lock_nor_outlives_a_killed_parent(tm
 @pytest.mark.slow
 def test_two_workers_share_the_figures_and_draw_the_same_files(tmp_path, qp_run):
     from safeform.present.common import FIGURE_FILES
-    from safeform.present.figure_jobs import PLAN_SPLIT, FigureWorkers
+    from safeform.present.figure_jobs import PLAN_SPLIT, PLAYBACK, FigureWorkers
     from safeform.present.figures import write_figures
+    from safeform.present.playback import render_playback_html
 
-    assert sorted(n for part in PLAN_SPLIT for n in part) == sorted(FIGURE_FILES)
+    assert sorted(n for part in PLAN_SPLIT for n in part) == sorted(FIGURE_FILES + (PLAYBACK,))
     ser = write_figures(qp_run.trajectory, qp_run.scenario, tmp_path / "ser")
     (tmp_path / "two").mkdir()
     with FigureWorkers(tmp_path / "two") as group:
         assert len(group.workers) == 2 and all(w.started for w in group.workers)
         group.submit(qp_run.trajectory, qp_run.scenario)
+        assert group.playback
         two = group.collect()
         assert all(w._proc is None for w in group.workers)  # collected: both children ended
     assert [p.name for p in two] == [p.name for p in ser]
     for a, b in zip(two, ser):
         assert a.read_bytes() == b.read_bytes(), a.name
+    # the playback page, written by a child: the serial page but for meshcat's uuid1 names
+    page = (tmp_path / "two" / PLAYBACK).read_text()
+    assert len(page) == len(render_playback_html(qp_run.trajectory, qp_run.scenario))
+    assert qp_run.scenario.name in page
+
+
+def test_a_worker_whose_child_died_writes_the_playback_page_here(tmp_path, qp_run):
+    import os
+    import signal
+
+    from safeform.present.figure_jobs import PLAYBACK, FigureWorker
+
+    (tmp_path / "w").mkdir()
+    with FigureWorker(tmp_path / "w", preload=False) as worker:
+        os.kill(worker._proc.pid, signal.SIGKILL)
+        worker._proc.join()
+        worker.submit(qp_run.trajectory, qp_run.scenario, names=[PLAYBACK])
+        assert worker.collect() == []
+    assert (tmp_path / "w" / PLAYBACK).stat().st_size > 0

@@ -38,6 +38,10 @@ COLLECT_TIMEOUT = 600.0
 #: drawing time on eleven_spheres); this process draws the others and the ``also`` work.
 CHILD_FIGURES = ("flight_3d.png", "velocity.png")
 
+#: The job name of the run's playback page: a worker sent it among its names writes
+#: ``playback.html`` (:func:`safeform.present.playback.write_playback_html`) after its figures.
+PLAYBACK = "playback.html"
+
 
 def figure_workers() -> int:
     """Processes ``safeform plan`` draws its figures with: ``$SAFEFORM_FIGURE_WORKERS`` if
@@ -53,6 +57,19 @@ def _write(folder: Path, rendered: dict[str, bytes]) -> None:
 
     for name, data in rendered.items():
         atomic_write(folder / name, lambda fh, data=data: fh.write(data))
+
+
+def _run_job(folder: Path, traj: "Trajectory", scenario: "Scenario", chk: "Limits", names: list[str]) -> None:
+    """Write the files ``names`` of a job into ``folder``: figures, then the playback page."""
+    figures = [n for n in names if n != PLAYBACK]
+    if figures:
+        from safeform.present.figures import render_figures
+
+        _write(folder, render_figures(traj, scenario, limits=chk, names=figures))
+    if PLAYBACK in names:
+        from safeform.present.playback import write_playback_html
+
+        write_playback_html(traj, scenario, folder / PLAYBACK, limits=chk)
 
 
 class FigureWorker:
@@ -110,10 +127,16 @@ class FigureWorker:
         """Whether :meth:`submit` was called (and :meth:`collect` may be)."""
         return self._job is not None
 
+    @property
+    def playback(self) -> bool:
+        """Whether the submitted job writes the playback page (:data:`PLAYBACK`)."""
+        return self._job is not None and PLAYBACK in self._job[3]
+
     def submit(self, traj: "Trajectory", scenario: "Scenario", limits: "Limits | None" = None,
                names: Iterable[str] | None = None, payload: bytes | None = None) -> None:
-        """Send the child the figures ``names`` (default: all) of ``traj`` to draw, with the
-        limit checks ``limits`` (computed here when None, once: the child reuses them).
+        """Send the child the figures ``names`` (default: all figures; :data:`PLAYBACK`
+        among them: the playback page too) of ``traj`` to draw, with the limit checks
+        ``limits`` (computed here when None, once: the child reuses them).
         ``payload``: :func:`job_payload` of the same three, pickled once for several workers."""
         from safeform.analysis.limits import limits_of
         from safeform.present.common import FIGURE_FILES
@@ -147,8 +170,8 @@ class FigureWorker:
         self._sender.start()
 
     def collect(self) -> list[Path]:
-        """Wait for the child; draw in this process every figure it did not write. Return
-        the paths of the submitted figures, in ``FIGURE_FILES`` order."""
+        """Wait for the child; write in this process every file of the job it did not. Return
+        the paths of the submitted figures, in ``FIGURE_FILES`` order (not the playback page)."""
         from safeform.present.common import FIGURE_FILES
 
         if self._job is None:
@@ -167,9 +190,7 @@ class FigureWorker:
             self._sender = None
         missing = [n for n in wanted if not ok or not (self.folder / n).is_file()]
         if missing:
-            from safeform.present.figures import render_figures
-
-            _write(self.folder, render_figures(traj, scenario, limits=chk, names=missing))
+            _run_job(self.folder, traj, scenario, chk, missing)
         return [self.folder / n for n in FIGURE_FILES if n in wanted]
 
     def _stop(self) -> None:
@@ -199,10 +220,11 @@ def job_payload(traj: "Trajectory", scenario: "Scenario", limits: "Limits") -> b
     return pickle.dumps((traj, scenario, limits), protocol=pickle.HIGHEST_PROTOCOL)
 
 
-#: How ``safeform plan`` shares the figures between its two children: about equal drawing
-#: times (eleven_spheres 0.61 / 0.66 s, a 400-agent forest 1.31 / 1.01 s).
+#: How ``safeform plan`` shares the figures and the playback page between its two
+#: children: about equal times (a 400-agent forest: 0.9 / 1.0 s of CPU), while the parent
+#: audits and writes the core files.
 PLAN_SPLIT = (("flight_3d.png", "formation_error.png"),
-              ("obstacle_distance.png", "pair_distance.png", "positions.png", "velocity.png"))
+              ("obstacle_distance.png", "pair_distance.png", "positions.png", "velocity.png", PLAYBACK))
 
 
 class FigureWorkers:
@@ -220,6 +242,11 @@ class FigureWorkers:
     def submitted(self) -> bool:
         """Whether :meth:`submit` was called."""
         return bool(self.workers) and all(w.submitted for w in self.workers)
+
+    @property
+    def playback(self) -> bool:
+        """Whether one of the submitted jobs writes the playback page."""
+        return any(w.playback for w in self.workers)
 
     def submit(self, traj: "Trajectory", scenario: "Scenario", limits: "Limits | None" = None) -> None:
         """Send every child its part of the figures of ``traj`` (one pickle for all)."""
@@ -309,8 +336,11 @@ def _child_main(conn, parents_end, folder: Path, preload: bool) -> None:  # prag
         from multiprocessing.connection import wait
 
         parent = multiprocessing.parent_process()
-        if preload:
-            import safeform.present.figures  # noqa: F401 - matplotlib, while the parent flies
+        if preload:  # matplotlib and meshcat, while the parent flies
+            import safeform.present.figures  # noqa: F401
+            from safeform.present.playback import _import_meshcat
+
+            _import_meshcat()
         ready = wait([conn] + ([parent.sentinel] if parent is not None else []))
         try:
             if conn not in ready:  # the parent is gone
@@ -322,9 +352,7 @@ def _child_main(conn, parents_end, folder: Path, preload: bool) -> None:  # prag
         except EOFError:
             code = 0
         else:
-            from safeform.present.figures import render_figures
-
-            _write(folder, render_figures(traj, scenario, limits=chk, names=names))
+            _run_job(folder, traj, scenario, chk, names)
             code = 0
     except BaseException:  # noqa: BLE001 - reported by the exit code alone
         code = 1

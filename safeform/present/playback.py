@@ -579,16 +579,18 @@ def _json_for_script(obj: Any) -> str:
 
 
 def playback_commands(traj: Trajectory, scenario: Scenario, fps: float = 30,
-                      max_frames: int = MAX_FRAMES) -> tuple[list[bytes], list[dict], SceneInfo]:
+                      max_frames: int = MAX_FRAMES,
+                      limits: Limits | None = None) -> tuple[list[bytes], list[dict], SceneInfo]:
     """Record the scene's meshcat commands without a server.
 
     Returns ``(packed, commands, info)``: the msgpack bytes of each command in the order the
     viewer must apply them, the same commands as dicts, and the :class:`SceneInfo`.
+    ``limits``: the run's limit checks, if already computed (default ``limits_of``).
     """
     meshcat = _import_meshcat()
     window = _RecordingWindow()
     vis = meshcat.Visualizer(window=window)
-    info = build_scene(vis, traj, scenario, fps=fps, max_frames=max_frames)
+    info = build_scene(vis, traj, scenario, fps=fps, max_frames=max_frames, limits=limits)
     return window.packed, window.commands, info
 
 
@@ -784,9 +786,9 @@ def _fill_page(title: str, panel: dict, scene: dict, commands_b64: list[str], vi
 
 
 def render_playback_html(traj: Trajectory, scenario: Scenario, fps: float = 30, max_frames: int = MAX_FRAMES,
-                         title: str | None = None) -> str:
+                         title: str | None = None, limits: Limits | None = None) -> str:
     """The standalone playback page as a string (see :func:`write_playback_html`)."""
-    packed, commands, info = playback_commands(traj, scenario, fps=fps, max_frames=max_frames)
+    packed, commands, info = playback_commands(traj, scenario, fps=fps, max_frames=max_frames, limits=limits)
     names = [str(s) for s in traj.names]
     title = title or f"safeform playback: {scenario.name}"
     duration = float(traj.t[-1] - traj.t[0]) if traj.T > 1 else 0.0
@@ -811,7 +813,7 @@ def render_live_html(traj: Trajectory, scenario: Scenario, info: SceneInfo, titl
 
 
 def write_playback_html(traj: Trajectory, scenario: Scenario, path: str | Path, fps: float = 30,
-                        max_frames: int = MAX_FRAMES) -> Path:
+                        max_frames: int = MAX_FRAMES, limits: Limits | None = None) -> Path:
     """Write a standalone meshcat playback page of the run; return its path.
 
     The file opens offline in a browser: meshcat's viewer bundle and the scene commands
@@ -820,10 +822,10 @@ def write_playback_html(traj: Trajectory, scenario: Scenario, path: str | Path, 
     fetched. The animation has at most ``max_frames`` frames and runs in real time
     (``fps`` frames per simulated second, fewer if the cap requires). Opening the page
     with ``#t=4.2`` appended shows the run paused at t = 4.2 s (``#t=4.2&info=0`` also
-    hides the text panel).
+    hides the text panel). ``limits``: the run's limit checks, if already computed.
     """
     path = Path(path)
-    atomic_write_text(path, render_playback_html(traj, scenario, fps=fps, max_frames=max_frames))
+    atomic_write_text(path, render_playback_html(traj, scenario, fps=fps, max_frames=max_frames, limits=limits))
     return path
 
 
