@@ -316,8 +316,17 @@ def summary_table(sc, summary, bounds, result, audit):
     if sc.n > 1:
         t.add_row("min pair distance", _fixed(summary.min_pair_distance, 3, "m"),
                   f">= 2 R_S = {2 * lim.R_S:.3f} m", _verdict(audit, "pair_separation"))
-        t.add_row("max pair distance", _fixed(summary.max_pair_distance, 3, "m"),
-                  f"<= R_C = {lim.R_C:.3f} m", _verdict(audit, "communication_range"))
+        import numpy as np
+
+        every = bool(np.asarray(sc.range_pair_mask)[~np.eye(sc.n, dtype=bool)].all())
+        if every:
+            t.add_row("max pair distance", _fixed(summary.max_pair_distance, 3, "m"),
+                      f"<= R_C = {lim.R_C:.3f} m", _verdict(audit, "communication_range"))
+        else:  # R_C binds the communication links only: the largest of any pair is no limit
+            t.add_row("max pair distance, communication links (all pairs)",
+                      f"{_fixed(summary.max_range_pair_distance, 3, 'm', 'n/a')} "
+                      f"({_fixed(summary.max_pair_distance, 3, 'm')})",
+                      f"<= R_C = {lim.R_C:.3f} m (links)", _verdict(audit, "communication_range"))
     t.add_row("peak speed per axis", _fixed(summary.peak_axis_speed, 2, "m/s"),
               f"<= v_max = {_axis_limit(lim.v_max, 2, 'm/s')}", _verdict(audit, "velocity"))
     t.add_row("peak acceleration per axis", _fixed(summary.peak_axis_acceleration, 2, "m/s^2"),

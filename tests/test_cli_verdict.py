@@ -9,6 +9,7 @@ import io
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import safeform
@@ -45,6 +46,23 @@ def _row(text: str, label: str) -> str:
 def clamp_run():
     """eleven_spheres behind the clamp for 2 s: the pair F1-F3 leaves R_C at 1.28 s."""
     return safeform.plan(safeform.prepare_scenario(ELEVEN, filter="clamp").with_overrides(simulation={"t_max": 2.0}))
+
+
+def test_with_range_pairs_on_the_links_the_table_holds_r_c_against_the_links_only():
+    """R_C binds the communication links only (range_pairs: edges): the row compares the
+    largest link distance with R_C and shows the largest of all pairs beside it, not as
+    a distance that kept R_C."""
+    sc = safeform.prepare_scenario(ELEVEN).with_overrides(limits={"range_pairs": "edges"},
+                                                          simulation={"t_max": 1.0})
+    res = safeform.plan(sc)
+    s = res.summary
+    assert s.max_range_pair_distance is not None and s.max_range_pair_distance <= s.max_pair_distance
+    mask = np.asarray(res.scenario.range_pair_mask)
+    iu, ju = np.nonzero(np.triu(mask, 1))
+    d = np.linalg.norm(res.trajectory.p[:, iu] - res.trajectory.p[:, ju], axis=2)
+    assert s.max_range_pair_distance == pytest.approx(float(d.max()), abs=1e-12)
+    row = _row(_table_text(res), "communication links")
+    assert f"{s.max_range_pair_distance:.3f} m ({s.max_pair_distance:.3f} m)" in row and "(links)" in row
 
 
 @pytest.fixture(scope="module")

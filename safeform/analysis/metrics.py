@@ -145,7 +145,10 @@ class RunSummary:
     min_obstacle_centre_distance: float | None  #: over sphere obstacles only (None without spheres)
     min_obstacle_clearance: float | None  #: surface distance - R_S, every shape
     min_pair_distance: float | None
-    max_pair_distance: float | None
+    max_pair_distance: float | None  #: over every pair
+    #: over the pairs that must keep R_C (``Scenario.range_pair_mask``: every pair, or the
+    #: communication links); None where no pair must
+    max_range_pair_distance: float | None
     peak_axis_speed: float
     peak_speed: float
     peak_axis_acceleration: float
@@ -201,6 +204,7 @@ def summarize(traj: Trajectory, sc: Scenario) -> RunSummary:
         min_obstacle_clearance=lim.min_obstacle_clearance,
         min_pair_distance=lim.min_pair_distance,
         max_pair_distance=lim.max_pair_distance,
+        max_range_pair_distance=float(lim.range_max.max()) if len(lim.range_pairs) and lim.T else None,
         peak_axis_speed=lim.peak_axis_speed,
         peak_speed=lim.peak_speed,
         peak_axis_acceleration=lim.peak_axis_acceleration,
