@@ -148,6 +148,22 @@ def _solve_line(info: dict | None) -> str | None:
     return ", ".join(parts)
 
 
+def deadlock_line(info: dict | None) -> str | None:
+    """'2 agents (F1 from 1.23 s, ongoing; F2 ...)' for a filter that reports deadlock
+    episodes (``filter_info['deadlocks']``: qp-distributed), '0' when it reports none, or
+    None for a filter that does not track deadlock."""
+    eps = (info or {}).get("deadlocks") if isinstance(info, dict) else None
+    if not isinstance(eps, list):
+        return None
+    if not eps:
+        return "0"
+    agents = sorted({str(e.get("name", e.get("agent"))) for e in eps})
+    parts = [f"{e.get('name', e.get('agent'))} from {float(e['start']):.2f} s for {float(e['duration']):.2f} s"
+             + (", ongoing at the end" if e.get("ongoing") else "") for e in eps[:4]]
+    more = f"; {len(eps) - 4} more" if len(eps) > 4 else ""
+    return f"{len(agents)} agent{'s' if len(agents) != 1 else ''} ({'; '.join(parts)}{more})"
+
+
 @dataclass
 class PlanResult:
     """A flown and judged scenario: what :func:`plan` returns.
@@ -211,6 +227,8 @@ class PlanResult:
             out["planner_fallback"] = result.planner_fallback
         if result.planner_info:
             out["planner_info"] = result.planner_info
+        if result.filter_info:
+            out["filter_info"] = result.filter_info
         return out
 
     def report_table(self) -> dict:
@@ -223,6 +241,8 @@ class PlanResult:
                if result.planner_fallback else {}),
             **({"plan solve (IPOPT)": _solve_line(result.planner_info)} if _solve_line(result.planner_info) else {}),
             "filter": result.trajectory.filter,
+            **({"held still by the filter (deadlock)": deadlock_line(result.filter_info)}
+               if deadlock_line(result.filter_info) not in (None, "0") else {}),
             "formation assembled (s)": s.assembly_time,
             "leader arrival (s)": s.arrival_time,
             "leader settled, <= 0.1 m/s per axis (s)": s.settled_time,

@@ -335,6 +335,12 @@ def summary_table(sc, summary, bounds, result, audit):
         n_unc = summary.uncertified_steps
         t.add_row("steps the filter could not certify", str(n_unc), "0 (a note, not a hard limit)",
                   _OK if n_unc == 0 else _NOTE)
+    from safeform.api import deadlock_line
+
+    held = deadlock_line(result.filter_info)
+    if held is not None:  # a filter that tracks deadlock (qp-distributed): reported, not hidden
+        t.add_row("agents held still by the filter (deadlock)", held, "0 (a note, not a hard limit)",
+                  _OK if held == "0" else _NOTE)
     t.add_row("real-time factor (simulated s per wall s)", f"{result.real_time_factor:.2f}", "", "")
     return t
 

@@ -65,6 +65,30 @@ def test_with_range_pairs_on_the_links_the_table_holds_r_c_against_the_links_onl
     assert f"{s.max_range_pair_distance:.3f} m ({s.max_pair_distance:.3f} m)" in row and "(links)" in row
 
 
+def test_a_deadlock_the_distributed_filter_saw_reaches_the_table_and_summary_json(tmp_path):
+    """head_on_swap behind qp-distributed: F1 stands face to face with the leader for
+    ~0.3 s at t = 2.3 s. With deadlock_time 0.2 s that is an episode, and plan reports it
+    (table, summary.json, report), not only the filter object; with the default 2 s it
+    is not one, and the row says 0."""
+    from safeform.api import deadlock_line
+
+    hos = ROOT / "scenarios" / "head_on_swap.yaml"
+    sc = safeform.prepare_scenario(hos, filter="qp-distributed").with_overrides(
+        filter={"qp-distributed": {"deadlock_time": 0.2}})
+    res = safeform.plan(sc)
+    eps = res.result.filter_info["deadlocks"]
+    assert [e["name"] for e in eps] == ["F1"] and 2.0 < eps[0]["start"] < 2.6
+    row = _row(_table_text(res), "held still by the filter")
+    assert "1 agent (F1 from" in row and "note" in row
+    assert res.record()["filter_info"]["deadlocks"] == eps
+    assert "held still by the filter (deadlock)" in res.report_table()
+    calm = safeform.plan(safeform.prepare_scenario(hos, filter="qp-distributed"))
+    assert deadlock_line(calm.result.filter_info) == "0" and "ok" in _row(_table_text(calm), "held still")
+    assert deadlock_line(None) is None and "held still" not in _table_text(res_qp := safeform.plan(
+        safeform.prepare_scenario(hos).with_overrides(simulation={"t_max": 0.5})))
+    assert res_qp.result.filter_info is None
+
+
 @pytest.fixture(scope="module")
 def qp_run():
     return safeform.plan(safeform.prepare_scenario(ELEVEN).with_overrides(simulation={"t_max": 1.0}))

@@ -267,6 +267,24 @@ def test_summary_keeps_settled_rates_and_the_worst_margins_per_filter():
     assert "| settled_over_bound | qp | 1 | 1 |" in md
 
 
+def test_summary_counts_the_deadlocks_the_distributed_filter_reported():
+    from safeform.workflows.sweep import summarize_rows, summary_markdown
+
+    def row(i, filt, settled, deadlocks):
+        return {"run_id": f"r{i}", "status": "ok", "error": "", "filter": filt, "arrival_time": 5.0,
+                "settled_time": settled, "audit_passed": True, "uncertified_steps": 0, "wall_time": 1.0,
+                "rtf": 1.0, "deadlocks": deadlocks}
+
+    s = summarize_rows([row(0, "qp-distributed", None, 2), row(1, "qp-distributed", 6.0, 1),
+                        row(2, "qp-distributed", None, 0), row(3, "qp", None, None)])
+    d, q = s["per_filter"]["qp-distributed"], s["per_filter"]["qp"]
+    assert (d["deadlock_tracked"], d["deadlocked"], d["deadlocked_unsettled"]) == (3, 2, 1)
+    assert (q["deadlock_tracked"], q["deadlocked"]) == (0, 0)
+    md = summary_markdown("t", s)
+    assert "Deadlock (`qp-distributed`" in md and "in 2 of 3 runs; 1 of the 2 runs that did not settle" in md
+    assert "Deadlock (`qp`" not in md
+
+
 @pytest.mark.parametrize("change,field", [
     ({"overrides": {"simulation": {"t_max": 3.0}}}, "overrides.simulation.t_max"),
     ({"overrides": {"planner": {"tau": 0.05}}}, "overrides.planner.tau"),

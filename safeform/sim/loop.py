@@ -53,6 +53,9 @@ class SimulationResult:
         steps: control steps simulated (= trajectory rows when record_every is 1).
         step_uncertified, step_fallbacks: exact counts over all control steps, also
             those between recorded rows (None: count from the trajectory's rows).
+        filter_info: what the filter reports of the whole run, from its optional
+            ``summary()`` method (qp-distributed: message counts and deadlock episodes),
+            or None.
     """
 
     scenario: Scenario
@@ -67,6 +70,7 @@ class SimulationResult:
     settled_time: float | None = None
     planner_info: dict | None = None
     planner_fallback: str | None = None
+    filter_info: dict | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -252,4 +256,11 @@ def simulate(
     return SimulationResult(sc, traj, arrival, wall, t_planner, t_filter, steps=steps,
                             step_uncertified=int(n_uncertified), step_fallbacks=int(n_fallback), settled_time=settled,
                             planner_info=getattr(planner, "plan_info", None) or None,
-                            planner_fallback=getattr(planner, "fallback_reason", None))
+                            planner_fallback=getattr(planner, "fallback_reason", None),
+                            filter_info=_filter_info(flt))
+
+
+def _filter_info(flt: object) -> dict | None:
+    """The filter's report of the whole run: its optional ``summary()`` (qp-distributed), or None."""
+    report = getattr(flt, "summary", None)
+    return report() if callable(report) else None

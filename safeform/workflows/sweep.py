@@ -598,6 +598,8 @@ def run_one(run: RunSpec) -> dict:
             max_pair_distance=summary.max_pair_distance,
             peak_axis_speed=summary.peak_axis_speed,
             peak_axis_acceleration=summary.peak_axis_acceleration,
+            # episodes of an agent held still by its rows (qp-distributed reports them)
+            deadlocks=_deadlock_count(res.filter_info),
         )
         for c in rep.constraints:
             if c.hard:
@@ -914,7 +916,17 @@ def _group_summary(allk: list[dict]) -> dict:
         "violated_among_uncertified_runs": int(sum((r.get("uncertified_steps") or 0) > 0
                                                    and r.get("audit_passed") is False for r in rs)),
         "arrived": int(sum(r.get("arrival_time") is not None for r in rs)),
+        # runs whose filter tracks deadlock (qp-distributed), and those with an episode
+        "deadlock_tracked": int(sum(r.get("deadlocks") is not None for r in rs)),
+        "deadlocked": int(sum((r.get("deadlocks") or 0) > 0 for r in rs)),
+        "deadlocked_unsettled": int(sum((r.get("deadlocks") or 0) > 0 and r.get("settled_time") is None for r in rs)),
     }
+
+
+def _deadlock_count(info: dict | None) -> int | None:
+    """Deadlock episodes a filter reported (``filter_info['deadlocks']``), None if it tracks none."""
+    eps = (info or {}).get("deadlocks")
+    return len(eps) if isinstance(eps, list) else None
 
 
 def _least(values) -> dict | None:
@@ -966,6 +978,13 @@ def _explanations(s: dict) -> list[str]:
             if lb and lb["min"] > max(t_max):
                 text += " Runs that arrive anyway break a limit on the way (see their violation rates)."
         L += [text, ""]
+    for k, f in pf.items():
+        if f.get("deadlock_tracked"):
+            unsettled = f["completed"] - f["settled"]
+            L += [f"Deadlock (`{k}`, which reports it): an agent held still by its rows, although its nominal "
+                  f"asked it to move, for at least the filter's `deadlock_time`, in {f['deadlocked']} of "
+                  f"{f['deadlock_tracked']} runs; {f['deadlocked_unsettled']} of the {unsettled} runs that did "
+                  "not settle had such an episode.", ""]
     unc = {k: f for k, f in pf.items() if f["uncertified_steps_total"]}
     for k, f in unc.items():
         L += [f"Uncertified steps (`{k}`): {f['uncertified_steps_total']} control steps in "
