@@ -65,6 +65,11 @@ def test_sweep_table_summary_resume(tmp_path, client):
         assert (out / name).stat().st_size > 0, name
     assert "violation rate" in (out / "summary.md").read_text()
     assert len(list((out / "runs").glob("r*.json"))) == 4
+    from safeform.workflows.provenance import source_revision
+
+    code = source_revision("+dirty")  # every row says which code flew it
+    assert {r["code"] for r in res.rows} == {code} and s["code"] == {code: 4}
+    assert f"Every run was flown by safeform at `{code}`." in (out / "summary.md").read_text()
 
     # resume: nothing left to run
     again = run_sweep(path, out, client=client, progress=False)
@@ -281,6 +286,9 @@ def test_summary_counts_the_deadlocks_the_distributed_filter_reported():
     assert (d["deadlock_tracked"], d["deadlocked"], d["deadlocked_unsettled"]) == (3, 2, 1)
     assert (q["deadlock_tracked"], q["deadlocked"]) == (0, 0)
     md = summary_markdown("t", s)
+    assert s["code"] == {"not recorded": 4} and "**Mixed code**" not in md
+    mixed = summarize_rows([dict(row(0, "qp", 6.0, None), code="abc1234"), dict(row(1, "qp", 6.0, None), code="def5678")])
+    assert "**Mixed code**: these rows were flown by 1 runs at `abc1234`, 1 runs at `def5678`" in summary_markdown("t", mixed)
     assert "Deadlock (`qp-distributed`" in md and "in 2 of 3 runs; 1 of the 2 runs that did not settle" in md
     assert "Deadlock (`qp`" not in md
 
@@ -336,7 +344,7 @@ def test_an_interrupted_sweep_writes_the_table_of_its_finished_runs(tmp_path, mo
     path.write_text(SWEEP.replace("gains: {alpha: [0.5, 1.5]}   # alpha = 1.5 is outside (0, 1): that run must fail",
                                   "gains: {alpha: [0.5]}").replace("t_max: 1.0", "t_max: 0.05"))
 
-    def one_then_ctrl_c(client, todo, runs_dir, done, progress, name):
+    def one_then_ctrl_c(client, todo, runs_dir, done, progress, name, code):
         row = sw.run_one(todo[0])
         (runs_dir / f"{todo[0].run_id}.json").write_text(json.dumps(row))
         done[todo[0].run_id] = row

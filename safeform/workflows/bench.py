@@ -70,6 +70,7 @@ from typing import Any
 import numpy as np
 
 from safeform.errors import UsageError
+from safeform.workflows.provenance import source_revision
 from safeform.filter import STATUS_OK, make_filter
 from safeform.formatting import fmt_number
 from safeform.formatting import jsonable as _jsonable
@@ -173,18 +174,6 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _git_revision() -> str:
-    root = Path(__file__).resolve().parents[2]
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
-                             text=True, timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
-        return rev + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def _source_hashes() -> dict[str, str]:
     """Short content hashes of the modules measured (others may edit them between runs)."""
     import hashlib
@@ -224,7 +213,7 @@ def machine_info(mode: str) -> dict[str, Any]:
         "osqp": _version("osqp"),
         "cvxpy": _version("cvxpy"),
         "numba": _version("numba"),
-        "safeform_revision": _git_revision(),
+        "safeform_revision": source_revision(),
         "source_sha256": _source_hashes(),
     }
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import platform
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -26,6 +25,7 @@ from safeform.workflows.compare import (VARIANTS, ClaimVerdict, Comparison, Sens
 from safeform.formatting import fmt_number, jsonable, markdown_table
 from safeform.world.scenario import Scenario
 from safeform.sim.trajectory import atomic_write_text
+from safeform.workflows.provenance import package_version, source_revision
 from safeform.workflows.tradeoff import TradeoffStudy, optimal_tradeoff
 
 #: Sensitivity of the delay: these fractions of the delay bound of the protocol that flies
@@ -211,24 +211,6 @@ def write_comparison(comp: Comparison, folder: str | Path, per_run_figures: bool
             from safeform.present.figures import write_figures
 
             write_figures(o.result.trajectory, o.result.scenario, vdir)
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("safeform")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def _claims_section(rep: Reproduction) -> list[str]:
@@ -436,7 +418,7 @@ def report_markdown(rep: Reproduction, command: str) -> str:
     sc = comp.scenario
     lines = [f"# Reproduction: {sc.name}", "",
              f"> {sc.description.strip()}" if sc.description else "", "",
-             f"Regenerate with `{command}` (safeform {_version()}, commit {_git_commit()}, "
+             f"Regenerate with `{command}` (safeform {package_version()}, commit {source_revision('')}, "
              f"Python {platform.python_version()}). Every number below was measured by that command; the per-variant "
              "audits are under `variants/<name>/audit.json`. The readings of the paper's garbled equations and "
              f"every assumption are in the header of `scenarios/{sc.name}.yaml`.", ""]

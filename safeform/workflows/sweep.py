@@ -720,8 +720,11 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
 
                 cluster = _local_cluster(LocalCluster, workers, logging.ERROR)
                 own = client = Client(cluster)
+        from safeform.workflows.provenance import source_revision
+
+        code = source_revision("+dirty")  # which code flew these runs, on every row
         try:
-            _execute(client, todo, runs_dir, done, progress, sweep.spec.name)
+            _execute(client, todo, runs_dir, done, progress, sweep.spec.name, code)
         except KeyboardInterrupt:
             # the table and summary of the runs finished so far, marked partial
             write_outputs(out, sweep, [done[r.run_id] for r in sweep.runs if r.run_id in done])
@@ -754,7 +757,8 @@ def _local_cluster(LocalCluster, workers: int, log_level: int):
             signal.signal(signal.SIGINT, previous)
 
 
-def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: bool, name: str) -> None:
+def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: bool, name: str,
+             code: str = "unknown") -> None:
     from distributed import as_completed
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -772,6 +776,7 @@ def _execute(client, todo: list[RunSpec], runs_dir: Path, done: dict, progress: 
             except Exception as exc:  # noqa: BLE001 - the worker died (killed, lost): record it
                 row = {"run_id": r.run_id, "index": r.index, "status": "error", "error": _one_line(exc),
                        **_param_columns(r)}
+            row["code"] = code
             atomic_write_text(runs_dir / f"{r.run_id}.json", json.dumps(row, indent=1) + "\n")
             done[r.run_id] = row
             failed += row["status"] != "ok"
@@ -864,6 +869,9 @@ def summarize_rows(rows: list[dict]) -> dict:
         "wall_time_total_s": float(sum(r.get("wall_time") or 0.0 for r in rows)),
         "wall_time_per_run_s": distribution([r.get("wall_time") for r in rows]),
         "rtf": distribution([r.get("rtf") for r in ok]),
+        # runs per revision of the code that flew them ("not recorded": rows of older sweeps)
+        "code": {c: sum(str(r.get("code") or "not recorded") == c for r in rows)
+                 for c in sorted({str(r.get("code") or "not recorded") for r in rows})},
         "errors": [{"run_id": r["run_id"], "error": r["error"]} for r in rows if r["status"] != "ok"][:50],
         "definitions": {
             "completed": "the run raised nothing",
@@ -1005,6 +1013,14 @@ def summary_markdown(name: str, s: dict) -> str:
     if s.get("planned", s["runs"]) > s["runs"]:
         L.append(f"**Partial**: {s['runs']} of the {s['planned']} planned runs are done (the campaign was "
                  "interrupted); rerunning the same command resumes it.")
+        L.append("")
+    code = s.get("code") or {}
+    if len(code) > 1:
+        L.append("**Mixed code**: these rows were flown by " + ", ".join(f"{n} runs at `{c}`" for c, n in code.items())
+                 + "; compare them only with that in mind (rerun in a fresh folder for one revision).")
+        L.append("")
+    elif code:
+        L.append(f"Every run was flown by safeform at `{next(iter(code))}`.")
         L.append("")
     L += _explanations(s)
     L.append("Plots: [violation_rate.png](violation_rate.png) (violation rate per filter and class), "
