@@ -69,7 +69,12 @@ class DistributedParams(BaseModel):
     seed: the seed of the drops. solver: ``daqp`` (default) or ``osqp``.
     deadlock_time: seconds an agent may stay stuck before it is reported (s).
     max_silence: steps beyond tau a pair may go unheard (the history kept); longer, and
-    both agents brake, marked ``stale_messages``.
+    both agents brake, marked ``stale_messages`` (with ``loss: one-way``: the agent that
+    holds the old message).
+    loss: ``pair`` (default) loses a pair's exchange in both directions together, the two
+    sides share a stamp and split each pair by halves (rows.py); ``one-way`` loses each
+    direction independently, and every agent holds each pair alone against its neighbour's
+    reachable ball (unilateral.py).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -79,6 +84,7 @@ class DistributedParams(BaseModel):
     solver: Literal["daqp", "osqp"] = "daqp"
     deadlock_time: float = Field(default=2.0, gt=0.0, le=1e6)
     max_silence: int = Field(default=500, ge=1, le=100_000)
+    loss: Literal["pair", "one-way"] = "pair"
 
 
 class DistributedFilter:
@@ -103,11 +109,12 @@ class DistributedFilter:
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, parameters and the graph of ``scenario``; empty the history."""
-        from safeform.filter.distributed import kernels
+        from safeform.filter.distributed import kernels, unilateral
         from safeform.filter.qp import filter as qp
 
         self._qp = qp
         self._kernels = kernels
+        self._unilateral = unilateral
         sc = scenario
         self.scenario = sc
         given = self._params or sc.filter.params(self.name)
@@ -157,6 +164,11 @@ class DistributedFilter:
                           np.ones(1, bool), 0, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), lim.R_S, lim.a_max,
                           lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.group_rows(np.zeros(1, np.int64), 1)
+        if prm.loss == "one-way":
+            unilateral.unilateral_rows(np.zeros((2, 3)), np.zeros((2, 3)), np.array([[0, 1]]), np.zeros(1, np.int64),
+                                       np.zeros(1, np.int64), np.ones(1, bool), 0, np.zeros((1, 2, 3)),
+                                       np.zeros((1, 2, 3)), lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa,
+                                       lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
@@ -236,25 +248,39 @@ class DistributedFilter:
             return pairs.reshape(0, 2)
         I, J = pairs[:, 0], pairs[:, 1]
         entering = ~self._was_neighbour[I, J]
-        got = self._rng.random(len(pairs)) >= self.params.drop_probability
-        # a pair that comes into range starts from the state at which it was sensed
-        upd = got | entering | (k <= self.D)
-        self._stamp[I[upd], J[upd]] = fresh
-        self._stamp[J[upd], I[upd]] = fresh
-        self.counts["exchanges"] += len(pairs)
-        self.counts["dropped"] += int((~upd).sum())
+        if self.params.loss == "one-way":
+            self._exchange_one_way(I, J, entering, k, fresh)
+        else:
+            got = self._rng.random(len(pairs)) >= self.params.drop_probability
+            # a pair that comes into range starts from the state at which it was sensed
+            upd = got | entering | (k <= self.D)
+            self._stamp[I[upd], J[upd]] = fresh
+            self._stamp[J[upd], I[upd]] = fresh
+            self.counts["exchanges"] += len(pairs)
+            self.counts["dropped"] += int((~upd).sum())
         self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
         self._was_neighbour[I, J] = True
         self._last_pairs = pairs
         return pairs
 
+    def _exchange_one_way(self, I: np.ndarray, J: np.ndarray, entering: np.ndarray, k: int, fresh: int) -> None:
+        """``loss: one-way``: each direction of each pair is lost on its own, with
+        ``drop_probability``; ``_stamp[i, j]`` is the stamp of the message i holds from j.
+        Counts one exchange per message."""
+        got = self._rng.random((2, len(I))) >= self.params.drop_probability
+        for to, frm, g in ((I, J, got[0]), (J, I, got[1])):
+            upd = g | entering | (k <= self.D)
+            self._stamp[to[upd], frm[upd]] = fresh
+            self.counts["exchanges"] += len(I)
+            self.counts["dropped"] += int((~upd).sum())
+
     def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray) -> R.LocalView:
-        """The local views of this step: two halves per neighbour pair, from the history."""
+        """The local views of this step: two halves per neighbour pair, from the history
+        (half (i, j) with the stamp of the message i holds from j)."""
         I, J = pairs[:, 0], pairs[:, 1]
-        s = self._stamp[I, J]
         agent = np.concatenate([I, J])
         other = np.concatenate([J, I])
-        stamp = np.concatenate([s, s])
+        stamp = np.concatenate([self._stamp[I, J], self._stamp[J, I]])
         row = stamp % self.H
         return R.LocalView(
             p=p, v=v, agent=agent, other=other,
@@ -322,9 +348,16 @@ class DistributedFilter:
         # the halves' rows of rows.separation_rows and rows.range_rows on self.views(p, v, pairs),
         # in one compiled call from the history (tests/test_distributed_scale.py compares them)
         I, J = pairs[:, 0], pairs[:, 1]
-        *pair_part, stale = self._kernels.pair_rows(
-            p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S, lim.a_max,
-            lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, self.D + self.params.max_silence)
+        if self.params.loss == "one-way":  # stamps may differ: every agent holds each pair alone
+            *pair_part, stale = self._unilateral.unilateral_rows(
+                p, v, pairs, self._stamp[I, J], self._stamp[J, I], self._ranged[I, J], k, self._hist_p,
+                self._hist_v, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
+                self.D + self.params.max_silence)
+        else:
+            *pair_part, stale = self._kernels.pair_rows(
+                p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S,
+                lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
+                self.D + self.params.max_silence)
         stale_agents = np.flatnonzero(stale)
         parts = [self._obstacle_rows(p, v), R.HalfRows(*pair_part)]
         agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
