@@ -4,14 +4,27 @@ Each agent decides from its *local view* only (:class:`~safeform.filter.distribu
 its own position and previous velocity, its own history, and the last message it received
 from each neighbour, tau old (``planner.tau``, ``Scenario.delay_steps`` control periods).
 The filter simulates the network: it keeps every agent's history in a ring buffer, and a
-pair's message exchange of a step is lost with probability ``drop_probability`` (both
-directions together: the pair then keeps its last exchange, which ages). ``step(p, v, v_nom)``
-builds the views from that buffer and solves each agent's QP
+pair's message exchange of a step is lost with probability ``drop_probability`` (``loss:
+pair``, the default: both directions together, the pair then keeps its last exchange, which
+ages). ``step(p, v, v_nom)`` builds the views from that buffer and solves each agent's QP
 
     minimise ||v_i - v_nom,i||^2  over its velocity and acceleration boxes and its rows:
     its obstacles (the centralised filter's rows and braking rule, safeform.filter.qp),
     and one separation half and one range half per neighbour (rows.py; README,
     "The distributed filter", has the argument that the halves keep every pair).
+
+Departure for ``loss: one-way`` (each direction lost on its own): agent i holds j's state
+at its own stamp s_ij, j holds i's at s_ji, and the two may differ, so the halves' shared
+plane is gone. Every agent then takes the whole pair against its neighbour's reachable box
+(unilateral.py): with a = k - s_ij, c = p_j(s_ij) + (a + 1) dt v_j(s_ij) and
+beta = dt^2 (a + 1)(a + 2) / 2, p_j(k+1) lies in c +- beta a_max, and the rows
+
+    n . (p_i(k) + dt v_i - c) >= 2 R_S + beta sum_c |n_c| a_max,c,   n = (p_i(k) - c_k) / ||p_i(k) - c_k||
+    ||p_i(k) + dt v_i - c|| <= R_C - beta ||a_max||                  (linearised as in rows.range_rows)
+
+keep ||p_i(k+1) - p_j(k+1)|| in [2 R_S, R_C] whatever j does inside its boxes. An agent
+whose message is older than ``max_silence`` beyond tau brakes, marked; its neighbour's own
+row still carries the pair.
 
 Neighbours: the comm graph's links, the range pairs, and every agent within the sensing
 radius (:meth:`DistributedFilter.sensing_radius`, at least the braking reach plus
@@ -92,7 +105,8 @@ class DistributedFilter:
 
     After a run: ``counts`` (dict: steps, agent_steps, skipped, solved, relaxed (solved with
     some soft rows relaxed),
-    infeasible, stale, overspeed, dropped, exchanges), ``deadlocks`` (episodes: agent,
+    infeasible, stale, overspeed, dropped, exchanges (per pair, or per message with
+    ``loss: one-way``)), ``deadlocks`` (episodes: agent,
     start s, duration s, ongoing), ``agent_times`` (per agent-step wall time, s, when
     ``keep_times``) and, with ``record_qps``, the local QPs that needed a solve.
     """
@@ -516,4 +530,5 @@ class DistributedFilter:
         """Counts of the run so far and the deadlock episodes (JSON-ready)."""
         return {**self.counts, "deadlocks": [dict(d) for d in self.deadlocks], "deadlocked_now": self.deadlocked,
                 "solver": self.params.solver, "drop_probability": self.params.drop_probability,
+                "loss": self.params.loss,
                 "delay_steps": int(self.D), "sensing_radius": float(self.sensing_radius())}

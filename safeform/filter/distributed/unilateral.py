@@ -38,7 +38,8 @@ ball centre c for the plane point and v_j(s) for the frame velocity):
     -2 dt x1 . v_i >= ||x1||^2 + eps^2 - (R_C - rho)^2 - 2 dt x1 . v_i(k)
 
 Soft rows (feasibility of the next step, not the guarantee): with g_mu = g - mu(a)
-(``rows.cushion``, >= 3 rho, the most the centre moves when a fresher message arrives),
+(``rows.cushion``, >= 3 rho; a fresher message moves the centre by at most 2 rho, both
+centres being within their rho of the true p_j(k+1)),
 the discrete CBF n . (v_i - v_j(s)) >= -kappa g_mu / dt and the centralised filter's
 braking rule on the relative velocity, n . (v_i - v_j(s)) >= -braking_speed(g_mu,
 braking_fraction sum_c a_max,c |n_c|); the range CBF and the braking row of the stopping
