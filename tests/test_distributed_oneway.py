@@ -370,3 +370,36 @@ def test_pair_loss_is_todays_filter_bit_for_bit(name):
         runs.append(simulate(sc, safety_filter=DistributedFilter(params=prm)).trajectory)
     np.testing.assert_array_equal(runs[0].p, runs[1].p)
     assert _digest(runs[0]) == PAIR_DIGESTS[name]
+
+
+def test_the_compiled_unilateral_rows_are_the_readable_ones():
+    """unilateral.unilateral_rows (compiled, from the history) against unilateral.view_rows
+    (numpy, from the filter's local views) on a flight's steps with one-way loss."""
+    sc = scenario("six_formation")
+    f = DistributedFilter(params=DistributedParams(loss="one-way", drop_probability=0.5, seed=7))
+    f.reset(sc)
+    lim = f.limits
+    rng = np.random.default_rng(2)
+    p, v = sc.p0.copy(), np.zeros((sc.n, 3))
+    compared = ranged = 0
+    for k in range(120):
+        out = f.step(p, v, rng.normal(0.0, 2.0, (sc.n, 3)))
+        p, v = p + sc.simulation.dt * out.v, out.v
+        if k % 10:
+            continue
+        pairs = f._last_pairs
+        I, J = pairs[:, 0], pairs[:, 1]
+        q = p + rng.normal(0.0, 0.3, p.shape)  # any present state: not the one of the stamps
+        got = U.unilateral_rows(q, v, pairs, f._stamp[I, J], f._stamp[J, I], f._ranged[I, J], f.k, f._hist_p,
+                                f._hist_v, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C,
+                                lim.a_brake, 10_000)
+        ref = U.view_rows(f.views(q, v, pairs), lim.R_S, lim.R_C, lim.a_max, lim.braking_fraction, lim.kappa,
+                          lim.a_brake, lim.dt)
+        np.testing.assert_array_equal(got[0], ref.agent)
+        np.testing.assert_array_equal(got[4], ref.kind)
+        np.testing.assert_allclose(got[1], ref.G, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got[2], ref.b_soft, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(got[3], ref.b_hard, rtol=1e-9, atol=1e-9)
+        compared += len(ref.agent)
+        ranged += int((ref.kind == R.RANGE).sum())
+    assert compared > 500 and ranged > 50 and (f._stamp != f._stamp.T).any()

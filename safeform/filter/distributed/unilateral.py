@@ -44,6 +44,10 @@ the discrete CBF n . (v_i - v_j(s)) >= -kappa g_mu / dt and the centralised filt
 braking rule on the relative velocity, n . (v_i - v_j(s)) >= -braking_speed(g_mu,
 braking_fraction sum_c a_max,c |n_c|); the range CBF and the braking row of the stopping
 point x0 + 1.5 dt w + w |w| / (2 a_brake), w = v_i - v_j(s), within R_C - rho - mu(a).
+
+:func:`view_rows` writes these rows in numpy on the filter's local views (the readable
+definition); :func:`unilateral_rows` builds the same from the history in one compiled call
+(the filter's path).
 """
 
 from __future__ import annotations
@@ -53,12 +57,65 @@ import math
 import numpy as np
 from numba import njit
 
+from safeform.barriers import braking_speed
+from safeform.filter.distributed.rows import RANGE, RANGE_BRAKE, SEPARATION, HalfRows, LocalView, cushion
+
 
 def reach_beta(age: np.ndarray | int, dt: float) -> np.ndarray:
     """beta(a) = dt^2 (a + 1)(a + 2) / 2 (s^2): the reachable box of a neighbour at the next
     step, a steps after its message, is c +- beta a_max per axis (see the module)."""
     a = np.asarray(age, dtype=float)
     return dt * dt * (a + 1.0) * (a + 2.0) / 2.0
+
+
+def view_rows(view: LocalView, R_S: float, R_C: float, a_max: np.ndarray, braking_fraction: float, kappa: float,
+              a_brake: float, dt: float) -> HalfRows:
+    """The unilateral rows of every half of ``view`` (rows.LocalView, each half with the stamp
+    of the message its agent holds), in numpy: the readable definition of
+    :func:`unilateral_rows` (the same rows in the same order; a test compares them).
+    Only ``msg_p``, ``msg_v``, ``age`` and the agent's present ``p``, ``v`` are read: the
+    agent's own stamped state plays no part."""
+    a_max = np.asarray(a_max, float)
+    age = view.age.astype(float)
+    me = view.agent
+    beta = reach_beta(age, dt)
+    mu = cushion(age, a_max, dt)
+    c_k = view.msg_p + (age * dt)[:, None] * view.msg_v
+    x0 = view.p[me] - c_k
+    dist = np.sqrt(np.einsum("hc,hc->h", x0, x0))
+    n = x0 / np.maximum(dist, 1e-12)[:, None]
+    n[dist <= 1e-12] = (0.0, 0.0, 1.0)  # on the centre: any unit normal keeps the argument
+    support = np.abs(n) @ a_max
+    g = np.einsum("hc,hc->h", n, x0) - 2.0 * R_S - beta * support
+    g_mu = np.maximum(g - mu, 0.0)
+    nv = np.einsum("hc,hc->h", n, view.msg_v)
+    hard = nv - g / dt
+    soft = np.maximum.reduce([hard, nv - kappa * g_mu / dt, nv - braking_speed(g_mu, braking_fraction * support, dt)])
+    sel = np.flatnonzero(view.ranged)
+    r = np.maximum(R_C - beta[sel] * float(np.linalg.norm(a_max)), 0.0)
+    r_mu = np.maximum(r - mu[sel], 0.0)
+    vp = view.v[me[sel]]
+    w0 = vp - view.msg_v[sel]
+    x0r = x0[sel]
+    x1 = x0r + dt * w0
+    xx0 = np.einsum("hc,hc->h", x0r, x0r)
+    base = np.einsum("hc,hc->h", x1, x1) + (float(np.linalg.norm(a_max)) * dt * dt) ** 2 \
+        - 2.0 * dt * np.einsum("hc,hc->h", x1, vp)
+    hard_r = base - r * r
+    soft_r = np.maximum(hard_r, base - (xx0 + kappa * (r_mu**2 - xx0)))
+    speed = np.sqrt(np.einsum("hc,hc->h", w0, w0))
+    stop = x0r + 1.5 * dt * w0 + w0 * speed[:, None] / (2.0 * a_brake)
+    gs = np.sqrt(np.einsum("hc,hc->h", stop, stop))
+    s_hat = stop / np.maximum(gs, 1e-12)[:, None]
+    w_hat = w0 / np.maximum(speed, 1e-12)[:, None]
+    grad = (1.5 * dt + speed / (2.0 * a_brake))[:, None] * s_hat \
+        + (np.einsum("hc,hc->h", w0, s_hat) / (2.0 * a_brake))[:, None] * w_hat
+    b_brake = gs - r_mu - np.einsum("hc,hc->h", grad, vp)  # gs + grad . (v_i - v_i(k)) <= r_mu
+    m = len(sel)
+    return HalfRows(np.concatenate([me, me[sel], me[sel]]), np.concatenate([n, -2.0 * dt * x1, -grad]),
+                    np.concatenate([soft, soft_r, b_brake]), np.concatenate([hard, hard_r, np.full(m, -np.inf)]),
+                    np.concatenate([np.full(len(me), SEPARATION, np.int8), np.full(m, RANGE, np.int8),
+                                    np.full(m, RANGE_BRAKE, np.int8)]))
 
 
 @njit(cache=True)
