@@ -403,3 +403,16 @@ def test_the_compiled_unilateral_rows_are_the_readable_ones():
         compared += len(ref.agent)
         ranged += int((ref.kind == R.RANGE).sum())
     assert compared > 500 and ranged > 50 and (f._stamp != f._stamp.T).any()
+
+
+def test_one_way_sensing_reaches_as_far_as_one_agent_alone_must_brake():
+    """With loss: one-way one agent's soft rows brake the relative velocity at a_brake, so the
+    reach in the sensing radius is s^2 / (2 a_brake), not the halves' s^2 / (4 a_brake)."""
+    sc = scenario("six_formation")
+    radius = {}
+    for loss in ("pair", "one-way"):
+        f = DistributedFilter(params=DistributedParams(loss=loss))
+        f.reset(sc)
+        radius[loss] = f.sensing_radius(np.array([0.0, 1.0, 4.0]))
+    a_brake = f.limits.a_brake
+    np.testing.assert_allclose(radius["one-way"] - radius["pair"], np.array([0.0, 1.0, 16.0]) / (4 * a_brake))

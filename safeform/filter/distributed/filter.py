@@ -135,6 +135,8 @@ class DistributedFilter:
         prm = given if isinstance(given, DistributedParams) else DistributedParams()
         self.params = prm
         self.limits = qp.FilterLimits.from_scenario(sc)
+        # the sensing radius's braking: 2 a_brake per pair (two halves), a_brake (one agent alone)
+        self._a_sense = 0.5 * self.limits.a_brake if prm.loss == "one-way" else self.limits.a_brake
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
         self.D = sc.delay_steps
@@ -196,12 +198,14 @@ class DistributedFilter:
         stamped positions are off), plus 2 ||v_max|| dt and 1 m. Without ``closing`` it is
         r(2 ||v_max||), the radius for any two velocities of the box (an upper bound of
         every pair's radius). The filter uses each pair's own bound (``_neighbour_pairs``).
+        With ``loss: one-way`` each agent alone brakes the relative velocity at a_brake
+        (unilateral.py): the reach is s^2 / (2 a_brake), a_brake in place of 2 a_brake above.
         """
         lim = self.limits
         V = float(np.linalg.norm(lim.v_max))
         s = 2.0 * V if closing is None else closing
         tau = self.D * lim.dt
-        reach = s * s / (2.0 * 2.0 * lim.a_brake) + 1.5 * s * lim.dt
+        reach = s * s / (2.0 * 2.0 * self._a_sense) + 1.5 * s * lim.dt
         r = 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
         return float(r) if np.ndim(r) == 0 else r
 
@@ -244,7 +248,7 @@ class DistributedFilter:
         lim = self.limits
         return self._kernels.neighbour_pairs(
             self._candidates, self._hist_p[fresh % self.H], self._hist_v[fresh % self.H], self._fixed_keys, self.n,
-            lim.R_S, float(np.linalg.norm(lim.v_max)), self.D * lim.dt, lim.dt, lim.a_brake,
+            lim.R_S, float(np.linalg.norm(lim.v_max)), self.D * lim.dt, lim.dt, self._a_sense,
             float(self._closing_bound(0.0)))
 
     # ---- the network ------------------------------------------------------------------
