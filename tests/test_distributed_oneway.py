@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
@@ -233,6 +234,7 @@ class Scripted:
         return np.array([[1.0 if fresh <= last else 0.0] * shape[1] for last in self.last])
 
 
+@pytest.mark.slow
 def test_inside_the_filter_stamps_that_differ_keep_every_certified_agent_safe():
     """head_on_swap, one-way loss, histories as in the test above, the two sides' last
     messages at different stamps: whatever velocity j applies inside its boxes at the last
@@ -340,7 +342,18 @@ def test_every_shipped_scenario_is_in_the_one_way_flights():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_scenarios_fly_with_one_way_loss_and_pass_the_audit(name):
-    sc = scenario(name, simulation={"t_max": T_MAX[name]})
+    _fly_one_way_and_audit(scenario(name, simulation={"t_max": T_MAX[name]}))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("SAFEFORM_FULL_FLIGHTS"), reason="the whole flights (~30 s CPU) are out of "
+                    "the suite: SAFEFORM_FULL_FLIGHTS=1 runs them (README has their margins)")
+@pytest.mark.parametrize("name", SHIPPED)
+def test_whole_shipped_flights_with_one_way_loss_pass_the_audit(name):
+    _fly_one_way_and_audit(scenario(name))
+
+
+def _fly_one_way_and_audit(sc):
     assert sc.delay_steps > 0
     f = DistributedFilter(params=ONE_WAY)
     res = simulate(sc, safety_filter=f)

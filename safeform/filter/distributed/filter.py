@@ -87,7 +87,7 @@ class DistributedParams(BaseModel):
     loss: ``pair`` (default) loses a pair's exchange in both directions together, the two
     sides share a stamp and split each pair by halves (rows.py); ``one-way`` loses each
     direction independently, and every agent holds each pair alone against its neighbour's
-    reachable ball (unilateral.py).
+    reachable box (unilateral.py).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
