@@ -429,3 +429,25 @@ def test_one_way_sensing_reaches_as_far_as_one_agent_alone_must_brake():
         radius[loss] = f.sensing_radius(np.array([0.0, 1.0, 4.0]))
     a_brake = f.limits.a_brake
     np.testing.assert_allclose(radius["one-way"] - radius["pair"], np.array([0.0, 1.0, 16.0]) / (4 * a_brake))
+
+
+@pytest.mark.slow
+def test_deadlock_is_reported_with_one_way_loss_too():
+    """Two agents told to fly straight through each other, 20 % of the messages lost one way:
+    they stop face to face, each 2 R_S clear of the other, and both are reported stuck."""
+    sc = scenario("head_on_swap")
+    f = DistributedFilter(params=DistributedParams(loss="one-way", drop_probability=0.2, seed=3, deadlock_time=0.5))
+    f.reset(sc)
+    dt = sc.simulation.dt
+    p = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    v = np.zeros((2, 3))
+    closest = np.inf
+    for _ in range(int(3.0 / dt)):
+        v_nom = np.sign(p[::-1] - p) * np.array([1.0, 0.0, 0.0])
+        out = f.step(p, v, v_nom)
+        assert out.status == STATUS_OK
+        p, v = p + dt * out.v, out.v
+        closest = min(closest, float(np.linalg.norm(p[0] - p[1])))
+    assert closest >= 2 * sc.limits.R_S
+    summary = f.summary()
+    assert summary["loss"] == "one-way" and sorted(summary["deadlocked_now"]) == [0, 1]
