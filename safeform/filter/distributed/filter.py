@@ -4,14 +4,27 @@ Each agent decides from its *local view* only (:class:`~safeform.filter.distribu
 its own position and previous velocity, its own history, and the last message it received
 from each neighbour, tau old (``planner.tau``, ``Scenario.delay_steps`` control periods).
 The filter simulates the network: it keeps every agent's history in a ring buffer, and a
-pair's message exchange of a step is lost with probability ``drop_probability`` (both
-directions together: the pair then keeps its last exchange, which ages). ``step(p, v, v_nom)``
-builds the views from that buffer and solves each agent's QP
+pair's message exchange of a step is lost with probability ``drop_probability`` (``loss:
+pair``, the default: both directions together, the pair then keeps its last exchange, which
+ages). ``step(p, v, v_nom)`` builds the views from that buffer and solves each agent's QP
 
     minimise ||v_i - v_nom,i||^2  over its velocity and acceleration boxes and its rows:
     its obstacles (the centralised filter's rows and braking rule, safeform.filter.qp),
     and one separation half and one range half per neighbour (rows.py; README,
     "The distributed filter", has the argument that the halves keep every pair).
+
+Departure for ``loss: one-way`` (each direction lost on its own): agent i holds j's state
+at its own stamp s_ij, j holds i's at s_ji, and the two may differ, so the halves' shared
+plane is gone. Every agent then takes the whole pair against its neighbour's reachable box
+(unilateral.py): with a = k - s_ij, c = p_j(s_ij) + (a + 1) dt v_j(s_ij) and
+beta = dt^2 (a + 1)(a + 2) / 2, p_j(k+1) lies in c +- beta a_max, and the rows
+
+    n . (p_i(k) + dt v_i - c) >= 2 R_S + beta sum_c |n_c| a_max,c,   n = (p_i(k) - c_k) / ||p_i(k) - c_k||
+    ||p_i(k) + dt v_i - c|| <= R_C - beta ||a_max||                  (linearised as in rows.range_rows)
+
+keep ||p_i(k+1) - p_j(k+1)|| in [2 R_S, R_C] whatever j does inside its boxes. An agent
+whose message is older than ``max_silence`` beyond tau brakes, marked; its neighbour's own
+row still carries the pair.
 
 Neighbours: the comm graph's links, the range pairs, and every agent within the sensing
 radius (:meth:`DistributedFilter.sensing_radius`, at least the braking reach plus
@@ -69,7 +82,12 @@ class DistributedParams(BaseModel):
     seed: the seed of the drops. solver: ``daqp`` (default) or ``osqp``.
     deadlock_time: seconds an agent may stay stuck before it is reported (s).
     max_silence: steps beyond tau a pair may go unheard (the history kept); longer, and
-    both agents brake, marked ``stale_messages``.
+    both agents brake, marked ``stale_messages`` (with ``loss: one-way``: the agent that
+    holds the old message).
+    loss: ``pair`` (default) loses a pair's exchange in both directions together, the two
+    sides share a stamp and split each pair by halves (rows.py); ``one-way`` loses each
+    direction independently, and every agent holds each pair alone against its neighbour's
+    reachable box (unilateral.py).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -79,6 +97,7 @@ class DistributedParams(BaseModel):
     solver: Literal["daqp", "osqp"] = "daqp"
     deadlock_time: float = Field(default=2.0, gt=0.0, le=1e6)
     max_silence: int = Field(default=500, ge=1, le=100_000)
+    loss: Literal["pair", "one-way"] = "pair"
 
 
 class DistributedFilter:
@@ -86,7 +105,8 @@ class DistributedFilter:
 
     After a run: ``counts`` (dict: steps, agent_steps, skipped, solved, relaxed (solved with
     some soft rows relaxed),
-    infeasible, stale, overspeed, dropped, exchanges), ``deadlocks`` (episodes: agent,
+    infeasible, stale, overspeed, dropped, exchanges (per pair, or per message with
+    ``loss: one-way``)), ``deadlocks`` (episodes: agent,
     start s, duration s, ongoing), ``agent_times`` (per agent-step wall time, s, when
     ``keep_times``) and, with ``record_qps``, the local QPs that needed a solve.
     """
@@ -103,17 +123,20 @@ class DistributedFilter:
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, parameters and the graph of ``scenario``; empty the history."""
-        from safeform.filter.distributed import kernels
+        from safeform.filter.distributed import kernels, unilateral
         from safeform.filter.qp import filter as qp
 
         self._qp = qp
         self._kernels = kernels
+        self._unilateral = unilateral
         sc = scenario
         self.scenario = sc
         given = self._params or sc.filter.params(self.name)
         prm = given if isinstance(given, DistributedParams) else DistributedParams()
         self.params = prm
         self.limits = qp.FilterLimits.from_scenario(sc)
+        # the sensing radius's braking: 2 a_brake per pair (two halves), a_brake (one agent alone)
+        self._a_sense = 0.5 * self.limits.a_brake if prm.loss == "one-way" else self.limits.a_brake
         self.obstacles = ObstacleSet.from_scenario(sc)
         self.n = sc.n
         self.D = sc.delay_steps
@@ -157,6 +180,11 @@ class DistributedFilter:
                           np.ones(1, bool), 0, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), lim.R_S, lim.a_max,
                           lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.group_rows(np.zeros(1, np.int64), 1)
+        if prm.loss == "one-way":
+            unilateral.unilateral_rows(np.zeros((2, 3)), np.zeros((2, 3)), np.array([[0, 1]]), np.zeros(1, np.int64),
+                                       np.zeros(1, np.int64), np.ones(1, bool), 0, np.zeros((1, 2, 3)),
+                                       np.zeros((1, 2, 3)), lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa,
+                                       lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
@@ -170,12 +198,14 @@ class DistributedFilter:
         stamped positions are off), plus 2 ||v_max|| dt and 1 m. Without ``closing`` it is
         r(2 ||v_max||), the radius for any two velocities of the box (an upper bound of
         every pair's radius). The filter uses each pair's own bound (``_neighbour_pairs``).
+        With ``loss: one-way`` each agent alone brakes the relative velocity at a_brake
+        (unilateral.py): the reach is s^2 / (2 a_brake), a_brake in place of 2 a_brake above.
         """
         lim = self.limits
         V = float(np.linalg.norm(lim.v_max))
         s = 2.0 * V if closing is None else closing
         tau = self.D * lim.dt
-        reach = s * s / (2.0 * 2.0 * lim.a_brake) + 1.5 * s * lim.dt
+        reach = s * s / (2.0 * 2.0 * self._a_sense) + 1.5 * s * lim.dt
         r = 2 * lim.R_S + reach + 2 * V * tau + 2 * V * lim.dt + 1.0
         return float(r) if np.ndim(r) == 0 else r
 
@@ -218,7 +248,7 @@ class DistributedFilter:
         lim = self.limits
         return self._kernels.neighbour_pairs(
             self._candidates, self._hist_p[fresh % self.H], self._hist_v[fresh % self.H], self._fixed_keys, self.n,
-            lim.R_S, float(np.linalg.norm(lim.v_max)), self.D * lim.dt, lim.dt, lim.a_brake,
+            lim.R_S, float(np.linalg.norm(lim.v_max)), self.D * lim.dt, lim.dt, self._a_sense,
             float(self._closing_bound(0.0)))
 
     # ---- the network ------------------------------------------------------------------
@@ -236,25 +266,39 @@ class DistributedFilter:
             return pairs.reshape(0, 2)
         I, J = pairs[:, 0], pairs[:, 1]
         entering = ~self._was_neighbour[I, J]
-        got = self._rng.random(len(pairs)) >= self.params.drop_probability
-        # a pair that comes into range starts from the state at which it was sensed
-        upd = got | entering | (k <= self.D)
-        self._stamp[I[upd], J[upd]] = fresh
-        self._stamp[J[upd], I[upd]] = fresh
-        self.counts["exchanges"] += len(pairs)
-        self.counts["dropped"] += int((~upd).sum())
+        if self.params.loss == "one-way":
+            self._exchange_one_way(I, J, entering, k, fresh)
+        else:
+            got = self._rng.random(len(pairs)) >= self.params.drop_probability
+            # a pair that comes into range starts from the state at which it was sensed
+            upd = got | entering | (k <= self.D)
+            self._stamp[I[upd], J[upd]] = fresh
+            self._stamp[J[upd], I[upd]] = fresh
+            self.counts["exchanges"] += len(pairs)
+            self.counts["dropped"] += int((~upd).sum())
         self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
         self._was_neighbour[I, J] = True
         self._last_pairs = pairs
         return pairs
 
+    def _exchange_one_way(self, I: np.ndarray, J: np.ndarray, entering: np.ndarray, k: int, fresh: int) -> None:
+        """``loss: one-way``: each direction of each pair is lost on its own, with
+        ``drop_probability``; ``_stamp[i, j]`` is the stamp of the message i holds from j.
+        Counts one exchange per message."""
+        got = self._rng.random((2, len(I))) >= self.params.drop_probability
+        for to, frm, g in ((I, J, got[0]), (J, I, got[1])):
+            upd = g | entering | (k <= self.D)
+            self._stamp[to[upd], frm[upd]] = fresh
+            self.counts["exchanges"] += len(I)
+            self.counts["dropped"] += int((~upd).sum())
+
     def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray) -> R.LocalView:
-        """The local views of this step: two halves per neighbour pair, from the history."""
+        """The local views of this step: two halves per neighbour pair, from the history
+        (half (i, j) with the stamp of the message i holds from j)."""
         I, J = pairs[:, 0], pairs[:, 1]
-        s = self._stamp[I, J]
         agent = np.concatenate([I, J])
         other = np.concatenate([J, I])
-        stamp = np.concatenate([s, s])
+        stamp = np.concatenate([self._stamp[I, J], self._stamp[J, I]])
         row = stamp % self.H
         return R.LocalView(
             p=p, v=v, agent=agent, other=other,
@@ -322,9 +366,16 @@ class DistributedFilter:
         # the halves' rows of rows.separation_rows and rows.range_rows on self.views(p, v, pairs),
         # in one compiled call from the history (tests/test_distributed_scale.py compares them)
         I, J = pairs[:, 0], pairs[:, 1]
-        *pair_part, stale = self._kernels.pair_rows(
-            p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S, lim.a_max,
-            lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, self.D + self.params.max_silence)
+        if self.params.loss == "one-way":  # stamps may differ: every agent holds each pair alone
+            *pair_part, stale = self._unilateral.unilateral_rows(
+                p, v, pairs, self._stamp[I, J], self._stamp[J, I], self._ranged[I, J], k, self._hist_p,
+                self._hist_v, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
+                self.D + self.params.max_silence)
+        else:
+            *pair_part, stale = self._kernels.pair_rows(
+                p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S,
+                lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
+                self.D + self.params.max_silence)
         stale_agents = np.flatnonzero(stale)
         parts = [self._obstacle_rows(p, v), R.HalfRows(*pair_part)]
         agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
@@ -483,4 +534,5 @@ class DistributedFilter:
         """Counts of the run so far and the deadlock episodes (JSON-ready)."""
         return {**self.counts, "deadlocks": [dict(d) for d in self.deadlocks], "deadlocked_now": self.deadlocked,
                 "solver": self.params.solver, "drop_probability": self.params.drop_probability,
+                "loss": self.params.loss,
                 "delay_steps": int(self.D), "sensing_radius": float(self.sensing_radius())}
