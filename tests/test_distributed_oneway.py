@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -346,8 +345,6 @@ def test_shipped_scenarios_fly_with_one_way_loss_and_pass_the_audit(name):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("SAFEFORM_FULL_FLIGHTS"), reason="the whole flights (~30 s CPU) are out of "
-                    "the suite: SAFEFORM_FULL_FLIGHTS=1 runs them (README has their margins)")
 @pytest.mark.parametrize("name", SHIPPED)
 def test_whole_shipped_flights_with_one_way_loss_pass_the_audit(name):
     _fly_one_way_and_audit(scenario(name))
