@@ -364,8 +364,17 @@ def test_a_worker_neither_holds_the_staging_lock_nor_outlives_a_killed_parent(tm
     try:
         child_pid, lock = parent.stdout.readline().split()
         child_pid = int(child_pid)
-        held = {os.path.realpath(f"/proc/{child_pid}/fd/{fd}") for fd in os.listdir(f"/proc/{child_pid}/fd")}
-        assert os.path.realpath(lock) not in held
+
+        def child_holds_the_lock() -> bool:
+            fds = os.listdir(f"/proc/{child_pid}/fd")
+            return os.path.realpath(lock) in {os.path.realpath(f"/proc/{child_pid}/fd/{fd}") for fd in fds}
+
+        # the child closes its copy in its at-fork handler, the moment it first runs (on a
+        # loaded machine that can be after the parent has printed its pid)
+        deadline = time.monotonic() + 10
+        while child_holds_the_lock() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not child_holds_the_lock()
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(10)
         deadline = time.monotonic() + 15
