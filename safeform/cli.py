@@ -212,6 +212,11 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.add_argument("--retry-errors", action="store_true",
                     help="run again the runs recorded with status 'error' (otherwise every recorded run counts as done)")
+    sw.add_argument("--scenario", type=int, metavar="INDEX",
+                    help="fly nothing: write the scenario file of run INDEX (its index in results.csv) to -o, "
+                         "for 'safeform plan'")
+    sw.add_argument("-o", dest="scenario_out", metavar="FILE", help="with --scenario: the scenario file to write")
+    sw.add_argument("--force", action="store_true", help="with --scenario: replace an existing FILE")
     return p
 
 
@@ -579,8 +584,29 @@ def cmd_sweep(args) -> int:
     (violations are results, not errors: they are in the table and the summary)."""
     from safeform.workflows.sweep import run_sweep_cli
 
+    if args.scenario is not None or args.scenario_out is not None:
+        return _sweep_scenario(args)
     return run_sweep_cli(args.sweep, out=args.out, scheduler=args.scheduler, workers=args.workers,
                          quiet=args.quiet, retry_errors=args.retry_errors)
+
+
+def _sweep_scenario(args) -> int:
+    """``safeform sweep SWEEP --scenario INDEX -o FILE``: one run's scenario, to re-fly it."""
+    from safeform.errors import UsageError
+    from safeform.sim.trajectory import atomic_write_text
+    from safeform.workflows.sweep import run_scenario_text
+
+    if args.scenario is None or args.scenario_out is None:
+        raise UsageError("--scenario INDEX and -o FILE go together: the run's scenario is written to FILE")
+    out = Path(args.scenario_out)
+    if out.is_dir():
+        raise UsageError(f"{out}: is a folder; -o names the scenario file to write, e.g. {out / 'run.yaml'}")
+    if out.exists() and not args.force:
+        raise UsageError(f"{out}: exists; give --force to replace it")
+    text, run = run_scenario_text(args.sweep, args.scenario)
+    atomic_write_text(out, text)
+    print(f"wrote {out}: run {run.index} ({run.run_id}) of {args.sweep}; fly it with 'safeform plan {out}'")
+    return EXIT_OK
 
 
 def _floats(text: str | None, flag: str) -> list[float] | None:

@@ -357,3 +357,31 @@ def test_an_interrupted_sweep_writes_the_table_of_its_finished_runs(tmp_path, mo
     assert len(rows) == 1
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "**Partial**: 1 of the 2 planned runs are done" in md
+
+
+def test_a_runs_scenario_is_written_for_plan_and_flies_as_the_sweep_flew_it(tmp_path, capsys):
+    """`safeform sweep FILE --scenario INDEX -o OUT` writes the scenario the worker builds
+    for that run (the campaign's generated world, its tau fraction and t_max multiple);
+    `safeform plan OUT` then flies what the sweep flew. Nothing is overwritten without --force."""
+    import safeform
+    from safeform.world.scenario import load_scenario
+
+    campaign = ROOT / "scenarios" / "sweeps" / "campaign.yaml"
+    out = tmp_path / "row3.yaml"
+    assert main(["sweep", str(campaign), "--scenario", "3", "-o", str(out)]) == 0
+    run = next(r for r in load_sweep(campaign).runs if r.index == 3)
+    built = build_scenario(run)
+    written = load_scenario(out)
+    assert written.name == built.name and written.planner.tau == built.planner.tau
+    assert written.simulation.t_max == built.simulation.t_max and written.filter.kind == built.filter.kind
+    assert [o.model_dump() for o in written.obstacles] == [o.model_dump() for o in built.obstacles]
+    short = {"simulation": {"t_max": 0.3}}
+    a = safeform.plan(written.with_overrides(**short)).trajectory
+    b = safeform.plan(built.with_overrides(**short)).trajectory
+    assert (a.p == b.p).all()
+    before = out.read_text()
+    assert main(["sweep", str(campaign), "--scenario", "4", "-o", str(out)]) == 2
+    assert out.read_text() == before and "exists" in capsys.readouterr().err
+    assert main(["sweep", str(campaign), "--scenario", "100000", "-o", str(tmp_path / "x.yaml")]) == 2
+    assert not (tmp_path / "x.yaml").exists()
+    assert main(["sweep", str(campaign), "--scenario", "4"]) == 2

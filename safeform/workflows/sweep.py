@@ -511,6 +511,27 @@ def build_scenario(run: RunSpec):
     return sc.with_overrides(**late) if late else sc
 
 
+def run_scenario_text(path: str | Path, index: int) -> tuple[str, RunSpec]:
+    """The scenario one run of a sweep flies, as scenario YAML (``safeform plan`` reads it),
+    and the run: ``index`` is the run's position in the sweep's plan (``index`` in
+    results.csv and plan.json). The file is the one the worker builds
+    (:func:`build_scenario`: world, overrides, tau and t_max of that run).
+
+    Raises:
+        SweepError: the sweep file is malformed, or it has no run ``index``.
+    """
+    from safeform.sim.runfolder import scenario_yaml
+
+    sweep = load_sweep(path)
+    got = [r for r in sweep.runs if r.index == index]
+    if not got:
+        raise SweepError("--scenario", f"the sweep plans runs 0-{len(sweep.runs) - 1}; there is no run {index}",
+                         str(path))
+    run = got[0]
+    sc = build_scenario(run)
+    return scenario_yaml(sc, source=f"{path}, run {index} ({run.run_id})"), run
+
+
 def _audited_clearance(rep, n_obstacles: int) -> float | None:
     """Least distance from a QUAV's safety sphere to an obstacle surface, m (the audit's
     exact python-fcl margin, at the samples and along the swept steps); None without obstacles."""
