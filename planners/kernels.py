@@ -219,8 +219,13 @@ def cell_list(p, h):
 
 
 @njit(cache=True)
-def _near_agents(i, cells, order, starts, mask, out):
-    """The agents j != i in the 27 cubes around agent i's, ascending, into ``out``; returns their count."""
+def _near_agents(i, cells, order, starts, mask, out, p, r_agent, d_max):
+    """The agents j != i in the 27 cubes around agent i's, ascending, into ``out``; returns their count.
+
+    Only those whose d_obs = ||p_i - p_j|| - r_agent is <= d_max
+    (NaN fails), computed as :func:`_surface_push` computes it, so that the agents left
+    out are exactly those whose term is nothing; the sort then runs over a handful.
+    """
     m = 0
     ci0, ci1, ci2 = cells[i, 0], cells[i, 1], cells[i, 2]
     for dx in range(-1, 2):
@@ -230,18 +235,105 @@ def _near_agents(i, cells, order, starts, mask, out):
                 b = _cell_hash(c0, c1, c2, mask)
                 for s in range(starts[b], starts[b + 1]):
                     j = order[s]
-                    if j != i and cells[j, 0] == c0 and cells[j, 1] == c1 and cells[j, 2] == c2:
-                        out[m] = j
-                        m += 1
-    # insertion sort: the lists are short, and the sum must run in index order
-    for a in range(1, m):
-        x = out[a]
-        k = a - 1
-        while k >= 0 and out[k] > x:
-            out[k + 1] = out[k]
-            k -= 1
-        out[k + 1] = x
+                    x0 = p[i, 0] - p[j, 0]
+                    x1 = p[i, 1] - p[j, 1]
+                    x2 = p[i, 2] - p[j, 2]
+                    # without branches: which candidates pass is unpredictable
+                    ok = ((j != i) & (cells[j, 0] == c0) & (cells[j, 1] == c1) & (cells[j, 2] == c2)
+                          & (math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - r_agent <= d_max))
+                    out[m] = j
+                    m += np.int64(ok)
+    _sort_short(out, m)
     return m
+
+
+@njit(cache=True)
+def dense_grid(p, h):
+    """Agents binned into a dense grid of cubes of side ``h`` over their bounding box, when
+    that grid has at most 8 n + 64 cubes (else, or with a non-finite coordinate, dims = 0).
+
+    Returns (cells (n, 3) the cube of each agent from the box's corner, order (n,) agents
+    sorted by cube, ascending within one, starts (G + 1,) each cube's range in ``order``,
+    dims (3,)). Cubes are numbered z fastest, so the 27 cubes around an agent's are 9 runs
+    of 3 consecutive cubes, and no two cubes share a range (no hash collisions).
+    """
+    n = p.shape[0]
+    lo = np.zeros(3, dtype=np.int64)
+    dims = np.zeros(3, dtype=np.int64)
+    none = (np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.int64), dims)
+    cap = 8.0 * n + 64.0
+    if n == 0:
+        return none
+    for c in range(3):
+        mn = np.inf
+        mx = -np.inf
+        for i in range(n):
+            x = p[i, c]
+            if not math.isfinite(x):
+                return none
+            mn = min(mn, x)
+            mx = max(mx, x)
+        if not (mx - mn) / h <= cap:
+            return none
+        lo[c] = np.int64(math.floor(mn / h))
+        dims[c] = np.int64(math.floor(mx / h)) - lo[c] + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) > cap:
+        dims[:] = 0
+        return none
+    G = dims[0] * dims[1] * dims[2]
+    cells = np.empty((n, 3), dtype=np.int64)
+    key = np.empty(n, dtype=np.int64)
+    starts = np.zeros(G + 1, dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            # the cube of floor(x / h), as cell_list bins it (monotone in x: inside the box)
+            cells[i, c] = np.int64(math.floor(p[i, c] / h)) - lo[c]
+        key[i] = (cells[i, 0] * dims[1] + cells[i, 1]) * dims[2] + cells[i, 2]
+        starts[key[i] + 1] += 1
+    for g in range(G):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):  # ascending i: each cube's agents in index order
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    return cells, order, starts, dims
+
+
+@njit(cache=True)
+def _grid_near(i, cells, order, starts, dims, out, p, r_agent, d_max):
+    """:func:`_near_agents` through a :func:`dense_grid`: the agents j != i in the 27 cubes
+    around agent i's with ||p_i - p_j|| - r_agent <= d_max, ascending, into ``out``."""
+    m = 0
+    c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+    z_lo = max(c2 - 1, 0)
+    z_hi = min(c2 + 1, dims[2] - 1)
+    for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+        for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+            base = (x * dims[1] + y) * dims[2]
+            for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
+                j = order[s]
+                x0 = p[i, 0] - p[j, 0]
+                x1 = p[i, 1] - p[j, 1]
+                x2 = p[i, 2] - p[j, 2]
+                # without branches: which candidates pass is unpredictable
+                ok = (j != i) & (math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - r_agent <= d_max)
+                out[m] = j
+                m += np.int64(ok)
+    _sort_short(out, m)
+    return m
+
+
+@njit(cache=True)
+def _sort_short(a, m):
+    """Insertion sort of a[:m] in place: the lists are short, and sums run in index order."""
+    for q in range(1, m):
+        x = a[q]
+        k = q - 1
+        while k >= 0 and a[k] > x:
+            a[k + 1] = a[k]
+            k -= 1
+        a[k + 1] = x
 
 
 @njit(cache=True)
@@ -253,7 +345,8 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
     diagonal and -inf on it: the obstacle columns first, then the other agents in index
     order. An agent j enters agent i's sum only where d_obs = ||p_i - p_j|| - r_agent <=
     d_max, so only agents within d_max + r_agent matter, and those are found through a
-    :func:`cell_list` with cubes of side 1.001 (d_max + r_agent): O(n) per call for a
+    :func:`dense_grid` (or, for a bounding box too large for one, the hashed
+    :func:`cell_list`) with cubes of side 1.001 (d_max + r_agent): O(n) per call for a
     bounded density instead of O(n^2). The agents left out contribute exactly nothing in
     the dense kernel (its ``continue``), so the two agree to the bit.
 
@@ -264,8 +357,11 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
     F = np.zeros((n, 3))
     cutoff = d_max + r_agent
     use_agents = cutoff >= 0.0 and n > 1
-    if use_agents:
-        cells, order, starts, mask = cell_list(p, max(1.001 * cutoff, 1e-9))
+    h = max(1.001 * cutoff, 1e-9)
+    gcells, gorder, gstarts, dims = dense_grid(p, h) if use_agents else dense_grid(p[:0], h)
+    grid = dims[0] > 0
+    if use_agents and not grid:
+        cells, order, starts, mask = cell_list(p, h)
     else:
         cells = np.zeros((0, 3), dtype=np.int64)
         order = np.zeros(0, dtype=np.int64)
@@ -278,9 +374,15 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         tg2 = goals[i, 2] - p[i, 2]
         d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
         g2 = 0.0
-        m = _near_agents(i, cells, order, starts, mask, near) if use_agents else 0
+        m = 0
+        if grid:
+            m = _grid_near(i, gcells, gorder, gstarts, dims, near, p, r_agent, d_max)
+        elif use_agents:
+            m = _near_agents(i, cells, order, starts, mask, near, p, r_agent, d_max)
         for kk in range(K + m):
             if kk < K:
+                if radii[i, kk] == -np.inf:
+                    continue  # a column left out: d_obs = +inf (or NaN), no term
                 x0 = p[i, 0] - centers[kk, 0]
                 x1 = p[i, 1] - centers[kk, 1]
                 x2 = p[i, 2] - centers[kk, 2]
@@ -311,23 +413,55 @@ def bounding_pairs(p, centers, radii, vertical, d_max):
     n = p.shape[0]
     K = centers.shape[0]
     bound = d_max + 1e-9 * (1.0 + abs(d_max))
-    near = np.zeros(n * K, dtype=np.bool_)
+    # A column passes only if |x_i - x_k| <= bound + radii[k] (the distance is at least
+    # the x gap): with the columns sorted by centre x, agent i tests only those within
+    # bound + max radius of its x (a window a little wider, against rounding), with the
+    # exact test below. Columns and agents with a huge or non-finite coordinate test everything.
+    finite_cols = np.zeros(K, dtype=np.bool_)
+    r_max = 0.0
+    for k in range(K):
+        # |coordinates| < 1e150: no square overflows to inf (which the exact test keeps)
+        finite_cols[k] = (abs(centers[k, 0]) < 1e150 and abs(centers[k, 1]) < 1e150 and abs(centers[k, 2]) < 1e150
+                          and abs(radii[k]) < 1e150)
+        if finite_cols[k]:
+            r_max = max(r_max, radii[k])
+    cols = np.flatnonzero(finite_cols)
+    others = np.flatnonzero(~finite_cols)
+    xs_order = cols[np.argsort(centers[cols, 0], kind="mergesort")]
+    xs = centers[xs_order, 0].copy()
+    half = (bound + r_max) * (1.0 + 1e-6) + 1e-6
+    windowed = math.isfinite(half)
+    cand = np.empty(K, dtype=np.int64)
+    ii = np.empty(16, dtype=np.int64)
+    kk = np.empty(16, dtype=np.int64)
     m = 0
     for i in range(n):
-        for k in range(K):
+        c = 0
+        if windowed and abs(p[i, 0]) < 1e150 and abs(p[i, 1]) < 1e150 and abs(p[i, 2]) < 1e150:
+            a = np.searchsorted(xs, p[i, 0] - half, side="left")
+            b = np.searchsorted(xs, p[i, 0] + half, side="right")
+            for q in range(a, b):
+                cand[c] = xs_order[q]
+                c += 1
+            for q in range(others.shape[0]):
+                cand[c] = others[q]
+                c += 1
+            _sort_short(cand, c)
+        else:
+            for k in range(K):
+                cand[k] = k
+            c = K
+        for q in range(c):
+            k = cand[q]
             x0 = p[i, 0] - centers[k, 0]
             x1 = p[i, 1] - centers[k, 1]
             x2 = 0.0 if vertical[k] else p[i, 2] - centers[k, 2]
             lower = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - radii[k]
             if lower <= bound or not math.isfinite(lower):
-                near[i * K + k] = True
+                if m == ii.shape[0]:
+                    ii = np.concatenate((ii, np.empty(m, dtype=np.int64)))
+                    kk = np.concatenate((kk, np.empty(m, dtype=np.int64)))
+                ii[m] = i
+                kk[m] = k
                 m += 1
-    ii = np.empty(m, dtype=np.int64)
-    kk = np.empty(m, dtype=np.int64)
-    m = 0
-    for e in range(n * K):
-        if near[e]:
-            ii[m] = e // K
-            kk[m] = e % K
-            m += 1
-    return ii, kk
+    return ii[:m].copy(), kk[:m].copy()

@@ -152,3 +152,64 @@ def test_shape_prefilter_keeps_every_entry_within_d_max(name):
         want |= {(int(i), col) for i in np.flatnonzero(sd <= d_max)}
     assert want and want <= got
     assert len(got) < len(p) * len(ns)  # and it is a filter
+
+
+def test_hashed_and_dense_grid_paths_both_equal_the_dense_kernel():
+    # a cluster alone bins into a dense grid; one far outlier makes the bounding box too
+    # large for one, so the same cluster then goes through the hashed cell list
+    rng = np.random.default_rng(9)
+    cluster = rng.normal(size=(150, 3)) * 0.8
+    k_rep, d_max, r_agent = 2e-4, 1.0, 0.5
+    h = 1.001 * (d_max + r_agent)
+    _, _, _, dims = kernels.dense_grid(np.ascontiguousarray(cluster), h)
+    assert dims.prod() > 0
+    far = np.concatenate([cluster, [[1e5, 0.0, 0.0]]])
+    _, _, _, dims = kernels.dense_grid(far, h)
+    assert dims.prod() == 0
+    for p in (np.ascontiguousarray(cluster), far):
+        goals = p + 3.0
+        empty_c, empty_r = np.zeros((0, 3)), np.zeros((len(p), 0))
+        got = kernels.sphere_repulsion_cells(p, goals, empty_c, empty_r, r_agent, k_rep, d_max, True, apf.D_OBS_FLOOR)
+        want = dense(p, goals, empty_c, empty_r, r_agent, k_rep, d_max, True)
+        np.testing.assert_array_equal(got, want)
+        assert np.count_nonzero(np.abs(got).sum(axis=1)) > 100
+
+
+def _bounding_pairs_by_definition(p, centers, radii, vertical, d_max):
+    """Every (agent, column) pair whose lower bound is within d_max (or not finite), row-major."""
+    bound = d_max + 1e-9 * (1.0 + abs(d_max))
+    out = []
+    for i in range(len(p)):
+        for k in range(len(centers)):
+            x = p[i] - centers[k]
+            if vertical[k]:
+                x = x.copy()
+                x[2] = 0.0
+            with np.errstate(all="ignore"):
+                lower = np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]) - radii[k]
+            if lower <= bound or not np.isfinite(lower):
+                out.append((i, k))
+    return out
+
+
+def test_windowed_bounding_pairs_equal_the_full_scan():
+    # the x-window search must keep every pair the n x K scan keeps, in the same order,
+    # also for agents and columns with non-finite or huge coordinates
+    rng = np.random.default_rng(12)
+    K = 25
+    centers = rng.uniform(-20, 20, (K, 3))
+    radii = rng.uniform(0.3, 4.0, K)
+    vertical = rng.random(K) < 0.5
+    centers[3, 1] = np.nan
+    radii[4] = np.inf
+    centers[5, 0] = 1e200
+    p = rng.uniform(-25, 25, (300, 3))
+    p[:20] = centers[rng.integers(0, K, 20)] + rng.normal(size=(20, 3)) * 0.1  # on the axes
+    p[20, 2] = np.nan
+    p[21, 0] = -np.inf
+    p[22] = 1e160
+    for d_max in (0.0, 1.0, 5.0):
+        ii, kk = kernels.bounding_pairs(np.ascontiguousarray(p), centers, radii, vertical, d_max)
+        got = list(zip(ii.tolist(), kk.tolist()))
+        assert got == _bounding_pairs_by_definition(p, centers, radii, vertical, d_max)
+        assert len(got) > 40
