@@ -619,6 +619,14 @@ class _Workspace:
         self.rhs = np.empty(M)
         self.finite = np.empty(M, dtype=np.int64)
         self.no_exact = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)))
+        # kernels.prepare_step_skip's state: per slot its range index (-1: none) and budget,
+        # the anchor state and the per-agent motion measures
+        self.slot_range = np.full(S, -1, dtype=np.int64)
+        self.slot_range[self.range_slots] = np.arange(len(self.range_slots))
+        self.j_rank64 = np.ascontiguousarray(self.j_rank, dtype=np.int64)
+        self.budget = np.full(S, -1.0)
+        self.P_a, self.V_a = np.zeros((n, 3)), np.zeros((n, 3))
+        self.mu_abs, self.mu_rel = np.zeros(n), np.zeros(n)
 
 
 def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
@@ -817,8 +825,12 @@ class QPFilter:
 
     name = "qp"
 
-    def __init__(self, solver: type | None = None) -> None:
+    def __init__(self, solver: type | None = None, skip_open_rows: bool = True) -> None:
         self._solver_cls = solver or _Solver
+        #: n > SPLIT_ABOVE: evaluate a slot's rows only when they may have stopped being open
+        #: (kernels.prepare_step_skip; the same QP to the bit). False: every row, every step.
+        self.skip_open_rows = skip_open_rows
+        self._fresh_rows = True
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -865,6 +877,8 @@ class QPFilter:
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
+        if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
+            compiled += (kernels.prepare_step_skip,)
         if all(k.signatures for k in compiled):
             return
         f = QPFilter()
@@ -1036,6 +1050,7 @@ class QPFilter:
         ws, tb = self._ws, self._table
         if self._args is None:
             self._args = self._kernel_arguments()
+            self._fresh_rows = True  # a new slot table or workspace: anchor and evaluate every slot
         v0 = v.reshape(-1)
         ex = tb.exact_slots
         if ex is not None and len(ex):
@@ -1050,7 +1065,15 @@ class QPFilter:
         # minimises the cost over the box and is the QP's exact solution, and no
         # solver call is needed (steps where the filter only clips end here).
         head, tail = self._args
-        F = kernels.prepare_step(p, v0, np.ascontiguousarray(v_nom, dtype=float).reshape(-1), *head, *exact, *tail)
+        vn = np.ascontiguousarray(v_nom, dtype=float).reshape(-1)
+        if self.skip_open_rows and self.n > SPLIT_ABOVE:
+            # the same rows, but a slot is evaluated only when its agents have moved enough
+            # that its rows may no longer be open (kernels.prepare_step_skip)
+            F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
+                                          ws.P_a, ws.V_a, self._fresh_rows, ws.mu_abs, ws.mu_rel)
+            self._fresh_rows = False
+        else:
+            F = kernels.prepare_step(p, v0, vn, *head, *exact, *tail)
         if F < 0:
             return self._fallback(v, 0, time.perf_counter() - t0, REASON_NOMINAL)
         z = ws.z_box.copy()

@@ -546,3 +546,295 @@ def parts_hold(A_values, a0, row_i, row_j, z, rhs, margin, order, bounds):
                 out[c] = False
                 break
     return out
+
+
+# ---- rows that stay open: evaluated only when their agents have moved enough ----------------
+
+#: m/s of relative velocity change per m of displacement in the combined motion measure
+#: mu = ||dp|| + ||dv|| / SKIP_VELOCITY_RATIO (see :func:`prepare_step_skip`).
+SKIP_VELOCITY_RATIO = 20.0
+
+
+@njit(cache=True)
+def _open_margin_ok(g_lo, T):
+    """g_lo > T with a margin against rounding (relative 1e-6, absolute 1e-9 m/s)."""
+    return g_lo > T * (1.0 + 1e-6) + 1e-6 * abs(g_lo) + 1e-9
+
+
+@njit(cache=True)
+def _slot_open_for(s_b, dist0, hs0, rate0, w0, is_pair, rk, a_lo, kappa, dt, a_brake, R_C, delta, T_obs, T_pair,
+                   T_brk_unit):
+    """Do all rows of a slot stay open while ||d - d0|| <= s_b and ||w - w0|| <= 20 s_b?
+
+    d the slot's relative position (distance dist0, barrier hs0 = dist0 - radius), w its
+    relative velocity (||w0|| = w0, n0 . w0 = rate0), rk >= 0 for a range slot (its range
+    CBF and range braking rows too). Lower bounds of each row's g = lhs - b (m/s) over
+    that set against upper bounds of its opening threshold (see :func:`prepare_step_skip`).
+    """
+    e_d = s_b
+    e_v = SKIP_VELOCITY_RATIO * s_b
+    if not (e_d < hs0 and e_d < dist0 and dist0 - e_d > 1e-6):
+        return False
+    turn = min(2.0, 2.0 * e_d / dist0) * w0  # ||n - n0|| <= 2 ||d - d0|| / ||d0||
+    rate_lo = rate0 - turn - e_v
+    h_lo = hs0 - e_d
+    g = rate_lo + min(kappa * h_lo / dt, braking_speed(h_lo, a_lo, dt))
+    if not _open_margin_ok(g, T_pair if is_pair else T_obs):
+        return False
+    if rk < 0:
+        return True
+    # range CBF row: lhs = -n . w, b(dr) = (delta^2 - kappa R_C^2) / (2 dt dr) + kappa dr / (2 dt),
+    # convex or increasing in dr: largest at an end of [dr0 - e_d, dr0 + e_d]
+    lo = dist0 - e_d
+    hi = dist0 + e_d
+    A = (delta * delta - kappa * R_C * R_C) / (2.0 * dt)
+    B = kappa / (2.0 * dt)
+    b_hi = max(A / lo + B * lo, A / hi + B * hi)
+    if not _open_margin_ok(-rate0 - turn - e_v - b_hi, T_pair):
+        return False
+    # range braking row: b - lhs = ||d + lead w|| - R_C <= dr + lead ||w|| - R_C, and its
+    # coefficients ||grad|| <= lead + ||w|| / (2 a_brake)
+    w_hi = w0 + e_v
+    lead_hi = 1.5 * dt + w_hi / (2.0 * a_brake)
+    g0_hi = hi + lead_hi * w_hi
+    return _open_margin_ok(R_C - g0_hi, T_brk_unit * (lead_hi + w_hi / (2.0 * a_brake)))
+
+
+@njit(cache=True)
+def _slot_budget(dist0, hs0, rate0, w0, is_pair, rk, a_lo, kappa, dt, a_brake, R_C, delta, T_obs, T_pair,
+                 T_brk_unit):
+    """The largest s_b of 1 m, 1/2, 1/4, ... 1/256 m for which :func:`_slot_open_for`
+    holds, or -1."""
+    s_b = min(1.0, 0.5 * hs0)
+    for _ in range(9):
+        if s_b > 0.0 and _slot_open_for(s_b, dist0, hs0, rate0, w0, is_pair, rk, a_lo, kappa, dt, a_brake, R_C,
+                                        delta, T_obs, T_pair, T_brk_unit):
+            return s_b
+        s_b *= 0.5
+    return -1.0
+
+
+@njit(cache=True)
+def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist, ex_nrm, range_slots, row_i,
+                      row_j, active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w,
+                      coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
+                      braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
+                      slot_range, j_rank, budget, P_a, V_a, fresh, mu_abs, mu_rel):
+    """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
+    being open; the same rhs, l and finite rows, to the bit.
+
+    A slot whose rows were all open when last evaluated gets a budget: a distance s_b such
+    that its rows stay open (x < -reach - open_below, so rhs = -inf and l = -osqp_infty,
+    exactly what evaluating them gives) while its relative position d moves by at most
+    s_b and its relative velocity w by at most 20 s_b (``_slot_open_for``: the distance
+    and barrier move by at most ||d - d0||, the normal turns by at most 2 ||d - d0|| /
+    ||d0||, the closing speed by at most that times ||w0|| plus ||w - w0||; braking_speed
+    grows with h and with a_n >= braking_fraction a_min; the range rows' bounds likewise).
+    Each step measures, per agent, mu_i = ||p_i - P_a,i - c_p|| + ||v_i - V_a,i - c_v|| / 20
+    against the anchor state (P_a, V_a) (c the mean shift for pair slots, whose d and w it
+    cancels; c = 0 for obstacle slots), and a slot is skipped while mu_i (+ mu_j) <= its
+    budget, which holds s_b less the motion already made when it was set (triangle
+    inequality). No assumption on the dynamics: whatever p and v the caller passes, the
+    measure covers it. ``fresh``: anchor now and evaluate every slot (after a new slot
+    table or layout). Slots at exact shapes (``is_exact``) are always evaluated. Skipped
+    rows keep stale Ji, b, h, A values: only finite rows are ever read (rows_hold,
+    certify, the reduced QP).
+    """
+    n = p.shape[0]
+    N = v0.shape[0]
+    M = b.shape[0]
+    S = dist.shape[0]
+    R = range_slots.shape[0]
+    p3 = p.reshape((n, 3))
+    v3 = v0.reshape((n, 3))
+    if fresh:
+        for i in range(n):
+            for c in range(3):
+                P_a[i, c] = p3[i, c]
+                V_a[i, c] = v3[i, c]
+        for s in range(S):
+            budget[s] = -1.0
+    cp = np.zeros(3)
+    cv = np.zeros(3)
+    for i in range(n):
+        for c in range(3):
+            cp[c] += p3[i, c] - P_a[i, c]
+            cv[c] += v3[i, c] - V_a[i, c]
+    for c in range(3):
+        cp[c] /= max(n, 1)
+        cv[c] /= max(n, 1)
+    for i in range(n):
+        a_p = a_v = r_p = r_v = 0.0
+        for c in range(3):
+            x = p3[i, c] - P_a[i, c]
+            y = v3[i, c] - V_a[i, c]
+            a_p += x * x
+            a_v += y * y
+            r_p += (x - cp[c]) ** 2
+            r_v += (y - cv[c]) ** 2
+        # a hair more, against the rounding of these sums
+        mu_abs[i] = (math.sqrt(a_p) + math.sqrt(a_v) / SKIP_VELOCITY_RATIO) * (1.0 + 1e-9) + 1e-12
+        mu_rel[i] = (math.sqrt(r_p) + math.sqrt(r_v) / SKIP_VELOCITY_RATIO) * (1.0 + 1e-9) + 1e-12
+        if not (math.isfinite(mu_abs[i]) and math.isfinite(mu_rel[i])):
+            mu_abs[i] = np.inf
+            mu_rel[i] = np.inf
+    # the box part of _step_vectors_into
+    for k in range(N):
+        lo = max(-1.0, (-vmax[k] - v0[k]) / scale[k])
+        hi = min(1.0, (vmax[k] - v0[k]) / scale[k])
+        if lo > hi:
+            lo = hi = -1.0 if v0[k] > 0.0 else 1.0
+        zn = (v_nom[k] - v0[k]) / scale[k]
+        if zn > z_cap:
+            zn = z_cap
+        elif zn < -z_cap:
+            zn = -z_cap
+        z_lo[k] = lo
+        z_hi[k] = hi
+        z_nom[k] = zn
+        q[k] = -2.0 * w[k] * zn
+        l[k] = lo
+        u[k] = hi
+    ex_of = np.full(S, -1, dtype=np.int64) if ex_slots.shape[0] else np.zeros(0, dtype=np.int64)
+    for e in range(ex_slots.shape[0]):
+        ex_of[ex_slots[e]] = e
+    a_lo = braking_fraction * a_max.min() * (1.0 - 1e-12)
+    cn = math.sqrt(coef[0] ** 2 + coef[1] ** 2 + coef[2] ** 2)
+    cm = max(coef[0], max(coef[1], coef[2]))
+    T_obs = s_ref * (cn + open_below * cm)
+    T_pair = s_ref * (2.0 * cn + open_below * math.sqrt(2.0) * cm)
+    T_brk_unit = T_pair
+    for s in range(S):
+        i = me[s]
+        j = other_agent[s]
+        if not active[s]:
+            rhs[s] = -np.inf
+            l[N + M + s] = -osqp_infty
+            continue
+        mu = mu_rel[i] + mu_rel[j] if j >= 0 else mu_abs[i]
+        if mu <= budget[s]:
+            continue  # its rows are still open, as written when it was last evaluated
+        # evaluate the slot: _slot_geometry_into, _row_values_into and the row part of
+        # _step_vectors_into, restricted to its rows, with the same arithmetic
+        acc = 0.0
+        for c in range(3):
+            if j >= 0:
+                dc = p3[i, c] - p3[j, c]
+                rel[s, c] = v3[i, c] - v3[j, c]
+            else:
+                dc = p3[i, c] - fixed[s, c]
+                rel[s, c] = v3[i, c]
+            d[s, c] = dc
+            acc += dc * dc
+        rr = math.sqrt(acc)
+        dist[s] = rr
+        rr = max(rr, 1e-12)
+        for c in range(3):
+            nrm[s, c] = d[s, c] / rr
+        if ex_of.shape[0] and ex_of[s] >= 0:
+            e = ex_of[s]
+            dist[s] = ex_dist[e]
+            for c in range(3):
+                nrm[s, c] = ex_nrm[e, c]
+        rate = 0.0
+        a_n = 0.0
+        for c in range(3):
+            Ji[s, c] = nrm[s, c]
+            rate += nrm[s, c] * rel[s, c]
+            a_n += a_max[c] * abs(nrm[s, c])
+        hs = dist[s] - radius[s]
+        cbf = -kappa * hs / dt
+        brake = -braking_speed(hs, braking_fraction * a_n, dt)
+        b[s] = max(cbf, brake)
+        braking[s] = brake > cbf
+        h[s] = hs
+        lhs[s] = rate
+        sign = -1.0 if row_j[s] >= 0 else 0.0
+        for c in range(3):
+            Jj[s, c] = sign * Ji[s, c]
+        all_open = _row_vector(s, v0, Ji, Jj, b, lhs, active, has_j, row_j, coef, s_ref, open_below, margin,
+                               osqp_infty, l, A_values, a0, a1, j_rank, rhs, N, M)
+        k = slot_range[s]
+        if k >= 0:
+            r_cbf = S + k
+            r_brk = S + R + k
+            dr = dist[s]
+            for c in range(3):
+                Ji[r_cbf, c] = -nrm[s, c]
+            b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
+            h[r_cbf] = R_C - dr
+            lhs[r_cbf] = -rate
+            braking[r_cbf] = False
+            speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
+            lead = 1.5 * dt + speed / (2.0 * a_brake)
+            g0 = 0.0
+            for c in range(3):
+                g0 += (d[s, c] + lead * rel[s, c]) ** 2
+            g0 = math.sqrt(g0)
+            inv_g = 1.0 / max(g0, 1e-12)
+            inv_w = 1.0 / max(speed, 1e-12)
+            ws = 0.0
+            for c in range(3):
+                ws += rel[s, c] * (d[s, c] + lead * rel[s, c]) * inv_g
+            gw0 = 0.0
+            for c in range(3):
+                grad = lead * (d[s, c] + lead * rel[s, c]) * inv_g + ws / (2.0 * a_brake) * rel[s, c] * inv_w
+                Ji[r_brk, c] = -grad
+                gw0 += grad * rel[s, c]
+            b[r_brk] = g0 - gw0 - R_C
+            h[r_brk] = R_C - dr
+            lhs[r_brk] = -gw0
+            braking[r_brk] = True
+            for r in (r_cbf, r_brk):
+                sign = -1.0 if row_j[r] >= 0 else 0.0
+                for c in range(3):
+                    Jj[r, c] = sign * Ji[r, c]
+                all_open &= _row_vector(r, v0, Ji, Jj, b, lhs, active, has_j, row_j, coef, s_ref, open_below,
+                                        margin, osqp_infty, l, A_values, a0, a1, j_rank, rhs, N, M)
+        budget[s] = -1.0
+        if all_open and not (ex_of.shape[0] and ex_of[s] >= 0):
+            w0 = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
+            s_b = _slot_budget(dist[s], hs, rate, w0, j >= 0, k, a_lo, kappa, dt, a_brake, R_C, delta, T_obs, T_pair,
+                               T_brk_unit)
+            if s_b > 0.0:
+                budget[s] = s_b - mu  # the motion made since the anchor counts against it
+    for k in range(N):
+        if not math.isfinite(z_nom[k]):
+            return -1
+        z_box[k] = min(max(z_nom[k], z_lo[k]), z_hi[k])
+    if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin):
+        return 0
+    count = 0
+    for r in range(rhs.shape[0]):
+        if math.isfinite(rhs[r]):
+            finite[count] = r
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def _row_vector(r, v0, Ji, Jj, b, lhs_now, active, has_j, row_j, coef, s_ref, open_below, margin, osqp_infty, l,
+                A_values, a0, a1, j_rank, rhs, N, M):
+    """Row r's part of :func:`_step_vectors_into` (Jj of row r already set); True if it is open."""
+    factor = 2.0 if has_j[r] else 1.0
+    nn = 0.0
+    for c in range(3):
+        nn += (Ji[r, c] * coef[c]) ** 2
+    norm = max(math.sqrt(nn * factor), 1e-12)
+    reach = 0.0
+    t = a1 + 3 * j_rank[r]
+    for c in range(3):
+        ci = Ji[r, c] * coef[c] / norm
+        A_values[a0 + 3 * r + c] = ci
+        reach += abs(ci)
+        if has_j[r]:
+            A_values[t + c] = -ci
+    reach *= factor
+    x = (b[r] - lhs_now[r]) / (s_ref * norm)
+    if not active[r] or x < -reach - open_below:
+        rhs[r] = -np.inf
+        l[N + M + r] = -osqp_infty
+        return True
+    rhs[r] = x
+    l[N + M + r] = max(x + margin, -osqp_infty)
+    return False
