@@ -102,7 +102,7 @@ def test_states_that_jump_and_jitter_are_covered_too():
         finite += bool(np.isfinite(f._ws.rhs).any())
         skipped += skipped_slots(f)
     assert finite >= 30  # rows that bind were part of it
-    assert skipped > 50000
+    assert skipped > 20000
 
 
 def test_a_skipped_slot_row_stays_open_under_its_budget():

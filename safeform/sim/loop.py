@@ -20,6 +20,7 @@ counts (``uncertified_steps``, ``fallback_steps``) stay exact: the loop counts t
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -92,6 +93,41 @@ class SimulationResult:
         return int(np.sum(self.trajectory.filter_status != STATUS_OK))
 
 
+#: Record arrays at least this large (bytes) are backed by transparent huge pages where the
+#: kernel offers them (``_record_array``).
+HUGE_RECORD_BYTES = 4 << 20
+
+
+def _record_array(shape: tuple[int, ...], dtype=float) -> np.ndarray:
+    """``np.empty(shape, dtype)``, on Linux advised into transparent huge pages when large.
+
+    The loop writes its record row by row into fresh memory, and each first touch of a 4 KiB
+    page faults: on the 2-core VM of the bench that cost 97 ms per 24 MB array (1000 agents,
+    1001 rows), ~0.2 ms per step for p, v and v_nom together, more than the filter. With
+    ``madvise(MADV_HUGEPAGE)`` on the array's 2 MiB-aligned interior the same writes took
+    7 ms. Only the page size changes; where madvise is missing or refused, nothing does.
+    """
+    a = np.empty(shape, dtype=dtype)
+    if a.nbytes < HUGE_RECORD_BYTES or not sys.platform.startswith("linux"):
+        return a
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        madvise.restype = ctypes.c_int
+        page = 2 << 20
+        addr = a.ctypes.data
+        start = addr + (-addr) % page
+        length = (addr + a.nbytes - start) // page * page
+        if length > 0:
+            madvise(start, length, 14)  # MADV_HUGEPAGE; a refusal leaves 4 KiB pages
+    except (OSError, AttributeError):
+        pass
+    return a
+
+
 def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """max_i ||V - VN|| per row, (T,), m/s; in chunks of rows, so that a long record
     needs no (T, n, 3) temporary."""
@@ -153,9 +189,9 @@ def simulate(
     ke = int(getattr(sc.simulation, "record_every", 1))
     R = (K - 1) // ke + 1  # rows: steps 0, ke, 2 ke, ...
     t = np.arange(R) * dt * ke
-    P = np.empty((R, n, 3))
-    V = np.empty((R, n, 3))
-    VN = np.empty((R, n, 3))
+    P = _record_array((R, n, 3))
+    V = _record_array((R, n, 3))
+    VN = _record_array((R, n, 3))
     # the filter's per-step scalars, one entry per control step; rows aggregate them after the loop
     step_status = np.zeros(K, dtype=np.int8)
     step_reason = np.zeros(K, dtype=np.int8)

@@ -795,6 +795,18 @@ REDUCED_CACHE = 8
 SPLIT_ABOVE = 30
 
 
+#: kernels.prepare_step_skip moves its anchor to the current state every this many steps.
+SKIP_ANCHOR_EVERY = 20
+
+
+def _changed_slots(old: "SlotTable", new: "SlotTable", S: int) -> np.ndarray:
+    """Slots (bool, (S,)) whose comparison differs between two tables of one layout: agent,
+    other agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
+    return ((old.me != new.me) | (old.other_agent != new.other_agent) | (old.radius != new.radius)
+            | (old.fixed != new.fixed).any(axis=1) | (old.obstacle[:S] != new.obstacle[:S])
+            | (old.active[:S] != new.active[:S]))
+
+
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     """The strongest braking inside the acceleration box: each axis towards zero by a_max dt.
 
@@ -831,6 +843,7 @@ class QPFilter:
         #: (kernels.prepare_step_skip; the same QP to the bit). False: every row, every step.
         self.skip_open_rows = skip_open_rows
         self._fresh_rows = True
+        self._anchor_until = 0
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -1039,18 +1052,25 @@ class QPFilter:
             if self._cand is not None and self._cand.shape == cand.shape:
                 cand = kernels.keep_slots(self._cand, cand)
             self._cand = cand
-            self._table = slot_table(self.layout, cand, self.obstacles, lim)
+            old_table, self._table = self._table, slot_table(self.layout, cand, self.obstacles, lim)
             self._next_refresh = self.k + CANDIDATE_REFRESH
             self._args = None
+            if not new_layout and self._ws is not None and old_table is not None:
+                # the same layout: only the slots whose entries changed lose their budget
+                self._ws.budget[_changed_slots(old_table, self._table, self.layout.n_slots)] = -1.0
         t0 = time.perf_counter()
         if new_layout or self._ws is None:
             self._ws = _Workspace(self.layout, lim)
             self._reduced.clear()
             self._args = None
+            self._fresh_rows = True  # a new workspace: anchor and evaluate every slot
         ws, tb = self._ws, self._table
         if self._args is None:
             self._args = self._kernel_arguments()
-            self._fresh_rows = True  # a new slot table or workspace: anchor and evaluate every slot
+        # re-anchor now and then, so that the motion measures stay small
+        rebase = self.k >= self._anchor_until
+        if self._fresh_rows or rebase:
+            self._anchor_until = self.k + SKIP_ANCHOR_EVERY
         v0 = v.reshape(-1)
         ex = tb.exact_slots
         if ex is not None and len(ex):
@@ -1070,7 +1090,8 @@ class QPFilter:
             # the same rows, but a slot is evaluated only when its agents have moved enough
             # that its rows may no longer be open (kernels.prepare_step_skip)
             F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
-                                          ws.P_a, ws.V_a, self._fresh_rows, ws.mu_abs, ws.mu_rel)
+                                          ws.P_a, ws.V_a, self._fresh_rows, rebase, ws.mu_abs,
+                                          ws.mu_rel)
             self._fresh_rows = False
         else:
             F = kernels.prepare_step(p, v0, vn, *head, *exact, *tail)

@@ -615,45 +615,10 @@ def _slot_budget(dist0, hs0, rate0, w0, is_pair, rk, a_lo, kappa, dt, a_brake, R
 
 
 @njit(cache=True)
-def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist, ex_nrm, range_slots, row_i,
-                      row_j, active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w,
-                      coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
-                      braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
-                      slot_range, j_rank, budget, P_a, V_a, fresh, mu_abs, mu_rel):
-    """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
-    being open; the same rhs, l and finite rows, to the bit.
-
-    A slot whose rows were all open when last evaluated gets a budget: a distance s_b such
-    that its rows stay open (x < -reach - open_below, so rhs = -inf and l = -osqp_infty,
-    exactly what evaluating them gives) while its relative position d moves by at most
-    s_b and its relative velocity w by at most 20 s_b (``_slot_open_for``: the distance
-    and barrier move by at most ||d - d0||, the normal turns by at most 2 ||d - d0|| /
-    ||d0||, the closing speed by at most that times ||w0|| plus ||w - w0||; braking_speed
-    grows with h and with a_n >= braking_fraction a_min; the range rows' bounds likewise).
-    Each step measures, per agent, mu_i = ||p_i - P_a,i - c_p|| + ||v_i - V_a,i - c_v|| / 20
-    against the anchor state (P_a, V_a) (c the mean shift for pair slots, whose d and w it
-    cancels; c = 0 for obstacle slots), and a slot is skipped while mu_i (+ mu_j) <= its
-    budget, which holds s_b less the motion already made when it was set (triangle
-    inequality). No assumption on the dynamics: whatever p and v the caller passes, the
-    measure covers it. ``fresh``: anchor now and evaluate every slot (after a new slot
-    table or layout). Slots at exact shapes (``is_exact``) are always evaluated. Skipped
-    rows keep stale Ji, b, h, A values: only finite rows are ever read (rows_hold,
-    certify, the reduced QP).
-    """
-    n = p.shape[0]
-    N = v0.shape[0]
-    M = b.shape[0]
-    S = dist.shape[0]
-    R = range_slots.shape[0]
-    p3 = p.reshape((n, 3))
-    v3 = v0.reshape((n, 3))
-    if fresh:
-        for i in range(n):
-            for c in range(3):
-                P_a[i, c] = p3[i, c]
-                V_a[i, c] = v3[i, c]
-        for s in range(S):
-            budget[s] = -1.0
+def _motion(p3, v3, P_a, V_a, mu_abs, mu_rel):
+    """Per agent the motion measure against the anchor (P_a, V_a), absolute (mu_abs) and
+    less the mean shift (mu_rel), see :func:`prepare_step_skip`; NaN or inf gives inf."""
+    n = p3.shape[0]
     cp = np.zeros(3)
     cv = np.zeros(3)
     for i in range(n):
@@ -678,6 +643,58 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
         if not (math.isfinite(mu_abs[i]) and math.isfinite(mu_rel[i])):
             mu_abs[i] = np.inf
             mu_rel[i] = np.inf
+
+
+@njit(cache=True)
+def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex_dist, ex_nrm, range_slots, row_i,
+                      row_j, active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w,
+                      coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
+                      braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
+                      slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel):
+    """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
+    being open; the same rhs, l and finite rows, to the bit.
+
+    A slot whose rows were all open when last evaluated gets a budget: a distance s_b such
+    that its rows stay open (x < -reach - open_below, so rhs = -inf and l = -osqp_infty,
+    exactly what evaluating them gives) while its relative position d moves by at most
+    s_b and its relative velocity w by at most 20 s_b (``_slot_open_for``: the distance
+    and barrier move by at most ||d - d0||, the normal turns by at most 2 ||d - d0|| /
+    ||d0||, the closing speed by at most that times ||w0|| plus ||w - w0||; braking_speed
+    grows with h and with a_n >= braking_fraction a_min; the range rows' bounds likewise).
+    Each step measures, per agent, mu_i = ||p_i - P_a,i - c_p|| + ||v_i - V_a,i - c_v|| / 20
+    against the anchor state (P_a, V_a) (c the mean shift for pair slots, whose d and w it
+    cancels; c = 0 for obstacle slots), and a slot is skipped while mu_i (+ mu_j) <= its
+    budget, which holds s_b less the motion already made when it was set (triangle
+    inequality). No assumption on the dynamics: whatever p and v the caller passes, the
+    measure covers it. ``fresh``: anchor now and evaluate every slot (a new layout);
+    ``rebase``: anchor now and keep the budgets, less the motion made since the old anchor. Slots at exact shapes (``is_exact``) are always evaluated. Skipped
+    rows keep stale Ji, b, h, A values: only finite rows are ever read (rows_hold,
+    certify, the reduced QP).
+    """
+    n = p.shape[0]
+    N = v0.shape[0]
+    M = b.shape[0]
+    S = dist.shape[0]
+    R = range_slots.shape[0]
+    p3 = p.reshape((n, 3))
+    v3 = v0.reshape((n, 3))
+    if fresh:
+        for s in range(S):
+            budget[s] = -1.0
+    else:
+        _motion(p3, v3, P_a, V_a, mu_abs, mu_rel)
+    if rebase and not fresh:
+        # a new anchor at the current state: ||d - d_old|| <= mu_new + mu_old(now), so a
+        # budget held against the old anchor holds against the new one less mu_old(now)
+        for s in range(S):
+            j = other_agent[s]
+            budget[s] -= mu_rel[me[s]] + mu_rel[j] if j >= 0 else mu_abs[me[s]]
+    if fresh or rebase:
+        for i in range(n):
+            for c in range(3):
+                P_a[i, c] = p3[i, c]
+                V_a[i, c] = v3[i, c]
+        _motion(p3, v3, P_a, V_a, mu_abs, mu_rel)
     # the box part of _step_vectors_into
     for k in range(N):
         lo = max(-1.0, (-vmax[k] - v0[k]) / scale[k])
