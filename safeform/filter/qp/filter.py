@@ -348,12 +348,17 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     vnorm = float(np.linalg.norm(limits.v_max))
     reach = braking_reach(speed, limits, horizon)
     kq = min(CANDIDATE_POOL * K, len(obstacles))
-    while True:
-        _, idx = obstacles.nearest(p, kq, float(reach.max()))
-        # a pool whose last neighbour is within the search bound may have left some out
-        if kq == len(obstacles) or not (idx[:, -1] < len(obstacles)).any():
-            break
-        kq = min(2 * kq, len(obstacles))
+    if len(obstacles.non_spheres) == len(obstacles):
+        # no spheres: every pool entry would be replaced below, so skip the search (the
+        # same candidates in the same order)
+        idx = np.full((n, 0), len(obstacles), dtype=np.int64)
+    else:
+        while True:
+            _, idx = obstacles.nearest(p, kq, float(reach.max()))
+            # a pool whose last neighbour is within the search bound may have left some out
+            if kq == len(obstacles) or not (idx[:, -1] < len(obstacles)).any():
+                break
+            kq = min(2 * kq, len(obstacles))
     if len(obstacles.non_spheres):
         # A shape's bounding sphere can be much larger than the shape, so the nearest
         # centres may miss a wall the agent is about to touch: every non-sphere joins the
@@ -627,6 +632,7 @@ class _Workspace:
         self.budget = np.full(S, -1.0)
         self.P_a, self.V_a = np.zeros((n, 3)), np.zeros((n, 3))
         self.mu_abs, self.mu_rel = np.zeros(n), np.zeros(n)
+        self.n_finite = np.zeros(1, dtype=np.int64)
 
 
 def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
@@ -844,6 +850,7 @@ class QPFilter:
         self.skip_open_rows = skip_open_rows
         self._fresh_rows = True
         self._anchor_until = 0
+        self._finite_known = False
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -891,7 +898,7 @@ class QPFilter:
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
-            compiled += (kernels.prepare_step_skip,)
+            compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
             return
         f = QPFilter()
@@ -941,16 +948,22 @@ class QPFilter:
             return False  # every pair has its slot already, or the last check still covers now
         self._next_pair_check = self.k + PAIR_REFRESH
         wanted = self._wanted_pairs(p, v)
+        wanted = wanted[wanted[:, 0] < wanted[:, 1]]
+        keys = wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1]
         if self.layout is not None:
             new = ~self._laid[wanted[:, 0], wanted[:, 1]]
             if not new.any():
                 return False
             # Keep the pairs already laid out (their rows just open when not needed):
             # dropping them made pairs leave and come back, each time a new OSQP setup.
-            wanted = np.concatenate([self.layout.pairs, wanted[new]])
-        self._laid = np.zeros((self.n, self.n), dtype=bool)
-        self._laid[wanted[:, 0], wanted[:, 1]] = True
-        pairs = np.column_stack(np.nonzero(np.triu(self._laid, 1)))
+            keys = np.concatenate([self._laid_keys, keys[new]])
+        else:
+            self._laid = np.zeros((self.n, self.n), dtype=bool)
+        # the pairs as sorted keys i n + j, i < j (row-major); the (n, n) table only answers
+        # membership (its triu and nonzero cost ~4 ms per new layout at n = 1000)
+        self._laid_keys = np.unique(keys)
+        pairs = np.column_stack([self._laid_keys // self.n, self._laid_keys % self.n]).astype(int).reshape(-1, 2)
+        self._laid[pairs[:, 0], pairs[:, 1]] = True
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         self.layout = RowLayout.build(self.n, self.K_rows, pairs, rp)
         return True
@@ -1091,10 +1104,12 @@ class QPFilter:
             # that its rows may no longer be open (kernels.prepare_step_skip)
             F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
                                           ws.P_a, ws.V_a, self._fresh_rows, rebase, ws.mu_abs,
-                                          ws.mu_rel)
+                                          ws.mu_rel, ws.n_finite)
+            self._finite_known = True
             self._fresh_rows = False
         else:
             F = kernels.prepare_step(p, v0, vn, *head, *exact, *tail)
+            self._finite_known = False
         if F < 0:
             return self._fallback(v, 0, time.perf_counter() - t0, REASON_NOMINAL)
         z = ws.z_box.copy()
@@ -1178,8 +1193,12 @@ class QPFilter:
     def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
         ws, lay = self._ws, self.layout
-        v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b, ws.rhs,
-                                               (ACTIVE_TOL + MARGIN_Z) * ws.s_ref)
+        tol = (ACTIVE_TOL + MARGIN_Z) * ws.s_ref
+        if self._finite_known:  # the skipping kernel listed the finite rows
+            v_new, slack, active = kernels.certify_rows(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b,
+                                                        ws.finite[:int(ws.n_finite[0])], tol)
+        else:
+            v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b, ws.rhs, tol)
         status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
         return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),
                           iterations=iters, solve_time=solve_time)

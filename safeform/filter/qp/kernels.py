@@ -650,7 +650,7 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
                       row_j, active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w,
                       coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
                       braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
-                      slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel):
+                      slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel, n_finite):
     """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
     being open; the same rhs, l and finite rows, to the bit.
 
@@ -669,7 +669,8 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     measure covers it. ``fresh``: anchor now and evaluate every slot (a new layout);
     ``rebase``: anchor now and keep the budgets, less the motion made since the old anchor. Slots at exact shapes (``is_exact``) are always evaluated. Skipped
     rows keep stale Ji, b, h, A values: only finite rows are ever read (rows_hold,
-    certify, the reduced QP).
+    certify, the reduced QP). The finite rows are ``finite[:n_finite[0]]``, ascending, also
+    when 0 is returned (for :func:`certify_rows`).
     """
     n = p.shape[0]
     N = v0.shape[0]
@@ -721,6 +722,13 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     T_obs = s_ref * (cn + open_below * cm)
     T_pair = s_ref * (2.0 * cn + open_below * math.sqrt(2.0) * cm)
     T_brk_unit = T_pair
+    # the finite rows, ascending: a skipped slot's rows are all open, so they are among the
+    # rows evaluated now (slot rows, then range CBF rows, then range braking rows)
+    f_slot = 0
+    f_cbf = np.empty(R, dtype=np.int64)
+    f_brk = np.empty(R, dtype=np.int64)
+    n_cbf = 0
+    n_brk = 0
     for s in range(S):
         i = me[s]
         j = other_agent[s]
@@ -771,6 +779,9 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
             Jj[s, c] = sign * Ji[s, c]
         all_open = _row_vector(s, v0, Ji, Jj, b, lhs, active, has_j, row_j, coef, s_ref, open_below, margin,
                                osqp_infty, l, A_values, a0, a1, j_rank, rhs, N, M)
+        if not all_open:
+            finite[f_slot] = s
+            f_slot += 1
         k = slot_range[s]
         if k >= 0:
             r_cbf = S + k
@@ -806,8 +817,16 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
                 sign = -1.0 if row_j[r] >= 0 else 0.0
                 for c in range(3):
                     Jj[r, c] = sign * Ji[r, c]
-                all_open &= _row_vector(r, v0, Ji, Jj, b, lhs, active, has_j, row_j, coef, s_ref, open_below,
-                                        margin, osqp_infty, l, A_values, a0, a1, j_rank, rhs, N, M)
+                opened = _row_vector(r, v0, Ji, Jj, b, lhs, active, has_j, row_j, coef, s_ref, open_below,
+                                     margin, osqp_infty, l, A_values, a0, a1, j_rank, rhs, N, M)
+                if not opened:
+                    if r == r_cbf:
+                        f_cbf[n_cbf] = r
+                        n_cbf += 1
+                    else:
+                        f_brk[n_brk] = r
+                        n_brk += 1
+                all_open &= opened
         budget[s] = -1.0
         if all_open and not (ex_of.shape[0] and ex_of[s] >= 0):
             w0 = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
@@ -815,18 +834,24 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
                                T_brk_unit)
             if s_b > 0.0:
                 budget[s] = s_b - mu  # the motion made since the anchor counts against it
+    count = f_slot
+    for m in range(n_cbf):
+        finite[count] = f_cbf[m]
+        count += 1
+    for m in range(n_brk):
+        finite[count] = f_brk[m]
+        count += 1
+    n_finite[0] = count
     for k in range(N):
         if not math.isfinite(z_nom[k]):
             return -1
         z_box[k] = min(max(z_nom[k], z_lo[k]), z_hi[k])
-    if rows_hold(A_values, a0, row_i, row_j, z_box, rhs, margin):
-        return 0
-    count = 0
-    for r in range(rhs.shape[0]):
-        if math.isfinite(rhs[r]):
-            finite[count] = r
-            count += 1
-    return count
+    C = A_values[a0 : a0 + 3 * M].reshape((M, 3))
+    for m in range(count):
+        r = finite[m]
+        if _row_lhs(C, r, z_box, row_i[r], row_j[r]) < rhs[r] + margin:
+            return count
+    return 0
 
 
 @njit(cache=True)
@@ -855,3 +880,25 @@ def _row_vector(r, v0, Ji, Jj, b, lhs_now, active, has_j, row_j, coef, s_ref, op
     rhs[r] = x
     l[N + M + r] = max(x + margin, -osqp_infty)
     return False
+
+
+@njit(cache=True)
+def certify_rows(v0, scale, z, Ji, row_i, row_j, b, rows, active_tol):
+    """:func:`certify` over the given finite rows only (ascending, so the slack sums in the
+    same order and to the same bits): every other row is open."""
+    N = v0.shape[0]
+    v = np.empty(N)
+    for k in range(N):
+        v[k] = v0[k] + scale[k] * z[k]
+    slack = 0.0
+    active = 0
+    for m in range(rows.shape[0]):
+        r = rows[m]
+        res = _row_lhs(Ji, r, v, row_i[r], row_j[r]) - b[r]
+        if not math.isfinite(res):
+            slack = np.inf  # never certify a non-finite velocity
+        elif res < 0.0:
+            slack -= res
+        if res <= active_tol:
+            active += 1
+    return v, slack, active
