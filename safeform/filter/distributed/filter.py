@@ -157,6 +157,11 @@ class DistributedFilter:
                           np.ones(1, bool), 0, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), lim.R_S, lim.a_max,
                           lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.group_rows(np.zeros(1, np.int64), 1)
+        two = np.zeros((2, 2), dtype=bool)
+        kernels.exchange_update(np.array([[0, 1]]), np.ones(1, bool), False, two, np.zeros((0, 2), np.int64),
+                                np.zeros((2, 2), np.int64), 0)
+        kernels.deadlock_core(one, one, one, lim.v_max, lim.a_max, lim.dt, lim.a_min, STUCK_SPEED, STUCK_SHARE,
+                              np.zeros(1, np.int64))
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
@@ -234,17 +239,15 @@ class DistributedFilter:
             self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
             self._last_pairs = pairs.reshape(0, 2)
             return pairs.reshape(0, 2)
-        I, J = pairs[:, 0], pairs[:, 1]
-        entering = ~self._was_neighbour[I, J]
         got = self._rng.random(len(pairs)) >= self.params.drop_probability
         # a pair that comes into range starts from the state at which it was sensed
-        upd = got | entering | (k <= self.D)
-        self._stamp[I[upd], J[upd]] = fresh
-        self._stamp[J[upd], I[upd]] = fresh
+        # (kernels.exchange_update: stamps, and who was a neighbour, in one compiled call)
+        pairs = np.ascontiguousarray(pairs, dtype=np.int64)
+        dropped = self._kernels.exchange_update(pairs, got, k <= self.D, self._was_neighbour,
+                                                np.ascontiguousarray(self._last_pairs, dtype=np.int64), self._stamp,
+                                                fresh)
         self.counts["exchanges"] += len(pairs)
-        self.counts["dropped"] += int((~upd).sum())
-        self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
-        self._was_neighbour[I, J] = True
+        self.counts["dropped"] += int(dropped)
         self._last_pairs = pairs
         return pairs
 
@@ -450,17 +453,18 @@ class DistributedFilter:
         episode opens after ``deadlock_time`` and closes when the agent moves again or its
         nominal no longer asks it to."""
         lim = self.limits
-        dv = lim.a_max * lim.dt
-        nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
-        boxed = np.clip(np.clip(nom, v - dv, v + dv), -lim.v_max, lim.v_max)
-        speed = np.linalg.norm(np.clip(nom, -lim.v_max, lim.v_max), axis=1)
-        core = (speed > 2 * STUCK_SPEED) & (np.linalg.norm(out, axis=1) < STUCK_SPEED)
-        held = np.linalg.norm(out - boxed, axis=1) > STUCK_SHARE * lim.a_min * lim.dt
-        # a standing agent whose rows let it creep by less than the box for a step is still stuck
-        self._stuck = np.where(core, self._stuck + held, 0)
-        stuck = core
+        # compiled (kernels.deadlock_core), the same arithmetic as
+        #   nom = where(isfinite(v_nom), v_nom, 0); boxed = clip(clip(nom, v - dv, v + dv), -v_max, v_max)
+        #   core = (|clip(nom, -v_max, v_max)| > 2 STUCK_SPEED) & (|out| < STUCK_SPEED)
+        #   held = |out - boxed| > STUCK_SHARE a_min dt; stuck = where(core, stuck + held, 0)
+        # (a standing agent whose rows let it creep by less than the box for a step is still stuck)
+        stuck = self._kernels.deadlock_core(np.ascontiguousarray(out, dtype=float), v, np.ascontiguousarray(v_nom),
+                                            lim.v_max, lim.a_max, lim.dt, lim.a_min, STUCK_SPEED, STUCK_SHARE,
+                                            self._stuck)
         t = self.k * lim.dt
-        for ii in np.flatnonzero(stuck | np.isin(np.arange(self.n), list(self._open))):
+        watch = stuck.copy()
+        watch[list(self._open)] = True
+        for ii in np.flatnonzero(watch):
             i = int(ii)
             ep = self._open.get(i)
             if self._stuck[i] >= self._stuck_steps:

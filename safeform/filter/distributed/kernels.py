@@ -297,3 +297,59 @@ def group_rows(agent, n):
         order[fill[a]] = r
         fill[a] += 1
     return order, starts
+
+
+@njit(cache=True)
+def exchange_update(pairs, got, entering_ok, was, last, stamp, fresh):
+    """One step's message exchange on the (n, n) tables, in place; returns the number of
+    pairs whose exchange was lost.
+
+    pairs (P, 2) i < j; ``got`` (P,) bool: the exchange arrived; ``entering_ok``: every
+    pair counts as updated (the first D steps). A pair that was not a neighbour on the last
+    step (``was`` False) is updated too (it starts from the state at which it was sensed).
+    Updated pairs get stamp ``fresh`` both ways; then ``was`` is cleared for the ``last``
+    pairs and set for ``pairs``. The same as the NumPy statements it replaces in
+    ``DistributedFilter._exchange``."""
+    dropped = 0
+    for q in range(pairs.shape[0]):
+        i = pairs[q, 0]
+        j = pairs[q, 1]
+        if got[q] or entering_ok or not was[i, j]:
+            stamp[i, j] = fresh
+            stamp[j, i] = fresh
+        else:
+            dropped += 1
+    for q in range(last.shape[0]):
+        was[last[q, 0], last[q, 1]] = False
+    for q in range(pairs.shape[0]):
+        was[pairs[q, 0], pairs[q, 1]] = True
+    return dropped
+
+
+@njit(cache=True)
+def deadlock_core(out, v, v_nom, v_max, a_max, dt, a_min, stuck_speed, stuck_share, stuck):
+    """Per agent, does it stand although its nominal asks to move (``core``, (n,) bool)?
+    And ``stuck`` (n,) updated in place: +1 where core and the rows move the output more
+    than stuck_share a_min dt from the nominal clipped into the boxes, 0 where not core.
+    The arithmetic of ``DistributedFilter._track_deadlock``'s NumPy form, term for term
+    (norms summed over the axes in order)."""
+    n = out.shape[0]
+    core = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        sp = 0.0
+        so = 0.0
+        sh = 0.0
+        for c in range(3):
+            nom = v_nom[i, c] if math.isfinite(v_nom[i, c]) else 0.0
+            dv = a_max[c] * dt
+            boxed = min(max(min(max(nom, v[i, c] - dv), v[i, c] + dv), -v_max[c]), v_max[c])
+            cl = min(max(nom, -v_max[c]), v_max[c])
+            sp += cl * cl
+            so += out[i, c] * out[i, c]
+            e = out[i, c] - boxed
+            sh += e * e
+        is_core = math.sqrt(sp) > 2 * stuck_speed and math.sqrt(so) < stuck_speed
+        held = math.sqrt(sh) > stuck_share * a_min * dt
+        core[i] = is_core
+        stuck[i] = stuck[i] + (1 if held else 0) if is_core else 0
+    return core
