@@ -337,6 +337,85 @@ def _sort_short(a, m):
 
 
 @njit(cache=True)
+def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
+    """The pairs i < j within reach through a :func:`dense_grid`, with what their two terms
+    share: forward lists (ptr (n + 1,), partner (E,), ascending per agent) and per pair
+    g = 1/d - 1/d_max, dd = d d and inv = 1 / max(||x||, 1e-12), d = max(d_obs, d_floor),
+    computed as :func:`_surface_push` computes them. x_ji = -x_ij exactly in IEEE
+    arithmetic, so ||x||, d_obs, d, g, dd and inv are the same numbers from both sides."""
+    n = p.shape[0]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    cap = 16 * n + 16
+    partner = np.empty(cap, dtype=np.int64)
+    q = np.empty((cap, 3))
+    near = np.empty(n, dtype=np.int64)
+    inv_dmax = 1.0 / d_max
+    # sqrt(x) - r <= d_max implies x <= (d_max + r)^2 up to rounding: lim2 is a little larger
+    lim2 = ((d_max + r_agent) * (1.0 + 1e-9) + 1e-300) ** 2 if d_max + r_agent >= 0.0 else -1.0
+    E = 0
+    for i in range(n):
+        ptr[i] = E
+        m = 0
+        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+        z_lo = max(c2 - 1, 0)
+        z_hi = min(c2 + 1, dims[2] - 1)
+        for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+            for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+                base = (x * dims[1] + y) * dims[2]
+                for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
+                    j = order[s]
+                    x0 = p[i, 0] - p[j, 0]
+                    x1 = p[i, 1] - p[j, 1]
+                    x2 = p[i, 2] - p[j, 2]
+                    # a superset first, without sqrt: ||x||^2 within the cut-off and a hair
+                    ok = (j > i) & (x0 * x0 + x1 * x1 + x2 * x2 <= lim2)
+                    near[m] = j
+                    m += np.int64(ok)
+        kept = 0
+        for a in range(m):  # then the exact test of _surface_push
+            j = near[a]
+            x0 = p[i, 0] - p[j, 0]
+            x1 = p[i, 1] - p[j, 1]
+            x2 = p[i, 2] - p[j, 2]
+            if math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - r_agent <= d_max:
+                near[kept] = j
+                kept += 1
+        m = kept
+        _sort_short(near, m)
+        if E + m > cap:
+            cap = 2 * (E + m)
+            partner = np.concatenate((partner[:E], np.empty(cap - E, dtype=np.int64)))
+            q = np.concatenate((q[:E], np.empty((cap - E, 3))))
+        for a in range(m):
+            j = near[a]
+            x0 = p[i, 0] - p[j, 0]
+            x1 = p[i, 1] - p[j, 1]
+            x2 = p[i, 2] - p[j, 2]
+            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            d = max(dist - r_agent, d_floor)
+            partner[E] = j
+            q[E, 0] = 1.0 / d - inv_dmax
+            q[E, 1] = d * d
+            q[E, 2] = 1.0 / max(dist, 1e-12)
+            E += 1
+    ptr[n] = E
+    return ptr, partner[:E], q[:E]
+
+
+@njit(cache=True)
+def _pair_push(F, i, j, g, dd, inv, p, k_rep, d_goal, improved):
+    """:func:`_surface_push` of agent j on agent i from the shared g, dd, inv; returns g^2 (improved) or 0."""
+    if improved:
+        f1 = k_rep * d_goal * d_goal * g / dd
+    else:
+        f1 = k_rep * g / dd
+    F[i, 0] += f1 * (p[i, 0] - p[j, 0]) * inv
+    F[i, 1] += f1 * (p[i, 1] - p[j, 1]) * inv
+    F[i, 2] += f1 * (p[i, 2] - p[j, 2]) * inv
+    return g * g if improved else 0.0
+
+
+@njit(cache=True)
 def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor):
     """:func:`sphere_repulsion` on the table [obstacles | agents] without its (n, n) half.
 
@@ -368,6 +447,31 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         starts = np.zeros(1, dtype=np.int64)
         mask = 0
     near = np.empty(n, dtype=np.int64)
+    if grid:
+        # each pair's shared numbers once (_forward_pairs); agent i's partners below i come
+        # from their forward lists, in ascending order (a counting sort by partner)
+        fptr, fpart, fq = _forward_pairs(p, gcells, gorder, gstarts, dims, r_agent, d_max, d_floor)
+        rptr = np.zeros(n + 1, dtype=np.int64)
+        for e in range(fpart.shape[0]):
+            rptr[fpart[e] + 1] += 1
+        for i in range(n):
+            rptr[i + 1] += rptr[i]
+        fill = rptr[:-1].copy()
+        rown = np.empty(fpart.shape[0], dtype=np.int64)
+        rent = np.empty(fpart.shape[0], dtype=np.int64)
+        for i in range(n):
+            for e in range(fptr[i], fptr[i + 1]):
+                j = fpart[e]
+                rown[fill[j]] = i
+                rent[fill[j]] = e
+                fill[j] += 1
+    else:
+        fptr = np.zeros(1, dtype=np.int64)
+        fpart = np.zeros(0, dtype=np.int64)
+        fq = np.zeros((0, 3))
+        rptr = np.zeros(1, dtype=np.int64)
+        rown = np.zeros(0, dtype=np.int64)
+        rent = np.zeros(0, dtype=np.int64)
     for i in range(n):
         tg0 = goals[i, 0] - p[i, 0]
         tg1 = goals[i, 1] - p[i, 1]
@@ -375,25 +479,27 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
         g2 = 0.0
         m = 0
-        if grid:
-            m = _grid_near(i, gcells, gorder, gstarts, dims, near, p, r_agent, d_max)
-        elif use_agents:
+        if use_agents and not grid:
             m = _near_agents(i, cells, order, starts, mask, near, p, r_agent, d_max)
-        for kk in range(K + m):
-            if kk < K:
-                if radii[i, kk] == -np.inf:
-                    continue  # a column left out: d_obs = +inf (or NaN), no term
-                x0 = p[i, 0] - centers[kk, 0]
-                x1 = p[i, 1] - centers[kk, 1]
-                x2 = p[i, 2] - centers[kk, 2]
-                rad = radii[i, kk]
-            else:
-                j = near[kk - K]
-                x0 = p[i, 0] - p[j, 0]
-                x1 = p[i, 1] - p[j, 1]
-                x2 = p[i, 2] - p[j, 2]
-                rad = r_agent
-            g2 += _surface_push(F, i, x0, x1, x2, rad, k_rep, d_max, d_floor, d_goal, improved)
+        for kk in range(K):
+            if radii[i, kk] == -np.inf:
+                continue  # a column left out: d_obs = +inf (or NaN), no term
+            x0 = p[i, 0] - centers[kk, 0]
+            x1 = p[i, 1] - centers[kk, 1]
+            x2 = p[i, 2] - centers[kk, 2]
+            g2 += _surface_push(F, i, x0, x1, x2, radii[i, kk], k_rep, d_max, d_floor, d_goal, improved)
+        if grid:  # the other agents in index order: those below i, then those above
+            for t in range(rptr[i], rptr[i + 1]):
+                e = rent[t]
+                g2 += _pair_push(F, i, rown[t], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
+            for e in range(fptr[i], fptr[i + 1]):
+                g2 += _pair_push(F, i, fpart[e], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
+        for kk in range(K, K + m):
+            j = near[kk - K]
+            x0 = p[i, 0] - p[j, 0]
+            x1 = p[i, 1] - p[j, 1]
+            x2 = p[i, 2] - p[j, 2]
+            g2 += _surface_push(F, i, x0, x1, x2, r_agent, k_rep, d_max, d_floor, d_goal, improved)
         _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
     return F
 
