@@ -288,6 +288,9 @@ class DistributedFilter:
             self._obstacle_cache = (lay, qp.slot_table(lay, cand, self.obstacles, lim))
             self._next_obstacle_search = self.k + REFRESH
         lay, table = self._obstacle_cache
+        if not table.active.any():  # no obstacle within any agent's reach: no rows to evaluate
+            z = np.zeros(0)
+            return R.HalfRows(np.zeros(0, int), np.zeros((0, 3)), z, z, np.zeros(0, np.int8))
         rows = qp.safety_rows(p, v, lay, lim, self.obstacles, table=table)
         a = np.flatnonzero(rows.active)
         hard = -rows.h[a] / lim.dt
@@ -330,11 +333,18 @@ class DistributedFilter:
             lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, self.D + self.params.max_silence)
         stale_agents = np.flatnonzero(stale)
         parts = [self._obstacle_rows(p, v), R.HalfRows(*pair_part)]
-        agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
-        G = np.concatenate([x.G for x in parts])
-        b_soft = np.concatenate([x.b_soft for x in parts])
-        b_hard = np.concatenate([x.b_hard for x in parts])
-        firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
+        if not len(parts[0].agent):
+            parts = parts[1:]  # no obstacle rows: the pair rows as they are, without copies
+        if len(parts) == 1:
+            x = parts[0]
+            agent, G, b_soft, b_hard = x.agent.astype(np.int64, copy=False), x.G, x.b_soft, x.b_hard
+            firm = x.kind == R.OBSTACLE
+        else:
+            agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
+            G = np.concatenate([x.G for x in parts])
+            b_soft = np.concatenate([x.b_soft for x in parts])
+            b_hard = np.concatenate([x.b_hard for x in parts])
+            firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
         order, starts = self._kernels.group_rows(agent, n)  # a stable argsort of agent, O(rows)
         shared = (time.perf_counter() - t0) / max(n, 1)
 
