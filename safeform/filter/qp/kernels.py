@@ -902,3 +902,79 @@ def certify_rows(v0, scale, z, Ji, row_i, row_j, b, rows, active_tol):
         if res <= active_tol:
             active += 1
     return v, slack, active
+
+
+@njit(cache=True)
+def close_pairs(p, r):
+    """Pairs (m, 2), i < j, with ||p_i - p_j||^2 <= r^2 (cKDTree.query_pairs(r) as a set), through
+    a dense grid of cubes of side 1.001 r over the agents' bounding box; ``ok`` False (and no
+    pairs) when that grid would have more than 8 n + 64 cubes or a coordinate is not finite."""
+    n = p.shape[0]
+    none = np.zeros((0, 2), dtype=np.int64)
+    if n < 2:
+        return none, True
+    if not r > 0.0:
+        return none, False
+    h = 1.001 * r
+    lo = np.zeros(3, dtype=np.int64)
+    dims = np.zeros(3, dtype=np.int64)
+    cap = 8.0 * n + 64.0
+    for c in range(3):
+        mn = np.inf
+        mx = -np.inf
+        for i in range(n):
+            x = p[i, c]
+            if not math.isfinite(x):
+                return none, False
+            mn = min(mn, x)
+            mx = max(mx, x)
+        if not (mx - mn) / h <= cap:
+            return none, False
+        lo[c] = np.int64(math.floor(mn / h))
+        dims[c] = np.int64(math.floor(mx / h)) - lo[c] + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) > cap:
+        return none, False
+    G = dims[0] * dims[1] * dims[2]
+    cells = np.empty((n, 3), dtype=np.int64)
+    key = np.empty(n, dtype=np.int64)
+    starts = np.zeros(G + 1, dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            cells[i, c] = np.int64(math.floor(p[i, c] / h)) - lo[c]
+        key[i] = (cells[i, 0] * dims[1] + cells[i, 1]) * dims[2] + cells[i, 2]
+        starts[key[i] + 1] += 1
+    for g in range(G):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    r2 = r * r
+    size = 16 * n + 16
+    out = np.empty((size, 2), dtype=np.int64)
+    m = 0
+    for i in range(n):
+        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+        z_lo = max(c2 - 1, 0)
+        z_hi = min(c2 + 1, dims[2] - 1)
+        for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+            for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+                base = (x * dims[1] + y) * dims[2]
+                for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
+                    j = order[s]
+                    if j <= i:
+                        continue
+                    x0 = p[i, 0] - p[j, 0]
+                    x1 = p[i, 1] - p[j, 1]
+                    x2 = p[i, 2] - p[j, 2]
+                    if x0 * x0 + x1 * x1 + x2 * x2 <= r2:
+                        if m == size:
+                            size *= 2
+                            grown = np.empty((size, 2), dtype=np.int64)
+                            grown[:m] = out[:m]
+                            out = grown
+                        out[m, 0] = i
+                        out[m, 1] = j
+                        m += 1
+    return out[:m].copy(), True
