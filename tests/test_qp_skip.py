@@ -167,22 +167,3 @@ def _pair_rows_open(d, w, R_S, R_C, kappa, dt, a_max, bf, a_brake, delta, coef, 
         if not (b - lhs) / (s_ref * norm) < -reach - Q.OPEN_BELOW:
             return False
     return True
-
-
-def test_close_pairs_are_the_kd_trees_pairs():
-    # the filter's compiled pair search finds the pairs cKDTree.query_pairs finds
-    from scipy.spatial import cKDTree
-
-    from safeform.filter.qp import kernels
-
-    rng = np.random.default_rng(8)
-    for p, r in ((rng.uniform(-10, 10, (400, 3)), 1.7), (rng.normal(size=(300, 3)) * 0.5, 0.3),
-                 (np.repeat(rng.normal(size=(20, 3)), 3, axis=0), 1.5), (rng.uniform(-5, 5, (200, 2)) @ np.eye(2, 3), 2.0)):
-        p = np.ascontiguousarray(p)
-        got, ok = kernels.close_pairs(p, r)
-        assert ok
-        want = cKDTree(p).query_pairs(r, output_type="ndarray").reshape(-1, 2)
-        assert set(map(tuple, got.tolist())) == set(map(tuple, np.sort(want, axis=1).tolist()))
-        assert len(got) == len(want) > 20
-    far = np.array([[0.0, 0, 0], [1e9, 0, 0], [0.5, 0, 0]])
-    assert not kernels.close_pairs(far, 1.0)[1]  # too large a box for one grid: the caller uses the KD-tree

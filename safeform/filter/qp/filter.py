@@ -898,7 +898,7 @@ class QPFilter:
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
-            compiled += (kernels.prepare_step_skip, kernels.certify_rows, kernels.close_pairs)
+            compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
             return
         f = QPFilter()
@@ -940,9 +940,7 @@ class QPFilter:
         s = 2 * v_dev + 2 * float(np.linalg.norm(lim.a_max)) * (PAIR_REFRESH + 1) * lim.dt
         strict = max(s**2 / (2 * lim.a_brake) + 1.5 * s * lim.dt, s * lim.dt / lim.kappa)
         radius = max(radius, 2 * lim.R_S + strict + closing)
-        near, ok = kernels.close_pairs(p, float(radius))  # a compiled grid: ~1 ms less than a KD-tree at n = 1000
-        if not ok:  # a bounding box too large for one grid
-            near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
         return np.concatenate([self._pairs_fixed, np.sort(near, axis=1)])
 
     def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
