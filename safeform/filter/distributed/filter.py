@@ -336,9 +336,9 @@ class DistributedFilter:
         if not len(parts[0].agent):
             parts = parts[1:]  # no obstacle rows: the pair rows as they are, without copies
         if len(parts) == 1:
-            x = parts[0]
-            agent, G, b_soft, b_hard = x.agent.astype(np.int64, copy=False), x.G, x.b_soft, x.b_hard
-            firm = x.kind == R.OBSTACLE
+            only = parts[0]
+            agent, G, b_soft, b_hard = only.agent.astype(np.int64, copy=False), only.G, only.b_soft, only.b_hard
+            firm = only.kind == R.OBSTACLE
         else:
             agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
             G = np.concatenate([x.G for x in parts])
