@@ -813,6 +813,34 @@ def _changed_slots(old: "SlotTable", new: "SlotTable", S: int) -> np.ndarray:
             | (old.active[:S] != new.active[:S]))
 
 
+def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTable", ws: "_Workspace",
+                   lay: "RowLayout", tb: "SlotTable") -> bool:
+    """Move kernels.prepare_step_skip's budgets and anchor to a new layout that keeps the old
+    one's pairs (``QPFilter._ensure_layout`` only adds pairs) and obstacle slots per agent:
+    an obstacle slot keeps its budget if its table entry is the same, a pair slot follows
+    its pair; new slots are evaluated. Every row starts open (rhs = -inf, l = -OSQP_INFTY),
+    as a skipped slot's rows are. False (nothing moved) if the slot counts differ."""
+    if old_lay is None or old_lay.K_obs != lay.K_obs or old_lay.n != lay.n:
+        return False
+    n, nO = lay.n, lay.n * lay.K_obs
+    old_keys = old_lay.pairs[:, 0].astype(np.int64) * n + old_lay.pairs[:, 1]
+    new_keys = lay.pairs[:, 0].astype(np.int64) * n + lay.pairs[:, 1]
+    at = np.searchsorted(new_keys, old_keys)
+    if len(old_keys) and (at.max() >= len(new_keys) or not np.array_equal(new_keys[at], old_keys)):
+        return False
+    ws.budget[:] = -1.0
+    same = ((old_tb.me[:nO] == tb.me[:nO]) & (old_tb.other_agent[:nO] == tb.other_agent[:nO])
+            & (old_tb.radius[:nO] == tb.radius[:nO]) & (old_tb.fixed[:nO] == tb.fixed[:nO]).all(axis=1)
+            & (old_tb.obstacle[:nO] == tb.obstacle[:nO]) & (old_tb.active[:nO] == tb.active[:nO]))
+    ws.budget[:nO][same] = old_ws.budget[:nO][same]
+    ws.budget[nO + at] = old_ws.budget[nO + np.arange(len(old_keys))]
+    ws.rhs[:] = -np.inf
+    ws.l[ws.N + ws.M:] = -OSQP_INFTY
+    ws.P_a[:] = old_ws.P_a
+    ws.V_a[:] = old_ws.V_a
+    return True
+
+
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     """The strongest braking inside the acceleration box: each axis towards zero by a_max dt.
 
@@ -851,6 +879,7 @@ class QPFilter:
         self._fresh_rows = True
         self._anchor_until = 0
         self._finite_known = False
+        self._prev_layout: RowLayout | None = None
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -1058,7 +1087,9 @@ class QPFilter:
         iterate) become a fallback; any other exception is a bug and propagates.
         """
         lim = self.limits
+        self._prev_layout = self.layout
         new_layout = self._ensure_layout(p, v)
+        old_table = None
         if new_layout or self._ws is None or self.k >= self._next_refresh:
             cand, self._dropped = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim,
                                                       CANDIDATE_REFRESH * lim.dt, with_dropped=True)
@@ -1073,10 +1104,14 @@ class QPFilter:
                 self._ws.budget[_changed_slots(old_table, self._table, self.layout.n_slots)] = -1.0
         t0 = time.perf_counter()
         if new_layout or self._ws is None:
-            self._ws = _Workspace(self.layout, lim)
+            old_ws, self._ws = self._ws, _Workspace(self.layout, lim)
             self._reduced.clear()
             self._args = None
-            self._fresh_rows = True  # a new workspace: anchor and evaluate every slot
+            # a new workspace: anchor and evaluate every slot, unless the budgets carry over
+            self._fresh_rows = not (self.skip_open_rows and self.n > SPLIT_ABOVE and new_layout
+                                    and old_ws is not None and old_table is not None and not self._fresh_rows
+                                    and _carry_budgets(old_ws, self._prev_layout, old_table, self._ws, self.layout,
+                                                       self._table))
         ws, tb = self._ws, self._table
         if self._args is None:
             self._args = self._kernel_arguments()
