@@ -551,8 +551,10 @@ def parts_hold(A_values, a0, row_i, row_j, z, rhs, margin, order, bounds):
 # ---- rows that stay open: evaluated only when their agents have moved enough ----------------
 
 #: m/s of relative velocity change per m of displacement in the combined motion measure
-#: mu = ||dp|| + ||dv|| / SKIP_VELOCITY_RATIO (see :func:`prepare_step_skip`).
-SKIP_VELOCITY_RATIO = 20.0
+#: mu = ||dp|| + ||dv|| / SKIP_VELOCITY_RATIO (see :func:`prepare_step_skip`). Any positive
+#: value is exact; it only sets how a budget splits between displacement and velocity change
+#: (n = 1000 forest replay, filter CPU per step: 545 us at 20, 456 at 5, 449 at 2, 471 at 1).
+SKIP_VELOCITY_RATIO = 2.0
 
 
 @njit(cache=True)
@@ -564,7 +566,7 @@ def _open_margin_ok(g_lo, T):
 @njit(cache=True)
 def _slot_open_for(s_b, dist0, hs0, rate0, w0, is_pair, rk, a_lo, kappa, dt, a_brake, R_C, delta, T_obs, T_pair,
                    T_brk_unit):
-    """Do all rows of a slot stay open while ||d - d0|| <= s_b and ||w - w0|| <= 20 s_b?
+    """Do all rows of a slot stay open while ||d - d0|| <= s_b and ||w - w0|| <= SKIP_VELOCITY_RATIO s_b?
 
     d the slot's relative position (distance dist0, barrier hs0 = dist0 - radius), w its
     relative velocity (||w0|| = w0, n0 . w0 = rate0), rk >= 0 for a range slot (its range
@@ -657,11 +659,11 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     A slot whose rows were all open when last evaluated gets a budget: a distance s_b such
     that its rows stay open (x < -reach - open_below, so rhs = -inf and l = -osqp_infty,
     exactly what evaluating them gives) while its relative position d moves by at most
-    s_b and its relative velocity w by at most 20 s_b (``_slot_open_for``: the distance
+    s_b and its relative velocity w by at most SKIP_VELOCITY_RATIO s_b (``_slot_open_for``: the distance
     and barrier move by at most ||d - d0||, the normal turns by at most 2 ||d - d0|| /
     ||d0||, the closing speed by at most that times ||w0|| plus ||w - w0||; braking_speed
     grows with h and with a_n >= braking_fraction a_min; the range rows' bounds likewise).
-    Each step measures, per agent, mu_i = ||p_i - P_a,i - c_p|| + ||v_i - V_a,i - c_v|| / 20
+    Each step measures, per agent, mu_i = ||p_i - P_a,i - c_p|| + ||v_i - V_a,i - c_v|| / SKIP_VELOCITY_RATIO
     against the anchor state (P_a, V_a) (c the mean shift for pair slots, whose d and w it
     cancels; c = 0 for obstacle slots), and a slot is skipped while mu_i (+ mu_j) <= its
     budget, which holds s_b less the motion already made when it was set (triangle
