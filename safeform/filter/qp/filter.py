@@ -348,12 +348,17 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
     vnorm = float(np.linalg.norm(limits.v_max))
     reach = braking_reach(speed, limits, horizon)
     kq = min(CANDIDATE_POOL * K, len(obstacles))
-    while True:
-        _, idx = obstacles.nearest(p, kq, float(reach.max()))
-        # a pool whose last neighbour is within the search bound may have left some out
-        if kq == len(obstacles) or not (idx[:, -1] < len(obstacles)).any():
-            break
-        kq = min(2 * kq, len(obstacles))
+    if len(obstacles.non_spheres) == len(obstacles):
+        # no spheres: every pool entry would be replaced below, so skip the search (the
+        # same candidates in the same order)
+        idx = np.full((n, 0), len(obstacles), dtype=np.int64)
+    else:
+        while True:
+            _, idx = obstacles.nearest(p, kq, float(reach.max()))
+            # a pool whose last neighbour is within the search bound may have left some out
+            if kq == len(obstacles) or not (idx[:, -1] < len(obstacles)).any():
+                break
+            kq = min(2 * kq, len(obstacles))
     if len(obstacles.non_spheres):
         # A shape's bounding sphere can be much larger than the shape, so the nearest
         # centres may miss a wall the agent is about to touch: every non-sphere joins the
@@ -619,6 +624,15 @@ class _Workspace:
         self.rhs = np.empty(M)
         self.finite = np.empty(M, dtype=np.int64)
         self.no_exact = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)))
+        # kernels.prepare_step_skip's state: per slot its range index (-1: none) and budget,
+        # the anchor state and the per-agent motion measures
+        self.slot_range = np.full(S, -1, dtype=np.int64)
+        self.slot_range[self.range_slots] = np.arange(len(self.range_slots))
+        self.j_rank64 = np.ascontiguousarray(self.j_rank, dtype=np.int64)
+        self.budget = np.full(S, -1.0)
+        self.P_a, self.V_a = np.zeros((n, 3)), np.zeros((n, 3))
+        self.mu_abs, self.mu_rel = np.zeros(n), np.zeros(n)
+        self.n_finite = np.zeros(1, dtype=np.int64)
 
 
 def _vectors(v: np.ndarray, v_nom: np.ndarray, rows: SafetyRows, limits: FilterLimits,
@@ -787,6 +801,46 @@ REDUCED_CACHE = 8
 SPLIT_ABOVE = 30
 
 
+#: kernels.prepare_step_skip moves its anchor to the current state every this many steps.
+SKIP_ANCHOR_EVERY = 20
+
+
+def _changed_slots(old: "SlotTable", new: "SlotTable", S: int) -> np.ndarray:
+    """Slots (bool, (S,)) whose comparison differs between two tables of one layout: agent,
+    other agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
+    return ((old.me != new.me) | (old.other_agent != new.other_agent) | (old.radius != new.radius)
+            | (old.fixed != new.fixed).any(axis=1) | (old.obstacle[:S] != new.obstacle[:S])
+            | (old.active[:S] != new.active[:S]))
+
+
+def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTable", ws: "_Workspace",
+                   lay: "RowLayout", tb: "SlotTable") -> bool:
+    """Move kernels.prepare_step_skip's budgets and anchor to a new layout that keeps the old
+    one's pairs (``QPFilter._ensure_layout`` only adds pairs) and obstacle slots per agent:
+    an obstacle slot keeps its budget if its table entry is the same, a pair slot follows
+    its pair; new slots are evaluated. Every row starts open (rhs = -inf, l = -OSQP_INFTY),
+    as a skipped slot's rows are. False (nothing moved) if the slot counts differ."""
+    if old_lay is None or old_lay.K_obs != lay.K_obs or old_lay.n != lay.n:
+        return False
+    n, nO = lay.n, lay.n * lay.K_obs
+    old_keys = old_lay.pairs[:, 0].astype(np.int64) * n + old_lay.pairs[:, 1]
+    new_keys = lay.pairs[:, 0].astype(np.int64) * n + lay.pairs[:, 1]
+    at = np.searchsorted(new_keys, old_keys)
+    if len(old_keys) and (at.max() >= len(new_keys) or not np.array_equal(new_keys[at], old_keys)):
+        return False
+    ws.budget[:] = -1.0
+    same = ((old_tb.me[:nO] == tb.me[:nO]) & (old_tb.other_agent[:nO] == tb.other_agent[:nO])
+            & (old_tb.radius[:nO] == tb.radius[:nO]) & (old_tb.fixed[:nO] == tb.fixed[:nO]).all(axis=1)
+            & (old_tb.obstacle[:nO] == tb.obstacle[:nO]) & (old_tb.active[:nO] == tb.active[:nO]))
+    ws.budget[:nO][same] = old_ws.budget[:nO][same]
+    ws.budget[nO + at] = old_ws.budget[nO + np.arange(len(old_keys))]
+    ws.rhs[:] = -np.inf
+    ws.l[ws.N + ws.M:] = -OSQP_INFTY
+    ws.P_a[:] = old_ws.P_a
+    ws.V_a[:] = old_ws.V_a
+    return True
+
+
 def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
     """The strongest braking inside the acceleration box: each axis towards zero by a_max dt.
 
@@ -817,8 +871,15 @@ class QPFilter:
 
     name = "qp"
 
-    def __init__(self, solver: type | None = None) -> None:
+    def __init__(self, solver: type | None = None, skip_open_rows: bool = True) -> None:
         self._solver_cls = solver or _Solver
+        #: n > SPLIT_ABOVE: evaluate a slot's rows only when they may have stopped being open
+        #: (kernels.prepare_step_skip; the same QP to the bit). False: every row, every step.
+        self.skip_open_rows = skip_open_rows
+        self._fresh_rows = True
+        self._anchor_until = 0
+        self._finite_known = False
+        self._prev_layout: RowLayout | None = None
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -865,6 +926,8 @@ class QPFilter:
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
+        if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
+            compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
             return
         f = QPFilter()
@@ -914,16 +977,22 @@ class QPFilter:
             return False  # every pair has its slot already, or the last check still covers now
         self._next_pair_check = self.k + PAIR_REFRESH
         wanted = self._wanted_pairs(p, v)
+        wanted = wanted[wanted[:, 0] < wanted[:, 1]]
+        keys = wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1]
         if self.layout is not None:
             new = ~self._laid[wanted[:, 0], wanted[:, 1]]
             if not new.any():
                 return False
             # Keep the pairs already laid out (their rows just open when not needed):
             # dropping them made pairs leave and come back, each time a new OSQP setup.
-            wanted = np.concatenate([self.layout.pairs, wanted[new]])
-        self._laid = np.zeros((self.n, self.n), dtype=bool)
-        self._laid[wanted[:, 0], wanted[:, 1]] = True
-        pairs = np.column_stack(np.nonzero(np.triu(self._laid, 1)))
+            keys = np.concatenate([self._laid_keys, keys[new]])
+        else:
+            self._laid = np.zeros((self.n, self.n), dtype=bool)
+        # the pairs as sorted keys i n + j, i < j (row-major); the (n, n) table only answers
+        # membership (its triu and nonzero cost ~4 ms per new layout at n = 1000)
+        self._laid_keys = np.unique(keys)
+        pairs = np.column_stack([self._laid_keys // self.n, self._laid_keys % self.n]).astype(int).reshape(-1, 2)
+        self._laid[pairs[:, 0], pairs[:, 1]] = True
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         self.layout = RowLayout.build(self.n, self.K_rows, pairs, rp)
         return True
@@ -1018,24 +1087,38 @@ class QPFilter:
         iterate) become a fallback; any other exception is a bug and propagates.
         """
         lim = self.limits
+        self._prev_layout = self.layout
         new_layout = self._ensure_layout(p, v)
+        old_table = None
         if new_layout or self._ws is None or self.k >= self._next_refresh:
             cand, self._dropped = obstacle_candidates(p, v, self.layout.K_obs, self.obstacles, lim,
                                                       CANDIDATE_REFRESH * lim.dt, with_dropped=True)
             if self._cand is not None and self._cand.shape == cand.shape:
                 cand = kernels.keep_slots(self._cand, cand)
             self._cand = cand
-            self._table = slot_table(self.layout, cand, self.obstacles, lim)
+            old_table, self._table = self._table, slot_table(self.layout, cand, self.obstacles, lim)
             self._next_refresh = self.k + CANDIDATE_REFRESH
             self._args = None
+            if not new_layout and self._ws is not None and old_table is not None:
+                # the same layout: only the slots whose entries changed lose their budget
+                self._ws.budget[_changed_slots(old_table, self._table, self.layout.n_slots)] = -1.0
         t0 = time.perf_counter()
         if new_layout or self._ws is None:
-            self._ws = _Workspace(self.layout, lim)
+            old_ws, self._ws = self._ws, _Workspace(self.layout, lim)
             self._reduced.clear()
             self._args = None
+            # a new workspace: anchor and evaluate every slot, unless the budgets carry over
+            self._fresh_rows = not (self.skip_open_rows and self.n > SPLIT_ABOVE and new_layout
+                                    and old_ws is not None and old_table is not None and not self._fresh_rows
+                                    and _carry_budgets(old_ws, self._prev_layout, old_table, self._ws, self.layout,
+                                                       self._table))
         ws, tb = self._ws, self._table
         if self._args is None:
             self._args = self._kernel_arguments()
+        # re-anchor now and then, so that the motion measures stay small
+        rebase = self.k >= self._anchor_until
+        if self._fresh_rows or rebase:
+            self._anchor_until = self.k + SKIP_ANCHOR_EVERY
         v0 = v.reshape(-1)
         ex = tb.exact_slots
         if ex is not None and len(ex):
@@ -1050,7 +1133,18 @@ class QPFilter:
         # minimises the cost over the box and is the QP's exact solution, and no
         # solver call is needed (steps where the filter only clips end here).
         head, tail = self._args
-        F = kernels.prepare_step(p, v0, np.ascontiguousarray(v_nom, dtype=float).reshape(-1), *head, *exact, *tail)
+        vn = np.ascontiguousarray(v_nom, dtype=float).reshape(-1)
+        if self.skip_open_rows and self.n > SPLIT_ABOVE:
+            # the same rows, but a slot is evaluated only when its agents have moved enough
+            # that its rows may no longer be open (kernels.prepare_step_skip)
+            F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
+                                          ws.P_a, ws.V_a, self._fresh_rows, rebase, ws.mu_abs,
+                                          ws.mu_rel, ws.n_finite)
+            self._finite_known = True
+            self._fresh_rows = False
+        else:
+            F = kernels.prepare_step(p, v0, vn, *head, *exact, *tail)
+            self._finite_known = False
         if F < 0:
             return self._fallback(v, 0, time.perf_counter() - t0, REASON_NOMINAL)
         z = ws.z_box.copy()
@@ -1134,8 +1228,12 @@ class QPFilter:
     def _certify(self, v0: np.ndarray, z: np.ndarray, iters: int, solve_time: float) -> FilterStep:
         """Velocities from z (already inside the box), every row re-checked in m/s."""
         ws, lay = self._ws, self.layout
-        v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b, ws.rhs,
-                                               (ACTIVE_TOL + MARGIN_Z) * ws.s_ref)
+        tol = (ACTIVE_TOL + MARGIN_Z) * ws.s_ref
+        if self._finite_known:  # the skipping kernel listed the finite rows
+            v_new, slack, active = kernels.certify_rows(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b,
+                                                        ws.finite[:int(ws.n_finite[0])], tol)
+        else:
+            v_new, slack, active = kernels.certify(v0, ws.scale, z, ws.Ji, lay.i, lay.j, ws.b, ws.rhs, tol)
         status = STATUS_OK if slack <= 0.0 else STATUS_SLACK
         return FilterStep(v=v_new.reshape(self.n, 3), status=status, slack=float(slack), active=int(active),
                           iterations=iters, solve_time=solve_time)
