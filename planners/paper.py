@@ -94,7 +94,7 @@ from safeform.world.scenario import Scenario
 from . import apf, consensus, kernels
 from .base import Observation
 from .perturbation import perturbation
-from .segmentation import Sphere, next_subgoal, segmentation_obstacles
+from .segmentation import ROUTE_COMFORT, Route, Sphere, next_subgoal, plan_route, segmentation_obstacles
 
 
 #: (A7): every this many steps the leader looks for a free segment to the goal.
@@ -110,6 +110,10 @@ AWARE_GOAL_SHARE = 0.9
 AWARE_OBSTACLE_SHARE = 1.0
 #: m_o of (A4), m: clearance kept back from the filter's braking curve.
 AWARE_OBSTACLE_MARGIN = 0.02
+#: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
+AWARE_ROUTE_EVERY = 20
+#: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
+AWARE_FEEDBACK_SHARE = 0.3
 
 
 class PaperPlanner:
@@ -155,7 +159,18 @@ class PaperPlanner:
         self._target = self.goal
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
-        self._replan(0.0, sc.p0[sc.leader])
+        self._next = self.goal
+        self._route: Route | None = None
+        if self.aware and self.prm.segmentation and len(self.obstacles):
+            # (A11): the leader flies a route through the free space instead of section 5.4's sub-goals
+            zs = np.concatenate([np.asarray(sc.p0, float)[:, 2], self.goal[None, 2]])
+            self._route = plan_route(self.obstacles, self.R_S, sc.p0[sc.leader], self.goal,
+                                     (float(zs.min()), float(zs.max())))
+        if self._route is not None:
+            self._waypoint = 0
+            self._advance(0.0, 1)
+        else:
+            self._replan(0.0, sc.p0[sc.leader])
         # Surface radii for the repulsion table: obstacles grown by R_S; (if the QUAVs
         # repel each other) every other agent has radius 2 R_S, found through the
         # kernel's cell list (kernels.sphere_repulsion_cells), never itself.
@@ -206,6 +221,35 @@ class PaperPlanner:
         else:
             self._target = self.goal
         self.subgoals.append((t, self._target.copy()))
+
+    def _advance(self, t: float, k: int) -> None:
+        """(A11): make waypoint k of the route the leader's target."""
+        assert self._route is not None
+        W = self._route.waypoints
+        k = min(k, len(W) - 1)
+        if k == self._waypoint:
+            return
+        self._waypoint = k
+        self._segment_start = W[k - 1].copy()
+        self._target = self.goal if k == len(W) - 1 else W[k].copy()
+        self._next = self.goal if k >= len(W) - 2 else W[k + 1].copy()
+        self.subgoals.append((t, self._target.copy()))
+
+    def _follow_route(self, obs: Observation) -> None:
+        """(A11): the next waypoint once the leader is within ``subgoal_tolerance`` of its
+        target; every ``AWARE_ROUTE_EVERY`` steps the farthest waypoint in sight."""
+        assert self._route is not None
+        W, k, p = self._route.waypoints, self._waypoint, obs.p[self.leader]
+        if k == len(W) - 1:
+            return
+        if np.sum((p - W[k]) ** 2) <= self.prm.subgoal_tolerance**2:
+            self._advance(obs.t, k + 1)
+        elif obs.k % AWARE_ROUTE_EVERY == 0:
+            need = min(0.5 * ROUTE_COMFORT, float(self._route.clearance_at(p)[0]))
+            for j in range(len(W) - 1, k, -1):
+                if self._route.clear(p, W[j], need):
+                    self._advance(obs.t, j)
+                    break
 
     def _consensus(self, obs: Observation) -> np.ndarray:
         """The followers' protocol (planners.consensus), summed over the links only."""
@@ -262,7 +306,9 @@ class PaperPlanner:
         prm = self.prm
         L = self.leader
         p_lead = obs.p[L]
-        if self.spheres and self._target is not self.goal:
+        if self._route is not None:
+            self._follow_route(obs)
+        elif self.spheres and self._target is not self.goal:
             dl = p_lead - self._target
             if dl @ dl <= prm.subgoal_tolerance**2:
                 self._replan(obs.t, p_lead)
@@ -289,8 +335,8 @@ class PaperPlanner:
     def _leader_attraction(self, p_lead: np.ndarray) -> np.ndarray:
         """(A8): the leader's attraction, (3,) m/s: per axis the braking curve to the aim q of
         the module docstring, at most v_max (the paper's (13) is at most k_att d0 in norm)."""
-        T, g = self._target, self.goal
-        q = T if T is g else np.where((T - self._segment_start) * (g - T) >= 0.0, g, T)
+        T, g = self._target, self._next
+        q = T if T is self.goal else np.where((T - self._segment_start) * (g - T) >= 0.0, g, T)
         r = q - p_lead
         return np.sign(r) * np.minimum(self.v_max, np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(r)))
 
@@ -316,10 +362,14 @@ class PaperPlanner:
         self._delayed_prev = pd.copy()
         v0 = vd[L]
         u_rel = u
-        u = u + v0 + F_rep
+        u = u + v0 + F_rep + self._slide(obs.p, F_rep)
         # the leader: (24) with the perturbation (19), then (A3)
         p_lead = obs.p[L]
-        u0 = consensus.leader_feedback(pd, self.offsets, self.A, L) + self._leader_attraction(p_lead) + F_rep[L]
+        # (A10) the formation feedback of (24), at most kappa |F_att,0| per axis
+        att = self._leader_attraction(p_lead)
+        cap_f = AWARE_FEEDBACK_SHARE * np.abs(att)
+        fb = np.clip(consensus.leader_feedback(pd, self.offsets, self.A, L), -cap_f, cap_f)
+        u0 = fb + att + F_rep[L] + self._slide(obs.p[L:L + 1], F_rep[L:L + 1])[0]
         dg = self.goal - p_lead
         if dg @ dg > self.sc.simulation.goal_tolerance**2:
             u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
@@ -338,6 +388,18 @@ class PaperPlanner:
         sigma = np.minimum(1.0, np.where(gains, need, 0.0).max(axis=0) / AWARE_ASSEMBLED_ERROR)
         step[L] = np.where(speeding_up, step[L] * (1.0 - AWARE_RELATIVE_SHARE * sigma), step[L])
         return u, step
+
+    def _slide(self, p: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
+        """(A12): |F_rep| along the route's direction to the goal, with its component along
+        F_rep removed, (n, 3) m/s; zero without a route."""
+        if self._route is None:
+            return np.zeros_like(p)
+        m = np.linalg.norm(F_rep, axis=1, keepdims=True)
+        b = F_rep / np.maximum(m, 1e-12)
+        d = self._route.direction(p)
+        s = d - np.einsum("pc,pc->p", d, b)[:, None] * b
+        ns = np.linalg.norm(s, axis=1, keepdims=True)
+        return np.where(ns > 1e-6, m * s / np.maximum(ns, 1e-12), 0.0)
 
     def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the

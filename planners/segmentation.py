@@ -229,3 +229,160 @@ def next_subgoal(S: np.ndarray, G: np.ndarray, spheres: list[Sphere]) -> tuple[n
     E, F = sp.center + sp.radius * u, sp.center - sp.radius * u
     target = E if np.linalg.norm(E - S) <= np.linalg.norm(F - S) else F
     return target, k
+
+
+# ---- (A11): the limit-aware leader's route ------------------------------------------------------
+
+#: (A11) grid step of the route's search, m.
+ROUTE_STEP = 0.25
+#: (A11) the route's search box reaches this far beyond the start and the goal, m.
+ROUTE_PAD = 5.0
+#: (A11) a grid node is free when its clearance (distance to every obstacle surface, minus R_S) is above this, m.
+ROUTE_FREE = 0.05
+#: (A11) c_r: clearance below which a step of the route costs more, m.
+ROUTE_COMFORT = 1.0
+#: (A11) w_r: weight of the clearance penalty in a step's cost.
+ROUTE_WEIGHT = 4.0
+#: (A11) the route keeps this height above the ground (z = 0), m.
+ROUTE_GROUND = 0.5
+
+
+@dataclass
+class Route:
+    """(A11): the leader's route, a clearance field on a grid and the waypoints through it.
+
+    ``waypoints`` (W, 3) runs from the start to the goal (both included). ``clear(a, b)``
+    tells whether the segment a-b keeps the clearance ``need`` (m) everywhere on the grid.
+    """
+
+    waypoints: np.ndarray
+    origin: np.ndarray
+    step: float
+    field: np.ndarray
+    #: (A12) unit direction of the shortest path to the goal at every grid node, (Nx, Ny, Nz, 3)
+    towards: np.ndarray | None = None
+
+    def direction(self, points: np.ndarray) -> np.ndarray:
+        """(A12): the unit direction towards the goal along the grid's shortest paths at the
+        node nearest to each point (P, 3); zero outside the grid."""
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        out = np.zeros((len(P), 3))
+        if self.towards is None:
+            return out
+        ijk = np.rint((P - self.origin) / self.step).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.field.shape)), axis=1)
+        ii = ijk[inside]
+        out[inside] = self.towards[ii[:, 0], ii[:, 1], ii[:, 2]]
+        return out
+
+    def clearance_at(self, points: np.ndarray) -> np.ndarray:
+        """Clearance of the grid node nearest to each point (P, 3), m; -inf outside the grid."""
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        ijk = np.rint((P - self.origin) / self.step).astype(np.int64)
+        shape = np.array(self.field.shape)
+        inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
+        out = np.full(len(P), -np.inf)
+        ii = ijk[inside]
+        out[inside] = self.field[ii[:, 0], ii[:, 1], ii[:, 2]]
+        return out
+
+    def clear(self, a: np.ndarray, b: np.ndarray, need: float) -> bool:
+        """Does the segment a-b keep clearance >= need at every grid step along it?"""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        m = max(2, int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.step))) + 1)
+        s = np.linspace(0.0, 1.0, m)[:, None]
+        return bool(np.all(self.clearance_at(a + s * (b - a)) >= need))
+
+
+def clearance_field(obstacles, R_S: float, points: np.ndarray) -> np.ndarray:
+    """min_k (distance from each point (P, 3) to obstacle k's surface) - R_S, (P,), m (+inf without obstacles)."""
+    out = np.full(len(points), np.inf)
+    for k in range(len(obstacles)):
+        out = np.minimum(out, obstacles.surface_distance(points, k)[0] - R_S)
+    return out
+
+
+def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) -> Route | None:
+    """(A11): the leader's route from start to goal, or None when the grid has no free path.
+
+    A Dijkstra search (scipy.sparse.csgraph) on a 26-connected grid of step ``ROUTE_STEP``
+    over the box around start and goal (``ROUTE_PAD`` beyond them in x, y and z, at least
+    ``ROUTE_GROUND`` above the ground), through the nodes whose clearance
+    h(x) = min_k d_k(x) - R_S exceeds ``ROUTE_FREE``; a step from x to y costs
+
+        |y - x| (1 + w_r max(0, c_r - min(h(x), h(y))) / c_r)
+
+    so that the route keeps away from obstacles where it can and squeezes between them
+    where it must. The grid path is then shortened: from each waypoint, the next is the
+    farthest later node of the path that the straight segment reaches without losing
+    clearance (min(c_r, the least clearance of the path between them)).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    lo = np.minimum(start, goal) - ROUTE_PAD
+    hi = np.maximum(start, goal) + ROUTE_PAD
+    lo[2] = max(lo[2], min(z_band) - ROUTE_PAD, ROUTE_GROUND)
+    hi[2] = min(hi[2], max(z_band) + ROUTE_PAD)
+    h = ROUTE_STEP
+    shape = (np.floor((hi - lo) / h).astype(int) + 1)
+    axes = [lo[c] + h * np.arange(shape[c]) for c in range(3)]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    field = clearance_field(obstacles, R_S, X)
+    free = field > ROUTE_FREE
+    idx = np.arange(len(X)).reshape(shape)
+    rows, cols, cost = [], [], []
+    for off in [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                if (a, b, c) > (0, 0, 0)]:
+        sl_a = tuple(slice(max(0, -o), s - max(0, o)) for o, s in zip(off, shape))
+        sl_b = tuple(slice(max(0, o), s - max(0, -o)) for o, s in zip(off, shape))
+        A, B = idx[sl_a].ravel(), idx[sl_b].ravel()
+        ok = free[A] & free[B]
+        A, B = A[ok], B[ok]
+        worst = np.minimum(field[A], field[B])
+        rows.append(A)
+        cols.append(B)
+        cost.append(h * np.sqrt(sum(o * o for o in off)) * (1.0 + ROUTE_WEIGHT * np.maximum(0.0, ROUTE_COMFORT - worst)
+                                                             / ROUTE_COMFORT))
+    G = coo_matrix((np.concatenate(cost), (np.concatenate(rows), np.concatenate(cols))), shape=(len(X), len(X))).tocsr()
+
+    def node(p: np.ndarray) -> int:
+        d = np.sum((X - p) ** 2, axis=1)
+        d[~free] = np.inf  # the nearest free node
+        return int(np.argmin(d))
+
+    s, g = node(start), node(goal)
+    dist, pred = dijkstra(G, directed=False, indices=s, return_predecessors=True)
+    if not np.isfinite(dist[g]):
+        return None
+    path = [g]
+    while path[-1] != s:
+        path.append(int(pred[path[-1]]))
+    nodes = X[path[::-1]]
+    clear_along = field[path[::-1]]
+    # (A12): from every node, the step towards the goal (Dijkstra from the goal); a node
+    # that is not free takes its nearest free node's step
+    from scipy.ndimage import distance_transform_edt
+
+    dist_g, pred_g = dijkstra(G, directed=False, indices=g, return_predecessors=True)
+    ok = pred_g >= 0
+    step_dir = np.zeros((len(X), 3))
+    step_dir[ok] = X[pred_g[ok]] - X[ok]
+    _, near = distance_transform_edt(~ok.reshape(shape), return_indices=True)
+    nearest = idx[near[0], near[1], near[2]].ravel()
+    step_dir = np.where(ok[:, None], step_dir, step_dir[nearest] + (X[nearest] - X) * (nearest != np.arange(len(X)))[:, None])
+    norm = np.linalg.norm(step_dir, axis=1, keepdims=True)
+    towards = np.where(norm > 0, step_dir / np.maximum(norm, 1e-12), 0.0).reshape(*shape, 3)
+    route = Route(np.zeros((0, 3)), lo, h, field.reshape(shape), towards)
+    pts = [start]
+    i = 0
+    while i < len(nodes) - 1:
+        j = len(nodes) - 1
+        while j > i + 1 and not route.clear(nodes[i], nodes[j], min(ROUTE_COMFORT, float(clear_along[i:j + 1].min()))):
+            j -= 1
+        pts.append(nodes[j])
+        i = j
+    pts[-1] = goal
+    route.waypoints = np.array(pts)
+    return route
