@@ -249,7 +249,8 @@ ROUTE_GROUND = 0.5
 
 @dataclass
 class Route:
-    """(A11): the leader's route, a clearance field on a grid and the waypoints through it.
+    """(A11): the leader's route, a clearance field on a grid and the waypoints through it;
+    (A12): the direction of the shortest free path to the goal from every node.
 
     ``waypoints`` (W, 3) runs from the start to the goal (both included). ``clear(a, b)``
     tells whether the segment a-b keeps the clearance ``need`` (m) everywhere on the grid.
@@ -332,7 +333,7 @@ def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) 
     field = clearance_field(obstacles, R_S, X)
     free = field > ROUTE_FREE
     idx = np.arange(len(X)).reshape(shape)
-    rows, cols, cost = [], [], []
+    rows, cols, cost, length = [], [], [], []
     for off in [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                 if (a, b, c) > (0, 0, 0)]:
         sl_a = tuple(slice(max(0, -o), s - max(0, o)) for o, s in zip(off, shape))
@@ -343,9 +344,10 @@ def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) 
         worst = np.minimum(field[A], field[B])
         rows.append(A)
         cols.append(B)
-        cost.append(h * np.sqrt(sum(o * o for o in off)) * (1.0 + ROUTE_WEIGHT * np.maximum(0.0, ROUTE_COMFORT - worst)
-                                                             / ROUTE_COMFORT))
-    G = coo_matrix((np.concatenate(cost), (np.concatenate(rows), np.concatenate(cols))), shape=(len(X), len(X))).tocsr()
+        length.append(np.full(len(A), h * np.sqrt(sum(o * o for o in off))))
+        cost.append(length[-1] * (1.0 + ROUTE_WEIGHT * np.maximum(0.0, ROUTE_COMFORT - worst) / ROUTE_COMFORT))
+    ij = (np.concatenate(rows), np.concatenate(cols))
+    G = coo_matrix((np.concatenate(cost), ij), shape=(len(X), len(X))).tocsr()
 
     def node(p: np.ndarray) -> int:
         d = np.sum((X - p) ** 2, axis=1)
@@ -361,11 +363,13 @@ def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) 
         path.append(int(pred[path[-1]]))
     nodes = X[path[::-1]]
     clear_along = field[path[::-1]]
-    # (A12): from every node, the step towards the goal (Dijkstra from the goal); a node
+    # (A12): from every node, the step towards the goal along the shortest free path
+    # (length only, so that it runs along an obstacle towards the way round it); a node
     # that is not free takes its nearest free node's step
     from scipy.ndimage import distance_transform_edt
 
-    dist_g, pred_g = dijkstra(G, directed=False, indices=g, return_predecessors=True)
+    G_len = coo_matrix((np.concatenate(length), ij), shape=(len(X), len(X))).tocsr()
+    _, pred_g = dijkstra(G_len, directed=False, indices=g, return_predecessors=True)
     ok = pred_g >= 0
     step_dir = np.zeros((len(X), 3))
     step_dir[ok] = X[pred_g[ok]] - X[ok]

@@ -222,3 +222,73 @@ def test_paper_aware_on_six_formation_assembles_without_violations():
     assert audit_trajectory(r.trajectory, sc, "paper-aware").passed
     assert r.uncertified_steps == 0
     assert s.assembly_time is not None and s.formation_error_after_assembly_max <= 0.1
+
+
+def test_A10_lagging_followers_slow_the_leader_by_at_most_kappa_of_its_attraction():
+    pl, sc = _aware_planner()
+    shift = np.zeros((sc.n, 3))
+    shift[:, 0] = -3.0  # every follower 3 m behind its slot: (24)'s feedback alone pulls back at ~3 m/s per link
+    shift[sc.leader] = 0.0
+    p = _slots(sc, X0, shift)
+    command, _, _ = _command(pl, p)
+    att = pl._leader_attraction(p[sc.leader])
+    assert att[0] > 0
+    assert command[sc.leader, 0] == pytest.approx((1 - paper_module.AWARE_FEEDBACK_SHARE) * att[0])
+
+
+def _wall_with_gap(sc):
+    """A wall of trees across the start-goal line of a generated forest scenario, with one gap at y = 2.5 m."""
+    x = 8.0
+    trees = [{"type": "cylinder", "center": [x, float(y), 5.0], "radius": 0.3, "height": 10.0}
+             for y in np.arange(-8.0, 8.01, 0.6) if abs(y - 2.5) > 0.9]
+    return sc.with_overrides(obstacles=trees)
+
+
+def _forest_scenario(**planner):
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="forest", seed=0, density=0.0, agents=4,
+                                                             formation="wedge", length=16.0)))
+    return _wall_with_gap(sc).with_overrides(planner={"limit_aware": True, "subgoal_clearance": 1.0, **planner})
+
+
+def test_A11_the_route_threads_the_gap_and_keeps_its_clearance():
+    from planners.segmentation import ROUTE_FREE, plan_route
+    from safeform.world.geometry import ObstacleSet
+
+    sc = _forest_scenario()
+    obs = ObstacleSet.from_scenario(sc)
+    route = plan_route(obs, sc.limits.R_S, sc.p0[sc.leader], sc.goal, (3.0, 3.0))
+    assert route is not None
+    W = route.waypoints
+    assert np.allclose(W[0], sc.p0[sc.leader]) and np.allclose(W[-1], sc.goal)
+    # the exact clearance (the audit's shapes) along every leg, sampled every 5 cm
+    for a, b in zip(W[:-1], W[1:]):
+        s = np.linspace(0, 1, int(np.linalg.norm(b - a) / 0.05) + 2)[:, None]
+        assert obs.clearance(a + s * (b - a), sc.limits.R_S).min() > ROUTE_FREE - 0.5 * route.step
+    # it crosses the wall (x = 8) through the gap
+    k = int(np.argmax(W[:, 0] > 8.0))
+    y = W[k - 1, 1] + (8.0 - W[k - 1, 0]) * (W[k, 1] - W[k - 1, 1]) / (W[k, 0] - W[k - 1, 0])
+    assert abs(y - 2.5) < 0.6
+
+
+def test_A11_the_leader_passes_the_wall_and_settles_where_section_5_4_stops_in_front_of_it():
+    sc = _forest_scenario().with_overrides(filter={"kind": "qp"}, simulation={"t_max": 25.0})
+    r = simulate(sc)
+    assert r.settled_time is not None
+    assert audit_trajectory(r.trajectory, sc, "wall").passed
+
+
+def test_A12_the_slide_turns_the_repulsion_along_the_route_direction():
+    sc = _forest_scenario()
+    pl = PaperPlanner()
+    pl.reset(sc, np.random.default_rng(0))
+    assert pl._route is not None
+    p = np.array([[7.3, 0.0, 3.0]])  # in front of the wall, the gap at y = 2.5 to its left
+    F = np.array([[-2.0, 0.0, 0.0]])  # the wall pushes straight back
+    s = pl._slide(p, F)[0]
+    assert s @ F[0] == pytest.approx(0.0, abs=1e-12)  # across the repulsion
+    assert np.linalg.norm(s) == pytest.approx(2.0)  # as strong as it
+    assert s[1] > 1.0  # towards the gap
+    assert np.allclose(pl._slide(p, np.zeros((1, 3))), 0.0)  # nothing without a repulsion
