@@ -21,10 +21,11 @@ reading, under which position-only consensus must lag a moving leader (at 2.6 m/
 axis the steady lag of (26) is about 0.15 m).
 
 Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
-bit-identical). The paper's laws stay; nine departures: (A1)-(A8) keep the command
+bit-identical). The paper's laws stay; twelve departures: (A1)-(A8) keep the command
 inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
-the filter has little left to do, and (A9) keeps the sub-goals reachable around tall
-obstacles. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
+the filter has little left to do, (A9) keeps the sub-goals reachable around tall
+obstacles, and (A10)-(A12) let the formation get through generated forests and cities
+(where section 5.4's merged spheres and the APF's balance points held it back). Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
 t - tau, as (26) sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the
 follower's velocity relative to the leader's (from positions at t - tau) and dt the period:
 
@@ -79,8 +80,42 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint
           (planners/segmentation.py); the enclosing sphere of a tall obstacle puts E and F
           underground or far above, and the leader stops in front of it.
+    (A10) f_0^c <- sat(f_0^c, kappa |F_att,0^c|)
+          the formation feedback f_0 = sum_i a_i0 Delta x_i0 of (24) slows (or speeds) the
+          leader by at most kappa of its attraction (A8) on each axis: followers held up
+          behind obstacles no longer stop it (a generated city: 21 followers 2-5 m behind
+          pulled back at 2.4 m/s against the 3 m/s attraction, and the leader crawled); it
+          still waits for them at (1 - kappa) of its speed, and near the goal, where
+          F_att,0 -> 0, the feedback vanishes with it, so the leader settles;
+    (A11) with obstacles and segmentation on, the leader's targets are the waypoints of a
+          route (planners/segmentation.py ``plan_route``) instead of section 5.4's
+          sub-goals: the cheapest path on a grid through the free space,
+              cost(x -> y) = |y - x| (1 + w_r max(0, c_r - min(h(x), h(y))) / c_r),
+          h the clearance (distance to the nearest obstacle surface minus R_S), over
+          nodes with h > h_free, shortened to the farthest node in sight that keeps its
+          clearance. The leader takes the next waypoint within ``subgoal_tolerance`` of
+          its target, and every ``AWARE_ROUTE_EVERY`` steps the farthest waypoint it
+          sees with clearance min(c_r / 2, h(x_0)); (A8) aims as with a sub-goal, the
+          next waypoint in the place of g. In a forest the merged enclosing circles
+          of (A9) contain the start or each other, (22)-(23) then give no sub-goal or
+          one far off, and (A7) released the leader straight into the trees, where it
+          stopped at a trunk (the repulsion balancing the attraction). Section 5.4
+          stays the fallback when the grid has no free path (and with
+          ``AWARE_ROUTE = False``);
+    (A12) v_i += |F_obs(i)| (d_i - (d_i . b_i) b_i) / |d_i - (d_i . b_i) b_i|,
+              b_i = F_obs(i) / |F_obs(i)|,  d_i the route grid's direction of the
+              shortest free path to the goal at x_i (length only), F_obs(i) the
+              obstacles' part of F_rep(i) (the other agents' repulsion does not slide:
+              in a crowded formation it would send agents sideways into each other)
+          an agent that the repulsion holds back slides across it, as fast as it is
+          pushed, the way round the obstacle: where the repulsion balances the command
+          (a follower flat against a wall, a leader in front of a trunk) the APF has a
+          local minimum; far from obstacles F_rep = 0 and nothing changes. The
+          leader's slide enters (24) beside F_rep(0), before (A3); (A4) and (A5) bound
+          the sum.
 
-The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
+The shares rho_r, rho_g, rho_o, kappa and the margin m_o are ``AWARE_*`` below; w_r, c_r
+and h_free are segmentation's ``ROUTE_WEIGHT``, ``ROUTE_COMFORT`` and ``ROUTE_FREE``.
 """
 
 from __future__ import annotations
@@ -110,6 +145,8 @@ AWARE_GOAL_SHARE = 0.9
 AWARE_OBSTACLE_SHARE = 1.0
 #: m_o of (A4), m: clearance kept back from the filter's braking curve.
 AWARE_OBSTACLE_MARGIN = 0.02
+#: (A11): the limit-aware leader flies a route (False: section 5.4's sub-goals with (A7), (A9)).
+AWARE_ROUTE = True
 #: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
 AWARE_ROUTE_EVERY = 20
 #: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
@@ -161,7 +198,7 @@ class PaperPlanner:
         self.subgoals: list[tuple[float, np.ndarray]] = []
         self._next = self.goal
         self._route: Route | None = None
-        if self.aware and self.prm.segmentation and len(self.obstacles):
+        if self.aware and AWARE_ROUTE and self.prm.segmentation and len(self.obstacles):
             # (A11): the leader flies a route through the free space instead of section 5.4's sub-goals
             zs = np.concatenate([np.asarray(sc.p0, float)[:, 2], self.goal[None, 2]])
             self._route = plan_route(self.obstacles, self.R_S, sc.p0[sc.leader], self.goal,
@@ -262,7 +299,7 @@ class PaperPlanner:
         ei, ej, rev, a = self._links
         return kernels.consensus_paired(X - self.offsets, ei, ej, rev, a, prm.alpha, sig_coef, lin_coef, adaptive)
 
-    def _repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    def _repulsion(self, p: np.ndarray, goals: np.ndarray, agents: bool = True) -> np.ndarray:
         """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
 
         The other QUAVs are spheres of radius R_S, so their inflated radius is 2 R_S;
@@ -270,7 +307,7 @@ class PaperPlanner:
         other shapes through their exact surface distance.
         """
         # r_agent = -inf: no agent column (d_obs = +inf), as with repel_agents off
-        r_agent = 2 * self.R_S if self.prm.repel_agents else -np.inf
+        r_agent = 2 * self.R_S if self.prm.repel_agents and agents else -np.inf
         F = kernels.sphere_repulsion_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
                                            self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
         if len(self.obstacles.non_spheres):
@@ -362,14 +399,17 @@ class PaperPlanner:
         self._delayed_prev = pd.copy()
         v0 = vd[L]
         u_rel = u
-        u = u + v0 + F_rep + self._slide(obs.p, F_rep)
+        # (A12) the slide across the obstacles' repulsion (not the other agents')
+        slide = np.zeros_like(pd) if self._route is None else self._slide(
+            obs.p, self._repulsion(obs.p, self._target + self.offsets, agents=False))
+        u = u + v0 + F_rep + slide
         # the leader: (24) with the perturbation (19), then (A3)
         p_lead = obs.p[L]
         # (A10) the formation feedback of (24), at most kappa |F_att,0| per axis
         att = self._leader_attraction(p_lead)
         cap_f = AWARE_FEEDBACK_SHARE * np.abs(att)
         fb = np.clip(consensus.leader_feedback(pd, self.offsets, self.A, L), -cap_f, cap_f)
-        u0 = fb + att + F_rep[L] + self._slide(obs.p[L:L + 1], F_rep[L:L + 1])[0]
+        u0 = fb + att + F_rep[L] + slide[L]
         dg = self.goal - p_lead
         if dg @ dg > self.sc.simulation.goal_tolerance**2:
             u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
@@ -391,7 +431,8 @@ class PaperPlanner:
 
     def _slide(self, p: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
         """(A12): |F_rep| along the route's direction to the goal, with its component along
-        F_rep removed, (n, 3) m/s; zero without a route."""
+        F_rep removed, (n, 3) m/s; zero without a route. ``F_rep`` (n, 3): the repulsion
+        of the obstacles alone."""
         if self._route is None:
             return np.zeros_like(p)
         m = np.linalg.norm(F_rep, axis=1, keepdims=True)

@@ -1,4 +1,4 @@
-"""planner.limit_aware: the paper's planner inside the limits by itself ((A1)-(A8), planners/paper.py).
+"""planner.limit_aware: the paper's planner inside the limits by itself ((A1)-(A12), planners/paper.py).
 
 The paper as written stays the default (its trajectory is pinned in test_architecture).
 Each equation has a test below that fails without it: the crafted-state tests read the
@@ -186,7 +186,8 @@ def test_A6_only_a_follower_that_must_gain_on_the_leader_holds_back_its_accelera
     assert step[sc.leader, 0] == pytest.approx(a_dt * (1 - share))
 
 
-def test_A7_the_leader_drops_its_sub_goal_once_the_goal_is_in_sight():
+def test_A7_the_leader_drops_its_sub_goal_once_the_goal_is_in_sight(monkeypatch):
+    monkeypatch.setattr(paper_module, "AWARE_ROUTE", False)  # section 5.4's sub-goals, not (A11)'s route
     sc = apply_variant(load_scenario(ELEVEN), VARIANTS["paper-aware"])
     pl, _ = _aware_planner(sc)
     goal = np.asarray(sc.goal, float)
@@ -203,7 +204,8 @@ def test_A8_the_leader_is_attracted_at_the_speed_of_the_box_not_at_k_att_d0():
     assert np.allclose(command[sc.leader], sc.limits.v_max)
 
 
-def test_A8_on_a_sub_goal_the_leader_brakes_only_on_the_axes_where_the_route_turns():
+def test_A8_on_a_sub_goal_the_leader_brakes_only_on_the_axes_where_the_route_turns(monkeypatch):
+    monkeypatch.setattr(paper_module, "AWARE_ROUTE", False)  # section 5.4's sub-goals, not (A11)'s route
     sc = apply_variant(load_scenario(ELEVEN), VARIANTS["paper-aware"])
     pl, _ = _aware_planner(sc)
     T, S, g = pl.target, sc.p0[sc.leader], np.asarray(sc.goal, float)

@@ -411,11 +411,16 @@ def test_a_column_beside_the_segment_is_not_met():
 
 
 @pytest.mark.slow
-def test_the_limit_aware_leader_passes_tall_buildings_and_settles():
+@pytest.mark.parametrize("route", [False, True])
+def test_the_limit_aware_leader_passes_tall_buildings_and_settles(monkeypatch, route):
     """The generated urban world where the limit-aware leader stopped in front of a 7.9 m
     box (enclosing-sphere sub-goals underground): with (A9) it goes round and settles
-    within 1.3x its stopping bound (without it the leader never arrived in 19 s)."""
+    within 1.3x its stopping bound (without it the leader never arrived in 19 s); so it
+    does with (A11)'s route instead of section 5.4's sub-goals."""
     import safeform
+    from planners import paper
+
+    monkeypatch.setattr(paper, "AWARE_ROUTE", route)
     from safeform.world.generate import GenerateParams, generate_scenario
     from safeform.world.scenario import scenario_from_dict
 
