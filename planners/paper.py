@@ -87,8 +87,8 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           pulled back at 2.4 m/s against the 3 m/s attraction, and the leader crawled); it
           still waits for them at (1 - kappa) of its speed, and near the goal, where
           F_att,0 -> 0, the feedback vanishes with it, so the leader settles;
-    (A11) with obstacles and segmentation on, the leader's targets are the waypoints of a
-          route (planners/segmentation.py ``plan_route``) instead of section 5.4's
+    (A11) with segmentation on and a column of (A9) in the world, the leader's targets
+          are the waypoints of a route (planners/segmentation.py ``plan_route``) instead of section 5.4's
           sub-goals: the cheapest path on a grid through the free space,
               cost(x -> y) = |y - x| (1 + w_r max(0, c_r - min(h(x), h(y))) / c_r),
           h the clearance (distance to the nearest obstacle surface minus R_S), over
@@ -99,9 +99,11 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           next waypoint in the place of g. In a forest the merged enclosing circles
           of (A9) contain the start or each other, (22)-(23) then give no sub-goal or
           one far off, and (A7) released the leader straight into the trees, where it
-          stopped at a trunk (the repulsion balancing the attraction). Section 5.4
-          stays the fallback when the grid has no free path (and with
-          ``AWARE_ROUTE = False``);
+          stopped at a trunk (the repulsion balancing the attraction). Among spheres
+          section 5.4 stays (its own case: on eleven_spheres the route, closer to the
+          cluster, left the formation error after assembly at 0.125 m against 0.050 m
+          and settled 0.5 s later), and so it does when the grid has no free path (and
+          with ``AWARE_ROUTE = False``);
     (A12) v_i += |F_obs(i)| (d_i - (d_i . b_i) b_i) / |d_i - (d_i . b_i) b_i|,
               b_i = F_obs(i) / |F_obs(i)|,  d_i the route grid's direction of the
               shortest free path to the goal at x_i (length only), F_obs(i) the
@@ -147,10 +149,12 @@ AWARE_OBSTACLE_SHARE = 1.0
 AWARE_OBSTACLE_MARGIN = 0.02
 #: (A11): the limit-aware leader flies a route (False: section 5.4's sub-goals with (A7), (A9)).
 AWARE_ROUTE = True
+#: (A12): agents held back by the obstacles' repulsion slide across it along the route grid's way round.
+AWARE_SLIDE = True
 #: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
 AWARE_ROUTE_EVERY = 20
 #: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
-AWARE_FEEDBACK_SHARE = 0.3
+AWARE_FEEDBACK_SHARE = 0.6
 
 
 class PaperPlanner:
@@ -198,8 +202,9 @@ class PaperPlanner:
         self.subgoals: list[tuple[float, np.ndarray]] = []
         self._next = self.goal
         self._route: Route | None = None
-        if self.aware and AWARE_ROUTE and self.prm.segmentation and len(self.obstacles):
-            # (A11): the leader flies a route through the free space instead of section 5.4's sub-goals
+        if self.aware and AWARE_ROUTE and any(sp.column for sp in self.spheres):
+            # (A11): among columns the leader flies a route through the free space instead of
+            # section 5.4's sub-goals
             zs = np.concatenate([np.asarray(sc.p0, float)[:, 2], self.goal[None, 2]])
             self._route = plan_route(self.obstacles, self.R_S, sc.p0[sc.leader], self.goal,
                                      (float(zs.min()), float(zs.max())))
@@ -400,7 +405,7 @@ class PaperPlanner:
         v0 = vd[L]
         u_rel = u
         # (A12) the slide across the obstacles' repulsion (not the other agents')
-        slide = np.zeros_like(pd) if self._route is None else self._slide(
+        slide = np.zeros_like(pd) if self._route is None or not AWARE_SLIDE else self._slide(
             obs.p, self._repulsion(obs.p, self._target + self.offsets, agents=False))
         u = u + v0 + F_rep + slide
         # the leader: (24) with the perturbation (19), then (A3)
