@@ -25,9 +25,10 @@ bit-identical). The paper's laws stay; twelve departures: (A1)-(A8) keep the com
 inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
 the filter has little left to do, (A9) keeps the sub-goals reachable around tall
 obstacles, and (A10)-(A12) let the formation get through generated forests and cities
-(where section 5.4's merged spheres and the APF's balance points held it back). Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
-t - tau, as (26) sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the
-follower's velocity relative to the leader's (from positions at t - tau) and dt the period:
+(where section 5.4's merged spheres and the APF's balance points held it back). Per
+axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at t - tau, as (26)
+sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the follower's velocity
+relative to the leader's (from positions at t - tau) and dt the period:
 
     (A1)  u_i^c <- sat(u_i^c, sqrt(2 rho_r a^c |e_i^c|))
           the relative velocity that consensus commands follows the braking curve of a
@@ -86,10 +87,14 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           behind obstacles no longer stop it (a generated city: 21 followers 2-5 m behind
           pulled back at 2.4 m/s against the 3 m/s attraction, and the leader crawled); it
           still waits for them at (1 - kappa) of its speed, and near the goal, where
-          F_att,0 -> 0, the feedback vanishes with it, so the leader settles;
+          F_att,0 -> 0, the feedback vanishes with it, so the leader settles. kappa =
+          0.6, and 0.3 among columns (with (A11)'s route): on eleven_spheres (24)'s
+          feedback holds the leader back while the followers assemble (kappa 0.3:
+          assembled at 3.10 s, 0.6: 2.62 s), in a forest it holds it back behind the
+          trunks (kappa 0.6: 2 of the first 5 forest rows of the campaign unsettled);
     (A11) with segmentation on and a column of (A9) in the world, the leader's targets
-          are the waypoints of a route (planners/segmentation.py ``plan_route``) instead of section 5.4's
-          sub-goals: the cheapest path on a grid through the free space,
+          are the waypoints of a route (planners/segmentation.py ``plan_route``) instead
+          of section 5.4's sub-goals: the cheapest path on a grid through the free space,
               cost(x -> y) = |y - x| (1 + w_r max(0, c_r - min(h(x), h(y))) / c_r),
           h the clearance (distance to the nearest obstacle surface minus R_S), over
           nodes with h > h_free, shortened to the farthest node in sight that keeps its
@@ -155,6 +160,8 @@ AWARE_SLIDE = True
 AWARE_ROUTE_EVERY = 20
 #: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
 AWARE_FEEDBACK_SHARE = 0.6
+#: kappa of (A10) among columns (with (A11)'s route), where followers are held up behind trunks and walls.
+AWARE_FEEDBACK_SHARE_COLUMNS = 0.3
 
 
 class PaperPlanner:
@@ -412,7 +419,7 @@ class PaperPlanner:
         p_lead = obs.p[L]
         # (A10) the formation feedback of (24), at most kappa |F_att,0| per axis
         att = self._leader_attraction(p_lead)
-        cap_f = AWARE_FEEDBACK_SHARE * np.abs(att)
+        cap_f = (AWARE_FEEDBACK_SHARE if self._route is None else AWARE_FEEDBACK_SHARE_COLUMNS) * np.abs(att)
         fb = np.clip(consensus.leader_feedback(pd, self.offsets, self.A, L), -cap_f, cap_f)
         u0 = fb + att + F_rep[L] + slide[L]
         dg = self.goal - p_lead

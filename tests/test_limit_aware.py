@@ -255,6 +255,15 @@ def _forest_scenario(**planner):
     return _wall_with_gap(sc).with_overrides(planner={"limit_aware": True, "subgoal_clearance": 1.0, **planner})
 
 
+def test_A11_the_route_replaces_section_5_4_only_among_columns():
+    pl, _ = _aware_planner(apply_variant(load_scenario(ELEVEN), VARIANTS["paper-aware"]))
+    assert pl._route is None and pl.spheres  # eleven_spheres: the paper's sub-goals
+    pl = PaperPlanner()
+    pl.reset(_forest_scenario(), np.random.default_rng(0))
+    assert pl._route is not None
+    assert np.allclose(pl.target, pl._route.waypoints[1])
+
+
 def test_A11_the_route_threads_the_gap_and_keeps_its_clearance():
     from planners.segmentation import ROUTE_FREE, plan_route
     from safeform.world.geometry import ObstacleSet
