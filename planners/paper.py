@@ -156,8 +156,6 @@ AWARE_OBSTACLE_MARGIN = 0.02
 AWARE_ROUTE = True
 #: (A12): agents held back by the obstacles' repulsion slide across it along the route grid's way round.
 AWARE_SLIDE = True
-#: m_r of (A13), m: range kept back from R_C.
-AWARE_RANGE_MARGIN = 0.05
 #: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
 AWARE_ROUTE_EVERY = 20
 #: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
@@ -210,8 +208,6 @@ class PaperPlanner:
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
         self._next = self.goal
-        ri, rj = np.nonzero(np.triu(sc.range_pair_mask, 1))
-        self._range_pairs = (ri, rj)
         self._route: Route | None = None
         if self.aware and AWARE_ROUTE and any(sp.column for sp in self.spheres):
             # (A11): among columns the leader flies a route through the free space instead of
@@ -434,8 +430,6 @@ class PaperPlanner:
         u[L] = u0
         # (A4) obstacle braking
         u = self._obstacle_braking(obs.p, u)
-        # (A13) range braking
-        u = self._range_braking(obs.p, u)
         # (A6) the leader's share of the box, on the axes it speeds up on
         step = np.repeat(self.a_max[None] * dt, self.sc.n, axis=0)
         speeding_up = np.abs(u[L]) > np.abs(obs.v[L])
@@ -459,28 +453,6 @@ class PaperPlanner:
         s = d - np.einsum("pc,pc->p", d, b)[:, None] * b
         ns = np.linalg.norm(s, axis=1, keepdims=True)
         return np.where(ns > 1e-6, m * s / np.maximum(ns, 1e-12), 0.0)
-
-    def _range_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """(A13): remove from v (n, 3) the opening speed of every range pair beyond the braking
-        curve to R_C - m_r, half from each side, along the pair's direction."""
-        if not self.aware or self._route is None:
-            return v
-        ii, jj = self._range_pairs
-        if not len(ii):
-            return v
-        d = p[jj] - p[ii]
-        dist = np.linalg.norm(d, axis=1)
-        n = d / np.maximum(dist, 1e-12)[:, None]
-        a = self.braking_fraction * (np.abs(n) @ self.a_max)
-        c = braking_speed(self.sc.limits.R_C - AWARE_RANGE_MARGIN - dist, a, self.dt)
-        opening = np.einsum("pc,pc->p", v[jj] - v[ii], n)
-        excess = np.maximum(opening - c, 0.0)
-        if not (excess > 0).any():
-            return v
-        v = v.copy()
-        np.add.at(v, ii, 0.5 * excess[:, None] * n)
-        np.add.at(v, jj, -0.5 * excess[:, None] * n)
-        return v
 
     def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the

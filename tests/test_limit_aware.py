@@ -303,3 +303,4 @@ def test_A12_the_slide_turns_the_repulsion_along_the_route_direction():
     assert np.linalg.norm(s) == pytest.approx(2.0)  # as strong as it
     assert s[1] > 1.0  # towards the gap
     assert np.allclose(pl._slide(p, np.zeros((1, 3))), 0.0)  # nothing without a repulsion
+
