@@ -21,12 +21,14 @@ reading, under which position-only consensus must lag a moving leader (at 2.6 m/
 axis the steady lag of (26) is about 0.15 m).
 
 Limit-aware variant (``planner.limit_aware: true``; default false = the paper as written,
-bit-identical). The paper's laws stay; nine departures: (A1)-(A8) keep the command
+bit-identical). The paper's laws stay; twelve departures: (A1)-(A8) keep the command
 inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
-the filter has little left to do, and (A9) keeps the sub-goals reachable around tall
-obstacles. Per axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at
-t - tau, as (26) sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the
-follower's velocity relative to the leader's (from positions at t - tau) and dt the period:
+the filter has little left to do, (A9) keeps the sub-goals reachable around tall
+obstacles, and (A10)-(A12) let the formation get through generated forests and cities
+(where section 5.4's merged spheres and the APF's balance points held it back). Per
+axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at t - tau, as (26)
+sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the follower's velocity
+relative to the leader's (from positions at t - tau) and dt the period:
 
     (A1)  u_i^c <- sat(u_i^c, sqrt(2 rho_r a^c |e_i^c|))
           the relative velocity that consensus commands follows the braking curve of a
@@ -79,8 +81,48 @@ follower's velocity relative to the leader's (from positions at t - tau) and dt 
           E, F = C_xy +- r_c u_xy at the altitude of the chord's midpoint
           (planners/segmentation.py); the enclosing sphere of a tall obstacle puts E and F
           underground or far above, and the leader stops in front of it.
+    (A10) f_0^c <- sat(f_0^c, kappa |F_att,0^c|)
+          the formation feedback f_0 = sum_i a_i0 Delta x_i0 of (24) slows (or speeds) the
+          leader by at most kappa of its attraction (A8) on each axis: followers held up
+          behind obstacles no longer stop it (a generated city: 21 followers 2-5 m behind
+          pulled back at 2.4 m/s against the 3 m/s attraction, and the leader crawled); it
+          still waits for them at (1 - kappa) of its speed, and near the goal, where
+          F_att,0 -> 0, the feedback vanishes with it, so the leader settles. kappa =
+          0.6, and 0.3 among columns (with (A11)'s route): on eleven_spheres (24)'s
+          feedback holds the leader back while the followers assemble (kappa 0.3:
+          assembled at 3.10 s, 0.6: 2.62 s), in a forest it holds it back behind the
+          trunks (kappa 0.6: 2 of the first 5 forest rows of the campaign unsettled);
+    (A11) with segmentation on and a column of (A9) in the world, the leader's targets
+          are the waypoints of a route (planners/segmentation.py ``plan_route``) instead
+          of section 5.4's sub-goals: the cheapest path on a grid through the free space,
+              cost(x -> y) = |y - x| (1 + w_r max(0, c_r - min(h(x), h(y))) / c_r),
+          h the clearance (distance to the nearest obstacle surface minus R_S), over
+          nodes with h > h_free, shortened to the farthest node in sight that keeps its
+          clearance. The leader takes the next waypoint within ``subgoal_tolerance`` of
+          its target, and every ``AWARE_ROUTE_EVERY`` steps the farthest waypoint it
+          sees with clearance min(c_r / 2, h(x_0)); (A8) aims as with a sub-goal, the
+          next waypoint in the place of g. In a forest the merged enclosing circles
+          of (A9) contain the start or each other, (22)-(23) then give no sub-goal or
+          one far off, and (A7) released the leader straight into the trees, where it
+          stopped at a trunk (the repulsion balancing the attraction). Among spheres
+          section 5.4 stays (its own case: on eleven_spheres the route, closer to the
+          cluster, left the formation error after assembly at 0.125 m against 0.050 m
+          and settled 0.5 s later), and so it does when the grid has no free path (and
+          with ``AWARE_ROUTE = False``);
+    (A12) v_i += |F_obs(i)| (d_i - (d_i . b_i) b_i) / |d_i - (d_i . b_i) b_i|,
+              b_i = F_obs(i) / |F_obs(i)|,  d_i the route grid's direction of the
+              shortest free path to the goal at x_i (length only), F_obs(i) the
+              obstacles' part of F_rep(i) (the other agents' repulsion does not slide:
+              in a crowded formation it would send agents sideways into each other)
+          an agent that the repulsion holds back slides across it, as fast as it is
+          pushed, the way round the obstacle: where the repulsion balances the command
+          (a follower flat against a wall, a leader in front of a trunk) the APF has a
+          local minimum; far from obstacles F_rep = 0 and nothing changes. The
+          leader's slide enters (24) beside F_rep(0), before (A3); (A4) and (A5) bound
+          the sum.
 
-The shares rho_r, rho_g, rho_o and the margin m_o are ``AWARE_*`` below.
+The shares rho_r, rho_g, rho_o, kappa and the margin m_o are ``AWARE_*`` below; w_r, c_r
+and h_free are segmentation's ``ROUTE_WEIGHT``, ``ROUTE_COMFORT`` and ``ROUTE_FREE``.
 """
 
 from __future__ import annotations
@@ -94,7 +136,7 @@ from safeform.world.scenario import Scenario
 from . import apf, consensus, kernels
 from .base import Observation
 from .perturbation import perturbation
-from .segmentation import Sphere, next_subgoal, segmentation_obstacles
+from .segmentation import ROUTE_COMFORT, Route, Sphere, next_subgoal, plan_route, segmentation_obstacles
 
 
 #: (A7): every this many steps the leader looks for a free segment to the goal.
@@ -110,6 +152,16 @@ AWARE_GOAL_SHARE = 0.9
 AWARE_OBSTACLE_SHARE = 1.0
 #: m_o of (A4), m: clearance kept back from the filter's braking curve.
 AWARE_OBSTACLE_MARGIN = 0.02
+#: (A11): the limit-aware leader flies a route (False: section 5.4's sub-goals with (A7), (A9)).
+AWARE_ROUTE = True
+#: (A12): agents held back by the obstacles' repulsion slide across it along the route grid's way round.
+AWARE_SLIDE = True
+#: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
+AWARE_ROUTE_EVERY = 20
+#: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
+AWARE_FEEDBACK_SHARE = 0.6
+#: kappa of (A10) among columns (with (A11)'s route), where followers are held up behind trunks and walls.
+AWARE_FEEDBACK_SHARE_COLUMNS = 0.3
 
 
 class PaperPlanner:
@@ -155,7 +207,19 @@ class PaperPlanner:
         self._target = self.goal
         self._used: set[int] = set()
         self.subgoals: list[tuple[float, np.ndarray]] = []
-        self._replan(0.0, sc.p0[sc.leader])
+        self._next = self.goal
+        self._route: Route | None = None
+        if self.aware and AWARE_ROUTE and any(sp.column for sp in self.spheres):
+            # (A11): among columns the leader flies a route through the free space instead of
+            # section 5.4's sub-goals
+            zs = np.concatenate([np.asarray(sc.p0, float)[:, 2], self.goal[None, 2]])
+            self._route = plan_route(self.obstacles, self.R_S, sc.p0[sc.leader], self.goal,
+                                     (float(zs.min()), float(zs.max())))
+        if self._route is not None:
+            self._waypoint = 0
+            self._advance(0.0, 1)
+        else:
+            self._replan(0.0, sc.p0[sc.leader])
         # Surface radii for the repulsion table: obstacles grown by R_S; (if the QUAVs
         # repel each other) every other agent has radius 2 R_S, found through the
         # kernel's cell list (kernels.sphere_repulsion_cells), never itself.
@@ -207,6 +271,35 @@ class PaperPlanner:
             self._target = self.goal
         self.subgoals.append((t, self._target.copy()))
 
+    def _advance(self, t: float, k: int) -> None:
+        """(A11): make waypoint k of the route the leader's target."""
+        assert self._route is not None
+        W = self._route.waypoints
+        k = min(k, len(W) - 1)
+        if k == self._waypoint:
+            return
+        self._waypoint = k
+        self._segment_start = W[k - 1].copy()
+        self._target = self.goal if k == len(W) - 1 else W[k].copy()
+        self._next = self.goal if k >= len(W) - 2 else W[k + 1].copy()
+        self.subgoals.append((t, self._target.copy()))
+
+    def _follow_route(self, obs: Observation) -> None:
+        """(A11): the next waypoint once the leader is within ``subgoal_tolerance`` of its
+        target; every ``AWARE_ROUTE_EVERY`` steps the farthest waypoint in sight."""
+        assert self._route is not None
+        W, k, p = self._route.waypoints, self._waypoint, obs.p[self.leader]
+        if k == len(W) - 1:
+            return
+        if np.sum((p - W[k]) ** 2) <= self.prm.subgoal_tolerance**2:
+            self._advance(obs.t, k + 1)
+        elif obs.k % AWARE_ROUTE_EVERY == 0:
+            need = min(0.5 * ROUTE_COMFORT, float(self._route.clearance_at(p)[0]))
+            for j in range(len(W) - 1, k, -1):
+                if self._route.clear(p, W[j], need):
+                    self._advance(obs.t, j)
+                    break
+
     def _consensus(self, obs: Observation) -> np.ndarray:
         """The followers' protocol (planners.consensus), summed over the links only."""
         prm = self.prm
@@ -218,7 +311,7 @@ class PaperPlanner:
         ei, ej, rev, a = self._links
         return kernels.consensus_paired(X - self.offsets, ei, ej, rev, a, prm.alpha, sig_coef, lin_coef, adaptive)
 
-    def _repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    def _repulsion(self, p: np.ndarray, goals: np.ndarray, agents: bool = True) -> np.ndarray:
         """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
 
         The other QUAVs are spheres of radius R_S, so their inflated radius is 2 R_S;
@@ -226,7 +319,7 @@ class PaperPlanner:
         other shapes through their exact surface distance.
         """
         # r_agent = -inf: no agent column (d_obs = +inf), as with repel_agents off
-        r_agent = 2 * self.R_S if self.prm.repel_agents else -np.inf
+        r_agent = 2 * self.R_S if self.prm.repel_agents and agents else -np.inf
         F = kernels.sphere_repulsion_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
                                            self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
         if len(self.obstacles.non_spheres):
@@ -262,7 +355,9 @@ class PaperPlanner:
         prm = self.prm
         L = self.leader
         p_lead = obs.p[L]
-        if self.spheres and self._target is not self.goal:
+        if self._route is not None:
+            self._follow_route(obs)
+        elif self.spheres and self._target is not self.goal:
             dl = p_lead - self._target
             if dl @ dl <= prm.subgoal_tolerance**2:
                 self._replan(obs.t, p_lead)
@@ -289,8 +384,8 @@ class PaperPlanner:
     def _leader_attraction(self, p_lead: np.ndarray) -> np.ndarray:
         """(A8): the leader's attraction, (3,) m/s: per axis the braking curve to the aim q of
         the module docstring, at most v_max (the paper's (13) is at most k_att d0 in norm)."""
-        T, g = self._target, self.goal
-        q = T if T is g else np.where((T - self._segment_start) * (g - T) >= 0.0, g, T)
+        T, g = self._target, self._next
+        q = T if T is self.goal else np.where((T - self._segment_start) * (g - T) >= 0.0, g, T)
         r = q - p_lead
         return np.sign(r) * np.minimum(self.v_max, np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(r)))
 
@@ -316,10 +411,17 @@ class PaperPlanner:
         self._delayed_prev = pd.copy()
         v0 = vd[L]
         u_rel = u
-        u = u + v0 + F_rep
+        # (A12) the slide across the obstacles' repulsion (not the other agents')
+        slide = np.zeros_like(pd) if self._route is None or not AWARE_SLIDE else self._slide(
+            obs.p, self._repulsion(obs.p, self._target + self.offsets, agents=False))
+        u = u + v0 + F_rep + slide
         # the leader: (24) with the perturbation (19), then (A3)
         p_lead = obs.p[L]
-        u0 = consensus.leader_feedback(pd, self.offsets, self.A, L) + self._leader_attraction(p_lead) + F_rep[L]
+        # (A10) the formation feedback of (24), at most kappa |F_att,0| per axis
+        att = self._leader_attraction(p_lead)
+        cap_f = (AWARE_FEEDBACK_SHARE if self._route is None else AWARE_FEEDBACK_SHARE_COLUMNS) * np.abs(att)
+        fb = np.clip(consensus.leader_feedback(pd, self.offsets, self.A, L), -cap_f, cap_f)
+        u0 = fb + att + F_rep[L] + slide[L]
         dg = self.goal - p_lead
         if dg @ dg > self.sc.simulation.goal_tolerance**2:
             u0 = u0 + perturbation(u0, prm.v_min, prm.lambda_, self.rng)
@@ -338,6 +440,19 @@ class PaperPlanner:
         sigma = np.minimum(1.0, np.where(gains, need, 0.0).max(axis=0) / AWARE_ASSEMBLED_ERROR)
         step[L] = np.where(speeding_up, step[L] * (1.0 - AWARE_RELATIVE_SHARE * sigma), step[L])
         return u, step
+
+    def _slide(self, p: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
+        """(A12): |F_rep| along the route's direction to the goal, with its component along
+        F_rep removed, (n, 3) m/s; zero without a route. ``F_rep`` (n, 3): the repulsion
+        of the obstacles alone."""
+        if self._route is None:
+            return np.zeros_like(p)
+        m = np.linalg.norm(F_rep, axis=1, keepdims=True)
+        b = F_rep / np.maximum(m, 1e-12)
+        d = self._route.direction(p)
+        s = d - np.einsum("pc,pc->p", d, b)[:, None] * b
+        ns = np.linalg.norm(s, axis=1, keepdims=True)
+        return np.where(ns > 1e-6, m * s / np.maximum(ns, 1e-12), 0.0)
 
     def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the
