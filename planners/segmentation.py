@@ -245,6 +245,10 @@ ROUTE_COMFORT = 1.0
 ROUTE_WEIGHT = 4.0
 #: (A11) the route keeps this height above the ground (z = 0), m.
 ROUTE_GROUND = 0.5
+#: (A11) most grid nodes of the route's search: a larger box is searched with a coarser
+#: step (the 0.25 m grid of a 20 m campaign world has ~0.35 M nodes; a 200 m city at
+#: 0.25 m would need ~10^8, gigabytes of edges).
+ROUTE_MAX_NODES = 1_500_000
 
 
 @dataclass
@@ -299,7 +303,7 @@ def clearance_field(obstacles, R_S: float, points: np.ndarray) -> np.ndarray:
     """min_k (distance from each point (P, 3) to obstacle k's surface) - R_S, (P,), m (+inf without obstacles)."""
     out = np.full(len(points), np.inf)
     for k in range(len(obstacles)):
-        out = np.minimum(out, obstacles.surface_distance(points, k)[0] - R_S)
+        out = np.minimum(out, obstacles.signed_distance(points, np.full(len(points), k)) - R_S)
     return out
 
 
@@ -307,7 +311,8 @@ def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) 
     """(A11): the leader's route from start to goal, or None when the grid has no free path.
 
     A Dijkstra search (scipy.sparse.csgraph) on a 26-connected grid of step ``ROUTE_STEP``
-    over the box around start and goal (``ROUTE_PAD`` beyond them in x, y and z, at least
+    (coarser when the box would hold more than ``ROUTE_MAX_NODES`` nodes) over the box
+    around start and goal (``ROUTE_PAD`` beyond them in x, y and z, at least
     ``ROUTE_GROUND`` above the ground), through the nodes whose clearance
     h(x) = min_k d_k(x) - R_S exceeds ``ROUTE_FREE``; a step from x to y costs
 
@@ -327,6 +332,10 @@ def plan_route(obstacles, R_S: float, start, goal, z_band: tuple[float, float]) 
     lo[2] = max(lo[2], min(z_band) - ROUTE_PAD, ROUTE_GROUND)
     hi[2] = min(hi[2], max(z_band) + ROUTE_PAD)
     h = ROUTE_STEP
+    # coarser than ROUTE_STEP where the box would hold more than ROUTE_MAX_NODES nodes
+    h = max(h, float(np.prod(hi - lo) / ROUTE_MAX_NODES) ** (1.0 / 3.0))
+    while np.prod(np.floor((hi - lo) / h) + 1) > ROUTE_MAX_NODES:  # the + 1 node per axis
+        h *= 1.05
     shape = (np.floor((hi - lo) / h).astype(int) + 1)
     axes = [lo[c] + h * np.arange(shape[c]) for c in range(3)]
     X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)

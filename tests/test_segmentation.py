@@ -434,3 +434,22 @@ def test_the_limit_aware_leader_passes_tall_buildings_and_settles(monkeypatch, r
     assert aware.audit.passed
     assert aware.summary.settled_time is not None
     assert aware.summary.settled_time <= 1.3 * aware.bounds.arrival_stop
+
+
+def test_the_route_of_a_large_world_is_searched_on_a_bounded_grid(monkeypatch):
+    """(A11)'s grid is capped at ROUTE_MAX_NODES: a 200 m city is searched with a coarser
+    step (not ~10^8 nodes), and the route still goes round the column in the way."""
+    import planners.segmentation as seg
+    from safeform.world.geometry import ObstacleSet, Shape
+
+    monkeypatch.setattr(seg, "ROUTE_MAX_NODES", 20_000)  # the same rule, at a size a test can afford
+    trunk = Shape.cylinder(np.array([100.0, 0.0, 5.0]), 3.0, 10.0)
+    c, r = trunk.bounding_sphere()
+    obs = ObstacleSet(np.array([c]), np.array([r]), ["trunk"], [trunk])
+    route = seg.plan_route(obs, 0.25, [0.0, 0.0, 1.0], [200.0, 0.0, 1.0], (1.0, 1.0))
+    assert route is not None and route.field.size <= 20_000 and route.step > seg.ROUTE_STEP
+    W = route.waypoints
+    assert np.allclose(W[0], [0, 0, 1]) and np.allclose(W[-1], [200, 0, 1])
+    s = np.linspace(0, 1, 2000)[:, None]
+    path = np.concatenate([a + s * (b - a) for a, b in zip(W[:-1], W[1:])])
+    assert np.hypot(path[:, 0] - 100.0, path[:, 1]).min() > 3.0  # round the trunk, not through it

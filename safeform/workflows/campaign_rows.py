@@ -1,12 +1,12 @@
-"""Rebuild, write or fly rows of a sweep (default: the campaign, scenarios/sweeps/campaign.yaml).
+"""Fly or trace rows of a sweep (default: the campaign, scenarios/sweeps/campaign.yaml), to see why one did not settle.
 
-    python scripts/campaign_row.py 16 23 --write /tmp/rows      # the rows' scenarios as YAML
-    python scripts/campaign_row.py 16 --trace 50                 # fly row 16, log the leader every 50 steps
-    python scripts/campaign_row.py 1 3 16 --fly --csv out.csv    # fly rows as the sweep does (run_one)
-    python scripts/campaign_row.py --sample qp,qp-distributed:40 --fly   # the first 40 such rows of the plan
+    python -m safeform.workflows.campaign_rows 16 --trace 50                 # fly row 16, log the leader every 50 steps
+    python -m safeform.workflows.campaign_rows 1 3 16 --fly --csv out.csv    # fly rows as the sweep does (run_one)
+    python -m safeform.workflows.campaign_rows --sample qp,qp-distributed:40 --fly   # the first 40 such rows of the plan
 
 A row's index is its position in the sweep's plan (``index`` in results.csv); the
-scenario is the one the sweep's worker builds (``safeform.workflows.sweep.build_scenario``).
+scenario is the one the sweep's worker builds (``safeform.workflows.sweep.build_scenario``;
+``safeform sweep SWEEP --scenario INDEX -o FILE`` writes it for ``safeform plan``).
 """
 
 from __future__ import annotations
@@ -15,10 +15,8 @@ import argparse
 import csv
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-import yaml
 
 from safeform.workflows.sweep import build_scenario, load_sweep, run_one
 
@@ -76,7 +74,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("rows", nargs="*", type=int, help="plan indices")
     ap.add_argument("--sweep", default="scenarios/sweeps/campaign.yaml")
     ap.add_argument("--sample", help="filters:count, e.g. qp,qp-distributed:40")
-    ap.add_argument("--write", metavar="DIR", help="write each row's scenario as DIR/row<index>.yaml")
     ap.add_argument("--fly", action="store_true", help="fly each row as the sweep does and print its row")
     ap.add_argument("--csv", help="with --fly: also write the rows to this CSV file")
     ap.add_argument("--trace", type=int, metavar="EVERY", help="fly each row and log the leader every EVERY steps")
@@ -87,11 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     out_rows = []
     for i in rows:
         run = runs[i]
-        if args.write:
-            d = Path(args.write)
-            d.mkdir(parents=True, exist_ok=True)
-            sc = build_scenario(run)
-            (d / f"row{i}.yaml").write_text(yaml.safe_dump(sc.model_dump(by_alias=True, mode="json"), sort_keys=False))
         if args.trace:
             print(f"# row {i}: {run.params}")
             _trace(run, args.trace)
@@ -101,11 +93,16 @@ def main(argv: list[str] | None = None) -> int:
             print(" ".join(f"{k}={row.get(k)}" for k in COLUMNS) + (f" error={row['error']}" if row["error"] else ""),
                   flush=True)
     if args.csv and out_rows:
+        import io
+
+        from safeform.sim.trajectory import atomic_write_text
+
         keys = list(dict.fromkeys(k for r in out_rows for k in r))
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(out_rows)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+        w.writeheader()
+        w.writerows(out_rows)
+        atomic_write_text(args.csv, buf.getvalue())
     return 0
 
 

@@ -41,7 +41,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
             {"planner": {**_PAPER, "protocol": 4, "segmentation": False}, "filter": _LITERAL}),
     Variant("paper-qp", "the paper's planner behind safeform's QP safety filter instead of the clamp",
             {"planner": _PAPER, "filter": {"kind": "qp"}}),
-    Variant("paper-aware", "the paper's planner made limit-aware (planner.limit_aware, equations (A1)-(A9) of "
+    Variant("paper-aware", "the paper's planner made limit-aware (planner.limit_aware, equations (A1)-(A12) of "
             "planners/paper.py) behind the QP safety filter; segmentation's sub-goal spheres are R + 1 m "
             "(subgoal_clearance; with the paper's r_c = R the sub-goals on the merged spheres lead the formation "
             "into the sphere cluster, where the braking curve of every sphere ahead slows it)",

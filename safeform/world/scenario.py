@@ -177,7 +177,7 @@ class PlannerParams(_Registered):
     follower_attraction: F_i of (26) includes the attraction to the follower's slot
     (true: "combined force", (17)-(18)) or only the repulsion (false: as in (25)).
     limit_aware: the paper planner stays inside the limits by itself (planners/paper.py,
-    equations (A1)-(A9)); false (default) flies the paper as written.
+    equations (A1)-(A12)); false (default) flies the paper as written.
     """
 
     _registry = PLANNERS
