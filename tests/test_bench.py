@@ -71,7 +71,7 @@ def test_quick_bench_writes_both_files(tmp_path):
     assert runs[10]["record_mib"] < runs[1]["record_mib"]
 
     f = data["f"]  # whole plans with every artefact, one subprocess each
-    for key in ("forest", "long"):
+    for key in ("forest", "long", "swarm"):
         r = f[key]
         assert "error" not in r, r.get("error")
         assert r["exit_code"] == 0
@@ -79,7 +79,9 @@ def test_quick_bench_writes_both_files(tmp_path):
         assert r["peak_rss_mib"] >= r["peak_rss_mib_after_loop"] > 0
     assert f["forest"]["agents"] == 40 and f["long"]["record_every"] == 10
     assert f["long"]["rows"] == (f["long"]["steps"] - 1) // 10 + 1
-    assert set(f["targets"]) == {"forest_peak_rss", "forest_post_ratio", "long_peak_rss"}
+    assert f["swarm"]["agents"] == 60 and f["swarm"]["record_every"] == 10
+    assert f["swarm"]["rows"] == (f["swarm"]["steps"] - 1) // 10 + 1
+    assert set(f["targets"]) == {"forest_peak_rss", "forest_post_ratio", "long_peak_rss", "swarm_peak_rss"}
     assert all(f"f.{k}" in data["targets"] for k in f["targets"])
 
     md = md_path.read_text(encoding="utf-8")

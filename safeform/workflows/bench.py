@@ -1003,6 +1003,8 @@ def render_validate_markdown(e: dict) -> list[str]:
 TARGET_PLAN400_PEAK_MIB = 1024.0
 TARGET_PLAN400_POST_RATIO = 2.0
 TARGET_LONG100_PEAK_MIB = 2048.0
+#: Issue 16: a 1000-agent, 10 s flight at record_every 10, post-processing included.
+TARGET_SWARM1000_PEAK_MIB = 4096.0
 
 
 def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's subprocess
@@ -1067,29 +1069,39 @@ def run_plan_point(scenario: Path, out: Path, timeout: float | None = None) -> d
 
 
 def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
-    """Section f: two whole plans with every artefact, each in its own subprocess.
+    """Section f: three whole plans with every artefact, each in its own subprocess.
 
     (1) a generated forest, ``safeform generate forest --seed 5 --agents N --formation
     grid --t-max T``: peak RSS <= 1 GiB and post-processing <= 2x the loop's time;
     (2) the long flight of section d (n agents, 60 s, no stop at the goal) with
-    ``record_every: 10``: peak RSS <= 2 GiB. Scenario files and run folders go to ``work``.
+    ``record_every: 10``: peak RSS <= 2 GiB; (3) the same forest with 1000 agents, 10 s,
+    ``record_every: 10`` (issue 16): peak RSS <= 4 GiB. Scenario files and run folders go
+    to ``work``.
     """
     from safeform.sim.runfolder import scenario_yaml
 
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
+
+    def forest_plan(n: int, t: float, name: str, record_every: int = 1) -> dict[str, Any]:
+        path = work / f"{name}.yaml"
+        gen = subprocess.run([sys.executable, "-m", "safeform", "generate", "forest", "--seed", "5", "--agents",
+                              str(n), "--formation", "grid", "--t-max", f"{t:g}", "-o", str(path)],
+                             capture_output=True, text=True, check=False)
+        if gen.returncode != 0:
+            r: dict[str, Any] = {"error": (gen.stderr.strip().splitlines() or ["generate failed"])[-1]}
+        else:
+            if record_every > 1:
+                sc = load_scenario(path).with_overrides(simulation={"record_every": record_every})
+                atomic_write_text(path, scenario_yaml(sc, "safeform bench, section f"))
+            r = run_plan_point(path, work / f"run_{name}")
+        r.update(agents=n, t_max=t, record_every=record_every,
+                 command=f"safeform generate forest --seed 5 --agents {n} --formation grid --t-max {t:g}"
+                         + (f"; record_every: {record_every}" if record_every > 1 else "") + "; safeform plan (all artefacts)")
+        return r
+
     n_forest, t_forest = (40, 0.3) if cfg.mode == "quick" else (400, 1.0)
-    forest = work / f"forest{n_forest}.yaml"
-    gen = subprocess.run([sys.executable, "-m", "safeform", "generate", "forest", "--seed", "5", "--agents",
-                          str(n_forest), "--formation", "grid", "--t-max", f"{t_forest:g}", "-o", str(forest)],
-                         capture_output=True, text=True, check=False)
-    a: dict[str, Any]
-    if gen.returncode != 0:
-        a = {"error": (gen.stderr.strip().splitlines() or ["generate failed"])[-1]}
-    else:
-        a = run_plan_point(forest, work / "run_forest")
-    a.update(agents=n_forest, t_max=t_forest, command=f"safeform generate forest --seed 5 --agents {n_forest} "
-             f"--formation grid --t-max {t_forest:g}; safeform plan (all artefacts)")
+    a = forest_plan(n_forest, t_forest, f"forest{n_forest}")
     long_sc = scaling_scenario(cfg.memory_n, load_scenario(SCENARIO_PATH), cfg.memory_seconds,
                                n_obstacles=cfg.curve_obstacles)
     long_sc = long_sc.with_overrides(simulation={"record_every": 10, "stop_at_arrival": False})
@@ -1097,6 +1109,8 @@ def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
     atomic_write_text(long_path, scenario_yaml(long_sc, "safeform bench, section f"))
     b = run_plan_point(long_path, work / "run_long")
     b.update(agents=cfg.memory_n, t_max=cfg.memory_seconds, record_every=10, obstacles=cfg.curve_obstacles)
+    n_swarm, t_swarm = (60, 1.0) if cfg.mode == "quick" else (1000, 10.0)
+    c = forest_plan(n_swarm, t_swarm, f"swarm{n_swarm}", record_every=10)
 
     def met(x, ok):
         return None if x is None else bool(ok(x))
@@ -1112,8 +1126,12 @@ def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
                                     f"{cfg.memory_seconds:g} s, record_every 10, all artefacts",
                           "measured": b.get("peak_rss_mib"),
                           "met": met(b.get("peak_rss_mib"), lambda x: x <= TARGET_LONG100_PEAK_MIB)},
+        "swarm_peak_rss": {"target": f"<= {TARGET_SWARM1000_PEAK_MIB:g} MiB peak RSS, {n_swarm} agents, "
+                                     f"{t_swarm:g} s, record_every 10, all artefacts",
+                           "measured": c.get("peak_rss_mib"),
+                           "met": met(c.get("peak_rss_mib"), lambda x: x <= TARGET_SWARM1000_PEAK_MIB)},
     }
-    return {"forest": a, "long": b, "targets": targets}
+    return {"forest": a, "long": b, "swarm": c, "targets": targets}
 
 
 def render_plans_markdown(e: dict, mode: str) -> list[str]:
@@ -1126,9 +1144,12 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
     L.append("")
     L.append("| plan | steps / rows | loop (s) | post-processing (s) | post / loop | peak RSS (MiB) | exit |")
     L.append("|---|---:|---:|---:|---:|---:|---:|")
-    for key, label in (("forest", f"forest, {e['forest'].get('agents')} agents, {_f(e['forest'].get('t_max'))} s"),
-                       ("long", f"grid, {e['long'].get('agents')} agents, {_f(e['long'].get('t_max'))} s, "
-                                "record_every 10")):
+    rows = [("forest", f"forest, {e['forest'].get('agents')} agents, {_f(e['forest'].get('t_max'))} s"),
+            ("long", f"grid, {e['long'].get('agents')} agents, {_f(e['long'].get('t_max'))} s, record_every 10")]
+    if "swarm" in e:  # bench.json files from before the swarm row
+        rows.append(("swarm", f"forest, {e['swarm'].get('agents')} agents, {_f(e['swarm'].get('t_max'))} s, "
+                              "record_every 10"))
+    for key, label in rows:
         r = e[key]
         if "error" in r:
             L.append(f"| {label} | failed: {r['error']} | | | | | |")
@@ -1138,7 +1159,8 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
                  f"({_f(r.get('peak_rss_mib_after_loop'))}) | {r.get('exit_code')} |")
     if mode == "quick":
         L.append("")
-        L.append("(quick mode: a 40-agent forest and a 10-agent flight, a smoke run; the targets are for the full sizes.)")
+        L.append("(quick mode: a 40-agent forest, a 10-agent flight and a 60-agent swarm, a smoke run; the targets are "
+                 "for the full sizes.)")
     L.append("")
     return L
 
