@@ -50,3 +50,61 @@ def test_row_components_group_the_rows_by_shared_agents():
     # a subset of the rows: the pair row 2-3 left out splits nothing more, 3-5 joins 3 and 5 only
     order, bounds = kernels.row_components(np.array([1, 3, 4]), row_i, row_j, 7)
     assert [order[bounds[c]:bounds[c + 1]].tolist() for c in range(len(bounds) - 1)] == [[1], [3], [4]]
+
+
+def _brute_pairs(p, radius, laid):
+    n = len(p)
+    i, j = np.triu_indices(n, 1)
+    d2 = ((p[i] - p[j]) ** 2).sum(axis=1)
+    keep = d2 <= radius * radius
+    if laid.shape[0] == n:
+        keep &= ~laid[i, j]
+    return np.sort(i[keep].astype(np.int64) * n + j[keep])
+
+
+def test_near_pair_keys_finds_every_pair_within_the_radius_once():
+    """The compiled grid search of the pair check is the brute-force pair set: clustered and
+    spread-out clouds (the coarsened grid), coincident points, a laid-out mask, n < 2."""
+    rng = np.random.default_rng(3)
+    clouds = [rng.uniform(-5, 5, (300, 3)), rng.uniform(-500, 500, (200, 3)) * [1, 1, 0.01],
+              np.repeat(rng.uniform(0, 2, (40, 3)), 3, axis=0), np.zeros((1, 3))]
+    clouds.append(np.vstack([clouds[0][:100], clouds[1][:100]]))
+    for p in clouds:
+        for radius in (0.0, 0.7, 3.0, 40.0):
+            empty = np.zeros((0, 0), dtype=bool)
+            got = kernels.near_pair_keys(p, radius, empty)
+            assert np.array_equal(got, _brute_pairs(p, radius, empty))
+            laid = rng.random((len(p), len(p))) < 0.5
+            assert np.array_equal(kernels.near_pair_keys(p, radius, laid), _brute_pairs(p, radius, laid))
+
+
+def test_the_slot_table_kernel_matches_its_definition():
+    """slot_table's compiled pass against the table written out in NumPy (forest: cylinders,
+    exact slots with radius R_S; empty slots inactive)."""
+    from safeform.workflows.bench import forest_scenario
+    sc = forest_scenario(60, 1.0)
+    f = QPFilter()
+    f.reset(sc)
+    p = np.asarray(sc.p0, float)
+    f.step(p, np.zeros_like(p), np.zeros_like(p))
+    lay, obs, lim = f.layout, f.obstacles, f.limits
+    nO = lay.n * lay.K_obs
+    cand = np.random.default_rng(0).integers(-1, len(obs), nO)
+    assert (cand >= 0).any() and (cand < 0).any() and len(lay.pairs)
+    tb = Q.slot_table(lay, cand.reshape(lay.n, lay.K_obs), obs, lim)
+    safe = np.maximum(cand, 0)
+    assert np.array_equal(tb.me, np.concatenate([np.repeat(np.arange(lay.n), lay.K_obs), lay.pairs[:, 0]]))
+    assert np.array_equal(tb.other_agent, np.concatenate([np.full(nO, -1), lay.pairs[:, 1]]))
+    assert np.array_equal(tb.fixed[:nO], obs.centers[safe]) and not tb.fixed[nO:].any()
+    exact = (cand >= 0) & (obs.kind[safe] != Q.SPHERE)
+    assert np.array_equal(tb.exact_slots, np.flatnonzero(exact)) and np.array_equal(tb.slot_obstacle, cand[exact])
+    radius = np.where(exact, lim.R_S, obs.radii[safe] + lim.R_S)
+    assert np.array_equal(tb.radius, np.concatenate([radius, np.full(len(lay.pairs), 2 * lim.R_S)]))
+    is_obs = lay.slot < nO
+    assert np.array_equal(tb.active[is_obs], cand[lay.slot[is_obs]] >= 0) and tb.active[~is_obs].all()
+    assert np.array_equal(tb.obstacle[is_obs], cand[lay.slot[is_obs]]) and (tb.obstacle[~is_obs] == -1).all()
+    changed = Q._changed_slots(tb, tb, lay.n_slots)
+    assert not changed.any()
+    moved = Q.SlotTable(tb.me, tb.fixed + (np.arange(len(tb.fixed)) == 5)[:, None], tb.other_agent, tb.radius,
+                        tb.active, tb.obstacle, tb.pair_slots)
+    assert np.array_equal(np.flatnonzero(Q._changed_slots(tb, moved, lay.n_slots)), [5])

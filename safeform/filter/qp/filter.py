@@ -105,7 +105,6 @@ from functools import cached_property
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from safeform.filter.qp import kernels
 from safeform.filter.base import (REASON_NOMINAL, REASON_NON_FINITE, REASON_OVERSPEED, REASON_SOLVER_ERROR,
@@ -411,25 +410,15 @@ def slot_table(layout: RowLayout, candidates: np.ndarray, obstacles: ObstacleSet
     lay = layout
     n, K = lay.n, lay.K_obs
     nO = n * K
-    cand = np.asarray(candidates, dtype=int).reshape(-1)[:nO] if nO else np.zeros(0, int)
-    has_obs = cand >= 0
-    safe = np.where(has_obs, cand, 0)
-    I, J = lay.pairs[:, 0], lay.pairs[:, 1]
-    centers = obstacles.centers[safe] if nO else np.zeros((0, 3))
-    radii = obstacles.radii[safe] + limits.R_S if nO else np.zeros(0)
-    fixed = np.concatenate([centers, np.zeros((len(I), 3))])
-    radius = np.concatenate([radii, np.full(len(I), 2 * limits.R_S)])
-    me = np.concatenate([np.repeat(np.arange(n), K), I]).astype(int)
-    other_agent = np.concatenate([np.full(nO, -1), J]).astype(int)
-    active = np.ones(lay.M, dtype=bool)
-    obstacle = np.full(lay.M, -1)
-    is_obs = lay.slot < nO
-    active[is_obs] = has_obs[lay.slot[is_obs]]
-    obstacle[is_obs] = cand[lay.slot[is_obs]]
-    exact = np.flatnonzero(has_obs & (obstacles.kind[safe] != SPHERE)) if nO and not obstacles.all_spheres else np.zeros(0, int)
-    if len(exact):
-        radius[exact] = limits.R_S
-    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(I)),
+    cand = np.asarray(candidates, dtype=np.int64).reshape(-1)[:nO] if nO else np.zeros(0, np.int64)
+    exact_shapes = bool(nO) and not obstacles.all_spheres
+    centers = obstacles.centers if len(obstacles) else np.zeros((1, 3))
+    radii = obstacles.radii if len(obstacles) else np.zeros(1)
+    sphere = obstacles.kind == SPHERE if len(obstacles) else np.ones(1, bool)
+    me, fixed, other_agent, radius, active, obstacle, exact = kernels.slot_table_arrays(
+        np.ascontiguousarray(cand), n, K, np.ascontiguousarray(lay.pairs, dtype=np.int64), centers, radii, sphere,
+        float(limits.R_S), exact_shapes, np.ascontiguousarray(lay.slot, dtype=np.int64))
+    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(lay.pairs)),
                      exact_slots=exact, slot_obstacle=cand[exact])
 
 
@@ -808,10 +797,8 @@ SKIP_ANCHOR_EVERY = 20
 def _changed_slots(old: "SlotTable", new: "SlotTable", S: int) -> np.ndarray:
     """Slots (bool, (S,)) whose comparison differs between two tables of one layout: agent,
     other agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
-    return ((old.me != new.me) | (old.other_agent != new.other_agent) | (old.radius != new.radius)
-            | (old.fixed != new.fixed).any(axis=1) | (old.obstacle[:S] != new.obstacle[:S])
-            | (old.active[:S] != new.active[:S]))
-
+    return kernels.changed_slots(old.me, old.other_agent, old.fixed, old.radius, old.obstacle, old.active,
+                                 new.me, new.other_agent, new.fixed, new.radius, new.obstacle, new.active, S)
 
 def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTable", ws: "_Workspace",
                    lay: "RowLayout", tb: "SlotTable") -> bool:
@@ -829,9 +816,7 @@ def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTabl
     if len(old_keys) and (at.max() >= len(new_keys) or not np.array_equal(new_keys[at], old_keys)):
         return False
     ws.budget[:] = -1.0
-    same = ((old_tb.me[:nO] == tb.me[:nO]) & (old_tb.other_agent[:nO] == tb.other_agent[:nO])
-            & (old_tb.radius[:nO] == tb.radius[:nO]) & (old_tb.fixed[:nO] == tb.fixed[:nO]).all(axis=1)
-            & (old_tb.obstacle[:nO] == tb.obstacle[:nO]) & (old_tb.active[:nO] == tb.active[:nO]))
+    same = ~_changed_slots(old_tb, tb, nO)
     ws.budget[:nO][same] = old_ws.budget[:nO][same]
     ws.budget[nO + at] = old_ws.budget[nO + np.arange(len(old_keys))]
     ws.rhs[:] = -np.inf
@@ -925,7 +910,8 @@ class QPFilter:
         in this process.
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
-                    kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
+                    kernels.dropped_violations, kernels.row_components, kernels.parts_hold,
+                    kernels.slot_table_arrays, kernels.changed_slots, kernels.near_pair_keys)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
             compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
@@ -940,6 +926,9 @@ class QPFilter:
         # step, a broad phase with more obstacles than slots
         slots = np.full((1, 2), -1, dtype=np.int64)
         kernels.keep_slots(slots, slots)
+        kernels.near_pair_keys(np.zeros((2, 3)), 1.0, np.zeros((0, 0), dtype=bool))
+        if f._table is not None:
+            _changed_slots(f._table, f._table, f.layout.n_slots)
         kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
         one = np.zeros(1, dtype=np.int64)
         order, bounds = kernels.row_components(one, one, -np.ones(1, dtype=np.int64), 1)
@@ -951,14 +940,11 @@ class QPFilter:
 
     # ---- the pair set and the layout -------------------------------------------------
 
-    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
-        n <= 30; else the range pairs and the pairs within braking reach plus the distance
-        two agents can close until the next check (PAIR_REFRESH steps). A pair further
-        apart has no row that any velocity of the acceleration box could break before
+    def _pair_radius(self, v: np.ndarray) -> float:
+        """Distance (m) within which a pair may need rows before the next check (n > 30): braking
+        reach plus the distance two agents can close until then (PAIR_REFRESH steps). A pair
+        further apart has no row that any velocity of the acceleration box could break before
         then, so leaving it out drops nothing."""
-        if self._all_pairs:
-            return np.column_stack(np.triu_indices(self.n, 1))
         lim = self.limits
         v_dev = float(np.sqrt(np.einsum("ic,ic->i", v - v.mean(0), v - v.mean(0))).max(initial=0.0))
         rel = 2 * v_dev + 2 * lim.a_min * lim.dt
@@ -968,31 +954,39 @@ class QPFilter:
         # closing speed s within the period, both agents accelerating
         s = 2 * v_dev + 2 * float(np.linalg.norm(lim.a_max)) * (PAIR_REFRESH + 1) * lim.dt
         strict = max(s**2 / (2 * lim.a_brake) + 1.5 * s * lim.dt, s * lim.dt / lim.kappa)
-        radius = max(radius, 2 * lim.R_S + strict + closing)
-        near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
-        return np.concatenate([self._pairs_fixed, np.sort(near, axis=1)])
+        return max(radius, 2 * lim.R_S + strict + closing)
+
+    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
+        n <= 30; else the range pairs and the pairs within ``_pair_radius``."""
+        if self._all_pairs:
+            return np.column_stack(np.triu_indices(self.n, 1))
+        keys = kernels.near_pair_keys(p, self._pair_radius(v), np.zeros((0, 0), dtype=bool))
+        return np.concatenate([self._pairs_fixed, np.column_stack([keys // self.n, keys % self.n])])
 
     def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
         if self.layout is not None and (self._all_pairs or self.k < self._next_pair_check):
             return False  # every pair has its slot already, or the last check still covers now
         self._next_pair_check = self.k + PAIR_REFRESH
-        wanted = self._wanted_pairs(p, v)
-        wanted = wanted[wanted[:, 0] < wanted[:, 1]]
-        keys = wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1]
         if self.layout is not None:
-            new = ~self._laid[wanted[:, 0], wanted[:, 1]]
-            if not new.any():
-                return False
             # Keep the pairs already laid out (their rows just open when not needed):
             # dropping them made pairs leave and come back, each time a new OSQP setup.
-            keys = np.concatenate([self._laid_keys, keys[new]])
+            # The range pairs are laid out from the first layout on, so only pairs within
+            # the radius that have no slot yet are new (found in one compiled pass).
+            new = kernels.near_pair_keys(p, self._pair_radius(v), self._laid)
+            if not len(new):
+                return False
+            keys = np.sort(np.concatenate([self._laid_keys, new]))  # disjoint, both unique
         else:
+            wanted = self._wanted_pairs(p, v)
+            wanted = wanted[wanted[:, 0] < wanted[:, 1]]
             self._laid = np.zeros((self.n, self.n), dtype=bool)
+            new = keys = np.unique(wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1])
         # the pairs as sorted keys i n + j, i < j (row-major); the (n, n) table only answers
         # membership (its triu and nonzero cost ~4 ms per new layout at n = 1000)
-        self._laid_keys = np.unique(keys)
-        pairs = np.column_stack([self._laid_keys // self.n, self._laid_keys % self.n]).astype(int).reshape(-1, 2)
-        self._laid[pairs[:, 0], pairs[:, 1]] = True
+        self._laid_keys = keys
+        self._laid[new // self.n, new % self.n] = True
+        pairs = np.column_stack([keys // self.n, keys % self.n]).astype(int).reshape(-1, 2)
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         self.layout = RowLayout.build(self.n, self.K_rows, pairs, rp)
         return True

@@ -904,3 +904,138 @@ def certify_rows(v0, scale, z, Ji, row_i, row_j, b, rows, active_tol):
         if res <= active_tol:
             active += 1
     return v, slack, active
+
+
+@njit(cache=True)
+def near_pair_keys(p, radius, laid):
+    """Keys i n + j (i < j, ascending) of the agent pairs within ``radius`` (m) of each other,
+    |p_i - p_j|^2 <= radius^2, that ``laid`` (n, n) does not mark (an empty (0, 0) ``laid``
+    marks none).
+
+    A uniform grid of cells at least ``radius`` wide (coarser when the cloud is spread out,
+    at most ~2 n cells): a pair within ``radius`` lies in the same or neighbouring cells,
+    so every such pair is found, each once, at O(n + pairs) cost.
+    """
+    n = p.shape[0]
+    if n < 2:
+        return np.zeros(0, dtype=np.int64)
+    check = laid.shape[0] == n
+    lo = np.empty(3)
+    span = np.empty(3)
+    for c in range(3):
+        lo[c] = p[:, c].min()
+        span[c] = p[:, c].max() - lo[c]
+    cell = max(radius, 1e-9)
+    while True:
+        total = 1.0
+        for c in range(3):
+            total *= math.floor(span[c] / cell) + 1.0
+        if total <= 2.0 * n + 8.0:
+            break
+        cell *= 1.5
+    dims = np.empty(3, dtype=np.int64)
+    for c in range(3):
+        dims[c] = int(math.floor(span[c] / cell)) + 1
+    ncell = dims[0] * dims[1] * dims[2]
+    cx = np.empty((n, 3), dtype=np.int64)
+    cid = np.empty(n, dtype=np.int64)
+    count = np.zeros(ncell + 1, dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            cx[i, c] = min(int((p[i, c] - lo[c]) / cell), dims[c] - 1)
+        cid[i] = (cx[i, 0] * dims[1] + cx[i, 1]) * dims[2] + cx[i, 2]
+        count[cid[i] + 1] += 1
+    for k in range(ncell):
+        count[k + 1] += count[k]
+    fill = count[:ncell].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):  # ascending agent order within each cell
+        members[fill[cid[i]]] = i
+        fill[cid[i]] += 1
+    r2 = radius * radius
+    out = np.empty(max(16, 4 * n), dtype=np.int64)
+    m = 0
+    for i in range(n):
+        for a in range(max(cx[i, 0] - 1, 0), min(cx[i, 0] + 2, dims[0])):
+            for b in range(max(cx[i, 1] - 1, 0), min(cx[i, 1] + 2, dims[1])):
+                for e in range(max(cx[i, 2] - 1, 0), min(cx[i, 2] + 2, dims[2])):
+                    q = (a * dims[1] + b) * dims[2] + e
+                    for t in range(count[q], count[q + 1]):
+                        j = members[t]
+                        if j <= i or (check and laid[i, j]):
+                            continue
+                        d0 = p[i, 0] - p[j, 0]
+                        d1 = p[i, 1] - p[j, 1]
+                        d2 = p[i, 2] - p[j, 2]
+                        if d0 * d0 + d1 * d1 + d2 * d2 <= r2:
+                            if m == out.shape[0]:
+                                grown = np.empty(2 * m, dtype=np.int64)
+                                grown[:m] = out
+                                out = grown
+                            out[m] = i * n + j
+                            m += 1
+    return np.sort(out[:m])
+
+
+@njit(cache=True)
+def slot_table_arrays(cand, n, K, pairs, centers, radii, is_sphere, R_S, exact_shapes, lay_slot):
+    """The arrays of :func:`safeform.filter.qp.filter.slot_table` in one pass.
+
+    cand (n K,) obstacle per obstacle slot (-1: empty), pairs (P, 2), lay_slot (M,) the
+    slot of each row. Returns me, fixed, other_agent, radius (per slot), active, obstacle
+    (per row) and the exact slots (non-sphere obstacles, radius R_S; only when
+    ``exact_shapes``).
+    """
+    nO = n * K
+    P = pairs.shape[0]
+    S = nO + P
+    me = np.empty(S, dtype=np.int64)
+    other = np.empty(S, dtype=np.int64)
+    fixed = np.zeros((S, 3))
+    radius = np.empty(S)
+    n_exact = 0
+    for s in range(nO):
+        o = cand[s]
+        safe = o if o >= 0 else 0
+        me[s] = s // K
+        other[s] = -1
+        for c in range(3):
+            fixed[s, c] = centers[safe, c]
+        radius[s] = radii[safe] + R_S
+        if exact_shapes and o >= 0 and not is_sphere[safe]:
+            radius[s] = R_S
+            n_exact += 1
+    for k in range(P):
+        me[nO + k] = pairs[k, 0]
+        other[nO + k] = pairs[k, 1]
+        radius[nO + k] = 2.0 * R_S
+    M = lay_slot.shape[0]
+    active = np.ones(M, dtype=np.bool_)
+    obstacle = np.full(M, -1, dtype=np.int64)
+    for r in range(M):
+        s = lay_slot[r]
+        if s < nO:
+            active[r] = cand[s] >= 0
+            obstacle[r] = cand[s]
+    exact = np.empty(n_exact, dtype=np.int64)
+    m = 0
+    if n_exact:
+        for s in range(nO):
+            o = cand[s]
+            if o >= 0 and not is_sphere[o]:
+                exact[m] = s
+                m += 1
+    return me, fixed, other, radius, active, obstacle, exact
+
+
+@njit(cache=True)
+def changed_slots(me0, other0, fixed0, radius0, obstacle0, active0, me1, other1, fixed1, radius1, obstacle1,
+                  active1, S):
+    """Slots (bool, (S,)) whose comparison differs between two slot tables: agent, other
+    agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
+    out = np.zeros(S, dtype=np.bool_)
+    for s in range(S):
+        out[s] = (me0[s] != me1[s] or other0[s] != other1[s] or radius0[s] != radius1[s]
+                  or fixed0[s, 0] != fixed1[s, 0] or fixed0[s, 1] != fixed1[s, 1] or fixed0[s, 2] != fixed1[s, 2]
+                  or obstacle0[s] != obstacle1[s] or active0[s] != active1[s])
+    return out
