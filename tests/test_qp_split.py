@@ -108,3 +108,24 @@ def test_the_slot_table_kernel_matches_its_definition():
     moved = Q.SlotTable(tb.me, tb.fixed + (np.arange(len(tb.fixed)) == 5)[:, None], tb.other_agent, tb.radius,
                         tb.active, tb.obstacle, tb.pair_slots)
     assert np.array_equal(np.flatnonzero(Q._changed_slots(tb, moved, lay.n_slots)), [5])
+
+
+def test_the_compiled_cylinder_distance_has_the_geometry_bits():
+    """kernels.cylinder_surface against safeform.world.geometry.cylinder_distance to the bit
+    (signs of zeros included): outside, inside near the wall and near a cap, on the axis."""
+    from safeform.world.geometry import cylinder_distance
+    rng = np.random.default_rng(1)
+    K = 30
+    origin = rng.uniform(-3, 3, (K, 3))
+    half = np.column_stack([rng.uniform(0.2, 1, K), np.zeros(K), rng.uniform(0.5, 3, K)])
+    p = rng.uniform(-5, 5, (5000, 3))
+    ob = rng.integers(0, K, len(p))
+    ob[:20] = np.arange(20)
+    p[:10] = origin[:10]  # the centre: inside, on the axis
+    p[10:20, :2] = origin[10:20, :2]  # on the axis, above or below
+    p[20:40] = origin[ob[20:40]] + rng.uniform(-0.2, 0.2, (20, 3))  # inside
+    ag = np.arange(len(p))
+    d, nrm, _ = cylinder_distance(p, origin[ob], half[ob, 0], half[ob, 2])
+    d2, nrm2 = kernels.cylinder_surface(p, ag, ob, origin, half)
+    assert (d < 0).any() and (d > 0).any()
+    assert np.array_equal(d, d2) and np.array_equal(nrm, nrm2) and np.array_equal(np.signbit(nrm), np.signbit(nrm2))

@@ -110,7 +110,7 @@ from safeform.filter.qp import kernels
 from safeform.filter.base import (REASON_NOMINAL, REASON_NON_FINITE, REASON_OVERSPEED, REASON_SOLVER_ERROR,
                                   REASON_SOLVER_STATUS, REASON_UNFINISHED, STATUS_FALLBACK, STATUS_OK, STATUS_SLACK,
                                   FilterInputError, FilterStep)
-from safeform.world.geometry import SPHERE, ObstacleSet
+from safeform.world.geometry import CYLINDER, SPHERE, ObstacleSet
 from safeform.world.scenario import Scenario
 
 #: Row kinds (the ``kind`` array of a layout). An obstacle or separation row carries both
@@ -318,6 +318,20 @@ def braking_reach(speed: np.ndarray, limits: FilterLimits, horizon: float) -> np
     return np.maximum(usual, strict + vnorm * horizon + limits.R_S)
 
 
+def exact_surface(obstacles: ObstacleSet, p: np.ndarray, agents: np.ndarray,
+                  index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (E,) and outward normal (E, 3) of agents ``agents`` (E,) at ``p`` to
+    obstacles ``index`` (E,): ``ObstacleSet.surface_distance``, in one compiled pass when
+    they are all cylinders (kernels.cylinder_surface, the same bits)."""
+    index = np.asarray(index, dtype=np.int64)
+    if len(index) and (obstacles.kind[index] == CYLINDER).all():
+        # the set's own cylinder arrays (axis midpoints; radius, -, half height)
+        return kernels.cylinder_surface(p, np.asarray(agents, dtype=np.int64), index, obstacles._origin,
+                                        obstacles._half)
+    d, n, _ = obstacles.surface_distance(p[agents], index)
+    return d, n
+
+
 def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: ObstacleSet, limits: FilterLimits,
                         horizon: float, with_dropped: bool = False):
     """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
@@ -372,7 +386,7 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
         exact = valid & (obstacles.kind[safe] != SPHERE) & (h + limits.R_S <= reach[:, None])
         ii, kk = np.nonzero(exact)
         if len(ii):
-            sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
+            sd, sn = exact_surface(obstacles, p, ii, safe[ii, kk])
             h[ii, kk] = sd - limits.R_S
             closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
     kept, dropped = kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
@@ -911,7 +925,8 @@ class QPFilter:
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold,
-                    kernels.slot_table_arrays, kernels.changed_slots, kernels.near_pair_keys)
+                    kernels.slot_table_arrays, kernels.changed_slots, kernels.near_pair_keys,
+                    kernels.cylinder_surface)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
             compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
@@ -931,6 +946,7 @@ class QPFilter:
             _changed_slots(f._table, f._table, f.layout.n_slots)
         kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
         one = np.zeros(1, dtype=np.int64)
+        kernels.cylinder_surface(np.zeros((1, 3)), one, one, np.zeros((1, 3)), np.ones((1, 3)))
         order, bounds = kernels.row_components(one, one, -np.ones(1, dtype=np.int64), 1)
         kernels.parts_hold(np.zeros(3), 0, one, -np.ones(1, dtype=np.int64), np.zeros(3), np.zeros(1), 0.0, order,
                            bounds)
@@ -1059,7 +1075,7 @@ class QPFilter:
             ex_dist, ex_nrm = np.zeros(dropped.shape), np.zeros(dropped.shape + (3,))
             ii, mm = np.nonzero((dropped >= 0) & ~self._sphere[np.maximum(dropped, 0)])
             if len(ii):
-                ex_dist[ii, mm], ex_nrm[ii, mm], _ = self.obstacles.surface_distance(p[ii], dropped[ii, mm])
+                ex_dist[ii, mm], ex_nrm[ii, mm] = exact_surface(self.obstacles, p, ii, dropped[ii, mm])
         return kernels.dropped_violations(p, v_out, dropped, self.obstacles.centers, self.obstacles.radii,
                                           self._sphere, ex_dist, ex_nrm, lim.R_S, lim.a_max, lim.braking_fraction,
                                           lim.kappa, lim.dt)
@@ -1118,7 +1134,7 @@ class QPFilter:
         if ex is not None and len(ex):
             # Boxes, cylinders, meshes: the exact surface's signed distance and normal
             # (see safety_rows), evaluated before the compiled call.
-            ex_dist, ex_nrm, _ = self.obstacles.surface_distance(p[tb.me[ex]], tb.slot_obstacle)
+            ex_dist, ex_nrm = exact_surface(self.obstacles, p, tb.me[ex], tb.slot_obstacle)
             exact = (ex.astype(np.int64), ex_dist, np.ascontiguousarray(ex_nrm))
         else:
             exact = ws.no_exact

@@ -937,7 +937,7 @@ def near_pair_keys(p, radius, laid):
     for c in range(3):
         dims[c] = int(math.floor(span[c] / cell)) + 1
     ncell = dims[0] * dims[1] * dims[2]
-    cx = np.empty((n, 3), dtype=np.int64)
+    cx = np.empty((n, 3), dtype=np.int64)  # cell coordinates
     cid = np.empty(n, dtype=np.int64)
     count = np.zeros(ncell + 1, dtype=np.int64)
     for i in range(n):
@@ -952,28 +952,52 @@ def near_pair_keys(p, radius, laid):
     for i in range(n):  # ascending agent order within each cell
         members[fill[cid[i]]] = i
         fill[cid[i]] += 1
+    ps = np.empty((n, 3))
+    for t in range(n):
+        ps[t] = p[members[t]]
     r2 = radius * radius
     out = np.empty(max(16, 4 * n), dtype=np.int64)
     m = 0
-    for i in range(n):
-        for a in range(max(cx[i, 0] - 1, 0), min(cx[i, 0] + 2, dims[0])):
-            for b in range(max(cx[i, 1] - 1, 0), min(cx[i, 1] + 2, dims[1])):
-                for e in range(max(cx[i, 2] - 1, 0), min(cx[i, 2] + 2, dims[2])):
-                    q = (a * dims[1] + b) * dims[2] + e
-                    for t in range(count[q], count[q + 1]):
-                        j = members[t]
-                        if j <= i or (check and laid[i, j]):
+    # each cell against itself and its 13 neighbours that follow it (da, db, de) > 0 in
+    # lexicographic order: every neighbouring pair of cells once
+    for ca in range(dims[0]):
+        for cb in range(dims[1]):
+            for ce in range(dims[2]):
+                q = (ca * dims[1] + cb) * dims[2] + ce
+                if count[q] == count[q + 1]:
+                    continue
+                for da in range(0, 2):
+                    a = ca + da
+                    if a >= dims[0]:
+                        continue
+                    for db in range(-1 if da else 0, 2):
+                        b = cb + db
+                        if b < 0 or b >= dims[1]:
                             continue
-                        d0 = p[i, 0] - p[j, 0]
-                        d1 = p[i, 1] - p[j, 1]
-                        d2 = p[i, 2] - p[j, 2]
-                        if d0 * d0 + d1 * d1 + d2 * d2 <= r2:
-                            if m == out.shape[0]:
-                                grown = np.empty(2 * m, dtype=np.int64)
-                                grown[:m] = out
-                                out = grown
-                            out[m] = i * n + j
-                            m += 1
+                        for de in range(-1 if (da or db) else 0, 2):
+                            e = ce + de
+                            if e < 0 or e >= dims[2]:
+                                continue
+                            q2 = (a * dims[1] + b) * dims[2] + e
+                            same = q2 == q
+                            for t in range(count[q], count[q + 1]):
+                                i = members[t]
+                                for u in range(t + 1 if same else count[q2], count[q2 + 1]):
+                                    d0 = ps[t, 0] - ps[u, 0]
+                                    d1 = ps[t, 1] - ps[u, 1]
+                                    d2 = ps[t, 2] - ps[u, 2]
+                                    if d0 * d0 + d1 * d1 + d2 * d2 > r2:
+                                        continue
+                                    j = members[u]
+                                    lo_, hi_ = (i, j) if i < j else (j, i)
+                                    if check and laid[lo_, hi_]:
+                                        continue
+                                    if m == out.shape[0]:
+                                        grown = np.empty(2 * m, dtype=np.int64)
+                                        grown[:m] = out
+                                        out = grown
+                                    out[m] = lo_ * n + hi_
+                                    m += 1
     return np.sort(out[:m])
 
 
@@ -1039,3 +1063,53 @@ def changed_slots(me0, other0, fixed0, radius0, obstacle0, active0, me1, other1,
                   or fixed0[s, 0] != fixed1[s, 0] or fixed0[s, 1] != fixed1[s, 1] or fixed0[s, 2] != fixed1[s, 2]
                   or obstacle0[s] != obstacle1[s] or active0[s] != active1[s])
     return out
+
+
+@njit(cache=True)
+def cylinder_surface(p, agent, obstacle, origin, half):
+    """Signed distance (E,) and outward normal (E, 3) of agents ``agent`` (E,) to vertical
+    cylinders ``obstacle`` (E,): :func:`safeform.world.geometry.cylinder_distance` in one
+    compiled pass, the same operations in the same order, so the same bits. (NumPy's
+    einsum "pc,pc->p" over three columns sums (a0 b0 + a2 b2) + a1 b1 in this build; the
+    norms here do too. tests/test_qp_split.py compares the bits.)
+
+    origin (K, 3) axis midpoints, half (K, 3) with the radius in column 0 and the half
+    height in column 2.
+    """
+    E = agent.shape[0]
+    dist = np.empty(E)
+    nrm = np.empty((E, 3))
+    for e in range(E):
+        i, o = agent[e], obstacle[e]
+        x0 = p[i, 0] - origin[o, 0]
+        x1 = p[i, 1] - origin[o, 1]
+        x2 = p[i, 2] - origin[o, 2]
+        r, hz = half[o, 0], half[o, 2]
+        rho = math.sqrt(x0 * x0 + x1 * x1 + 0.0 * 0.0)
+        m = max(rho, 1e-300)
+        if rho <= 1e-12:
+            u0, u1, u2 = 1.0, 0.0, 0.0
+        else:
+            u0, u1, u2 = x0 / m, x1 / m, 0.0 / m
+        dr = rho - r
+        dz = abs(x2) - hz
+        sz = 1.0 if x2 >= 0 else -1.0
+        if dr > 0 or dz > 0:
+            k = min(rho, r)
+            g0 = x0 - k * u0
+            g1 = x1 - k * u1
+            g2 = x2 - min(max(x2, -hz), hz)
+            nd = math.sqrt((g0 * g0 + g2 * g2) + g1 * g1)
+            md = max(nd, 1e-300)
+            dist[e] = nd
+            if nd <= 1e-12:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = 0.0, 0.0, 1.0
+            else:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = g0 / md, g1 / md, g2 / md
+        else:
+            dist[e] = max(dr, dz)
+            if dr >= dz:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = u0, u1, u2
+            else:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = sz * 0.0, sz * 0.0, sz * 1.0
+    return dist, nrm
