@@ -466,7 +466,7 @@ def safety_rows(
         # the half-space n . (p + dt v - q) >= (1 - kappa) (dist - R_S) + R_S about the
         # nearest point q: an exact lower bound for a convex shape (the signed distance is
         # convex), the local first-order barrier for a non-convex mesh.
-        dist[ex], nrm[ex], _ = obstacles.surface_distance(p[table.me[ex]], table.slot_obstacle)
+        dist[ex], nrm[ex] = exact_surface(obstacles, p, table.me[ex], table.slot_obstacle)
     # Slot rows (obstacle, separation): the CBF bound -kappa h / dt and the braking bound
     # -braking_speed(h, a_n) constrain the same n . v (the braking row's normal is the CBF
     # row's), so one row takes the larger. Braking along n can use the whole per-axis box:
