@@ -129,3 +129,19 @@ def test_the_compiled_cylinder_distance_has_the_geometry_bits():
     d2, nrm2 = kernels.cylinder_surface(p, ag, ob, origin, half)
     assert (d < 0).any() and (d > 0).any()
     assert np.array_equal(d, d2) and np.array_equal(nrm, nrm2) and np.array_equal(np.signbit(nrm), np.signbit(nrm2))
+
+
+def test_exact_entries_are_the_broad_phase_mask():
+    """kernels.exact_entries is np.nonzero of valid & non-sphere & (h + R_S <= reach)."""
+    rng = np.random.default_rng(2)
+    n, kq, K = 50, 12, 9
+    idx = rng.integers(0, K + 1, (n, kq))
+    valid = idx < K
+    h = rng.uniform(-1, 5, (n, kq))
+    reach = rng.uniform(0, 4, n)
+    sphere = rng.random(K + 1) < 0.4
+    ii, kk = kernels.exact_entries(idx, valid, h, reach, sphere, 0.2)
+    want = valid & ~sphere[np.where(valid, idx, 0)] & (h + 0.2 <= reach[:, None])
+    assert want.any() and (~want).any()
+    wi, wk = np.nonzero(want)
+    assert np.array_equal(ii, wi) and np.array_equal(kk, wk)

@@ -376,17 +376,16 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
         # A shape's bounding sphere can be much larger than the shape, so the nearest
         # centres may miss a wall the agent is about to touch: every non-sphere joins the
         # pool, with its exact distance.
-        idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
+        if idx.shape[1]:
+            idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
         idx = np.concatenate([idx, np.broadcast_to(obstacles.non_spheres, (n, len(obstacles.non_spheres)))], axis=1)
     idx = np.ascontiguousarray(idx, dtype=np.int64)
     h, closing, valid = kernels.candidate_geometry(p, v, idx, obstacles.centers, obstacles.radii, limits.R_S)
     if len(obstacles.non_spheres):
         # bounding-sphere lower bound first; the exact query only where it may matter
-        safe = np.where(valid, idx, 0)
-        exact = valid & (obstacles.kind[safe] != SPHERE) & (h + limits.R_S <= reach[:, None])
-        ii, kk = np.nonzero(exact)
+        ii, kk = kernels.exact_entries(idx, valid, h, reach, obstacles.kind == SPHERE, limits.R_S)
         if len(ii):
-            sd, sn = exact_surface(obstacles, p, ii, safe[ii, kk])
+            sd, sn = exact_surface(obstacles, p, ii, idx[ii, kk])
             h[ii, kk] = sd - limits.R_S
             closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
     kept, dropped = kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
@@ -926,7 +925,7 @@ class QPFilter:
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
                     kernels.dropped_violations, kernels.row_components, kernels.parts_hold,
                     kernels.slot_table_arrays, kernels.changed_slots, kernels.near_pair_keys,
-                    kernels.cylinder_surface)
+                    kernels.cylinder_surface, kernels.exact_entries)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
             compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
@@ -947,6 +946,8 @@ class QPFilter:
         kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
         one = np.zeros(1, dtype=np.int64)
         kernels.cylinder_surface(np.zeros((1, 3)), one, one, np.zeros((1, 3)), np.ones((1, 3)))
+        kernels.exact_entries(np.zeros((1, 1), dtype=np.int64), np.ones((1, 1), dtype=bool), np.zeros((1, 1)),
+                              np.ones(1), np.ones(1, dtype=bool), 0.1)
         order, bounds = kernels.row_components(one, one, -np.ones(1, dtype=np.int64), 1)
         kernels.parts_hold(np.zeros(3), 0, one, -np.ones(1, dtype=np.int64), np.zeros(3), np.zeros(1), 0.0, order,
                            bounds)

@@ -1113,3 +1113,26 @@ def cylinder_surface(p, agent, obstacle, origin, half):
             else:
                 nrm[e, 0], nrm[e, 1], nrm[e, 2] = sz * 0.0, sz * 0.0, sz * 1.0
     return dist, nrm
+
+
+@njit(cache=True)
+def exact_entries(idx, valid, h, reach, is_sphere, R_S):
+    """The pool entries (ii, kk), in row-major order, whose exact distance the broad phase
+    needs: valid, not a sphere, and the bounding sphere's surface within reach
+    (h + R_S <= reach[i])."""
+    n, kq = idx.shape
+    m = 0
+    for i in range(n):
+        for k in range(kq):
+            if valid[i, k] and not is_sphere[idx[i, k]] and h[i, k] + R_S <= reach[i]:
+                m += 1
+    ii = np.empty(m, dtype=np.int64)
+    kk = np.empty(m, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        for k in range(kq):
+            if valid[i, k] and not is_sphere[idx[i, k]] and h[i, k] + R_S <= reach[i]:
+                ii[m] = i
+                kk[m] = k
+                m += 1
+    return ii, kk
