@@ -105,13 +105,12 @@ from functools import cached_property
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from safeform.filter.qp import kernels
 from safeform.filter.base import (REASON_NOMINAL, REASON_NON_FINITE, REASON_OVERSPEED, REASON_SOLVER_ERROR,
                                   REASON_SOLVER_STATUS, REASON_UNFINISHED, STATUS_FALLBACK, STATUS_OK, STATUS_SLACK,
                                   FilterInputError, FilterStep)
-from safeform.world.geometry import SPHERE, ObstacleSet
+from safeform.world.geometry import CYLINDER, SPHERE, ObstacleSet
 from safeform.world.scenario import Scenario
 
 #: Row kinds (the ``kind`` array of a layout). An obstacle or separation row carries both
@@ -319,6 +318,20 @@ def braking_reach(speed: np.ndarray, limits: FilterLimits, horizon: float) -> np
     return np.maximum(usual, strict + vnorm * horizon + limits.R_S)
 
 
+def exact_surface(obstacles: ObstacleSet, p: np.ndarray, agents: np.ndarray,
+                  index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (E,) and outward normal (E, 3) of agents ``agents`` (E,) at ``p`` to
+    obstacles ``index`` (E,): ``ObstacleSet.surface_distance``, in one compiled pass when
+    they are all cylinders (kernels.cylinder_surface, the same bits)."""
+    index = np.asarray(index, dtype=np.int64)
+    if len(index) and (obstacles.kind[index] == CYLINDER).all():
+        # the set's own cylinder arrays (axis midpoints; radius, -, half height)
+        return kernels.cylinder_surface(p, np.asarray(agents, dtype=np.int64), index, obstacles._origin,
+                                        obstacles._half)
+    d, n, _ = obstacles.surface_distance(p[agents], index)
+    return d, n
+
+
 def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: ObstacleSet, limits: FilterLimits,
                         horizon: float, with_dropped: bool = False):
     """Broad phase: for each agent, up to K obstacles that may matter within ``horizon`` s.
@@ -363,17 +376,16 @@ def obstacle_candidates(p: np.ndarray, v: np.ndarray, K: int, obstacles: Obstacl
         # A shape's bounding sphere can be much larger than the shape, so the nearest
         # centres may miss a wall the agent is about to touch: every non-sphere joins the
         # pool, with its exact distance.
-        idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
+        if idx.shape[1]:
+            idx = np.where(np.isin(idx, obstacles.non_spheres), len(obstacles), idx)
         idx = np.concatenate([idx, np.broadcast_to(obstacles.non_spheres, (n, len(obstacles.non_spheres)))], axis=1)
     idx = np.ascontiguousarray(idx, dtype=np.int64)
     h, closing, valid = kernels.candidate_geometry(p, v, idx, obstacles.centers, obstacles.radii, limits.R_S)
     if len(obstacles.non_spheres):
         # bounding-sphere lower bound first; the exact query only where it may matter
-        safe = np.where(valid, idx, 0)
-        exact = valid & (obstacles.kind[safe] != SPHERE) & (h + limits.R_S <= reach[:, None])
-        ii, kk = np.nonzero(exact)
+        ii, kk = kernels.exact_entries(idx, valid, h, reach, obstacles.kind == SPHERE, limits.R_S)
         if len(ii):
-            sd, sn, _ = obstacles.surface_distance(p[ii], safe[ii, kk])
+            sd, sn = exact_surface(obstacles, p, ii, idx[ii, kk])
             h[ii, kk] = sd - limits.R_S
             closing[ii, kk] = np.maximum(-np.einsum("mc,mc->m", sn, v[ii]), 0.0)
     kept, dropped = kernels.most_urgent(idx, h, closing, valid, reach, limits.R_S, limits.a_brake, vnorm * horizon, K)
@@ -411,25 +423,15 @@ def slot_table(layout: RowLayout, candidates: np.ndarray, obstacles: ObstacleSet
     lay = layout
     n, K = lay.n, lay.K_obs
     nO = n * K
-    cand = np.asarray(candidates, dtype=int).reshape(-1)[:nO] if nO else np.zeros(0, int)
-    has_obs = cand >= 0
-    safe = np.where(has_obs, cand, 0)
-    I, J = lay.pairs[:, 0], lay.pairs[:, 1]
-    centers = obstacles.centers[safe] if nO else np.zeros((0, 3))
-    radii = obstacles.radii[safe] + limits.R_S if nO else np.zeros(0)
-    fixed = np.concatenate([centers, np.zeros((len(I), 3))])
-    radius = np.concatenate([radii, np.full(len(I), 2 * limits.R_S)])
-    me = np.concatenate([np.repeat(np.arange(n), K), I]).astype(int)
-    other_agent = np.concatenate([np.full(nO, -1), J]).astype(int)
-    active = np.ones(lay.M, dtype=bool)
-    obstacle = np.full(lay.M, -1)
-    is_obs = lay.slot < nO
-    active[is_obs] = has_obs[lay.slot[is_obs]]
-    obstacle[is_obs] = cand[lay.slot[is_obs]]
-    exact = np.flatnonzero(has_obs & (obstacles.kind[safe] != SPHERE)) if nO and not obstacles.all_spheres else np.zeros(0, int)
-    if len(exact):
-        radius[exact] = limits.R_S
-    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(I)),
+    cand = np.asarray(candidates, dtype=np.int64).reshape(-1)[:nO] if nO else np.zeros(0, np.int64)
+    exact_shapes = bool(nO) and not obstacles.all_spheres
+    centers = obstacles.centers if len(obstacles) else np.zeros((1, 3))
+    radii = obstacles.radii if len(obstacles) else np.zeros(1)
+    sphere = obstacles.kind == SPHERE if len(obstacles) else np.ones(1, bool)
+    me, fixed, other_agent, radius, active, obstacle, exact = kernels.slot_table_arrays(
+        np.ascontiguousarray(cand), n, K, np.ascontiguousarray(lay.pairs, dtype=np.int64), centers, radii, sphere,
+        float(limits.R_S), exact_shapes, np.ascontiguousarray(lay.slot, dtype=np.int64))
+    return SlotTable(me, fixed, other_agent, radius, active, obstacle, slice(nO, nO + len(lay.pairs)),
                      exact_slots=exact, slot_obstacle=cand[exact])
 
 
@@ -463,7 +465,7 @@ def safety_rows(
         # the half-space n . (p + dt v - q) >= (1 - kappa) (dist - R_S) + R_S about the
         # nearest point q: an exact lower bound for a convex shape (the signed distance is
         # convex), the local first-order barrier for a non-convex mesh.
-        dist[ex], nrm[ex], _ = obstacles.surface_distance(p[table.me[ex]], table.slot_obstacle)
+        dist[ex], nrm[ex] = exact_surface(obstacles, p, table.me[ex], table.slot_obstacle)
     # Slot rows (obstacle, separation): the CBF bound -kappa h / dt and the braking bound
     # -braking_speed(h, a_n) constrain the same n . v (the braking row's normal is the CBF
     # row's), so one row takes the larger. Braking along n can use the whole per-axis box:
@@ -808,10 +810,8 @@ SKIP_ANCHOR_EVERY = 20
 def _changed_slots(old: "SlotTable", new: "SlotTable", S: int) -> np.ndarray:
     """Slots (bool, (S,)) whose comparison differs between two tables of one layout: agent,
     other agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
-    return ((old.me != new.me) | (old.other_agent != new.other_agent) | (old.radius != new.radius)
-            | (old.fixed != new.fixed).any(axis=1) | (old.obstacle[:S] != new.obstacle[:S])
-            | (old.active[:S] != new.active[:S]))
-
+    return kernels.changed_slots(old.me, old.other_agent, old.fixed, old.radius, old.obstacle, old.active,
+                                 new.me, new.other_agent, new.fixed, new.radius, new.obstacle, new.active, S)
 
 def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTable", ws: "_Workspace",
                    lay: "RowLayout", tb: "SlotTable") -> bool:
@@ -829,9 +829,7 @@ def _carry_budgets(old_ws: "_Workspace", old_lay: "RowLayout", old_tb: "SlotTabl
     if len(old_keys) and (at.max() >= len(new_keys) or not np.array_equal(new_keys[at], old_keys)):
         return False
     ws.budget[:] = -1.0
-    same = ((old_tb.me[:nO] == tb.me[:nO]) & (old_tb.other_agent[:nO] == tb.other_agent[:nO])
-            & (old_tb.radius[:nO] == tb.radius[:nO]) & (old_tb.fixed[:nO] == tb.fixed[:nO]).all(axis=1)
-            & (old_tb.obstacle[:nO] == tb.obstacle[:nO]) & (old_tb.active[:nO] == tb.active[:nO]))
+    same = ~_changed_slots(old_tb, tb, nO)
     ws.budget[:nO][same] = old_ws.budget[:nO][same]
     ws.budget[nO + at] = old_ws.budget[nO + np.arange(len(old_keys))]
     ws.rhs[:] = -np.inf
@@ -925,7 +923,9 @@ class QPFilter:
         in this process.
         """
         compiled = (kernels.prepare_step, kernels.check_state, kernels.keep_slots, kernels.place,
-                    kernels.dropped_violations, kernels.row_components, kernels.parts_hold)
+                    kernels.dropped_violations, kernels.row_components, kernels.parts_hold,
+                    kernels.slot_table_arrays, kernels.changed_slots, kernels.near_pair_keys,
+                    kernels.cylinder_surface, kernels.exact_entries)
         if self.skip_open_rows and self.scenario.n > SPLIT_ABOVE:
             compiled += (kernels.prepare_step_skip, kernels.certify_rows)
         if all(k.signatures for k in compiled):
@@ -940,8 +940,14 @@ class QPFilter:
         # step, a broad phase with more obstacles than slots
         slots = np.full((1, 2), -1, dtype=np.int64)
         kernels.keep_slots(slots, slots)
+        kernels.near_pair_keys(np.zeros((2, 3)), 1.0, np.zeros((0, 0), dtype=bool))
+        if f._table is not None:
+            _changed_slots(f._table, f._table, f.layout.n_slots)
         kernels.place(np.zeros(3), np.arange(3, dtype=np.int64), -np.ones(3), np.ones(3), np.zeros(3))
         one = np.zeros(1, dtype=np.int64)
+        kernels.cylinder_surface(np.zeros((1, 3)), one, one, np.zeros((1, 3)), np.ones((1, 3)))
+        kernels.exact_entries(np.zeros((1, 1), dtype=np.int64), np.ones((1, 1), dtype=bool), np.zeros((1, 1)),
+                              np.ones(1), np.ones(1, dtype=bool), 0.1)
         order, bounds = kernels.row_components(one, one, -np.ones(1, dtype=np.int64), 1)
         kernels.parts_hold(np.zeros(3), 0, one, -np.ones(1, dtype=np.int64), np.zeros(3), np.zeros(1), 0.0, order,
                            bounds)
@@ -951,14 +957,11 @@ class QPFilter:
 
     # ---- the pair set and the layout -------------------------------------------------
 
-    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
-        n <= 30; else the range pairs and the pairs within braking reach plus the distance
-        two agents can close until the next check (PAIR_REFRESH steps). A pair further
-        apart has no row that any velocity of the acceleration box could break before
+    def _pair_radius(self, v: np.ndarray) -> float:
+        """Distance (m) within which a pair may need rows before the next check (n > 30): braking
+        reach plus the distance two agents can close until then (PAIR_REFRESH steps). A pair
+        further apart has no row that any velocity of the acceleration box could break before
         then, so leaving it out drops nothing."""
-        if self._all_pairs:
-            return np.column_stack(np.triu_indices(self.n, 1))
         lim = self.limits
         v_dev = float(np.sqrt(np.einsum("ic,ic->i", v - v.mean(0), v - v.mean(0))).max(initial=0.0))
         rel = 2 * v_dev + 2 * lim.a_min * lim.dt
@@ -968,31 +971,39 @@ class QPFilter:
         # closing speed s within the period, both agents accelerating
         s = 2 * v_dev + 2 * float(np.linalg.norm(lim.a_max)) * (PAIR_REFRESH + 1) * lim.dt
         strict = max(s**2 / (2 * lim.a_brake) + 1.5 * s * lim.dt, s * lim.dt / lim.kappa)
-        radius = max(radius, 2 * lim.R_S + strict + closing)
-        near = cKDTree(p).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
-        return np.concatenate([self._pairs_fixed, np.sort(near, axis=1)])
+        return max(radius, 2 * lim.R_S + strict + closing)
+
+    def _wanted_pairs(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pairs (P, 2), i < j, that may need rows before the next check: every pair for
+        n <= 30; else the range pairs and the pairs within ``_pair_radius``."""
+        if self._all_pairs:
+            return np.column_stack(np.triu_indices(self.n, 1))
+        keys = kernels.near_pair_keys(p, self._pair_radius(v), np.zeros((0, 0), dtype=bool))
+        return np.concatenate([self._pairs_fixed, np.column_stack([keys // self.n, keys % self.n])])
 
     def _ensure_layout(self, p: np.ndarray, v: np.ndarray) -> bool:
         if self.layout is not None and (self._all_pairs or self.k < self._next_pair_check):
             return False  # every pair has its slot already, or the last check still covers now
         self._next_pair_check = self.k + PAIR_REFRESH
-        wanted = self._wanted_pairs(p, v)
-        wanted = wanted[wanted[:, 0] < wanted[:, 1]]
-        keys = wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1]
         if self.layout is not None:
-            new = ~self._laid[wanted[:, 0], wanted[:, 1]]
-            if not new.any():
-                return False
             # Keep the pairs already laid out (their rows just open when not needed):
             # dropping them made pairs leave and come back, each time a new OSQP setup.
-            keys = np.concatenate([self._laid_keys, keys[new]])
+            # The range pairs are laid out from the first layout on, so only pairs within
+            # the radius that have no slot yet are new (found in one compiled pass).
+            new = kernels.near_pair_keys(p, self._pair_radius(v), self._laid)
+            if not len(new):
+                return False
+            keys = np.sort(np.concatenate([self._laid_keys, new]))  # disjoint, both unique
         else:
+            wanted = self._wanted_pairs(p, v)
+            wanted = wanted[wanted[:, 0] < wanted[:, 1]]
             self._laid = np.zeros((self.n, self.n), dtype=bool)
+            new = keys = np.unique(wanted[:, 0].astype(np.int64) * self.n + wanted[:, 1])
         # the pairs as sorted keys i n + j, i < j (row-major); the (n, n) table only answers
         # membership (its triu and nonzero cost ~4 ms per new layout at n = 1000)
-        self._laid_keys = np.unique(keys)
-        pairs = np.column_stack([self._laid_keys // self.n, self._laid_keys % self.n]).astype(int).reshape(-1, 2)
-        self._laid[pairs[:, 0], pairs[:, 1]] = True
+        self._laid_keys = keys
+        self._laid[new // self.n, new % self.n] = True
+        pairs = np.column_stack([keys // self.n, keys % self.n]).astype(int).reshape(-1, 2)
         rp = self.range_mask[pairs[:, 0], pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
         self.layout = RowLayout.build(self.n, self.K_rows, pairs, rp)
         return True
@@ -1065,7 +1076,7 @@ class QPFilter:
             ex_dist, ex_nrm = np.zeros(dropped.shape), np.zeros(dropped.shape + (3,))
             ii, mm = np.nonzero((dropped >= 0) & ~self._sphere[np.maximum(dropped, 0)])
             if len(ii):
-                ex_dist[ii, mm], ex_nrm[ii, mm], _ = self.obstacles.surface_distance(p[ii], dropped[ii, mm])
+                ex_dist[ii, mm], ex_nrm[ii, mm] = exact_surface(self.obstacles, p, ii, dropped[ii, mm])
         return kernels.dropped_violations(p, v_out, dropped, self.obstacles.centers, self.obstacles.radii,
                                           self._sphere, ex_dist, ex_nrm, lim.R_S, lim.a_max, lim.braking_fraction,
                                           lim.kappa, lim.dt)
@@ -1124,7 +1135,7 @@ class QPFilter:
         if ex is not None and len(ex):
             # Boxes, cylinders, meshes: the exact surface's signed distance and normal
             # (see safety_rows), evaluated before the compiled call.
-            ex_dist, ex_nrm, _ = self.obstacles.surface_distance(p[tb.me[ex]], tb.slot_obstacle)
+            ex_dist, ex_nrm = exact_surface(self.obstacles, p, tb.me[ex], tb.slot_obstacle)
             exact = (ex.astype(np.int64), ex_dist, np.ascontiguousarray(ex_nrm))
         else:
             exact = ws.no_exact

@@ -904,3 +904,235 @@ def certify_rows(v0, scale, z, Ji, row_i, row_j, b, rows, active_tol):
         if res <= active_tol:
             active += 1
     return v, slack, active
+
+
+@njit(cache=True)
+def near_pair_keys(p, radius, laid):
+    """Keys i n + j (i < j, ascending) of the agent pairs within ``radius`` (m) of each other,
+    |p_i - p_j|^2 <= radius^2, that ``laid`` (n, n) does not mark (an empty (0, 0) ``laid``
+    marks none).
+
+    A uniform grid of cells at least ``radius`` wide (coarser when the cloud is spread out,
+    at most ~2 n cells): a pair within ``radius`` lies in the same or neighbouring cells,
+    so every such pair is found, each once, at O(n + pairs) cost.
+    """
+    n = p.shape[0]
+    if n < 2:
+        return np.zeros(0, dtype=np.int64)
+    check = laid.shape[0] == n
+    lo = np.empty(3)
+    span = np.empty(3)
+    for c in range(3):
+        lo[c] = p[:, c].min()
+        span[c] = p[:, c].max() - lo[c]
+    cell = max(radius, 1e-9)
+    while True:
+        total = 1.0
+        for c in range(3):
+            total *= math.floor(span[c] / cell) + 1.0
+        if total <= 2.0 * n + 8.0:
+            break
+        cell *= 1.5
+    dims = np.empty(3, dtype=np.int64)
+    for c in range(3):
+        dims[c] = int(math.floor(span[c] / cell)) + 1
+    ncell = dims[0] * dims[1] * dims[2]
+    cx = np.empty((n, 3), dtype=np.int64)  # cell coordinates
+    cid = np.empty(n, dtype=np.int64)
+    count = np.zeros(ncell + 1, dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            cx[i, c] = min(int((p[i, c] - lo[c]) / cell), dims[c] - 1)
+        cid[i] = (cx[i, 0] * dims[1] + cx[i, 1]) * dims[2] + cx[i, 2]
+        count[cid[i] + 1] += 1
+    for k in range(ncell):
+        count[k + 1] += count[k]
+    fill = count[:ncell].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):  # ascending agent order within each cell
+        members[fill[cid[i]]] = i
+        fill[cid[i]] += 1
+    ps = np.empty((n, 3))
+    for t in range(n):
+        ps[t] = p[members[t]]
+    r2 = radius * radius
+    out = np.empty(max(16, 4 * n), dtype=np.int64)
+    m = 0
+    # each cell against itself and its 13 neighbours that follow it (da, db, de) > 0 in
+    # lexicographic order: every neighbouring pair of cells once
+    for ca in range(dims[0]):
+        for cb in range(dims[1]):
+            for ce in range(dims[2]):
+                q = (ca * dims[1] + cb) * dims[2] + ce
+                if count[q] == count[q + 1]:
+                    continue
+                for da in range(0, 2):
+                    a = ca + da
+                    if a >= dims[0]:
+                        continue
+                    for db in range(-1 if da else 0, 2):
+                        b = cb + db
+                        if b < 0 or b >= dims[1]:
+                            continue
+                        for de in range(-1 if (da or db) else 0, 2):
+                            e = ce + de
+                            if e < 0 or e >= dims[2]:
+                                continue
+                            q2 = (a * dims[1] + b) * dims[2] + e
+                            same = q2 == q
+                            for t in range(count[q], count[q + 1]):
+                                i = members[t]
+                                for u in range(t + 1 if same else count[q2], count[q2 + 1]):
+                                    d0 = ps[t, 0] - ps[u, 0]
+                                    d1 = ps[t, 1] - ps[u, 1]
+                                    d2 = ps[t, 2] - ps[u, 2]
+                                    if d0 * d0 + d1 * d1 + d2 * d2 > r2:
+                                        continue
+                                    j = members[u]
+                                    lo_, hi_ = (i, j) if i < j else (j, i)
+                                    if check and laid[lo_, hi_]:
+                                        continue
+                                    if m == out.shape[0]:
+                                        grown = np.empty(2 * m, dtype=np.int64)
+                                        grown[:m] = out
+                                        out = grown
+                                    out[m] = lo_ * n + hi_
+                                    m += 1
+    return np.sort(out[:m])
+
+
+@njit(cache=True)
+def slot_table_arrays(cand, n, K, pairs, centers, radii, is_sphere, R_S, exact_shapes, lay_slot):
+    """The arrays of :func:`safeform.filter.qp.filter.slot_table` in one pass.
+
+    cand (n K,) obstacle per obstacle slot (-1: empty), pairs (P, 2), lay_slot (M,) the
+    slot of each row. Returns me, fixed, other_agent, radius (per slot), active, obstacle
+    (per row) and the exact slots (non-sphere obstacles, radius R_S; only when
+    ``exact_shapes``).
+    """
+    nO = n * K
+    P = pairs.shape[0]
+    S = nO + P
+    me = np.empty(S, dtype=np.int64)
+    other = np.empty(S, dtype=np.int64)
+    fixed = np.zeros((S, 3))
+    radius = np.empty(S)
+    n_exact = 0
+    for s in range(nO):
+        o = cand[s]
+        safe = o if o >= 0 else 0
+        me[s] = s // K
+        other[s] = -1
+        for c in range(3):
+            fixed[s, c] = centers[safe, c]
+        radius[s] = radii[safe] + R_S
+        if exact_shapes and o >= 0 and not is_sphere[safe]:
+            radius[s] = R_S
+            n_exact += 1
+    for k in range(P):
+        me[nO + k] = pairs[k, 0]
+        other[nO + k] = pairs[k, 1]
+        radius[nO + k] = 2.0 * R_S
+    M = lay_slot.shape[0]
+    active = np.ones(M, dtype=np.bool_)
+    obstacle = np.full(M, -1, dtype=np.int64)
+    for r in range(M):
+        s = lay_slot[r]
+        if s < nO:
+            active[r] = cand[s] >= 0
+            obstacle[r] = cand[s]
+    exact = np.empty(n_exact, dtype=np.int64)
+    m = 0
+    if n_exact:
+        for s in range(nO):
+            o = cand[s]
+            if o >= 0 and not is_sphere[o]:
+                exact[m] = s
+                m += 1
+    return me, fixed, other, radius, active, obstacle, exact
+
+
+@njit(cache=True)
+def changed_slots(me0, other0, fixed0, radius0, obstacle0, active0, me1, other1, fixed1, radius1, obstacle1,
+                  active1, S):
+    """Slots (bool, (S,)) whose comparison differs between two slot tables: agent, other
+    agent, fixed point, radius, obstacle or active flag (rows 0 .. S - 1 are the slots')."""
+    out = np.zeros(S, dtype=np.bool_)
+    for s in range(S):
+        out[s] = (me0[s] != me1[s] or other0[s] != other1[s] or radius0[s] != radius1[s]
+                  or fixed0[s, 0] != fixed1[s, 0] or fixed0[s, 1] != fixed1[s, 1] or fixed0[s, 2] != fixed1[s, 2]
+                  or obstacle0[s] != obstacle1[s] or active0[s] != active1[s])
+    return out
+
+
+@njit(cache=True)
+def cylinder_surface(p, agent, obstacle, origin, half):
+    """Signed distance (E,) and outward normal (E, 3) of agents ``agent`` (E,) to vertical
+    cylinders ``obstacle`` (E,): :func:`safeform.world.geometry.cylinder_distance` in one
+    compiled pass, the same operations in the same order, so the same bits. (NumPy's
+    einsum "pc,pc->p" over three columns sums (a0 b0 + a2 b2) + a1 b1 in this build; the
+    norms here do too. tests/test_qp_split.py compares the bits.)
+
+    origin (K, 3) axis midpoints, half (K, 3) with the radius in column 0 and the half
+    height in column 2.
+    """
+    E = agent.shape[0]
+    dist = np.empty(E)
+    nrm = np.empty((E, 3))
+    for e in range(E):
+        i, o = agent[e], obstacle[e]
+        x0 = p[i, 0] - origin[o, 0]
+        x1 = p[i, 1] - origin[o, 1]
+        x2 = p[i, 2] - origin[o, 2]
+        r, hz = half[o, 0], half[o, 2]
+        rho = math.sqrt(x0 * x0 + x1 * x1 + 0.0 * 0.0)
+        m = max(rho, 1e-300)
+        if rho <= 1e-12:
+            u0, u1, u2 = 1.0, 0.0, 0.0
+        else:
+            u0, u1, u2 = x0 / m, x1 / m, 0.0 / m
+        dr = rho - r
+        dz = abs(x2) - hz
+        sz = 1.0 if x2 >= 0 else -1.0
+        if dr > 0 or dz > 0:
+            k = min(rho, r)
+            g0 = x0 - k * u0
+            g1 = x1 - k * u1
+            g2 = x2 - min(max(x2, -hz), hz)
+            nd = math.sqrt((g0 * g0 + g2 * g2) + g1 * g1)
+            md = max(nd, 1e-300)
+            dist[e] = nd
+            if nd <= 1e-12:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = 0.0, 0.0, 1.0
+            else:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = g0 / md, g1 / md, g2 / md
+        else:
+            dist[e] = max(dr, dz)
+            if dr >= dz:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = u0, u1, u2
+            else:
+                nrm[e, 0], nrm[e, 1], nrm[e, 2] = sz * 0.0, sz * 0.0, sz * 1.0
+    return dist, nrm
+
+
+@njit(cache=True)
+def exact_entries(idx, valid, h, reach, is_sphere, R_S):
+    """The pool entries (ii, kk), in row-major order, whose exact distance the broad phase
+    needs: valid, not a sphere, and the bounding sphere's surface within reach
+    (h + R_S <= reach[i])."""
+    n, kq = idx.shape
+    m = 0
+    for i in range(n):
+        for k in range(kq):
+            if valid[i, k] and not is_sphere[idx[i, k]] and h[i, k] + R_S <= reach[i]:
+                m += 1
+    ii = np.empty(m, dtype=np.int64)
+    kk = np.empty(m, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        for k in range(kq):
+            if valid[i, k] and not is_sphere[idx[i, k]] and h[i, k] + R_S <= reach[i]:
+                ii[m] = i
+                kk[m] = k
+                m += 1
+    return ii, kk
