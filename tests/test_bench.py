@@ -79,6 +79,7 @@ def test_quick_bench_writes_both_files(tmp_path):
         assert r["peak_rss_mib"] >= r["peak_rss_mib_after_loop"] > 0
     assert f["forest"]["agents"] == 40 and f["long"]["record_every"] == 10
     assert f["long"]["rows"] == (f["long"]["steps"] - 1) // 10 + 1
+    assert f["forest"]["core_only"]["exit_code"] == 0 and _positive(f["forest"]["core_only"]["post_seconds"])
     assert f["swarm"]["agents"] == 60 and f["swarm"]["record_every"] == 10
     assert f["swarm"]["rows"] == (f["swarm"]["steps"] - 1) // 10 + 1
     assert set(f["targets"]) == {"forest_peak_rss", "forest_post_ratio", "long_peak_rss", "swarm_peak_rss"}

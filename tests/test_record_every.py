@@ -111,3 +111,64 @@ def test_exact_step_counts_are_recorded_and_used(runs, tmp_path):
     np.savez(tmp_path / "old.npz", **old)
     legacy = Trajectory.load(tmp_path / "old.npz")
     assert legacy.steps == -1 and summarize(legacy, s).uncertified_steps == 3
+
+
+def _orbit(sc, gap: float, k: int, rows: int = 60):
+    """F1 of eleven_spheres on a circle round the first sphere at clearance ``gap`` (m),
+    3 m/s, recorded every ``k`` control steps (the others parked far away)."""
+    from safeform.world.geometry import ObstacleSet
+
+    obs = ObstacleSet.from_scenario(sc)
+    c, R = obs.centers[0], obs.radii[0] + sc.limits.R_S + gap
+    dt = sc.simulation.dt
+    t = np.arange(rows) * k * dt
+    w = 3.0 / R
+    p = np.tile(np.array([[100.0, 100.0, 50.0]]) + np.arange(sc.n)[:, None] * 10.0, (rows, 1, 1))
+    p[:, 0] = c + R * np.stack([np.cos(w * t), np.sin(w * t), np.zeros(rows)], axis=1)
+    v = np.zeros_like(p)
+    v[:, 0] = R * w * np.stack([-np.sin(w * t), np.cos(w * t), np.zeros(rows)], axis=1)
+    v[:, 0] = np.clip(v[:, 0], -3.0, 3.0)
+    return _traj(sc, t, p, v, k)
+
+
+def _traj(sc, t, p, v, k):
+    rows = len(t)
+    return Trajectory(t=t, p=p, v=v, v_nom=v.copy(), names=np.asarray(sc.names), leader=sc.leader,
+                      offsets=sc.offsets, dt=sc.simulation.dt, filter="qp", filter_status=np.zeros(rows, np.int8),
+                      slack=np.zeros(rows), active_rows=np.zeros(rows, np.int32), intervention=np.zeros(rows),
+                      solver_iterations=np.zeros(rows, np.int32), solve_time=np.zeros(rows),
+                      target=np.zeros((rows, 3)), subgoal_t=np.zeros(0), subgoals=np.zeros((0, 3)), record_every=k)
+
+
+def test_with_record_every_a_chord_proves_a_violation_only_deeper_than_the_paths_reach():
+    """A flight hugging a sphere at 2e-5 m, recorded every 10 steps: the straight segments
+    between rows (chords of the arc) cut ~1e-4 m into the keep-out, less than the 0.026 m
+    the flown path may lie from them, so nothing is proven: the audit passes, says so, and
+    is not certified between rows. A flight whose rows pass 0.05 m inside the keep-out
+    between them (a chord deeper than the reach) still fails."""
+    from safeform.analysis.audit import audit_trajectory
+    from safeform.world.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "eleven_spheres.yaml")
+    sc = sc.with_overrides(simulation={"record_every": 10})
+    rep = audit_trajectory(_orbit(sc, 2e-5, 10), sc)
+    c = rep.constraint("obstacle_clearance")
+    b = c.between_samples
+    assert c.violating_samples == 0 and b["steps_violating"] == 0 and b["chord_steps_entering"] > 0
+    reach = float(np.linalg.norm(sc.limits.v_max)) * 10 * sc.simulation.dt / 2
+    assert -reach < b["worst_margin"] < 0 and c.ok and "obstacle_clearance" not in rep.hard_violations
+    assert rep.coverage["between_rows"]["obstacle_clearance"]["certified"] is False
+    assert "no violation is proven" in rep.to_markdown()
+    # a chord deeper than the reach: rows 0.01 s apart on either side of the sphere (a record
+    # no flight within v_max makes, so the average speed proves a violation too)
+    from safeform.world.geometry import ObstacleSet
+
+    o = ObstacleSet.from_scenario(sc)
+    side = (o.radii[0] + sc.limits.R_S + 0.05) * np.array([1.0, 0.0, 0.0])
+    orb = _orbit(sc, 0.05, 10, rows=6)
+    orb.p[:, 0] = o.centers[0] + side * np.array([1, -1, 1, -1, 1, -1])[:, None]
+    orb.v[:] = 0.0
+    rep_deep = audit_trajectory(orb, sc)
+    assert rep_deep.constraint("obstacle_clearance").violating_samples == 0
+    assert "obstacle_clearance" in rep_deep.hard_violations and "chord_note" not in \
+        rep_deep.constraint("obstacle_clearance").between_samples

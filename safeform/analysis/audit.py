@@ -358,6 +358,10 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
     sep, sep_rows, rng, rng_rows = _check_pairs(p, t, dt, names, float(lim.R_S), float(lim.R_C),
                                                 scenario.range_pair_mask, lim.range_pairs, chk)
     form = _check_formation(p, t, names, scenario.leader, scenario.offsets)
+    if k_rec > 1:  # the segments between rows are chords of an unknown path
+        reach = float(np.linalg.norm(v_max)) * dt / 2
+        _chords_prove_nothing(obs, reach)
+        _chords_prove_nothing(sep, 2 * reach)
     constraints = [vel, acc, obs, sep, rng, form]
 
     step_viol = {
@@ -390,6 +394,40 @@ def audit_trajectory(traj: Trajectory, scenario: Scenario, run_dir: str = "") ->
         consistency=consistency,
         coverage=coverage,
     )
+
+
+def _chords_prove_nothing(c: ConstraintResult, loss: float) -> None:
+    """With record_every > 1, a between-rows violation of ``c`` found along the straight
+    segment p[j] -> p[j+1] proves one only if it is deeper than ``loss``.
+
+    The flown path at fraction s of the row interval T lies within 2 s (1 - s) ||v_max|| T
+    <= ||v_max|| T / 2 = reach of the chord's point (it is within ||v_max|| s T of p[j] and
+    ||v_max|| (1 - s) T of p[j+1]; the velocity limit assumed between rows, as in
+    ``coverage``), so a clearance (pair distance) on the path differs from the chord's by at
+    most reach (2 reach). Shallower entries, e.g. chords of an arc that hugs a sphere, are
+    kept as ``chord_steps_entering`` and leave the class not certified between rows
+    (``coverage``), not violated.
+    """
+    b = c.between_samples
+    n = int(b.get("steps_violating", 0))
+    w = b.get("worst_margin")
+    if not n or w is None or not (float(w) >= -loss):
+        return
+    b["chord_steps_entering"] = n
+    b["steps_violating"] = 0
+    if "steps_violating_between_clean_samples" in b:
+        b["steps_violating_between_clean_samples"] = 0
+    b["first_chord_entry"] = b.pop("first_between_clean_samples", None)
+    for table in (c.per_agent, c.per_obstacle):  # the same counts per agent and per obstacle
+        for row in table.values():
+            if row.get("steps_violating_between_clean_samples"):
+                row["chord_steps_entering"] = row["steps_violating_between_clean_samples"]
+                row["steps_violating_between_clean_samples"] = 0
+    b["chord_note"] = (f"record_every > 1: {n} straight segments between rows enter by at most {-float(w):.3g} m, "
+                       f"less than the {loss:.3g} m the flown path may lie from them: no violation is proven "
+                       "(not certified between rows; record every step to decide)")
+    if c.violating_samples == 0:
+        c.first_violation_time, c.first_violation = None, None
 
 
 #: Name of the constraint a diverged run fails (positions and velocities stay finite).
@@ -1658,6 +1696,9 @@ def _markdown(r: AuditReport) -> str:
                      f"{', ' + bs['worst_obstacle'] if bs.get('worst_obstacle') else ''}).")
         else:
             L.append(f"Between samples: {bs.get('reason') or bs.get('method')}.")
+        if bs.get("chord_note"):
+            L.append("")
+            L.append(f"Between rows: {bs['chord_note']}.")
     fr = r.filter_record
     L.append("")
     L.append(f"## Filter record ({fr.get('filter')}; its own bookkeeping, reported, not trusted)")

@@ -1032,7 +1032,7 @@ def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's sub
     rss0 = peak_rss_mib()
     # the command itself, as `python -m safeform plan ...` runs it (no import of the CLI
     # from this layer: workflows sit below cli)
-    sys.argv = ["safeform", "plan", args["scenario"], "--out", args["out"], "--quiet"]
+    sys.argv = ["safeform", "plan", args["scenario"], "--out", args["out"], "--quiet"] + list(args.get("flags", []))
     try:
         runpy.run_module("safeform", run_name="__main__", alter_sys=True)
         rc = 0
@@ -1046,13 +1046,16 @@ def _plan_main() -> None:  # pragma: no cover - the body of run_plan_point's sub
     print("SAFEFORM-PLAN " + json.dumps(_jsonable(out)), flush=True)
 
 
-def run_plan_point(scenario: Path, out: Path, timeout: float | None = None) -> dict[str, Any]:
-    """A whole ``safeform plan`` (all artefacts) in a fresh subprocess: its own peak RSS
-    (VmHWM), the loop's wall time and the post-processing wall time."""
+def run_plan_point(scenario: Path, out: Path, timeout: float | None = None,
+                   flags: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A whole ``safeform plan`` (all artefacts, unless ``flags`` holds ``--no-artifacts``)
+    in a fresh subprocess: its own peak RSS (VmHWM), the loop's wall time and the
+    post-processing wall time."""
     code = "from safeform.workflows.bench import _plan_main; _plan_main()"
     t0 = time.perf_counter()
     try:
-        proc = subprocess.run([sys.executable, "-c", code, json.dumps({"scenario": str(scenario), "out": str(out)})],
+        proc = subprocess.run([sys.executable, "-c", code, json.dumps({"scenario": str(scenario), "out": str(out),
+                                                                    "flags": list(flags)})],
                               capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout} s"}
@@ -1102,6 +1105,11 @@ def bench_plans(cfg: BenchConfig, work: Path) -> dict[str, Any]:
 
     n_forest, t_forest = (40, 0.3) if cfg.mode == "quick" else (400, 1.0)
     a = forest_plan(n_forest, t_forest, f"forest{n_forest}")
+    # the floor of the ratio: the same plan without figures, report and playback (summary,
+    # the independent audit and the core files only)
+    floor = run_plan_point(work / f"forest{n_forest}.yaml", work / f"run_forest{n_forest}_core", flags=("--no-artifacts",))
+    a["core_only"] = {k: floor.get(k) for k in ("loop_seconds", "post_seconds", "post_to_loop_ratio", "exit_code",
+                                                 "error") if k in floor}
     long_sc = scaling_scenario(cfg.memory_n, load_scenario(SCENARIO_PATH), cfg.memory_seconds,
                                n_obstacles=cfg.curve_obstacles)
     long_sc = long_sc.with_overrides(simulation={"record_every": 10, "stop_at_arrival": False})
@@ -1157,6 +1165,15 @@ def render_plans_markdown(e: dict, mode: str) -> list[str]:
         L.append(f"| {label} | {r.get('steps')} / {r.get('rows')} | {_f(r.get('loop_seconds'))} | "
                  f"{_f(r.get('post_seconds'))} | {_f(r.get('post_to_loop_ratio'))} | {_f(r.get('peak_rss_mib'))} "
                  f"({_f(r.get('peak_rss_mib_after_loop'))}) | {r.get('exit_code')} |")
+    core = e["forest"].get("core_only") or {}
+    if core.get("post_seconds") is not None:
+        L.append("")
+        L.append(f"The forest's floor, the same plan with `--no-artifacts` (the summary's per-sample limit checks, "
+                 f"the independent audit's exact geometry and the core files; no figures, report or playback): "
+                 f"loop {_f(core.get('loop_seconds'))} s, post-processing {_f(core.get('post_seconds'))} s, "
+                 f"{_f(core.get('post_to_loop_ratio'))}x the loop. Checking every sample twice (1001 rows x "
+                 f"{e['forest'].get('agents')} agents against each obstacle's exact shape and every nearby pair) "
+                 "costs more than flying them once the loop is compiled.")
     if mode == "quick":
         L.append("")
         L.append("(quick mode: a 40-agent forest, a 10-agent flight and a 60-agent swarm, a smoke run; the targets are "
