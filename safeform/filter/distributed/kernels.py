@@ -89,6 +89,20 @@ def _braking_speed(h, a, dt):
 
 
 @njit(cache=True)
+def half_row_arrays(P, ranged, n):
+    """The arrays of P pairs' half rows, ``ranged`` (P,) of them range pairs: two separation
+    halves per pair and four range rows per range pair, M = 2 P + 4 (range pairs) rows:
+    (agent (M,), G (M, 3), b_soft (M,), b_hard (M,), kind (M,) int8, stale (n,) bool)."""
+    Rn = 0
+    for q in range(P):
+        if ranged[q]:
+            Rn += 1
+    M = 2 * P + 4 * Rn
+    return (np.empty(M, dtype=np.int64), np.empty((M, 3)), np.empty(M), np.empty(M), np.empty(M, dtype=np.int8),
+            np.zeros(n, dtype=np.bool_))
+
+
+@njit(cache=True)
 def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake,
               stale_age):
     """Every half's separation and range rows in one call: the same rows, in the same order,
@@ -104,17 +118,8 @@ def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking
     n = p.shape[0]
     P = pairs.shape[0]
     H = hist_p.shape[0]
-    Rn = 0
-    for q in range(P):
-        if ranged[q]:
-            Rn += 1
-    M = 2 * P + 4 * Rn
-    agent = np.empty(M, dtype=np.int64)
-    G = np.empty((M, 3))
-    b_soft = np.empty(M)
-    b_hard = np.empty(M)
-    kind = np.empty(M, dtype=np.int8)
-    stale = np.zeros(n, dtype=np.bool_)
+    agent, G, b_soft, b_hard, kind, stale = half_row_arrays(P, ranged, n)
+    Rn = (agent.shape[0] - 2 * P) // 4  # range pairs
     # per pair: normal n (from j to i), plane point pi, frame velocity vbar, age
     nrm = np.empty((P, 3))
     pi = np.empty((P, 3))

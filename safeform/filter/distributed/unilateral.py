@@ -58,6 +58,7 @@ import numpy as np
 from numba import njit
 
 from safeform.barriers import braking_speed
+from safeform.filter.distributed.kernels import half_row_arrays
 from safeform.filter.distributed.rows import RANGE, RANGE_BRAKE, SEPARATION, HalfRows, LocalView, cushion
 
 
@@ -140,17 +141,8 @@ def unilateral_rows(p, v, pairs, stamp_ij, stamp_ji, ranged, k, hist_p, hist_v, 
     n = p.shape[0]
     P = pairs.shape[0]
     H = hist_p.shape[0]
-    Rn = 0
-    for q in range(P):
-        if ranged[q]:
-            Rn += 1
-    M = 2 * P + 4 * Rn
-    agent = np.empty(M, dtype=np.int64)
-    G = np.empty((M, 3))
-    b_soft = np.empty(M)
-    b_hard = np.empty(M)
-    kind = np.empty(M, dtype=np.int8)
-    stale = np.zeros(n, dtype=np.bool_)
+    agent, G, b_soft, b_hard, kind, stale = half_row_arrays(P, ranged, n)
+    Rn = (agent.shape[0] - 2 * P) // 4  # range pairs
     a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
     eps2 = (a_norm * dt * dt) ** 2
     ck = np.empty(3)

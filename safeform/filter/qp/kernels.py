@@ -92,59 +92,71 @@ def row_values(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fra
 
 
 @njit(cache=True)
+def _separation_row(s, dist, nrm, rel, radius, a_max, braking_fraction, kappa, dt, Ji, b, h, lhs, braking):
+    """Slot s's separation (or obstacle) row: CBF and braking in one bound (see the module doc).
+    Returns (n . rel, the slot's h)."""
+    rate = 0.0
+    a_n = 0.0
+    for c in range(3):
+        Ji[s, c] = nrm[s, c]
+        rate += nrm[s, c] * rel[s, c]
+        a_n += a_max[c] * abs(nrm[s, c])
+    hs = dist[s] - radius[s]
+    cbf = -kappa * hs / dt
+    brake = -braking_speed(hs, braking_fraction * a_n, dt)
+    b[s] = max(cbf, brake)
+    braking[s] = brake > cbf
+    h[s] = hs
+    lhs[s] = rate
+    return rate, hs
+
+
+@njit(cache=True)
+def _range_rows(s, r_cbf, r_brk, d, dist, nrm, rel, kappa, dt, a_brake, R_C, delta, Ji, b, h, lhs, braking):
+    """Range slot s's two rows: the CBF row r_cbf and the braking row r_brk."""
+    dr = dist[s]
+    rate = 0.0
+    for c in range(3):
+        Ji[r_cbf, c] = -nrm[s, c]
+        rate += nrm[s, c] * rel[s, c]
+    b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
+    h[r_cbf] = R_C - dr
+    lhs[r_cbf] = -rate
+    braking[r_cbf] = False
+    # stopping point of the relative motion braked at a_brake, linearised at w = rel
+    speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
+    lead = 1.5 * dt + speed / (2.0 * a_brake)
+    g0 = 0.0
+    for c in range(3):
+        g0 += (d[s, c] + lead * rel[s, c]) ** 2
+    g0 = math.sqrt(g0)
+    inv_g = 1.0 / max(g0, 1e-12)
+    inv_w = 1.0 / max(speed, 1e-12)
+    ws = 0.0
+    for c in range(3):
+        ws += rel[s, c] * (d[s, c] + lead * rel[s, c]) * inv_g
+    gw0 = 0.0
+    for c in range(3):
+        grad = lead * (d[s, c] + lead * rel[s, c]) * inv_g + ws / (2.0 * a_brake) * rel[s, c] * inv_w
+        Ji[r_brk, c] = -grad
+        gw0 += grad * rel[s, c]
+    b[r_brk] = g0 - gw0 - R_C
+    h[r_brk] = R_C - dr
+    lhs[r_brk] = -gw0
+    braking[r_brk] = True
+
+
+@njit(cache=True)
 def _row_values_into(d, dist, nrm, rel, radius, range_slots, row_j, a_max, braking_fraction, kappa, dt, a_brake,
                      R_C, delta, Ji, Jj, b, h, lhs, braking):
     S = dist.shape[0]
     R = range_slots.shape[0]
     M = S + 2 * R
     for s in range(S):
-        rate = 0.0
-        a_n = 0.0
-        for c in range(3):
-            Ji[s, c] = nrm[s, c]
-            rate += nrm[s, c] * rel[s, c]
-            a_n += a_max[c] * abs(nrm[s, c])
-        hs = dist[s] - radius[s]
-        cbf = -kappa * hs / dt
-        brake = -braking_speed(hs, braking_fraction * a_n, dt)
-        b[s] = max(cbf, brake)
-        braking[s] = brake > cbf
-        h[s] = hs
-        lhs[s] = rate
+        _separation_row(s, dist, nrm, rel, radius, a_max, braking_fraction, kappa, dt, Ji, b, h, lhs, braking)
     for k in range(R):
-        s = range_slots[k]
-        r_cbf = S + k
-        r_brk = S + R + k
-        dr = dist[s]
-        rate = 0.0
-        for c in range(3):
-            Ji[r_cbf, c] = -nrm[s, c]
-            rate += nrm[s, c] * rel[s, c]
-        b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
-        h[r_cbf] = R_C - dr
-        lhs[r_cbf] = -rate
-        braking[r_cbf] = False
-        # stopping point of the relative motion braked at a_brake, linearised at w = rel
-        speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
-        lead = 1.5 * dt + speed / (2.0 * a_brake)
-        g0 = 0.0
-        for c in range(3):
-            g0 += (d[s, c] + lead * rel[s, c]) ** 2
-        g0 = math.sqrt(g0)
-        inv_g = 1.0 / max(g0, 1e-12)
-        inv_w = 1.0 / max(speed, 1e-12)
-        ws = 0.0
-        for c in range(3):
-            ws += rel[s, c] * (d[s, c] + lead * rel[s, c]) * inv_g
-        gw0 = 0.0
-        for c in range(3):
-            grad = lead * (d[s, c] + lead * rel[s, c]) * inv_g + ws / (2.0 * a_brake) * rel[s, c] * inv_w
-            Ji[r_brk, c] = -grad
-            gw0 += grad * rel[s, c]
-        b[r_brk] = g0 - gw0 - R_C
-        h[r_brk] = R_C - dr
-        lhs[r_brk] = -gw0
-        braking[r_brk] = True
+        _range_rows(range_slots[k], S + k, S + R + k, d, dist, nrm, rel, kappa, dt, a_brake, R_C, delta,
+                    Ji, b, h, lhs, braking)
     for r in range(M):
         sign = -1.0 if row_j[r] >= 0 else 0.0
         for c in range(3):
@@ -763,19 +775,8 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
             dist[s] = ex_dist[e]
             for c in range(3):
                 nrm[s, c] = ex_nrm[e, c]
-        rate = 0.0
-        a_n = 0.0
-        for c in range(3):
-            Ji[s, c] = nrm[s, c]
-            rate += nrm[s, c] * rel[s, c]
-            a_n += a_max[c] * abs(nrm[s, c])
-        hs = dist[s] - radius[s]
-        cbf = -kappa * hs / dt
-        brake = -braking_speed(hs, braking_fraction * a_n, dt)
-        b[s] = max(cbf, brake)
-        braking[s] = brake > cbf
-        h[s] = hs
-        lhs[s] = rate
+        rate, hs = _separation_row(s, dist, nrm, rel, radius, a_max, braking_fraction, kappa, dt, Ji, b, h, lhs,
+                                   braking)
         sign = -1.0 if row_j[s] >= 0 else 0.0
         for c in range(3):
             Jj[s, c] = sign * Ji[s, c]
@@ -788,33 +789,7 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
         if k >= 0:
             r_cbf = S + k
             r_brk = S + R + k
-            dr = dist[s]
-            for c in range(3):
-                Ji[r_cbf, c] = -nrm[s, c]
-            b[r_cbf] = (delta * delta - kappa * (R_C * R_C - dr * dr)) / (2.0 * dt * max(dr, 1e-9))
-            h[r_cbf] = R_C - dr
-            lhs[r_cbf] = -rate
-            braking[r_cbf] = False
-            speed = math.sqrt(rel[s, 0] ** 2 + rel[s, 1] ** 2 + rel[s, 2] ** 2)
-            lead = 1.5 * dt + speed / (2.0 * a_brake)
-            g0 = 0.0
-            for c in range(3):
-                g0 += (d[s, c] + lead * rel[s, c]) ** 2
-            g0 = math.sqrt(g0)
-            inv_g = 1.0 / max(g0, 1e-12)
-            inv_w = 1.0 / max(speed, 1e-12)
-            ws = 0.0
-            for c in range(3):
-                ws += rel[s, c] * (d[s, c] + lead * rel[s, c]) * inv_g
-            gw0 = 0.0
-            for c in range(3):
-                grad = lead * (d[s, c] + lead * rel[s, c]) * inv_g + ws / (2.0 * a_brake) * rel[s, c] * inv_w
-                Ji[r_brk, c] = -grad
-                gw0 += grad * rel[s, c]
-            b[r_brk] = g0 - gw0 - R_C
-            h[r_brk] = R_C - dr
-            lhs[r_brk] = -gw0
-            braking[r_brk] = True
+            _range_rows(s, r_cbf, r_brk, d, dist, nrm, rel, kappa, dt, a_brake, R_C, delta, Ji, b, h, lhs, braking)
             for r in (r_cbf, r_brk):
                 sign = -1.0 if row_j[r] >= 0 else 0.0
                 for c in range(3):
