@@ -50,23 +50,28 @@ def slot_geometry(p, v, me, other_agent, fixed):
 def _slot_geometry_into(p, v, me, other_agent, fixed, d, dist, nrm, rel):
     S = me.shape[0]
     for s in range(S):
-        i = me[s]
-        j = other_agent[s]
-        acc = 0.0
-        for c in range(3):
-            if j >= 0:
-                dc = p[i, c] - p[j, c]
-                rel[s, c] = v[i, c] - v[j, c]
-            else:
-                dc = p[i, c] - fixed[s, c]
-                rel[s, c] = v[i, c]
-            d[s, c] = dc
-            acc += dc * dc
-        r = math.sqrt(acc)
-        dist[s] = r
-        r = max(r, 1e-12)
-        for c in range(3):
-            nrm[s, c] = d[s, c] / r
+        _slot_geometry_one(s, me[s], other_agent[s], p, v, fixed, d, dist, nrm, rel)
+
+
+@njit(cache=True)
+def _slot_geometry_one(s, i, j, p, v, fixed, d, dist, nrm, rel):
+    """Slot s's offset d, distance, unit normal and relative velocity: agent i against agent
+    j (j >= 0) or against the fixed point ``fixed[s]``."""
+    acc = 0.0
+    for c in range(3):
+        if j >= 0:
+            dc = p[i, c] - p[j, c]
+            rel[s, c] = v[i, c] - v[j, c]
+        else:
+            dc = p[i, c] - fixed[s, c]
+            rel[s, c] = v[i, c]
+        d[s, c] = dc
+        acc += dc * dc
+    r = math.sqrt(acc)
+    dist[s] = r
+    r = max(r, 1e-12)
+    for c in range(3):
+        nrm[s, c] = d[s, c] / r
 
 
 @njit(cache=True)
@@ -755,21 +760,7 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
             continue  # its rows are still open, as written when it was last evaluated
         # evaluate the slot: _slot_geometry_into, _row_values_into and the row part of
         # _step_vectors_into, restricted to its rows, with the same arithmetic
-        acc = 0.0
-        for c in range(3):
-            if j >= 0:
-                dc = p3[i, c] - p3[j, c]
-                rel[s, c] = v3[i, c] - v3[j, c]
-            else:
-                dc = p3[i, c] - fixed[s, c]
-                rel[s, c] = v3[i, c]
-            d[s, c] = dc
-            acc += dc * dc
-        rr = math.sqrt(acc)
-        dist[s] = rr
-        rr = max(rr, 1e-12)
-        for c in range(3):
-            nrm[s, c] = d[s, c] / rr
+        _slot_geometry_one(s, i, j, p3, v3, fixed, d, dist, nrm, rel)
         if ex_of.shape[0] and ex_of[s] >= 0:
             e = ex_of[s]
             dist[s] = ex_dist[e]
