@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from safeform.filter.qp.kernels import stable_groups
+
 
 @njit(cache=True)
 def local_shortcut(v, v_nom, G, b_soft, b_hard, order, starts, v_max, a_max, dt, z_cap, margin):
@@ -289,19 +291,7 @@ def group_rows(agent, n):
     """Rows grouped by agent: (order (M,), starts (n + 1,)), the rows of agent i are
     ``order[starts[i]:starts[i + 1]]`` in their original order (a counting sort: the same
     as a stable argsort of ``agent``, in O(M + n))."""
-    M = agent.shape[0]
-    starts = np.zeros(n + 1, dtype=np.int64)
-    for r in range(M):
-        starts[agent[r] + 1] += 1
-    for i in range(n):
-        starts[i + 1] += starts[i]
-    fill = starts[:-1].copy()
-    order = np.empty(M, dtype=np.int64)
-    for r in range(M):
-        a = agent[r]
-        order[fill[a]] = r
-        fill[a] += 1
-    return order, starts
+    return stable_groups(agent, np.arange(agent.shape[0]), n)
 
 
 @njit(cache=True)

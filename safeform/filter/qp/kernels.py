@@ -534,18 +534,28 @@ def row_components(rows, row_i, row_j, n):
             label[a] = C
             C += 1
         comp[m] = label[a]
-    bounds = np.zeros(C + 1, dtype=np.int64)
-    for m in range(F):
-        bounds[comp[m] + 1] += 1
-    for c in range(C):
-        bounds[c + 1] += bounds[c]
-    fill = bounds[:-1].copy()
-    order = np.empty(F, dtype=np.int64)
-    for m in range(F):  # ascending m: each part's rows in their order in ``rows``
-        c = comp[m]
-        order[fill[c]] = rows[m]
-        fill[c] += 1
-    return order, bounds
+    # each part's rows in their order in ``rows``
+    return stable_groups(comp, rows, C)
+
+
+@njit(cache=True)
+def stable_groups(keys, values, n_groups):
+    """A counting sort: (order (M,), starts (n_groups + 1,)), ``order[starts[g]:starts[g + 1]]``
+    the ``values`` whose key is g, in their original order (a stable argsort of ``keys``
+    applied to ``values``, in O(M + n_groups))."""
+    M = keys.shape[0]
+    starts = np.zeros(n_groups + 1, dtype=np.int64)
+    for m in range(M):
+        starts[keys[m] + 1] += 1
+    for g in range(n_groups):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(M, dtype=np.int64)
+    for m in range(M):
+        g = keys[m]
+        order[fill[g]] = values[m]
+        fill[g] += 1
+    return order, starts
 
 
 @njit(cache=True)
