@@ -402,6 +402,27 @@ def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
     return ptr, partner[:E], q[:E]
 
 
+
+@njit(cache=True)
+def _reverse_lists(fptr, fpart, n):
+    """From forward lists (i < j), each agent's partners below it, ascending: (rptr (n + 1,),
+    rown (E,) the partner, rent (E,) the pair's index in the forward lists); a counting sort."""
+    rptr = np.zeros(n + 1, dtype=np.int64)
+    for e in range(fpart.shape[0]):
+        rptr[fpart[e] + 1] += 1
+    for i in range(n):
+        rptr[i + 1] += rptr[i]
+    fill = rptr[:-1].copy()
+    rown = np.empty(fpart.shape[0], dtype=np.int64)
+    rent = np.empty(fpart.shape[0], dtype=np.int64)
+    for i in range(n):
+        for e in range(fptr[i], fptr[i + 1]):
+            j = fpart[e]
+            rown[fill[j]] = i
+            rent[fill[j]] = e
+            fill[j] += 1
+    return rptr, rown, rent
+
 @njit(cache=True)
 def _pair_push(F, i, j, g, dd, inv, p, k_rep, d_goal, improved):
     """:func:`_surface_push` of agent j on agent i from the shared g, dd, inv; returns g^2 (improved) or 0."""
@@ -451,20 +472,7 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         # each pair's shared numbers once (_forward_pairs); agent i's partners below i come
         # from their forward lists, in ascending order (a counting sort by partner)
         fptr, fpart, fq = _forward_pairs(p, gcells, gorder, gstarts, dims, r_agent, d_max, d_floor)
-        rptr = np.zeros(n + 1, dtype=np.int64)
-        for e in range(fpart.shape[0]):
-            rptr[fpart[e] + 1] += 1
-        for i in range(n):
-            rptr[i + 1] += rptr[i]
-        fill = rptr[:-1].copy()
-        rown = np.empty(fpart.shape[0], dtype=np.int64)
-        rent = np.empty(fpart.shape[0], dtype=np.int64)
-        for i in range(n):
-            for e in range(fptr[i], fptr[i + 1]):
-                j = fpart[e]
-                rown[fill[j]] = i
-                rent[fill[j]] = e
-                fill[j] += 1
+        rptr, rown, rent = _reverse_lists(fptr, fpart, n)
     else:
         fptr = np.zeros(1, dtype=np.int64)
         fpart = np.zeros(0, dtype=np.int64)
@@ -503,6 +511,217 @@ def sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, impr
         _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
     return F
 
+
+# ---- the agents' pairs from a Verlet list kept between steps ---------------------------------
+
+#: m: the skin of :class:`RepulsionCells`' Verlet list. The list holds the pairs within
+#: d_max + 2 R_S + skin and stays exact while no agent has moved more than skin / 2 against
+#: the agents' mean shift since it was built; on a 1 m grid the pairs at 1 m and sqrt(2) m
+#: are in reach (1.5 m), the next at 2 m are not, so a skin below 0.5 m adds no pair.
+VERLET_SKIN = 0.3
+
+
+@njit(cache=True)
+def verlet_build(p, cutoff, skin):
+    """The pairs i < j with ||p_i - p_j|| <= cutoff + skin (and a hair), through a
+    :func:`dense_grid` of cubes 1.001 (cutoff + skin) wide: forward lists (ok, ptr (n + 1,),
+    partner (E,) ascending per agent). ok is False (and the lists empty) where the dense
+    grid refuses (a bounding box too large for one, a non-finite coordinate)."""
+    n = p.shape[0]
+    reach = cutoff + skin
+    cells, order, starts, dims = dense_grid(p, max(1.001 * reach, 1e-9))
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    if dims[0] == 0:
+        return False, ptr, np.zeros(0, dtype=np.int64)
+    lim2 = (reach * (1.0 + 1e-9) + 1e-300) ** 2
+    cap = 16 * n + 16
+    partner = np.empty(cap, dtype=np.int64)
+    near = np.empty(n, dtype=np.int64)
+    E = 0
+    for i in range(n):
+        ptr[i] = E
+        m = 0
+        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+        z_lo = max(c2 - 1, 0)
+        z_hi = min(c2 + 1, dims[2] - 1)
+        for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+            for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+                base = (x * dims[1] + y) * dims[2]
+                for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
+                    j = order[s]
+                    x0 = p[i, 0] - p[j, 0]
+                    x1 = p[i, 1] - p[j, 1]
+                    x2 = p[i, 2] - p[j, 2]
+                    ok = (j > i) & (x0 * x0 + x1 * x1 + x2 * x2 <= lim2)
+                    near[m] = j
+                    m += np.int64(ok)
+        _sort_short(near, m)
+        if E + m > cap:
+            cap = 2 * (E + m)
+            partner = np.concatenate((partner[:E], np.empty(cap - E, dtype=np.int64)))
+        for a in range(m):
+            partner[E] = near[a]
+            E += 1
+    ptr[n] = E
+    return True, ptr, partner[:E].copy()
+
+
+@njit(cache=True)
+def verlet_holds(p, p_built, skin):
+    """Does a Verlet list built at ``p_built`` with ``skin`` still hold every pair within its
+    cut-off at ``p``? With c the agents' mean displacement and delta_i = ||p_i - p_built,i - c||,
+    a pair's distance changed by at most delta_i + delta_j since the build
+    (x_ij - x_ij,built = (dp_i - c) - (dp_j - c)), so 2 max_i delta_i <= skin (with a hair
+    against rounding) keeps it. False for a different n or a non-finite p."""
+    n = p.shape[0]
+    if p_built.shape[0] != n or n == 0:
+        return False
+    c0 = c1 = c2 = 0.0
+    for i in range(n):
+        c0 += p[i, 0] - p_built[i, 0]
+        c1 += p[i, 1] - p_built[i, 1]
+        c2 += p[i, 2] - p_built[i, 2]
+    c0 /= n
+    c1 /= n
+    c2 /= n
+    worst = 0.0
+    for i in range(n):
+        x0 = p[i, 0] - p_built[i, 0] - c0
+        x1 = p[i, 1] - p_built[i, 1] - c1
+        x2 = p[i, 2] - p_built[i, 2] - c2
+        worst = max(worst, x0 * x0 + x1 * x1 + x2 * x2)
+    if not math.isfinite(worst) or not math.isfinite(c0 + c1 + c2):
+        return False
+    return 2.0 * math.sqrt(worst) * (1.0 + 1e-6) + 1e-9 <= skin
+
+
+@njit(cache=True)
+def finite_columns(radii):
+    """Per row of the (n, K) radius table, its columns that are not -inf (left out), ascending:
+    (ptr (n + 1,), col (E,))."""
+    n, K = radii.shape
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    col = np.empty(n * K, dtype=np.int64)
+    E = 0
+    for i in range(n):
+        ptr[i] = E
+        for k in range(K):
+            if radii[i, k] != -np.inf:
+                col[E] = k
+                E += 1
+    ptr[n] = E
+    return ptr, col[:E].copy()
+
+
+@njit(cache=True)
+def _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor):
+    """:func:`_forward_pairs` from a Verlet list's candidates (which hold every such pair):
+    the same tests, on the candidates in ascending order, and the same numbers."""
+    n = p.shape[0]
+    E_max = vpart.shape[0]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    partner = np.empty(E_max, dtype=np.int64)
+    q = np.empty((E_max, 3))
+    inv_dmax = 1.0 / d_max
+    lim2 = ((d_max + r_agent) * (1.0 + 1e-9) + 1e-300) ** 2 if d_max + r_agent >= 0.0 else -1.0
+    E = 0
+    for i in range(n):
+        ptr[i] = E
+        for t in range(vptr[i], vptr[i + 1]):
+            j = vpart[t]
+            x0 = p[i, 0] - p[j, 0]
+            x1 = p[i, 1] - p[j, 1]
+            x2 = p[i, 2] - p[j, 2]
+            r2 = x0 * x0 + x1 * x1 + x2 * x2
+            if not r2 <= lim2:
+                continue
+            dist = math.sqrt(r2)
+            if dist - r_agent <= d_max:
+                d = max(dist - r_agent, d_floor)
+                partner[E] = j
+                q[E, 0] = 1.0 / d - inv_dmax
+                q[E, 1] = d * d
+                q[E, 2] = 1.0 / max(dist, 1e-12)
+                E += 1
+    ptr[n] = E
+    return ptr, partner[:E], q[:E]
+
+
+@njit(cache=True)
+def sphere_repulsion_verlet(p, goals, centers, radii, col_ptr, col_idx, vptr, vpart, r_agent, k_rep, d_max,
+                            improved, d_floor):
+    """:func:`sphere_repulsion_cells` (the agents' part on, ``r_agent`` >= -d_max) with the
+    agents' candidate pairs from a Verlet list (:func:`verlet_build`, still holding by
+    :func:`verlet_holds`) and each row's columns from :func:`finite_columns`: the same
+    terms in the same order, so the same field to the bit. Returns (n, 3), m/s."""
+    n = p.shape[0]
+    F = np.zeros((n, 3))
+    fptr, fpart, fq = _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor)
+    rptr, rown, rent = _reverse_lists(fptr, fpart, n)
+    for i in range(n):
+        tg0 = goals[i, 0] - p[i, 0]
+        tg1 = goals[i, 1] - p[i, 1]
+        tg2 = goals[i, 2] - p[i, 2]
+        d_goal = math.sqrt(tg0 * tg0 + tg1 * tg1 + tg2 * tg2)
+        g2 = 0.0
+        for t in range(col_ptr[i], col_ptr[i + 1]):
+            kk = col_idx[t]
+            x0 = p[i, 0] - centers[kk, 0]
+            x1 = p[i, 1] - centers[kk, 1]
+            x2 = p[i, 2] - centers[kk, 2]
+            g2 += _surface_push(F, i, x0, x1, x2, radii[i, kk], k_rep, d_max, d_floor, d_goal, improved)
+        for t in range(rptr[i], rptr[i + 1]):
+            e = rent[t]
+            g2 += _pair_push(F, i, rown[t], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
+        for e in range(fptr[i], fptr[i + 1]):
+            g2 += _pair_push(F, i, fpart[e], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
+        _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
+    return F
+
+
+class RepulsionCells:
+    """:func:`sphere_repulsion_cells` as a callable that keeps the agents' pairs between calls.
+
+    A planner calls it every step with slowly moving agents; rebuilding the grid and testing
+    ~19 candidates per agent each step was most of the repulsion's cost at n = 1000. Here
+    the pairs within d_max + r_agent + ``skin`` are listed once (:func:`verlet_build`) and
+    reused while :func:`verlet_holds`; each call tests only the listed candidates, with
+    the dense kernel's own tests, and sums in its order: the same field to the bit (also
+    tested against it). Where the list cannot be built (no agent part, a bounding box too
+    large for a dense grid, a non-finite coordinate) a call is :func:`sphere_repulsion_cells`
+    itself. ``radii`` is read once per array object: pass a new array, not the same one
+    changed in place. ``builds`` counts the lists built.
+    """
+
+    def __init__(self, skin: float = VERLET_SKIN) -> None:
+        self.skin = float(skin)
+        self.builds = 0
+        self._key: tuple | None = None
+        self._p_built = np.zeros((0, 3))
+        self._vptr = np.zeros(1, dtype=np.int64)
+        self._vpart = np.zeros(0, dtype=np.int64)
+        self._radii: np.ndarray | None = None
+        self._cols = (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+    def __call__(self, p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor):
+        """The repulsion, (n, 3) m/s; the arguments of :func:`sphere_repulsion_cells`."""
+        n = p.shape[0]
+        cutoff = d_max + r_agent
+        if not (n > 1 and cutoff >= 0.0 and math.isfinite(cutoff)):
+            return sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor)
+        key = (n, float(r_agent), float(d_max))
+        if key != self._key or not verlet_holds(p, self._p_built, self.skin):
+            ok, vptr, vpart = verlet_build(p, cutoff, self.skin)
+            if not ok:
+                self._key = None
+                return sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor)
+            self._key, self._p_built, self._vptr, self._vpart = key, np.array(p, dtype=float), vptr, vpart
+            self.builds += 1
+        if radii is not self._radii:
+            self._cols = finite_columns(radii)
+            self._radii = radii
+        return sphere_repulsion_verlet(p, goals, centers, radii, *self._cols, self._vptr, self._vpart, r_agent,
+                                       k_rep, d_max, improved, d_floor)
 
 
 @njit(cache=True)

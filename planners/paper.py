@@ -222,7 +222,9 @@ class PaperPlanner:
             self._replan(0.0, sc.p0[sc.leader])
         # Surface radii for the repulsion table: obstacles grown by R_S; (if the QUAVs
         # repel each other) every other agent has radius 2 R_S, found through the
-        # kernel's cell list (kernels.sphere_repulsion_cells), never itself.
+        # kernel's cell list (kernels.sphere_repulsion_cells, its pairs kept between steps in
+        # a Verlet list by kernels.RepulsionCells), never itself.
+        self._repel_cells = kernels.RepulsionCells()
         self._obs_centers = self.obstacles.centers
         R = np.broadcast_to(self.obstacles.radii + self.R_S, (sc.n, len(self.obstacles)))
         # Boxes, cylinders and meshes are measured to their exact surface (_exact_repulsion),
@@ -320,8 +322,8 @@ class PaperPlanner:
         """
         # r_agent = -inf: no agent column (d_obs = +inf), as with repel_agents off
         r_agent = 2 * self.R_S if self.prm.repel_agents and agents else -np.inf
-        F = kernels.sphere_repulsion_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
-                                           self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
+        F = self._repel_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
+                              self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
         if len(self.obstacles.non_spheres):
             F += self._exact_repulsion(p, goals)
         return F

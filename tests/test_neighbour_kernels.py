@@ -213,3 +213,65 @@ def test_windowed_bounding_pairs_equal_the_full_scan():
         got = list(zip(ii.tolist(), kk.tolist()))
         assert got == _bounding_pairs_by_definition(p, centers, radii, vertical, d_max)
         assert len(got) > 40
+
+
+def verlet_walk(rng, n_steps=120):
+    """A jittered 1 m grid that drifts (a common shift, which the list ignores), deforms
+    slowly, is pulled apart and squeezed now and then, and ends with a far outlier (no dense
+    grid) and a NaN: (p, goals) per step."""
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(8), np.arange(2), indexing="ij"), -1).reshape(-1, 3) * 1.0
+    p = g + rng.normal(size=g.shape) * 0.05
+    goals = p + np.array([30.0, 0.0, 0.0])
+    for k in range(n_steps):
+        p = p + np.array([0.004, 0.0, 0.0]) + rng.normal(size=p.shape) * 0.004
+        if k % 37 == 36:
+            p = p * (1.1 if k % 2 else 0.92)  # a jump: the list must be rebuilt
+        yield np.ascontiguousarray(p), goals
+    far = p.copy()
+    far[5] = [1e6, 0.0, 0.0]
+    yield far, goals
+    bad = p.copy()
+    bad[7, 1] = np.nan
+    yield bad, goals
+    yield p, goals
+
+
+@pytest.mark.parametrize("improved", [True, False])
+def test_verlet_list_repulsion_equals_the_cell_list_kernel_step_by_step(improved):
+    rng = np.random.default_rng(7)
+    k_rep, d_max, r_agent = 2e-4, 1.0, 0.5
+    rep = kernels.RepulsionCells()
+    centers = np.array([[3.0, 3.0, 0.5], [6.0, 2.0, 0.0], [20.0, 0.0, 0.0]])
+    radii = None
+    steps = 0
+    for p, goals in verlet_walk(rng):
+        n = len(p)
+        if radii is None:
+            radii = np.ascontiguousarray(np.broadcast_to([0.8, 0.5, 1.0], (n, 3)).copy())
+            radii[:, 1] = -np.inf  # a column left out (a non-sphere shape)
+        want = kernels.sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved,
+                                              apf.D_OBS_FLOOR)
+        got = rep(p, goals, centers, radii, r_agent, k_rep, d_max, improved, apf.D_OBS_FLOOR)
+        np.testing.assert_array_equal(got, want)
+        steps += 1
+    # the list is reused (most steps) and rebuilt after each jump and after the bad states
+    assert 4 <= rep.builds < steps // 3
+    # no agent part: the plain kernel
+    p, goals = next(verlet_walk(np.random.default_rng(1)))
+    np.testing.assert_array_equal(rep(p, goals, centers, radii, -np.inf, k_rep, d_max, improved, apf.D_OBS_FLOOR),
+                                  kernels.sphere_repulsion_cells(p, goals, centers, radii, -np.inf, k_rep, d_max,
+                                                                 improved, apf.D_OBS_FLOOR))
+
+
+def test_verlet_holds_only_within_half_the_skin_of_relative_motion():
+    rng = np.random.default_rng(3)
+    p0 = rng.normal(size=(50, 3))
+    assert kernels.verlet_holds(p0 + 100.0, p0, 0.3)  # a common shift moves no pair
+    moved = p0.copy()
+    moved[4] += [0.14, 0.0, 0.0]
+    assert kernels.verlet_holds(moved, p0, 0.3)
+    moved[4] += [0.02, 0.0, 0.0]
+    assert not kernels.verlet_holds(moved, p0, 0.3)
+    assert not kernels.verlet_holds(p0[:49], p0, 0.3)
+    moved[2, 2] = np.nan
+    assert not kernels.verlet_holds(moved, p0, 0.3)
