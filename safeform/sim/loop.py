@@ -132,9 +132,11 @@ def _record_array(shape: tuple[int, ...], dtype=float) -> np.ndarray:
     return a
 
 
-def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 4096) -> np.ndarray:
+def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 64) -> np.ndarray:
     """max_i ||V - VN|| per row, (T,), m/s; in chunks of rows, so that a long record
-    needs no (T, n, 3) temporary."""
+    needs no (T, n, 3) temporary. Each row's norm is the same number whatever the chunk;
+    64 rows keep the temporaries small enough to be reused from the heap (at n = 1000 a
+    1001-row chunk was a fresh 24 MB mapping whose first touches cost ~0.1-0.25 s)."""
     out = np.empty(len(V))
     for a in range(0, len(V), chunk):
         out[a:a + chunk] = np.linalg.norm(V[a:a + chunk] - VN[a:a + chunk], axis=2).max(axis=1)
