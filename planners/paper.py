@@ -25,7 +25,8 @@ bit-identical). The paper's laws stay; twelve departures: (A1)-(A8) keep the com
 inside the per-axis limits a = a_max, v_max and the safety filter's braking rows, so that
 the filter has little left to do, (A9) keeps the sub-goals reachable around tall
 obstacles, and (A10)-(A12) let the formation get through generated forests and cities
-(where section 5.4's merged spheres and the APF's balance points held it back). Per
+(where section 5.4's merged spheres and the APF's balance points held it back); a
+thirteenth, (A13), is built and tested but off (``AWARE_TOWARD_SLOT = False``). Per
 axis c, with e_i = x_0 + o_i - x_i the follower's error to its slot (at t - tau, as (26)
 sees it), u_i^c the consensus sum of (26), w_i = v_i - v_0 the follower's velocity
 relative to the leader's (from positions at t - tau) and dt the period:
@@ -120,8 +121,24 @@ relative to the leader's (from positions at t - tau) and dt the period:
           local minimum; far from obstacles F_rep = 0 and nothing changes. The
           leader's slide enters (24) beside F_rep(0), before (A3); (A4) and (A5) bound
           the sum.
+    (A13) (off by default) u_i^c <- 0  where u_i^c e_i^c < 0, unless a link (i, j) of i
+              is stretched, ||x_i - x_j|| > R_C - m_s  (positions at t - tau)
+          after (A1): the consensus never drives a follower away from its own slot on
+          an axis while its links keep m_s of the communication range. (26) sums the
+          follower's disagreement with its neighbours, so among followers held up
+          behind buildings it pulls the ones that got through back towards the ones
+          that did not (a generated city, campaign row 16: (26) asked -12.7 m/s along x
+          of a follower 5.4 m behind its slot, (A1) made it -2.5 m/s, and the sign
+          flipped about once a second); the leader, held by the filter's range rows to
+          a follower that drew back, drew back with it (row 16: from 4 m short of the
+          goal to 6 m). On, it settles 4 more of the 12 unsettled rows of the sample
+          (README), but the followers that now press on to their slots split round
+          buildings from the neighbours held up at a wall, and the filters meet range
+          and obstacle rows that no velocity in the box keeps: new violations (row 99
+          behind qp, rows 17 and 33 behind qp-distributed), so it stays off until the
+          filters' rows are jointly viable there.
 
-The shares rho_r, rho_g, rho_o, kappa and the margin m_o are ``AWARE_*`` below; w_r, c_r
+The shares rho_r, rho_g, rho_o, kappa and the margins m_o, m_s are ``AWARE_*`` below; w_r, c_r
 and h_free are segmentation's ``ROUTE_WEIGHT``, ``ROUTE_COMFORT`` and ``ROUTE_FREE``.
 """
 
@@ -158,6 +175,11 @@ AWARE_ROUTE = True
 AWARE_SLIDE = True
 #: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
 AWARE_ROUTE_EVERY = 20
+#: (A13), off: the consensus of (26) moves a follower only towards its own slot, axis by axis (on, it
+#: settled 4 more of the 12 unsettled sample rows but left the filters rows they could not keep; README).
+AWARE_TOWARD_SLOT = False
+#: m_s of (A13), m: a link longer than R_C - m_s is stretched, and its follower's consensus stays two-sided.
+AWARE_STRETCH_MARGIN = 1.5
 #: kappa of (A10): the leader's formation feedback is at most this share of its attraction (A8), per axis.
 AWARE_FEEDBACK_SHARE = 0.6
 #: kappa of (A10) among columns (with (A11)'s route), where followers are held up behind trunks and walls.
@@ -405,6 +427,14 @@ class PaperPlanner:
         e = pd[L] + self.offsets - pd
         cap = np.sqrt(2.0 * AWARE_RELATIVE_SHARE * self.a_max * np.abs(e))
         u = np.clip(u, -cap, cap)
+        if AWARE_TOWARD_SLOT:
+            # (A13) no axis of the consensus drives a follower away from its own slot,
+            # unless one of its links is stretched (then it keeps the range)
+            ei, ej = self._links[0], self._links[1]
+            d = np.linalg.norm(pd[ei] - pd[ej], axis=1)
+            stretched = np.zeros(self.sc.n, dtype=bool)
+            np.logical_or.at(stretched, ei, d > self.sc.limits.R_C - AWARE_STRETCH_MARGIN)
+            u = np.where((u * e < 0.0) & ~stretched[:, None], 0.0, u)
         # (A2) the leader's delayed velocity fed forward: x_0(t - tau) - x_0(t - tau - dt) = dt v_0
         prev = self._delayed_prev
         vd = np.zeros_like(pd) if prev is None else (pd - prev) / dt

@@ -304,3 +304,36 @@ def test_A12_the_slide_turns_the_repulsion_along_the_route_direction():
     assert s[1] > 1.0  # towards the gap
     assert np.allclose(pl._slide(p, np.zeros((1, 3))), 0.0)  # nothing without a repulsion
 
+
+
+
+def _a13_positions(sc, f2_ahead):
+    """F1 (row 0) 0.2 m ahead of its slot along x, F2 (row 1, F1's neighbour) ``f2_ahead`` m ahead of its own."""
+    shift = np.zeros((sc.n, 3))
+    shift[0, 0] = 0.2
+    shift[1, 0] = f2_ahead
+    return _slots(sc, X0, shift)
+
+
+def test_A13_consensus_does_not_drive_a_follower_away_from_its_slot(monkeypatch):
+    # F2 0.6 m ahead: (26) pulls F1 on towards it along x, away from F1's own slot
+    monkeypatch.setattr(paper_module, "AWARE_TOWARD_SLOT", False)
+    pl, sc = _aware_planner()
+    p = _a13_positions(sc, 0.6)
+    links = [np.linalg.norm(p[0] - p[j]) for j in np.flatnonzero(sc.adjacency[0])]
+    assert max(links) < sc.limits.R_C - paper_module.AWARE_STRETCH_MARGIN  # no link stretched
+    command, _, _ = _command(pl, p)
+    assert command[0, 0] > 0.1  # the paper's consensus: F1 moves on, away from its slot
+    monkeypatch.setattr(paper_module, "AWARE_TOWARD_SLOT", True)
+    pl, sc = _aware_planner()
+    command, _, _ = _command(pl, p)
+    assert command[0, 0] == 0.0  # (A13): that axis of the consensus is dropped (at rest, nothing else acts)
+
+
+def test_A13_a_stretched_link_keeps_the_consensus_two_sided(monkeypatch):
+    monkeypatch.setattr(paper_module, "AWARE_TOWARD_SLOT", True)
+    pl, sc = _aware_planner()
+    p = _a13_positions(sc, 1.5)  # the F1-F2 link 2.5 m long, past R_C - m_s
+    assert np.linalg.norm(p[0] - p[1]) > sc.limits.R_C - paper_module.AWARE_STRETCH_MARGIN
+    command, _, _ = _command(pl, p)
+    assert command[0, 0] > 0.1  # F1 is drawn on towards F2, keeping the range
