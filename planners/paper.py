@@ -131,12 +131,12 @@ relative to the leader's (from positions at t - tau) and dt the period:
           of a follower 5.4 m behind its slot, (A1) made it -2.5 m/s, and the sign
           flipped about once a second); the leader, held by the filter's range rows to
           a follower that drew back, drew back with it (row 16: from 4 m short of the
-          goal to 6 m). On, it settles 4 more of the 12 unsettled rows of the sample
+          goal to 6 m). On, it settles 16 of the 26 rows of the sample against 14
           (README), but the followers that now press on to their slots split round
           buildings from the neighbours held up at a wall, and the filters meet range
-          and obstacle rows that no velocity in the box keeps: new violations (row 99
-          behind qp, rows 17 and 33 behind qp-distributed), so it stays off until the
-          filters' rows are jointly viable there.
+          and obstacle rows that no velocity in the box keeps: audits fail on 6 rows
+          against 2 (row 99 behind qp; 17, 33, 37, 96 behind qp-distributed), so it
+          stays off until the filters' rows are jointly viable there.
 
 The shares rho_r, rho_g, rho_o, kappa and the margins m_o, m_s are ``AWARE_*`` below; w_r, c_r
 and h_free are segmentation's ``ROUTE_WEIGHT``, ``ROUTE_COMFORT`` and ``ROUTE_FREE``.
@@ -176,7 +176,7 @@ AWARE_SLIDE = True
 #: (A11): every this many steps the leader looks for the farthest waypoint of its route in sight.
 AWARE_ROUTE_EVERY = 20
 #: (A13), off: the consensus of (26) moves a follower only towards its own slot, axis by axis (on, it
-#: settled 4 more of the 12 unsettled sample rows but left the filters rows they could not keep; README).
+#: settled 16 of the 26 sample rows against 14 but failed 6 audits against 2; README).
 AWARE_TOWARD_SLOT = False
 #: m_s of (A13), m: a link longer than R_C - m_s is stretched, and its follower's consensus stays two-sided.
 AWARE_STRETCH_MARGIN = 1.5
