@@ -81,6 +81,12 @@ as a vertical column, ``guess_obstacles``), the straight line if clear, else a s
 path on a visibility graph of points around them; time-scaled with toppra at the plan's
 boxes. Followers go from their starts to
 their slots with ruckig (arriving at the leader's state at t_a), then ride the slots.
+Where that chase cannot settle (a follower behind its slot cannot catch a leader that
+accelerates at the same box: every generated world starts its followers within 0.1 m of
+their slots, and the guess then had them 1-2 m off their slots at t_a), the guess is
+(G1) instead: the leader at (1 - rho) of the boxes and each follower on it with its start
+offset blended away by a quintic, p_i = p_L + o_i + delta_i beta(t / t_a)
+(:func:`_blended_assembly`).
 
 If IPOPT does not converge (infeasible, CPU-time limit ``max_cpu_time``, any other failure)
 the planner says so (``fallback_reason``) and flies ``planners.paper.PaperPlanner``.
@@ -180,6 +186,8 @@ class OptimalParams(BaseModel):
             T); a generated urban world (8 boxes, 4 agents) exact 47.9 / 222, L-BFGS
             13.3 / 442 (T 10.56 / 10.61 s); a forest with 10 agents exact 217 / 74 (not
             converged; 3 s per iteration), L-BFGS 68 / 428.
+        lbfgs_history: IPOPT's ``limited_memory_max_history`` when the Hessian is
+            limited-memory (IPOPT's default 6).
         k_p: the tracking law's position gain, 1/s (stable for k_p tau < pi/2 even
             without the delay compensation, see ``tracking.delay_bound``).
         feedback_brake: the tracking feedback is capped by the braking curve
@@ -212,6 +220,7 @@ class OptimalParams(BaseModel):
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
     hessian: Literal["auto", "exact", "limited-memory"] = "auto"
+    lbfgs_history: int = Field(6, ge=1)
     k_p: float = Field(5.0, ge=0)
     feedback_brake: float = Field(0.5, gt=0)
     replan_threshold: float = Field(0.15, gt=0)
@@ -554,7 +563,8 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
 
         delta = np.abs(world.p0 - world.p0[L] - O)
         t_a = max(max(rest_to_rest_time(d, float(a.min()), float(v.min())) for d in delta.ravel()), 0.3)
-    followers = {}
+    followers: dict = {}
+    settled = False
     for _ in range(3):  # the slot moves with the leader: settle t_a in a few passes
         t_need = t_a
         pL, vL = lead(t_a)
@@ -565,8 +575,15 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
             followers[i] = f
             t_need = max(t_need, dur)
         if t_need <= t_a + 1e-9:
+            settled = True
             break
         t_a = t_need
+    if not settled and n > 1 and np.linalg.norm(world.goal - start) > 1e-6:
+        # A follower behind its slot (in the direction of travel) cannot catch a leader
+        # that accelerates at the same box: the chase never settles, and the last
+        # followers aimed at a slot the leader had already left. Instead: the leader at
+        # (1 - rho) of the box, each follower on it with its offset blended away (G1).
+        t_a, T_L, lead, followers = _blended_assembly(world, way, v, a, t_a)
     T = max(T_L, t_a) + 0.5
     t = knot_times(t_a, T, params.knots_assembly, params.knots_flight)
     pL, vL = lead(t)
@@ -579,6 +596,41 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
     V[-1] = 0.0
     A = np.diff(V, axis=0) / np.diff(t)[:, None, None]
     return Guess(t_a, T, Plan(t, P, V, A))
+
+
+#: (G1): the share of the box the guess's leader leaves to the followers' blend.
+_BLEND_SHARE = 0.15
+
+
+def _blended_assembly(world: World, way: np.ndarray, v: np.ndarray, a: np.ndarray, t_a: float):
+    """(G1), the guess's assembly when the ruckig chase does not settle: the leader
+    time-scaled by toppra at (1 - rho) of the boxes (v, a), rho = ``_BLEND_SHARE``, and
+    follower i on it with its start offset delta_i = p0_i - p0_L - o_i blended away,
+
+        p_i(t) = p_L(t) + o_i + delta_i beta(t / t_a),   beta(s) = 1 - (10 s^3 - 15 s^4 + 6 s^5),
+
+    beta = 1 at 0, 0 from 1 on, with zero slope and curvature at both ends. Its extra
+    velocity and acceleration are at most 1.875 |delta| / t_a and 5.774 |delta| / t_a^2
+    per axis, so t_a = max(t_a, 1.875 |delta| / (rho v), sqrt(5.774 |delta| / (rho a)))
+    keeps each follower inside the boxes. Returns (t_a, T_L, leader callable, followers
+    {i: callable t -> (p, v)})."""
+    L, O = world.leader, world.rel_offsets
+    rho = _BLEND_SHARE
+    T_L, lead = _toppra_scale(way, (1 - rho) * v, (1 - rho) * a)
+    delta = world.p0 - world.p0[L] - O
+    d = np.abs(delta).max(axis=0)
+    t_a = float(max(t_a, np.max(1.875 * d / (rho * v)), np.max(np.sqrt(5.774 * d / (rho * a)))))
+
+    def follower(i):
+        def f(t):
+            s = np.clip(np.atleast_1d(np.asarray(t, float)) / t_a, 0.0, 1.0)
+            beta = 1.0 - (10 * s**3 - 15 * s**4 + 6 * s**5)
+            dbeta = -(30 * s**2 - 60 * s**3 + 30 * s**4) / t_a
+            pL, vL = lead(np.atleast_1d(t))
+            return pL + O[i] + beta[:, None] * delta[i], vL + dbeta[:, None] * delta[i]
+        return f
+
+    return t_a, T_L, lead, {i: follower(i) for i in range(world.n) if i != L}
 
 
 def guess_from_plan(plan: Plan, t0: float, t_a_abs: float, T_abs: float, params: OptimalParams) -> Guess:
@@ -932,7 +984,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
                   "tol": params.tol, "acceptable_tol": 1e-4, "acceptable_iter": 10, "print_level": 0,
                   "mu_strategy": "adaptive", "constr_viol_tol": 1e-7, "acceptable_constr_viol_tol": 1e-6,
                   "nlp_scaling_method": "gradient-based", "sb": "yes",
-                  "hessian_approximation": prob.hessian},
+                  "hessian_approximation": prob.hessian,
+                  **({"limited_memory_max_history": params.lbfgs_history} if prob.hessian == "limited-memory" else {})},
         "print_time": False, "error_on_fail": False,
     }
     t_setup = time.perf_counter()

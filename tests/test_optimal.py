@@ -245,6 +245,28 @@ def test_the_guess_sees_a_tall_tree_as_a_column_not_as_its_enclosing_sphere():
     assert np.abs(way[:, 2]).max() < 1e-9 and np.abs(way[:, 1]).max() < 2.0  # round it, in the plane
 
 
+def test_a_follower_behind_its_slot_reaches_it_in_the_guess():
+    """(G1): a follower that starts 0.1 m behind its slot (as the generated worlds place
+    them) cannot catch a leader accelerating at the same box; the guess still has it in
+    its slot from t_a on, inside the boxes, and the knots keep the dynamics."""
+    data = small_world(goal=(8.0, 0.0, 0.0), obstacle=(4.0, 3.0, 0.0)).model_dump(by_alias=True)
+    data["agents"][0]["initial_position"] = [-1.1, 0.0, 0.0]  # 0.1 m behind its slot (-1, 0, 0)
+    sc = scenario_from_dict(data)
+    params = OptimalParams(**FAST)
+    w = World.of(sc)
+    g = initial_guess(w, params)
+    plan, O = g.plan, w.rel_offsets
+    after = plan.t >= g.t_a - 1e-9
+    slot_err = np.linalg.norm(plan.P[after, 0] - plan.P[after, w.leader] - O[0], axis=1)
+    assert slot_err.max() < 1e-6, slot_err.max()
+    assert np.allclose(plan.P[0], w.p0) and np.allclose(plan.V[0], 0.0)
+    assert (np.abs(plan.V) <= params.box_margin * w.v_max + 1e-9).all()
+    assert (np.abs(plan.A) <= params.box_margin * w.a_max + 1e-6).all()
+    h = np.diff(plan.t)[:, None, None]
+    drift = plan.P[1:] - plan.P[:-1] - h * plan.V[:-1] - 0.5 * h * h * plan.A
+    assert np.abs(drift).max() < 0.02, np.abs(drift).max()
+
+
 def test_pair_braking_rows_are_pruned_to_pairs_that_can_come_close():
     from planners.optimal import select_rows
 
