@@ -88,8 +88,12 @@ their slots, and the guess then had them 1-2 m off their slots at t_a), the gues
 offset blended away by a quintic, p_i = p_L + o_i + delta_i beta(t / t_a)
 (:func:`_blended_assembly`).
 
-If IPOPT does not converge (infeasible, CPU-time limit ``max_cpu_time``, any other failure)
-the planner says so (``fallback_reason``) and flies ``planners.paper.PaperPlanner``.
+If IPOPT stops at its CPU-time limit ``max_cpu_time`` (or its iteration limit) at a point
+that keeps every row and bound within ``FEASIBLE_VIOLATION`` and passes the dense check,
+that point is the plan: feasible, not proved minimal (``PlanSolution.converged`` is False,
+and the summary's solve line says so). Otherwise (infeasible, a limit at an infeasible
+point, any other failure) the planner says so (``fallback_reason``) and flies
+``planners.paper.PaperPlanner``.
 Nothing is cached: every reset solves cold.
 """
 
@@ -269,11 +273,15 @@ class PlanSolution:
     """An IPOPT solve of the whole-flight problem, and the plan it gives.
 
     Attributes:
-        success: IPOPT converged (``Solve_Succeeded`` or ``Solved_To_Acceptable_Level``)
-            and the dense check found no violated distance row (obstacle, separation,
-            range); braking rows violated between samples are only counted in
-            ``dense_check`` (the filter acts there).
+        success: the plan is flown: IPOPT converged (``Solve_Succeeded`` or
+            ``Solved_To_Acceptable_Level``), or stopped at a limit (CPU time, iterations) at
+            a point that keeps every row and bound within ``FEASIBLE_VIOLATION``; and the
+            dense check found no violated distance row (obstacle, separation, range);
+            braking rows violated between samples are only counted in ``dense_check``
+            (the filter acts there).
         status: IPOPT's return status.
+        converged: IPOPT converged; False for a feasible point taken at a limit (a plan
+            that keeps its rows but is not proved minimal in time).
         iterations: IPOPT iterations, summed over the active-set rounds.
         constraint_violation: largest violation of the NLP's rows and bounds at the
             returned point (in the rows' units: m, m/s, m^2 ...).
@@ -290,6 +298,7 @@ class PlanSolution:
 
     success: bool
     status: str
+    converged: bool
     iterations: int
     constraint_violation: float
     solve_time: float
@@ -305,7 +314,8 @@ class PlanSolution:
     def to_dict(self) -> dict:
         """Scalar summary for a run's report (JSON-ready)."""
         return {
-            "success": bool(self.success), "status": self.status, "iterations": int(self.iterations),
+            "success": bool(self.success), "status": self.status, "converged": bool(self.converged),
+            "iterations": int(self.iterations),
             "constraint_violation": float(self.constraint_violation), "solve_time": float(self.solve_time),
             "solve_cpu_time": float(self.solve_cpu_time),
             "build_time": float(self.build_time), "t_a": float(self.t_a), "T": float(self.T),
@@ -961,6 +971,11 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
 # ---- solving ----------------------------------------------------------------------------
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+#: IPOPT's limits: a point it stopped at may still be feasible (see solve_problem's ``feasible``).
+_LIMITS = {"Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_Iterations_Exceeded"}
+#: the largest row or bound violation of a point accepted at a limit (IPOPT's
+#: ``acceptable_constr_viol_tol`` below, in the rows' units).
+FEASIBLE_VIOLATION = 1e-6
 #: IPOPT's wall-time backstop as a multiple of its CPU-time limit (see solve_problem).
 WALL_FACTOR = 4.0
 
@@ -970,7 +985,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
     info: status, iterations, solve_time (s, IPOPT's run, wall), cpu_time (s, this
     process's CPU time in it), setup_time (s, casadi's nlpsol set-up: derivatives and
-    sparsity), constraint_violation, success.
+    sparsity), constraint_violation, success (converged), feasible (stopped at a limit, at a
+    point within ``FEASIBLE_VIOLATION`` of every row and bound).
 
     The limit is IPOPT's CPU time, ``max_cpu_time``; its wall time may run to
     ``WALL_FACTOR`` times that (only a backstop): on a shared machine the wall clock of
@@ -1002,9 +1018,11 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
                float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
                float(np.max(np.maximum(prob.lbx - x, 0.0))), float(np.max(np.maximum(x - prob.ubx, 0.0))))
     status = str(st.get("return_status", "unknown"))
+    finite = bool(np.all(np.isfinite(x)))
     return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "cpu_time": cpu,
-               "setup_time": setup,
-               "constraint_violation": viol, "success": status in _SUCCESS and np.all(np.isfinite(x))}
+               "setup_time": setup, "constraint_violation": viol,
+               "success": status in _SUCCESS and finite,
+               "feasible": status in _LIMITS and finite and viol <= FEASIBLE_VIOLATION}
 
 
 def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -1182,7 +1200,7 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
         if not info["success"] or rounds > params.active_set_rounds:
-            break
+            break  # a point taken at a limit gets no more rounds: the budget is spent
         selection = {k: v.copy() for k, v in prob.selection.items()}
         violated = {k: v for k, v in check["violated"].items() if params.braking_rows or not k[0].endswith("_braking")}
         if not _widen(selection, violated, prob.K):
@@ -1193,13 +1211,16 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         build += time.perf_counter() - tb
     # A violated distance row is a plan that is not safe: a failure. A braking row
     # violated between samples only means that the filter will act there (a few steps,
-    # by about the violation): reported, not a failure.
+    # by about the violation): reported, not a failure. A point where IPOPT stopped at its
+    # CPU limit is a plan when it keeps every row (within FEASIBLE_VIOLATION) and the
+    # dense check: feasible, only not proved minimal; ``converged`` says which.
     clean = not any(kind in ("obstacle", "separation", "range") for kind, _, _ in check["violated"])
     plan.t = plan.t + t0
     dense = {k: v for k, v in check.items() if isinstance(v, float)}
     dense["violated_distance_rows"] = float(sum(k[0] in ("obstacle", "separation", "range") for k in check["violated"]))
     dense["violated_braking_rows"] = float(sum(k[0].endswith("_braking") for k in check["violated"]))
-    return PlanSolution(success=bool(info["success"] and clean), status=info["status"], iterations=iters,
+    return PlanSolution(success=bool((info["success"] or info["feasible"]) and clean), status=info["status"],
+                        converged=bool(info["success"]), iterations=iters,
                         constraint_violation=info["constraint_violation"], solve_time=solve_time,
                         solve_cpu_time=cpu_time, build_time=build,
                         t_a=t_a, T=T, plan=plan, rounds=rounds, rows=prob.rows(), dense_check=dense)

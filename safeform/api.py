@@ -145,6 +145,8 @@ def _solve_line(info: dict | None) -> str | None:
         parts.append(f"{float(first['solve_time']):.1f} s")
     if first.get("constraint_violation") is not None:
         parts.append(f"constraint violation {float(first['constraint_violation']):.2g}")
+    if first.get("success") and first.get("converged") is False:
+        parts.append("a feasible point taken at the limit (not proved minimal)")
     return ", ".join(parts)
 
 

@@ -289,6 +289,24 @@ def test_pair_braking_rows_are_pruned_to_pairs_that_can_come_close():
     assert sol.success and sol.dense_check["separation_braking"] >= 0, sol.to_dict()
 
 
+def test_a_feasible_point_at_the_iteration_limit_is_flown_and_an_infeasible_one_is_not(small):
+    # IPOPT stopped one iteration before it converges: a point that keeps every row is the
+    # plan (converged False); stopped after 2 iterations, far from feasible: no plan
+    from planners.optimal import FEASIBLE_VIOLATION
+
+    sc, params, full = small
+    assert full.success and full.converged and full.rounds == 1, full.to_dict()
+    near = plan_flight(World.of(sc), OptimalParams(**(FAST | {"max_iter": full.iterations - 1})))
+    assert near.status == "Maximum_Iterations_Exceeded" and not near.converged
+    assert near.constraint_violation <= FEASIBLE_VIOLATION and near.success, near.to_dict()
+    assert near.to_dict()["converged"] is False
+    report = audit_trajectory(sampled_trajectory(sc, near.plan, near.T + 0.5), sc)
+    assert report.passed, report.hard_violations()
+    early = plan_flight(World.of(sc), OptimalParams(**(FAST | {"max_iter": 2})))
+    assert early.status == "Maximum_Iterations_Exceeded" and early.constraint_violation > FEASIBLE_VIOLATION
+    assert not early.success and not early.converged
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
