@@ -88,7 +88,7 @@ their slots, and the guess then had them 1-2 m off their slots at t_a), the gues
 offset blended away by a quintic, p_i = p_L + o_i + delta_i beta(t / t_a)
 (:func:`_blended_assembly`).
 
-If IPOPT stops at its CPU-time limit ``max_cpu_time`` (or its iteration limit) at a point
+If IPOPT stops at its CPU-time limit ``max_cpu_time`` (or its iteration or wall-time limit) at a point
 that keeps every row and bound within ``FEASIBLE_VIOLATION`` and passes the dense check,
 that point is the plan: feasible, not proved minimal (``PlanSolution.converged`` is False,
 and the summary's solve line says so). Otherwise (infeasible, a limit at an infeasible
@@ -198,7 +198,7 @@ class OptimalParams(BaseModel):
             sqrt(2 feedback_brake a_max |e|) per axis (``tracking`` (T1)); dimensionless.
         replan_threshold: a predicted tracking error beyond this re-plans, m.
         replan_max_cpu_time: IPOPT's CPU limit for a re-plan, s (a failed re-plan keeps
-            the old plan).
+            the old plan; a feasible point at the limit is adopted, as for the first solve).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -1022,7 +1022,7 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "cpu_time": cpu,
                "setup_time": setup, "constraint_violation": viol,
                "success": status in _SUCCESS and finite,
-               "feasible": status in _LIMITS and finite and viol <= FEASIBLE_VIOLATION}
+               "feasible": status in _LIMITS and finite and bool(np.all(np.isfinite(g))) and viol <= FEASIBLE_VIOLATION}
 
 
 def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -1200,7 +1200,7 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
         if not info["success"] or rounds > params.active_set_rounds:
-            break  # a point taken at a limit gets no more rounds: the budget is spent
+            break  # a point taken at a limit gets no further round (by choice: one rule for every limit)
         selection = {k: v.copy() for k, v in prob.selection.items()}
         violated = {k: v for k, v in check["violated"].items() if params.braking_rows or not k[0].endswith("_braking")}
         if not _widen(selection, violated, prob.K):
@@ -1319,7 +1319,9 @@ class OptimalPlanner:
 
     def _replan(self, t: float, p_hat: np.ndarray) -> None:
         """Re-plan from the predicted state (p_hat, the last command), warm-started from
-        the remaining plan; a failed re-plan keeps the old plan (and is recorded)."""
+        the remaining plan; a failed re-plan keeps the old plan (and is recorded). A re-plan
+        that stops at its limit at a feasible point is adopted like the first solve (its
+        record says ``converged: False``)."""
         v_now = self.law.last_command()
         guess = guess_from_plan(self.solution.plan, t, self._t_a_abs, self._T_abs, self.params)
         guess.plan.P[0], guess.plan.V[0] = p_hat, v_now

@@ -337,3 +337,19 @@ def test_A13_a_stretched_link_keeps_the_consensus_two_sided(monkeypatch):
     assert np.linalg.norm(p[0] - p[1]) > sc.limits.R_C - paper_module.AWARE_STRETCH_MARGIN
     command, _, _ = _command(pl, p)
     assert command[0, 0] > 0.1  # F1 is drawn on towards F2, keeping the range
+
+
+def test_A13_keeps_the_consensus_that_drives_a_follower_towards_its_slot(monkeypatch):
+    # F1 0.2 m behind its slot, F2 at its own: (26) pulls F1 forward, towards its slot,
+    # and (A13) keeps that axis as the paper has it
+    pl, sc = _aware_planner()
+    shift = np.zeros((sc.n, 3))
+    shift[0, 0] = -0.2
+    p = _slots(sc, X0, shift)
+    monkeypatch.setattr(paper_module, "AWARE_TOWARD_SLOT", False)
+    off, _, _ = _command(pl, p)
+    monkeypatch.setattr(paper_module, "AWARE_TOWARD_SLOT", True)
+    pl, sc = _aware_planner()
+    on, _, _ = _command(pl, p)
+    assert off[0, 0] > 0.1
+    assert on[0, 0] == off[0, 0]

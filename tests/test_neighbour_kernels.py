@@ -275,3 +275,33 @@ def test_verlet_holds_only_within_half_the_skin_of_relative_motion():
     assert not kernels.verlet_holds(p0[:49], p0, 0.3)
     moved[2, 2] = np.nan
     assert not kernels.verlet_holds(moved, p0, 0.3)
+
+
+def test_verlet_list_keeps_a_pair_that_starts_near_its_reach_and_closes_in():
+    # a pair listed at cutoff + 0.296 m (skin 0.3) that closes 0.298 m without a rebuild
+    # must be inside the cut-off and pushed, as the cell-list kernel pushes it; the other
+    # agents are uniform at random (no lattice keeps them away from the cut-off)
+    rng = np.random.default_rng(11)
+    k_rep, d_max, r_agent = 2e-4, 1.0, 0.5
+    cutoff = d_max + r_agent
+    p = rng.uniform(0.0, 8.0, size=(60, 3))
+    p[0] = [20.0, 20.0, 20.0]
+    p[1] = p[0] + [cutoff + 0.296, 0.0, 0.0]
+    goals = p + np.array([30.0, 0.0, 0.0])
+    centers = np.array([[3.0, 3.0, 0.5]])
+    radii = np.full((60, 1), 0.8)
+    rep = kernels.RepulsionCells()
+    np.testing.assert_array_equal(rep(p, goals, centers, radii, r_agent, k_rep, d_max, True, apf.D_OBS_FLOOR),
+                                  kernels.sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max,
+                                                                 True, apf.D_OBS_FLOOR))
+    moved = p.copy()
+    moved[0] += [0.149, 0.0, 0.0]
+    moved[1] -= [0.149, 0.0, 0.0]
+    assert np.linalg.norm(moved[1] - moved[0]) < cutoff  # now within the cut-off
+    builds = rep.builds
+    got = rep(moved, goals, centers, radii, r_agent, k_rep, d_max, True, apf.D_OBS_FLOOR)
+    assert rep.builds == builds  # reused, not rebuilt
+    want = kernels.sphere_repulsion_cells(moved, goals, centers, radii, r_agent, k_rep, d_max, True,
+                                          apf.D_OBS_FLOOR)
+    np.testing.assert_array_equal(got, want)
+    assert np.abs(want[0]).max() > 0 and want[0, 0] < 0  # the pair does push agent 0 away from agent 1

@@ -307,6 +307,25 @@ def test_a_feasible_point_at_the_iteration_limit_is_flown_and_an_infeasible_one_
     assert not early.success and not early.converged
 
 
+def test_a_feasible_point_at_the_limit_whose_dense_check_fails_is_no_plan(small, monkeypatch):
+    # the same point as above, but the dense check (between the samples) finds an obstacle
+    # row violated: a point at a limit is a plan only if the dense check is clean too
+    import planners.optimal as optimal
+
+    sc, params, full = small
+    real = optimal.dense_check
+
+    def failing(world, params, plan, dt=None):
+        out = real(world, params, plan, dt)
+        out["violated"] = dict(out["violated"]) | {("obstacle", 0, 0): [3]}
+        return out
+
+    monkeypatch.setattr(optimal, "dense_check", failing)
+    near = plan_flight(World.of(sc), OptimalParams(**(FAST | {"max_iter": full.iterations - 1})))
+    assert near.constraint_violation <= optimal.FEASIBLE_VIOLATION and not near.converged
+    assert not near.success
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
