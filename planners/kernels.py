@@ -337,6 +337,29 @@ def _sort_short(a, m):
 
 
 @njit(cache=True)
+def _forward_candidates(i, cells, order, starts, dims, p, lim2, near):
+    """The agents j > i in the 27 cubes of a :func:`dense_grid` around agent i's with
+    ||p_i - p_j||^2 <= lim2, in the grid's order (not sorted), into ``near``; returns
+    their count."""
+    m = 0
+    c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+    z_lo = max(c2 - 1, 0)
+    z_hi = min(c2 + 1, dims[2] - 1)
+    for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+        for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+            base = (x * dims[1] + y) * dims[2]
+            for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
+                j = order[s]
+                x0 = p[i, 0] - p[j, 0]
+                x1 = p[i, 1] - p[j, 1]
+                x2 = p[i, 2] - p[j, 2]
+                ok = (j > i) & (x0 * x0 + x1 * x1 + x2 * x2 <= lim2)
+                near[m] = j
+                m += np.int64(ok)
+    return m
+
+
+@njit(cache=True)
 def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
     """The pairs i < j within reach through a :func:`dense_grid`, with what their two terms
     share: forward lists (ptr (n + 1,), partner (E,), ascending per agent) and per pair
@@ -355,22 +378,8 @@ def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
     E = 0
     for i in range(n):
         ptr[i] = E
-        m = 0
-        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
-        z_lo = max(c2 - 1, 0)
-        z_hi = min(c2 + 1, dims[2] - 1)
-        for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
-            for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
-                base = (x * dims[1] + y) * dims[2]
-                for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
-                    j = order[s]
-                    x0 = p[i, 0] - p[j, 0]
-                    x1 = p[i, 1] - p[j, 1]
-                    x2 = p[i, 2] - p[j, 2]
-                    # a superset first, without sqrt: ||x||^2 within the cut-off and a hair
-                    ok = (j > i) & (x0 * x0 + x1 * x1 + x2 * x2 <= lim2)
-                    near[m] = j
-                    m += np.int64(ok)
+        # a superset first, without sqrt: ||x||^2 within the cut-off and a hair
+        m = _forward_candidates(i, cells, order, starts, dims, p, lim2, near)
         kept = 0
         for a in range(m):  # then the exact test of _surface_push
             j = near[a]
@@ -400,7 +409,6 @@ def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
             E += 1
     ptr[n] = E
     return ptr, partner[:E], q[:E]
-
 
 
 @njit(cache=True)
@@ -540,21 +548,7 @@ def verlet_build(p, cutoff, skin):
     E = 0
     for i in range(n):
         ptr[i] = E
-        m = 0
-        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
-        z_lo = max(c2 - 1, 0)
-        z_hi = min(c2 + 1, dims[2] - 1)
-        for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
-            for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
-                base = (x * dims[1] + y) * dims[2]
-                for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
-                    j = order[s]
-                    x0 = p[i, 0] - p[j, 0]
-                    x1 = p[i, 1] - p[j, 1]
-                    x2 = p[i, 2] - p[j, 2]
-                    ok = (j > i) & (x0 * x0 + x1 * x1 + x2 * x2 <= lim2)
-                    near[m] = j
-                    m += np.int64(ok)
+        m = _forward_candidates(i, cells, order, starts, dims, p, lim2, near)
         _sort_short(near, m)
         if E + m > cap:
             cap = 2 * (E + m)
