@@ -15,9 +15,12 @@
 #
 # Cost: one cold IPOPT solve per run (no cache; limited to 120 s of CPU time, see
 # planners/optimal.py OptimalParams.max_cpu_time) plus the flight, its re-plans and the
-# audit. Measured on the shared 2-core machine (load average 2.5-3.5), one worker:
-# the 20 four-agent runs took 7-61 s each (about 8 minutes in all), the ten-agent runs
-# 50-160 s each. Run it on one worker, nice'd (the machine is shared):
+# audit. Measured at 87d420f on the shared 2-core machine (load average 3.6-6), one
+# worker, nice'd: the 20 four-agent runs took 20-270 s each (29 min in all, ~4 min of it
+# the worker paused while other measurements ran), the ten-agent runs 100-290 s each
+# (the first 7 in 21 min; the three that reach IPOPT's CPU limit ~250-290 s). The whole
+# sweep is ~1.5 h at that load; reports/sweeps/optimal/ holds the 27 runs flown before
+# the deadline (summary: partial). Run it on one worker, nice'd (the machine is shared):
 #   nice -n 10 safeform sweep scenarios/sweeps/optimal.yaml --workers 1 --out /tmp/sweep_optimal
 name: optimal
 description: planner optimal + qp filter through 20 generated worlds, 4 QUAVs (wedge) and 10 (grid)
