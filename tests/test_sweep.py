@@ -185,7 +185,20 @@ def test_cases_vary_together_and_cross_the_other_axes(tmp_path):
     row = run_one(spheres)
     assert row["status"] == "ok", row["error"]
     assert row["planner"] == "paper" and row["stopping_bound"] > 0 and row["planner_fallback"] == ""
+    assert row["planner_converged"] is None  # the paper's planner solves nothing
     assert "settled_time" in row
+
+
+def test_planner_converged_reads_the_first_solve():
+    from types import SimpleNamespace
+
+    from safeform.workflows.sweep import planner_converged
+
+    at_limit = {"initial": {"success": True, "converged": False}, "replans": []}
+    assert planner_converged(SimpleNamespace(plan_info=at_limit)) is False
+    assert planner_converged(SimpleNamespace(plan_info={"initial": {"converged": True}})) is True
+    assert planner_converged(SimpleNamespace(plan_info={"initial": None})) is False  # a build that failed
+    assert planner_converged(object()) is None
 
 
 def test_a_case_key_that_is_also_an_axis_is_refused(tmp_path):

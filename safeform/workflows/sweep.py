@@ -558,6 +558,20 @@ def _param_columns(run: RunSpec) -> dict:
     return row
 
 
+def planner_converged(planner: object) -> bool | None:
+    """Did the planner's first solve converge? True or False for a planner that reports
+    its solve (``plan_info['initial']['converged']``: the optimal planner; False for a
+    feasible point taken at IPOPT's limit, a solve that failed or a problem that could not
+    be built), None for one that solves nothing (the paper's, the MPC)."""
+    info = getattr(planner, "plan_info", None)
+    if not isinstance(info, dict) or "initial" not in info:
+        return None
+    first = info["initial"]
+    if first is None:
+        return False  # the problem could not be built: nothing converged
+    return bool(first["converged"]) if isinstance(first, dict) and "converged" in first else None
+
+
 def run_one(run: RunSpec) -> dict:
     """Build, simulate, summarise and audit one run; return its flat row (never raises).
 
@@ -566,8 +580,8 @@ def run_one(run: RunSpec) -> dict:
     obstacles, t_max, record_every), assembly_time, arrival_time, settled_time (s, None =
     never), stopping_bound (s, ``analysis.bounds``' arrival_stop, a lower bound of
     settled_time), settled_over_bound, planner_fallback (why a planner fell back to
-    another, e.g. ``optimal`` to the paper's; empty when it did not),
-    duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
+    another, e.g. ``optimal`` to the paper's; empty when it did not), planner_converged
+    (see :func:`planner_converged`), duration (s), min_obstacle_clearance (the audit's: distance to the surface - R_S, also
     between samples), min_pair_distance, max_pair_distance (m, at the samples),
     peak_axis_speed (m/s), peak_axis_acceleration (m/s^2), viol_<class> (violating samples
     plus violating steps between samples, per hard class), margin_<class> (the audit's worst
@@ -613,6 +627,7 @@ def run_one(run: RunSpec) -> dict:
             stopping_bound=bound,
             settled_over_bound=None if settled is None or bound <= 0 else settled / bound,
             planner_fallback=str(getattr(planner, "fallback_reason", None) or ""),
+            planner_converged=planner_converged(planner),
             duration=summary.duration,
             min_obstacle_clearance=_audited_clearance(rep, len(sc.obstacles)),
             min_pair_distance=summary.min_pair_distance,
