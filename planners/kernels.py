@@ -360,6 +360,23 @@ def _forward_candidates(i, cells, order, starts, dims, p, lim2, near):
 
 
 @njit(cache=True)
+def _cutoff_sq(cutoff):
+    """sqrt(x) - r <= d_max implies x <= (d_max + r)^2 up to rounding: the square of
+    ``cutoff`` = d_max + r, a little larger; -1 (nothing passes) for a negative cut-off."""
+    return (cutoff * (1.0 + 1e-9) + 1e-300) ** 2 if cutoff >= 0.0 else -1.0
+
+
+@njit(cache=True)
+def _pair_numbers(q, e, dist, r_agent, d_floor, inv_dmax):
+    """Row ``e`` of a pair table: g = 1/d - 1/d_max, dd = d d, inv = 1 / max(dist, 1e-12),
+    d = max(dist - r_agent, d_floor), as :func:`_surface_push` computes them."""
+    d = max(dist - r_agent, d_floor)
+    q[e, 0] = 1.0 / d - inv_dmax
+    q[e, 1] = d * d
+    q[e, 2] = 1.0 / max(dist, 1e-12)
+
+
+@njit(cache=True)
 def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
     """The pairs i < j within reach through a :func:`dense_grid`, with what their two terms
     share: forward lists (ptr (n + 1,), partner (E,), ascending per agent) and per pair
@@ -373,8 +390,7 @@ def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
     q = np.empty((cap, 3))
     near = np.empty(n, dtype=np.int64)
     inv_dmax = 1.0 / d_max
-    # sqrt(x) - r <= d_max implies x <= (d_max + r)^2 up to rounding: lim2 is a little larger
-    lim2 = ((d_max + r_agent) * (1.0 + 1e-9) + 1e-300) ** 2 if d_max + r_agent >= 0.0 else -1.0
+    lim2 = _cutoff_sq(d_max + r_agent)
     E = 0
     for i in range(n):
         ptr[i] = E
@@ -400,12 +416,8 @@ def _forward_pairs(p, cells, order, starts, dims, r_agent, d_max, d_floor):
             x0 = p[i, 0] - p[j, 0]
             x1 = p[i, 1] - p[j, 1]
             x2 = p[i, 2] - p[j, 2]
-            dist = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            d = max(dist - r_agent, d_floor)
             partner[E] = j
-            q[E, 0] = 1.0 / d - inv_dmax
-            q[E, 1] = d * d
-            q[E, 2] = 1.0 / max(dist, 1e-12)
+            _pair_numbers(q, E, math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), r_agent, d_floor, inv_dmax)
             E += 1
     ptr[n] = E
     return ptr, partner[:E], q[:E]
@@ -617,7 +629,7 @@ def _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor):
     partner = np.empty(E_max, dtype=np.int64)
     q = np.empty((E_max, 3))
     inv_dmax = 1.0 / d_max
-    lim2 = ((d_max + r_agent) * (1.0 + 1e-9) + 1e-300) ** 2 if d_max + r_agent >= 0.0 else -1.0
+    lim2 = _cutoff_sq(d_max + r_agent)
     E = 0
     for i in range(n):
         ptr[i] = E
@@ -631,11 +643,8 @@ def _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor):
                 continue
             dist = math.sqrt(r2)
             if dist - r_agent <= d_max:
-                d = max(dist - r_agent, d_floor)
                 partner[E] = j
-                q[E, 0] = 1.0 / d - inv_dmax
-                q[E, 1] = d * d
-                q[E, 2] = 1.0 / max(dist, 1e-12)
+                _pair_numbers(q, E, dist, r_agent, d_floor, inv_dmax)
                 E += 1
     ptr[n] = E
     return ptr, partner[:E], q[:E]
