@@ -212,6 +212,9 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.add_argument("--retry-errors", action="store_true",
                     help="run again the runs recorded with status 'error' (otherwise every recorded run counts as done)")
+    sw.add_argument("--summarize", action="store_true",
+                    help="fly nothing: rewrite the table, summary and plots from the runs already recorded in --out "
+                         "(e.g. after editing the sweep's targets)")
     sw.add_argument("--scenario", type=int, metavar="INDEX",
                     help="fly nothing: write the scenario file of run INDEX (its index in results.csv) to -o, "
                          "for 'safeform plan'")
@@ -587,7 +590,7 @@ def cmd_sweep(args) -> int:
     if args.scenario is not None or args.scenario_out is not None:
         return _sweep_scenario(args)
     return run_sweep_cli(args.sweep, out=args.out, scheduler=args.scheduler, workers=args.workers,
-                         quiet=args.quiet, retry_errors=args.retry_errors)
+                         quiet=args.quiet, retry_errors=args.retry_errors, summarize_only=args.summarize)
 
 
 def _sweep_scenario(args) -> int:

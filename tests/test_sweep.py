@@ -125,6 +125,11 @@ random: {{count: 5, seed: 9, over: {{filter: [qp, none], gains: {{gamma: {{low: 
     (f"name: x\nbase: {HEAD_ON}\n", "grid"),
     ("name: x\nbase: nowhere.yaml\ngrid: {filter: [qp]}\n", "base"),
     (f"name: x\nbase: {HEAD_ON}\nrandom: {{count: 0, over: {{}}}}\n", "random.count"),
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{filter: [qp]}}\ntargets: [{{column: setled_time}}]\n", "targets[0].column"),
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{filter: [qp]}}\ntargets: [{{column: settled_time, filter: qq}}]\n",
+     "targets[0].filter"),
+    (f"name: x\nbase: {HEAD_ON}\ngrid: {{filter: [qp]}}\ntargets: [{{column: settled_time, rate: 1.5}}]\n",
+     "targets[0].rate"),
 ])
 def test_malformed_sweep_exits_2_naming_the_field(tmp_path, capsys, body, field):
     path = tmp_path / "bad.yaml"
@@ -398,3 +403,58 @@ def test_a_runs_scenario_is_written_for_plan_and_flies_as_the_sweep_flew_it(tmp_
     assert main(["sweep", str(campaign), "--scenario", "100000", "-o", str(tmp_path / "x.yaml")]) == 2
     assert not (tmp_path / "x.yaml").exists()
     assert main(["sweep", str(campaign), "--scenario", "4"]) == 2
+
+
+def test_targets_count_passing_runs_per_filter_and_name_the_failing_ones():
+    from safeform.workflows.sweep import Target, check_targets, summary_markdown, summarize_rows
+
+    def row(i, filt, settled, status="ok", fallback=""):
+        return {"run_id": f"r{i}", "index": i, "status": status, "error": "", "filter": filt, "arrival_time": 5.0,
+                "settled_time": settled, "settled_over_bound": None if settled is None else settled / 4.0,
+                "planner_fallback": fallback, "audit_passed": True, "uncertified_steps": 0, "wall_time": 1.0,
+                "rtf": 1.0}
+
+    rows = [row(0, "qp", 4.8), row(1, "qp", 5.2), row(2, "qp", None), row(3, "none", 4.1, fallback="ipopt"),
+            row(4, "qp", 4.0, status="error")]
+    bound = Target(column="settled_over_bound", max=1.25)
+    settle_95 = Target(column="settled_time", filter="qp", rate=0.5)
+    no_fallback = Target(column="planner_fallback", equals="")
+    t = check_targets(rows, [bound, settle_95, no_fallback])
+    # 1.2 passes, 1.3 and None fail, and a run that raised fails every target
+    assert (t[0]["runs"], t[0]["passed"], t[0]["met"]) == (5, 2, False)
+    assert [f["index"] for f in t[0]["failing"]] == [1, 2, 4]
+    # qp runs only: 2 of 4 settled, half required
+    assert (t[1]["runs"], t[1]["passed"], t[1]["required"], t[1]["met"]) == (4, 2, 2, True)
+    assert [f["index"] for f in t[2]["failing"]] == [3, 4]
+    # a partial sweep: 5 more qp runs planned. settled >= 50 % of 9 qp runs needs 5: not yet known;
+    # every run <= 1.25 x is already failed; settled >= 20 % needs 2 of 9: already met
+    plan = [{"filter": "qp"}] * 9 + [{"filter": "none"}]
+    partial = check_targets(rows, [settle_95, bound, Target(column="settled_time", filter="qp", rate=0.2)], plan=plan)
+    assert [p["met"] for p in partial] == [None, False, True]
+    assert (partial[0]["planned"], partial[0]["required"]) == (9, 5)
+    s = summarize_rows(rows)
+    s["targets"] = t
+    md = summary_markdown("t", s)
+    assert "| settled_over_bound <= 1.25 (every run, all) | 5 | 2 | 5 | **NO** |" in md, md
+    assert "fails on runs (index, value): 1 (1.3), 2 (None), 4 (1)" in md
+
+
+def test_summarize_rewrites_the_summary_from_recorded_runs_without_flying(tmp_path, capsys):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(SWEEP + "targets:\n  - {column: audit_passed, equals: true, filter: qp}\n")
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--summarize", "--quiet"]) == 2  # nothing recorded yet
+    assert "holds no run" in capsys.readouterr().err
+    runs = load_sweep(path).runs
+    (out / "runs").mkdir(parents=True)
+    for r in (runs[0], runs[2]):  # (qp, 0.5) and (none, 0.5): two of four, as a sweep stopped early leaves them
+        row = {"run_id": r.run_id, "index": r.index, "status": "ok", "error": "", "filter": r.params["filter"],
+               "gain_alpha": r.params["gains"]["alpha"], "audit_passed": r.params["filter"] == "qp",
+               "arrival_time": 1.0, "settled_time": None, "uncertified_steps": 0, "wall_time": 1.0, "rtf": 1.0}
+        (out / "runs" / f"{r.run_id}.json").write_text(json.dumps(row))
+    assert main(["sweep", str(path), "--out", str(out), "--summarize", "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["runs"] == 2 and s["planned"] == 4 and len(list((out / "runs").iterdir())) == 2
+    (t,) = s["targets"]
+    assert (t["runs"], t["planned"], t["passed"], t["met"]) == (1, 2, 1, None)
+    assert "## Targets" in (out / "summary.md").read_text()

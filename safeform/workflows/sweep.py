@@ -28,6 +28,16 @@ A sweep file (YAML, validated strictly: an unknown key is an error naming its fi
       {count: 100, seed: 1, over: {<axis>: [values] | {low: a, high: b, log: false}, ...}}
     t_max: 5                          # simulation.t_max of every run (an axis t_max wins)
     overrides: {simulation: {record_every: 10}}   # sections merged into every run's scenario
+    targets:                          # what the campaign must show, checked per run in the summary
+      - {column: settled_over_bound, max: 1.25}          # every run: defined and <= 1.25
+      - {column: planner_fallback, equals: ""}           # no fallback to another planner
+      - {column: settled_time, filter: qp, rate: 0.95}   # >= 95 % of the qp runs settle
+
+A target is a requirement on one column of the results table: a run passes it when the
+column is defined (not None: ``settled_time`` None is a run that never settled) and, when
+given, ``min <= value <= max`` and ``value == equals``. ``filter`` restricts it to the runs
+of one filter kind; ``rate`` is the share of those runs that must pass (default 1: all).
+The targets do not enter the run ids: adding or editing one re-summarises the same runs.
 
 Each run gets an id hashed from its parameters and the sweep's fixed parts (base file
 content, generator, overrides), so editing the sweep gives new ids and rerunning an
@@ -201,6 +211,45 @@ class RandomSpec(_Strict):
     over: RandomAxes
 
 
+class Target(_Strict):
+    """A requirement on one column of the results table (see the module docstring)."""
+
+    column: Annotated[str, Field(min_length=1)]
+    min: float | None = None
+    max: float | None = None
+    equals: bool | float | str | None = None
+    filter: str | None = None
+    rate: Annotated[float, Field(gt=0, le=1)] = 1.0
+
+    def passes(self, row: dict) -> bool:
+        """Whether one completed run's row meets the target."""
+        v = row.get(self.column)
+        if v is None:
+            return False
+        if self.equals is not None:
+            return bool(v == self.equals)
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            return False
+        return (self.min is None or x >= self.min) and (self.max is None or x <= self.max)
+
+    def describe(self) -> str:
+        """The target in words, e.g. ``settled_over_bound <= 1.25 (qp runs, all)``."""
+        if self.equals is not None:
+            cond = f"{self.column} == {self.equals!r}"
+        elif self.min is not None and self.max is not None:
+            cond = f"{self.min:g} <= {self.column} <= {self.max:g}"
+        elif self.max is not None:
+            cond = f"{self.column} <= {self.max:g}"
+        elif self.min is not None:
+            cond = f"{self.column} >= {self.min:g}"
+        else:
+            cond = f"{self.column} defined"
+        share = "all" if self.rate >= 1 else f">= {self.rate:.0%}"
+        return f"{cond} ({self.filter + ' runs' if self.filter else 'every run'}, {share})"
+
+
 class SweepSpec(_Strict):
     """A whole sweep file (see the module docstring)."""
 
@@ -213,6 +262,7 @@ class SweepSpec(_Strict):
     t_max: Positive | None = None
     t_max_over_bound: Positive | None = None
     overrides: dict[Literal["limits", "planner", "simulation", "filter"], dict[str, Any]] = {}
+    targets: list[Target] = []
 
 
 # ---- the plan -----------------------------------------------------------------------------
@@ -408,13 +458,21 @@ def load_sweep(path: str | Path) -> Sweep:
         raise SweepError("t_max_over_bound", "give t_max or t_max_over_bound, not both", where)
     if spec.t_max_over_bound is not None and getattr(axes, "t_max", None) is not None:
         raise SweepError(f"{axes_name}.t_max", "t_max is an axis and t_max_over_bound is set: which one wins?", where)
-    if axes.filter is not None:
-        from safeform.registry import FILTERS
+    from safeform.registry import FILTERS
 
+    if axes.filter is not None:
         for k, name in enumerate(axes.filter):
             if name not in FILTERS:
                 raise SweepError(f"{axes_name}.filter[{k}]", f"unknown filter {name!r}; registered: "
                                  f"{', '.join(FILTERS.names())}", where)
+    for k, target in enumerate(spec.targets):
+        known = set(ROW_COLUMNS) | {f"{pre}_{c}" for pre in ("viol", "margin") for c in HARD_CLASSES} | {"seed", "world"} | set(AXIS_NAMES)
+        if target.column not in known and not target.column.startswith("gain_"):
+            raise SweepError(f"targets[{k}].column", f"unknown column {target.column!r}; a target reads one column "
+                             "of results.csv (e.g. settled_over_bound, settled_time, audit_passed, planner_fallback)",
+                             where)
+        if target.filter is not None and target.filter not in FILTERS:
+            raise SweepError(f"targets[{k}].filter", f"unknown filter {target.filter!r}", where)
     if spec.t_max_over_bound is not None and "t_max" in spec.overrides.get("simulation", {}):
         raise SweepError("overrides.simulation.t_max", "t_max_over_bound sets every run's t_max: give one of them",
                          where)
@@ -453,6 +511,16 @@ def load_sweep(path: str | Path) -> Sweep:
 
 
 # ---- one run ----------------------------------------------------------------------------------
+
+#: The columns of a run's row besides the swept parameters and the per-class ``viol_*`` /
+#: ``margin_*`` (see :func:`run_one`).
+ROW_COLUMNS = ("run_id", "index", "status", "error", "worker", "code", "scenario", "filter", "planner", "protocol",
+               "tau", "seed", "world", "agents", "obstacles", "t_max", "record_every", "arrival_lower_bound",
+               "tau_bound", "tau_over_bound", "assembly_time", "arrival_time", "settled_time", "stopping_bound",
+               "settled_over_bound", "planner_fallback", "planner_converged", "duration", "min_obstacle_clearance",
+               "min_pair_distance", "max_pair_distance", "peak_axis_speed", "peak_axis_acceleration", "deadlocks",
+               "diverged", "audit_passed", "hard_violations", "uncertified_steps", "fallback_steps",
+               "sim_wall_time", "rtf", "wall_time")
 
 
 def build_scenario(run: RunSpec):
@@ -716,7 +784,8 @@ def _done_rows(runs_dir: Path, ids: set[str], retry_errors: bool = False) -> dic
 
 
 def run_sweep(path: str | Path, out: str | Path | None = None, client=None, scheduler: str | None = None,
-              workers: int = 2, progress: bool = True, retry_errors: bool = False) -> SweepResult:
+              workers: int = 2, progress: bool = True, retry_errors: bool = False,
+              summarize_only: bool = False) -> SweepResult:
     """Run (or resume) a sweep and write its table, summary and plots.
 
     Args:
@@ -728,6 +797,8 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
         progress: show a rich progress bar.
         retry_errors: run again the runs whose recorded row has status ``error``
             (otherwise every recorded row counts as done).
+        summarize_only: run nothing; rewrite the outputs from the rows already recorded
+            (``out`` must hold some).
 
     Raises:
         SweepError: the sweep file is malformed.
@@ -735,6 +806,16 @@ def run_sweep(path: str | Path, out: str | Path | None = None, client=None, sche
     sweep = load_sweep(path)
     out = Path(out) if out else Path("sweeps") / sweep.spec.name
     runs_dir = out / "runs"
+    if summarize_only:
+        done = _done_rows(runs_dir, {r.run_id for r in sweep.runs})
+        if not done:
+            from safeform.errors import UsageError
+
+            raise UsageError(f"--summarize: {runs_dir} holds no run of this sweep")
+        rows = [done[r.run_id] for r in sweep.runs if r.run_id in done]
+        atomic_write_text(out / "sweep.yaml", sweep.text)  # the targets summarised are this file's
+        summary = write_outputs(out, sweep, rows)
+        return SweepResult(out, len(sweep.runs), len(rows), 0, sum(r["status"] != "ok" for r in rows), rows, summary)
     runs_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "sweep.yaml", sweep.text)
     atomic_write_text(out / "plan.json", json.dumps(
@@ -864,6 +945,32 @@ def distribution(values) -> dict:
     else:
         out["mean"] = None
         out["quantiles"] = {f"q{int(q * 100):02d}": None for q in QUANTILES}
+    return out
+
+
+def check_targets(rows: list[dict], targets: list[Target], plan: list[dict] | None = None) -> list[dict]:
+    """Each target against the rows: the runs it applies to (a run that raised fails every
+    target), how many pass, how many must (``rate`` of the planned runs it applies to),
+    whether it is met, and the failing runs (index, run_id, value).
+
+    ``plan``: every planned run's parameters (default: the rows are the whole plan). While
+    runs are missing, ``met`` is True once enough have passed, False once too many have
+    failed for the rest to make up, and None (not yet known) in between.
+    """
+    out = []
+    for t in targets:
+        rs = [r for r in rows if t.filter is None or r.get("filter") == t.filter]
+        ok = [r["status"] == "ok" and t.passes(r) for r in rs]
+        planned = len(rs)
+        if plan is not None:  # a plan entry without a filter parameter flies the base's filter: it matches
+            planned = max(planned, sum(t.filter is None or p.get("filter", t.filter) == t.filter for p in plan))
+        need = math.ceil(t.rate * planned - 1e-9)
+        passed, remaining = int(sum(ok)), planned - len(rs)
+        met = True if passed >= need else (False if passed + remaining < need else None)
+        out.append({"target": t.describe(), "column": t.column, "filter": t.filter, "rate": t.rate,
+                    "runs": len(rs), "planned": planned, "passed": passed, "required": need, "met": met,
+                    "failing": [{"index": r.get("index"), "run_id": r.get("run_id"), "value": r.get(t.column)}
+                                for r, good in zip(rs, ok) if not good]})
     return out
 
 
@@ -1038,6 +1145,54 @@ def _explanations(s: dict) -> list[str]:
     return L
 
 
+def _targets_markdown(targets: list[dict]) -> list[str]:
+    """The targets section: each target, met or not, and its failing runs."""
+    if not targets:
+        return []
+    L = ["## Targets (declared in the sweep file)", "", "| target | runs (done of planned) | passed | required | met |",
+         "|---|---:|---:|---:|---|"]
+    for t in targets:
+        met = "not yet known (partial)" if t["met"] is None else ("yes" if t["met"] else "**NO**")
+        runs = f"{t['runs']} of {t['planned']}" if t.get("planned", t["runs"]) > t["runs"] else str(t["runs"])
+        L.append(f"| {t['target']} | {runs} | {t['passed']} | {t['required']} | {met} |")
+    L.append("")
+    for t in targets:
+        if t["failing"]:
+            shown = ", ".join(f"{f['index']} ({_fmt(f['value'], 4) if isinstance(f['value'], float) else f['value']})"
+                              for f in t["failing"][:30])
+            more = f" and {len(t['failing']) - 30} more" if len(t["failing"]) > 30 else ""
+            L.append(f"- `{t['target']}` fails on runs (index, value): {shown}{more}.")
+    L.append("")
+    return L
+
+
+#: Sweeps of at most this many runs get a per-run table in summary.md (results.csv has all).
+RUN_TABLE_MAX = 200
+RUN_TABLE_COLUMNS = ("settled_over_bound", "settled_time", "assembly_time", "planner_converged", "planner_fallback",
+                     "audit_passed", "hard_violations", "uncertified_steps")
+
+
+def run_table(rows: list[dict], params: list[str]) -> list[dict]:
+    """The per-run table of summary.md: index, the swept parameters, the outcome columns
+    (:data:`RUN_TABLE_COLUMNS`, those defined in some row). Empty past ``RUN_TABLE_MAX``."""
+    if len(rows) > RUN_TABLE_MAX:
+        return []
+    cols = [c for c in RUN_TABLE_COLUMNS if any(r.get(c) not in (None, "") for r in rows)]
+    return [{"index": r.get("index"), **{p: r.get(p) for p in params}, **{c: r.get(c) for c in cols}} for r in rows]
+
+
+def _runs_markdown(table: list[dict]) -> list[str]:
+    if not table:
+        return []
+    keys = list(table[0])
+    L = ["## Runs", "", "| " + " | ".join(keys) + " |", "|" + "---:|" * len(keys)]
+    for r in table:
+        L.append("| " + " | ".join(_fmt(v, 4) if isinstance(v, float) else ("" if v is None else str(v))
+                                   for v in r.values()) + " |")
+    L.append("")
+    return L
+
+
 def summary_markdown(name: str, s: dict) -> str:
     """summary.md from the summary dict: the headline, why it reads so, the per-filter table
     (and per value of each swept parameter in ``s["split"]``), the times, links to the plots."""
@@ -1058,6 +1213,7 @@ def summary_markdown(name: str, s: dict) -> str:
     elif code:
         L.append(f"Every run was flown by safeform at `{next(iter(code))}`.")
         L.append("")
+    L += _targets_markdown(s.get("targets") or [])
     L += _explanations(s)
     L.append("Plots: [violation_rate.png](violation_rate.png) (violation rate per filter and class), "
              "[times.png](times.png) (assembly and arrival times).")
@@ -1102,6 +1258,7 @@ def summary_markdown(name: str, s: dict) -> str:
             L.append(f"| {kind} | " + " | ".join("n/a" if wm.get(c) is None else _fmt(wm[c]["min"]) for c in HARD_CLASSES)
                      + " |")
         L.append("")
+    L += _runs_markdown(s.get("run_table") or [])
     w = s["wall_time_per_run_s"]
     L.append(f"Wall time: {_fmt(s['wall_time_total_s'])} s of worker time in all, median "
              f"{_fmt(w['quantiles']['q50'])} s per run; real-time factor median {_fmt(s['rtf']['quantiles']['q50'])}.")
@@ -1123,6 +1280,12 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
     s = summarize_rows(rows)
     s["sweep"] = sweep.spec.name
     s["planned"] = len(sweep.runs)
+    s["targets"] = check_targets(rows, sweep.spec.targets, plan=[r.params for r in sweep.runs])
+    # the parameters that vary (an axis of one value is in the header, not in every row)
+    params = sorted({k for r in sweep.runs for k in r.params
+                     if k != "gains" and len({json.dumps(q.params.get(k)) for q in sweep.runs}) > 1},
+                    key=lambda k: (k != "kind", k))
+    s["run_table"] = run_table(rows, params)
     atomic_write_text(out / "summary.json", json.dumps(_clean(s), indent=2) + "\n")
     atomic_write_text(out / "summary.md", summary_markdown(sweep.spec.name, s))
     from safeform.present.sweep_plots import write_plots
@@ -1132,7 +1295,7 @@ def write_outputs(out: Path, sweep: Sweep, rows: list[dict]) -> dict:
 
 
 def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: int, quiet: bool,
-                  retry_errors: bool = False) -> int:
+                  retry_errors: bool = False, summarize_only: bool = False) -> int:
     """The ``safeform sweep`` command; returns the exit code (0: the table is complete,
     130: interrupted by Ctrl-C or SIGTERM, after one line saying how to resume)."""
     import signal
@@ -1150,7 +1313,7 @@ def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: in
     previous = signal.signal(signal.SIGTERM, _term) if main else None
     try:
         res = run_sweep(path, out, scheduler=scheduler, workers=workers, progress=not quiet,
-                        retry_errors=retry_errors)
+                        retry_errors=retry_errors, summarize_only=summarize_only)
     except KeyboardInterrupt:
         where = out or "the campaign folder"
         print(f"safeform: sweep interrupted; the finished runs are kept in {where}/runs, "
@@ -1168,4 +1331,4 @@ def run_sweep_cli(path: str, out: str | None, scheduler: str | None, workers: in
 
 
 __all__ = ["SweepSpec", "SweepError", "RunSpec", "Sweep", "SweepResult", "load_sweep", "build_scenario", "run_one",
-           "run_sweep", "summarize_rows", "distribution"]
+           "run_sweep", "summarize_rows", "distribution", "check_targets", "Target"]

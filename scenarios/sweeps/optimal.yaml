@@ -45,3 +45,8 @@ grid:
     - {kind: urban, density: 10, agents: 10, formation: grid}
     - {kind: spheres, density: 20, agents: 10, formation: grid}
 t_max: 24.0
+# The issue's done-when, checked per run in summary.md (the targets do not change run ids):
+targets:
+  - {column: settled_over_bound, max: 1.25}
+  - {column: audit_passed, equals: true}
+  - {column: planner_fallback, equals: ""}
