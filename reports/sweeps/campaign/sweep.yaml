@@ -47,3 +47,10 @@ random:
 t_max_over_bound: 2.0
 overrides:
   planner: {limit_aware: true, subgoal_clearance: 1.0}
+# Issue #16's done-when, checked per run in summary.md (targets do not change run ids):
+# both qp filters keep every limit, and >= 95 % of their flights settle at the goal.
+targets:
+  - {column: audit_passed, equals: true, filter: qp}
+  - {column: audit_passed, equals: true, filter: qp-distributed}
+  - {column: settled_time, filter: qp, rate: 0.95}
+  - {column: settled_time, filter: qp-distributed, rate: 0.95}

@@ -14,14 +14,12 @@
 # the leader has settled (stop_at_arrival), so t_max only caps the ones that do not.
 #
 # Cost: one cold IPOPT solve per run (no cache; limited to 120 s of CPU time, see
-# planners/optimal.py OptimalParams.max_cpu_time) plus the flight, its re-plans and the
-# audit. Measured at 87d420f on the shared 2-core machine (load average 3.6-6), one
-# worker, nice'd: the 20 four-agent runs took 20-270 s each (29 min in all, ~4 min of it
-# the worker paused while other measurements ran), the ten-agent runs 100-290 s each
-# (the first 7 in 21 min; the three that reach IPOPT's CPU limit ~250-290 s). The whole
-# sweep is ~1.5 h at that load; reports/sweeps/optimal/ holds the 27 runs flown before
-# the deadline (summary: partial). Run it on one worker, nice'd (the machine is shared):
-#   nice -n 10 safeform sweep scenarios/sweeps/optimal.yaml --workers 1 --out /tmp/sweep_optimal
+# planners/optimal.py OptimalParams.max_cpu_time; a feasible point at that limit is
+# flown, flagged converged: false) plus the flight, its re-plans and the audit. Measured
+# at bb03d3b on the shared 2-core machine (load average 2.4-4), two workers, nice'd: all
+# 40 runs in 31.6 min; four-agent runs 13-148 s each, ten-agent runs 52-241 s each.
+# reports/sweeps/optimal/ holds that run. Run it nice'd (the machine is shared):
+#   nice -n 10 safeform sweep scenarios/sweeps/optimal.yaml --workers 2 --out /tmp/sweep_optimal
 name: optimal
 description: planner optimal + qp filter through 20 generated worlds, 4 QUAVs (wedge) and 10 (grid)
 generator:
@@ -47,3 +45,8 @@ grid:
     - {kind: urban, density: 10, agents: 10, formation: grid}
     - {kind: spheres, density: 20, agents: 10, formation: grid}
 t_max: 24.0
+# The issue's done-when, checked per run in summary.md (the targets do not change run ids):
+targets:
+  - {column: settled_over_bound, max: 1.25}
+  - {column: audit_passed, equals: true}
+  - {column: planner_fallback, equals: ""}
