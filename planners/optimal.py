@@ -64,15 +64,19 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
 
 Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
-``prune_distance`` of the constraint; obstacle braking rows at every knot of every
-(agent, obstacle), since they bind at any distance; pair braking rows at every knot of
+``prune_distance`` of the constraint; obstacle braking rows at the knots where the guess's
+braking margin braking_speed(h - brake_margin) - c is below ``prune_brake_speed`` (3 m/s)
+or it comes within ``prune_distance`` (they bind at any distance when the closing speed
+is high, so no distance alone prunes them; eleven_spheres keeps 933 of 2,156, and none
+of the pruned ones comes within 0.5 m/s of binding at the solution); pair braking rows at every knot of
 assembly and then only where the guess pair can come close (``select_rows``: n = 10 in a
 grid keeps 1,310 of 2,205 separation braking rows). After each solve the plan is
 checked every ``check_dt`` against every row in its exact form (``dense_check``); the
 samples around any violation join the problem, re-solved warm-started, for up to
 ``active_set_rounds`` rounds. A plan that still violates a distance row is a failure;
 one that violates only a braking row between samples is accepted and the count is
-reported (``PlanSolution.dense_check``).
+reported (``PlanSolution.dense_check``). The dense check samples the knots too, so a
+pruned braking row that the solution breaks at a knot joins the next round.
 
 Initial guess: a collision-free leader path in configuration space (each obstacle
 mirrored through every formation slot, grown by R_S + margin + a buffer; spheres and
@@ -166,6 +170,9 @@ class OptimalParams(BaseModel):
         prune_speed: after assembly a pair's separation braking row is built only where
             the guess's braking margin braking_speed(h) - c is below this, m/s (or it
             comes within prune_distance; see :func:`select_rows`).
+        prune_brake_speed: an obstacle braking row is built only at the knots where the
+            guess's braking margin braking_speed(h - brake_margin) - c is below this, m/s,
+            or its clearance is within prune_distance (see :func:`select_rows`).
         braking_rows: plan inside the filter's braking rows (True). False drops them,
             for comparison only: on eleven_spheres that plan has T = 9.38 s (solved in
             1.9 s), but the filter then changes the nominal on 79 % of the steps (by up
@@ -214,6 +221,7 @@ class OptimalParams(BaseModel):
     braking_scale: float = Field(1.0, ge=1)
     prune_distance: float = Field(1.5, gt=0)
     prune_speed: float = Field(1.0, gt=0)
+    prune_brake_speed: float = Field(3.0, gt=0)
     braking_rows: bool = True
     active_set_rounds: int = Field(1, ge=0)
     check_dt: float = Field(0.005, gt=0)
@@ -1093,9 +1101,14 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
     Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
     (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
     where the pair's relative speed exceeds 0.3 m/s, as in assembly). Obstacle braking
-    rows: every knot, for every obstacle: the filter's braking rows bind at any distance
-    when the closing speed is high (at 4 m/s it brakes from ~9 m away), so no distance
-    prunes them. Pair braking rows (``separation_braking``, ``range_braking``), pairs that
+    rows: the knots where the guess's braking margin braking_speed(h - brake_margin) - c
+    (m/s, c its closing speed) is below ``prune_brake_speed``, or its clearance is within
+    ``prune_distance``. The filter's braking rows bind at any distance when the closing
+    speed is high (at 4 m/s it brakes from ~9 m away), so no distance alone prunes them;
+    a row the guess keeps by more than 3 m/s would need the plan to close 3 m/s faster
+    than the guess, or to come that much nearer: measured on eleven_spheres and the
+    sphere grids with 4 and 10 agents, no pruned row came within 0.5 m/s of binding at
+    the solution (2.5 m/s left out rows that bind, 2 m/s tens). Pair braking rows (``separation_braking``, ``range_braking``), pairs that
     can come close: every knot of the assembly phase (the plan assembles faster than the
     guess, relative speeds are its own there), and after it only the knots where the
     guess pair is within ``prune_distance`` of the constraint or its braking margin is
@@ -1112,6 +1125,7 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
     knots[:K + 1] = True
     assembly = np.zeros(2 * K + 1, bool)
     assembly[:params.knots_assembly + 2] = True  # knots 0 .. N_a + 1 (the guess has the problem's grid)
+    bm_o = {key: bm for key, (_, bm) in row_margins(world, P, V, params.brake_margin).items() if key[0] == "obstacle"}
     for key, (dm, bm) in row_margins(world, P, V).items():
         mask = dm < params.prune_distance
         if key[0] == "range":
@@ -1122,7 +1136,7 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
         if not params.braking_rows:
             continue
         if key[0] == "obstacle":
-            brake = knots.copy()
+            brake = knots & (mask | (bm_o[key] < params.prune_brake_speed))
         elif key[0] == "separation":
             brake = knots & (assembly | mask | (bm < params.prune_speed))
         else:  # range: bm = R_C^2 - ||stop||^2 < R_C^2 - (R_C - prune_distance)^2
@@ -1134,8 +1148,8 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
 
 
 def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | None = None) -> dict[str, Any]:
-    """Check a plan every ``dt`` (default ``params.check_dt``) against every candidate row
-    in its exact form (no inflation, no margins; see :func:`row_margins`).
+    """Check a plan every ``dt`` (default ``params.check_dt``) and at its knots against
+    every candidate row in its exact form (no inflation, no margins; see :func:`row_margins`).
 
     Returns the worst distance margin of each kind (``obstacle``, ``separation``,
     ``range``; m, < 0 violated), the worst braking margin of each (``*_braking``:
@@ -1143,7 +1157,8 @@ def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | Non
     distance margin (kind) or braking margin (kind + ``_braking``) is negative.
     """
     dt = dt or params.check_dt
-    ts = np.arange(plan.t[0], plan.t[-1] + dt, dt)
+    # the knots themselves too: the braking rows are the plan's rows there, pruned or not
+    ts = np.union1d(np.arange(plan.t[0], plan.t[-1] + dt, dt), plan.t)
     P, V = plan.sample(ts)
     m = row_margins(world, P, V)
     out: dict[str, Any] = {}
@@ -1158,6 +1173,28 @@ def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | Non
             if bad.any():
                 violated[kk] = sorted(set(interval[bad].tolist()))
     out["violated"] = violated
+    return out
+
+
+def pruned_breaks(world: World, params: OptimalParams, plan: Plan, selection: dict, replan: bool = False
+                  ) -> dict[tuple[str, int, int], list[int]]:
+    """The obstacle braking rows that :func:`select_rows` left out and that ``plan`` breaks
+    at a knot, as the problem would have written them (h less ``brake_margin``):
+    {(``obstacle_braking``, agent, obstacle): the intervals of those knots}. Knot 0 of a
+    re-plan (``replan``) is the present state and has no rows. Empty without braking rows."""
+    if not params.braking_rows or not len(world.obstacles):
+        return {}
+    K = len(plan.A)
+    out: dict[tuple[str, int, int], list[int]] = {}
+    for key, (_, bm) in row_margins(world, plan.P, plan.V, params.brake_margin).items():
+        if key[0] != "obstacle":
+            continue
+        kept = selection.get(("obstacle_braking",) + key[1:], np.zeros(2 * K + 1, bool))[:K + 1]
+        bad = (bm < 0) & ~kept
+        if replan:
+            bad[0] = False
+        if bad.any():
+            out[("obstacle_braking",) + key[1:]] = sorted({min(int(k), K - 1) for k in np.flatnonzero(bad)})
     return out
 
 
@@ -1199,10 +1236,13 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         build += info["setup_time"]
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
+        pruned = pruned_breaks(world, params, plan, prob.selection, start is not None)
         if not info["success"] or rounds > params.active_set_rounds:
             break  # a point taken at a limit gets no further round (by choice: one rule for every limit)
         selection = {k: v.copy() for k, v in prob.selection.items()}
         violated = {k: v for k, v in check["violated"].items() if params.braking_rows or not k[0].endswith("_braking")}
+        for k, v in pruned.items():
+            violated[k] = sorted(set(violated.get(k, [])) | set(v))
         if not _widen(selection, violated, prob.K):
             break
         tb = time.perf_counter()
@@ -1219,6 +1259,7 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     dense = {k: v for k, v in check.items() if isinstance(v, float)}
     dense["violated_distance_rows"] = float(sum(k[0] in ("obstacle", "separation", "range") for k in check["violated"]))
     dense["violated_braking_rows"] = float(sum(k[0].endswith("_braking") for k in check["violated"]))
+    dense["pruned_braking_rows_broken"] = float(len(pruned))
     return PlanSolution(success=bool((info["success"] or info["feasible"]) and clean), status=info["status"],
                         converged=bool(info["success"]), iterations=iters,
                         constraint_violation=info["constraint_violation"], solve_time=solve_time,

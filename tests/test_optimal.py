@@ -283,10 +283,44 @@ def test_pair_braking_rows_are_pruned_to_pairs_that_can_come_close():
     far = sel[("separation_braking", 1, 2)]  # L - F2: 2.5 m apart, h = 2 m, no relative motion
     assert near[:K + 1].all()
     assert far[:N_a + 1].all() and not far[N_a + 2:].any()
-    assert sel[("obstacle_braking", 2, 0)][:K + 1].all()  # obstacles: every knot
+    # obstacles: a knot's row where the guess's braking margin is below prune_brake_speed
+    # or it comes within prune_distance, and no other
+    from planners.optimal import plan_samples, row_margins
+
+    P, V = plan_samples(initial_guess(w, params).plan)
+    margins = row_margins(w, P, V, params.brake_margin)
+    for i in range(w.n):
+        dm, bm = row_margins(w, P, V)[("obstacle", i, 0)][0], margins[("obstacle", i, 0)][1]
+        want = (bm < params.prune_brake_speed) | (dm < params.prune_distance)
+        got = sel.get(("obstacle_braking", i, 0), np.zeros(2 * K + 1, bool))
+        assert (got[:K + 1] == want[:K + 1]).all() and not got[K + 1:].any(), i
     # a plan solved with the pruned rows still keeps every pair's braking row at 5 ms
     sol = plan_flight(w, params)
     assert sol.success and sol.dense_check["separation_braking"] >= 0, sol.to_dict()
+
+
+def test_pruned_obstacle_braking_rows_still_hold_at_every_knot_of_the_plan():
+    """Obstacle braking rows the guess keeps by more than prune_brake_speed are left out;
+    with a threshold of 1 mm/s rows that bind are left out too: the plan breaks them at a
+    knot, the check finds them and the next round adds them. Either way the plan keeps
+    every (agent, obstacle) braking row at its knots as the problem writes it (h less
+    brake_margin), and the tight plan is the full one."""
+    from planners.optimal import row_margins
+
+    sc = small_world(goal=(8.0, 0.0, 0.0), obstacle=(4.0, 0.8, 0.0), radius=0.3)
+    w = World.of(sc)
+    params = OptimalParams(**FAST)
+    full = plan_flight(w, params)
+    tight = plan_flight(w, OptimalParams(**(FAST | {"prune_brake_speed": 1e-3, "active_set_rounds": 3})))
+    assert full.success and tight.success, (full.to_dict(), tight.to_dict())
+    assert tight.rows["obstacle_braking"] < full.rows["obstacle_braking"]
+    assert full.rounds == 1 and tight.rounds > 1  # the left-out rows bound: a round brought them back
+    for sol in (full, tight):
+        m = row_margins(w, sol.plan.P, sol.plan.V, params.brake_margin)
+        worst = min(float(bm.min()) for key, (_, bm) in m.items() if key[0] == "obstacle")
+        assert worst >= -1e-6, (sol.rounds, worst)
+        assert sol.dense_check["pruned_braking_rows_broken"] == 0
+    assert tight.T == pytest.approx(full.T, abs=1e-3)
 
 
 def test_a_feasible_point_at_the_iteration_limit_is_flown_and_an_infeasible_one_is_not(small):
