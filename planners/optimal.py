@@ -64,7 +64,9 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
 
 Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
-``prune_distance`` of the constraint; obstacle braking rows at the knots where the guess's
+``prune_distance`` of the constraint, and pair distance rows not on the flight phase's
+samples where the tube implies them (``tube_implied``: |o_i - o_j| -+ 3 e_ij -+
+||a_max|| (h/4)^2 beyond the row, e_ij the pair's two tube radii); obstacle braking rows at the knots where the guess's
 braking margin braking_speed(h - brake_margin) - c is below ``prune_brake_speed`` (3 m/s)
 or it comes within ``prune_distance`` (they bind at any distance when the closing speed
 is high, so no distance alone prunes them; eleven_spheres keeps 933 of 2,156, and none
@@ -1100,7 +1102,8 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
 
     Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
     (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
-    where the pair's relative speed exceeds 0.3 m/s, as in assembly). Obstacle braking
+    where the pair's relative speed exceeds 0.3 m/s, as in assembly), less, for pairs,
+    the flight samples where the tube implies the row (:func:`tube_implied`). Obstacle braking
     rows: the knots where the guess's braking margin braking_speed(h - brake_margin) - c
     (m/s, c its closing speed) is below ``prune_brake_speed``, or its clearance is within
     ``prune_distance``. The filter's braking rows bind at any distance when the closing
@@ -1120,6 +1123,7 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
     """
     P, V = plan_samples(plan)
     K = len(plan.A)
+    implied = tube_implied(world, params, plan)
     sel = {}
     knots = np.zeros(2 * K + 1, bool)
     knots[:K + 1] = True
@@ -1131,6 +1135,9 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
         if key[0] == "range":
             w = np.linalg.norm(V[:, key[1]] - V[:, key[2]], axis=-1)
             mask |= w > 0.3
+        near = mask
+        if key in implied:
+            mask = mask & ~implied[key]
         if mask.any():
             sel[key] = mask
         if not params.braking_rows:
@@ -1138,13 +1145,55 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
         if key[0] == "obstacle":
             brake = knots & (mask | (bm_o[key] < params.prune_brake_speed))
         elif key[0] == "separation":
-            brake = knots & (assembly | mask | (bm < params.prune_speed))
+            brake = knots & (assembly | near | (bm < params.prune_speed))
         else:  # range: bm = R_C^2 - ||stop||^2 < R_C^2 - (R_C - prune_distance)^2
             near = bm < world.R_C**2 - max(world.R_C - params.prune_distance, 0.0) ** 2
             brake = knots & (assembly | near)
         if brake.any():
             sel[(key[0] + "_braking",) + key[1:]] = brake
     return sel
+
+
+def tube_implied(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[str, int, int], np.ndarray]:
+    """The pair distance rows that the formation tube implies, by sample (2K+1,) bool:
+    {(``separation`` or ``range``, i, j): mask}, on the flight phase's samples (knots
+    N_a..K, midpoints N_a..K-1) of ``plan``'s grid.
+
+    On a flight interval both agents fly constant accelerations, so e_i(t) = p_i - p_L - o_i
+    is a quadratic in t, and the tube holds it within eps at the interval's two knots and
+    its midpoint. A quadratic within eps at 0, h/2 and h has |e'| <= 8 eps / h at the
+    ends and 2 eps / h at the midpoint; for the pair, with e_ij = eps_i + eps_j (eps_L =
+    0, eps = eps_f + tube_widen, the widest the schedule gets):
+
+        ||p_i - p_j|| in [|o_i - o_j| - e_ij, |o_i - o_j| + e_ij],   ||v_i - v_j|| <= 8 e_ij / h,
+
+    so the row's relative travel ||w|| h/4 + ||a_max|| (h/4)^2 is at most
+    2 e_ij + ||a_max|| (h/4)^2, and the separation row holds wherever
+    |o_i - o_j| - 3 e_ij - ||a_max|| (h/4)^2 >= 2 R_S + clearance_margin, the range row
+    wherever |o_i - o_j| + 3 e_ij + ||a_max|| (h/4)^2 <= R_C - clearance_margin.
+    h is taken as twice the guess's step (the solve does not double it: T stays within
+    a few % of the guess's); the dense check would find any row broken all the same.
+    """
+    K, N_a = len(plan.A), params.knots_assembly
+    if K <= N_a:
+        return {}
+    flight = np.zeros(2 * K + 1, bool)
+    flight[N_a:K + 1] = True
+    flight[K + 1 + N_a:] = True
+    h = np.diff(plan.t)
+    h_s = np.concatenate([np.maximum(np.r_[h[:1], h], np.r_[h, h[-1:]]), h])  # a sample's window, as built
+    acc = float(np.linalg.norm(params.box_margin * world.a_max)) * (2 * h_s / 4) ** 2
+    eps = params.eps_f + params.tube_widen
+    O = world.rel_offsets
+    out = {}
+    for i, j in zip(*np.triu_indices(world.n, 1)):
+        i, j = int(i), int(j)
+        e = eps * ((i != world.leader) + (j != world.leader))
+        o = float(np.linalg.norm(O[i] - O[j]))
+        out[("separation", i, j)] = flight & (o - 3 * e - acc >= 2 * world.R_S + params.clearance_margin)
+        if world.range_mask[i, j]:
+            out[("range", i, j)] = flight & (o + 3 * e + acc <= world.R_C - params.clearance_margin)
+    return out
 
 
 def dense_check(world: World, params: OptimalParams, plan: Plan, dt: float | None = None) -> dict[str, Any]:

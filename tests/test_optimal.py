@@ -493,3 +493,35 @@ def test_delay_bound_separates_stable_from_unstable(factor, stable):
         assert tail < 0.05
     else:
         assert tail > 1.0
+
+
+def test_pair_distance_rows_the_tube_implies_are_left_out_and_still_hold(small):
+    """After assembly the tube (at knots and midpoints) bounds a pair's distance and
+    relative speed (tube_implied): those separation and range rows are not built, and
+    the plan keeps them anyway, with the bounds the pruning relies on."""
+    from planners.optimal import select_rows, tube_implied
+
+    sc, params, sol = small
+    w = World.of(sc)
+    g = initial_guess(w, params)
+    N_a, K = params.knots_assembly, params.knots_assembly + params.knots_flight
+    implied = tube_implied(w, params, g.plan)
+    flight = np.zeros(2 * K + 1, bool)
+    flight[N_a:K + 1] = flight[K + 1 + N_a:] = True
+    assert (implied[("separation", 0, 1)] == flight).all()  # 1 m apart, eps_f 0.03: all of the flight
+    assert (implied[("range", 0, 1)] == flight).all()  # R_C 3.5 m
+    sel = select_rows(w, params, g.plan)
+    assert not (sel[("separation", 0, 1)] & flight).any() and sel[("separation", 0, 1)].any()
+    assert sel[("separation_braking", 0, 1)][:K + 1].all()  # the braking rows stay
+    # the plan: in the tube, so within e of the slots' distance, and the relative speed
+    # at the flight's knots within 8 e / h; the dense check's separation margin is kept
+    assert sol.success and sol.dense_check["separation"] >= 0 and sol.dense_check["range"] >= 0
+    plan, e = sol.plan, params.eps_f  # the leader is one of the pair
+    o = float(np.linalg.norm(w.rel_offsets[0] - w.rel_offsets[1]))
+    ts = np.linspace(sol.t_a, sol.T, 2000)
+    P, _ = plan.sample(ts)
+    d = np.linalg.norm(P[:, 0] - P[:, 1], axis=1)
+    h = np.diff(plan.t)[N_a:]
+    W = np.linalg.norm(plan.V[N_a:-1, 0] - plan.V[N_a:-1, 1], axis=1)
+    assert (W <= 8 * e / h + 1e-6).all()
+    assert d.min() >= o - 2 * e - 1e-6 and d.max() <= o + 2 * e + 1e-6  # between samples too (loosely)
