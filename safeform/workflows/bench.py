@@ -1592,7 +1592,9 @@ def render_optimal_markdown(g: dict) -> list[str]:
          "`planners.optimal.plan_flight` with the default `OptimalParams`, one fresh Python subprocess per row (no "
          "flight, no cache): build = casadi's graph, derivatives and IPOPT set-up; IPOPT = the solves (the "
          "active-set rounds included). Rows after pruning: distance rows only where the initial guess comes within "
-         "`prune_distance` of the constraint, obstacle braking rows at every knot of every (agent, obstacle), pair "
+         "`prune_distance` of the constraint, pair distance rows not where the formation tube implies them "
+         "after assembly (`tube_implied`), obstacle braking rows at the knots where the guess keeps them by less "
+         "than `prune_brake_speed` or comes within `prune_distance`, pair "
          "braking rows only for pairs that can come close (every knot of assembly, then where the guess pair is "
          "within `prune_distance` or `prune_speed` of its row; `planners.optimal.select_rows`).", "",
          "| world | n | obstacles | build (s) | IPOPT (s) | iterations | status | plan ok | t_a / T (s) "
