@@ -66,19 +66,20 @@ Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
 ``prune_distance`` of the constraint, and pair distance rows not on the flight phase's
 samples where the tube implies them (``tube_implied``: |o_i - o_j| -+ 3 e_ij -+
-||a_max|| (h/4)^2 beyond the row, e_ij the pair's two tube radii); obstacle braking rows at the knots where the guess's
-braking margin braking_speed(h - brake_margin) - c is below ``prune_brake_speed`` (3 m/s)
-or it comes within ``prune_distance`` (they bind at any distance when the closing speed
-is high, so no distance alone prunes them; eleven_spheres keeps 933 of 2,156, and none
-of the pruned ones comes within 0.5 m/s of binding at the solution); pair braking rows at every knot of
-assembly and then only where the guess pair can come close (``select_rows``: n = 10 in a
-grid keeps 1,310 of 2,205 separation braking rows). After each solve the plan is
-checked every ``check_dt`` against every row in its exact form (``dense_check``); the
-samples around any violation join the problem, re-solved warm-started, for up to
-``active_set_rounds`` rounds. A plan that still violates a distance row is a failure;
-one that violates only a braking row between samples is accepted and the count is
-reported (``PlanSolution.dense_check``). The dense check samples the knots too, so a
-pruned braking row that the solution breaks at a knot joins the next round.
+||a_max|| (h/4)^2 beyond the row, e_ij the pair's two tube radii); obstacle braking rows
+at the knots where the guess's braking margin braking_speed(h - brake_margin) - c is
+below ``prune_brake_speed`` (3 m/s) or it comes within ``prune_distance`` (they bind at
+any distance when the closing speed is high, so no distance alone prunes them;
+eleven_spheres keeps 933 of 2,156, and none of the pruned ones comes within 0.5 m/s of
+binding at the solution); pair braking rows at every knot of assembly and then only
+where the guess pair can come close (``select_rows``: n = 10 in a grid keeps 1,318 of
+2,205 separation braking rows). After each solve the plan is checked every ``check_dt``
+and at its knots against every row in its exact form (``dense_check``), and at its knots
+against the obstacle braking rows left out, as the problem writes them
+(``pruned_breaks``); the samples around any violation join the problem, re-solved
+warm-started, for up to ``active_set_rounds`` rounds. A plan that still violates a
+distance row is a failure; one that violates only a braking row between samples is
+accepted and the count is reported (``PlanSolution.dense_check``).
 
 Initial guess: a collision-free leader path in configuration space (each obstacle
 mirrored through every formation slot, grown by R_S + margin + a buffer; spheres and
@@ -1103,15 +1104,16 @@ def select_rows(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[s
     Distance rows (``obstacle``, ``separation``, ``range``): the samples where ``plan``
     (the guess) comes within ``prune_distance`` of the constraint (range: of R_C, or
     where the pair's relative speed exceeds 0.3 m/s, as in assembly), less, for pairs,
-    the flight samples where the tube implies the row (:func:`tube_implied`). Obstacle braking
-    rows: the knots where the guess's braking margin braking_speed(h - brake_margin) - c
+    the flight samples where the tube implies the row (:func:`tube_implied`). Obstacle
+    braking rows: the knots where the guess's braking margin braking_speed(h - brake_margin) - c
     (m/s, c its closing speed) is below ``prune_brake_speed``, or its clearance is within
     ``prune_distance``. The filter's braking rows bind at any distance when the closing
     speed is high (at 4 m/s it brakes from ~9 m away), so no distance alone prunes them;
     a row the guess keeps by more than 3 m/s would need the plan to close 3 m/s faster
     than the guess, or to come that much nearer: measured on eleven_spheres and the
     sphere grids with 4 and 10 agents, no pruned row came within 0.5 m/s of binding at
-    the solution (2.5 m/s left out rows that bind, 2 m/s tens). Pair braking rows (``separation_braking``, ``range_braking``), pairs that
+    the solution (2.5 m/s left out 2 rows within 0.1 m/s of binding on eleven_spheres,
+    2 m/s 13). Pair braking rows (``separation_braking``, ``range_braking``), pairs that
     can come close: every knot of the assembly phase (the plan assembles faster than the
     guess, relative speeds are its own there), and after it only the knots where the
     guess pair is within ``prune_distance`` of the constraint or its braking margin is
