@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import config, njit, types
+from numba.extending import intrinsic
 
 
 @njit(cache=True)
@@ -65,6 +66,79 @@ def reverse_links(edge_i, edge_j, n):
     return rev
 
 
+# ---- |D|^(1/2) as pow computes it, through sqrt ---------------------------------------------
+
+#: glibc's pow (since 2.28, the ARM optimized-routines one) is within 0.54 ULP of x^y; numba's
+#: ``**`` on floats calls it. sqrt is correctly rounded. Where sqrt(x) is within 0.45 ULP of
+#: the exact root, no other double is within 0.54 ULP of it, so pow(x, 0.5) must return that
+#: same double (:func:`_sqrt_is_pow`); elsewhere (about 1 root in 10) pow itself is called.
+POW_SQRT_GUARD_ULP = 0.45
+
+if config.DISABLE_JIT:  # plain Python: no LLVM intrinsics, every root through pow
+
+    def _sqrt_is_pow(x, s):
+        """False: without the JIT every root goes through pow."""
+        return False
+
+else:
+
+    @intrinsic
+    def _fma(typingctx, a, b, c):
+        """a b + c with one rounding (LLVM's fma)."""
+        sig = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+
+        return sig, codegen
+
+    @intrinsic
+    def _bits(typingctx, x):
+        """The IEEE bits of a float64, as int64."""
+        sig = types.int64(types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], context.get_value_type(types.int64))
+
+        return sig, codegen
+
+    @intrinsic
+    def _from_bits(typingctx, b):
+        """The float64 of IEEE bits given as int64."""
+        sig = types.float64(types.int64)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], context.get_value_type(types.float64))
+
+        return sig, codegen
+
+    @njit(cache=True)
+    def _sqrt_is_pow(x, s):
+        """Is s = sqrt(x) (x >= 0) certainly what pow(x, 0.5) returns?
+
+        s is normal, not a power of two (its two neighbours are one ULP away), and
+        |s - sqrt(x)| = |s^2 - x| / (s + sqrt(x)) < POW_SQRT_GUARD_ULP ULP, with s^2 - x
+        computed exactly by one fma (the residual of a correctly rounded square root is a
+        double); then every other double is more than 0.54 ULP from the exact root.
+        """
+        b = _bits(s)
+        e = b >> 52
+        ulp = _from_bits((e - 52) << 52)
+        r = _fma(s, s, -x)
+        return ((b & 0xFFFFFFFFFFFFF) != 0) & (e > 60) & (e < 2000) & (abs(r) < 2.0 * POW_SQRT_GUARD_ULP * s * ulp)
+
+
+@njit(cache=True)
+def _link_term_root(D, s, sig_coef, lin_coef, adaptive):
+    """:func:`_link_term` with s = |D|^alpha given: the same operations in the same order."""
+    term = lin_coef * D
+    if sig_coef != 0.0:
+        term += sig_coef * (s if D > 0 else (-s if D < 0 else 0.0))
+    if adaptive:
+        term *= 2.0 - math.exp(-(D * D))
+    return term
+
+
 @njit(cache=True)
 def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adaptive):
     """:func:`consensus` with each link's term computed once per pair of opposite links.
@@ -74,20 +148,43 @@ def consensus_paired(E, edge_i, edge_j, rev, a, alpha, sig_coef, lin_coef, adapt
     keeps these identities exactly. So the term of a link whose opposite ``rev[e]`` came
     earlier is that one's, negated; the sums run over the links in the same order as
     :func:`consensus`, and the two agree to the bit with half the powers and exponentials.
-    ``rev`` from :func:`reverse_links`. Returns (n, 3), m/s.
+    For alpha = 1/2, |D|^alpha is sqrt(|D|) where :func:`_sqrt_is_pow` vouches that this
+    is pow's double; the other terms (about 1 in 10) are computed with pow in a second pass
+    (a pow inside the first loop would cost as much as before: LLVM may compute it on both
+    sides of the branch). ``rev`` from :func:`reverse_links`. Returns (n, 3), m/s.
     """
     n = E.shape[0]
     m = edge_i.shape[0]
     u = np.zeros((n, 3))
     T = np.empty((m, 3))
+    half = alpha == 0.5
+    need = np.zeros((m, 3), dtype=np.bool_)  # the terms left to pow
     for e in range(m):
+        r = rev[e]
+        if 0 <= r < e:
+            continue  # its opposite's term, negated (below)
         i = edge_i[e]
         j = edge_j[e]
-        r = rev[e]
         for c in range(3):
-            term = -T[r, c] if 0 <= r < e else _link_term(E[j, c] - E[i, c], alpha, sig_coef, lin_coef, adaptive)
-            T[e, c] = term
-            u[i, c] += a[e] * term
+            D = E[j, c] - E[i, c]
+            x = abs(D)
+            s = math.sqrt(x)
+            # a flag, not a branch or a list: which roots need pow is unpredictable
+            by_sqrt = half & _sqrt_is_pow(x, s)
+            need[e, c] = (sig_coef != 0.0) & (not by_sqrt)
+            T[e, c] = _link_term_root(D, s, sig_coef, lin_coef, adaptive)
+    for e in range(m):
+        for c in range(3):
+            if need[e, c]:
+                T[e, c] = _link_term(E[edge_j[e], c] - E[edge_i[e], c], alpha, sig_coef, lin_coef, adaptive)
+    for e in range(m):
+        i = edge_i[e]
+        r = rev[e]
+        if 0 <= r < e:
+            for c in range(3):
+                T[e, c] = -T[r, c]
+        for c in range(3):
+            u[i, c] += a[e] * T[e, c]
     return u
 
 

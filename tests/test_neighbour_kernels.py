@@ -305,3 +305,30 @@ def test_verlet_list_keeps_a_pair_that_starts_near_its_reach_and_closes_in():
                                           apf.D_OBS_FLOOR)
     np.testing.assert_array_equal(got, want)
     assert np.abs(want[0]).max() > 0 and want[0, 0] < 0  # the pair does push agent 0 away from agent 1
+
+
+def test_paired_consensus_roots_are_pows_over_every_magnitude():
+    # For alpha = 1/2 the paired kernel takes |D|^(1/2) from sqrt where that is pow's double
+    # (kernels._sqrt_is_pow) and from pow elsewhere: over differences from 1e-300 to 1e300,
+    # zeros, subnormals, powers of two and non-finite ones it must give the per-link
+    # kernel's (pow's) bits. The agents are in disjoint pairs (2k, 2k + 1), so each u_i is
+    # one link's term: the roots are compared one by one (~6 10^5 of them, about 1 in 10
+    # through pow), not only their sums.
+    rng = np.random.default_rng(17)
+    n = 400_000
+    E = np.exp(rng.uniform(-690, 690, (n, 3))) * rng.choice([-1.0, 1.0], (n, 3))
+    E[:2000] = rng.normal(size=(2000, 3)) * 0.1  # the flights' magnitudes
+    E[2000:2100] = 2.0 ** rng.integers(-1070, 1000, (100, 3))  # powers of two, subnormals
+    E[2100:2110] = 0.0
+    E[2110, 0], E[2111, 1], E[2112, 2] = np.inf, np.nan, -np.inf
+    first = np.arange(0, n, 2, dtype=np.int64)
+    ii = np.concatenate([first, first + 1])
+    jj = np.concatenate([first + 1, first])
+    rev = kernels.reverse_links(ii, jj, n)
+    a = np.ones(len(ii))
+    for sig, lin, adaptive in ((1.0, 0.0, False), (1.0, 4.0, True)):
+        want = kernels.consensus(E, ii, jj, a, 0.5, sig, lin, adaptive)
+        got = kernels.consensus_paired(E, ii, jj, rev, a, 0.5, sig, lin, adaptive)
+        np.testing.assert_array_equal(got, want)
+    D = np.abs(E[first + 1] - E[first])
+    assert np.count_nonzero(np.isfinite(D) & (D > 0)) > 5 * 10**5
