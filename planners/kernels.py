@@ -74,7 +74,7 @@ def reverse_links(edge_i, edge_j, n):
 #: same double (:func:`_sqrt_is_pow`); elsewhere (about 1 root in 10) pow itself is called.
 POW_SQRT_GUARD_ULP = 0.45
 
-if config.DISABLE_JIT:  # plain Python: no LLVM intrinsics, every root through pow
+if getattr(config, "DISABLE_JIT", False):  # plain Python: no LLVM intrinsics, every root through pow
 
     def _sqrt_is_pow(x, s):
         """False: without the JIT every root goes through pow."""
