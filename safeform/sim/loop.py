@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -132,6 +133,56 @@ def _record_array(shape: tuple[int, ...], dtype=float) -> np.ndarray:
     return a
 
 
+#: madvise(MADV_POPULATE_WRITE) (Linux 5.14): fault a range's pages in, writable, without
+#: writing to them.
+MADV_POPULATE_WRITE = 23
+
+
+def _populate_behind(arrays: list[np.ndarray], stop: threading.Event, chunk: int = 2 << 20) -> threading.Thread | None:
+    """Fault the record arrays' pages in from a daemon thread while the loop writes them.
+
+    On the bench's VM the first touch of fresh memory is the costly part of writing the
+    record (~0.1-0.2 s of system time per flight at n = 1000, against ~7 ms to write the
+    same 72 MB once mapped). madvise(MADV_POPULATE_WRITE) maps pages writable without
+    changing their contents, so it may run beside the loop's own writes; each call is a
+    ctypes call, which releases the GIL, so the faults are taken on another core. The
+    arrays are walked together, ``chunk`` bytes of each in turn, in the order the loop
+    fills them, until ``stop`` is set (the loop has ended). Linux only; where the call is
+    refused (a kernel older than 5.14) the thread stops and the loop's writes fault the
+    pages in as before. Returns the thread (None: nothing to do).
+    """
+    big = [a for a in arrays if a.nbytes >= HUGE_RECORD_BYTES]
+    if not big or not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        madvise.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    page = 4096
+
+    def run() -> None:
+        top = max(a.nbytes for a in big)
+        for off in range(0, top, chunk):
+            for a in big:
+                if stop.is_set():
+                    return
+                if off >= a.nbytes:
+                    continue
+                lo = (a.ctypes.data + off) // page * page
+                hi = a.ctypes.data + min(off + chunk, a.nbytes)
+                if madvise(lo, hi - lo, MADV_POPULATE_WRITE) != 0:
+                    return
+
+    t = threading.Thread(target=run, name="safeform-record-populate", daemon=True)
+    t.start()
+    return t
+
+
 def _intervention(V: np.ndarray, VN: np.ndarray, chunk: int = 64) -> np.ndarray:
     """max_i ||V - VN|| per row, (T,), m/s; in chunks of rows, so that a long record
     needs no (T, n, 3) temporary. Each row's norm is the same number whatever the chunk;
@@ -198,6 +249,8 @@ def simulate(
     P = _record_array((R, n, 3))
     V = _record_array((R, n, 3))
     VN = _record_array((R, n, 3))
+    populated = threading.Event()
+    _populate_behind([P, V, VN], populated)
     # the filter's per-step scalars, one entry per control step; rows aggregate them after the loop
     step_status = np.zeros(K, dtype=np.int8)
     step_reason = np.zeros(K, dtype=np.int8)
@@ -258,6 +311,7 @@ def simulate(
         if progress is not None and k % progress_every == 0:
             progress(tk, sc.simulation.t_max)
     wall = time.perf_counter() - start
+    populated.set()
     T = last + 1
     status, reason, slack, active, iters, stime, interv = _rows_of_steps(
         steps, ke, step_status, step_reason, step_slack, step_active, step_iters, step_time, step_interv)
