@@ -855,6 +855,10 @@ def braking_fallback(v: np.ndarray, limits: FilterLimits) -> np.ndarray:
 OVERSPEED_TOL = 1e-9
 
 
+#: An empty slot list (kernels.prepare_step_skip's ``inactive_slots`` on most steps).
+_NO_SLOTS = np.zeros(0, dtype=np.int64)
+
+
 class QPFilter:
     """The per-step OSQP safety filter (``filter: qp``).
 
@@ -878,6 +882,8 @@ class QPFilter:
         self._anchor_until = 0
         self._finite_known = False
         self._prev_layout: RowLayout | None = None
+        #: the table's active slots and the inactive ones still to be written closed
+        self._slot_lists = (_NO_SLOTS, _NO_SLOTS)
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -1148,9 +1154,12 @@ class QPFilter:
         if self.skip_open_rows and self.n > SPLIT_ABOVE:
             # the same rows, but a slot is evaluated only when its agents have moved enough
             # that its rows may no longer be open (kernels.prepare_step_skip)
+            active_slots, inactive_slots = self._slot_lists
             F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
                                           ws.P_a, ws.V_a, self._fresh_rows, rebase, ws.mu_abs,
-                                          ws.mu_rel, ws.n_finite)
+                                          ws.mu_rel, ws.n_finite, active_slots, inactive_slots)
+            # the inactive slots' closed rows stay written until the table or workspace changes
+            self._slot_lists = (active_slots, _NO_SLOTS)
             self._finite_known = True
             self._fresh_rows = False
         else:
@@ -1200,6 +1209,9 @@ class QPFilter:
         """The arguments of kernels.prepare_step before and after the exact-shape ones
         that stay fixed until the next broad-phase refresh or layout change."""
         ws, tb, lay, lim = self._ws, self._table, self.layout, self.limits
+        active = np.asarray(tb.active[:lay.n_slots], dtype=bool)  # per row: the slots' rows come first
+        # kernels.prepare_step_skip scans the active slots and writes the others once
+        self._slot_lists = (np.flatnonzero(active).astype(np.int64), np.flatnonzero(~active).astype(np.int64))
         head = (tb.me, tb.other_agent, tb.fixed, tb.radius)
         tail = (ws.range_slots, lay.i, lay.j, tb.active, ws.has_j, lim.a_max, lim.braking_fraction, lim.kappa,
                 lim.dt, lim.a_brake, lim.R_C, lim.delta, ws.vmax, ws.scale, ws.w, ws.coef, ws.s_ref, Z_CAP,

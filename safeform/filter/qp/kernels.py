@@ -679,7 +679,8 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
                       row_j, active, has_j, a_max, braking_fraction, kappa, dt, a_brake, R_C, delta, vmax, scale, w,
                       coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
                       braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
-                      slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel, n_finite):
+                      slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel, n_finite, active_slots,
+                      inactive_slots):
     """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
     being open; the same rhs, l and finite rows, to the bit.
 
@@ -700,6 +701,12 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     rows keep stale Ji, b, h, A values: only finite rows are ever read (rows_hold,
     certify, the reduced QP). The finite rows are ``finite[:n_finite[0]]``, ascending, also
     when 0 is returned (for :func:`certify_rows`).
+
+    ``active_slots``: the slots with ``active`` set, ascending (only these are scanned);
+    ``inactive_slots``: the slots whose rows are to be written closed (rhs = -inf, l =
+    -osqp_infty) by this call. An inactive slot's rows are written by no one else, so the
+    caller passes them once after ``active`` or the workspace changed and an empty array
+    on the other steps: the same rhs and l as writing them every step.
     """
     n = p.shape[0]
     N = v0.shape[0]
@@ -758,13 +765,14 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     f_brk = np.empty(R, dtype=np.int64)
     n_cbf = 0
     n_brk = 0
-    for s in range(S):
+    for t in range(inactive_slots.shape[0]):
+        s = inactive_slots[t]
+        rhs[s] = -np.inf
+        l[N + M + s] = -osqp_infty
+    for t in range(active_slots.shape[0]):
+        s = active_slots[t]
         i = me[s]
         j = other_agent[s]
-        if not active[s]:
-            rhs[s] = -np.inf
-            l[N + M + s] = -osqp_infty
-            continue
         mu = mu_rel[i] + mu_rel[j] if j >= 0 else mu_abs[i]
         if mu <= budget[s]:
             continue  # its rows are still open, as written when it was last evaluated
