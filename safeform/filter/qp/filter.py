@@ -884,6 +884,7 @@ class QPFilter:
         self._prev_layout: RowLayout | None = None
         #: the table's active slots and the inactive ones still to be written closed
         self._slot_lists = (_NO_SLOTS, _NO_SLOTS)
+        self._ex_of = _NO_SLOTS
 
     def reset(self, scenario: Scenario) -> None:
         """Read limits, lay out the rows and set OSQP up for this scenario; then ``warm_up``."""
@@ -1157,7 +1158,7 @@ class QPFilter:
             active_slots, inactive_slots = self._slot_lists
             F = kernels.prepare_step_skip(p, v0, vn, *head, *exact, *tail, ws.slot_range, ws.j_rank64, ws.budget,
                                           ws.P_a, ws.V_a, self._fresh_rows, rebase, ws.mu_abs,
-                                          ws.mu_rel, ws.n_finite, active_slots, inactive_slots)
+                                          ws.mu_rel, ws.n_finite, active_slots, inactive_slots, self._ex_of)
             # the inactive slots' closed rows stay written until the table or workspace changes
             self._slot_lists = (active_slots, _NO_SLOTS)
             self._finite_known = True
@@ -1212,6 +1213,8 @@ class QPFilter:
         active = np.asarray(tb.active[:lay.n_slots], dtype=bool)  # per row: the slots' rows come first
         # kernels.prepare_step_skip scans the active slots and writes the others once
         self._slot_lists = (np.flatnonzero(active).astype(np.int64), np.flatnonzero(~active).astype(np.int64))
+        ex = tb.exact_slots if tb.exact_slots is not None else _NO_SLOTS
+        self._ex_of = kernels.exact_slot_index(ex, lay.n_slots)
         head = (tb.me, tb.other_agent, tb.fixed, tb.radius)
         tail = (ws.range_slots, lay.i, lay.j, tb.active, ws.has_j, lim.a_max, lim.braking_fraction, lim.kappa,
                 lim.dt, lim.a_brake, lim.R_C, lim.delta, ws.vmax, ws.scale, ws.w, ws.coef, ws.s_ref, Z_CAP,

@@ -680,7 +680,7 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
                       coef, s_ref, z_cap, open_below, margin, osqp_infty, d, dist, nrm, rel, Ji, Jj, b, h, lhs,
                       braking, q, l, u, A_values, a0, a1, z_lo, z_hi, z_nom, rhs, z_box, finite,
                       slot_range, j_rank, budget, P_a, V_a, fresh, rebase, mu_abs, mu_rel, n_finite, active_slots,
-                      inactive_slots):
+                      inactive_slots, ex_of):
     """:func:`prepare_step` that evaluates a slot's rows only when they may have stopped
     being open; the same rhs, l and finite rows, to the bit.
 
@@ -706,7 +706,9 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
     ``inactive_slots``: the slots whose rows are to be written closed (rhs = -inf, l =
     -osqp_infty) by this call. An inactive slot's rows are written by no one else, so the
     caller passes them once after ``active`` or the workspace changed and an empty array
-    on the other steps: the same rhs and l as writing them every step.
+    on the other steps: the same rhs and l as writing them every step. ``ex_of`` (S,): per
+    slot its place in ``ex_slots`` or -1 (:func:`exact_slot_index`; empty when there are
+    no exact slots), fixed with the table.
     """
     n = p.shape[0]
     N = v0.shape[0]
@@ -749,9 +751,6 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
         q[k] = -2.0 * w[k] * zn
         l[k] = lo
         u[k] = hi
-    ex_of = np.full(S, -1, dtype=np.int64) if ex_slots.shape[0] else np.zeros(0, dtype=np.int64)
-    for e in range(ex_slots.shape[0]):
-        ex_of[ex_slots[e]] = e
     a_lo = braking_fraction * a_max.min() * (1.0 - 1e-12)
     cn = math.sqrt(coef[0] ** 2 + coef[1] ** 2 + coef[2] ** 2)
     cm = max(coef[0], max(coef[1], coef[2]))
@@ -838,6 +837,16 @@ def prepare_step_skip(p, v0, v_nom, me, other_agent, fixed, radius, ex_slots, ex
         if _row_lhs(C, r, z_box, row_i[r], row_j[r]) < rhs[r] + margin:
             return count
     return 0
+
+
+def exact_slot_index(ex_slots: np.ndarray, S: int) -> np.ndarray:
+    """Per slot (S,) its place in ``ex_slots`` or -1; empty (0,) when ``ex_slots`` is
+    (:func:`prepare_step_skip`'s ``ex_of``)."""
+    if not len(ex_slots):
+        return np.zeros(0, dtype=np.int64)
+    out = np.full(S, -1, dtype=np.int64)
+    out[np.asarray(ex_slots, dtype=np.int64)] = np.arange(len(ex_slots), dtype=np.int64)
+    return out
 
 
 @njit(cache=True)
