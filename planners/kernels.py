@@ -717,19 +717,25 @@ def finite_columns(radii):
 
 
 @njit(cache=True)
-def _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor):
-    """:func:`_forward_pairs` from a Verlet list's candidates (which hold every such pair):
-    the same tests, on the candidates in ascending order, and the same numbers."""
+def sphere_repulsion_verlet(p, goals, centers, radii, col_ptr, col_idx, vptr, vpart, rptr, rown, rent, r_agent, k_rep,
+                            d_max, improved, d_floor):
+    """:func:`sphere_repulsion_cells` (the agents' part on, ``r_agent`` >= -d_max) with the
+    agents' candidate pairs from a Verlet list (:func:`verlet_build`, still holding by
+    :func:`verlet_holds`) and each row's columns from :func:`finite_columns`: the same
+    terms in the same order, so the same field to the bit. (rptr, rown, rent) are the
+    candidates' reverse lists (:func:`_reverse_lists` of the Verlet list, built with it):
+    each candidate is tested once, with :func:`_forward_pairs`' tests and numbers, and agent i walks
+    its candidates below it in that list's (ascending) order and those above in the
+    Verlet list's, skipping those out of reach, which is the order of the reverse and
+    forward lists of the pairs within reach. Returns (n, 3), m/s."""
     n = p.shape[0]
+    F = np.zeros((n, 3))
     E_max = vpart.shape[0]
-    ptr = np.zeros(n + 1, dtype=np.int64)
-    partner = np.empty(E_max, dtype=np.int64)
     q = np.empty((E_max, 3))
+    near = np.zeros(E_max, dtype=np.bool_)
     inv_dmax = 1.0 / d_max
     lim2 = _cutoff_sq(d_max + r_agent)
-    E = 0
     for i in range(n):
-        ptr[i] = E
         for t in range(vptr[i], vptr[i + 1]):
             j = vpart[t]
             x0 = p[i, 0] - p[j, 0]
@@ -740,24 +746,8 @@ def _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor):
                 continue
             dist = math.sqrt(r2)
             if dist - r_agent <= d_max:
-                partner[E] = j
-                _pair_numbers(q, E, dist, r_agent, d_floor, inv_dmax)
-                E += 1
-    ptr[n] = E
-    return ptr, partner[:E], q[:E]
-
-
-@njit(cache=True)
-def sphere_repulsion_verlet(p, goals, centers, radii, col_ptr, col_idx, vptr, vpart, r_agent, k_rep, d_max,
-                            improved, d_floor):
-    """:func:`sphere_repulsion_cells` (the agents' part on, ``r_agent`` >= -d_max) with the
-    agents' candidate pairs from a Verlet list (:func:`verlet_build`, still holding by
-    :func:`verlet_holds`) and each row's columns from :func:`finite_columns`: the same
-    terms in the same order, so the same field to the bit. Returns (n, 3), m/s."""
-    n = p.shape[0]
-    F = np.zeros((n, 3))
-    fptr, fpart, fq = _verlet_forward(p, vptr, vpart, r_agent, d_max, d_floor)
-    rptr, rown, rent = _reverse_lists(fptr, fpart, n)
+                near[t] = True
+                _pair_numbers(q, t, dist, r_agent, d_floor, inv_dmax)
     for i in range(n):
         tg0 = goals[i, 0] - p[i, 0]
         tg1 = goals[i, 1] - p[i, 1]
@@ -770,11 +760,13 @@ def sphere_repulsion_verlet(p, goals, centers, radii, col_ptr, col_idx, vptr, vp
             x1 = p[i, 1] - centers[kk, 1]
             x2 = p[i, 2] - centers[kk, 2]
             g2 += _surface_push(F, i, x0, x1, x2, radii[i, kk], k_rep, d_max, d_floor, d_goal, improved)
-        for t in range(rptr[i], rptr[i + 1]):
-            e = rent[t]
-            g2 += _pair_push(F, i, rown[t], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
-        for e in range(fptr[i], fptr[i + 1]):
-            g2 += _pair_push(F, i, fpart[e], fq[e, 0], fq[e, 1], fq[e, 2], p, k_rep, d_goal, improved)
+        for w in range(rptr[i], rptr[i + 1]):
+            t = rent[w]
+            if near[t]:
+                g2 += _pair_push(F, i, rown[w], q[t, 0], q[t, 1], q[t, 2], p, k_rep, d_goal, improved)
+        for t in range(vptr[i], vptr[i + 1]):
+            if near[t]:
+                g2 += _pair_push(F, i, vpart[t], q[t, 0], q[t, 1], q[t, 2], p, k_rep, d_goal, improved)
         _goal_push(F, i, g2, k_rep, d_goal, tg0, tg1, tg2, improved)
     return F
 
@@ -800,6 +792,7 @@ class RepulsionCells:
         self._p_built = np.zeros((0, 3))
         self._vptr = np.zeros(1, dtype=np.int64)
         self._vpart = np.zeros(0, dtype=np.int64)
+        self._vrev = (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
         self._radii: np.ndarray | None = None
         self._cols = (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
 
@@ -816,12 +809,13 @@ class RepulsionCells:
                 self._key = None
                 return sphere_repulsion_cells(p, goals, centers, radii, r_agent, k_rep, d_max, improved, d_floor)
             self._key, self._p_built, self._vptr, self._vpart = key, np.array(p, dtype=float), vptr, vpart
+            self._vrev = _reverse_lists(vptr, vpart, n)
             self.builds += 1
         if radii is not self._radii:
             self._cols = finite_columns(radii)
             self._radii = radii
-        return sphere_repulsion_verlet(p, goals, centers, radii, *self._cols, self._vptr, self._vpart, r_agent,
-                                       k_rep, d_max, improved, d_floor)
+        return sphere_repulsion_verlet(p, goals, centers, radii, *self._cols, self._vptr, self._vpart, *self._vrev,
+                                       r_agent, k_rep, d_max, improved, d_floor)
 
 
 @njit(cache=True)
