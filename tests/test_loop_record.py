@@ -39,6 +39,15 @@ def _rss_mib() -> float:
     raise AssertionError("no VmRSS")
 
 
+def _fresh_array(shape) -> np.ndarray:
+    """An array on a fresh anonymous mapping (never touched: a long test process's heap may
+    hand out pages that are resident already)."""
+    import mmap
+
+    buf = mmap.mmap(-1, int(np.prod(shape)) * 8)
+    return np.frombuffer(buf, dtype=float).reshape(shape)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise is Linux's")
 def test_record_pages_are_faulted_in_behind_the_loop_without_changing_what_it_wrote():
     import threading
@@ -57,7 +66,7 @@ def test_record_pages_are_faulted_in_behind_the_loop_without_changing_what_it_wr
     np.testing.assert_array_equal(written[:200], np.broadcast_to(np.arange(200)[:, None, None] + 0.5, (200, 1000, 3)))
     np.testing.assert_array_equal(written[200:], -1.0)
     # an untouched array becomes resident (unless the kernel refuses MADV_POPULATE_WRITE)
-    fresh = _record_array(shape)
+    fresh = _fresh_array(shape)
     before = _rss_mib()
     t = _populate_behind([fresh], stop)
     assert t is not None
@@ -67,7 +76,7 @@ def test_record_pages_are_faulted_in_behind_the_loop_without_changing_what_it_wr
     # a set stop ends the walk before it starts: nothing more becomes resident
     stopped = threading.Event()
     stopped.set()
-    late = _record_array(shape)
+    late = _fresh_array(shape)
     before = _rss_mib()
     t = _populate_behind([late], stopped)
     assert t is not None
