@@ -276,42 +276,44 @@ def simulate(
     start = time.perf_counter()
     last = R - 1
     steps = K
-    for k in range(K):
-        tk = k * dt
-        ring[k % (D + 1)] = p
-        delayed = ring[(k - D) % (D + 1)]
-        a = time.perf_counter()
-        v_nom = planner.step(Observation(k=k, t=tk, p=p, p_delayed=delayed, v=v))
-        b = time.perf_counter()
-        out = flt.step(p, v, v_nom)
-        c = time.perf_counter()
-        t_planner += b - a
-        t_filter += c - b
-        j, phase = divmod(k, ke)
-        if phase == 0:
-            P[j], V[j], VN[j] = p, out.v, v_nom
-            target[j] = planner.target
-        step_status[k], step_slack[k], step_active[k], step_reason[k] = out.status, out.slack, out.active, out.reason
-        step_iters[k], step_time[k] = out.iterations, out.solve_time
-        if ke > 1:
-            step_interv[k] = _max_change(out.v, v_nom)
-        if settled is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
-            if arrival is None:
-                arrival = tk
-            if np.abs(out.v[L]).max() <= SETTLE_SPEED:
-                settled = tk
-                if sc.simulation.stop_at_arrival:
-                    t_stop = tk + sc.simulation.hold_after_arrival
-        if tk >= t_stop - 1e-12 and phase == 0:
-            last = j
-            steps = k + 1
-            break
-        p = p + dt * out.v
-        v = out.v
-        if progress is not None and k % progress_every == 0:
-            progress(tk, sc.simulation.t_max)
+    try:
+        for k in range(K):
+            tk = k * dt
+            ring[k % (D + 1)] = p
+            delayed = ring[(k - D) % (D + 1)]
+            a = time.perf_counter()
+            v_nom = planner.step(Observation(k=k, t=tk, p=p, p_delayed=delayed, v=v))
+            b = time.perf_counter()
+            out = flt.step(p, v, v_nom)
+            c = time.perf_counter()
+            t_planner += b - a
+            t_filter += c - b
+            j, phase = divmod(k, ke)
+            if phase == 0:
+                P[j], V[j], VN[j] = p, out.v, v_nom
+                target[j] = planner.target
+            step_status[k], step_slack[k], step_active[k], step_reason[k] = out.status, out.slack, out.active, out.reason
+            step_iters[k], step_time[k] = out.iterations, out.solve_time
+            if ke > 1:
+                step_interv[k] = _max_change(out.v, v_nom)
+            if settled is None and (p[L] - goal) @ (p[L] - goal) <= tol * tol:
+                if arrival is None:
+                    arrival = tk
+                if np.abs(out.v[L]).max() <= SETTLE_SPEED:
+                    settled = tk
+                    if sc.simulation.stop_at_arrival:
+                        t_stop = tk + sc.simulation.hold_after_arrival
+            if tk >= t_stop - 1e-12 and phase == 0:
+                last = j
+                steps = k + 1
+                break
+            p = p + dt * out.v
+            v = out.v
+            if progress is not None and k % progress_every == 0:
+                progress(tk, sc.simulation.t_max)
+    finally:
+        populated.set()  # the populate thread stops with the loop, also when a step raises
     wall = time.perf_counter() - start
-    populated.set()
     T = last + 1
     status, reason, slack, active, iters, stime, interv = _rows_of_steps(
         steps, ke, step_status, step_reason, step_slack, step_active, step_iters, step_time, step_interv)
