@@ -58,9 +58,21 @@ Hard constraints (all smooth; eps-smoothed norms and maxima are chosen on the sa
   - range braking: the stopping point of the relative motion stays in the ball,
     ||d + (1.5 dt + |w| / (2 a_b)) w|| <= R_C - margin, a_b = braking_fraction a_min,
     |w| smoothed from above (a longer stopping distance).
-* the formation tube ||p_i - p_L - o_i|| <= eps_f at every knot and midpoint of the
-  flight phase (optionally widened near obstacles, ``tube_widen``), arrival at rest:
-  v(T) = 0 for all, p_L(T) = goal. Start at the given state (rest at p0 for ``reset``).
+* the formation tube ||p_i - p_L - o_i|| <= eps_{i,s} at every knot and midpoint s of the
+  flight phase, arrival at rest: v(T) = 0 for all, p_L(T) = goal. Start at the given
+  state (rest at p0 for ``reset``). eps_{i,s} = eps_f by default; two schedules may widen
+  it near obstacles, both fixed before the solve from the guess (:func:`tube_radii`):
+
+      eps_{i,s} = eps_f + (1 - sigma) ||o_i - o_L|| omega_bar_s                       (O5s)
+                        + w_t max(0, 1 - min(d_{i,s}, d_{L,s}) / D_w),                (O5w)
+
+  (O5s) where the squeezed guess (G2) squeezes (omega_bar: its weight, spread over +-2
+  knots), (O5w) where the guess's agent i or its leader comes within D_w of an obstacle's
+  exact surface (d_{j,s} = min_k sd_k(g_{j,s}) - R_S). Sound because the tube is not a
+  safety row: widening it only admits more formation shapes, while the clearance,
+  separation (2 R_S + margin) and range (R_C - margin) rows and the braking rows stay
+  hard at their samples, the dense check still runs on every row, and the audit checks
+  2 R_S and R_C on the flown trajectory.
 
 Row pruning and the active-set loop (``select_rows``): distance rows (obstacle,
 separation, range) are built only at the samples where the initial guess comes within
@@ -88,6 +100,18 @@ their slots, and the guess then had them 1-2 m off their slots at t_a), the gues
 offset blended away by a quintic, p_i = p_L + o_i + delta_i beta(t / t_a)
 (:func:`_blended_assembly`).
 
+(G2), the squeezed guess (``squeeze`` sigma < 1; off by default): where the rigid
+formation cannot thread a gap it has to go round it (IPOPT stays in that detour's
+basin). The leader's route is then also found for the formation scaled to sigma o_i
+(every slot still clear by the growth); if it is shorter by more than ``squeeze_gain``,
+the guess takes it, with each follower on the flight phase at
+
+    g_i = p_L + (1 - (1 - sigma) omega_k) o_i,   omega_k = clip(1 - d_F,k / D_s, 0, 1),
+
+d_F,k = min_i min_k' sd_k'(p_L,k + o_i) - R_S the exact clearance the *rigid* formation
+would have at that knot (D_s = ``squeeze_distance``): squeezed to sigma where the rigid
+formation would not fit, in its slots from D_s clear on; the tube (O5s) admits it.
+
 If IPOPT stops at its CPU-time limit ``max_cpu_time`` (or its iteration or wall-time limit) at a point
 that keeps every row and bound within ``FEASIBLE_VIOLATION`` and passes the dense check,
 that point is the plan: feasible, not proved minimal (``PlanSolution.converged`` is False,
@@ -102,7 +126,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -176,9 +200,24 @@ class OptimalParams(BaseModel):
         guess_buffer: extra radius of the configuration-space spheres of the guess, m
             (the plan ends up ~2 m from the obstacles, held off by the braking rows; a
             guess 1 m off them converged to a better plan than one 0.3 m off).
-        tube_widen: tube widening near obstacles, m (0: off): eps_f + tube_widen
-            max(0, 1 - d / widen_distance), d the guess formation's clearance at the knot.
-        widen_distance: see tube_widen, m.
+        tube_widen: w_t of schedule (O5w), m (0: off): the tube of agent i widened by
+            w_t max(0, 1 - d / widen_distance), d the exact clearance of the guess's
+            agent i or leader (the nearer). Measured on run 22 of the optimal sweep
+            (w_t 0.5, widen_distance 2): IPOPT's CPU limit at an infeasible point, T 12.42 s
+            (rigid: 12.39 s); w_t 1.0, widen_distance 3, a 240 s limit: a feasible point at
+            the limit, T 12.18 s. It widens the tube but leaves the plan in the detour's basin.
+            (Before session 8 it read enclosing-sphere clearances, negative near every tree.)
+        widen_distance: D_w of (O5w), m.
+        squeeze: sigma of the squeezed guess (G2) and of schedule (O5s), 0 < sigma <= 1
+            (1: off, the rigid guess and eps_f). sigma o_i keeps neighbours 1 m apart at
+            >= 2 R_S + brake_margin + margin for sigma >= 0.67. Measured (sweep runs,
+            sigma 0.7, one cold solve each): run 22 T 12.08 s at the 120 s limit, infeasible
+            (rigid 12.39 s); run 26 T 12.96 s (rigid ~13.55 s) but 200 s of IPOPT; run 28
+            T 12.49 s, later than rigid (README, optimal planner). Off in the sweep.
+        squeeze_distance: D_s of (G2), m: the rigid formation's exact clearance from which
+            on the guess holds the slots.
+        squeeze_gain: (G2) is taken only when its route is this much shorter than the rigid
+            formation's, m.
         max_cpu_time: IPOPT's CPU time limit per solve (all active-set rounds), s;
             beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop).
         max_iter: IPOPT's iteration limit.
@@ -220,6 +259,9 @@ class OptimalParams(BaseModel):
     guess_buffer: float = Field(1.0, ge=0)
     tube_widen: float = Field(0.0, ge=0)
     widen_distance: float = Field(1.0, gt=0)
+    squeeze: float = Field(1.0, gt=0, le=1)
+    squeeze_distance: float = Field(2.0, gt=0)
+    squeeze_gain: float = Field(0.5, ge=0)
     max_cpu_time: float = Field(120.0, gt=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
@@ -359,12 +401,55 @@ class World:
         return self.offsets - self.offsets[self.leader]
 
 
-def clearance_of_points(world: World, P: np.ndarray) -> np.ndarray:
-    """Clearance of points (..., 3) to every obstacle's enclosing sphere less R_S, (..., K), m."""
+def exact_clearance(world: World, P: np.ndarray) -> np.ndarray:
+    """Clearance of points (..., 3) to the nearest obstacle's exact surface less R_S, (...), m:
+    min_k sd_k(p) - R_S, sd_k the signed distance of shape k (``ObstacleSet.signed_distance``,
+    what the audit checks; a sphere's, box's, cylinder's in closed form, a mesh's exact).
+    +inf without obstacles."""
     obs = world.obstacles
+    P = np.asarray(P, float)
     if not len(obs):
-        return np.full(P.shape[:-1] + (0,), np.inf)
-    return np.linalg.norm(P[..., None, :] - obs.centers, axis=-1) - obs.radii - world.R_S
+        return np.full(P.shape[:-1], np.inf)
+    flat = P.reshape(-1, 3)
+    d = obs.signed_distance_rows(np.repeat(flat[:, None], len(obs), axis=1), np.arange(len(obs)))
+    return (d.min(axis=1) - world.R_S).reshape(P.shape[:-1])
+
+
+def sample_omega(omega: np.ndarray, K: int, spread: int = 2) -> np.ndarray:
+    """(G2)'s squeeze weight at every sample (2K+1,) from its knot values omega (K+1,):
+    omega_bar_k = max(omega_{k-spread .. k+spread}) at knot k (the plan's knots shift
+    along the route against the guess's), a midpoint the larger of its two knots'."""
+    w = np.asarray(omega, float)
+    pad = np.concatenate([np.zeros(spread), w, np.zeros(spread)])
+    bar = np.max(np.stack([pad[j:j + K + 1] for j in range(2 * spread + 1)]), axis=0)
+    return np.concatenate([bar, np.maximum(bar[:-1], bar[1:])])
+
+
+def tube_radii(world: World, params: OptimalParams, guess: Guess, flight: list[int]) -> np.ndarray:
+    """The tube's radius eps_{i,s} of each agent at the flight samples ``flight`` (sample
+    indices, see :class:`OptimalProblem`), (S, n), m (schedules (O5s) and (O5w), README):
+
+        eps_{i,s} = eps_f + (1 - sigma) ||o_i - o_L|| omega_bar_s                     (O5s)
+                          + w_t max(0, 1 - min(d_{i,s}, d_{L,s}) / D_w),              (O5w)
+        d_{j,s} = min_k sd_k(g_{j,s}) - R_S,
+
+    sigma = ``squeeze`` and omega_bar the guess's squeeze weight (:func:`sample_omega`;
+    0 without (G2)), w_t = ``tube_widen``, D_w = ``widen_distance``, g the guess's
+    positions and sd_k the exact signed distance of obstacle k (:func:`exact_clearance`).
+    eps_f everywhere by default (sigma = 1, w_t = 0)."""
+    gS, _ = plan_samples(guess.plan)
+    G = gS[flight]
+    eps = np.full(G.shape[:2], params.eps_f)
+    if guess.omega is not None and params.squeeze < 1:
+        K = len(guess.plan.A)
+        wbar = sample_omega(guess.omega, K)[flight]
+        o = np.linalg.norm(world.rel_offsets, axis=1)
+        eps = eps + (1.0 - params.squeeze) * wbar[:, None] * o[None]
+    if params.tube_widen > 0 and len(world.obstacles):
+        d = exact_clearance(world, G)
+        d = np.minimum(d, d[:, world.leader:world.leader + 1])
+        eps = eps + params.tube_widen * np.maximum(0.0, 1.0 - d / params.widen_distance)
+    return eps
 
 
 # ---- initial guess ----------------------------------------------------------------------
@@ -378,6 +463,8 @@ class Guess:
     t_a: float
     T: float
     plan: Plan
+    #: (G2)'s squeeze weight omega_k in [0, 1] at each knot (K+1,), or None (no squeeze).
+    omega: np.ndarray | None = None
 
 
 def knot_times(t_a: float, T: float, N_a: int, N_f: int) -> np.ndarray:
@@ -562,7 +649,14 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
     a = params.box_margin * world.a_max
     O = world.rel_offsets
     start = world.p0[L]
-    way = leader_path(world, start, world.goal, params.clearance_margin + params.guess_buffer)
+    grow = params.clearance_margin + params.guess_buffer
+    way = leader_path(world, start, world.goal, grow)
+    squeezed = False
+    if params.squeeze < 1 and n > 1 and len(world.obstacles) and np.linalg.norm(world.goal - start) > 1e-6:
+        # (G2): the route of the formation squeezed to sigma o_i, taken if it is shorter
+        way_s = leader_path(replace(world, offsets=world.offsets * params.squeeze), start, world.goal, grow)
+        if _length(way_s) < _length(way) - params.squeeze_gain:
+            way, squeezed = way_s, True
     if np.linalg.norm(world.goal - start) > 1e-6:
         T_L, lead = _toppra_scale(way, v, a)
     else:
@@ -603,9 +697,32 @@ def initial_guess(world: World, params: OptimalParams, t_a: float | None = None)
     for i, f in followers.items():
         p, vv = f(t[asm])
         P[asm, i], V[asm, i] = p, vv
+    omega = None
+    if squeezed:
+        omega = _squeeze_weight(world, params, pL, t > t_a)
+        scale = 1.0 - (1.0 - params.squeeze) * omega
+        dscale = np.gradient(scale, t)
+        fl = ~asm
+        P[fl] = pL[fl, None] + scale[fl, None, None] * O[None]
+        V[fl] = vL[fl, None] + dscale[fl, None, None] * O[None]
     V[-1] = 0.0
     A = np.diff(V, axis=0) / np.diff(t)[:, None, None]
-    return Guess(t_a, T, Plan(t, P, V, A))
+    return Guess(t_a, T, Plan(t, P, V, A), omega)
+
+
+def _length(way: np.ndarray) -> float:
+    """Length of a polyline (W, 3), m."""
+    return float(np.linalg.norm(np.diff(way, axis=0), axis=1).sum())
+
+
+def _squeeze_weight(world: World, params: OptimalParams, pL: np.ndarray, flight: np.ndarray) -> np.ndarray:
+    """(G2)'s squeeze weight at the knots (K+1,): omega_k = clip(1 - d_F,k / D_s, 0, 1) on the
+    flight phase (``flight`` (K+1,) bool), 0 in assembly, where d_F,k = min_i min_k' sd_k'(p_L,k
+    + o_i) - R_S is the exact clearance of the *unsqueezed* formation's slots about the
+    guess's leader p_L,k (K+1, 3) and D_s = ``squeeze_distance``: 1 where the rigid
+    formation would not fit, 0 from D_s clear on."""
+    d = exact_clearance(world, pL[:, None, :] + world.rel_offsets[None]).min(axis=1)
+    return np.where(flight, np.clip(1.0 - d / params.squeeze_distance, 0.0, 1.0), 0.0)
 
 
 #: (G1): the share of the box the guess's leader leaves to the followers' blend.
@@ -643,15 +760,27 @@ def _blended_assembly(world: World, way: np.ndarray, v: np.ndarray, a: np.ndarra
     return t_a, T_L, lead, {i: follower(i) for i in range(world.n) if i != L}
 
 
-def guess_from_plan(plan: Plan, t0: float, t_a_abs: float, T_abs: float, params: OptimalParams) -> Guess:
+def guess_from_plan(plan: Plan, t0: float, t_a_abs: float, T_abs: float, params: OptimalParams,
+                    world: World | None = None) -> Guess:
     """A re-plan's guess: the remaining plan from ``t0`` on a new two-phase grid, with a
-    re-assembly phase up to max(t_a_abs, t0 + 0.5 s) (all times absolute, s)."""
+    re-assembly phase up to max(t_a_abs, t0 + 0.5 s) (all times absolute, s). With (G2)
+    on (``squeeze`` < 1) and ``world`` given, the squeeze weight is read back from the
+    remaining plan, omega_k = max_i clip((||e_i,k|| - eps_f) / ((1 - sigma) ||o_i - o_L||), 0, 1),
+    e_i = p_i - p_L - o_i + o_L, so that the re-plan keeps the tube the plan it replaces
+    used."""
     t_a = max(t_a_abs - t0, 0.5)
     T = max(T_abs - t0, t_a + 0.5)
     t = knot_times(t_a, T, params.knots_assembly, params.knots_flight)
     P, V = plan.sample(t0 + t)
     A = np.diff(V, axis=0) / np.diff(t)[:, None, None]
-    return Guess(t_a, T, Plan(t, P, V, A))
+    omega = None
+    if world is not None and params.squeeze < 1 and world.n > 1:
+        O = world.rel_offsets
+        o = np.linalg.norm(O, axis=1)
+        e = np.linalg.norm(P - P[:, world.leader:world.leader + 1] - O[None], axis=2)
+        has = o > 0
+        omega = np.clip((e[:, has] - params.eps_f) / ((1.0 - params.squeeze) * o[has]), 0.0, 1.0).max(axis=1)
+    return Guess(t_a, T, Plan(t, P, V, A), omega)
 
 
 # ---- the problem ------------------------------------------------------------------------
@@ -923,16 +1052,12 @@ def build_problem(scenario: Scenario | World, params: OptimalParams, guess: Gues
             add(kind, cp * cp + 3.0 * a_n * dt * cp - 2 * a_n * (dist - radius - prm.brake_margin), -np.inf, 0.0)
     # the formation tube on the flight phase: knots N_a..K and midpoints N_a..K-1
     flight = list(range(N_a, K + 1)) + [K + 1 + m for m in range(N_a, K)]
-    eps = np.full(len(flight), prm.eps_f)
-    if prm.tube_widen > 0 and len(obs):
-        gform = gS[flight]
-        d = clearance_of_points(world, gform).min(axis=(1, 2))
-        eps = eps + prm.tube_widen * np.maximum(0.0, 1.0 - d / prm.widen_distance)
+    eps = tube_radii(world, prm, guess, flight)
     for i in range(n):
         if i == L:
             continue
         E = S[i][0][:, flight] - S[L][0][:, flight] - ca.repmat(ca.DM(O[i]), 1, len(flight))
-        add("tube", ca.sum1(E * E) - ca.DM(eps**2).T, -np.inf, 0.0)
+        add("tube", ca.sum1(E * E) - ca.DM(eps[:, i] ** 2).T, -np.inf, 0.0)
 
     reg = 0
     for i in range(n):
@@ -1323,7 +1448,7 @@ class OptimalPlanner:
         that stops at its limit at a feasible point is adopted like the first solve (its
         record says ``converged: False``)."""
         v_now = self.law.last_command()
-        guess = guess_from_plan(self.solution.plan, t, self._t_a_abs, self._T_abs, self.params)
+        guess = guess_from_plan(self.solution.plan, t, self._t_a_abs, self._T_abs, self.params, self.world)
         guess.plan.P[0], guess.plan.V[0] = p_hat, v_now
         try:
             sol = plan_flight(self.world, self.params, guess, start=(p_hat, v_now),
