@@ -205,7 +205,8 @@ class OptimalParams(BaseModel):
             agent i or leader (the nearer). Measured on run 22 of the optimal sweep
             (w_t 0.5, widen_distance 2): IPOPT's CPU limit at an infeasible point, T 12.42 s
             (rigid: 12.39 s); w_t 1.0, widen_distance 3, a 240 s limit: a feasible point at
-            the limit, T 12.18 s. It widens the tube but leaves the plan in the detour's basin.
+            the limit, T 12.18 s; run 25: Solve_Succeeded in 98 s, T 11.92 s (rigid settled
+            12.14 s). It widens the tube but mostly leaves the plan in the detour's basin.
             (Before session 8 it read enclosing-sphere clearances, negative near every tree.)
         widen_distance: D_w of (O5w), m.
         squeeze: sigma of the squeezed guess (G2) and of schedule (O5s), 0 < sigma <= 1
