@@ -1291,7 +1291,8 @@ def tube_implied(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[
     is a quadratic in t, and the tube holds it within eps at the interval's two knots and
     its midpoint. A quadratic within eps at 0, h/2 and h has |e'| <= 8 eps / h at the
     ends and 2 eps / h at the midpoint; for the pair, with e_ij = eps_i + eps_j (eps_L =
-    0, eps = eps_f + tube_widen, the widest the schedule gets):
+    0, eps_i = eps_f + (1 - sigma) ||o_i - o_L|| + w_t, the widest :func:`tube_radii`
+    gets, since omega_bar <= 1 and max(0, 1 - d / D_w) <= 1):
 
         ||p_i - p_j|| in [|o_i - o_j| - e_ij, |o_i - o_j| + e_ij],   ||v_i - v_j|| <= 8 e_ij / h,
 
@@ -1311,12 +1312,13 @@ def tube_implied(world: World, params: OptimalParams, plan: Plan) -> dict[tuple[
     h = np.diff(plan.t)
     h_s = np.concatenate([np.maximum(np.r_[h[:1], h], np.r_[h, h[-1:]]), h])  # a sample's window, as built
     acc = float(np.linalg.norm(params.box_margin * world.a_max)) * (2 * h_s / 4) ** 2
-    eps = params.eps_f + params.tube_widen
     O = world.rel_offsets
+    eps = params.eps_f + (1.0 - params.squeeze) * np.linalg.norm(O, axis=1) + params.tube_widen
+    eps[world.leader] = 0.0
     out = {}
     for i, j in zip(*np.triu_indices(world.n, 1)):
         i, j = int(i), int(j)
-        e = eps * ((i != world.leader) + (j != world.leader))
+        e = float(eps[i] + eps[j])
         o = float(np.linalg.norm(O[i] - O[j]))
         out[("separation", i, j)] = flight & (o - 3 * e - acc >= 2 * world.R_S + params.clearance_margin)
         if world.range_mask[i, j]:

@@ -525,3 +525,19 @@ def test_pair_distance_rows_the_tube_implies_are_left_out_and_still_hold(small):
     W = np.linalg.norm(plan.V[N_a:-1, 0] - plan.V[N_a:-1, 1], axis=1)
     assert (W <= 8 * e / h + 1e-6).all()
     assert d.min() >= o - 2 * e - 1e-6 and d.max() <= o + 2 * e + 1e-6  # between samples too (loosely)
+
+
+def test_the_rows_a_widened_or_squeezed_tube_implies_are_fewer(small):
+    """tube_implied reads the widest tube the schedules (O5s) and (O5w) can give: with the
+    squeeze or the widening on, the rows it leaves out are a subset of the rigid tube's,
+    and a pair whose slots' margin the wider tube eats is built again."""
+    from planners.optimal import tube_implied
+
+    sc, params, _ = small
+    w = World.of(sc)
+    g = initial_guess(w, params)
+    rigid = tube_implied(w, params, g.plan)
+    for change in ({"squeeze": 0.5}, {"tube_widen": 0.5}):
+        wide = tube_implied(w, params.model_copy(update=change), g.plan)
+        assert all((wide[k] <= rigid[k]).all() for k in rigid)
+        assert sum(int(v.sum()) for v in wide.values()) < sum(int(v.sum()) for v in rigid.values()), change
