@@ -103,6 +103,20 @@ class SimulationResult:
 HUGE_RECORD_BYTES = 4 << 20
 
 
+def _libc_madvise():
+    """libc's madvise(addr, length, advice) through ctypes, or None where it cannot be had."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        madvise.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    return madvise
+
+
 def _record_array(shape: tuple[int, ...], dtype=float) -> np.ndarray:
     """``np.empty(shape, dtype)``, on Linux advised into transparent huge pages when large.
 
@@ -115,21 +129,15 @@ def _record_array(shape: tuple[int, ...], dtype=float) -> np.ndarray:
     a = np.empty(shape, dtype=dtype)
     if a.nbytes < HUGE_RECORD_BYTES or not sys.platform.startswith("linux"):
         return a
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        madvise = libc.madvise
-        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-        madvise.restype = ctypes.c_int
-        page = 2 << 20
-        addr = a.ctypes.data
-        start = addr + (-addr) % page
-        length = (addr + a.nbytes - start) // page * page
-        if length > 0:
-            madvise(start, length, 14)  # MADV_HUGEPAGE; a refusal leaves 4 KiB pages
-    except (OSError, AttributeError):
-        pass
+    madvise = _libc_madvise()
+    if madvise is None:
+        return a
+    page = 2 << 20
+    addr = a.ctypes.data
+    start = addr + (-addr) % page
+    length = (addr + a.nbytes - start) // page * page
+    if length > 0:
+        madvise(start, length, 14)  # MADV_HUGEPAGE; a refusal (a return of -1) leaves 4 KiB pages
     return a
 
 
@@ -154,14 +162,8 @@ def _populate_behind(arrays: list[np.ndarray], stop: threading.Event, chunk: int
     big = [a for a in arrays if a.nbytes >= HUGE_RECORD_BYTES]
     if not big or not sys.platform.startswith("linux"):
         return None
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        madvise = libc.madvise
-        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-        madvise.restype = ctypes.c_int
-    except (OSError, AttributeError):
+    madvise = _libc_madvise()
+    if madvise is None:
         return None
     page = 4096
 
