@@ -492,21 +492,32 @@ def cmd_audit(args) -> int:
 
 
 def cmd_play(args) -> int:
-    """``safeform play``: a live meshcat viewer on loopback until Ctrl-C."""
+    """``safeform play``: a live meshcat viewer on loopback until Ctrl-C (or SIGTERM)."""
+    import signal
+    import threading
     import time
 
     from safeform.present.playback import serve_playback
 
-    server = serve_playback(args.run_dir, port=args.port, open_browser=args.open,
-                            allow_outside_meshes=args.allow_outside_meshes)
-    print(f"meshcat viewer at {server.url} (Ctrl-C to stop)")
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _term) if main_thread else None
     try:
-        while True:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
+        server = serve_playback(args.run_dir, port=args.port, open_browser=args.open,
+                                allow_outside_meshes=args.allow_outside_meshes)
+        print(f"meshcat viewer at {server.url} (Ctrl-C to stop)", flush=True)
+        try:
+            while True:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.close()
     finally:
-        server.close()
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return EXIT_OK
 
 

@@ -148,7 +148,8 @@ def test_plan_exits_1_when_the_audit_finds_a_violation(tmp_path):
 
 
 @pytest.mark.slow
-def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path, signame):
     import signal
     import subprocess
     import sys
@@ -157,8 +158,14 @@ def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
 
     out = tmp_path / "run"
     assert main(["plan", "scenarios/head_on_swap.yaml", "--out", str(out), "--quiet", "--no-artifacts"]) == 0
+
+    def default_sigint():
+        # a suite started in the background of a non-interactive shell inherits SIGINT
+        # ignored, and Python then raises no KeyboardInterrupt: give the child Ctrl-C back
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
     proc = subprocess.Popen([sys.executable, "-m", "safeform", "play", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     try:
         line = proc.stdout.readline()  # "meshcat viewer at http://127.0.0.1:PORT/static/ (Ctrl-C to stop)"
         assert "http://127.0.0.1:" in line, line + proc.stderr.read()
@@ -174,7 +181,7 @@ def test_play_command_serves_on_loopback_and_stops_on_ctrl_c(tmp_path):
                     raise
                 time.sleep(0.2)
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, signame))
         rc = proc.wait(timeout=20)
     assert rc == 0
     assert "Traceback" not in proc.stderr.read()
