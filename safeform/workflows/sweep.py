@@ -1145,6 +1145,14 @@ def _explanations(s: dict) -> list[str]:
     return L
 
 
+def _cell(value, width: int = 60) -> str:
+    """A value for a table cell or a list: 4 digits for a float, a long text cut at ``width``."""
+    if isinstance(value, float):
+        return _fmt(value, 4)
+    text = str(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
 def _targets_markdown(targets: list[dict]) -> list[str]:
     """The targets section: each target, met or not, and its failing runs."""
     if not targets:
@@ -1158,8 +1166,7 @@ def _targets_markdown(targets: list[dict]) -> list[str]:
     L.append("")
     for t in targets:
         if t["failing"]:
-            shown = ", ".join(f"{f['index']} ({_fmt(f['value'], 4) if isinstance(f['value'], float) else f['value']})"
-                              for f in t["failing"][:30])
+            shown = ", ".join(f"{f['index']} ({_cell(f['value'])})" for f in t["failing"][:30])
             more = f" and {len(t['failing']) - 30} more" if len(t["failing"]) > 30 else ""
             L.append(f"- `{t['target']}` fails on runs (index, value): {shown}{more}.")
     L.append("")
@@ -1187,8 +1194,7 @@ def _runs_markdown(table: list[dict]) -> list[str]:
     keys = list(table[0])
     L = ["## Runs", "", "| " + " | ".join(keys) + " |", "|" + "---:|" * len(keys)]
     for r in table:
-        L.append("| " + " | ".join(_fmt(v, 4) if isinstance(v, float) else ("" if v is None else str(v))
-                                   for v in r.values()) + " |")
+        L.append("| " + " | ".join("" if v is None else _cell(v) for v in r.values()) + " |")
     L.append("")
     return L
 
