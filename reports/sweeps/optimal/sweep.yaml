@@ -16,8 +16,9 @@
 # Cost: one cold IPOPT solve per run (no cache; limited to 120 s of CPU time, see
 # planners/optimal.py OptimalParams.max_cpu_time; a feasible point at that limit is
 # flown, flagged converged: false) plus the flight, its re-plans and the audit. Measured
-# at bb03d3b on the shared 2-core machine (load average 2.4-4), two workers, nice'd: all
-# 40 runs in 31.6 min; four-agent runs 13-148 s each, ten-agent runs 52-241 s each.
+# at a6996ec on the shared 2-core machine (load average 3-5: a helper session and two
+# `reproduce` runs alongside), two workers, nice'd: all 40 runs in 31 min; four-agent
+# runs 8-73 s each, ten-agent runs 42-260 s each.
 # reports/sweeps/optimal/ holds that run. Run it nice'd (the machine is shared):
 #   nice -n 10 safeform sweep scenarios/sweeps/optimal.yaml --workers 2 --out /tmp/sweep_optimal
 name: optimal
