@@ -398,30 +398,6 @@ def dense_grid(p, h):
 
 
 @njit(cache=True)
-def _grid_near(i, cells, order, starts, dims, out, p, r_agent, d_max):
-    """:func:`_near_agents` through a :func:`dense_grid`: the agents j != i in the 27 cubes
-    around agent i's with ||p_i - p_j|| - r_agent <= d_max, ascending, into ``out``."""
-    m = 0
-    c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
-    z_lo = max(c2 - 1, 0)
-    z_hi = min(c2 + 1, dims[2] - 1)
-    for x in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
-        for y in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
-            base = (x * dims[1] + y) * dims[2]
-            for s in range(starts[base + z_lo], starts[base + z_hi + 1]):
-                j = order[s]
-                x0 = p[i, 0] - p[j, 0]
-                x1 = p[i, 1] - p[j, 1]
-                x2 = p[i, 2] - p[j, 2]
-                # without branches: which candidates pass is unpredictable
-                ok = (j != i) & (math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) - r_agent <= d_max)
-                out[m] = j
-                m += np.int64(ok)
-    _sort_short(out, m)
-    return m
-
-
-@njit(cache=True)
 def _sort_short(a, m):
     """Insertion sort of a[:m] in place: the lists are short, and sums run in index order."""
     for q in range(1, m):
