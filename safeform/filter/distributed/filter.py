@@ -45,7 +45,7 @@ lists the episodes and :meth:`DistributedFilter.summary` the totals.
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -146,9 +146,13 @@ class DistributedFilter:
         self._hist_p = np.zeros((self.H, self.n, 3))
         self._hist_v = np.zeros((self.H, self.n, 3))
         self.k = -1
-        self._stamp = np.zeros((self.n, self.n), dtype=np.int64)
-        self._was_neighbour = np.zeros((self.n, self.n), dtype=bool)
+        if prm.loss == "one-way":  # stamps per direction: _stamp[i, j], the stamp of the message i holds from j
+            self._stamp = np.zeros((self.n, self.n), dtype=np.int64)
+            self._was_neighbour = np.zeros((self.n, self.n), dtype=bool)
         self._last_pairs = np.zeros((0, 2), dtype=np.int64)
+        # loss: pair: both sides share a stamp; a pair's stamp matters only while it stays a
+        # neighbour (one that enters starts fresh), so it is kept per pair of _last_pairs
+        self._pair_stamp = np.zeros(0, dtype=np.int64)
         self._candidates = np.zeros((0, 2), dtype=np.int64)
         self._next_search = 0
         self._obstacle_cache: tuple | None = None
@@ -181,8 +185,22 @@ class DistributedFilter:
                           lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake, 1)
         kernels.group_rows(np.zeros(1, np.int64), 1)
         two = np.zeros((2, 2), dtype=bool)
-        kernels.exchange_update(np.array([[0, 1]]), np.ones(1, bool), False, two, np.zeros((0, 2), np.int64),
-                                np.zeros((2, 2), np.int64), 0)
+        pair = np.array([[0, 1]], dtype=np.int64)
+        if prm.loss == "one-way":
+            kernels.exchange_update(pair, np.ones(1, bool), False, two, np.zeros((0, 2), np.int64),
+                                    np.zeros((2, 2), np.int64), 0)
+        else:
+            kernels.carry_stamps(pair, np.ones(1, bool), False, pair, np.zeros(1, np.int64), 0, 2)
+            frame = (np.ones(1, bool), *kernels.pair_frames(pair, np.zeros(1, np.int64), 0, np.zeros((1, 2, 3)),
+                                                            np.zeros((1, 2, 3)), lim.dt, 1, 2)[:4],
+                     *kernels.pair_index(pair, 2))
+            obs = (np.zeros((1, 3)), np.zeros(1), np.zeros(1), *kernels.group_rows(np.zeros(1, np.int64), 2))
+            consts = (lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake)
+            fused: Any = kernels  # the star-arguments hide the kernels' arity from mypy
+            fused.pair_shortcut(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), pair, *frame, *obs, *consts,
+                                lim.v_max, Z_CAP, MARGIN_Z)
+            fused.agent_rows(0, np.zeros((2, 3)), np.zeros((2, 3)), *frame, *obs, *consts)
+        kernels.special_agents(one, one, np.zeros(1, bool), lim.v_max)
         kernels.deadlock_core(one, one, one, lim.v_max, lim.a_max, lim.dt, lim.a_min, STUCK_SPEED, STUCK_SHARE,
                               np.zeros(1, np.int64))
         if prm.loss == "one-way":
@@ -266,8 +284,10 @@ class DistributedFilter:
         else:
             pairs = self._neighbour_pairs(k, fresh)
         if not len(pairs):
-            self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
+            if self.params.loss == "one-way":
+                self._was_neighbour[self._last_pairs[:, 0], self._last_pairs[:, 1]] = False
             self._last_pairs = pairs.reshape(0, 2)
+            self._pair_stamp = np.zeros(0, dtype=np.int64)
             return pairs.reshape(0, 2)
         if self.params.loss == "one-way":
             I, J = pairs[:, 0], pairs[:, 1]
@@ -277,12 +297,12 @@ class DistributedFilter:
             self._was_neighbour[I, J] = True
         else:
             got = self._rng.random(len(pairs)) >= self.params.drop_probability
-            # a pair that comes into range starts from the state at which it was sensed
-            # (kernels.exchange_update: stamps, and who was a neighbour, in one compiled call)
+            # a pair that comes into range starts from the state at which it was sensed; the
+            # others keep their last stamp where the exchange was lost (kernels.carry_stamps)
             pairs = np.ascontiguousarray(pairs, dtype=np.int64)
-            dropped = self._kernels.exchange_update(pairs, got, k <= self.D, self._was_neighbour,
-                                                    np.ascontiguousarray(self._last_pairs, dtype=np.int64),
-                                                    self._stamp, fresh)
+            self._pair_stamp, dropped = self._kernels.carry_stamps(
+                pairs, got, k <= self.D, np.ascontiguousarray(self._last_pairs, dtype=np.int64), self._pair_stamp,
+                fresh, self.n)
             self.counts["exchanges"] += len(pairs)
             self.counts["dropped"] += int(dropped)
         self._last_pairs = pairs
@@ -299,13 +319,35 @@ class DistributedFilter:
             self.counts["exchanges"] += len(I)
             self.counts["dropped"] += int((~upd).sum())
 
-    def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray) -> R.LocalView:
+    def pair_stamps(self, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s_ij, s_ji) (P,) of the pairs (P, 2), i < j: the stamps of the messages i holds
+        from j and j from i. With ``loss: pair`` both are the pair's shared stamp, and the
+        pairs must be this step's neighbours.
+
+        Raises:
+            KeyError: with ``loss: pair``, a pair that is not a neighbour now.
+        """
+        I, J = pairs[:, 0], pairs[:, 1]
+        if self.params.loss == "one-way":
+            return self._stamp[I, J], self._stamp[J, I]
+        keys = self._last_pairs[:, 0] * self.n + self._last_pairs[:, 1]
+        want = I * self.n + J
+        at = np.minimum(np.searchsorted(keys, want), max(len(keys) - 1, 0))
+        if len(want) and (not len(keys) or (keys[at] != want).any()):
+            raise KeyError("qp-distributed: a pair that is not a neighbour now has no stamp")
+        s = self._pair_stamp[at] if len(want) else np.zeros(0, dtype=np.int64)
+        return s, s
+
+    def views(self, p: np.ndarray, v: np.ndarray, pairs: np.ndarray,
+              stamps: tuple[np.ndarray, np.ndarray] | None = None) -> R.LocalView:
         """The local views of this step: two halves per neighbour pair, from the history
-        (half (i, j) with the stamp of the message i holds from j)."""
+        (half (i, j) with the stamp of the message i holds from j; ``stamps`` (s_ij, s_ji)
+        in place of :meth:`pair_stamps`)."""
         I, J = pairs[:, 0], pairs[:, 1]
         agent = np.concatenate([I, J])
         other = np.concatenate([J, I])
-        stamp = np.concatenate([self._stamp[I, J], self._stamp[J, I]])
+        s_ij, s_ji = self.pair_stamps(pairs) if stamps is None else stamps
+        stamp = np.concatenate([s_ij, s_ji])
         row = stamp % self.H
         return R.LocalView(
             p=p, v=v, agent=agent, other=other,
@@ -358,7 +400,7 @@ class DistributedFilter:
         t0 = time.perf_counter()
         p = np.array(p, dtype=float)
         v = np.array(v, dtype=float)
-        v_nom = np.asarray(v_nom, dtype=float)
+        v_nom = np.ascontiguousarray(v_nom, dtype=float)
         for what, x in (("position p", p), ("previous velocity v", v)):
             bad = ~np.isfinite(x).all(axis=1)
             if bad.any():
@@ -373,58 +415,33 @@ class DistributedFilter:
         self._hist_p[k % self.H] = p
         self._hist_v[k % self.H] = v
         pairs = self._exchange(k)
-        # the halves' rows of rows.separation_rows and rows.range_rows on self.views(p, v, pairs),
-        # in one compiled call from the history (tests/test_distributed_scale.py compares them)
         I, J = pairs[:, 0], pairs[:, 1]
-        if self.params.loss == "one-way":  # stamps may differ: every agent holds each pair alone
-            *pair_part, stale = self._unilateral.unilateral_rows(
-                p, v, pairs, self._stamp[I, J], self._stamp[J, I], self._ranged[I, J], k, self._hist_p,
-                self._hist_v, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
-                self.D + self.params.max_silence)
+        obstacles = self._obstacle_rows(p, v)
+        if self.params.loss == "one-way":
+            shared, out, done, stale, rows_of = self._one_way_part(p, v, v_nom, pairs, obstacles)
         else:
-            *pair_part, stale = self._kernels.pair_rows(
-                p, v, pairs, self._stamp[I, J], self._ranged[I, J], k, self._hist_p, self._hist_v, lim.R_S,
-                lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
-                self.D + self.params.max_silence)
+            shared, out, done, stale, rows_of = self._pair_part(p, v, v_nom, pairs, self._pair_stamp,
+                                                                self._ranged[I, J], k, obstacles)
         stale_agents = np.flatnonzero(stale)
-        parts = [self._obstacle_rows(p, v), R.HalfRows(*pair_part)]
-        if not len(parts[0].agent):
-            parts = parts[1:]  # no obstacle rows: the pair rows as they are, without copies
-        if len(parts) == 1:
-            only = parts[0]
-            agent, G, b_soft, b_hard = only.agent.astype(np.int64, copy=False), only.G, only.b_soft, only.b_hard
-            firm = only.kind == R.OBSTACLE
-        else:
-            agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
-            G = np.concatenate([x.G for x in parts])
-            b_soft = np.concatenate([x.b_soft for x in parts])
-            b_hard = np.concatenate([x.b_hard for x in parts])
-            firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
-        order, starts = self._kernels.group_rows(agent, n)  # a stable argsort of agent, O(rows)
-        shared = (time.perf_counter() - t0) / max(n, 1)
+        shared = (shared - t0) / max(n, 1)
 
         reason = np.zeros(n, dtype=np.int64)
         active = iters = 0
-        overspeed = (np.abs(v) > lim.v_max * (1 + self._qp.OVERSPEED_TOL)).any(axis=1)
         dv = lim.a_max * lim.dt
-        # _agent_step's shortcut for every agent in one compiled call; the others go through it
         ta = time.perf_counter()
-        out, done = self._kernels.local_shortcut(v, v_nom, np.ascontiguousarray(G), b_soft, b_hard, order, starts,
-                                                 lim.v_max, lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
-        special = overspeed | stale | ~np.isfinite(v_nom).all(axis=1)
+        overspeed, special = self._kernels.special_agents(v, np.ascontiguousarray(v_nom), stale,
+                                                          lim.v_max * (1 + self._qp.OVERSPEED_TOL))
         done &= ~special
         self.counts["skipped"] += int(done.sum())
         shortcut = (time.perf_counter() - ta) / max(n, 1)
         for ii in np.flatnonzero(~done):
             i = int(ii)
             ta = time.perf_counter()
-            sel = order[starts[i]:starts[i + 1]]
             if special[i]:
                 out[i] = v[i] - np.clip(v[i], -dv, dv)
                 reason[i] = (REASON_OVERSPEED if overspeed[i] else REASON_STALE if stale[i] else REASON_NOMINAL)
             else:
-                out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], G[sel], b_soft[sel], b_hard[sel],
-                                                                 firm[sel])
+                out[i], reason[i], a_i, it = self._agent_step(v[i], v_nom[i], *rows_of(i))
                 active += a_i
                 iters += it
             if self.keep_times:
@@ -443,6 +460,66 @@ class DistributedFilter:
         self.counts["certified_steps"] += 1
         return FilterStep(v=out, status=STATUS_OK, active=int(active), iterations=int(iters),
                           solve_time=time.perf_counter() - t0)
+
+    def _pair_part(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray, pairs: np.ndarray, stamp: np.ndarray,
+                   ranged: np.ndarray, k: int, obstacles: R.HalfRows) -> tuple:
+        """``loss: pair``: every agent's shortcut on its obstacle rows and its halves (the rows
+        of rows.separation_rows and rows.range_rows on ``views``), compiled and built where
+        they are tested (kernels.pair_shortcut; tests/test_distributed_scale.py compares them
+        with kernels.pair_rows and local_shortcut). Returns (time the rows' shared part ended,
+        out (n, 3), done (n,), stale (n,), rows_of: agent -> its (G, b_soft, b_hard, firm) in
+        the row table's order, for the agents that must solve)."""
+        lim, K, n = self.limits, self._kernels, self.n
+        nrm, pi, vbar, ages, stale = K.pair_frames(pairs, stamp, k, self._hist_p, self._hist_v, lim.dt,
+                                                   self.D + self.params.max_silence, n)
+        index = K.pair_index(pairs, n)
+        obs_order, obs_starts = K.group_rows(obstacles.agent.astype(np.int64, copy=False), n)
+        frame = (ranged, nrm, pi, vbar, ages, *index)
+        obs = (np.ascontiguousarray(obstacles.G), obstacles.b_soft, obstacles.b_hard, obs_order, obs_starts)
+        consts = (lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake)
+        shared = time.perf_counter()
+        out, done = K.pair_shortcut(p, v, np.ascontiguousarray(v_nom), pairs, *frame, *obs, *consts, lim.v_max, Z_CAP,
+                                    MARGIN_Z)
+
+        def rows_of(i: int) -> tuple:
+            return K.agent_rows(i, p, v, *frame, *obs, *consts)
+
+        return shared, out, done, stale, rows_of
+
+    def _one_way_part(self, p: np.ndarray, v: np.ndarray, v_nom: np.ndarray, pairs: np.ndarray,
+                      obstacles: R.HalfRows) -> tuple:
+        """``loss: one-way``: the unilateral rows (stamps may differ: every agent holds each
+        pair alone) and the obstacle rows in one table grouped by agent, and every agent's
+        shortcut on it (kernels.local_shortcut). Returns what :meth:`_pair_part` returns."""
+        lim, K, n, k = self.limits, self._kernels, self.n, self.k
+        I, J = pairs[:, 0], pairs[:, 1]
+        *pair_part, stale = self._unilateral.unilateral_rows(
+            p, v, pairs, self._stamp[I, J], self._stamp[J, I], self._ranged[I, J], k, self._hist_p,
+            self._hist_v, lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake,
+            self.D + self.params.max_silence)
+        parts = [obstacles, R.HalfRows(*pair_part)]
+        if not len(parts[0].agent):
+            parts = parts[1:]  # no obstacle rows: the pair rows as they are, without copies
+        if len(parts) == 1:
+            only = parts[0]
+            agent, G, b_soft, b_hard = only.agent.astype(np.int64, copy=False), only.G, only.b_soft, only.b_hard
+            firm = only.kind == R.OBSTACLE
+        else:
+            agent = np.concatenate([x.agent for x in parts]).astype(np.int64)
+            G = np.concatenate([x.G for x in parts])
+            b_soft = np.concatenate([x.b_soft for x in parts])
+            b_hard = np.concatenate([x.b_hard for x in parts])
+            firm = np.concatenate([x.kind for x in parts]) == R.OBSTACLE
+        order, starts = K.group_rows(agent, n)  # a stable argsort of agent, O(rows)
+        shared = time.perf_counter()
+        out, done = K.local_shortcut(v, v_nom, np.ascontiguousarray(G), b_soft, b_hard, order, starts, lim.v_max,
+                                     lim.a_max, lim.dt, Z_CAP, MARGIN_Z)
+
+        def rows_of(i: int) -> tuple:
+            sel = order[starts[i]:starts[i + 1]]
+            return G[sel], b_soft[sel], b_hard[sel], firm[sel]
+
+        return shared, out, done, stale, rows_of
 
     def _agent_step(self, v: np.ndarray, v_nom: np.ndarray, G: np.ndarray, b_soft: np.ndarray,
                     b_hard: np.ndarray, firm: np.ndarray | None = None) -> tuple[np.ndarray, int, int, int]:
@@ -479,16 +556,18 @@ class DistributedFilter:
         # hard row, the pairs' soft rows as least-violated soft constraints (daqp; OSQP drops
         # them); then the hard rows alone, every soft row soft
         fin_s, fin_h = np.isfinite(l_soft), np.isfinite(l_hard)
-        l_firm = np.where(firm, l_soft, l_hard)
-        fin_f = np.isfinite(l_firm)
-        levels = [(A[fin_s], l_soft[fin_s] + margin, None)]
-        for l_base, fin_b in ((l_firm, fin_f), (l_hard, fin_h)):
-            loose = np.concatenate([fin_b, fin_s & (l_soft > l_base)])
-            levels.append((np.vstack([A, A])[loose], np.concatenate([l_base, l_soft])[loose] + margin,
-                           np.concatenate([np.zeros(len(l_base), bool), np.ones(len(l_soft), bool)])[loose]))
-        for level, (Ak, lk, soft) in enumerate(levels):
-            if degenerate_hard.any():
-                break
+
+        def posed(level: int) -> tuple:
+            """Level's (rows, bounds, soft mask), built only when the level before failed."""
+            if level == 0:
+                return A[fin_s], l_soft[fin_s] + margin, None
+            l_base = np.where(firm, l_soft, l_hard) if level == 1 else l_hard
+            loose = np.concatenate([np.isfinite(l_base), fin_s & (l_soft > l_base)])
+            return (np.vstack([A, A])[loose], np.concatenate([l_base, l_soft])[loose] + margin,
+                    np.concatenate([np.zeros(len(l_base), bool), np.ones(len(l_soft), bool)])[loose])
+
+        for level in range(0 if degenerate_hard.any() else 3):
+            Ak, lk, soft = posed(level)
             if self.record_qps:
                 self.qps.append((self._w.copy(), z_nom.copy(), z_lo.copy(), z_hi.copy(), Ak.copy(), lk.copy(), soft))
             x, status, it = self._solve(self._w, z_nom, z_lo, z_hi, Ak, lk, soft)

@@ -20,6 +20,58 @@ from numba import njit
 from safeform.filter.qp.kernels import stable_groups
 
 
+@njit(cache=True, inline="always")
+def _boxed_nominal(v, v_nom, i, v_max, a_max, dt, z_cap):
+    """Agent i's z_box: (finite, z0, z1, z2), its nominal's z (capped at +-z_cap) clipped into
+    its velocity and acceleration boxes; finite False if the nominal is not finite."""
+    finite = True
+    z0 = z1 = z2 = 0.0
+    for c in range(3):
+        sc = a_max[c] * dt
+        lo = max(-v_max[c], v[i, c] - a_max[c] * dt)
+        hi = min(v_max[c], v[i, c] + a_max[c] * dt)
+        z_lo = (lo - v[i, c]) / sc
+        z_hi = (hi - v[i, c]) / sc
+        zn = (v_nom[i, c] - v[i, c]) / sc
+        if not math.isfinite(zn):
+            finite = False
+        zn = min(max(zn, -z_cap), z_cap)
+        zb = min(max(zn, z_lo), z_hi)
+        if c == 0:
+            z0 = zb
+        elif c == 1:
+            z1 = zb
+        else:
+            z2 = zb
+    return finite, z0, z1, z2
+
+
+@njit(cache=True, inline="always")
+def _row_ok(g0, g1, g2, b_soft, b_hard, v, i, sc, z0, z1, z2, margin):
+    """Does z_box (z0, z1, z2) keep agent i's row g . v >= b_soft (m/s), scaled to a unit row
+    in z (sc (3,) = a_max dt), by ``margin``, and is the row not a degenerate hard row
+    (zero, asking for more than nothing)?"""
+    nn = 0.0
+    gv = 0.0
+    az = 0.0
+    a = g0 * sc[0]
+    nn += a * a
+    gv += g0 * v[i, 0]
+    az += a * z0
+    a = g1 * sc[1]
+    nn += a * a
+    gv += g1 * v[i, 1]
+    az += a * z1
+    a = g2 * sc[2]
+    nn += a * a
+    gv += g2 * v[i, 2]
+    az += a * z2
+    nrm = math.sqrt(nn)
+    if nrm > 1e-12:
+        return az / nrm >= (b_soft - gv) / nrm + margin
+    return not b_hard - gv > 0.0  # degenerate hard row: the Python path reports it infeasible
+
+
 @njit(cache=True)
 def local_shortcut(v, v_nom, G, b_soft, b_hard, order, starts, v_max, a_max, dt, z_cap, margin):
     """Every agent's shortcut: (out (n, 3), done (n,) bool).
@@ -36,55 +88,32 @@ def local_shortcut(v, v_nom, G, b_soft, b_hard, order, starts, v_max, a_max, dt,
     out = np.zeros((n, 3))
     done = np.zeros(n, dtype=np.bool_)
     sc = np.empty(3)
-    zb = np.empty(3)
     for c in range(3):
         sc[c] = a_max[c] * dt
     for i in range(n):
-        finite = True
-        for c in range(3):
-            lo = max(-v_max[c], v[i, c] - a_max[c] * dt)
-            hi = min(v_max[c], v[i, c] + a_max[c] * dt)
-            z_lo = (lo - v[i, c]) / sc[c]
-            z_hi = (hi - v[i, c]) / sc[c]
-            zn = (v_nom[i, c] - v[i, c]) / sc[c]
-            if not math.isfinite(zn):
-                finite = False
-            zn = min(max(zn, -z_cap), z_cap)
-            zb[c] = min(max(zn, z_lo), z_hi)
+        finite, z0, z1, z2 = _boxed_nominal(v, v_nom, i, v_max, a_max, dt, z_cap)
         if not finite:
             continue
         ok_all = True
         for s in range(starts[i], starts[i + 1]):
             r = order[s]
-            nn = 0.0
-            gv = 0.0
-            az = 0.0
-            for c in range(3):
-                a = G[r, c] * sc[c]
-                nn += a * a
-                gv += G[r, c] * v[i, c]
-                az += a * zb[c]
-            nrm = math.sqrt(nn)
-            if nrm > 1e-12:
-                if not az / nrm >= (b_soft[r] - gv) / nrm + margin:
-                    ok_all = False
-                    break
-            elif b_hard[r] - gv > 0.0:
-                ok_all = False  # degenerate hard row: the Python path reports it infeasible
+            if not _row_ok(G[r, 0], G[r, 1], G[r, 2], b_soft[r], b_hard[r], v, i, sc, z0, z1, z2, margin):
+                ok_all = False
                 break
         if ok_all:
             done[i] = True
-            for c in range(3):
-                out[i, c] = v[i, c] + sc[c] * zb[c]
+            out[i, 0] = v[i, 0] + sc[0] * z0
+            out[i, 1] = v[i, 1] + sc[1] * z1
+            out[i, 2] = v[i, 2] + sc[2] * z2
     return out, done
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _braking_speed(h, a, dt):
     k = 1.5 * a * dt
     return -k + math.sqrt(k * k + 2.0 * a * max(h, 0.0))
@@ -105,29 +134,19 @@ def half_row_arrays(P, ranged, n):
 
 
 @njit(cache=True)
-def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake,
-              stale_age):
-    """Every half's separation and range rows in one call: the same rows, in the same order,
-    as ``rows.separation_rows`` and then ``rows.range_rows`` on the views of
-    ``DistributedFilter.views`` (halves: the pairs' lower agents first, then their upper
-    agents), built from the history instead of gathered views.
-
-    pairs (P, 2) i < j with their message stamps ``stamp`` (P,) and ``ranged`` (P,) bool;
-    hist_p, hist_v (H, n, 3) the recorded states (stamp s in row s % H). Returns (agent
-    (M,), G (M, 3), b_soft (M,), b_hard (M,), kind (M,) int8, stale (n,) bool: the agent
-    holds a message older than ``stale_age`` steps). Formulas: rows.py.
-    """
-    n = p.shape[0]
+def pair_frames(pairs, stamp, k, hist_p, hist_v, dt, stale_age, n):
+    """Every pair's frame from its stamped states (rows.pair_frame, term for term): the unit
+    normal (P, 3) from j to i, the plane point now pi_k (P, 3), the frame velocity vbar
+    (P, 3) and the message age (P,) int64; and stale (n,) bool: the agent holds a message
+    older than ``stale_age`` steps. pairs (P, 2) i < j, stamps ``stamp`` (P,), hist_p, hist_v
+    (H, n, 3) the recorded states (stamp s in row s % H)."""
     P = pairs.shape[0]
     H = hist_p.shape[0]
-    agent, G, b_soft, b_hard, kind, stale = half_row_arrays(P, ranged, n)
-    Rn = (agent.shape[0] - 2 * P) // 4  # range pairs
-    # per pair: normal n (from j to i), plane point pi, frame velocity vbar, age
     nrm = np.empty((P, 3))
     pi = np.empty((P, 3))
     vbar = np.empty((P, 3))
     ages = np.empty(P, dtype=np.int64)
-    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    stale = np.zeros(n, dtype=np.bool_)
     d = np.empty(3)
     for q in range(P):
         i = pairs[q, 0]
@@ -153,87 +172,324 @@ def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking
             nrm[q, 0] = 0.0
             nrm[q, 1] = 0.0
             nrm[q, 2] = 1.0
-    # separation: one row per half
-    x = np.empty(3)
-    for h in range(2 * P):
-        q = h % P
-        me = pairs[q, 0] if h < P else pairs[q, 1]
-        sg = 1.0 if h < P else -1.0
-        g = 0.0
-        nv = 0.0
-        a_n = 0.0
-        for c in range(3):
-            G[h, c] = sg * nrm[q, c]
-        for c in range(3):
-            x[c] = p[me, c] - pi[q, c]
-        g = _dot(G[h], x) - R_S
-        nv = _dot(G[h], vbar[q])
-        for c in range(3):
-            a_n += abs(G[h, c]) * a_max[c]
-        a_n *= 0.5 * braking_fraction
-        mu = 3.0 * a_norm * ((ages[q] + 1.0) * dt) ** 2
-        g_mu = max(g - mu, 0.0)
-        hard = nv - g / dt
-        agent[h] = me
-        b_hard[h] = hard
-        b_soft[h] = max(max(hard, nv - kappa * g_mu / dt), nv - _braking_speed(g_mu, a_n, dt))
-        kind[h] = 0
-    # range: the ranged halves in half order, a range row each, then a braking row each
+    return nrm, pi, vbar, ages, stale
+
+
+@njit(cache=True, inline="always")
+def _separation_row(pm0, pm1, pm2, sg, nrm, pi, vbar, q, age, R_S, a_max, a_norm, braking_fraction, kappa, dt):
+    """One half's separation row (rows.separation_rows): (G0, G1, G2, b_soft, b_hard). pm the
+    agent's position now, sg its side (+1 lower, -1 upper), nrm, pi, vbar (P, 3) the pairs'
+    frames (its pair: row q), age the message's age (steps). Scalars only; sums in the
+    order of _dot."""
+    G0 = sg * nrm[q, 0]
+    G1 = sg * nrm[q, 1]
+    G2 = sg * nrm[q, 2]
+    g = (G0 * (pm0 - pi[q, 0]) + G1 * (pm1 - pi[q, 1]) + G2 * (pm2 - pi[q, 2])) - R_S
+    nv = G0 * vbar[q, 0] + G1 * vbar[q, 1] + G2 * vbar[q, 2]
+    a_n = 0.0
+    a_n += abs(G0) * a_max[0]
+    a_n += abs(G1) * a_max[1]
+    a_n += abs(G2) * a_max[2]
+    a_n *= 0.5 * braking_fraction
+    mu = 3.0 * a_norm * ((age + 1.0) * dt) ** 2
+    g_mu = max(g - mu, 0.0)
+    hard = nv - g / dt
+    return G0, G1, G2, max(max(hard, nv - kappa * g_mu / dt), nv - _braking_speed(g_mu, a_n, dt)), hard
+
+
+@njit(cache=True, inline="always")
+def _range_rows(pm0, pm1, pm2, vm0, vm1, vm2, pi, vbar, q, age, a_norm, kappa, dt, R_C, a_brake):
+    """One ranged half's range row and range braking row (rows.range_rows): (Gr0, Gr1, Gr2,
+    range b_soft, range b_hard, Gb0, Gb1, Gb2, braking b_soft); the braking row is soft only
+    (b_hard -inf). pm, vm the agent's position and previous velocity, pi, vbar (P, 3) the
+    pairs' frames (its pair: row q), age the message's age (steps). Scalars only (no
+    allocation); sums in the order of _dot."""
     r = 0.5 * R_C
     eps2 = (a_norm * dt * dt) ** 2
     ab = 0.5 * a_brake
+    mu = 3.0 * a_norm * ((age + 1.0) * dt) ** 2
+    r_mu = max(r - mu, 0.0)
+    vb0 = vbar[q, 0]
+    vb1 = vbar[q, 1]
+    vb2 = vbar[q, 2]
+    x00 = pm0 - pi[q, 0]
+    x01 = pm1 - pi[q, 1]
+    x02 = pm2 - pi[q, 2]
+    w00 = vm0 - vb0
+    w01 = vm1 - vb1
+    w02 = vm2 - vb2
+    x10 = x00 + dt * w00
+    x11 = x01 + dt * w01
+    x12 = x02 + dt * w02
+    xx0 = x00 * x00 + x01 * x01 + x02 * x02
+    xx1 = x10 * x10 + x11 * x11 + x12 * x12
+    base = xx1 + eps2 - 2.0 * dt * (x10 * vm0 + x11 * vm1 + x12 * vm2)
+    hard = base - r * r
+    soft = max(hard, base - (xx0 + kappa * (r_mu * r_mu - xx0)))
+    speed = math.sqrt(w00 * w00 + w01 * w01 + w02 * w02)
+    sv0 = x00 + 1.5 * dt * w00 + w00 * speed / (2 * ab)
+    sv1 = x01 + 1.5 * dt * w01 + w01 * speed / (2 * ab)
+    sv2 = x02 + 1.5 * dt * w02 + w02 * speed / (2 * ab)
+    gs = math.sqrt(sv0 * sv0 + sv1 * sv1 + sv2 * sv2)
+    s0 = sv0 / max(gs, 1e-12)
+    s1 = sv1 / max(gs, 1e-12)
+    s2 = sv2 / max(gs, 1e-12)
+    h0 = w00 / max(speed, 1e-12)
+    h1 = w01 / max(speed, 1e-12)
+    h2 = w02 / max(speed, 1e-12)
+    lead = 1.5 * dt + speed / (2 * ab)
+    ws = (w00 * s0 + w01 * s1 + w02 * s2) / (2 * ab)
+    g0 = lead * s0 + ws * h0
+    g1 = lead * s1 + ws * h1
+    g2 = lead * s2 + ws * h2
+    b_brake = gs - r_mu - (g0 * (vb0 + w00) + g1 * (vb1 + w01) + g2 * (vb2 + w02))
+    return -2.0 * dt * x10, -2.0 * dt * x11, -2.0 * dt * x12, soft, hard, -g0, -g1, -g2, b_brake
+
+
+@njit(cache=True)
+def pair_rows(p, v, pairs, stamp, ranged, k, hist_p, hist_v, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake,
+              stale_age):
+    """Every half's separation and range rows in one call: the same rows, in the same order,
+    as ``rows.separation_rows`` and then ``rows.range_rows`` on the views of
+    ``DistributedFilter.views`` (halves: the pairs' lower agents first, then their upper
+    agents), built from the history instead of gathered views.
+
+    pairs (P, 2) i < j with their message stamps ``stamp`` (P,) and ``ranged`` (P,) bool;
+    hist_p, hist_v (H, n, 3) the recorded states (stamp s in row s % H). Returns (agent
+    (M,), G (M, 3), b_soft (M,), b_hard (M,), kind (M,) int8, stale (n,) bool: the agent
+    holds a message older than ``stale_age`` steps). Formulas: rows.py. The filter's own
+    step builds the same rows per agent (:func:`pair_shortcut`, :func:`agent_rows`).
+    """
+    n = p.shape[0]
+    P = pairs.shape[0]
+    agent, G, b_soft, b_hard, kind, _ = half_row_arrays(P, ranged, n)
+    Rn = (agent.shape[0] - 2 * P) // 4  # range pairs
+    nrm, pi, vbar, ages, stale = pair_frames(pairs, stamp, k, hist_p, hist_v, dt, stale_age, n)
+    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    for h in range(2 * P):  # separation: one row per half
+        q = h % P
+        me = pairs[q, 0] if h < P else pairs[q, 1]
+        sg = 1.0 if h < P else -1.0
+        agent[h] = me
+        G[h, 0], G[h, 1], G[h, 2], b_soft[h], b_hard[h] = _separation_row(
+            p[me, 0], p[me, 1], p[me, 2], sg, nrm, pi, vbar, q, ages[q], R_S, a_max, a_norm, braking_fraction, kappa,
+            dt)
+        kind[h] = 0
+    # range: the ranged halves in half order, a range row each, then a braking row each
     m = 2 * Rn
     t = 2 * P
-    x0 = np.empty(3)
-    w0 = np.empty(3)
-    x1 = np.empty(3)
-    sv = np.empty(3)
-    s_hat = np.empty(3)
-    w_hat = np.empty(3)
-    grad = np.empty(3)
-    vw = np.empty(3)
     for h in range(2 * P):
         q = h % P
         if not ranged[q]:
             continue
         me = pairs[q, 0] if h < P else pairs[q, 1]
-        mu = 3.0 * a_norm * ((ages[q] + 1.0) * dt) ** 2
-        r_mu = max(r - mu, 0.0)
-        for c in range(3):
-            x0[c] = p[me, c] - pi[q, c]
-            w0[c] = v[me, c] - vbar[q, c]
-            x1[c] = x0[c] + dt * w0[c]
-        xx0 = _dot(x0, x0)
-        xx1 = _dot(x1, x1)
-        base = xx1 + eps2 - 2.0 * dt * _dot(x1, v[me])
-        hard = base - r * r
-        agent[t] = me
-        for c in range(3):
-            G[t, c] = -2.0 * dt * x1[c]
-        b_hard[t] = hard
-        b_soft[t] = max(hard, base - (xx0 + kappa * (r_mu * r_mu - xx0)))
-        kind[t] = 1
-        speed = math.sqrt(_dot(w0, w0))
-        for c in range(3):
-            sv[c] = x0[c] + 1.5 * dt * w0[c] + w0[c] * speed / (2 * ab)
-        gs = math.sqrt(_dot(sv, sv))
-        for c in range(3):
-            s_hat[c] = sv[c] / max(gs, 1e-12)
-            w_hat[c] = w0[c] / max(speed, 1e-12)
-        lead = 1.5 * dt + speed / (2 * ab)
-        ws = _dot(w0, s_hat) / (2 * ab)
-        for c in range(3):
-            grad[c] = lead * s_hat[c] + ws * w_hat[c]
-            vw[c] = vbar[q, c] + w0[c]
         tb = t + m
+        (G[t, 0], G[t, 1], G[t, 2], b_soft[t], b_hard[t], G[tb, 0], G[tb, 1], G[tb, 2],
+         b_soft[tb]) = _range_rows(p[me, 0], p[me, 1], p[me, 2], v[me, 0], v[me, 1], v[me, 2], pi, vbar, q, ages[q],
+                                   a_norm, kappa, dt, R_C, a_brake)
+        agent[t] = me
+        kind[t] = 1
         agent[tb] = me
-        for c in range(3):
-            G[tb, c] = -grad[c]
-        b_soft[tb] = gs - r_mu - _dot(grad, vw)
         b_hard[tb] = -np.inf
         kind[tb] = 2
         t += 1
     return agent, G, b_soft, b_hard, kind, stale
+
+
+@njit(cache=True)
+def pair_index(pairs, n):
+    """Each agent's halves: (lo_idx, lo_starts, up_idx, up_starts), the pairs in which agent
+    i is the lower agent are ``lo_idx[lo_starts[i]:lo_starts[i + 1]]``, those in which it is
+    the upper one ``up_idx[up_starts[i]:up_starts[i + 1]]``, each in pair order (two
+    counting sorts, as :func:`group_rows`)."""
+    P = pairs.shape[0]
+    lo_starts = np.zeros(n + 1, dtype=np.int64)
+    up_starts = np.zeros(n + 1, dtype=np.int64)
+    for q in range(P):
+        lo_starts[pairs[q, 0] + 1] += 1
+        up_starts[pairs[q, 1] + 1] += 1
+    for g in range(n):
+        lo_starts[g + 1] += lo_starts[g]
+        up_starts[g + 1] += up_starts[g]
+    lo_fill = lo_starts[:-1].copy()
+    up_fill = up_starts[:-1].copy()
+    lo_idx = np.empty(P, dtype=np.int64)
+    up_idx = np.empty(P, dtype=np.int64)
+    for q in range(P):
+        i = pairs[q, 0]
+        j = pairs[q, 1]
+        lo_idx[lo_fill[i]] = q
+        lo_fill[i] += 1
+        up_idx[up_fill[j]] = q
+        up_fill[j] += 1
+    return lo_idx, lo_starts, up_idx, up_starts
+
+
+@njit(cache=True)
+def special_agents(v, v_nom, stale, v_over):
+    """(overspeed (n,), special (n,)): agents whose previous velocity exceeds ``v_over`` (3,)
+    on some axis, and those that brake without a QP (overspeed, stale, or a non-finite
+    nominal); the NumPy ``(|v| > v_over).any(axis=1)`` and ``overspeed | stale |
+    ~isfinite(v_nom).all(axis=1)``."""
+    n = v.shape[0]
+    over = np.zeros(n, dtype=np.bool_)
+    special = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        o = False
+        f = True
+        for c in range(3):
+            if abs(v[i, c]) > v_over[c]:
+                o = True
+            if not math.isfinite(v_nom[i, c]):
+                f = False
+        over[i] = o
+        special[i] = o or stale[i] or not f
+    return over, special
+
+
+@njit(cache=True)
+def pair_shortcut(p, v, v_nom, pairs, ranged, nrm, pi, vbar, ages, lo_idx, lo_starts, up_idx, up_starts, obs_G,
+                  obs_soft, obs_hard, obs_order, obs_starts, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake,
+                  v_max, z_cap, margin):
+    """:func:`local_shortcut` on every agent's rows (its obstacle rows, then its separation,
+    range and range braking halves of :func:`pair_rows`), each row built where it is
+    tested, without the (M, 3) row table: (out (n, 3), done (n,) bool), the same numbers.
+
+    ranged (P,) bool; nrm, pi, vbar, ages: :func:`pair_frames`; lo_*, up_*:
+    :func:`pair_index`; obs_*: the obstacle rows (G v >= b) and their groups by agent
+    (:func:`group_rows`). Whether every row holds does not depend on the order the rows are
+    tested in, so each agent tests its halves pair by pair."""
+    n = p.shape[0]
+    out = np.zeros((n, 3))
+    done = np.zeros(n, dtype=np.bool_)
+    sc = np.empty(3)
+    for c in range(3):
+        sc[c] = a_max[c] * dt
+    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    for i in range(n):
+        finite, z0, z1, z2 = _boxed_nominal(v, v_nom, i, v_max, a_max, dt, z_cap)
+        if not finite:
+            continue
+        p0 = p[i, 0]
+        p1 = p[i, 1]
+        p2 = p[i, 2]
+        ok_all = True
+        for s in range(obs_starts[i], obs_starts[i + 1]):
+            r = obs_order[s]
+            if not _row_ok(obs_G[r, 0], obs_G[r, 1], obs_G[r, 2], obs_soft[r], obs_hard[r], v, i, sc, z0, z1, z2,
+                           margin):
+                ok_all = False
+                break
+        for side in range(2):
+            if not ok_all:
+                break
+            sg = 1.0 if side == 0 else -1.0
+            s0 = lo_starts[i] if side == 0 else up_starts[i]
+            s1 = lo_starts[i + 1] if side == 0 else up_starts[i + 1]
+            for s in range(s0, s1):
+                q = lo_idx[s] if side == 0 else up_idx[s]
+                g0, g1, g2, bs, bh = _separation_row(p0, p1, p2, sg, nrm, pi, vbar, q, ages[q], R_S, a_max, a_norm,
+                                                     braking_fraction, kappa, dt)
+                if not _row_ok(g0, g1, g2, bs, bh, v, i, sc, z0, z1, z2, margin):
+                    ok_all = False
+                    break
+                if ranged[q]:
+                    g0, g1, g2, bs, bh, b0, b1, b2, bsb = _range_rows(p0, p1, p2, v[i, 0], v[i, 1], v[i, 2], pi, vbar,
+                                                                      q, ages[q], a_norm, kappa, dt, R_C, a_brake)
+                    if not _row_ok(g0, g1, g2, bs, bh, v, i, sc, z0, z1, z2, margin):
+                        ok_all = False
+                        break
+                    if not _row_ok(b0, b1, b2, bsb, -np.inf, v, i, sc, z0, z1, z2, margin):
+                        ok_all = False
+                        break
+        if ok_all:
+            done[i] = True
+            out[i, 0] = v[i, 0] + sc[0] * z0
+            out[i, 1] = v[i, 1] + sc[1] * z1
+            out[i, 2] = v[i, 2] + sc[2] * z2
+    return out, done
+
+
+@njit(cache=True)
+def agent_rows(i, p, v, ranged, nrm, pi, vbar, ages, lo_idx, lo_starts, up_idx, up_starts, obs_G, obs_soft, obs_hard,
+               obs_order, obs_starts, R_S, a_max, braking_fraction, kappa, dt, R_C, a_brake):
+    """Agent i's rows (G (m, 3), b_soft, b_hard (m,), firm (m,) bool: an obstacle row) in the
+    order of the filter's row table grouped by agent: its obstacle rows, its separation
+    halves (those as the lower agent, then as the upper one, each in pair order), its range
+    rows and its range braking rows in the same half order; the rows of
+    :func:`pair_rows` (the arguments: :func:`pair_shortcut`)."""
+    n_obs = obs_starts[i + 1] - obs_starts[i]
+    n_lo = lo_starts[i + 1] - lo_starts[i]
+    n_up = up_starts[i + 1] - up_starts[i]
+    n_rng = 0
+    for s in range(lo_starts[i], lo_starts[i + 1]):
+        if ranged[lo_idx[s]]:
+            n_rng += 1
+    for s in range(up_starts[i], up_starts[i + 1]):
+        if ranged[up_idx[s]]:
+            n_rng += 1
+    m = n_obs + n_lo + n_up + 2 * n_rng
+    G = np.empty((m, 3))
+    b_soft = np.empty(m)
+    b_hard = np.empty(m)
+    firm = np.zeros(m, dtype=np.bool_)
+    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    t = 0
+    for s in range(obs_starts[i], obs_starts[i + 1]):
+        r = obs_order[s]
+        for c in range(3):
+            G[t, c] = obs_G[r, c]
+        b_soft[t] = obs_soft[r]
+        b_hard[t] = obs_hard[r]
+        firm[t] = True
+        t += 1
+    tr = t + n_lo + n_up
+    tb = tr + n_rng
+    for side in range(2):
+        idx = lo_idx if side == 0 else up_idx
+        st = lo_starts if side == 0 else up_starts
+        sg = 1.0 if side == 0 else -1.0
+        for s in range(st[i], st[i + 1]):
+            q = idx[s]
+            G[t, 0], G[t, 1], G[t, 2], b_soft[t], b_hard[t] = _separation_row(
+                p[i, 0], p[i, 1], p[i, 2], sg, nrm, pi, vbar, q, ages[q], R_S, a_max, a_norm, braking_fraction, kappa,
+                dt)
+            t += 1
+            if ranged[q]:
+                (G[tr, 0], G[tr, 1], G[tr, 2], b_soft[tr], b_hard[tr], G[tb, 0], G[tb, 1], G[tb, 2],
+                 b_soft[tb]) = _range_rows(p[i, 0], p[i, 1], p[i, 2], v[i, 0], v[i, 1], v[i, 2], pi, vbar, q, ages[q],
+                                           a_norm, kappa, dt, R_C, a_brake)
+                b_hard[tb] = -np.inf
+                tr += 1
+                tb += 1
+    return G, b_soft, b_hard, firm
+
+
+@njit(cache=True)
+def carry_stamps(pairs, got, entering_ok, last_pairs, last_stamp, fresh, n):
+    """One step's message exchange with ``loss: pair`` on per-pair stamps: (stamp (P,),
+    dropped). pairs (P, 2) and last_pairs (L, 2) (the previous step's, stamps
+    ``last_stamp``) sorted by i n + j; a pair's exchange arrives where ``got``; every pair
+    is updated (stamp ``fresh``) during the first D steps (``entering_ok``) and when it was
+    not a neighbour on the last step (it starts from the state at which it was sensed);
+    the others keep their stamp. The same stamps as :func:`exchange_update` writes into
+    the (n, n) table, read back at the pairs."""
+    P = pairs.shape[0]
+    L = last_pairs.shape[0]
+    stamp = np.empty(P, dtype=np.int64)
+    dropped = 0
+    b = 0
+    for q in range(P):
+        key = pairs[q, 0] * n + pairs[q, 1]
+        while b < L and last_pairs[b, 0] * n + last_pairs[b, 1] < key:
+            b += 1
+        was = b < L and last_pairs[b, 0] * n + last_pairs[b, 1] == key
+        if got[q] or entering_ok or not was:
+            stamp[q] = fresh
+        else:
+            stamp[q] = last_stamp[b]
+            dropped += 1
+    return stamp, dropped
 
 
 @njit(cache=True)
