@@ -158,6 +158,7 @@ class DistributedFilter:
         self._obstacle_cache: tuple | None = None
         self._next_obstacle_search = 0
         fixed = sc.range_pair_mask | (sc.adjacency > 0)
+        self._fixed_mask = fixed
         iu, ju = np.triu_indices(self.n, 1)
         keep = fixed[iu, ju]
         self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2).astype(np.int64)
@@ -239,19 +240,28 @@ class DistributedFilter:
         return w + 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1) * lim.dt
 
     def _candidate_pairs(self, P: np.ndarray, Vel: np.ndarray) -> np.ndarray:
-        """Pairs (i < j) that may be neighbours within the next REFRESH steps, from the
-        stamped states P, Vel (n, 3): with S = 2 max_i ||v_i - vbar|| + 2 ||a_max|| (D + 1 +
-        REFRESH) dt, a bound of every pair's closing speed during the period, a pair
-        further apart than r(S) + S REFRESH dt cannot come within its own r(s) <= r(S)
-        before the next search."""
+        """Pairs (i < j), not fixed, that may be neighbours within the next REFRESH steps, from
+        the stamped states P, Vel (n, 3), sorted by i n + j. With S_ij = ||v_i - v_j|| +
+        2 ||a_max|| (D + 1 + REFRESH) dt, a bound of the pair's closing speed bound during
+        the period, a pair further apart than r(S_ij) + S_ij REFRESH dt cannot come within its
+        own r(s) <= r(S_ij) before the next search. The pairs within the largest such radius,
+        S = 2 max_i ||v_i - vbar|| + 2 ||a_max|| (D + 1 + REFRESH) dt >= S_ij, are found by
+        a k-d tree, then each is held to its own radius. The fixed pairs (links and range
+        pairs) are neighbours anyway (``kernels.neighbour_pairs`` merges them in)."""
         from scipy.spatial import cKDTree
 
         lim = self.limits
+        grow = 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1 + REFRESH) * lim.dt
         dev = Vel - Vel.mean(axis=0)
-        S = 2.0 * float(np.sqrt(np.einsum("ic,ic->i", dev, dev)).max(initial=0.0))
-        S += 2.0 * float(np.linalg.norm(lim.a_max)) * (self.D + 1 + REFRESH) * lim.dt
+        S = 2.0 * float(np.sqrt(np.einsum("ic,ic->i", dev, dev)).max(initial=0.0)) + grow
         radius = float(self.sensing_radius(S)) + S * REFRESH * lim.dt
         near = np.sort(cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2), axis=1).astype(np.int64)
+        I, J = near[:, 0], near[:, 1]
+        d, w = P[I] - P[J], Vel[I] - Vel[J]
+        S_ij = np.sqrt(np.einsum("qc,qc->q", w, w)) + grow
+        keep = (np.sqrt(np.einsum("qc,qc->q", d, d)) <= self.sensing_radius(S_ij) + S_ij * REFRESH * lim.dt)
+        keep &= ~self._fixed_mask[I, J]
+        near = near[keep]
         return np.ascontiguousarray(near[np.argsort(near[:, 0] * self.n + near[:, 1], kind="stable")])
 
     def _neighbour_pairs(self, k: int, fresh: int) -> np.ndarray:
