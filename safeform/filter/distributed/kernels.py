@@ -4,7 +4,11 @@
 definition of one agent's step; :func:`local_shortcut` runs its first branch (the nominal
 clipped into the agent's boxes meets every soft row, so it is the local QP's solution and
 no solver is called) for every agent in one call, so that only the agents whose rows
-bind reach Python. ``tests/test_distributed.py`` checks the two against each other.
+bind reach Python. ``tests/test_distributed_scale.py`` checks the two against each other.
+With ``loss: pair`` the filter's step uses :func:`pair_shortcut`, the same test on each
+agent's rows built where they are tested (no row table), and :func:`agent_rows` for the
+agents that must solve; :func:`pair_rows` and :func:`local_shortcut` are the row table
+they are tested against (and the ``loss: one-way`` path).
 
 Compiled on first use and cached beside this file; ``NUMBA_DISABLE_JIT=1`` runs them as
 plain Python.
