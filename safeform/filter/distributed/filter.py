@@ -158,7 +158,7 @@ class DistributedFilter:
         self._obstacle_cache: tuple | None = None
         self._next_obstacle_search = 0
         fixed = sc.range_pair_mask | (sc.adjacency > 0)
-        self._fixed_mask = fixed
+        self._fixed_mask = np.ascontiguousarray(fixed, dtype=bool)
         iu, ju = np.triu_indices(self.n, 1)
         keep = fixed[iu, ju]
         self._fixed_pairs = np.column_stack([iu[keep], ju[keep]]).reshape(-1, 2).astype(np.int64)
@@ -209,6 +209,8 @@ class DistributedFilter:
                                        np.zeros(1, np.int64), np.ones(1, bool), 0, np.zeros((1, 2, 3)),
                                        np.zeros((1, 2, 3)), lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa,
                                        lim.dt, lim.R_C, lim.a_brake, 1)
+        kernels.candidate_filter(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), two, 1, lim.R_S,
+                                 1.0, 0.0, lim.dt, lim.a_brake, 0.0, 0.0)
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
 
@@ -255,14 +257,10 @@ class DistributedFilter:
         dev = Vel - Vel.mean(axis=0)
         S = 2.0 * float(np.sqrt(np.einsum("ic,ic->i", dev, dev)).max(initial=0.0)) + grow
         radius = float(self.sensing_radius(S)) + S * REFRESH * lim.dt
-        near = np.sort(cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2), axis=1).astype(np.int64)
-        I, J = near[:, 0], near[:, 1]
-        d, w = P[I] - P[J], Vel[I] - Vel[J]
-        S_ij = np.sqrt(np.einsum("qc,qc->q", w, w)) + grow
-        keep = (np.sqrt(np.einsum("qc,qc->q", d, d)) <= self.sensing_radius(S_ij) + S_ij * REFRESH * lim.dt)
-        keep &= ~self._fixed_mask[I, J]
-        near = near[keep]
-        return np.ascontiguousarray(near[np.argsort(near[:, 0] * self.n + near[:, 1], kind="stable")])
+        near = cKDTree(P).query_pairs(radius, output_type="ndarray").reshape(-1, 2).astype(np.int64, copy=False)
+        return self._kernels.candidate_filter(near, np.ascontiguousarray(P), np.ascontiguousarray(Vel),
+                                              self._fixed_mask, self.n, lim.R_S, float(np.linalg.norm(lim.v_max)),
+                                              self.D * lim.dt, lim.dt, self._a_sense, grow, REFRESH * lim.dt)
 
     def _neighbour_pairs(self, k: int, fresh: int) -> np.ndarray:
         """The fixed pairs and every candidate pair within its own sensing radius,

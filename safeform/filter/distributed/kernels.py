@@ -497,6 +497,44 @@ def carry_stamps(pairs, got, entering_ok, last_pairs, last_stamp, fresh, n):
 
 
 @njit(cache=True)
+def candidate_filter(near, P, Vel, fixed, n, R_S, V, tau, dt, a_brake, grow, period):
+    """The candidates of ``DistributedFilter._candidate_pairs`` among the pairs ``near``
+    (C, 2) (any order, either way round): each pair (i < j) that is not ``fixed`` (n, n)
+    and is within its own radius over the search period,
+
+        dist <= r(S_ij) + S_ij period,   S_ij = ||Vel_i - Vel_j|| + grow,
+
+    r(s) = 2 R_S + s^2 / (2 (2 a_brake)) + 1.5 s dt + 2 V tau + 2 V dt + 1 (the sensing
+    radius, as :func:`neighbour_pairs`). Returns (m, 2) int64 sorted by i n + j."""
+    C = near.shape[0]
+    keys = np.empty(C, dtype=np.int64)
+    m = 0
+    for q in range(C):
+        i = min(near[q, 0], near[q, 1])
+        j = max(near[q, 0], near[q, 1])
+        if fixed[i, j]:
+            continue
+        dd = 0.0
+        ww = 0.0
+        for c in range(3):
+            d = P[i, c] - P[j, c]
+            w = Vel[i, c] - Vel[j, c]
+            dd += d * d
+            ww += w * w
+        s = math.sqrt(ww) + grow
+        r = 2 * R_S + s * s / (2.0 * 2.0 * a_brake) + 1.5 * s * dt + 2 * V * tau + 2 * V * dt + 1.0
+        if math.sqrt(dd) <= r + s * period:
+            keys[m] = i * n + j
+            m += 1
+    keys = np.sort(keys[:m])
+    out = np.empty((m, 2), dtype=np.int64)
+    for q in range(m):
+        out[q, 0] = keys[q] // n
+        out[q, 1] = keys[q] % n
+    return out
+
+
+@njit(cache=True)
 def neighbour_pairs(cand, P, Vel, fixed_keys, n, R_S, V, tau, dt, a_brake, closing_extra):
     """The sorted union of the fixed pairs (keys i n + j, sorted, unique) and the candidate
     pairs ``cand`` (C, 2), i < j, sorted by key, that are within their own sensing radius
