@@ -538,10 +538,9 @@ class DistributedFilter:
         acceleration box. A hard row with no coefficient that requires more than nothing
         cannot be met by any velocity: infeasible. ``firm`` (default: none) marks rows whose
         soft bound stays hard on the second level (the obstacles' CBF and braking rows)."""
-        firm = np.zeros(len(b_soft), bool) if firm is None else firm
-        lim, sc = self.limits, self._scale
-        lo = np.maximum(-lim.v_max, v - lim.a_max * lim.dt)
-        hi = np.minimum(lim.v_max, v + lim.a_max * lim.dt)
+        lim, sc = self.limits, self._scale  # sc = a_max dt
+        lo = np.maximum(-lim.v_max, v - sc)
+        hi = np.minimum(lim.v_max, v + sc)
         z_lo, z_hi = (lo - v) / sc, (hi - v) / sc
         z_nom = np.clip((v_nom - v) / sc, -Z_CAP, Z_CAP)
         z_box = np.clip(z_nom, z_lo, z_hi)
@@ -549,11 +548,12 @@ class DistributedFilter:
         nrm = np.sqrt(np.einsum("mc,mc->m", A, A))
         Gv = G @ v
         ok = nrm > 1e-12
+        den = np.where(ok, nrm, 1.0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            l_soft = np.where(ok, (b_soft - Gv) / np.where(ok, nrm, 1.0), -np.inf)
-            l_hard = np.where(ok, (b_hard - Gv) / np.where(ok, nrm, 1.0), -np.inf)
+            l_soft = np.where(ok, (b_soft - Gv) / den, -np.inf)
+            l_hard = np.where(ok, (b_hard - Gv) / den, -np.inf)
         degenerate_hard = (~ok) & (b_hard - Gv > 0)
-        A = A / np.where(ok, nrm, 1.0)[:, None]
+        A = A / den[:, None]
         margin = MARGIN_Z
         if not degenerate_hard.any() and (A @ z_box >= l_soft + margin).all():
             self.counts["skipped"] += 1
@@ -569,7 +569,7 @@ class DistributedFilter:
             """Level's (rows, bounds, soft mask), built only when the level before failed."""
             if level == 0:
                 return A[fin_s], l_soft[fin_s] + margin, None
-            l_base = np.where(firm, l_soft, l_hard) if level == 1 else l_hard
+            l_base = (l_hard if firm is None else np.where(firm, l_soft, l_hard)) if level == 1 else l_hard
             loose = np.concatenate([np.isfinite(l_base), fin_s & (l_soft > l_base)])
             return (np.vstack([A, A])[loose], np.concatenate([l_base, l_soft])[loose] + margin,
                     np.concatenate([np.zeros(len(l_base), bool), np.ones(len(l_soft), bool)])[loose])
@@ -592,8 +592,7 @@ class DistributedFilter:
             self.counts["infeasible"] += 1
             dv = lim.a_max * lim.dt
             return v - np.clip(v, -dv, dv), REASON_INFEASIBLE, 0, iters
-        fin = np.isfinite(l_soft)
-        binding = int((A[fin] @ z - l_soft[fin] <= 1e-6).sum())
+        binding = int((A[fin_s] @ z - l_soft[fin_s] <= 1e-6).sum())
         return v + sc * z, REASON_NONE, binding, iters
 
     # ---- deadlock -----------------------------------------------------------------------
