@@ -122,9 +122,25 @@ formation would not fit, in its slots from D_s clear on; the tube (O5s) admits i
 If IPOPT stops at its CPU-time limit ``max_cpu_time`` (or its iteration or wall-time limit) at a point
 that keeps every row and bound within ``FEASIBLE_VIOLATION`` and passes the dense check,
 that point is the plan: feasible, not proved minimal (``PlanSolution.converged`` is False,
-and the summary's solve line says so). Otherwise (infeasible, a limit at an infeasible
-point, any other failure) the planner says so (``fallback_reason``) and flies
-``planners.paper.PaperPlanner``.
+and the summary's solve line says so). (P), the polish: if it stops at a limit at a point x*
+whose largest row or bound violation is above ``FEASIBLE_VIOLATION`` but at most
+``POLISH_VIOLATION`` (1e-3), the same problem is solved once more from x* with its
+multipliers (lam_g*, lam_x*) warm-started (``warm_start_init_point``, mu_0 = 1e-6),
+within ``polish_cpu_time`` (20 s) of CPU:
+
+    x_P = IPOPT(problem; x_0 = x*, lambda_0 = lambda*, mu_0 = 1e-6, CPU <= t_P),        (P)
+
+and x_P is judged by the same rule (converged, or a limit within FEASIBLE_VIOLATION, and
+the dense check). Not a looser acceptance: x_P is held to the same violation and dense
+check as any point; only the budget of such a solve grows, to at most max_cpu_time +
+polish_cpu_time (140 s), and only when the first stop was within 1e-3 of feasibility.
+Near the end of a solve the multipliers are what IPOPT lacks after a restart: on the
+small test world a stop 6-12 iterations before convergence (violation 1e-6 .. 1e-3)
+polishes to Solve_Succeeded in 6-12 iterations, from x* alone in 16-32; far from the end
+(violation 3e-4 after 4-15 of 44 iterations) mu_0 = 1e-6 is too small and the polish
+does not help (it is then only the fallback, later). Otherwise (infeasible, a limit at
+an infeasible point, any other failure) the planner says so (``fallback_reason``) and
+flies ``planners.paper.PaperPlanner``.
 Nothing is cached: every reset solves cold.
 """
 
@@ -230,7 +246,12 @@ class OptimalParams(BaseModel):
         squeeze_gain: (G2) is taken only when its route is this much shorter than the rigid
             formation's, m.
         max_cpu_time: IPOPT's CPU time limit per solve (all active-set rounds), s;
-            beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop).
+            beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop), unless
+            the polish (P) repairs the point it stopped at.
+        polish_cpu_time: the CPU limit of the polish (P) (module docstring), s; 0: no
+            polish. Run 24 of the optimal sweep (forest 10, seed 0, n = 10) stopped at
+            the 120 s limit after 955 iterations at a violation of 1.4e-5 (a fallback);
+            polished: 71 more iterations, ~10 s, violation 3.3e-8, T 11.16 s.
         max_iter: IPOPT's iteration limit.
         tol: IPOPT's tolerance.
         hessian: IPOPT's Hessian: exact (casadi's symbolic second derivatives; their
@@ -275,6 +296,7 @@ class OptimalParams(BaseModel):
     squeeze_distance: float = Field(2.0, gt=0)
     squeeze_gain: float = Field(0.5, ge=0)
     max_cpu_time: float = Field(120.0, gt=0)
+    polish_cpu_time: float = Field(20.0, ge=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
     hessian: Literal["auto", "exact", "limited-memory"] = "auto"
@@ -1113,12 +1135,15 @@ _LIMITS = {"Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded", "Maximum_Ite
 #: the largest row or bound violation of a point accepted at a limit (IPOPT's
 #: ``acceptable_constr_viol_tol`` below, in the rows' units).
 FEASIBLE_VIOLATION = 1e-6
+#: the largest violation of a point at a limit that the polish (P) of plan_flight tries to repair.
+POLISH_VIOLATION = 1e-3
 #: IPOPT's wall-time backstop as a multiple of its CPU-time limit (see solve_problem).
 WALL_FACTOR = 4.0
 
 
 def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: float | None = None,
-                  x0: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                  x0: np.ndarray | None = None, duals: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, dict]:
     """Solve ``prob`` with IPOPT from ``x0`` (default its own). Returns (x, info) with
     info: status, iterations, solve_time (s, IPOPT's run, wall), cpu_time (s, this
     process's CPU time in it), setup_time (s, casadi's nlpsol set-up: derivatives and
@@ -1127,7 +1152,11 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
 
     The limit is IPOPT's CPU time, ``max_cpu_time``; its wall time may run to
     ``WALL_FACTOR`` times that (only a backstop): on a shared machine the wall clock of
-    the same solve varied 3x with the load, and a fallback must not depend on the load."""
+    the same solve varied 3x with the load, and a fallback must not depend on the load.
+
+    ``duals`` (lam_g, lam_x) warm-start IPOPT's multipliers too (``warm_start_init_point``,
+    a small mu_init): the polish of :func:`plan_flight`. info carries the returned
+    multipliers as ``lam_g``, ``lam_x``."""
     import casadi as ca
     nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
     opts = {
@@ -1141,12 +1170,17 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
                   **({"limited_memory_max_history": params.lbfgs_history} if prob.hessian == "limited-memory" else {})},
         "print_time": False, "error_on_fail": False,
     }
+    if duals is not None:
+        opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-6, "warm_start_bound_push": 1e-9,
+                              "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
+                              "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9})
     t_setup = time.perf_counter()
     solver = ca.nlpsol("optimal", "ipopt", nlp, opts)
     setup = time.perf_counter() - t_setup
     lbg, ubg = prob.lbg, prob.ubg
     t0, c0 = time.perf_counter(), time.process_time()
-    sol = solver(x0=prob.x0 if x0 is None else x0, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=ubg)
+    warm = {} if duals is None else {"lam_g0": duals[0], "lam_x0": duals[1]}
+    sol = solver(x0=prob.x0 if x0 is None else x0, lbx=prob.lbx, ubx=prob.ubx, lbg=lbg, ubg=ubg, **warm)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     st = solver.stats()
     x = np.asarray(sol["x"], float).ravel()
@@ -1159,7 +1193,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     return x, {"status": status, "iterations": int(st.get("iter_count", 0)), "solve_time": wall, "cpu_time": cpu,
                "setup_time": setup, "constraint_violation": viol,
                "success": status in _SUCCESS and finite,
-               "feasible": status in _LIMITS and finite and bool(np.all(np.isfinite(g))) and viol <= FEASIBLE_VIOLATION}
+               "feasible": status in _LIMITS and finite and bool(np.all(np.isfinite(g))) and viol <= FEASIBLE_VIOLATION,
+               "lam_g": np.asarray(sol["lam_g"], float).ravel(), "lam_x": np.asarray(sol["lam_x"], float).ravel()}
 
 
 def plan_samples(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -1428,6 +1463,20 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         x0 = x
         prob = build_problem(world, params, guess, start, selection)
         build += time.perf_counter() - tb
+    if (info["status"] in _LIMITS and not info["feasible"] and params.polish_cpu_time > 0
+            and info["constraint_violation"] <= POLISH_VIOLATION and np.all(np.isfinite(x))):
+        # (P): a limit reached at a point within POLISH_VIOLATION of feasibility: one more
+        # solve of the same problem from it, its multipliers warm-started
+        x, info = solve_problem(prob, params, max_cpu_time=params.polish_cpu_time, x0=x,
+                                duals=(info["lam_g"], info["lam_x"]))
+        rounds += 1
+        iters += info["iterations"]
+        solve_time += info["solve_time"]
+        cpu_time += info["cpu_time"]
+        build += info["setup_time"]
+        t_a, T, plan = prob.unpack(x)
+        check = dense_check(world, params, plan)
+        pruned = pruned_breaks(world, params, plan, prob.selection, start is not None)
     # A violated distance row is a plan that is not safe: a failure. A braking row
     # violated between samples only means that the filter will act there (a few steps,
     # by about the violation): reported, not a failure. A point where IPOPT stopped at its

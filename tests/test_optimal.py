@@ -360,6 +360,31 @@ def test_a_feasible_point_at_the_limit_whose_dense_check_fails_is_no_plan(small,
     assert not near.success
 
 
+def test_a_nearly_feasible_point_at_the_limit_is_polished_into_a_plan(small):
+    # (P): IPOPT stopped a few iterations before it converges, at a point that breaks a row
+    # by more than FEASIBLE_VIOLATION but less than POLISH_VIOLATION: without the polish
+    # no plan (a fallback), with it one more solve from that point and its multipliers
+    # reaches the full solve's plan
+    from planners.optimal import FEASIBLE_VIOLATION, POLISH_VIOLATION
+
+    sc, params, full = small
+    world = World.of(sc)
+    for m in range(full.iterations - 1, max(full.iterations - 16, 1), -1):
+        bare = plan_flight(world, OptimalParams(**(FAST | {"max_iter": m, "polish_cpu_time": 0.0})))
+        if FEASIBLE_VIOLATION < bare.constraint_violation <= POLISH_VIOLATION:
+            break
+    else:
+        pytest.fail("no stop of the small world's solve lands between the two violations")
+    assert bare.status == "Maximum_Iterations_Exceeded" and not bare.success and bare.rounds == 1
+    polished = plan_flight(world, OptimalParams(**(FAST | {"max_iter": m})))
+    assert polished.success and polished.rounds == 2, polished.to_dict()
+    assert polished.constraint_violation <= FEASIBLE_VIOLATION
+    assert polished.T == pytest.approx(full.T, abs=1e-3)
+    assert polished.iterations - m < m  # the warm start: fewer iterations than the stopped solve
+    report = audit_trajectory(sampled_trajectory(sc, polished.plan, polished.T + 0.5), sc)
+    assert report.passed, report.hard_violations()
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
