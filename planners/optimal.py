@@ -126,10 +126,14 @@ and the summary's solve line says so). (P), the polish: if it stops at a limit a
 whose largest row or bound violation is above ``FEASIBLE_VIOLATION`` but at most
 ``POLISH_VIOLATION`` (1e-3), the same problem is solved once more from x* with its
 multipliers (lam_g*, lam_x*) warm-started (``warm_start_init_point``, mu_0 = 1e-6),
-within t_P of CPU:
+within ``polish_cpu_time`` t_P = 20 s of CPU:
 
     x_P = IPOPT(problem; x_0 = x*, lambda_0 = lambda*, mu_0 = 1e-6, CPU <= t_P),        (P)
-    t_P = polish_cpu_time B / max_cpu_time   (B the solve's budget: 120 s -> 20 s; a re-plan's 20 s -> 3.3 s),
+
+for the cold solve only (a re-plan that fails keeps the plan it would replace, which
+flies; with (P) on re-plans too, run 28 of the optimal sweep adopted a polished re-plan
+at 11.65 s that ended 1.7 s later than the plan it replaced: settled 13.90 s = 1.443 x
+against 12.18 s),
 
 and x_P is judged by the same rule (converged, or a limit within FEASIBLE_VIOLATION, and
 the dense check). Not a looser acceptance: x_P is held to the same violation and dense
@@ -249,9 +253,8 @@ class OptimalParams(BaseModel):
         max_cpu_time: IPOPT's CPU time limit per solve (all active-set rounds), s;
             beyond it: fallback (wall time: ``WALL_FACTOR`` x this, a backstop), unless
             the polish (P) repairs the point it stopped at.
-        polish_cpu_time: the CPU limit of the polish (P) of a solve with the budget
-            max_cpu_time, s (a solve with budget B gets polish_cpu_time B /
-            max_cpu_time; module docstring); 0: no polish. Run 24 of the optimal sweep
+        polish_cpu_time: the CPU limit of the polish (P) of the cold solve, s (module
+            docstring; re-plans are not polished); 0: no polish. Run 24 of the optimal sweep
             (forest 10, seed 0, n = 10) stopped at the 120 s limit after 955
             iterations at a violation of 1.4e-5 (a fallback); with the polish
             (``plan_flight`` alone): 1,026 iterations in 2 rounds, 130.7 s of CPU,
@@ -1469,12 +1472,13 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         x0 = x
         prob = build_problem(world, params, guess, start, selection)
         build += time.perf_counter() - tb
-    if (info["status"] in _LIMITS and not info["feasible"] and params.polish_cpu_time > 0
+    if (start is None and info["status"] in _LIMITS and not info["feasible"] and params.polish_cpu_time > 0
             and info["constraint_violation"] <= POLISH_VIOLATION and np.all(np.isfinite(x))):
-        # (P): a limit reached at a point within POLISH_VIOLATION of feasibility: one more
-        # solve of the same problem from it, its multipliers warm-started, within the
-        # share polish_cpu_time / max_cpu_time of this solve's budget (a re-plan's 20 s: 3.3 s)
-        x, info = solve_problem(prob, params, max_cpu_time=params.polish_cpu_time * budget / params.max_cpu_time, x0=x,
+        # (P), the cold solve only: a limit reached at a point within POLISH_VIOLATION of
+        # feasibility: one more solve of the same problem from it, its multipliers
+        # warm-started (a failed re-plan keeps a plan that flies; a failed cold solve is
+        # a fallback)
+        x, info = solve_problem(prob, params, max_cpu_time=params.polish_cpu_time, x0=x,
                                 duals=(info["lam_g"], info["lam_x"]))
         rounds += 1
         iters += info["iterations"]

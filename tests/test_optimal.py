@@ -385,6 +385,33 @@ def test_a_nearly_feasible_point_at_the_limit_is_polished_into_a_plan(small):
     assert report.passed, report.hard_violations()
 
 
+def test_a_replan_is_not_polished(small, monkeypatch):
+    # a re-plan that fails keeps the plan it would replace: (P) is for the cold solve only
+    import planners.optimal as optimal
+    from planners.optimal import FEASIBLE_VIOLATION, POLISH_VIOLATION
+
+    sc, params, full = small
+    world = World.of(sc)
+    real = optimal.solve_problem
+    warm: list[bool] = []
+
+    def recording(prob, params, max_cpu_time=None, x0=None, duals=None):
+        warm.append(duals is not None)
+        return real(prob, params, max_cpu_time=max_cpu_time, x0=x0, duals=duals)
+
+    monkeypatch.setattr(optimal, "solve_problem", recording)
+    start = (world.p0.copy(), np.zeros_like(world.p0))  # the same flight, posed as a re-plan from its start
+    for m in range(full.iterations - 1, max(full.iterations - 16, 1), -1):
+        warm.clear()
+        replan = plan_flight(world, OptimalParams(**(FAST | {"max_iter": m})), start=start)
+        if FEASIBLE_VIOLATION < replan.constraint_violation <= POLISH_VIOLATION:
+            break
+    else:
+        pytest.fail("no stop of the re-plan lands where a cold solve would be polished")
+    assert replan.status == "Maximum_Iterations_Exceeded" and not replan.success
+    assert warm == [False] and replan.rounds == 1, warm
+
+
 def test_an_infeasible_world_falls_back_to_the_paper_planner_and_says_why():
     # an unreachable tube: the follower sits 1 m behind the leader, R_C = 1.01 m and the
     # planner keeps 0.1 m inside R_C, so the pair can never be within eps_f of its slot
