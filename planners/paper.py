@@ -147,7 +147,7 @@ from __future__ import annotations
 import numpy as np
 
 from safeform.barriers import braking_speed
-from safeform.world.geometry import CYLINDER, ObstacleSet
+from safeform.world.geometry import CYLINDER, MESH, SPHERE, ObstacleSet
 from safeform.world.scenario import Scenario
 
 from . import apf, consensus, kernels
@@ -247,6 +247,10 @@ class PaperPlanner:
         # kernel's cell list (kernels.sphere_repulsion_cells, its pairs kept between steps in
         # a Verlet list by kernels.RepulsionCells), never itself.
         self._repel_cells = kernels.RepulsionCells()
+        # boxes and vertical cylinders are measured by the compiled closed forms (the
+        # same doubles as ObstacleSet.surface_distance); a mesh sends every query to NumPy
+        self._kind = self.obstacles.kind.astype(np.int64)
+        self._compiled_shapes = bool(len(self.obstacles)) and not bool(np.any(self.obstacles.kind == MESH))
         self._obs_centers = self.obstacles.centers
         R = np.broadcast_to(self.obstacles.radii + self.R_S, (sc.n, len(self.obstacles)))
         # Boxes, cylinders and meshes are measured to their exact surface (_exact_repulsion),
@@ -335,19 +339,21 @@ class PaperPlanner:
         ei, ej, rev, a = self._links
         return kernels.consensus_paired(X - self.offsets, ei, ej, rev, a, prm.alpha, sig_coef, lin_coef, adaptive)
 
-    def _repulsion(self, p: np.ndarray, goals: np.ndarray, agents: bool = True) -> np.ndarray:
+    def _repulsion(self, p: np.ndarray, goals: np.ndarray, agents: bool = True,
+                   exact: np.ndarray | None = None) -> np.ndarray:
         """APF repulsion on every agent from the obstacles and (if enabled) the other QUAVs.
 
         The other QUAVs are spheres of radius R_S, so their inflated radius is 2 R_S;
         sphere obstacles and agents go through one compiled table (planners.kernels),
-        other shapes through their exact surface distance.
+        other shapes through their exact surface distance (``exact``: that part, (n, 3),
+        already computed for these p and goals by :meth:`_exact_repulsion`).
         """
         # r_agent = -inf: no agent column (d_obs = +inf), as with repel_agents off
         r_agent = 2 * self.R_S if self.prm.repel_agents and agents else -np.inf
         F = self._repel_cells(p, goals, self._obs_centers, self._sphere_radii, r_agent, self.prm.k_rep,
                               self.prm.d_max, self.improved, apf.D_OBS_FLOOR)
         if len(self.obstacles.non_spheres):
-            F += self._exact_repulsion(p, goals)
+            F += self._exact_repulsion(p, goals) if exact is None else exact
         return F
 
     def _exact_repulsion(self, p: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -368,11 +374,23 @@ class PaperPlanner:
         near, row = np.unique(ii, return_inverse=True)
         d_obs = np.full((len(near), len(ns)), np.inf)
         n1 = np.zeros((len(near), len(ns), 3))
-        sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
+        sd, normal = self._surface(p[ii], ns[jj])
         d_obs[row, jj] = sd - self.R_S
         n1[row, jj] = normal
         F[near] = apf.repulsion_force(p[near], goals[near], d_obs, n1, self.prm.k_rep, self.prm.d_max, self.improved)
         return F
+
+    def _surface(self, points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ObstacleSet.surface_distance's signed distance (P,) and outward normal (P, 3) of
+        points (P, 3) to obstacles ``index`` (P,): compiled (kernels.surface_pairs, the same
+        doubles) when the world has no mesh."""
+        if self._compiled_shapes:
+            o = self.obstacles
+            out = kernels.surface_pairs(np.ascontiguousarray(points, dtype=float), np.asarray(index, dtype=np.int64),
+                                        self._kind, o._origin, o._rot, o._half)
+            return out[:, 0], out[:, 1:]
+        sd, normal, _ = self.obstacles.surface_distance(points, index)
+        return sd, normal
 
     def step(self, obs: Observation) -> np.ndarray:
         """Nominal velocities (n, 3) at this step."""
@@ -391,7 +409,9 @@ class PaperPlanner:
         u = self._consensus(obs)
         goals = self._target + self.offsets
         if self.aware:
-            return self._limit_aware(obs, u, self._repulsion(obs.p, goals))
+            # the exact shapes' part once for both of (A12)'s repulsions (with and without the agents)
+            exact = self._exact_repulsion(obs.p, goals) if len(self.obstacles.non_spheres) else None
+            return self._limit_aware(obs, u, self._repulsion(obs.p, goals, exact=exact), exact)
         F_att = kernels.attraction(obs.p, goals, prm.k_att, prm.d0, self.improved)  # apf's (13) or traditional
         F = self._repulsion(obs.p, goals)
         F_lead = F_att[L] + F[L]
@@ -413,16 +433,20 @@ class PaperPlanner:
         r = q - p_lead
         return np.sign(r) * np.minimum(self.v_max, np.sqrt(2.0 * AWARE_GOAL_SHARE * self.a_max * np.abs(r)))
 
-    def _limit_aware(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
+    def _limit_aware(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray,
+                     exact: np.ndarray | None = None) -> np.ndarray:
         """(A1)-(A8) of the module docstring on the paper's terms: u the consensus of (26)
-        (n, 3), F_rep the repulsion (n, 3); m/s."""
-        command, step = self._aware_command(obs, u, F_rep)
+        (n, 3), F_rep the repulsion (n, 3); m/s. ``exact``: the exact shapes' part of F_rep
+        (:meth:`_repulsion`), or None to compute it again."""
+        command, step = self._aware_command(obs, u, F_rep, exact)
         # (A5) the clamp (20)-(21), with (A6)'s step for the leader
         return np.clip(obs.v + np.clip(command - obs.v, -step, step), -self.v_max, self.v_max)
 
-    def _aware_command(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _aware_command(self, obs: Observation, u: np.ndarray, F_rep: np.ndarray,
+                       exact: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The command of (A1)-(A4) and (A8) before the clamp (A5), (n, 3) m/s, and the clamp's
-        largest velocity change per step with (A6) on the leader, (n, 3) m/s."""
+        largest velocity change per step with (A6) on the leader, (n, 3) m/s; ``exact`` as
+        in :meth:`_limit_aware`."""
         prm, L, dt = self.prm, self.leader, self.dt
         pd = obs.p_delayed
         # (A1) the braking curve on the consensus' relative velocity
@@ -445,7 +469,7 @@ class PaperPlanner:
         u_rel = u
         # (A12) the slide across the obstacles' repulsion (not the other agents')
         slide = np.zeros_like(pd) if self._route is None or not AWARE_SLIDE else self._slide(
-            obs.p, self._repulsion(obs.p, self._target + self.offsets, agents=False))
+            obs.p, self._repulsion(obs.p, self._target + self.offsets, agents=False, exact=exact))
         u = u + v0 + F_rep + slide
         # the leader: (24) with the perturbation (19), then (A3)
         p_lead = obs.p[L]
@@ -486,13 +510,21 @@ class PaperPlanner:
         ns = np.linalg.norm(s, axis=1, keepdims=True)
         return np.where(ns > 1e-6, m * s / np.maximum(ns, 1e-12), 0.0)
 
-    def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the
-        braking curve, along the obstacle's outward normal; nearest obstacles first."""
-        K = len(self.obstacles)
-        if not K:
-            return v
-        v = v.copy()
+    def _braking_table(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """(A4)'s clearances h (n, K), outward normals (n, K, 3) and reach, m: the exact
+        surface of the non-spheres within reach, the bounding sphere elsewhere (compiled,
+        kernels.braking_table, without meshes; :meth:`_braking_table_reference` with them)."""
+        reach = float(np.sum(self.v_max**2 / (2 * AWARE_OBSTACLE_SHARE * self.braking_fraction * self.a_max.min())))
+        if self._compiled_shapes:
+            o = self.obstacles
+            h, nrm = kernels.braking_table(np.ascontiguousarray(p, dtype=float), self._obs_centers,
+                                           o.radii + self.R_S, self._kind != SPHERE, self._kind, o._origin, o._rot,
+                                           o._half, self.R_S, reach)
+            return h, nrm, reach
+        return self._braking_table_reference(p)
+
+    def _braking_table_reference(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """:meth:`_braking_table` in NumPy (any shape, meshes too)."""
         diff = p[:, None, :] - self._obs_centers[None]
         dist = np.sqrt(np.einsum("pkc,pkc->pk", diff, diff))
         h = dist - (self.obstacles.radii + self.R_S)[None]  # exact for spheres, a lower bound otherwise
@@ -505,6 +537,36 @@ class PaperPlanner:
                 sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
                 h[ii, ns[jj]] = sd - self.R_S
                 nrm[ii, ns[jj]] = normal
+        return h, nrm, reach
+
+    def _obstacle_braking(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(A4): remove from each v_i (n, 3) the closing speed on every obstacle beyond the
+        braking curve, along the obstacle's outward normal; nearest obstacles first.
+
+        The loop over obstacles runs compiled (kernels.obstacle_braking), bit for bit
+        :meth:`_obstacle_braking_reference`: only the rows |n_ik| . a_max are NumPy's
+        (one matmul per obstacle, as the reference computes them, stacked)."""
+        K = len(self.obstacles)
+        if not K:
+            return v
+        h, nrm, reach = self._braking_table(p)
+        order = np.argsort(h.min(axis=0))
+        near = (h <= reach).any(axis=0)[order]
+        stop = int(np.argmin(near)) if not near.all() else K  # the reference's break
+        order = order[:stop]
+        scale = np.matmul(np.ascontiguousarray(np.abs(nrm[:, order]).transpose(1, 0, 2)), self.a_max)
+        full = np.zeros((K, len(p)))
+        full[order] = scale
+        return kernels.obstacle_braking(np.array(v, dtype=float), h, nrm, full, order.astype(np.int64), reach,
+                                        AWARE_OBSTACLE_SHARE * self.braking_fraction, AWARE_OBSTACLE_MARGIN, self.dt)
+
+    def _obstacle_braking_reference(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(A4) in NumPy, the definition :meth:`_obstacle_braking` computes (tests compare them)."""
+        K = len(self.obstacles)
+        if not K:
+            return v
+        v = v.copy()
+        h, nrm, reach = self._braking_table_reference(p)
         for k in np.argsort(h.min(axis=0)):
             near = h[:, k] <= reach
             if not near.any():
