@@ -18,6 +18,8 @@ import numpy as np
 from numba import config, njit, types
 from numba.extending import intrinsic
 
+from safeform.world.shape_kernels import CYLINDER, box_surface, cylinder_surface, np_max
+
 
 @njit(cache=True)
 def _link_term(D, alpha, sig_coef, lin_coef, adaptive):
@@ -906,137 +908,7 @@ def obstacle_braking(v, h, nrm, scale, order, reach, share, margin, dt):
     return v
 
 
-# ---- exact surfaces of boxes and vertical cylinders (the planner's queries) -------------------
-
-#: shape codes, as safeform.world.geometry's SPHERE, BOX, CYLINDER, MESH
-_SPHERE, _BOX, _CYLINDER = 0, 1, 2
-
-
-@njit(cache=True)
-def _unit3(w0, w1, w2, f0, f1, f2):
-    """geometry._unit_rows of one row: the norm (summed as NumPy's einsum sums three squares,
-    (w0^2 + w2^2) + w1^2) and the unit vector, (f0, f1, f2) where the norm is <= 1e-12."""
-    norm = math.sqrt((w0 * w0 + w2 * w2) + w1 * w1)
-    if norm <= 1e-12:
-        return norm, f0, f1, f2
-    s = norm if norm >= 1e-300 or norm != norm else 1e-300
-    return norm, w0 / s, w1 / s, w2 / s
-
-
-@njit(cache=True)
-def _np_min(a, b):
-    """np.minimum of two floats (NaN propagates)."""
-    if a != a:
-        return a
-    return a if a <= b else (b if b == b else b)
-
-
-@njit(cache=True)
-def _np_max(a, b):
-    """np.maximum of two floats (NaN propagates)."""
-    if a != a:
-        return a
-    return a if a >= b else b
-
-
-@njit(cache=True)
-def _np_clip(x, lo, hi):
-    """np.clip(x, lo, hi) of floats: minimum(maximum(x, lo), hi)."""
-    return _np_min(_np_max(x, lo), hi)
-
-
-@njit(cache=True)
-def _cylinder_surface(x0, x1, x2, r, hz, out, row):
-    """geometry.cylinder_distance of one point x = P - c (axis midpoint c, radius r, half height
-    hz), bit for bit: the signed distance to ``out[row, 0]``, the outward normal to out[row, 1:4]."""
-    rho, u0, u1, u2 = _unit3(x0, x1, 0.0, 1.0, 0.0, 0.0)
-    dr = rho - r
-    dz = abs(x2) - hz
-    sz = 1.0 if x2 >= 0 else -1.0
-    m = _np_min(rho, r)
-    q0 = m * u0
-    q1 = m * u1
-    q2 = _np_clip(x2, -hz, hz)
-    out_d, o0, o1, o2 = _unit3(x0 - q0, x1 - q1, x2 - q2, 0.0, 0.0, 1.0)
-    if (dr > 0) or (dz > 0):
-        out[row, 0] = out_d
-        out[row, 1] = o0
-        out[row, 2] = o1
-        out[row, 3] = o2
-    else:
-        out[row, 0] = _np_max(dr, dz)
-        if dr >= dz:
-            out[row, 1] = u0
-            out[row, 2] = u1
-            out[row, 3] = u2
-        else:
-            out[row, 1] = sz * 0.0
-            out[row, 2] = sz * 0.0
-            out[row, 3] = sz * 1.0
-
-
-@njit(cache=True)
-def _box_surface(w0, w1, w2, R, half, out, row):
-    """geometry.box_distance of one point w = P - c (rotation R (3, 3), half extents (3,)), bit for
-    bit: the signed distance to ``out[row, 0]``, the outward normal to out[row, 1:4]. The local
-    coordinates sum as NumPy's einsum 'mji,mj->mi' does, in order; the world normal as its
-    'mij,mj->mi', (t0 + t2) + t1; both from +0, so that a zero sum is +0 (the + 0.0)."""
-    x = np.empty(3)
-    for i in range(3):
-        x[i] = ((R[0, i] * w0 + R[1, i] * w1) + R[2, i] * w2) + 0.0
-    g = np.empty(3)
-    outside = False
-    for i in range(3):
-        q = _np_clip(x[i], -half[i], half[i])
-        g[i] = x[i] - q
-        gap = half[i] - abs(x[i])
-        outside = outside or gap < 0
-    if outside:
-        d, l0, l1, l2 = _unit3(g[0], g[1], g[2], 0.0, 0.0, 1.0)
-    else:
-        # np.argmin: the first least gap (the first NaN, if any)
-        a = 0
-        best = half[0] - abs(x[0])
-        if best == best:
-            for i in range(1, 3):
-                gi = half[i] - abs(x[i])
-                if gi != gi or gi < best:
-                    a = i
-                    best = gi
-                    if gi != gi:
-                        break
-        sgn = 1.0 if x[a] >= 0 else -1.0
-        d = -best
-        l0 = sgn if a == 0 else 0.0
-        l1 = sgn if a == 1 else 0.0
-        l2 = sgn if a == 2 else 0.0
-    out[row, 0] = d
-    for i in range(3):
-        out[row, 1 + i] = ((R[i, 0] * l0 + R[i, 2] * l2) + R[i, 1] * l1) + 0.0
-
-
-@njit(cache=True)
-def surface_pairs(points, index, kind, origin, rot, half):
-    """ObstacleSet.surface_distance's distance and normal for boxes and vertical cylinders, bit
-    for bit: points (P, 3) against obstacles index (P,); returns (P, 4): the signed distance,
-    then the outward normal. ``kind``, ``origin``, ``rot``, ``half`` are the set's per-obstacle
-    arrays; an entry of another shape (a sphere, a mesh) is NaN (the caller asks NumPy)."""
-    P = points.shape[0]
-    out = np.empty((P, 4))
-    for r in range(P):
-        k = index[r]
-        w0 = points[r, 0] - origin[k, 0]
-        w1 = points[r, 1] - origin[k, 1]
-        w2 = points[r, 2] - origin[k, 2]
-        if kind[k] == _CYLINDER:
-            _cylinder_surface(w0, w1, w2, half[k, 0], half[k, 2], out, r)
-        elif kind[k] == _BOX:
-            _box_surface(w0, w1, w2, rot[k], half[k], out, r)
-        else:
-            for c in range(4):
-                out[r, c] = np.nan
-    return out
-
+# ---- exact surfaces (safeform.world.shape_kernels' closed forms) -------------------------------
 
 @njit(cache=True)
 def braking_table(p, centers, inflated, exact, kind, origin, rot, half, R_S, reach):
@@ -1044,13 +916,13 @@ def braking_table(p, centers, inflated, exact, kind, origin, rot, half, R_S, rea
     bounding spheres ``centers`` (K, 3), ``inflated`` (K,) = radius + R_S, the clearance
     h (n, K) = ||p_i - c_k|| - inflated_k and the normal (p_i - c_k) / max(||.||, 1e-12)
     (n, K, 3); where ``exact[k]`` (a box or a vertical cylinder) and h <= ``reach``, the
-    exact surface's signed distance - R_S and its outward normal (:func:`surface_pairs`).
+    exact surface's signed distance - R_S and its outward normal (safeform.world.shape_kernels).
     The norm sums as NumPy's einsum does ((d0^2 + d2^2) + d1^2)."""
     n = p.shape[0]
     K = centers.shape[0]
     h = np.empty((n, K))
     nrm = np.empty((n, K, 3))
-    one = np.empty((1, 4))
+    one = np.empty((1, 7))
     for i in range(n):
         for k in range(K):
             d0 = p[i, 0] - centers[k, 0]
@@ -1058,20 +930,17 @@ def braking_table(p, centers, inflated, exact, kind, origin, rot, half, R_S, rea
             d2 = p[i, 2] - centers[k, 2]
             dist = math.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
             hk = dist - inflated[k]
-            s = _np_max(dist, 1e-12)
             if exact[k] and hk <= reach:
-                w0 = p[i, 0] - origin[k, 0]
-                w1 = p[i, 1] - origin[k, 1]
-                w2 = p[i, 2] - origin[k, 2]
-                if kind[k] == _CYLINDER:
-                    _cylinder_surface(w0, w1, w2, half[k, 0], half[k, 2], one, 0)
+                if kind[k] == CYLINDER:
+                    cylinder_surface(p[i], origin[k], half[k, 0], half[k, 2], one, 0)
                 else:
-                    _box_surface(w0, w1, w2, rot[k], half[k], one, 0)
+                    box_surface(p[i], origin[k], rot[k], half[k], one, 0)
                 h[i, k] = one[0, 0] - R_S
                 nrm[i, k, 0] = one[0, 1]
                 nrm[i, k, 1] = one[0, 2]
                 nrm[i, k, 2] = one[0, 3]
             else:
+                s = np_max(dist, 1e-12)
                 h[i, k] = hk
                 nrm[i, k, 0] = d0 / s
                 nrm[i, k, 1] = d1 / s

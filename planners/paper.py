@@ -247,8 +247,7 @@ class PaperPlanner:
         # kernel's cell list (kernels.sphere_repulsion_cells, its pairs kept between steps in
         # a Verlet list by kernels.RepulsionCells), never itself.
         self._repel_cells = kernels.RepulsionCells()
-        # boxes and vertical cylinders are measured by the compiled closed forms (the
-        # same doubles as ObstacleSet.surface_distance); a mesh sends every query to NumPy
+        # (A4)'s table is compiled (kernels.braking_table) unless a mesh needs NumPy's query
         self._kind = self.obstacles.kind.astype(np.int64)
         self._compiled_shapes = bool(len(self.obstacles)) and not bool(np.any(self.obstacles.kind == MESH))
         self._obs_centers = self.obstacles.centers
@@ -275,6 +274,8 @@ class PaperPlanner:
         self._consensus(Observation(k=0, t=0.0, p=p0, p_delayed=p0, v=np.zeros_like(p0)))
         self._repulsion(p0, self._target + self.offsets)
         kernels.attraction(p0, self._target + self.offsets, self.prm.k_att, self.prm.d0, self.improved)
+        if self.aware:
+            self._obstacle_braking(p0, np.zeros_like(p0))
 
     @property
     def target(self) -> np.ndarray:
@@ -374,23 +375,11 @@ class PaperPlanner:
         near, row = np.unique(ii, return_inverse=True)
         d_obs = np.full((len(near), len(ns)), np.inf)
         n1 = np.zeros((len(near), len(ns), 3))
-        sd, normal = self._surface(p[ii], ns[jj])
+        sd, normal, _ = self.obstacles.surface_distance(p[ii], ns[jj])
         d_obs[row, jj] = sd - self.R_S
         n1[row, jj] = normal
         F[near] = apf.repulsion_force(p[near], goals[near], d_obs, n1, self.prm.k_rep, self.prm.d_max, self.improved)
         return F
-
-    def _surface(self, points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ObstacleSet.surface_distance's signed distance (P,) and outward normal (P, 3) of
-        points (P, 3) to obstacles ``index`` (P,): compiled (kernels.surface_pairs, the same
-        doubles) when the world has no mesh."""
-        if self._compiled_shapes:
-            o = self.obstacles
-            out = kernels.surface_pairs(np.ascontiguousarray(points, dtype=float), np.asarray(index, dtype=np.int64),
-                                        self._kind, o._origin, o._rot, o._half)
-            return out[:, 0], out[:, 1:]
-        sd, normal, _ = self.obstacles.surface_distance(points, index)
-        return sd, normal
 
     def step(self, obs: Observation) -> np.ndarray:
         """Nominal velocities (n, 3) at this step."""

@@ -63,3 +63,41 @@ def test_attraction_matches_the_definition(improved):
     goals[0] = q[0]  # at the goal
     want = apf.attraction_force(q, goals, 2.0, 2.0) if improved else apf.traditional_attraction_force(q, goals, 2.0)
     np.testing.assert_array_equal(kernels.attraction(q, goals, 2.0, 2.0, improved), want)
+
+
+def _campaign_planner(kind: str, seed: int, agents: int) -> PaperPlanner:
+    from safeform.world.generate import GenerateParams, generate_scenario
+    from safeform.world.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind=kind, seed=seed, density=12.0, agents=agents,
+                                                             formation="grid", length=20.0)))
+    sc = sc.with_overrides(planner={"limit_aware": True, "subgoal_clearance": 1.0})
+    pl = PaperPlanner()
+    pl.reset(sc, np.random.default_rng(0))
+    return pl
+
+
+@pytest.mark.parametrize("kind", ["forest", "urban", "spheres"])
+def test_compiled_obstacle_braking_is_the_numpy_definition_to_the_bit(kind):
+    """(A4): kernels.braking_table and kernels.obstacle_braking give the doubles of
+    PaperPlanner._obstacle_braking_reference, at states near and among the obstacles."""
+    pl = _campaign_planner(kind, seed=4, agents=12)
+    obs = pl.obstacles
+    rng = np.random.default_rng(11)
+    braked = 0
+    for _ in range(40):
+        k = rng.integers(len(obs), size=pl.sc.n)
+        p = obs.centers[k] + rng.normal(size=(pl.sc.n, 3)) * (obs.radii[k, None] + 0.8)
+        p[:, 2] = np.where(rng.random(pl.sc.n) < 0.5, p[:, 2], 1.5)  # many at the flight altitude
+        v = rng.uniform(-3, 3, (pl.sc.n, 3))
+        v[rng.random((pl.sc.n, 3)) < 0.1] = 0.0
+        h, nrm, reach = pl._braking_table(p)
+        h_ref, nrm_ref, reach_ref = pl._braking_table_reference(p)
+        assert reach == reach_ref
+        np.testing.assert_array_equal(h.view(np.int64), h_ref.view(np.int64))
+        np.testing.assert_array_equal(nrm.view(np.int64), nrm_ref.view(np.int64))
+        got = pl._obstacle_braking(p, v)
+        want = pl._obstacle_braking_reference(p, v)
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+        braked += int(np.any(got != v))
+    assert braked >= 10  # the states must exercise the braking

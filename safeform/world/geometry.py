@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from safeform.errors import ScenarioError
+from safeform.world import shape_kernels
 from safeform.world.obstacles import BoxObstacle, CylinderObstacle, MeshObstacle, SphereObstacle
 
 if TYPE_CHECKING:
@@ -439,6 +440,8 @@ class ObstacleSet:
         self._origin = np.array([s.center for s in self.shapes], dtype=float).reshape(K, 3)
         self._rot = np.array([s.rotation for s in self.shapes], dtype=float).reshape(K, 3, 3)
         self._half = np.array([s.half for s in self.shapes], dtype=float).reshape(K, 3)
+        self._kind64 = self.kind.astype(np.int64)
+        self.has_mesh = bool(np.any(self.kind == MESH))
         self._fcl: dict[int, fcl.CollisionObject] = {}
 
     @functools.cached_property
@@ -507,6 +510,21 @@ class ObstacleSet:
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
+        if shape_kernels.COMPILED and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii))):
+            # the closed forms below, compiled (the same doubles); meshes still go to FCL
+            d, n, q = shape_kernels.surface_distance(np.ascontiguousarray(P), np.ascontiguousarray(idx),
+                                                     self._kind64, self._origin, self._rot, self._half)
+            if self.has_mesh:
+                m = self.kind[idx] == MESH
+                if m.any():
+                    d[m], n[m], q[m] = self._mesh_distance(P[m], idx[m])
+            return d, n, q
+        return self.surface_distance_numpy(P, idx)
+
+    def surface_distance_numpy(self, P: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`surface_distance` by NumPy's vectorised closed forms (P (P, 3) float, idx
+        (P,) int64): the definition the compiled one (safeform.world.shape_kernels) follows
+        to the bit, and the path under NUMBA_DISABLE_JIT=1."""
         d = np.empty(len(P))
         n = np.empty((len(P), 3))
         q = np.empty((len(P), 3))
