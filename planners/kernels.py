@@ -946,3 +946,36 @@ def braking_table(p, centers, inflated, exact, kind, origin, rot, half, R_S, rea
                 nrm[i, k, 1] = d1 / s
                 nrm[i, k, 2] = d2 / s
     return h, nrm
+
+
+@njit(cache=True)
+def exact_table(p, ii, jj, ns, kind, origin, rot, half, R_S):
+    """The table of PaperPlanner._exact_repulsion, compiled: for the (agent, column) pairs
+    ``ii``, ``jj`` of :func:`bounding_pairs` (row-major: ii non-decreasing), the agents with an
+    entry ``near`` (np.unique(ii)), d_obs (len(near), len(ns)) = the exact surface's signed
+    distance - R_S (+inf elsewhere) and the outward normals n1 (len(near), len(ns), 3)
+    (zero elsewhere). ``ns`` the non-sphere obstacles, boxes and vertical cylinders only."""
+    m = ii.shape[0]
+    count = 0
+    for e in range(m):
+        if e == 0 or ii[e] != ii[e - 1]:
+            count += 1
+    near = np.empty(count, dtype=np.int64)
+    d_obs = np.full((count, ns.shape[0]), np.inf)
+    n1 = np.zeros((count, ns.shape[0], 3))
+    one = np.empty((1, 7))
+    r = -1
+    for e in range(m):
+        if e == 0 or ii[e] != ii[e - 1]:
+            r += 1
+            near[r] = ii[e]
+        k = ns[jj[e]]
+        if kind[k] == CYLINDER:
+            cylinder_surface(p[ii[e]], origin[k], half[k, 0], half[k, 2], one, 0)
+        else:
+            box_surface(p[ii[e]], origin[k], rot[k], half[k], one, 0)
+        d_obs[r, jj[e]] = one[0, 0] - R_S
+        n1[r, jj[e], 0] = one[0, 1]
+        n1[r, jj[e], 1] = one[0, 2]
+        n1[r, jj[e], 2] = one[0, 3]
+    return near, d_obs, n1

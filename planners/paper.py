@@ -371,6 +371,13 @@ class PaperPlanner:
         F = np.zeros_like(p)
         if not len(ii):
             return F  # every entry +inf: no repulsion
+        if self._compiled_shapes:  # the same table, compiled (kernels.exact_table)
+            o = self.obstacles
+            near, d_obs, n1 = kernels.exact_table(np.ascontiguousarray(p, dtype=float), ii, jj, ns, self._kind,
+                                                  o._origin, o._rot, o._half, self.R_S)
+            F[near] = apf.repulsion_force(p[near], goals[near], d_obs, n1, self.prm.k_rep, self.prm.d_max,
+                                          self.improved)
+            return F
         # only the agents with an entry: the others' rows of the table are all +inf
         near, row = np.unique(ii, return_inverse=True)
         d_obs = np.full((len(near), len(ns)), np.inf)

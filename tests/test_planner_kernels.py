@@ -101,3 +101,26 @@ def test_compiled_obstacle_braking_is_the_numpy_definition_to_the_bit(kind):
         np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
         braked += int(np.any(got != v))
     assert braked >= 10  # the states must exercise the braking
+
+
+@pytest.mark.parametrize("kind", ["forest", "urban"])
+def test_compiled_exact_repulsion_table_is_numpy_to_the_bit(kind):
+    """kernels.exact_table gives _exact_repulsion the doubles of its NumPy table
+    (np.unique, ObstacleSet.surface_distance), so the repulsion is bit for bit the same."""
+    pl = _campaign_planner(kind, seed=7, agents=10)
+    obs = pl.obstacles
+    rng = np.random.default_rng(12)
+    pushed = 0
+    for _ in range(30):
+        k = rng.integers(len(obs), size=pl.sc.n)
+        p = obs.centers[k] + rng.normal(size=(pl.sc.n, 3)) * (obs.radii[k, None] + 0.5)
+        p[:, 2] = 1.5
+        goals = p + rng.uniform(-10, 10, (pl.sc.n, 3))
+        assert pl._compiled_shapes
+        got = pl._exact_repulsion(p, goals)
+        pl._compiled_shapes = False
+        want = pl._exact_repulsion(p, goals)
+        pl._compiled_shapes = True
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+        pushed += int(np.any(np.abs(want) > 1e-6))
+    assert pushed >= 10

@@ -64,6 +64,10 @@ POINT_RADIUS = 1e-9
 
 #: Shape codes of ``ObstacleSet.kind``.
 SPHERE, BOX, CYLINDER, MESH = range(4)
+#: surface_distance asks the compiled closed forms (safeform.world.shape_kernels) for at most
+#: this many points, where NumPy's dispatch costs more than the arithmetic (a control step's
+#: queries); a trajectory's points go through NumPy's vectorised forms. The doubles are the same.
+COMPILED_QUERY_POINTS = 4096
 KIND_NAMES = ("sphere", "box", "cylinder", "mesh")
 #: Mesh file types read (by suffix).
 MESH_SUFFIXES = (".stl", ".obj")
@@ -510,7 +514,8 @@ class ObstacleSet:
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
-        if shape_kernels.COMPILED and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii))):
+        if (shape_kernels.COMPILED and len(P) <= COMPILED_QUERY_POINTS
+                and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii)))):
             # the closed forms below, compiled (the same doubles); meshes still go to FCL
             d, n, q = shape_kernels.surface_distance(np.ascontiguousarray(P), np.ascontiguousarray(idx),
                                                      self._kind64, self._origin, self._rot, self._half)
