@@ -979,3 +979,51 @@ def exact_table(p, ii, jj, ns, kind, origin, rot, half, R_S):
         n1[r, jj[e], 1] = one[0, 2]
         n1[r, jj[e], 2] = one[0, 3]
     return near, d_obs, n1
+
+
+@njit(cache=True)
+def _norm_rows3(a0, a1, a2):
+    """np.linalg.norm of one row of three along axis 1: sqrt((a0^2 + a1^2) + a2^2), in that order."""
+    return math.sqrt((a0 * a0 + a1 * a1) + a2 * a2)
+
+
+@njit(cache=True)
+def slide(p, F, origin, step, towards):
+    """(A12) of planners/paper.py, PaperPlanner._slide_reference's doubles: |F_i| times the
+    route's direction d_i at the grid node nearest to p_i (zero outside the grid) with its
+    component along b_i = F_i / max(|F_i|, 1e-12) removed and normalised, where that
+    remainder is longer than 1e-6; else zero. p, F (n, 3); the grid's ``origin`` (3,),
+    ``step`` and ``towards`` (Nx, Ny, Nz, 3). Norms sum as np.linalg.norm does, (x0^2 + x1^2)
+    + x2^2; d . b as NumPy's einsum, (t0 + t2) + t1 from +0."""
+    n = p.shape[0]
+    out = np.empty((n, 3))
+    Nx, Ny, Nz = towards.shape[0], towards.shape[1], towards.shape[2]
+    for i in range(n):
+        m = _norm_rows3(F[i, 0], F[i, 1], F[i, 2])
+        s = np_max(m, 1e-12)
+        b0 = F[i, 0] / s
+        b1 = F[i, 1] / s
+        b2 = F[i, 2] / s
+        gi = np.int64(np.rint((p[i, 0] - origin[0]) / step))
+        gj = np.int64(np.rint((p[i, 1] - origin[1]) / step))
+        gk = np.int64(np.rint((p[i, 2] - origin[2]) / step))
+        d0 = d1 = d2 = 0.0
+        if 0 <= gi < Nx and 0 <= gj < Ny and 0 <= gk < Nz:
+            d0 = towards[gi, gj, gk, 0]
+            d1 = towards[gi, gj, gk, 1]
+            d2 = towards[gi, gj, gk, 2]
+        dot = ((d0 * b0 + d2 * b2) + d1 * b1) + 0.0
+        s0 = d0 - dot * b0
+        s1 = d1 - dot * b1
+        s2 = d2 - dot * b2
+        ns = _norm_rows3(s0, s1, s2)
+        if ns > 1e-6:
+            q = np_max(ns, 1e-12)
+            out[i, 0] = m * s0 / q
+            out[i, 1] = m * s1 / q
+            out[i, 2] = m * s2 / q
+        else:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+    return out

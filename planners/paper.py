@@ -276,6 +276,7 @@ class PaperPlanner:
         kernels.attraction(p0, self._target + self.offsets, self.prm.k_att, self.prm.d0, self.improved)
         if self.aware:
             self._obstacle_braking(p0, np.zeros_like(p0))
+            self._slide(p0, np.zeros_like(p0))
 
     @property
     def target(self) -> np.ndarray:
@@ -499,6 +500,15 @@ class PaperPlanner:
         of the obstacles alone."""
         if self._route is None:
             return np.zeros_like(p)
+        r = self._route
+        if r.towards is not None:  # compiled (kernels.slide), the doubles of _slide_reference
+            return kernels.slide(np.ascontiguousarray(p, dtype=float), np.ascontiguousarray(F_rep, dtype=float),
+                                 r.origin, float(r.step), r.towards)
+        return self._slide_reference(p, F_rep)
+
+    def _slide_reference(self, p: np.ndarray, F_rep: np.ndarray) -> np.ndarray:
+        """(A12) in NumPy, the definition :meth:`_slide` computes (tests compare them)."""
+        assert self._route is not None
         m = np.linalg.norm(F_rep, axis=1, keepdims=True)
         b = F_rep / np.maximum(m, 1e-12)
         d = self._route.direction(p)

@@ -124,3 +124,25 @@ def test_compiled_exact_repulsion_table_is_numpy_to_the_bit(kind):
         np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
         pushed += int(np.any(np.abs(want) > 1e-6))
     assert pushed >= 10
+
+
+@pytest.mark.parametrize("kind", ["forest", "urban"])
+def test_compiled_slide_is_the_numpy_definition_to_the_bit(kind):
+    """(A12): kernels.slide gives the doubles of PaperPlanner._slide_reference, inside the
+    route's grid and outside it (no direction there)."""
+    pl = _campaign_planner(kind, seed=3, agents=10)
+    assert pl._route is not None and pl._route.towards is not None
+    obs = pl.obstacles
+    rng = np.random.default_rng(13)
+    slid = 0
+    for t in range(30):
+        k = rng.integers(len(obs), size=pl.sc.n)
+        p = obs.centers[k] + rng.normal(size=(pl.sc.n, 3)) * (obs.radii[k, None] + 0.5)
+        p[:, 2] = 1.5 if t % 3 else p[:, 2] + rng.normal(size=pl.sc.n) * 20.0  # some beyond the grid
+        F = pl._repulsion(p, pl._target + pl.offsets, agents=False)
+        F[rng.random(pl.sc.n) < 0.2] = 0.0
+        got = pl._slide(p, F)
+        want = pl._slide_reference(p, F)
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+        slid += int(np.any(np.abs(want) > 1e-6))
+    assert slid >= 10

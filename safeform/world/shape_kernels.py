@@ -123,42 +123,48 @@ def box_surface(P, c, R, half, out, row):
     w0 = P[0] - c[0]
     w1 = P[1] - c[1]
     w2 = P[2] - c[2]
-    x = np.empty(3)
-    for i in range(3):
-        x[i] = ((R[0, i] * w0 + R[1, i] * w1) + R[2, i] * w2) + 0.0
-    g = np.empty(3)
-    ql = np.empty(3)
-    outside = False
-    for i in range(3):
-        ql[i] = _np_clip(x[i], -half[i], half[i])
-        g[i] = x[i] - ql[i]
-        outside = outside or (half[i] - abs(x[i])) < 0
-    if outside:
-        d, l0, l1, l2 = _unit3(g[0], g[1], g[2], 0.0, 0.0, 1.0)
+    # local coordinates R^T (P - c)
+    x0 = ((R[0, 0] * w0 + R[1, 0] * w1) + R[2, 0] * w2) + 0.0
+    x1 = ((R[0, 1] * w0 + R[1, 1] * w1) + R[2, 1] * w2) + 0.0
+    x2 = ((R[0, 2] * w0 + R[1, 2] * w1) + R[2, 2] * w2) + 0.0
+    h0, h1, h2 = half[0], half[1], half[2]
+    q0 = _np_clip(x0, -h0, h0)
+    q1 = _np_clip(x1, -h1, h1)
+    q2 = _np_clip(x2, -h2, h2)
+    gap0 = h0 - abs(x0)
+    gap1 = h1 - abs(x1)
+    gap2 = h2 - abs(x2)
+    if gap0 < 0 or gap1 < 0 or gap2 < 0:
+        d, l0, l1, l2 = _unit3(x0 - q0, x1 - q1, x2 - q2, 0.0, 0.0, 1.0)
     else:
         # np.argmin: the first least gap (the first NaN, if any)
         a = 0
-        best = half[0] - abs(x[0])
+        best = gap0
         if best == best:
-            for i in range(1, 3):
-                gi = half[i] - abs(x[i])
-                if gi != gi or gi < best:
-                    a = i
-                    best = gi
-                    if gi != gi:
-                        break
-        sgn = 1.0 if x[a] >= 0 else -1.0
+            if gap1 != gap1 or gap1 < best:
+                a = 1
+                best = gap1
+            if best == best and (gap2 != gap2 or gap2 < best):
+                a = 2
+                best = gap2
         d = -best
-        l0 = sgn if a == 0 else 0.0
-        l1 = sgn if a == 1 else 0.0
-        l2 = sgn if a == 2 else 0.0
-        for i in range(3):
-            ql[i] = x[i]
-        ql[a] = sgn * half[a]
+        q0, q1, q2 = x0, x1, x2
+        if a == 0:
+            sgn = 1.0 if x0 >= 0 else -1.0
+            q0 = sgn * h0
+            l0, l1, l2 = sgn, 0.0, 0.0
+        elif a == 1:
+            sgn = 1.0 if x1 >= 0 else -1.0
+            q1 = sgn * h1
+            l0, l1, l2 = 0.0, sgn, 0.0
+        else:
+            sgn = 1.0 if x2 >= 0 else -1.0
+            q2 = sgn * h2
+            l0, l1, l2 = 0.0, 0.0, sgn
     out[row, 0] = d
     for i in range(3):
         out[row, 1 + i] = ((R[i, 0] * l0 + R[i, 2] * l2) + R[i, 1] * l1) + 0.0
-        out[row, 4 + i] = c[i] + (((R[i, 0] * ql[0] + R[i, 2] * ql[2]) + R[i, 1] * ql[1]) + 0.0)
+        out[row, 4 + i] = c[i] + (((R[i, 0] * q0 + R[i, 2] * q2) + R[i, 1] * q1) + 0.0)
 
 
 @njit(cache=True)
