@@ -49,7 +49,6 @@ from pathlib import Path
 import numpy as np
 
 from safeform.errors import ScenarioError
-from safeform.world import shape_kernels
 from safeform.world.obstacles import BoxObstacle, CylinderObstacle, MeshObstacle, SphereObstacle
 
 if TYPE_CHECKING:
@@ -514,6 +513,8 @@ class ObstacleSet:
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
+        from safeform.world import shape_kernels  # here: naming a scenario must not import numba
+
         if (shape_kernels.COMPILED and len(P) <= COMPILED_QUERY_POINTS
                 and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii)))):
             # the closed forms below, compiled (the same doubles); meshes still go to FCL
