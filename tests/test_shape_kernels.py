@@ -13,6 +13,7 @@ import os
 import numpy as np
 import pytest
 
+from safeform.world import geometry, shape_kernels  # noqa: F401 - loads numba: surface_distance runs compiled
 from safeform.world.geometry import ObstacleSet, Shape
 from safeform.world.scenario import load_scenario
 
@@ -51,6 +52,7 @@ def _points(obs: ObstacleSet, rng: np.random.Generator, m: int) -> tuple[np.ndar
 
 
 def test_compiled_surface_distance_is_numpy_to_the_bit():
+    assert geometry._compiled_shapes() is shape_kernels  # the compiled path is the one measured
     rng = np.random.default_rng(3)
     obs = _world(rng)
     for m in (1, 2, 3, 7, 64, 301):

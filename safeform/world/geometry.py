@@ -42,6 +42,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from pathlib import Path
@@ -253,6 +254,17 @@ def shape_of(o, index: int = 0) -> Shape:
 
 
 # ---- closed-form signed distances ---------------------------------------------------------
+
+
+def _compiled_shapes():
+    """safeform.world.shape_kernels once numba is loaded (the planners' and the filters' kernels
+    load it), else None: validating or naming a scenario stays without numba (~0.5 s to import).
+    The doubles are the same either way."""
+    if "numba" not in sys.modules:
+        return None
+    from safeform.world import shape_kernels
+
+    return shape_kernels if shape_kernels.COMPILED else None
 
 
 def _unit_rows(d: np.ndarray, fallback=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -513,9 +525,8 @@ class ObstacleSet:
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
-        from safeform.world import shape_kernels  # here: naming a scenario must not import numba
-
-        if (shape_kernels.COMPILED and len(P) <= COMPILED_QUERY_POINTS
+        shape_kernels = _compiled_shapes()
+        if (shape_kernels is not None and len(P) <= COMPILED_QUERY_POINTS
                 and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii)))):
             # the closed forms below, compiled (the same doubles); meshes still go to FCL
             d, n, q = shape_kernels.surface_distance(np.ascontiguousarray(P), np.ascontiguousarray(idx),
