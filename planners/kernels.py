@@ -18,6 +18,8 @@ import numpy as np
 from numba import config, njit, types
 from numba.extending import intrinsic
 
+from safeform.world.shape_kernels import CYLINDER, box_surface, cylinder_surface, np_max
+
 
 @njit(cache=True)
 def _link_term(D, alpha, sig_coef, lin_coef, adaptive):
@@ -860,3 +862,168 @@ def bounding_pairs(p, centers, radii, vertical, d_max):
                 kk[m] = k
                 m += 1
     return ii[:m].copy(), kk[:m].copy()
+
+
+@njit(cache=True)
+def obstacle_braking(v, h, nrm, scale, order, reach, share, margin, dt):
+    """(A4) of planners/paper.py: the closing speed of each v_i (n, 3) on obstacle k beyond the
+    braking curve removed along the normal, obstacle by obstacle in ``order``, in place.
+
+    h (n, K) the clearances, nrm (n, K, 3) the outward normals, scale (K, n) the rows
+    |n_ik| . a_max (computed by the caller with NumPy's matmul, whose BLAS rounding a loop
+    here would not reproduce), ``order`` the obstacles by their least clearance over the
+    agents; the loop stops at the first obstacle with no agent within ``reach``. For each
+    agent, in the operations and order of the NumPy definition
+    (``PaperPlanner._obstacle_braking_numpy``): a = share scale, c = braking_speed(h - margin, a, dt),
+    closing = -(v . n) (summed as NumPy's einsum sums three terms: (x0 + x2) + x1, from +0), and
+    v += max(closing - c, 0) n where h <= reach (0 n elsewhere, as NumPy adds it).
+    """
+    n = v.shape[0]
+    for q in range(order.shape[0]):
+        k = order[q]
+        anyone = False
+        for i in range(n):
+            if h[i, k] <= reach:
+                anyone = True
+                break
+        if not anyone:
+            break
+        for i in range(n):
+            n0 = nrm[i, k, 0]
+            n1 = nrm[i, k, 1]
+            n2 = nrm[i, k, 2]
+            a = share * scale[k, i]
+            kk = 1.5 * a * dt
+            x = h[i, k] - margin
+            hp = x if (x >= 0.0 or x != x) else 0.0
+            c = -kk + math.sqrt(kk * kk + 2.0 * a * hp)
+            closing = -(((v[i, 0] * n0 + v[i, 2] * n2) + v[i, 1] * n1) + 0.0)
+            excess = 0.0
+            if h[i, k] <= reach:
+                d = closing - c
+                excess = d if (d >= 0.0 or d != d) else 0.0
+            v[i, 0] = v[i, 0] + excess * n0
+            v[i, 1] = v[i, 1] + excess * n1
+            v[i, 2] = v[i, 2] + excess * n2
+    return v
+
+
+# ---- exact surfaces (safeform.world.shape_kernels' closed forms) -------------------------------
+
+@njit(cache=True)
+def braking_table(p, centers, inflated, exact, kind, origin, rot, half, R_S, reach):
+    """(A4)'s table of planners/paper.py, bit for bit: for agents p (n, 3) and obstacles with
+    bounding spheres ``centers`` (K, 3), ``inflated`` (K,) = radius + R_S, the clearance
+    h (n, K) = ||p_i - c_k|| - inflated_k and the normal (p_i - c_k) / max(||.||, 1e-12)
+    (n, K, 3); where ``exact[k]`` (a box or a vertical cylinder) and h <= ``reach``, the
+    exact surface's signed distance - R_S and its outward normal (safeform.world.shape_kernels).
+    The norm sums as NumPy's einsum does ((d0^2 + d2^2) + d1^2)."""
+    n = p.shape[0]
+    K = centers.shape[0]
+    h = np.empty((n, K))
+    nrm = np.empty((n, K, 3))
+    one = np.empty((1, 7))
+    for i in range(n):
+        for k in range(K):
+            d0 = p[i, 0] - centers[k, 0]
+            d1 = p[i, 1] - centers[k, 1]
+            d2 = p[i, 2] - centers[k, 2]
+            dist = math.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
+            hk = dist - inflated[k]
+            if exact[k] and hk <= reach:
+                if kind[k] == CYLINDER:
+                    cylinder_surface(p[i], origin[k], half[k, 0], half[k, 2], one, 0)
+                else:
+                    box_surface(p[i], origin[k], rot[k], half[k], one, 0)
+                h[i, k] = one[0, 0] - R_S
+                nrm[i, k, 0] = one[0, 1]
+                nrm[i, k, 1] = one[0, 2]
+                nrm[i, k, 2] = one[0, 3]
+            else:
+                s = np_max(dist, 1e-12)
+                h[i, k] = hk
+                nrm[i, k, 0] = d0 / s
+                nrm[i, k, 1] = d1 / s
+                nrm[i, k, 2] = d2 / s
+    return h, nrm
+
+
+@njit(cache=True)
+def exact_table(p, ii, jj, ns, kind, origin, rot, half, R_S):
+    """The table of PaperPlanner._exact_repulsion, compiled: for the (agent, column) pairs
+    ``ii``, ``jj`` of :func:`bounding_pairs` (row-major: ii non-decreasing), the agents with an
+    entry ``near`` (np.unique(ii)), d_obs (len(near), len(ns)) = the exact surface's signed
+    distance - R_S (+inf elsewhere) and the outward normals n1 (len(near), len(ns), 3)
+    (zero elsewhere). ``ns`` the non-sphere obstacles, boxes and vertical cylinders only."""
+    m = ii.shape[0]
+    count = 0
+    for e in range(m):
+        if e == 0 or ii[e] != ii[e - 1]:
+            count += 1
+    near = np.empty(count, dtype=np.int64)
+    d_obs = np.full((count, ns.shape[0]), np.inf)
+    n1 = np.zeros((count, ns.shape[0], 3))
+    one = np.empty((1, 7))
+    r = -1
+    for e in range(m):
+        if e == 0 or ii[e] != ii[e - 1]:
+            r += 1
+            near[r] = ii[e]
+        k = ns[jj[e]]
+        if kind[k] == CYLINDER:
+            cylinder_surface(p[ii[e]], origin[k], half[k, 0], half[k, 2], one, 0)
+        else:
+            box_surface(p[ii[e]], origin[k], rot[k], half[k], one, 0)
+        d_obs[r, jj[e]] = one[0, 0] - R_S
+        n1[r, jj[e], 0] = one[0, 1]
+        n1[r, jj[e], 1] = one[0, 2]
+        n1[r, jj[e], 2] = one[0, 3]
+    return near, d_obs, n1
+
+
+@njit(cache=True)
+def _norm_rows3(a0, a1, a2):
+    """np.linalg.norm of one row of three along axis 1: sqrt((a0^2 + a1^2) + a2^2), in that order."""
+    return math.sqrt((a0 * a0 + a1 * a1) + a2 * a2)
+
+
+@njit(cache=True)
+def slide(p, F, origin, step, towards):
+    """(A12) of planners/paper.py, PaperPlanner._slide_reference's doubles: |F_i| times the
+    route's direction d_i at the grid node nearest to p_i (zero outside the grid) with its
+    component along b_i = F_i / max(|F_i|, 1e-12) removed and normalised, where that
+    remainder is longer than 1e-6; else zero. p, F (n, 3); the grid's ``origin`` (3,),
+    ``step`` and ``towards`` (Nx, Ny, Nz, 3). Norms sum as np.linalg.norm does, (x0^2 + x1^2)
+    + x2^2; d . b as NumPy's einsum, (t0 + t2) + t1 from +0."""
+    n = p.shape[0]
+    out = np.empty((n, 3))
+    Nx, Ny, Nz = towards.shape[0], towards.shape[1], towards.shape[2]
+    for i in range(n):
+        m = _norm_rows3(F[i, 0], F[i, 1], F[i, 2])
+        s = np_max(m, 1e-12)
+        b0 = F[i, 0] / s
+        b1 = F[i, 1] / s
+        b2 = F[i, 2] / s
+        gi = np.int64(np.rint((p[i, 0] - origin[0]) / step))
+        gj = np.int64(np.rint((p[i, 1] - origin[1]) / step))
+        gk = np.int64(np.rint((p[i, 2] - origin[2]) / step))
+        d0 = d1 = d2 = 0.0
+        if 0 <= gi < Nx and 0 <= gj < Ny and 0 <= gk < Nz:
+            d0 = towards[gi, gj, gk, 0]
+            d1 = towards[gi, gj, gk, 1]
+            d2 = towards[gi, gj, gk, 2]
+        dot = ((d0 * b0 + d2 * b2) + d1 * b1) + 0.0
+        s0 = d0 - dot * b0
+        s1 = d1 - dot * b1
+        s2 = d2 - dot * b2
+        ns = _norm_rows3(s0, s1, s2)
+        if ns > 1e-6:
+            q = np_max(ns, 1e-12)
+            out[i, 0] = m * s0 / q
+            out[i, 1] = m * s1 / q
+            out[i, 2] = m * s2 / q
+        else:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+    return out

@@ -42,6 +42,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from pathlib import Path
@@ -63,6 +64,10 @@ POINT_RADIUS = 1e-9
 
 #: Shape codes of ``ObstacleSet.kind``.
 SPHERE, BOX, CYLINDER, MESH = range(4)
+#: surface_distance asks the compiled closed forms (safeform.world.shape_kernels) for at most
+#: this many points, where NumPy's dispatch costs more than the arithmetic (a control step's
+#: queries); a trajectory's points go through NumPy's vectorised forms. The doubles are the same.
+COMPILED_QUERY_POINTS = 4096
 KIND_NAMES = ("sphere", "box", "cylinder", "mesh")
 #: Mesh file types read (by suffix).
 MESH_SUFFIXES = (".stl", ".obj")
@@ -249,6 +254,17 @@ def shape_of(o, index: int = 0) -> Shape:
 
 
 # ---- closed-form signed distances ---------------------------------------------------------
+
+
+def _compiled_shapes():
+    """safeform.world.shape_kernels once numba is loaded (the planners' and the filters' kernels
+    load it), else None: validating or naming a scenario stays without numba (~0.5 s to import).
+    The doubles are the same either way."""
+    if "numba" not in sys.modules:
+        return None
+    from safeform.world import shape_kernels
+
+    return shape_kernels if shape_kernels.COMPILED else None
 
 
 def _unit_rows(d: np.ndarray, fallback=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -439,6 +455,8 @@ class ObstacleSet:
         self._origin = np.array([s.center for s in self.shapes], dtype=float).reshape(K, 3)
         self._rot = np.array([s.rotation for s in self.shapes], dtype=float).reshape(K, 3, 3)
         self._half = np.array([s.half for s in self.shapes], dtype=float).reshape(K, 3)
+        self._kind64 = self.kind.astype(np.int64)
+        self.has_mesh = bool(np.any(self.kind == MESH))
         self._fcl: dict[int, fcl.CollisionObject] = {}
 
     @functools.cached_property
@@ -507,6 +525,23 @@ class ObstacleSet:
         """
         P = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.broadcast_to(np.asarray(index, dtype=np.int64), (len(P),))
+        shape_kernels = _compiled_shapes()
+        if (shape_kernels is not None and len(P) <= COMPILED_QUERY_POINTS
+                and (not len(idx) or (0 <= idx.min() and idx.max() < len(self.radii)))):
+            # the closed forms below, compiled (the same doubles); meshes still go to FCL
+            d, n, q = shape_kernels.surface_distance(np.ascontiguousarray(P), np.ascontiguousarray(idx),
+                                                     self._kind64, self._origin, self._rot, self._half)
+            if self.has_mesh:
+                m = self.kind[idx] == MESH
+                if m.any():
+                    d[m], n[m], q[m] = self._mesh_distance(P[m], idx[m])
+            return d, n, q
+        return self.surface_distance_numpy(P, idx)
+
+    def surface_distance_numpy(self, P: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`surface_distance` by NumPy's vectorised closed forms (P (P, 3) float, idx
+        (P,) int64): the definition the compiled one (safeform.world.shape_kernels) follows
+        to the bit, and the path under NUMBA_DISABLE_JIT=1."""
         d = np.empty(len(P))
         n = np.empty((len(P), 3))
         q = np.empty((len(P), 3))
