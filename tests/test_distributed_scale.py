@@ -191,7 +191,8 @@ def _random_rows_world(seed: int):
 def test_the_fused_shortcut_and_agent_rows_are_the_row_table(seed):
     """kernels.pair_shortcut and kernels.agent_rows (the filter's step with loss: pair) give,
     to the bit, what the row table of kernels.pair_rows and the obstacle rows, grouped by
-    kernels.group_rows, gives to local_shortcut and to each agent's slice."""
+    kernels.group_rows, gives to local_shortcut and to each agent's slice; so does the
+    threaded kernels.pair_shortcut_parallel."""
     f, lim, n, pairs, stamps, ranged, p, v, v_nom, (oa, oG, os, oh) = _random_rows_world(seed)
     k, age_max = 60, 40
     consts = (lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake)
@@ -213,6 +214,11 @@ def test_the_fused_shortcut_and_agent_rows_are_the_row_table(seed):
     assert 5 < want_done.sum() < n - 5 and not want_done[11]
     np.testing.assert_array_equal(done, want_done)
     np.testing.assert_array_equal(out, want_out)
+    # the threaded shortcut (n >= PARALLEL_FROM) is the same bits
+    out_par, done_par = DK.pair_shortcut_parallel(p, v, v_nom, pairs, *frame, *obs, *consts, lim.v_max, Z_CAP,
+                                                  MARGIN_Z)
+    np.testing.assert_array_equal(done_par, want_done)
+    np.testing.assert_array_equal(out_par, want_out)
     np.testing.assert_array_equal(stale2, stale)
     assert stale.any()
     for i in range(n):
@@ -262,3 +268,30 @@ def test_pair_stamps_are_the_neighbours_stamps():
     np.testing.assert_array_equal(s_ji, [9, 2])
     with pytest.raises(KeyError):
         f.pair_stamps(np.array([[0, 2]]))
+
+
+def test_a_large_swarm_takes_the_threaded_shortcut_and_the_same_steps(monkeypatch):
+    """From ``parallel_from`` agents on the filter's step calls kernels.pair_shortcut_parallel,
+    and the flight it gives is the serial kernel's to the bit (a 16-agent forest, so that the
+    test stays small; a 17-agent threshold keeps it serial)."""
+    from safeform.filter.distributed import DistributedParams
+    from safeform.sim.loop import simulate
+
+    sc = scenario_from_dict(generate_scenario(GenerateParams(kind="forest", seed=5, agents=16, formation="grid",
+                                                             t_max=0.3)))
+    sc = sc.with_overrides(filter={"kind": "qp-distributed"})
+    serial = simulate(sc, safety_filter=DistributedFilter()).trajectory
+    calls = []
+    threaded = DK.pair_shortcut_parallel
+
+    def counted(*args):
+        calls.append(1)
+        return threaded(*args)
+
+    monkeypatch.setattr(DK, "pair_shortcut_parallel", counted)
+    simulate(sc, safety_filter=DistributedFilter(DistributedParams(parallel_from=17)))
+    assert not calls
+    par = simulate(sc, safety_filter=DistributedFilter(DistributedParams(parallel_from=16))).trajectory
+    assert len(calls) >= par.T - 1
+    for name in ("p", "v", "filter_status"):
+        np.testing.assert_array_equal(getattr(par, name), getattr(serial, name))

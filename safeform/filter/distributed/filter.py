@@ -73,6 +73,9 @@ STUCK_SPEED = 0.1
 #: The pairs that may become neighbours, and the obstacles that may come within reach,
 #: are searched every this many steps, for the whole period (see ``_candidate_pairs``).
 REFRESH = 20
+#: ``parallel_from``'s default: the agents' shortcut stays serial at every n (see
+#: DistributedParams).
+PARALLEL_FROM: int | None = None
 
 
 class DistributedParams(BaseModel):
@@ -88,6 +91,12 @@ class DistributedParams(BaseModel):
     sides share a stamp and split each pair by halves (rows.py); ``one-way`` loses each
     direction independently, and every agent holds each pair alone against its neighbour's
     reachable box (unilateral.py).
+    parallel_from: from this many agents on, the agents' shortcut (every agent's row
+    checks, ``loss: pair``) runs on numba's threads (kernels.pair_shortcut_parallel,
+    ``prange`` over agents, the same bits); None (default, PARALLEL_FROM): always serial.
+    On the shared 2-core machine (load 2.6-4) the threads lost: at n = 1000 the kernel's
+    median fell 420 -> 215 us but its mean rose to 2.5 ms (OpenMP threads waiting on a
+    busy core), and a whole 1 s flight took 5.7-17 s against 1.6 s serial.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -98,6 +107,7 @@ class DistributedParams(BaseModel):
     deadlock_time: float = Field(default=2.0, gt=0.0, le=1e6)
     max_silence: int = Field(default=500, ge=1, le=100_000)
     loss: Literal["pair", "one-way"] = "pair"
+    parallel_from: int | None = Field(default=PARALLEL_FROM, ge=1)
 
 
 class DistributedFilter:
@@ -134,6 +144,7 @@ class DistributedFilter:
         given = self._params or sc.filter.params(self.name)
         prm = given if isinstance(given, DistributedParams) else DistributedParams()
         self.params = prm
+        self._parallel = prm.parallel_from is not None and sc.n >= prm.parallel_from
         self.limits = qp.FilterLimits.from_scenario(sc)
         # the sensing radius's braking: 2 a_brake per pair (two halves), a_brake (one agent alone)
         self._a_sense = 0.5 * self.limits.a_brake if prm.loss == "one-way" else self.limits.a_brake
@@ -200,6 +211,9 @@ class DistributedFilter:
             fused: Any = kernels  # the star-arguments hide the kernels' arity from mypy
             fused.pair_shortcut(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), pair, *frame, *obs, *consts,
                                 lim.v_max, Z_CAP, MARGIN_Z)
+            if self._parallel:
+                fused.pair_shortcut_parallel(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), pair, *frame, *obs,
+                                             *consts, lim.v_max, Z_CAP, MARGIN_Z)
             fused.agent_rows(0, np.zeros((2, 3)), np.zeros((2, 3)), *frame, *obs, *consts)
         kernels.special_agents(one, one, np.zeros(1, bool), lim.v_max)
         kernels.deadlock_core(one, one, one, lim.v_max, lim.a_max, lim.dt, lim.a_min, STUCK_SPEED, STUCK_SHARE,
@@ -213,6 +227,29 @@ class DistributedFilter:
                                  1.0, 0.0, lim.dt, lim.a_brake, 0.0, 0.0)
         kernels.neighbour_pairs(np.zeros((0, 2), np.int64), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(0, np.int64),
                                 1, lim.R_S, 1.0, 0.0, lim.dt, lim.a_brake, 0.0)
+        if len(self.obstacles):
+            self._warm_obstacle_rows()
+
+    def _warm_obstacle_rows(self) -> None:
+        """Load the centralised filter's broad phase and obstacle rows (qp.kernels) before the
+        loop: one agent at rest at an obstacle's centre (within every reach), so that the
+        candidate, exact-surface, slot and row kernels all run once (at n = 1000 in the forest
+        their first use, numba loading them from its cache, cost ~0.16 s of the first step).
+        Only numba's dispatchers keep anything; the filter's own state is untouched."""
+        from safeform.filter.qp import kernels as qk
+
+        qp, lim = self._qp, self.limits
+        p = np.ascontiguousarray(self.obstacles.centers[:1], dtype=float)
+        rest = np.zeros((1, 3))
+        cand = qp.obstacle_candidates(p, rest, len(self.obstacles), self.obstacles, lim, REFRESH * lim.dt)
+        used = max(int((cand >= 0).sum(axis=1).max(initial=0)), 1)
+        cand = np.ascontiguousarray(-np.sort(-cand, axis=1)[:, :used])
+        lay = qp.RowLayout.build(1, used, np.zeros((0, 2), int), np.zeros(0, bool))
+        qp.safety_rows(p, rest, lay, lim, self.obstacles, table=qp.slot_table(lay, cand, self.obstacles, lim))
+        one = np.zeros(1, dtype=np.int64)
+        qk.cylinder_surface(np.zeros((1, 3)), one, one, np.zeros((1, 3)), np.ones((1, 3)))
+        qk.exact_entries(np.zeros((1, 1), dtype=np.int64), np.ones((1, 1), dtype=bool), np.zeros((1, 1)),
+                         np.ones(1), np.ones(1, dtype=bool), 0.1)
 
     def sensing_radius(self, closing: float | np.ndarray | None = None) -> float | np.ndarray:
         """Distance (m) within which two agents are neighbours, for a closing speed bound s:
@@ -486,8 +523,8 @@ class DistributedFilter:
         obs = (np.ascontiguousarray(obstacles.G), obstacles.b_soft, obstacles.b_hard, obs_order, obs_starts)
         consts = (lim.R_S, lim.a_max, lim.braking_fraction, lim.kappa, lim.dt, lim.R_C, lim.a_brake)
         shared = time.perf_counter()
-        out, done = K.pair_shortcut(p, v, np.ascontiguousarray(v_nom), pairs, *frame, *obs, *consts, lim.v_max, Z_CAP,
-                                    MARGIN_Z)
+        shortcut = K.pair_shortcut_parallel if self._parallel else K.pair_shortcut
+        out, done = shortcut(p, v, np.ascontiguousarray(v_nom), pairs, *frame, *obs, *consts, lim.v_max, Z_CAP, MARGIN_Z)
 
         def rows_of(i: int) -> tuple:
             return K.agent_rows(i, p, v, *frame, *obs, *consts)

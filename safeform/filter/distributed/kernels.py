@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from safeform.filter.qp.kernels import stable_groups
 
@@ -371,6 +371,67 @@ def pair_shortcut(p, v, v_nom, pairs, ranged, nrm, pi, vbar, ages, lo_idx, lo_st
         sc[c] = a_max[c] * dt
     a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
     for i in range(n):
+        finite, z0, z1, z2 = _boxed_nominal(v, v_nom, i, v_max, a_max, dt, z_cap)
+        if not finite:
+            continue
+        p0 = p[i, 0]
+        p1 = p[i, 1]
+        p2 = p[i, 2]
+        ok_all = True
+        for s in range(obs_starts[i], obs_starts[i + 1]):
+            r = obs_order[s]
+            if not _row_ok(obs_G[r, 0], obs_G[r, 1], obs_G[r, 2], obs_soft[r], obs_hard[r], v, i, sc, z0, z1, z2,
+                           margin):
+                ok_all = False
+                break
+        for side in range(2):
+            if not ok_all:
+                break
+            sg = 1.0 if side == 0 else -1.0
+            s0 = lo_starts[i] if side == 0 else up_starts[i]
+            s1 = lo_starts[i + 1] if side == 0 else up_starts[i + 1]
+            for s in range(s0, s1):
+                q = lo_idx[s] if side == 0 else up_idx[s]
+                g0, g1, g2, bs, bh = _separation_row(p0, p1, p2, sg, nrm, pi, vbar, q, ages[q], R_S, a_max, a_norm,
+                                                     braking_fraction, kappa, dt)
+                if not _row_ok(g0, g1, g2, bs, bh, v, i, sc, z0, z1, z2, margin):
+                    ok_all = False
+                    break
+                if ranged[q]:
+                    g0, g1, g2, bs, bh, b0, b1, b2, bsb = _range_rows(p0, p1, p2, v[i, 0], v[i, 1], v[i, 2], pi, vbar,
+                                                                      q, ages[q], a_norm, kappa, dt, R_C, a_brake)
+                    if not _row_ok(g0, g1, g2, bs, bh, v, i, sc, z0, z1, z2, margin):
+                        ok_all = False
+                        break
+                    if not _row_ok(b0, b1, b2, bsb, -np.inf, v, i, sc, z0, z1, z2, margin):
+                        ok_all = False
+                        break
+        if ok_all:
+            done[i] = True
+            out[i, 0] = v[i, 0] + sc[0] * z0
+            out[i, 1] = v[i, 1] + sc[1] * z1
+            out[i, 2] = v[i, 2] + sc[2] * z2
+    return out, done
+
+
+@njit(cache=True, parallel=True)
+def pair_shortcut_parallel(p, v, v_nom, pairs, ranged, nrm, pi, vbar, ages, lo_idx, lo_starts, up_idx, up_starts,
+                           obs_G, obs_soft, obs_hard, obs_order, obs_starts, R_S, a_max, braking_fraction, kappa, dt,
+                           R_C, a_brake, v_max, z_cap, margin):
+    """:func:`pair_shortcut` with the agents spread over numba's threads (``prange``), its
+    loop body the same lines: each agent reads only shared inputs and writes only its own
+    row of ``out`` and ``done``, so the outputs are the same bits whatever the threads and
+    their schedule (tests/test_distributed_scale.py compares the two). (The body is
+    repeated, not shared through an inlined helper: with the helper the serial kernel ran
+    ~1.5x slower.)"""
+    n = p.shape[0]
+    out = np.zeros((n, 3))
+    done = np.zeros(n, dtype=np.bool_)
+    sc = np.empty(3)
+    for c in range(3):
+        sc[c] = a_max[c] * dt
+    a_norm = math.sqrt(a_max[0] ** 2 + a_max[1] ** 2 + a_max[2] ** 2)
+    for i in prange(n):
         finite, z0, z1, z2 = _boxed_nominal(v, v_nom, i, v_max, a_max, dt, z_cap)
         if not finite:
             continue
