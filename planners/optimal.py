@@ -1450,9 +1450,12 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
     solve_time = cpu_time = 0.0
     rounds = 0
     budget = float(max_cpu_time or params.max_cpu_time)
-    while True:
+
+    def round_of(**solve_kw):
+        # one solve of ``prob``: its cost added to the totals, its plan checked
+        nonlocal rounds, iters, solve_time, cpu_time, build
+        x, info = solve_problem(prob, params, **solve_kw)
         rounds += 1
-        x, info = solve_problem(prob, params, max_cpu_time=max(budget - cpu_time, 1.0), x0=x0)
         iters += info["iterations"]
         solve_time += info["solve_time"]
         cpu_time += info["cpu_time"]
@@ -1460,6 +1463,10 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         t_a, T, plan = prob.unpack(x)
         check = dense_check(world, params, plan)
         pruned = pruned_breaks(world, params, plan, prob.selection, start is not None)
+        return x, info, t_a, T, plan, check, pruned
+
+    while True:
+        x, info, t_a, T, plan, check, pruned = round_of(max_cpu_time=max(budget - cpu_time, 1.0), x0=x0)
         if not info["success"] or rounds > params.active_set_rounds:
             break  # a point taken at a limit gets no further round (by choice: one rule for every limit)
         selection = {k: v.copy() for k, v in prob.selection.items()}
@@ -1478,16 +1485,8 @@ def plan_flight(scenario: Scenario | World, params: OptimalParams, guess: Guess 
         # feasibility: one more solve of the same problem from it, its multipliers
         # warm-started (a failed re-plan keeps a plan that flies; a failed cold solve is
         # a fallback)
-        x, info = solve_problem(prob, params, max_cpu_time=params.polish_cpu_time, x0=x,
-                                duals=(info["lam_g"], info["lam_x"]))
-        rounds += 1
-        iters += info["iterations"]
-        solve_time += info["solve_time"]
-        cpu_time += info["cpu_time"]
-        build += info["setup_time"]
-        t_a, T, plan = prob.unpack(x)
-        check = dense_check(world, params, plan)
-        pruned = pruned_breaks(world, params, plan, prob.selection, start is not None)
+        x, info, t_a, T, plan, check, pruned = round_of(max_cpu_time=params.polish_cpu_time, x0=x,
+                                                        duals=(info["lam_g"], info["lam_x"]))
     # A violated distance row is a plan that is not safe: a failure. A braking row
     # violated between samples only means that the filter will act there (a few steps,
     # by about the violation): reported, not a failure. A point where IPOPT stopped at its
