@@ -15,7 +15,9 @@
 #
 # Cost: one cold IPOPT solve per run (no cache; limited to 120 s of CPU time, see
 # planners/optimal.py OptimalParams.max_cpu_time; a feasible point at that limit is
-# flown, flagged converged: false) plus the flight, its re-plans and the audit. Measured
+# flown, flagged converged: false; a point at the limit within 1e-3 of feasibility gets
+# the polish (P) of the cold solve, at most polish_cpu_time = 20 s more: run 24) plus the
+# flight, its re-plans and the audit. Measured
 # at a6996ec on the shared 2-core machine (load average 3-5: a helper session and two
 # `reproduce` runs alongside), two workers, nice'd: all 40 runs in 31 min; four-agent
 # runs 8-73 s each, ten-agent runs 42-260 s each.
