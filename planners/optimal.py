@@ -261,6 +261,9 @@ class OptimalParams(BaseModel):
             violation 3.3e-8, T 11.164 s; flown, 3 rounds (the first converged, the
             active-set round stopped at the limit, then the polish), 1,032 iterations,
             164.5 s of CPU, the same T, settled 11.06 s = 1.148 x.
+        solver_threads: threads of the BLAS under IPOPT's MUMPS (:func:`set_solver_threads`);
+            1 by default, because ``max_cpu_time`` counts every thread's CPU and a second
+            thread only spins; 0 leaves the library's own setting.
         max_iter: IPOPT's iteration limit.
         tol: IPOPT's tolerance.
         hessian: IPOPT's Hessian: exact (casadi's symbolic second derivatives; their
@@ -305,6 +308,7 @@ class OptimalParams(BaseModel):
     squeeze_distance: float = Field(2.0, gt=0)
     squeeze_gain: float = Field(0.5, ge=0)
     max_cpu_time: float = Field(120.0, gt=0)
+    solver_threads: int = Field(1, ge=0)
     polish_cpu_time: float = Field(20.0, ge=0)
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-4, gt=0)
@@ -1150,6 +1154,32 @@ POLISH_VIOLATION = 1e-3
 WALL_FACTOR = 4.0
 
 
+def set_solver_threads(threads: int) -> bool:
+    """Set the threads of the OpenBLAS that casadi ships for IPOPT's MUMPS
+    (``libcasadi-tp-openblas``, not NumPy's), through its own ``openblas_set_num_threads``.
+    Returns whether the library was found and set.
+
+    Why: IPOPT's ``max_cpu_time`` counts the process's CPU time, every thread's. On this
+    project's 2-core machine MUMPS' BLAS calls are too small to gain from a second thread,
+    which spins: run 22 of the optimal sweep (n = 10), the same 470 iterations, took 40.1 s
+    of wall and 79.8 s of CPU with OpenBLAS' default threads, 37.3 s and 37.3 s with one.
+    So with its default a solve had half the iterations its CPU limit names, and where a
+    solve stopped at the limit depended on how many threads the process got."""
+    import ctypes
+    import glob
+    import os
+
+    import casadi as ca
+    libs = sorted(glob.glob(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so*")))
+    if not libs:
+        return False
+    try:
+        ctypes.CDLL(libs[0]).openblas_set_num_threads(int(threads))
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
 def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: float | None = None,
                   x0: np.ndarray | None = None, duals: tuple[np.ndarray, np.ndarray] | None = None
                   ) -> tuple[np.ndarray, dict]:
@@ -1167,6 +1197,8 @@ def solve_problem(prob: OptimalProblem, params: OptimalParams, max_cpu_time: flo
     a small mu_init): the polish of :func:`plan_flight`. info carries the returned
     multipliers as ``lam_g``, ``lam_x``."""
     import casadi as ca
+    if params.solver_threads:
+        set_solver_threads(params.solver_threads)
     nlp = {"x": prob.x, "f": prob.f, "g": prob.g}
     opts = {
         "ipopt": {"max_cpu_time": float(max_cpu_time or params.max_cpu_time),

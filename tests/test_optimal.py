@@ -593,3 +593,27 @@ def test_the_rows_a_widened_or_squeezed_tube_implies_are_fewer(small):
         wide = tube_implied(w, params.model_copy(update=change), g.plan)
         assert all((wide[k] <= rigid[k]).all() for k in rigid)
         assert sum(int(v.sum()) for v in wide.values()) < sum(int(v.sum()) for v in rigid.values()), change
+
+
+def test_solver_threads_pins_casadis_openblas():
+    """IPOPT's CPU limit counts every thread: the BLAS under MUMPS is held to the threads
+    asked for (casadi's own OpenBLAS, read back through its getter)."""
+    import ctypes
+    import glob
+    import os
+
+    import casadi as ca
+
+    from planners.optimal import set_solver_threads
+
+    libs = sorted(glob.glob(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so*")))
+    if not libs:
+        pytest.skip("this casadi build ships no OpenBLAS of its own")
+    lib = ctypes.CDLL(libs[0])
+    before = lib.openblas_get_num_threads()
+    try:
+        lib.openblas_set_num_threads(2)
+        assert set_solver_threads(1)
+        assert lib.openblas_get_num_threads() == 1
+    finally:
+        lib.openblas_set_num_threads(before)
